@@ -1,0 +1,605 @@
+//! Parameter files: the mechanism file (`[geometry]`, `[limits]`, `[mass]`) and the robot file (the
+//! other axes, the patient range, the comfort band, the workspace requirement).
+//!
+//! Both are TOML, parsed once into validated types: a missing, unknown or mistyped key is refused by
+//! the parser with its name, and every value is then checked against a plausibility range that names
+//! the key and the limit. The shipped defaults live in `config/` at the repository root and are
+//! embedded here so the binary works from any directory.
+
+use serde::Deserialize;
+
+/// The shipped mechanism file (`config/mechanism.toml`): the design note's defaults.
+pub const SHIPPED_MECHANISM_TOML: &str = include_str!("../../config/mechanism.toml");
+/// The shipped robot file (`config/robot.toml`).
+pub const SHIPPED_ROBOT_TOML: &str = include_str!("../../config/robot.toml");
+
+/// Why a parameter file was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum ConfigError {
+    /// The text is not TOML, or a key is missing, unknown or of the wrong type. The message is the
+    /// parser's and names the key and the line.
+    #[error("{0}")]
+    Parse(String),
+    /// A value is outside the range the key accepts.
+    #[error("{key} = {value} is out of range: {limit}")]
+    OutOfRange {
+        /// The key, as `section.key` (with `[i]` for one element of an array).
+        key: String,
+        /// The value that was given.
+        value: f64,
+        /// The accepted range, in words, with its unit.
+        limit: String,
+    },
+}
+
+/// Plausibility bounds for parameter values (ours). They catch typos such as millimetres given
+/// as metres; they are not design limits, which live in the files themselves.
+mod bounds {
+    /// Largest radius or height of the spreader's geometry, m.
+    pub const GEOMETRY_MAX_M: f64 = 2.0;
+    /// Largest skew of legs 2 and 4, degrees (at 90° legs 2 and 4 would meet legs 3 and 1).
+    pub const SKEW_MAX_DEG: f64 = 89.0;
+    /// Largest sling mount offset, degrees.
+    pub const MOUNT_OFFSET_MAX_DEG: f64 = 90.0;
+    /// Largest joint angle limit, degrees.
+    pub const JOINT_MAX_DEG: f64 = 90.0;
+    /// Largest rod force rating, N.
+    pub const ROD_FORCE_MAX_N: f64 = 1.0e6;
+    /// Largest rod speed, m/s.
+    pub const ROD_SPEED_MAX_M_S: f64 = 10.0;
+    /// Largest condition-number bound; beyond it a pose is numerically singular anyway.
+    pub const CONDITION_MAX: f64 = 1.0e6;
+    /// Largest mass of any body, kg.
+    pub const MASS_MAX_KG: f64 = 1000.0;
+    /// Largest principal inertia, kg·m².
+    pub const INERTIA_MAX_KG_M2: f64 = 1000.0;
+    /// Largest offset of the payload's centre of mass from the platform centre, m.
+    pub const PAYLOAD_COM_MAX_M: f64 = 5.0;
+    /// Largest travel of a linear axis or size of the robot, mm.
+    pub const LENGTH_MAX_MM: f64 = 10_000.0;
+    /// Largest speed of a linear axis, mm/s.
+    pub const AXIS_SPEED_MAX_MM_S: f64 = 1000.0;
+    /// Largest chassis speed, m/s.
+    pub const CHASSIS_SPEED_MAX_M_S: f64 = 5.0;
+    /// Largest slewing range, degrees.
+    pub const SLEW_RANGE_MAX_DEG: f64 = 360.0;
+    /// Largest slewing speed, degrees/s.
+    pub const SLEW_SPEED_MAX_DEG_S: f64 = 360.0;
+    /// Largest patient height, mm, and weight, kg, the robot file may admit.
+    pub const PATIENT_HEIGHT_MAX_MM: f64 = 2500.0;
+    pub const PATIENT_WEIGHT_MAX_KG: f64 = 300.0;
+    /// Largest workspace grid step, mm.
+    pub const GRID_STEP_MAX_MM: f64 = 100.0;
+    /// Smallest workspace grid step, mm (finer grids take hours).
+    pub const GRID_STEP_MIN_MM: f64 = 1.0;
+}
+
+/// A value check: `lo <(=) value <(=) hi`, refused with the key and the range in words.
+struct Check<'a> {
+    key: &'a str,
+    value: f64,
+}
+
+fn check(key: &str, value: f64) -> Check<'_> {
+    Check { key, value }
+}
+
+impl Check<'_> {
+    fn refuse(&self, limit: String) -> ConfigError {
+        ConfigError::OutOfRange {
+            key: self.key.to_string(),
+            value: self.value,
+            limit,
+        }
+    }
+
+    /// `lo < value <= hi`.
+    fn above_up_to(self, lo: f64, hi: f64, unit: &str) -> Result<f64, ConfigError> {
+        if self.value > lo && self.value <= hi {
+            Ok(self.value)
+        } else {
+            Err(self.refuse(format!("must be above {lo} and at most {hi} {unit}")))
+        }
+    }
+
+    /// `lo <= value <= hi`.
+    fn within(self, lo: f64, hi: f64, unit: &str) -> Result<f64, ConfigError> {
+        if self.value >= lo && self.value <= hi {
+            Ok(self.value)
+        } else {
+            Err(self.refuse(format!("must be from {lo} to {hi} {unit}")))
+        }
+    }
+}
+
+fn parse_toml<T: for<'de> Deserialize<'de>>(text: &str) -> Result<T, ConfigError> {
+    toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string().trim_end().to_string()))
+}
+
+// ---------------------------------------------------------------------------------------------
+// The mechanism file
+
+/// `[geometry]`: where the legs are anchored.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Geometry {
+    /// Circumradius L of the square of base (U-joint) anchors, m.
+    pub base_radius_m: f64,
+    /// Radius l of the platform (S- and R-joint) anchors, m.
+    pub platform_radius_m: f64,
+    /// Skew ψ of legs 2 and 4 from the radial direction, degrees.
+    pub skew_deg: f64,
+    /// Platform height at the home pose, m.
+    pub home_height_m: f64,
+    /// Offset from platform pitch to the carried person's body angle, degrees.
+    pub sling_mount_offset_deg: f64,
+}
+
+/// `[limits]`: what the rods and joints may do.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Limits {
+    /// Shortest rod length, m.
+    pub rod_min_m: f64,
+    /// Longest rod length, m.
+    pub rod_max_m: f64,
+    /// Largest angle of any U or S joint from its neutral direction, degrees.
+    pub joint_max_deg: f64,
+    /// Rod force rating, N (either sign).
+    pub rod_force_max_n: f64,
+    /// Rod speed rating, m/s.
+    pub rod_speed_max_m_s: f64,
+    /// Largest Jacobian condition number of the usable workspace.
+    pub condition_max: f64,
+}
+
+/// `[mass]`: the bodies the rods carry.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Mass {
+    /// Platform and sling frame, kg; its centre of mass is the platform centre.
+    pub platform_kg: f64,
+    /// The platform's principal inertias about its centre in frame o (x, y, z), kg·m².
+    pub platform_inertia_kg_m2: [f64; 3],
+    /// Each leg, kg.
+    pub leg_kg: f64,
+    /// Distance of a leg's centre of mass from its U joint, along the leg, m.
+    pub leg_com_from_base_m: f64,
+    /// The carried person's centre of mass in frame o, m.
+    pub payload_com_m: [f64; 3],
+}
+
+/// A validated mechanism file: exactly `[geometry]`, `[limits]` and `[mass]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MechanismParams {
+    /// Anchor geometry.
+    pub geometry: Geometry,
+    /// Rod and joint limits.
+    pub limits: Limits,
+    /// Masses and inertias.
+    pub mass: Mass,
+}
+
+impl MechanismParams {
+    /// Parses and validates a mechanism file's text.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let params: MechanismParams = parse_toml(text)?;
+        params.validate()?;
+        Ok(params)
+    }
+
+    /// The shipped defaults (`config/mechanism.toml`).
+    pub fn shipped() -> Self {
+        // The shipped file is part of the build and covered by a test, so this cannot fail at run time.
+        Self::from_toml(SHIPPED_MECHANISM_TOML).expect("the shipped config/mechanism.toml is valid")
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        use bounds::*;
+        let g = &self.geometry;
+        check("geometry.base_radius_m", g.base_radius_m).above_up_to(0.0, GEOMETRY_MAX_M, "m")?;
+        check("geometry.platform_radius_m", g.platform_radius_m).above_up_to(
+            0.0,
+            GEOMETRY_MAX_M,
+            "m",
+        )?;
+        check("geometry.skew_deg", g.skew_deg).within(0.0, SKEW_MAX_DEG, "degrees")?;
+        check("geometry.home_height_m", g.home_height_m).above_up_to(0.0, GEOMETRY_MAX_M, "m")?;
+        check("geometry.sling_mount_offset_deg", g.sling_mount_offset_deg).within(
+            -MOUNT_OFFSET_MAX_DEG,
+            MOUNT_OFFSET_MAX_DEG,
+            "degrees",
+        )?;
+
+        let l = &self.limits;
+        check("limits.rod_min_m", l.rod_min_m).above_up_to(0.0, GEOMETRY_MAX_M, "m")?;
+        let rod_max = check("limits.rod_max_m", l.rod_max_m);
+        if !(l.rod_max_m > l.rod_min_m) {
+            return Err(rod_max.refuse(format!(
+                "must be above limits.rod_min_m ({} m)",
+                l.rod_min_m
+            )));
+        }
+        rod_max.above_up_to(0.0, GEOMETRY_MAX_M, "m")?;
+        check("limits.joint_max_deg", l.joint_max_deg).above_up_to(
+            0.0,
+            JOINT_MAX_DEG,
+            "degrees",
+        )?;
+        check("limits.rod_force_max_n", l.rod_force_max_n).above_up_to(
+            0.0,
+            ROD_FORCE_MAX_N,
+            "N",
+        )?;
+        check("limits.rod_speed_max_m_s", l.rod_speed_max_m_s).above_up_to(
+            0.0,
+            ROD_SPEED_MAX_M_S,
+            "m/s",
+        )?;
+        check("limits.condition_max", l.condition_max).within(1.0, CONDITION_MAX, "")?;
+
+        let m = &self.mass;
+        check("mass.platform_kg", m.platform_kg).within(0.0, MASS_MAX_KG, "kg")?;
+        for (i, &v) in m.platform_inertia_kg_m2.iter().enumerate() {
+            check(&format!("mass.platform_inertia_kg_m2[{i}]"), v).within(
+                0.0,
+                INERTIA_MAX_KG_M2,
+                "kg·m²",
+            )?;
+        }
+        check("mass.leg_kg", m.leg_kg).within(0.0, MASS_MAX_KG, "kg")?;
+        check("mass.leg_com_from_base_m", m.leg_com_from_base_m).within(0.0, l.rod_max_m, "m")?;
+        for (i, &v) in m.payload_com_m.iter().enumerate() {
+            check(&format!("mass.payload_com_m[{i}]"), v).within(
+                -PAYLOAD_COM_MAX_M,
+                PAYLOAD_COM_MAX_M,
+                "m",
+            )?;
+        }
+        self.validate_home()
+    }
+
+    /// The home pose defines each joint's neutral direction, so its rods must be within stroke.
+    fn validate_home(&self) -> Result<(), ConfigError> {
+        let g = &self.geometry;
+        let l = &self.limits;
+        for (leg, length_m) in crate::mechanism::home_rod_lengths_m(g).iter().enumerate() {
+            if *length_m < l.rod_min_m || *length_m > l.rod_max_m {
+                return Err(check("geometry.home_height_m", g.home_height_m).refuse(format!(
+                    "it puts rod {} at {:.4} m, outside limits.rod_min_m..limits.rod_max_m ({}..{} m)",
+                    leg + 1,
+                    length_m,
+                    l.rod_min_m,
+                    l.rod_max_m
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The robot file
+
+/// A linear axis: travel from 0 and a speed rating.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LinearAxis {
+    /// Travel from 0, mm.
+    pub travel_mm: f64,
+    /// Speed rating, mm/s.
+    pub speed_max_mm_s: f64,
+}
+
+/// `[slewing]`: the rotary axis under the spreader.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Slewing {
+    /// Range either side of straight ahead, degrees.
+    pub range_deg: f64,
+    /// Speed rating, degrees/s.
+    pub speed_max_deg_s: f64,
+}
+
+/// `[chassis]`: the mobile base.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Chassis {
+    /// Speed limit while transporting, m/s.
+    pub transport_speed_max_m_s: f64,
+    /// Speed limit close to people, m/s.
+    pub near_people_speed_max_m_s: f64,
+}
+
+/// `[envelope]`: the robot's outer dimensions.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Envelope {
+    /// Length, mm.
+    pub length_mm: f64,
+    /// Width, mm.
+    pub width_mm: f64,
+    /// Height, mm.
+    pub height_mm: f64,
+}
+
+/// `[patient]`: the patients the robot may carry.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PatientRange {
+    /// Shortest patient, mm.
+    pub height_min_mm: f64,
+    /// Tallest patient, mm.
+    pub height_max_mm: f64,
+    /// Lightest patient, kg.
+    pub weight_min_kg: f64,
+    /// Heaviest patient, kg.
+    pub weight_max_kg: f64,
+}
+
+/// `[comfort]`: the body-angle band in which a carried person is comfortable.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Comfort {
+    /// Lower edge of the band, degrees.
+    pub body_angle_min_deg: f64,
+    /// Upper edge of the band, degrees.
+    pub body_angle_max_deg: f64,
+}
+
+/// `[workspace]`: what the workspace analysis checks.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WorkspaceSpec {
+    /// Required horizontal trajectory range of a carried person, mm.
+    pub required_horizontal_mm: f64,
+    /// Required vertical trajectory range, mm.
+    pub required_vertical_mm: f64,
+    /// Spacing at which the comfort band's body angles are checked, degrees.
+    pub body_angle_step_deg: f64,
+    /// Default grid step, mm.
+    pub default_step_mm: f64,
+    /// The paper's inscribed task-workspace cylinder, for comparison: diameter, mm.
+    pub paper_cylinder_diameter_mm: f64,
+    /// And height, mm.
+    pub paper_cylinder_height_mm: f64,
+}
+
+/// A validated robot file.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotParams {
+    /// The linear slide (horizontal).
+    pub slide: LinearAxis,
+    /// The lifting device (vertical).
+    pub lift: LinearAxis,
+    /// The slewing device.
+    pub slewing: Slewing,
+    /// The mobile chassis.
+    pub chassis: Chassis,
+    /// Outer dimensions.
+    pub envelope: Envelope,
+    /// Supported patients.
+    pub patient: PatientRange,
+    /// Comfortable body-angle band.
+    pub comfort: Comfort,
+    /// Workspace requirement.
+    pub workspace: WorkspaceSpec,
+}
+
+impl RobotParams {
+    /// Parses and validates a robot file's text.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let params: RobotParams = parse_toml(text)?;
+        params.validate()?;
+        Ok(params)
+    }
+
+    /// The shipped defaults (`config/robot.toml`).
+    pub fn shipped() -> Self {
+        // The shipped file is part of the build and covered by a test, so this cannot fail at run time.
+        Self::from_toml(SHIPPED_ROBOT_TOML).expect("the shipped config/robot.toml is valid")
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        use bounds::*;
+        for (name, axis) in [("slide", &self.slide), ("lift", &self.lift)] {
+            check(&format!("{name}.travel_mm"), axis.travel_mm).above_up_to(
+                0.0,
+                LENGTH_MAX_MM,
+                "mm",
+            )?;
+            check(&format!("{name}.speed_max_mm_s"), axis.speed_max_mm_s).above_up_to(
+                0.0,
+                AXIS_SPEED_MAX_MM_S,
+                "mm/s",
+            )?;
+        }
+        check("slewing.range_deg", self.slewing.range_deg).within(
+            0.0,
+            SLEW_RANGE_MAX_DEG,
+            "degrees",
+        )?;
+        check("slewing.speed_max_deg_s", self.slewing.speed_max_deg_s).above_up_to(
+            0.0,
+            SLEW_SPEED_MAX_DEG_S,
+            "degrees/s",
+        )?;
+        let c = &self.chassis;
+        check("chassis.transport_speed_max_m_s", c.transport_speed_max_m_s).above_up_to(
+            0.0,
+            CHASSIS_SPEED_MAX_M_S,
+            "m/s",
+        )?;
+        check(
+            "chassis.near_people_speed_max_m_s",
+            c.near_people_speed_max_m_s,
+        )
+        .above_up_to(
+            0.0,
+            c.transport_speed_max_m_s,
+            "m/s (chassis.transport_speed_max_m_s)",
+        )?;
+        let e = &self.envelope;
+        check("envelope.length_mm", e.length_mm).above_up_to(0.0, LENGTH_MAX_MM, "mm")?;
+        check("envelope.width_mm", e.width_mm).above_up_to(0.0, LENGTH_MAX_MM, "mm")?;
+        check("envelope.height_mm", e.height_mm).above_up_to(0.0, LENGTH_MAX_MM, "mm")?;
+        let p = &self.patient;
+        check("patient.height_min_mm", p.height_min_mm).above_up_to(
+            0.0,
+            PATIENT_HEIGHT_MAX_MM,
+            "mm",
+        )?;
+        check("patient.height_max_mm", p.height_max_mm).within(
+            p.height_min_mm,
+            PATIENT_HEIGHT_MAX_MM,
+            "mm (from patient.height_min_mm)",
+        )?;
+        check("patient.weight_min_kg", p.weight_min_kg).above_up_to(
+            0.0,
+            PATIENT_WEIGHT_MAX_KG,
+            "kg",
+        )?;
+        check("patient.weight_max_kg", p.weight_max_kg).within(
+            p.weight_min_kg,
+            PATIENT_WEIGHT_MAX_KG,
+            "kg (from patient.weight_min_kg)",
+        )?;
+        let co = &self.comfort;
+        check("comfort.body_angle_min_deg", co.body_angle_min_deg)
+            .within(-90.0, 90.0, "degrees")?;
+        check("comfort.body_angle_max_deg", co.body_angle_max_deg).within(
+            co.body_angle_min_deg,
+            90.0,
+            "degrees (from comfort.body_angle_min_deg)",
+        )?;
+        let w = &self.workspace;
+        check("workspace.required_horizontal_mm", w.required_horizontal_mm).above_up_to(
+            0.0,
+            LENGTH_MAX_MM,
+            "mm",
+        )?;
+        check("workspace.required_vertical_mm", w.required_vertical_mm).above_up_to(
+            0.0,
+            LENGTH_MAX_MM,
+            "mm",
+        )?;
+        check("workspace.body_angle_step_deg", w.body_angle_step_deg)
+            .above_up_to(0.0, 90.0, "degrees")?;
+        check("workspace.default_step_mm", w.default_step_mm).within(
+            GRID_STEP_MIN_MM,
+            GRID_STEP_MAX_MM,
+            "mm",
+        )?;
+        check(
+            "workspace.paper_cylinder_diameter_mm",
+            w.paper_cylinder_diameter_mm,
+        )
+        .above_up_to(0.0, LENGTH_MAX_MM, "mm")?;
+        check(
+            "workspace.paper_cylinder_height_mm",
+            w.paper_cylinder_height_mm,
+        )
+        .above_up_to(0.0, LENGTH_MAX_MM, "mm")?;
+        Ok(())
+    }
+
+    /// The grid steps the workspace analysis accepts, mm.
+    pub fn grid_step_range_mm() -> (f64, f64) {
+        (bounds::GRID_STEP_MIN_MM, bounds::GRID_STEP_MAX_MM)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_files_are_valid_and_hold_the_design_defaults() {
+        let m = MechanismParams::from_toml(SHIPPED_MECHANISM_TOML).unwrap();
+        assert_eq!(m.geometry.base_radius_m, 0.35);
+        assert_eq!(m.geometry.skew_deg, 45.0);
+        assert_eq!(m.limits.rod_min_m, 0.32);
+        assert_eq!(m.limits.rod_max_m, 0.6);
+        assert_eq!(m.limits.rod_force_max_n, 2500.0);
+        assert_eq!(m.mass.payload_com_m, [0.05, 0.0, 0.18]);
+        let r = RobotParams::from_toml(SHIPPED_ROBOT_TOML).unwrap();
+        assert_eq!(r.slide.travel_mm, 450.0);
+        assert_eq!(r.lift.travel_mm, 400.0);
+        assert_eq!(r.workspace.required_horizontal_mm, 640.0);
+    }
+
+    #[test]
+    fn a_missing_key_is_refused_by_name() {
+        let text = SHIPPED_MECHANISM_TOML.replace("skew_deg = 45.0", "");
+        let err = MechanismParams::from_toml(&text).unwrap_err().to_string();
+        assert!(err.contains("skew_deg"), "{err}");
+    }
+
+    #[test]
+    fn an_extra_key_is_refused_by_name() {
+        let text = SHIPPED_MECHANISM_TOML.replace("[limits]", "[limits]\nrod_colour = 3.0");
+        let err = MechanismParams::from_toml(&text).unwrap_err().to_string();
+        assert!(err.contains("rod_colour"), "{err}");
+    }
+
+    #[test]
+    fn an_extra_section_is_refused_by_name() {
+        let text = format!("{SHIPPED_MECHANISM_TOML}\n[slide]\ntravel_mm = 450.0\n");
+        let err = MechanismParams::from_toml(&text).unwrap_err().to_string();
+        assert!(err.contains("slide"), "{err}");
+    }
+
+    #[test]
+    fn an_out_of_range_value_is_refused_with_key_and_limit() {
+        let text = SHIPPED_MECHANISM_TOML.replace("rod_max_m = 0.600", "rod_max_m = 0.300");
+        let err = MechanismParams::from_toml(&text).unwrap_err();
+        assert_eq!(
+            err,
+            ConfigError::OutOfRange {
+                key: "limits.rod_max_m".into(),
+                value: 0.3,
+                limit: "must be above limits.rod_min_m (0.32 m)".into()
+            }
+        );
+        let text = SHIPPED_MECHANISM_TOML.replace("platform_kg = 15.0", "platform_kg = -1.0");
+        let err = MechanismParams::from_toml(&text).unwrap_err().to_string();
+        assert!(
+            err.contains("mass.platform_kg") && err.contains("0 to 1000 kg"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn nan_is_refused() {
+        let text = SHIPPED_MECHANISM_TOML.replace("leg_kg = 3.5", "leg_kg = nan");
+        let err = MechanismParams::from_toml(&text).unwrap_err().to_string();
+        assert!(err.contains("mass.leg_kg"), "{err}");
+    }
+
+    #[test]
+    fn an_array_element_out_of_range_is_named_with_its_index() {
+        let text = SHIPPED_MECHANISM_TOML.replace("[0.5, 0.7, 1.0]", "[0.5, -0.7, 1.0]");
+        let err = MechanismParams::from_toml(&text).unwrap_err().to_string();
+        assert!(err.contains("mass.platform_inertia_kg_m2[1]"), "{err}");
+    }
+
+    #[test]
+    fn a_home_pose_outside_the_stroke_is_refused() {
+        let text = SHIPPED_MECHANISM_TOML.replace("home_height_m = 0.46", "home_height_m = 0.70");
+        let err = MechanismParams::from_toml(&text).unwrap_err().to_string();
+        assert!(
+            err.contains("geometry.home_height_m") && err.contains("rod"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn the_robot_file_refuses_an_inverted_patient_range() {
+        let text = SHIPPED_ROBOT_TOML.replace("weight_max_kg = 90.0", "weight_max_kg = 40.0");
+        let err = RobotParams::from_toml(&text).unwrap_err().to_string();
+        assert!(err.contains("patient.weight_max_kg"), "{err}");
+    }
+}

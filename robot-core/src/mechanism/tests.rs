@@ -1,0 +1,484 @@
+//! Tests of the mechanism model. Where a test needs positions it recomputes them here from the
+//! design note's definitions, so that it checks the model rather than repeating it.
+
+use super::*;
+use crate::config::MechanismParams;
+use nalgebra::Matrix3;
+
+fn shipped() -> Mechanism {
+    Mechanism::new(MechanismParams::shipped())
+}
+
+fn with(edit: impl FnOnce(&mut MechanismParams)) -> Mechanism {
+    let mut params = MechanismParams::shipped();
+    edit(&mut params);
+    Mechanism::new(params)
+}
+
+fn pose(x: f64, z: f64, pitch_deg: f64, yaw_deg: f64) -> Pose {
+    Pose::from_degrees(x, z, pitch_deg, yaw_deg).unwrap()
+}
+
+/// A few poses spread over the usable workspace, some with yaw.
+fn sample_poses() -> Vec<Pose> {
+    vec![
+        pose(0.0, 0.46, 0.0, 0.0),
+        pose(0.08, 0.50, 5.0, 0.0),
+        pose(-0.12, 0.42, -5.0, 0.0),
+        pose(0.05, 0.47, 8.0, 6.0),
+        pose(-0.03, 0.44, -3.0, -9.0),
+        pose(0.15, 0.40, 10.0, 2.0),
+    ]
+}
+
+// --- An independent statement of the design note's geometry --------------------------------
+
+fn rotation(p: &Pose) -> Matrix3<f64> {
+    let (sb, cb) = p.pitch_rad().sin_cos();
+    let (sg, cg) = p.yaw_rad().sin_cos();
+    let rz = Matrix3::new(cg, -sg, 0.0, sg, cg, 0.0, 0.0, 0.0, 1.0);
+    let ry = Matrix3::new(cb, 0.0, sb, 0.0, 1.0, 0.0, -sb, 0.0, cb);
+    rz * ry
+}
+
+fn centre(m: &Mechanism, p: &Pose) -> Vector3<f64> {
+    let l = m.params().geometry.base_radius_m;
+    Vector3::new(p.x_m(), (p.x_m() - l) * p.yaw_rad().tan(), p.z_m())
+}
+
+fn base_anchor(m: &Mechanism, i: usize) -> Vector3<f64> {
+    let l = m.params().geometry.base_radius_m;
+    let a = (i as f64) * std::f64::consts::FRAC_PI_2;
+    Vector3::new(l * a.cos(), l * a.sin(), 0.0)
+}
+
+fn platform_anchor(m: &Mechanism, p: &Pose, i: usize) -> Vector3<f64> {
+    let g = &m.params().geometry;
+    let psi = g.skew_deg.to_radians();
+    let theta = [
+        0.0,
+        90.0_f64.to_radians() + psi,
+        180.0_f64.to_radians(),
+        270.0_f64.to_radians() - psi,
+    ][i];
+    let b = Vector3::new(theta.cos(), theta.sin(), 0.0) * g.platform_radius_m;
+    centre(m, p) + rotation(p) * b
+}
+
+fn rods(m: &Mechanism, p: &Pose) -> [f64; 4] {
+    std::array::from_fn(|i| (platform_anchor(m, p, i) - base_anchor(m, i)).norm())
+}
+
+// --- Inverse kinematics -----------------------------------------------------------------------
+
+#[test]
+fn inverse_kinematics_matches_the_design_note_definitions() {
+    let m = shipped();
+    for p in sample_poses() {
+        let got = m.inverse_kinematics(&p).rod_lengths_m;
+        let want = rods(&m, &p);
+        for i in 0..4 {
+            assert!(
+                (got[i] - want[i]).abs() < 1e-12,
+                "{p:?} leg {i}: {got:?} vs {want:?}"
+            );
+        }
+    }
+}
+
+#[test]
+fn the_home_pose_has_neutral_joints_and_mirror_symmetric_legs() {
+    let m = shipped();
+    let legs = m.inverse_kinematics(&m.home());
+    for i in 0..4 {
+        assert!(legs.u_joint_rad[i].abs() < 1e-12);
+        assert!(legs.s_joint_rad[i].abs() < 1e-12);
+    }
+    // Legs 2 and 4 mirror each other about the X–Z plane.
+    assert!((legs.rod_lengths_m[1] - legs.rod_lengths_m[3]).abs() < 1e-12);
+}
+
+#[test]
+fn a_sagittal_pose_keeps_legs_two_and_four_mirrored() {
+    let m = shipped();
+    let legs = m.inverse_kinematics(&pose(0.1, 0.5, 7.0, 0.0));
+    assert!((legs.rod_lengths_m[1] - legs.rod_lengths_m[3]).abs() < 1e-12);
+    assert!((legs.u_joint_rad[1] - legs.u_joint_rad[3]).abs() < 1e-12);
+}
+
+#[test]
+fn leg_one_stays_perpendicular_to_the_platform_y_axis() {
+    // The UPR constraint that gives y = (x − L)·tan γ.
+    let m = shipped();
+    for p in sample_poses() {
+        let leg1 = platform_anchor(&m, &p, 0) - base_anchor(&m, 0);
+        let y_axis = rotation(&p) * Vector3::y();
+        assert!(leg1.dot(&y_axis).abs() < 1e-12, "{p:?}");
+        assert!((m.y_m(&p) - centre(&m, &p).y).abs() < 1e-15);
+    }
+}
+
+#[test]
+fn joint_angles_measure_the_turn_from_neutral() {
+    let m = shipped();
+    let p = pose(0.1, 0.5, 6.0, 3.0);
+    let legs = m.inverse_kinematics(&p);
+    let home = m.home();
+    for i in 0..4 {
+        let now = (platform_anchor(&m, &p, i) - base_anchor(&m, i)).normalize();
+        let neutral = (platform_anchor(&m, &home, i) - base_anchor(&m, i)).normalize();
+        let u = now.dot(&neutral).clamp(-1.0, 1.0).acos();
+        let s = now.dot(&(rotation(&p) * neutral)).clamp(-1.0, 1.0).acos();
+        assert!((legs.u_joint_rad[i] - u).abs() < 1e-7, "leg {i}");
+        assert!((legs.s_joint_rad[i] - s).abs() < 1e-7, "leg {i}");
+    }
+}
+
+#[test]
+fn the_analytic_jacobian_matches_central_differences() {
+    let m = shipped();
+    let h = 1e-6;
+    for p in sample_poses() {
+        let j = m.jacobian(&p);
+        for col in 0..4 {
+            let mut plus = p.q();
+            let mut minus = p.q();
+            plus[col] += h;
+            minus[col] -= h;
+            let rp = rods(&m, &Pose::from_q(&plus).unwrap());
+            let rm = rods(&m, &Pose::from_q(&minus).unwrap());
+            for row in 0..4 {
+                let fd = (rp[row] - rm[row]) / (2.0 * h);
+                assert!(
+                    (j[(row, col)] - fd).abs() < 1e-7,
+                    "{p:?} J[{row},{col}] {} vs {fd}",
+                    j[(row, col)]
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn the_condition_number_is_the_ratio_of_extreme_singular_values() {
+    let m = shipped();
+    let j = m.jacobian(&pose(0.05, 0.48, 4.0, 0.0));
+    let eig = (j.transpose() * j).symmetric_eigenvalues();
+    let want = (eig.max() / eig.min()).sqrt();
+    assert!((condition_number(&j) - want).abs() / want < 1e-8);
+}
+
+// --- Limits ------------------------------------------------------------------------------------
+
+#[test]
+fn the_home_pose_is_within_every_limit() {
+    let m = shipped();
+    let a = m.analyse(&m.home());
+    assert!(a.within_limits(), "{:?}", a.violations);
+    assert!(m.is_reachable(&m.home()));
+}
+
+#[test]
+fn every_violated_limit_is_listed() {
+    let m = shipped();
+    // Far up and tilted: long rods, bent joints.
+    let a = m.analyse(&pose(0.0, 0.75, 30.0, 0.0));
+    let constraints: Vec<&str> = a.violations.iter().map(|v| v.constraint()).collect();
+    assert!(constraints.contains(&"rod_max_m"), "{constraints:?}");
+    assert!(constraints.contains(&"joint_max_deg"), "{constraints:?}");
+    assert!(!m.is_reachable(&pose(0.0, 0.75, 30.0, 0.0)));
+    // Low: short rods.
+    let a = m.analyse(&pose(0.0, 0.25, 0.0, 0.0));
+    assert!(
+        a.violations
+            .iter()
+            .any(|v| matches!(v, Violation::RodTooShort { .. }))
+    );
+    // Every rod-length violation names its leg and the limit.
+    for v in &a.violations {
+        if let Violation::RodTooShort { leg, min_m, .. } = v {
+            assert!((1..=4).contains(leg));
+            assert_eq!(*min_m, 0.32);
+            assert!(v.to_string().contains("rod_min_m"));
+        }
+    }
+}
+
+#[test]
+fn a_tight_condition_bound_is_reported_as_a_violation() {
+    let m = with(|p| p.limits.condition_max = 1.0);
+    let a = m.analyse(&m.home());
+    assert_eq!(a.violations.len(), 1);
+    assert_eq!(a.violations[0].constraint(), "condition_max");
+    assert!(!m.is_reachable(&m.home()));
+}
+
+#[test]
+fn out_of_range_angles_are_refused_by_name() {
+    let err = Pose::from_degrees(0.0, 0.4, 0.0, 95.0).unwrap_err();
+    assert!(err.to_string().contains("yaw_deg"), "{err}");
+    let err = Pose::from_degrees(f64::NAN, 0.4, 0.0, 0.0).unwrap_err();
+    assert!(err.to_string().contains("x_m"), "{err}");
+}
+
+// --- The paper's singular layout ----------------------------------------------------------------
+
+#[test]
+fn the_papers_radial_layout_is_singular_at_home_and_says_so() {
+    let m = with(|p| p.geometry.skew_deg = 0.0);
+    let a = m.analyse(&m.home());
+    assert!(
+        a.condition_number > SINGULAR_CONDITION,
+        "{}",
+        a.condition_number
+    );
+    assert!(
+        a.violations
+            .iter()
+            .any(|v| v.constraint() == "condition_max")
+    );
+    let payload = Payload::new(90.0, 1.8).unwrap();
+    match m.static_forces(&m.home(), &payload) {
+        Err(MechanismError::Singular { .. }) => {}
+        other => panic!("expected a singularity, got {other:?}"),
+    }
+}
+
+#[test]
+fn the_skewed_layout_is_well_conditioned_at_home() {
+    let m = shipped();
+    let a = m.analyse(&m.home());
+    assert!(a.condition_number < 20.0, "{}", a.condition_number);
+}
+
+// --- Forward kinematics -------------------------------------------------------------------------
+
+#[test]
+fn forward_kinematics_recovers_the_pose_from_home() {
+    let m = shipped();
+    for p in sample_poses() {
+        let rods = m.inverse_kinematics(&p).rod_lengths_m;
+        let fk = m.forward_kinematics(&rods, &m.home()).unwrap();
+        assert!(fk.residual_m < 1e-9);
+        assert!(
+            (fk.pose.q() - p.q()).amax() < 1e-7,
+            "{p:?} -> {:?}",
+            fk.pose
+        );
+        assert!((fk.y_m - m.y_m(&p)).abs() < 1e-7);
+        // The answer's own rods are the ones asked for.
+        let back = m.inverse_kinematics(&fk.pose).rod_lengths_m;
+        for i in 0..4 {
+            assert!((back[i] - rods[i]).abs() < 1e-9);
+        }
+    }
+}
+
+#[test]
+fn forward_kinematics_from_a_near_guess_takes_few_iterations() {
+    let m = shipped();
+    let p = pose(0.1, 0.5, 5.0, 0.0);
+    let rods = m.inverse_kinematics(&p).rod_lengths_m;
+    let guess = pose(0.099, 0.501, 5.1, 0.0);
+    let fk = m.forward_kinematics(&rods, &guess).unwrap();
+    assert!(fk.iterations <= 5, "{}", fk.iterations);
+}
+
+#[test]
+fn forward_kinematics_refuses_lengths_outside_the_stroke() {
+    let m = shipped();
+    let err = m
+        .forward_kinematics(&[0.45, 0.45, 0.7, 0.45], &m.home())
+        .unwrap_err();
+    match &err {
+        MechanismError::InvalidInput { field, .. } => assert_eq!(field, "rod_lengths_m[2]"),
+        other => panic!("{other:?}"),
+    }
+    assert!(err.to_string().contains("0.32..0.6"), "{err}");
+}
+
+#[test]
+fn forward_kinematics_fails_loudly_rather_than_returning_a_wrong_pose() {
+    let m = shipped();
+    // Inside the stroke one by one, but no pose of this mechanism has all four.
+    let result = m.forward_kinematics(&[0.32, 0.6, 0.6, 0.32], &m.home());
+    match result {
+        Err(MechanismError::NotConverged { .. }) => {}
+        Ok(fk) => {
+            // If it claims an answer, the answer must be exact.
+            let back = m.inverse_kinematics(&fk.pose).rod_lengths_m;
+            let err: f64 = back
+                .iter()
+                .zip([0.32, 0.6, 0.6, 0.32])
+                .map(|(a, b)| (a - b).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            assert!(err < 1e-9, "claimed {fk:?} with residual {err}");
+        }
+        Err(other) => panic!("{other:?}"),
+    }
+}
+
+// --- Statics and dynamics -----------------------------------------------------------------------
+
+fn potential_energy(m: &Mechanism, p: &Pose, payload_kg: f64) -> f64 {
+    let mass = &m.params().mass;
+    let c = centre(m, p);
+    let payload_com = c + rotation(p) * Vector3::from(mass.payload_com_m);
+    let mut energy = GRAVITY_M_S2 * (mass.platform_kg * c.z + payload_kg * payload_com.z);
+    for i in 0..4 {
+        let s = platform_anchor(m, p, i) - base_anchor(m, i);
+        let leg_com = base_anchor(m, i) + s.normalize() * mass.leg_com_from_base_m;
+        energy += GRAVITY_M_S2 * mass.leg_kg * leg_com.z;
+    }
+    energy
+}
+
+#[test]
+fn holding_forces_balance_gravity_by_virtual_work() {
+    // For every direction of motion, the rods' work equals the rise in potential energy:
+    // Fᵀ·J·e_j = ∂V/∂q_j, with V computed from positions alone.
+    let m = shipped();
+    let payload = Payload::new(90.0, 1.8).unwrap();
+    let h = 1e-6;
+    for p in sample_poses() {
+        let f = Vector4::from_row_slice(&m.static_forces(&p, &payload).unwrap());
+        let work = m.jacobian(&p).transpose() * f;
+        for j in 0..4 {
+            let mut plus = p.q();
+            let mut minus = p.q();
+            plus[j] += h;
+            minus[j] -= h;
+            let dv = (potential_energy(&m, &Pose::from_q(&plus).unwrap(), 90.0)
+                - potential_energy(&m, &Pose::from_q(&minus).unwrap(), 90.0))
+                / (2.0 * h);
+            assert!(
+                (work[j] - dv).abs() < 1e-4 * (1.0 + dv.abs()),
+                "{p:?} q{j}: {} vs {dv}",
+                work[j]
+            );
+        }
+    }
+}
+
+#[test]
+fn rods_push_to_hold_a_person_and_stay_within_the_rating() {
+    let m = shipped();
+    let payload = Payload::new(90.0, 1.88).unwrap();
+    let f = m.static_forces(&m.home(), &payload).unwrap();
+    let total: f64 = f.iter().sum();
+    assert!(total > 0.0, "{f:?}");
+    assert!(m.force_violations(&f).is_empty(), "{f:?}");
+    // Mirror symmetry of legs 2 and 4 carries over to their forces.
+    assert!((f[1] - f[3]).abs() < 1e-6, "{f:?}");
+}
+
+#[test]
+fn a_force_beyond_the_rating_is_a_violation() {
+    let m = shipped();
+    let v = m.force_violations(&[100.0, -2600.0, 2500.0, 0.0]);
+    assert_eq!(v.len(), 1);
+    assert_eq!(v[0].leg(), Some(2));
+    assert_eq!(v[0].constraint(), "rod_force_max_n");
+}
+
+/// Kinetic energy from positions alone: velocities by central differences of a trajectory.
+fn kinetic_energy(m: &Mechanism, traj: &dyn Fn(f64) -> Pose, t: f64, payload: (f64, f64)) -> f64 {
+    let mass = &m.params().mass;
+    let h = 1e-5;
+    let (pm, pp) = (traj(t - h), traj(t + h));
+    let p = traj(t);
+    let vel = |f: &dyn Fn(&Pose) -> Vector3<f64>| (f(&pp) - f(&pm)) / (2.0 * h);
+    // ω× = Ṙ·Rᵀ.
+    let r_dot = (rotation(&pp) - rotation(&pm)) / (2.0 * h);
+    let w = r_dot * rotation(&p).transpose();
+    let omega = Vector3::new(w[(2, 1)], w[(0, 2)], w[(1, 0)]);
+    let r = rotation(&p);
+    let platform_inertia =
+        r * Matrix3::from_diagonal(&Vector3::from(mass.platform_inertia_kg_m2)) * r.transpose();
+    let (payload_kg, height_m) = payload;
+    let i_rod = payload_kg * height_m * height_m / 12.0;
+    let payload_inertia =
+        r * Matrix3::from_diagonal(&Vector3::new(0.0, i_rod, i_rod)) * r.transpose();
+    let v_centre = vel(&|q| centre(m, q));
+    let v_payload = vel(&|q| centre(m, q) + rotation(q) * Vector3::from(mass.payload_com_m));
+    let mut energy = 0.5 * mass.platform_kg * v_centre.norm_squared()
+        + 0.5 * omega.dot(&(platform_inertia * omega))
+        + 0.5 * payload_kg * v_payload.norm_squared()
+        + 0.5 * omega.dot(&(payload_inertia * omega));
+    for i in 0..4 {
+        let v_leg = vel(&|q| {
+            let s = platform_anchor(m, q, i) - base_anchor(m, i);
+            base_anchor(m, i) + s.normalize() * mass.leg_com_from_base_m
+        });
+        energy += 0.5 * mass.leg_kg * v_leg.norm_squared();
+    }
+    energy
+}
+
+#[test]
+fn inverse_dynamics_balances_power_along_a_trajectory() {
+    // The rods' power Σ Fᵢ·ρ̇ᵢ equals d/dt (kinetic + potential energy): the joints do no work.
+    // Kinetic energy comes from finite differences of positions, so this checks the model's
+    // accelerations, inertias and Jacobians independently.
+    let m = shipped();
+    let (payload_kg, height_m) = (80.0, 1.75);
+    let payload = Payload::new(payload_kg, height_m).unwrap();
+    let w = 2.0; // rad/s: brisk, so inertia matters
+    let q_of = |t: f64| {
+        Vector4::new(
+            0.05 * (w * t).sin(),
+            0.46 + 0.04 * (1.3 * w * t).cos(),
+            0.10 * (0.7 * w * t).sin(),
+            0.12 * (0.9 * w * t).cos(),
+        )
+    };
+    let qd_of = |t: f64| {
+        Vector4::new(
+            0.05 * w * (w * t).cos(),
+            -0.04 * 1.3 * w * (1.3 * w * t).sin(),
+            0.10 * 0.7 * w * (0.7 * w * t).cos(),
+            -0.12 * 0.9 * w * (0.9 * w * t).sin(),
+        )
+    };
+    let qdd_of = |t: f64| {
+        Vector4::new(
+            -0.05 * w * w * (w * t).sin(),
+            -0.04 * 1.69 * w * w * (1.3 * w * t).cos(),
+            -0.10 * 0.49 * w * w * (0.7 * w * t).sin(),
+            -0.12 * 0.81 * w * w * (0.9 * w * t).cos(),
+        )
+    };
+    let traj = |t: f64| Pose::from_q(&q_of(t)).unwrap();
+    let energy = |t: f64| {
+        kinetic_energy(&m, &traj, t, (payload_kg, height_m))
+            + potential_energy(&m, &traj(t), payload_kg)
+    };
+    let mut inertia_mattered = false;
+    for k in 0..8 {
+        let t = 0.37 * k as f64;
+        let state = MotionState {
+            pose: traj(t),
+            velocity: qd_of(t),
+            acceleration: qdd_of(t),
+        };
+        let f = m.inverse_dynamics(&state, &payload).unwrap();
+        let rho_dot = m.rod_speeds_m_s(&state.pose, &state.velocity);
+        let power: f64 = (0..4).map(|i| f[i] * rho_dot[i]).sum();
+        let h = 1e-3;
+        let de_dt = (energy(t + h) - energy(t - h)) / (2.0 * h);
+        assert!(
+            (power - de_dt).abs() < 1e-3 * (1.0 + de_dt.abs()),
+            "t={t}: {power} vs {de_dt}"
+        );
+        let fs = m.static_forces(&state.pose, &payload).unwrap();
+        let static_power: f64 = (0..4).map(|i| fs[i] * rho_dot[i]).sum();
+        if (static_power - de_dt).abs() > 0.05 * (1.0 + de_dt.abs()) {
+            inertia_mattered = true;
+        }
+    }
+    assert!(
+        inertia_mattered,
+        "the trajectory is too slow to test the inertial terms"
+    );
+}
