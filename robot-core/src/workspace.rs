@@ -305,8 +305,7 @@ impl Mask {
         let mut best: Option<(usize, usize, f64)> = None;
         for row in 0..ph {
             scratch.transform(&f[row * pw..(row + 1) * pw], &mut out[..pw]);
-            for col in 0..pw {
-                let d = out[col];
+            for (col, &d) in out[..pw].iter().enumerate() {
                 if d > 0.0 && best.is_none_or(|(_, _, b)| d > b) {
                     best = Some((col - 1, row - 1, d));
                 }

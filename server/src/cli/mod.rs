@@ -1,0 +1,120 @@
+//! The command line: `nursebot pose`, `nursebot fk` and `nursebot workspace`.
+//!
+//! `pose` and `fk` read JSON lines on stdin and answer each with one JSON line on stdout (see
+//! [`jsonl`]); `workspace` prints a table or, with `--json`, one JSON report. Parameter files are
+//! read once, here, into validated types; without a flag the shipped defaults are used.
+
+mod fields;
+mod fk;
+mod jsonl;
+mod pose;
+mod workspace;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use robot_core::{Mechanism, MechanismParams, RobotParams};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+/// Exit status when some input lines were answered with an error.
+pub const EXIT_LINE_FAILED: u8 = 1;
+/// Exit status for a bad argument or a bad parameter file.
+pub const EXIT_USAGE: u8 = 2;
+
+/// nursebot: the on-board server and tools of a patient-transfer nursing robot.
+#[derive(Debug, Parser)]
+#[command(name = "nursebot", version, about, long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Inverse kinematics, joint angles, condition number, limit check and holding forces.
+    ///
+    /// Reads JSON lines on stdin, one pose per line:
+    /// {"x_m":0.05,"z_m":0.48,"pitch_deg":5,"yaw_deg":0,"payload_kg":80}
+    /// (yaw_deg and payload_kg default to 0) and writes one JSON line per input line:
+    /// {"rod_lengths_m":[4],"u_joint_deg":[4],"s_joint_deg":[4],"condition_number":…,
+    /// "within_limits":bool,"violations":[…],"rod_forces_n":[4]}. Legs are in the order 1–4;
+    /// forces are quasi-static and positive when the rod pushes. A bad line is answered in place
+    /// with {"line":N,"error":"…"}; the exit status is 1 if any line failed.
+    Pose(MechanismArg),
+    /// Forward kinematics: the pose that gives four rod lengths.
+    ///
+    /// Reads JSON lines: {"rod_lengths_m":[0.48,0.52,0.48,0.52],"guess":{"x_m":0,"z_m":0.46,"pitch_deg":0}}
+    /// (guess optional: the home pose) and writes {"x_m","y_m","z_m","pitch_deg","yaw_deg",
+    /// "iterations","residual_m"}, or {"line":N,"error":"…"} when the input is bad or Newton's
+    /// method does not converge to 1e-9 m. The exit status is 1 if any line failed.
+    Fk(MechanismArg),
+    /// Workspace analysis: sagittal regions over the comfort band, the position workspace with
+    /// its volume and largest inscribed cylinder, and whether spreader + slide + lift cover the
+    /// paper's 640 mm × 280 mm minimum trajectory range at every body angle of the band.
+    Workspace(WorkspaceArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct MechanismArg {
+    /// Mechanism parameter file (TOML: [geometry], [limits], [mass]); the shipped defaults
+    /// (config/mechanism.toml) without it.
+    #[arg(long, value_name = "FILE")]
+    mechanism: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Args)]
+struct WorkspaceArgs {
+    #[command(flatten)]
+    mechanism: MechanismArg,
+    /// Robot parameter file (slide, lift, comfort band, workspace requirement); the shipped
+    /// defaults (config/robot.toml) without it.
+    #[arg(long, value_name = "FILE")]
+    robot: Option<PathBuf>,
+    /// Grid step in millimetres (1–100); the robot file's workspace.default_step_mm without it.
+    #[arg(long, value_name = "N")]
+    step_mm: Option<f64>,
+    /// Print the report as one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs a parsed command line; the exit code says whether every input was answered.
+pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    match cli.command {
+        Command::Pose(m) => {
+            let mechanism = load_mechanism(m.mechanism.as_deref())?;
+            jsonl::answer_lines(|line| pose::answer(&mechanism, line))
+        }
+        Command::Fk(m) => {
+            let mechanism = load_mechanism(m.mechanism.as_deref())?;
+            jsonl::answer_lines(|line| fk::answer(&mechanism, line))
+        }
+        Command::Workspace(args) => {
+            let mechanism = load_mechanism(args.mechanism.mechanism.as_deref())?;
+            let robot = load_robot(args.robot.as_deref())?;
+            workspace::run(&mechanism, &robot, args.step_mm, args.json)
+        }
+    }
+}
+
+fn read(path: &Path, what: &str) -> anyhow::Result<String> {
+    std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read the {what} file {}", path.display()))
+}
+
+fn load_mechanism(path: Option<&Path>) -> anyhow::Result<Mechanism> {
+    let params = match path {
+        None => MechanismParams::shipped(),
+        Some(path) => MechanismParams::from_toml(&read(path, "mechanism")?)
+            .with_context(|| format!("mechanism file {}", path.display()))?,
+    };
+    Ok(Mechanism::new(params))
+}
+
+fn load_robot(path: Option<&Path>) -> anyhow::Result<RobotParams> {
+    match path {
+        None => Ok(RobotParams::shipped()),
+        Some(path) => RobotParams::from_toml(&read(path, "robot")?)
+            .with_context(|| format!("robot file {}", path.display())),
+    }
+}
