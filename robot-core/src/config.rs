@@ -73,7 +73,25 @@ mod bounds {
     pub const GRID_STEP_MAX_MM: f64 = 100.0;
     /// Smallest workspace grid step, mm (finer grids take hours).
     pub const GRID_STEP_MIN_MM: f64 = 1.0;
+    /// Largest pressure or pressure rate, kPa (or kPa/s).
+    pub const PRESSURE_MAX_KPA: f64 = 1000.0;
+    /// Largest acceleration of any axis, m/s².
+    pub const ACCEL_MAX_M_S2: f64 = 10.0;
+    /// Longest distance the robot plans over, m.
+    pub const DISTANCE_MAX_M: f64 = 1000.0;
+    /// Control-loop rate range, Hz.
+    pub const RATE_MIN_HZ: f64 = 10.0;
+    pub const RATE_MAX_HZ: f64 = 20_000.0;
+    /// Largest channel capacity.
+    pub const QUEUE_MAX: usize = 1 << 20;
+    /// Largest side of the tactile array, taxels.
+    pub const TAXEL_SIDE_MAX: usize = 64;
+    /// Largest tactile array, taxels (the fixed size of a pressure map).
+    pub const MAX_TAXELS: usize = 256;
 }
+
+/// The largest tactile array a robot file may configure, taxels.
+pub const MAX_TAXELS: usize = bounds::MAX_TAXELS;
 
 /// A value check: `lo <(=) value <(=) hi`, refused with the key and the range in words.
 struct Check<'a> {
@@ -347,6 +365,12 @@ pub struct Comfort {
     pub body_angle_min_deg: f64,
     /// Upper edge of the band, degrees.
     pub body_angle_max_deg: f64,
+    /// Whether the planner's comfort governor stretches timing to keep the pressure rate down.
+    pub governor: bool,
+    /// The governor's limit on the predicted back-pressure rate of change, kPa/s.
+    pub pressure_rate_max_kpa_s: f64,
+    /// A taxel above this pressure carries load, kPa.
+    pub loaded_threshold_kpa: f64,
 }
 
 /// `[workspace]`: what the workspace analysis checks.
@@ -365,6 +389,207 @@ pub struct WorkspaceSpec {
     pub paper_cylinder_diameter_mm: f64,
     /// And height, mm.
     pub paper_cylinder_height_mm: f64,
+}
+
+/// `[hardware]`: which backend drives the robot.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HardwareSection {
+    /// The backend: `simulated` is the only one built so far.
+    pub backend: Backend,
+}
+
+/// The hardware backend.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+#[non_exhaustive]
+pub enum Backend {
+    /// The simulated robot.
+    Simulated,
+}
+
+/// `[rods]`: the spreader rods' acceleration (stroke, rating and speed are in the mechanism file).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Rods {
+    /// Acceleration limit, m/s².
+    pub accel_max_m_s2: f64,
+}
+
+/// `[axes]`: the other axes' accelerations.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Axes {
+    /// Linear slide, mm/s².
+    pub slide_accel_max_mm_s2: f64,
+    /// Lifting device, mm/s².
+    pub lift_accel_max_mm_s2: f64,
+    /// Slewing device, degrees/s².
+    pub slewing_accel_max_deg_s2: f64,
+    /// Chassis, planned motion, m/s².
+    pub chassis_accel_max_m_s2: f64,
+    /// Chassis, controlled stop on a fault, m/s².
+    pub chassis_stop_decel_m_s2: f64,
+}
+
+/// `[mount]`: where the spreader sits on the robot.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Mount {
+    /// Height of the spreader's base frame above the floor with the lift at 0, mm.
+    pub base_height_mm: f64,
+}
+
+/// One kind of surface's seat heights.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SeatRange {
+    /// Seat height when none is given, mm.
+    pub default_mm: f64,
+    /// Lowest accepted seat height, mm.
+    pub min_mm: f64,
+    /// Highest accepted seat height, mm.
+    pub max_mm: f64,
+}
+
+/// `[surfaces]`: seat heights by kind of surface.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Surfaces {
+    /// A chair.
+    pub chair: SeatRange,
+    /// A wheelchair.
+    pub wheelchair: SeatRange,
+    /// A bed.
+    pub bed: SeatRange,
+    /// A sofa.
+    pub sofa: SeatRange,
+    /// A commode.
+    pub commode: SeatRange,
+}
+
+/// `[planner]`: the shape of a transfer.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Planner {
+    /// Where the robot starts from the seated person, m.
+    pub approach_distance_m: f64,
+    /// Transport distance when none is given, m.
+    pub default_distance_m: f64,
+    /// Longest transport distance accepted, m.
+    pub distance_max_m: f64,
+    /// Slide extension that puts the sling under the seated person, mm.
+    pub reach_slide_mm: f64,
+    /// Slide position while carrying, mm.
+    pub carry_slide_mm: f64,
+    /// Rise that takes the person off the seat, mm.
+    pub seat_clearance_mm: f64,
+    /// Further rise while leaning back, mm.
+    pub rise_mm: f64,
+    /// Body angle at the seat, degrees.
+    pub pickup_body_angle_deg: f64,
+    /// Body angle held in steady transport, degrees.
+    pub transport_body_angle_deg: f64,
+    /// Platform height above the seat at sling contact, per unit of patient height.
+    pub sling_height_per_patient_height: f64,
+    /// Rise over which the weight moves from the seat to the sling, mm.
+    pub load_engage_mm: f64,
+    /// Share of every speed and acceleration rating a plan may use.
+    pub speed_fraction: f64,
+    /// Share used by a recovery lowering.
+    pub recovery_speed_fraction: f64,
+    /// Spacing of the plan's limit check, ms.
+    pub check_step_ms: f64,
+    /// Pause and resume ramp time, s.
+    pub pause_ramp_s: f64,
+}
+
+/// `[control]`: the control loop.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Control {
+    /// Loop rate, Hz.
+    pub rate_hz: f64,
+    /// Command channel capacity.
+    pub command_queue: usize,
+    /// Telemetry channel capacity.
+    pub telemetry_queue: usize,
+    /// Real-time mode: busy-wait before each deadline, µs.
+    pub spin_us: f64,
+    /// Heartbeat timeout while anything moves, ms.
+    pub heartbeat_timeout_ms: f64,
+}
+
+/// `[faults]`: fault detection thresholds.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Faults {
+    /// Stall detection window, ms.
+    pub stall_window_ms: f64,
+    /// Speed above which a rod counts as commanded to move, mm/s.
+    pub stall_min_speed_mm_s: f64,
+    /// Share of its commanded travel a rod must follow over the window.
+    pub stall_follow_ratio: f64,
+    /// Time beyond the force rating that makes an overload, ms.
+    pub overload_debounce_ms: f64,
+    /// Longest gap in valid encoder readings, ms.
+    pub encoder_timeout_ms: f64,
+    /// Longest gap between tactile frames, ms.
+    pub pressure_timeout_ms: f64,
+    /// Longest loss of vision tracking while vision is needed, ms.
+    pub vision_timeout_ms: f64,
+    /// Obstacle distance that stops the moving chassis, m.
+    pub obstacle_stop_distance_m: f64,
+    /// Speed below which every axis is at rest, mm/s.
+    pub rest_speed_mm_s: f64,
+}
+
+/// `[tactile]`: the back tactile-pressure array and its model.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Tactile {
+    /// Taxel rows, along the spine.
+    pub rows: usize,
+    /// Taxel columns, across the back.
+    pub cols: usize,
+    /// Frame rate, Hz.
+    pub frame_rate_hz: f64,
+    /// Taxel spacing, mm.
+    pub taxel_pitch_mm: f64,
+    /// Share of the carried weight on the back at body angle 0.
+    pub back_share_at_zero_deg: f64,
+    /// Decrease of that share per degree of body angle.
+    pub back_share_per_deg: f64,
+    /// Height of the scapular and sacral bumps over the base profile.
+    pub shape_peak: f64,
+    /// Load shift toward the lower rows per degree from the transport angle.
+    pub tilt_per_deg: f64,
+    /// Taxel noise, kPa.
+    pub noise_kpa: f64,
+}
+
+/// `[simulation]`: the simulated backend.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Simulation {
+    /// Rod encoder noise, mm.
+    pub rod_position_noise_mm: f64,
+    /// Rod force sensor noise, N.
+    pub rod_force_noise_n: f64,
+    /// Other axes' encoder noise, mm (or mdeg for slewing).
+    pub axis_position_noise_mm: f64,
+    /// Extra measured force of an overload fault, N.
+    pub overload_extra_n: f64,
+    /// Obstacle distance of an obstacle fault, m.
+    pub obstacle_distance_m: f64,
+    /// Range reading with nothing ahead, m.
+    pub clear_distance_m: f64,
+    /// Vertical vibration amplitude while the chassis moves, m/s².
+    pub transport_vibration_m_s2: f64,
+    /// Vibration frequency, Hz.
+    pub vibration_hz: f64,
+    /// The simulated nurse confirms the sling this long after the robot asks, s.
+    pub sling_confirm_delay_s: f64,
 }
 
 /// A validated robot file.
@@ -387,6 +612,26 @@ pub struct RobotParams {
     pub comfort: Comfort,
     /// Workspace requirement.
     pub workspace: WorkspaceSpec,
+    /// Backend choice.
+    pub hardware: HardwareSection,
+    /// Rod acceleration.
+    pub rods: Rods,
+    /// Other axes' accelerations.
+    pub axes: Axes,
+    /// Spreader mount.
+    pub mount: Mount,
+    /// Seat heights by kind.
+    pub surfaces: Surfaces,
+    /// Transfer shape.
+    pub planner: Planner,
+    /// Control loop.
+    pub control: Control,
+    /// Fault detection.
+    pub faults: Faults,
+    /// Tactile array.
+    pub tactile: Tactile,
+    /// Simulated backend.
+    pub simulation: Simulation,
 }
 
 impl RobotParams {
@@ -503,6 +748,227 @@ impl RobotParams {
             w.paper_cylinder_height_mm,
         )
         .above_up_to(0.0, LENGTH_MAX_MM, "mm")?;
+        self.validate_engine()
+    }
+
+    fn validate_engine(&self) -> Result<(), ConfigError> {
+        use bounds::*;
+        let co = &self.comfort;
+        check(
+            "comfort.pressure_rate_max_kpa_s",
+            co.pressure_rate_max_kpa_s,
+        )
+        .above_up_to(0.0, PRESSURE_MAX_KPA, "kPa/s")?;
+        check("comfort.loaded_threshold_kpa", co.loaded_threshold_kpa).within(
+            0.0,
+            PRESSURE_MAX_KPA,
+            "kPa",
+        )?;
+        check("rods.accel_max_m_s2", self.rods.accel_max_m_s2).above_up_to(
+            0.0,
+            ACCEL_MAX_M_S2,
+            "m/s²",
+        )?;
+        let a = &self.axes;
+        check("axes.slide_accel_max_mm_s2", a.slide_accel_max_mm_s2).above_up_to(
+            0.0,
+            ACCEL_MAX_M_S2 * 1000.0,
+            "mm/s²",
+        )?;
+        check("axes.lift_accel_max_mm_s2", a.lift_accel_max_mm_s2).above_up_to(
+            0.0,
+            ACCEL_MAX_M_S2 * 1000.0,
+            "mm/s²",
+        )?;
+        check("axes.slewing_accel_max_deg_s2", a.slewing_accel_max_deg_s2).above_up_to(
+            0.0,
+            SLEW_SPEED_MAX_DEG_S * 10.0,
+            "degrees/s²",
+        )?;
+        check("axes.chassis_accel_max_m_s2", a.chassis_accel_max_m_s2).above_up_to(
+            0.0,
+            ACCEL_MAX_M_S2,
+            "m/s²",
+        )?;
+        check("axes.chassis_stop_decel_m_s2", a.chassis_stop_decel_m_s2).above_up_to(
+            0.0,
+            ACCEL_MAX_M_S2,
+            "m/s²",
+        )?;
+        check("mount.base_height_mm", self.mount.base_height_mm).within(
+            0.0,
+            LENGTH_MAX_MM,
+            "mm",
+        )?;
+        let su = &self.surfaces;
+        for (name, r) in [
+            ("chair", &su.chair),
+            ("wheelchair", &su.wheelchair),
+            ("bed", &su.bed),
+            ("sofa", &su.sofa),
+            ("commode", &su.commode),
+        ] {
+            check(&format!("surfaces.{name}.min_mm"), r.min_mm).above_up_to(
+                0.0,
+                LENGTH_MAX_MM,
+                "mm",
+            )?;
+            check(&format!("surfaces.{name}.max_mm"), r.max_mm).within(
+                r.min_mm,
+                LENGTH_MAX_MM,
+                &format!("mm (from surfaces.{name}.min_mm)"),
+            )?;
+            check(&format!("surfaces.{name}.default_mm"), r.default_mm).within(
+                r.min_mm,
+                r.max_mm,
+                &format!("mm (surfaces.{name}.min_mm..max_mm)"),
+            )?;
+        }
+        let pl = &self.planner;
+        check("planner.approach_distance_m", pl.approach_distance_m).within(
+            0.0,
+            DISTANCE_MAX_M,
+            "m",
+        )?;
+        check("planner.distance_max_m", pl.distance_max_m).above_up_to(0.0, DISTANCE_MAX_M, "m")?;
+        check("planner.default_distance_m", pl.default_distance_m).within(
+            0.0,
+            pl.distance_max_m,
+            "m (planner.distance_max_m)",
+        )?;
+        check("planner.reach_slide_mm", pl.reach_slide_mm).within(
+            0.0,
+            self.slide.travel_mm,
+            "mm (slide.travel_mm)",
+        )?;
+        check("planner.carry_slide_mm", pl.carry_slide_mm).within(
+            0.0,
+            self.slide.travel_mm,
+            "mm (slide.travel_mm)",
+        )?;
+        check("planner.seat_clearance_mm", pl.seat_clearance_mm).above_up_to(
+            0.0,
+            self.lift.travel_mm,
+            "mm (lift.travel_mm)",
+        )?;
+        check("planner.rise_mm", pl.rise_mm).within(
+            0.0,
+            self.lift.travel_mm,
+            "mm (lift.travel_mm)",
+        )?;
+        check("planner.pickup_body_angle_deg", pl.pickup_body_angle_deg)
+            .within(-90.0, 90.0, "degrees")?;
+        check(
+            "planner.transport_body_angle_deg",
+            pl.transport_body_angle_deg,
+        )
+        .within(
+            co.body_angle_min_deg,
+            co.body_angle_max_deg,
+            "degrees (the comfort band)",
+        )?;
+        check(
+            "planner.sling_height_per_patient_height",
+            pl.sling_height_per_patient_height,
+        )
+        .within(0.0, 1.0, "")?;
+        check("planner.load_engage_mm", pl.load_engage_mm).above_up_to(
+            0.0,
+            pl.seat_clearance_mm,
+            "mm (planner.seat_clearance_mm)",
+        )?;
+        check("planner.speed_fraction", pl.speed_fraction).above_up_to(0.0, 1.0, "")?;
+        check(
+            "planner.recovery_speed_fraction",
+            pl.recovery_speed_fraction,
+        )
+        .above_up_to(0.0, pl.speed_fraction, "(planner.speed_fraction)")?;
+        check("planner.check_step_ms", pl.check_step_ms).within(0.1, 100.0, "ms")?;
+        check("planner.pause_ramp_s", pl.pause_ramp_s).within(0.0, 10.0, "s")?;
+        let ct = &self.control;
+        check("control.rate_hz", ct.rate_hz).within(RATE_MIN_HZ, RATE_MAX_HZ, "Hz")?;
+        check("control.command_queue", ct.command_queue as f64).within(
+            1.0,
+            QUEUE_MAX as f64,
+            "",
+        )?;
+        check("control.telemetry_queue", ct.telemetry_queue as f64).within(
+            1.0,
+            QUEUE_MAX as f64,
+            "",
+        )?;
+        check("control.spin_us", ct.spin_us).within(0.0, 1.0e6 / ct.rate_hz, "µs (one period)")?;
+        check("control.heartbeat_timeout_ms", ct.heartbeat_timeout_ms)
+            .above_up_to(0.0, 60_000.0, "ms")?;
+        let f = &self.faults;
+        for (key, v) in [
+            ("faults.stall_window_ms", f.stall_window_ms),
+            ("faults.overload_debounce_ms", f.overload_debounce_ms),
+            ("faults.encoder_timeout_ms", f.encoder_timeout_ms),
+            ("faults.pressure_timeout_ms", f.pressure_timeout_ms),
+            ("faults.vision_timeout_ms", f.vision_timeout_ms),
+        ] {
+            check(key, v).within(0.0, 1000.0, "ms")?;
+        }
+        check("faults.stall_min_speed_mm_s", f.stall_min_speed_mm_s)
+            .above_up_to(0.0, 1000.0, "mm/s")?;
+        check("faults.stall_follow_ratio", f.stall_follow_ratio).above_up_to(0.0, 1.0, "")?;
+        check(
+            "faults.obstacle_stop_distance_m",
+            f.obstacle_stop_distance_m,
+        )
+        .above_up_to(0.0, DISTANCE_MAX_M, "m")?;
+        check("faults.rest_speed_mm_s", f.rest_speed_mm_s).above_up_to(0.0, 100.0, "mm/s")?;
+        let t = &self.tactile;
+        check("tactile.rows", t.rows as f64).within(1.0, TAXEL_SIDE_MAX as f64, "")?;
+        check("tactile.cols", t.cols as f64).within(1.0, TAXEL_SIDE_MAX as f64, "")?;
+        if t.rows * t.cols > MAX_TAXELS {
+            return Err(check("tactile.cols", t.cols as f64)
+                .refuse(format!("rows × cols must be at most {MAX_TAXELS}")));
+        }
+        check("tactile.frame_rate_hz", t.frame_rate_hz).within(
+            1.0,
+            ct.rate_hz,
+            "Hz (control.rate_hz)",
+        )?;
+        check("tactile.taxel_pitch_mm", t.taxel_pitch_mm).above_up_to(0.0, 100.0, "mm")?;
+        check("tactile.back_share_at_zero_deg", t.back_share_at_zero_deg).within(0.0, 1.0, "")?;
+        check("tactile.back_share_per_deg", t.back_share_per_deg).within(
+            0.0,
+            0.02,
+            "per degree",
+        )?;
+        check("tactile.shape_peak", t.shape_peak).within(0.0, 10.0, "")?;
+        check("tactile.tilt_per_deg", t.tilt_per_deg).within(0.0, 0.1, "per degree")?;
+        check("tactile.noise_kpa", t.noise_kpa).within(0.0, 10.0, "kPa")?;
+        let sm = &self.simulation;
+        check("simulation.rod_position_noise_mm", sm.rod_position_noise_mm)
+            .within(0.0, 10.0, "mm")?;
+        check("simulation.rod_force_noise_n", sm.rod_force_noise_n).within(0.0, 1000.0, "N")?;
+        check(
+            "simulation.axis_position_noise_mm",
+            sm.axis_position_noise_mm,
+        )
+        .within(0.0, 10.0, "mm")?;
+        check("simulation.overload_extra_n", sm.overload_extra_n).within(0.0, 1.0e5, "N")?;
+        check("simulation.obstacle_distance_m", sm.obstacle_distance_m).within(
+            0.0,
+            DISTANCE_MAX_M,
+            "m",
+        )?;
+        check("simulation.clear_distance_m", sm.clear_distance_m).within(
+            0.0,
+            DISTANCE_MAX_M,
+            "m",
+        )?;
+        check(
+            "simulation.transport_vibration_m_s2",
+            sm.transport_vibration_m_s2,
+        )
+        .within(0.0, ACCEL_MAX_M_S2, "m/s²")?;
+        check("simulation.vibration_hz", sm.vibration_hz).within(0.0, 100.0, "Hz")?;
+        check("simulation.sling_confirm_delay_s", sm.sling_confirm_delay_s)
+            .within(0.0, 600.0, "s")?;
         Ok(())
     }
 

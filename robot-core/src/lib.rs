@@ -7,6 +7,9 @@
 
 pub mod config;
 pub mod mechanism;
+pub mod plan;
+pub mod rng;
+pub mod tactile;
 pub mod workspace;
 
 pub use config::{ConfigError, MechanismParams, RobotParams};

@@ -1,0 +1,327 @@
+//! The plan's limit check: every sample of a segment, at `planner.check_step_ms`, against every
+//! limit: rod stroke, joint angles and conditioning; rod speed and acceleration; rod forces from
+//! inverse dynamics with the carried person; the other axes' travel and speed; the chassis speed
+//! of the stage; the body-angle band in steady transport. Also the comfort governor's prediction.
+
+use super::motion::{pose, pose_velocity};
+use super::{
+    AXIS_NAMES, CHASSIS, LIFT, PITCH, Patient, PlanError, Planner, SLEW, SLIDE, Segment, Stage, Z,
+};
+use crate::mechanism::{MotionState, Payload};
+use crate::tactile::{Contact, PressureMap, STATS_INTERVAL_S, TactileModel};
+
+/// A planned sample that breaks a limit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Infeasible {
+    /// The limit's key in the parameter files (e.g. `rod_max_m`, `slide.travel_mm`).
+    pub constraint: String,
+    /// What broke it (e.g. `rod 2`, `slide`, `body angle`).
+    pub subject: String,
+    /// The stage.
+    pub stage: Stage,
+    /// The segment, in words.
+    pub segment: &'static str,
+    /// Time from the start of the motion, s.
+    pub time_s: f64,
+    /// The value, in `unit`.
+    pub value: f64,
+    /// The limit, in `unit`.
+    pub limit: f64,
+    /// The unit of value and limit.
+    pub unit: &'static str,
+}
+
+impl std::fmt::Display for Infeasible {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "infeasible plan: {} at {:.4} {} breaks {} ({:.4} {}) at t = {:.2} s ({}: {})",
+            self.subject,
+            self.value,
+            self.unit,
+            self.constraint,
+            self.limit,
+            self.unit,
+            self.time_s,
+            self.stage.name(),
+            self.segment
+        )
+    }
+}
+
+struct Breach<'a> {
+    segment: &'a Segment,
+    time_s: f64,
+}
+
+impl Breach<'_> {
+    fn err(
+        &self,
+        constraint: &str,
+        subject: String,
+        value: f64,
+        limit: f64,
+        unit: &'static str,
+    ) -> PlanError {
+        PlanError::Infeasible(Infeasible {
+            constraint: constraint.to_string(),
+            subject,
+            stage: self.segment.stage,
+            segment: self.segment.label,
+            time_s: self.time_s,
+            value,
+            limit,
+            unit,
+        })
+    }
+}
+
+/// Slack on limits, in each limit's unit, for floating-point round-off at the boundary.
+const SLACK: f64 = 1e-9;
+
+impl Planner {
+    /// Checks every sample of a segment against every limit.
+    pub(super) fn check(&self, s: &Segment, patient: &Patient) -> Result<(), PlanError> {
+        let r = &self.robot;
+        let mech = &self.mechanism;
+        let lim = &mech.params().limits;
+        let step = r.planner.check_step_ms / 1000.0;
+        let n = (s.duration_s / step).ceil().max(1.0) as usize;
+        let dt = s.duration_s / n as f64;
+        let payload = if s.carried {
+            patient.payload()
+        } else {
+            Payload::none()
+        };
+        let mut last_speeds: Option<[f64; 4]> = None;
+        for k in 0..=n {
+            let tau = (k as f64 * dt).min(s.duration_s);
+            let sp = s.sample(tau);
+            let at = Breach {
+                segment: s,
+                time_s: s.t0_s + tau,
+            };
+            let Some(pose) = pose(&sp.pos) else {
+                return Err(at.err(
+                    "pose",
+                    "spreader pose".into(),
+                    sp.pos[PITCH].to_degrees(),
+                    super::super::mechanism::POSE_ANGLE_LIMIT_DEG,
+                    "degrees",
+                ));
+            };
+            let analysis = mech.analyse(&pose);
+            if let Some(v) = analysis.violations.first() {
+                let subject = v
+                    .leg()
+                    .map_or("the spreader".to_string(), |l| format!("leg {l}"));
+                let unit = match v.constraint() {
+                    "rod_min_m" | "rod_max_m" => "m",
+                    "joint_max_deg" => "degrees",
+                    _ => "",
+                };
+                return Err(at.err(v.constraint(), subject, v.value(), v.limit(), unit));
+            }
+            let speeds = mech.rod_speeds_m_s(&pose, &pose_velocity(&sp.vel));
+            for (i, &v) in speeds.iter().enumerate() {
+                if v.abs() > lim.rod_speed_max_m_s + SLACK {
+                    return Err(at.err(
+                        "rod_speed_max_m_s",
+                        format!("rod {}", i + 1),
+                        v.abs(),
+                        lim.rod_speed_max_m_s,
+                        "m/s",
+                    ));
+                }
+                if let Some(prev) = last_speeds {
+                    let a = (v - prev[i]) / dt;
+                    if a.abs() > r.rods.accel_max_m_s2 + SLACK {
+                        return Err(at.err(
+                            "rods.accel_max_m_s2",
+                            format!("rod {}", i + 1),
+                            a.abs(),
+                            r.rods.accel_max_m_s2,
+                            "m/s²",
+                        ));
+                    }
+                }
+            }
+            last_speeds = Some(speeds);
+            let state = MotionState {
+                pose,
+                velocity: pose_velocity(&sp.vel),
+                acceleration: pose_velocity(&sp.acc),
+            };
+            match mech.inverse_dynamics(&state, &payload) {
+                Ok(forces) => {
+                    if let Some(v) = mech.force_violations(&forces).first() {
+                        return Err(at.err(
+                            "rod_force_max_n",
+                            format!("rod {}", v.leg().unwrap_or(0)),
+                            v.value(),
+                            v.limit(),
+                            "N",
+                        ));
+                    }
+                }
+                Err(_) => {
+                    return Err(at.err(
+                        "condition_max",
+                        "the spreader (singular)".into(),
+                        analysis.condition_number,
+                        lim.condition_max,
+                        "",
+                    ));
+                }
+            }
+            let travel = [
+                (SLIDE, r.slide.travel_mm / 1000.0, "slide.travel_mm"),
+                (LIFT, r.lift.travel_mm / 1000.0, "lift.travel_mm"),
+            ];
+            for (axis, max, key) in travel {
+                if sp.pos[axis] < -SLACK || sp.pos[axis] > max + SLACK {
+                    return Err(at.err(
+                        key,
+                        AXIS_NAMES[axis].into(),
+                        sp.pos[axis] * 1000.0,
+                        max * 1000.0,
+                        "mm",
+                    ));
+                }
+            }
+            if sp.pos[SLEW].abs() > r.slewing.range_deg.to_radians() + SLACK {
+                return Err(at.err(
+                    "slewing.range_deg",
+                    "slewing".into(),
+                    sp.pos[SLEW].to_degrees(),
+                    r.slewing.range_deg,
+                    "degrees",
+                ));
+            }
+            let speed_limits = [
+                (
+                    SLIDE,
+                    r.slide.speed_max_mm_s / 1000.0,
+                    "slide.speed_max_mm_s",
+                    1000.0,
+                    "mm/s",
+                ),
+                (
+                    LIFT,
+                    r.lift.speed_max_mm_s / 1000.0,
+                    "lift.speed_max_mm_s",
+                    1000.0,
+                    "mm/s",
+                ),
+                (
+                    SLEW,
+                    r.slewing.speed_max_deg_s.to_radians(),
+                    "slewing.speed_max_deg_s",
+                    180.0 / std::f64::consts::PI,
+                    "degrees/s",
+                ),
+                (
+                    CHASSIS,
+                    self.chassis_speed_max(s.stage),
+                    if s.stage == Stage::SteadyTransport {
+                        "chassis.transport_speed_max_m_s"
+                    } else {
+                        "chassis.near_people_speed_max_m_s"
+                    },
+                    1.0,
+                    "m/s",
+                ),
+            ];
+            for (axis, max, key, scale, unit) in speed_limits {
+                if sp.vel[axis].abs() > max + SLACK {
+                    return Err(at.err(
+                        key,
+                        AXIS_NAMES[axis].into(),
+                        sp.vel[axis].abs() * scale,
+                        max * scale,
+                        unit,
+                    ));
+                }
+            }
+            if s.stage == Stage::SteadyTransport {
+                let body = mech.body_angle_rad(sp.pos[PITCH]).to_degrees();
+                let c = &r.comfort;
+                if body < c.body_angle_min_deg - SLACK {
+                    return Err(at.err(
+                        "comfort.body_angle_min_deg",
+                        "body angle".into(),
+                        body,
+                        c.body_angle_min_deg,
+                        "degrees",
+                    ));
+                }
+                if body > c.body_angle_max_deg + SLACK {
+                    return Err(at.err(
+                        "comfort.body_angle_max_deg",
+                        "body angle".into(),
+                        body,
+                        c.body_angle_max_deg,
+                        "degrees",
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The carried person's contact state at a setpoint of a segment, noise- and vibration-free.
+pub(crate) fn planned_contact(
+    planner: &Planner,
+    s: &Segment,
+    sp: &super::Setpoint,
+    patient: &Patient,
+) -> Contact {
+    let height = planner.platform_height_m(&sp.pos);
+    let load = match s.surface {
+        Some((_, contact)) => planner.load_fraction(height, contact),
+        None => 1.0,
+    };
+    Contact {
+        fitted: true,
+        load_fraction: load,
+        mass_kg: patient.mass_kg(),
+        body_angle_deg: planner.mechanism.body_angle_rad(sp.pos[PITCH]).to_degrees(),
+        normal_accel_m_s2: sp.acc[LIFT] + sp.acc[Z],
+    }
+}
+
+/// The largest predicted rate of change of the back pressure along a segment, kPa/s, computed
+/// like the comfort statistics' mean rate (loaded taxels, maps [`STATS_INTERVAL_S`] apart).
+pub(super) fn predicted_pressure_rate(
+    planner: &Planner,
+    model: &TactileModel,
+    s: &Segment,
+    patient: &Patient,
+) -> f64 {
+    let (rows, cols) = model.size();
+    let threshold = planner.robot.comfort.loaded_threshold_kpa as f32;
+    let mut prev = PressureMap::zeros(rows, cols);
+    let mut cur = PressureMap::zeros(rows, cols);
+    let n = (s.duration_s / STATS_INTERVAL_S).ceil().max(1.0) as usize;
+    let dt = s.duration_s / n as f64;
+    let mut worst = 0.0f64;
+    for k in 0..=n {
+        let sp = s.sample(k as f64 * dt);
+        model.predict(&planned_contact(planner, s, &sp, patient), &mut cur);
+        if k > 0 {
+            let (mut sum, mut count) = (0.0, 0usize);
+            for (a, b) in prev.taxels().iter().zip(cur.taxels()) {
+                if *a > threshold || *b > threshold {
+                    sum += (b - a).abs() as f64;
+                    count += 1;
+                }
+            }
+            if count > 0 {
+                worst = worst.max(sum / count as f64 / dt);
+            }
+        }
+        std::mem::swap(&mut prev, &mut cur);
+    }
+    worst
+}
