@@ -6,9 +6,12 @@
 //! argument, and the same inputs give the same outputs.
 
 pub mod config;
+pub mod control;
+pub mod hardware;
 pub mod mechanism;
 pub mod plan;
 pub mod rng;
+pub mod simulation;
 pub mod tactile;
 pub mod workspace;
 

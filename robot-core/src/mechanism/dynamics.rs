@@ -103,6 +103,26 @@ impl Mechanism {
         Ok([forces[0], forces[1], forces[2], forces[3]])
     }
 
+    /// Inverse dynamics without the conditioning check, for the simulated backend's force
+    /// sensors: near a singularity it answers the large forces a real rod would see.
+    pub(crate) fn inverse_dynamics_unchecked(
+        &self,
+        state: &MotionState,
+        payload: &Payload,
+    ) -> Result<[f64; LEGS], MechanismError> {
+        let g = self.geometry(&state.pose);
+        let load = self.generalised_load(&g, state, payload);
+        let forces =
+            g.jacobian()
+                .transpose()
+                .lu()
+                .solve(&(-load))
+                .ok_or(MechanismError::Singular {
+                    condition_number: f64::INFINITY,
+                })?;
+        Ok([forces[0], forces[1], forces[2], forces[3]])
+    }
+
     /// Rod speeds ρ̇ = J·q̇, m/s.
     pub fn rod_speeds_m_s(&self, pose: &Pose, velocity: &Vector4<f64>) -> [f64; LEGS] {
         let v = self.jacobian(pose) * velocity;

@@ -2,7 +2,7 @@
 //! initial guess. It converges to ‖ρ(q) − ρ‖ < [`FK_TOLERANCE_M`] or says it did not; it never
 //! returns a pose whose rods differ from the ones asked for.
 
-use super::{LEGS, Mechanism, MechanismError, Pose, SINGULAR_CONDITION, condition_number};
+use super::{LEGS, Mechanism, MechanismError, Pose};
 use nalgebra::Vector4;
 
 /// Convergence tolerance on the rod-length residual, m (issue: 1e-9 m).
@@ -49,6 +49,16 @@ impl Mechanism {
                 });
             }
         }
+        self.solve_pose(rod_lengths_m, guess)
+    }
+
+    /// Newton's method without the stroke check: the simulated backend tracks its true pose with it
+    /// from the last pose, where one or two iterations suffice.
+    pub(crate) fn solve_pose(
+        &self,
+        rod_lengths_m: &[f64; LEGS],
+        guess: &Pose,
+    ) -> Result<FkSolution, MechanismError> {
         let target = Vector4::from_row_slice(rod_lengths_m);
         let residual_of = |pose: &Pose| {
             let rods = self.inverse_kinematics(pose).rod_lengths_m;
@@ -70,11 +80,9 @@ impl Mechanism {
             if iteration == FK_MAX_ITERATIONS {
                 break;
             }
-            let jacobian = self.jacobian(&pose);
-            if condition_number(&jacobian) > SINGULAR_CONDITION {
-                return not_converged(iteration, &residual, "the Jacobian became singular");
-            }
-            let Some(mut step) = jacobian.lu().solve(&(-residual)) else {
+            // A singular Jacobian shows as a failed solve; a near-singular one as a huge step,
+            // which the step cap and the backtracking contain.
+            let Some(mut step) = self.jacobian(&pose).lu().solve(&(-residual)) else {
                 return not_converged(iteration, &residual, "the Jacobian became singular");
             };
             let largest = step.amax();

@@ -16,6 +16,7 @@ mod check;
 mod motion;
 
 pub use check::Infeasible;
+pub(crate) use motion::pose_velocity;
 pub use motion::{Motion, Segment, Setpoint};
 
 use crate::config::{MechanismParams, RobotParams, SeatRange};
@@ -521,6 +522,8 @@ impl Planner {
     ) -> Result<Motion, PlanError> {
         let p = &self.robot.planner;
         let contact = self.contact_height_m(surface, patient);
+        // A measured start carries encoder noise; keep it inside the axes' travel.
+        let from = &self.within_travel(from);
         let mut over = *from;
         over[SLIDE] = p.reach_slide_mm / 1000.0;
         over[X] = 0.0;
@@ -551,6 +554,17 @@ impl Planner {
             patient,
             speed_fraction,
         )
+    }
+
+    /// The axes with the slide, lift and slewing inside their travel.
+    fn within_travel(&self, a: &Axes) -> Axes {
+        let r = &self.robot;
+        let mut a = *a;
+        a[SLIDE] = a[SLIDE].clamp(0.0, r.slide.travel_mm / 1000.0);
+        a[LIFT] = a[LIFT].clamp(0.0, r.lift.travel_mm / 1000.0);
+        let slew = r.slewing.range_deg.to_radians();
+        a[SLEW] = a[SLEW].clamp(-slew, slew);
+        a
     }
 
     /// Builds and checks a motion through the given targets.

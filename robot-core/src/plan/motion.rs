@@ -86,8 +86,9 @@ pub struct Motion {
 }
 
 impl Motion {
-    /// A motion from segments whose `t0_s` follow each other.
-    pub fn new(segments: Vec<Segment>) -> Self {
+    /// A motion from segments whose `t0_s` follow each other. Only the planner (and the
+    /// executor's reversal of a planned path) builds motions, so every motion is a checked one.
+    pub(crate) fn new(segments: Vec<Segment>) -> Self {
         Self { segments }
     }
 

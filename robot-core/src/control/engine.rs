@@ -1,0 +1,999 @@
+//! One control tick, pure: sensor frame and commands in; actuator frame, telemetry and safety
+//! events out. The transfer state machine lives here (phases and guards in docs/CONTROL.md).
+
+use super::executor::{Executor, MotionKind};
+use super::monitor::{Detection, Monitor, MonitorContext};
+use super::{
+    Command, CommandEnvelope, CommandError, Event, FaultCode, FaultRecord, HoldCause, PauseCause,
+    Phase, Snapshot, TelemetrySample,
+};
+use crate::config::{MechanismParams, RobotParams};
+use crate::hardware::{
+    ActuatorFrame, AxisCommand, ChassisCommand, RodCommand, SensorFrame, VisionTarget,
+};
+use crate::mechanism::{LEGS, Mechanism, Pose};
+use crate::plan::{
+    AXES, Axes, CHASSIS, LIFT, Motion, PITCH, Plan, SLEW, SLIDE, Setpoint, Stage, X, YAW, Z,
+};
+use crate::tactile::{ComfortAccumulator, StageStats, SurveyStage};
+
+/// How far the robot may be from where a new motion starts, m (ours): a plan made from a stale
+/// position is refused rather than jumped to.
+const START_TOLERANCE_M: f64 = 0.01;
+/// The same for angles, rad (ours).
+const START_TOLERANCE_RAD: f64 = 0.02;
+/// How far the robot may be from its frozen path to resume after an emergency stop, m (ours).
+const RESUME_TOLERANCE_M: f64 = 0.02;
+
+/// Settings of one engine.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EngineConfig {
+    /// Loop rate, Hz.
+    pub rate_hz: f64,
+    /// Whether motion needs a live heartbeat from the start.
+    pub heartbeat_required: bool,
+}
+
+/// One transfer stage's summary, emitted when it ends.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StageSummary {
+    /// The stage.
+    pub stage: Stage,
+    /// When it started, s.
+    pub start_s: f64,
+    /// When it ended, s.
+    pub end_s: f64,
+    /// Largest measured force of each rod, N.
+    pub max_force_n: [f64; LEGS],
+    /// Smallest measured force of each rod, N.
+    pub min_force_n: [f64; LEGS],
+    /// Smallest and largest measured body angle, degrees.
+    pub body_angle_deg: (f64, f64),
+}
+
+/// The controller's state between ticks.
+#[derive(Debug, Clone)]
+pub struct Engine {
+    mechanism: Mechanism,
+    robot: RobotParams,
+    dt_s: f64,
+    tick: u64,
+    t_s: f64,
+    phase: Phase,
+    /// The motion phase to go back to after a pause or a released emergency stop.
+    resume_phase: Option<Phase>,
+    pause_cause: Option<PauseCause>,
+    hold_cause: Option<HoldCause>,
+    /// The phase an emergency stop interrupted.
+    estop_from: Option<Phase>,
+    executor: Option<Executor>,
+    pending_abort: bool,
+    plan: Option<Plan>,
+    fault: Option<FaultRecord>,
+    fault_present: Option<Detection>,
+    monitor: Monitor,
+    comfort: ComfortAccumulator,
+    person_in_sling: bool,
+    heartbeat_required: bool,
+    heartbeat_timeout_s: f64,
+    last_heartbeat_s: f64,
+    measured: Axes,
+    pose: Pose,
+    hold: ActuatorFrame,
+    last_out: ActuatorFrame,
+    stage: Option<StageSummary>,
+    survey: Option<SurveyStage>,
+    last_map_peak: f64,
+    last_map_mean: f64,
+}
+
+impl Engine {
+    /// An engine at rest in `Idle`, believing the robot parked at `start`.
+    pub fn new(
+        mechanism: MechanismParams,
+        robot: RobotParams,
+        config: EngineConfig,
+        start: Axes,
+    ) -> Self {
+        let monitor = Monitor::new(&mechanism, &robot, config.rate_hz);
+        let comfort = ComfortAccumulator::new(&robot.comfort);
+        let mechanism = Mechanism::new(mechanism);
+        let pose = Pose::new(start[X], start[Z], start[PITCH], start[YAW])
+            .unwrap_or_else(|_| mechanism.home());
+        let mut engine = Self {
+            dt_s: 1.0 / config.rate_hz,
+            tick: 0,
+            t_s: 0.0,
+            phase: Phase::Idle,
+            resume_phase: None,
+            pause_cause: None,
+            hold_cause: None,
+            estop_from: None,
+            executor: None,
+            pending_abort: false,
+            plan: None,
+            fault: None,
+            fault_present: None,
+            monitor,
+            comfort,
+            person_in_sling: false,
+            heartbeat_required: config.heartbeat_required,
+            heartbeat_timeout_s: robot.control.heartbeat_timeout_ms / 1000.0,
+            last_heartbeat_s: 0.0,
+            measured: start,
+            pose,
+            hold: ActuatorFrame::default(),
+            last_out: ActuatorFrame::default(),
+            stage: None,
+            survey: None,
+            last_map_peak: 0.0,
+            last_map_mean: 0.0,
+            mechanism,
+            robot,
+        };
+        engine.hold = engine.hold_frame();
+        engine.last_out = engine.hold;
+        engine
+    }
+
+    /// The phase.
+    pub fn phase(&self) -> Phase {
+        self.phase
+    }
+    /// The latest fault.
+    pub fn fault(&self) -> Option<FaultRecord> {
+        self.fault
+    }
+    /// Why the robot is held, if it is.
+    pub fn hold_cause(&self) -> Option<HoldCause> {
+        self.hold_cause
+    }
+    /// Why it is paused, if it is.
+    pub fn pause_cause(&self) -> Option<PauseCause> {
+        self.pause_cause
+    }
+    /// Whether a person is (or may be) in the sling.
+    pub fn person_in_sling(&self) -> bool {
+        self.person_in_sling
+    }
+    /// The measured axes (chassis, slewing, slide, lift from encoders; the spreader by forward
+    /// kinematics of the rods).
+    pub fn measured_axes(&self) -> Axes {
+        self.measured
+    }
+    /// The transfer being carried out.
+    pub fn plan(&self) -> Option<&Plan> {
+        self.plan.as_ref()
+    }
+    /// The transfer stage under way.
+    pub fn stage(&self) -> Option<Stage> {
+        self.stage.map(|s| s.stage)
+    }
+    /// The survey stage under way.
+    pub fn survey_stage(&self) -> Option<SurveyStage> {
+        self.survey
+    }
+    /// Comfort statistics of a survey stage so far.
+    pub fn comfort_stats(&self, stage: SurveyStage) -> Option<StageStats> {
+        self.comfort.stats(stage)
+    }
+    /// The last actuator frame.
+    pub fn last_command(&self) -> &ActuatorFrame {
+        &self.last_out
+    }
+    /// Share of the current motion done.
+    pub fn progress(&self) -> f64 {
+        self.executor.as_ref().map_or(0.0, Executor::progress)
+    }
+
+    /// The state for the snapshot.
+    pub fn snapshot(&self, frame: &SensorFrame) -> Snapshot {
+        let fault = self.fault;
+        Snapshot {
+            tick: self.tick,
+            t_s: self.t_s,
+            phase: self.phase.code(),
+            stage: self.stage.map_or(0, |s| {
+                Stage::ALL
+                    .iter()
+                    .position(|x| *x == s.stage)
+                    .map_or(0, |i| i as u8 + 1)
+            }),
+            progress: self.progress(),
+            rod_lengths_m: frame.rods.map(|r| r.length_m.unwrap_or(f64::NAN)),
+            rod_forces_n: frame.rods.map(|r| r.force_n),
+            axes: [
+                self.measured[CHASSIS],
+                self.measured[SLEW],
+                self.measured[SLIDE],
+                self.measured[LIFT],
+            ],
+            body_angle_deg: self
+                .mechanism
+                .body_angle_rad(self.pose.pitch_rad())
+                .to_degrees(),
+            fault: fault.map_or(0, |f| f.code.number()),
+            fault_rod: fault.and_then(|f| f.rod).map_or(0, |r| r as u8),
+            fault_t_s: fault.map_or(0.0, |f| f.t_s),
+            pressure_peak_kpa: self.last_map_peak,
+            pressure_mean_kpa: self.last_map_mean,
+            person_in_sling: self.person_in_sling,
+            heartbeat_required: self.heartbeat_required,
+            estop_input: frame.safety.estop_pressed,
+        }
+    }
+
+    /// One tick.
+    pub fn tick(
+        &mut self,
+        frame: &SensorFrame,
+        commands: &mut dyn FnMut() -> Option<CommandEnvelope>,
+        out: &mut ActuatorFrame,
+        events: &mut dyn FnMut(Event),
+    ) -> TelemetrySample {
+        self.tick += 1;
+        self.t_s = frame.t_s;
+        self.estimate(frame);
+
+        // Faults first: a command in the same tick sees the robot as it is.
+        let ctx = MonitorContext {
+            moving: self.moving(),
+            vision_needed: self.vision_needed(),
+        };
+        self.fault_present = self.monitor.check(frame, &self.last_out, ctx);
+        if let Some(d) = self.fault_present {
+            self.on_fault(d, events);
+        }
+
+        while let Some(envelope) = commands() {
+            let name = envelope.command.name();
+            let result = self.apply(envelope.command, frame, events);
+            if let Some(reply) = envelope.reply {
+                // The caller may have given up waiting; the result is in the event either way.
+                let _ = reply.try_send(result.clone());
+            }
+            if name != "heartbeat" {
+                events(Event::Command {
+                    name,
+                    result,
+                    t_s: self.t_s,
+                });
+            }
+        }
+
+        if self.heartbeat_required
+            && self.executor.as_ref().is_some_and(Executor::running)
+            && self.is_motion_phase()
+            && self.t_s - self.last_heartbeat_s > self.heartbeat_timeout_s
+        {
+            self.pause(PauseCause::HeartbeatLapse, events);
+        }
+
+        let setpoint = self.advance(events);
+        match (self.phase, setpoint) {
+            (Phase::Held | Phase::EmergencyStopped, _) | (_, None) => *out = self.hold,
+            (_, Some((sp, braked))) => self.command_setpoint(&sp, braked, out),
+        }
+        self.last_out = *out;
+
+        if frame.tactile_frame.is_some() {
+            self.last_map_peak = frame.pressure.peak_kpa();
+            self.last_map_mean = frame.pressure.mean_kpa();
+            if let Some(stage) = self.survey {
+                self.comfort.offer(stage, self.t_s, &frame.pressure);
+            }
+        }
+        self.track_stage(frame, events);
+        self.sample(frame, out)
+    }
+
+    fn sample(&self, frame: &SensorFrame, out: &ActuatorFrame) -> TelemetrySample {
+        TelemetrySample {
+            tick: self.tick,
+            t_s: self.t_s,
+            phase: self.phase,
+            stage: self.stage.map(|s| s.stage),
+            survey: self.survey,
+            rod_lengths_m: frame.rods.map(|r| r.length_m.unwrap_or(f64::NAN)),
+            rod_forces_n: frame.rods.map(|r| r.force_n),
+            rod_commands_m: out.rods.map(|r| r.length_m),
+            axes: [
+                self.measured[CHASSIS],
+                self.measured[SLEW],
+                self.measured[SLIDE],
+                self.measured[LIFT],
+            ],
+            body_angle_deg: self
+                .mechanism
+                .body_angle_rad(self.pose.pitch_rad())
+                .to_degrees(),
+            pressure_peak_kpa: self.last_map_peak,
+            pressure_mean_kpa: self.last_map_mean,
+        }
+    }
+
+    /// Updates the measured axes: encoders, and the spreader's pose by forward kinematics from
+    /// the last pose (skipped while a rod's encoder is silent).
+    fn estimate(&mut self, frame: &SensorFrame) {
+        let axes = [
+            (CHASSIS, frame.chassis.position_m),
+            (SLEW, frame.slewing.position),
+            (SLIDE, frame.slide.position),
+            (LIFT, frame.lift.position),
+        ];
+        for (axis, reading) in axes {
+            if let Some(v) = reading {
+                self.measured[axis] = v;
+            }
+        }
+        let rods = frame.rods.map(|r| r.length_m);
+        if rods.iter().all(Option::is_some) {
+            let rods = rods.map(|r| r.unwrap_or(0.0));
+            if let Ok(fk) = self.mechanism.solve_pose(&rods, &self.pose) {
+                self.pose = fk.pose;
+                self.measured[X] = fk.pose.x_m();
+                self.measured[Z] = fk.pose.z_m();
+                self.measured[PITCH] = fk.pose.pitch_rad();
+                self.measured[YAW] = fk.pose.yaw_rad();
+            }
+        }
+    }
+
+    fn is_motion_phase(&self) -> bool {
+        matches!(
+            self.phase,
+            Phase::Approach
+                | Phase::Lift
+                | Phase::SteadyTransport
+                | Phase::Lower
+                | Phase::Aborting
+                | Phase::Recovering
+                | Phase::Paused
+        )
+    }
+
+    fn moving(&self) -> bool {
+        self.is_motion_phase()
+            && self
+                .executor
+                .as_ref()
+                .is_some_and(|e| !e.stopped() && !e.done())
+    }
+
+    fn vision_needed(&self) -> bool {
+        self.moving()
+            && self
+                .executor
+                .as_ref()
+                .and_then(Executor::segment)
+                .is_some_and(|s| s.stage != Stage::Lift)
+    }
+
+    /// Where to hold: every axis where it is now, brakes on, the chassis braking to a stop.
+    fn hold_frame(&self) -> ActuatorFrame {
+        let rods = self.mechanism.inverse_kinematics(&self.pose).rod_lengths_m;
+        let last = self.last_out.rods;
+        ActuatorFrame {
+            rods: std::array::from_fn(|i| RodCommand {
+                length_m: if rods[i].is_finite() {
+                    rods[i]
+                } else {
+                    last[i].length_m
+                },
+                speed_m_s: 0.0,
+            }),
+            slide: AxisCommand {
+                position: self.measured[SLIDE],
+                velocity: 0.0,
+            },
+            lift: AxisCommand {
+                position: self.measured[LIFT],
+                velocity: 0.0,
+            },
+            slewing: AxisCommand {
+                position: self.measured[SLEW],
+                velocity: 0.0,
+            },
+            chassis: ChassisCommand::Stop {
+                decel_m_s2: self.robot.axes.chassis_stop_decel_m_s2,
+            },
+            brakes: true,
+            vision: self.last_out.vision,
+        }
+    }
+
+    fn command_setpoint(&self, sp: &Setpoint, braked: bool, out: &mut ActuatorFrame) {
+        let pose = Pose::new(sp.pos[X], sp.pos[Z], sp.pos[PITCH], sp.pos[YAW]).unwrap_or(self.pose);
+        let lengths = self.mechanism.inverse_kinematics(&pose).rod_lengths_m;
+        let speeds = self
+            .mechanism
+            .rod_speeds_m_s(&pose, &crate::plan::pose_velocity(&sp.vel));
+        for i in 0..LEGS {
+            out.rods[i] = RodCommand {
+                length_m: lengths[i],
+                speed_m_s: speeds[i],
+            };
+        }
+        out.slide = AxisCommand {
+            position: sp.pos[SLIDE],
+            velocity: sp.vel[SLIDE],
+        };
+        out.lift = AxisCommand {
+            position: sp.pos[LIFT],
+            velocity: sp.vel[LIFT],
+        };
+        out.slewing = AxisCommand {
+            position: sp.pos[SLEW],
+            velocity: sp.vel[SLEW],
+        };
+        out.chassis = ChassisCommand::Track {
+            position_m: sp.pos[CHASSIS],
+            speed_m_s: sp.vel[CHASSIS],
+        };
+        out.brakes = braked;
+        let stage = self
+            .executor
+            .as_ref()
+            .and_then(Executor::segment)
+            .map(|s| s.stage);
+        out.vision = if matches!(stage, Some(Stage::SteadyTransport | Stage::Lower)) {
+            VisionTarget::Surface
+        } else {
+            VisionTarget::Person
+        };
+    }
+
+    fn set_phase(&mut self, to: Phase, events: &mut dyn FnMut(Event)) {
+        if to != self.phase {
+            events(Event::PhaseChanged {
+                from: self.phase,
+                to,
+                t_s: self.t_s,
+            });
+            self.phase = to;
+        }
+    }
+
+    fn on_fault(&mut self, d: Detection, events: &mut dyn FnMut(Event)) {
+        let latched = self
+            .fault
+            .is_some_and(|f| f.code == d.code && f.rod == d.rod);
+        let holding = matches!(self.phase, Phase::Held | Phase::EmergencyStopped);
+        if !latched || !holding {
+            let record = FaultRecord {
+                code: d.code,
+                rod: d.rod,
+                tick: self.tick,
+                t_s: self.t_s,
+            };
+            if !latched {
+                events(Event::Fault(record));
+            }
+            self.fault = Some(record);
+        }
+        if d.code == FaultCode::EmergencyStop {
+            self.emergency_stop(events);
+        } else if self.is_motion_phase()
+            || matches!(self.phase, Phase::AwaitingSling | Phase::AbortHold)
+        {
+            self.enter_hold(HoldCause::Fault(d.code), events);
+        }
+    }
+
+    fn underlying_phase(&self) -> Phase {
+        match self.phase {
+            Phase::Paused | Phase::Held | Phase::EmergencyStopped => {
+                self.resume_phase.unwrap_or(self.phase)
+            }
+            p => p,
+        }
+    }
+
+    fn enter_hold(&mut self, cause: HoldCause, events: &mut dyn FnMut(Event)) {
+        if self.phase != Phase::Held {
+            self.resume_phase = Some(self.underlying_phase());
+        }
+        if let Some(e) = self.executor.as_mut() {
+            e.freeze();
+        }
+        self.pending_abort = false;
+        self.hold = self.hold_frame();
+        self.hold_cause = Some(cause);
+        self.pause_cause = None;
+        self.set_phase(Phase::Held, events);
+    }
+
+    fn emergency_stop(&mut self, events: &mut dyn FnMut(Event)) {
+        if self.phase == Phase::EmergencyStopped {
+            return;
+        }
+        self.estop_from = Some(self.phase);
+        if self.phase != Phase::Held {
+            self.resume_phase = Some(self.underlying_phase());
+        }
+        if let Some(e) = self.executor.as_mut() {
+            e.freeze();
+        }
+        self.pending_abort = false;
+        self.hold = self.hold_frame();
+        self.pause_cause = None;
+        self.set_phase(Phase::EmergencyStopped, events);
+    }
+
+    fn pause(&mut self, cause: PauseCause, events: &mut dyn FnMut(Event)) {
+        if let Some(e) = self.executor.as_mut() {
+            e.pause();
+        }
+        if self.phase != Phase::Paused {
+            self.resume_phase = Some(self.phase);
+        }
+        self.pause_cause = Some(cause);
+        self.set_phase(Phase::Paused, events);
+    }
+
+    fn refuse(
+        &self,
+        command: &'static str,
+        reason: impl Into<String>,
+    ) -> Result<Phase, CommandError> {
+        Err(CommandError {
+            command,
+            phase: self.phase.name(),
+            reason: reason.into(),
+        })
+    }
+
+    /// Whether the robot is where a motion starts.
+    fn at_start_of(&self, motion: &Motion) -> Result<(), String> {
+        let Some(first) = motion.segments().first() else {
+            return Err("the motion is empty".into());
+        };
+        for i in 0..AXES {
+            let angular = matches!(i, SLEW | PITCH | YAW);
+            let tol = if angular {
+                START_TOLERANCE_RAD
+            } else {
+                START_TOLERANCE_M
+            };
+            let off = (first.from[i] - self.measured[i]).abs();
+            if off > tol {
+                return Err(format!(
+                    "it was planned from a position {} off on the {} axis; plan again from where the robot is now",
+                    if angular {
+                        format!("{:.3} rad", off)
+                    } else {
+                        format!("{:.0} mm", off * 1000.0)
+                    },
+                    crate::plan::AXIS_NAMES[i]
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    fn start_motion(&mut self, motion: Motion, kind: MotionKind) {
+        self.executor = Some(Executor::new(motion, kind, self.robot.planner.pause_ramp_s));
+        self.monitor.reset_motion();
+        self.pending_abort = false;
+        self.hold_cause = None;
+        self.pause_cause = None;
+        self.last_heartbeat_s = self.t_s;
+    }
+
+    fn apply(
+        &mut self,
+        command: Command,
+        frame: &SensorFrame,
+        events: &mut dyn FnMut(Event),
+    ) -> Result<Phase, CommandError> {
+        let name = command.name();
+        match command {
+            Command::Heartbeat => {
+                self.last_heartbeat_s = self.t_s;
+                Ok(self.phase)
+            }
+            Command::RequireHeartbeat(on) => {
+                self.heartbeat_required = on;
+                self.last_heartbeat_s = self.t_s;
+                Ok(self.phase)
+            }
+            Command::EmergencyStop => {
+                let record = FaultRecord {
+                    code: FaultCode::EmergencyStop,
+                    rod: None,
+                    tick: self.tick,
+                    t_s: self.t_s,
+                };
+                if self.phase != Phase::EmergencyStopped {
+                    events(Event::Fault(record));
+                    self.fault = Some(record);
+                }
+                self.emergency_stop(events);
+                Ok(self.phase)
+            }
+            Command::ReleaseEmergencyStop => {
+                if self.phase != Phase::EmergencyStopped {
+                    return self.refuse(name, "the emergency stop is not on");
+                }
+                if frame.safety.estop_pressed {
+                    return self.refuse(
+                        name,
+                        "the emergency-stop button is still pressed: twist it to release it first",
+                    );
+                }
+                let from = self.estop_from.take().unwrap_or(Phase::Idle);
+                if matches!(
+                    from,
+                    Phase::Idle
+                        | Phase::Completed
+                        | Phase::Aborted
+                        | Phase::Recovered
+                        | Phase::RecoveryRequired
+                ) {
+                    self.set_phase(from, events);
+                } else {
+                    self.hold_cause = Some(HoldCause::EmergencyStopReleased);
+                    self.set_phase(Phase::Held, events);
+                }
+                Ok(self.phase)
+            }
+            Command::Start(plan) => {
+                if !self.phase.can_start() {
+                    return self
+                        .refuse(name, "a transfer is already under way or the robot is held");
+                }
+                if let Some(d) = self.fault_present {
+                    return self.refuse(
+                        name,
+                        format!("fault {} is present: {}", d.code.code(), d.code.advice()),
+                    );
+                }
+                let first = if plan.approach.segments().is_empty() {
+                    &plan.transfer
+                } else {
+                    &plan.approach
+                };
+                if let Err(why) = self.at_start_of(first) {
+                    return self.refuse(name, why);
+                }
+                self.fault = None;
+                self.comfort = ComfortAccumulator::new(&self.robot.comfort);
+                self.person_in_sling = false;
+                let approach = plan.approach.clone();
+                self.plan = Some(*plan);
+                if approach.segments().is_empty() {
+                    self.executor = None;
+                    self.set_phase(Phase::AwaitingSling, events);
+                } else {
+                    self.start_motion(approach, MotionKind::Approach);
+                    self.set_phase(Phase::Approach, events);
+                }
+                Ok(self.phase)
+            }
+            Command::ConfirmSling => {
+                if self.phase != Phase::AwaitingSling {
+                    return self.refuse(name, "the robot is not waiting for the sling");
+                }
+                if let Some(d) = self.fault_present {
+                    return self.refuse(
+                        name,
+                        format!("fault {} is present: {}", d.code.code(), d.code.advice()),
+                    );
+                }
+                let Some(transfer) = self.plan.as_ref().map(|p| p.transfer.clone()) else {
+                    return self.refuse(name, "no transfer is planned");
+                };
+                self.person_in_sling = true;
+                self.start_motion(transfer, MotionKind::Transfer);
+                self.set_phase(Phase::Lift, events);
+                Ok(self.phase)
+            }
+            Command::Pause => {
+                if self.pending_abort {
+                    return self.refuse(name, "the robot is already stopping for an abort");
+                }
+                if !matches!(
+                    self.phase,
+                    Phase::Approach
+                        | Phase::Lift
+                        | Phase::SteadyTransport
+                        | Phase::Lower
+                        | Phase::Aborting
+                        | Phase::Recovering
+                ) {
+                    return self.refuse(name, "nothing is moving");
+                }
+                self.pause(PauseCause::Requested, events);
+                Ok(self.phase)
+            }
+            Command::Resume => self.resume(frame, events),
+            Command::Abort => self.abort(events),
+            Command::LowerOnto(motion) => {
+                if self.phase != Phase::AbortHold {
+                    return self.refuse(
+                        name,
+                        "lowering onto a surface follows an abort in transport",
+                    );
+                }
+                self.start_checked(name, *motion, MotionKind::Lowering, Phase::Aborting, events)
+            }
+            Command::Recover(motion) => {
+                if !matches!(self.phase, Phase::Held | Phase::RecoveryRequired) {
+                    return self.refuse(name, "recovery follows a hold");
+                }
+                if !self.person_in_sling {
+                    return self.refuse(name, "nobody is in the sling: abort instead");
+                }
+                if let Some(d) = self.fault_present {
+                    return self.refuse(
+                        name,
+                        format!(
+                            "fault {} is still present: {}",
+                            d.code.code(),
+                            d.code.advice()
+                        ),
+                    );
+                }
+                self.start_checked(
+                    name,
+                    *motion,
+                    MotionKind::Recovery,
+                    Phase::Recovering,
+                    events,
+                )
+            }
+            Command::MarkRecoveryRequired => {
+                if !matches!(self.phase, Phase::Idle | Phase::RecoveryRequired) {
+                    return self.refuse(name, "only at start-up");
+                }
+                self.person_in_sling = true;
+                self.set_phase(Phase::RecoveryRequired, events);
+                Ok(self.phase)
+            }
+        }
+    }
+
+    fn start_checked(
+        &mut self,
+        name: &'static str,
+        motion: Motion,
+        kind: MotionKind,
+        phase: Phase,
+        events: &mut dyn FnMut(Event),
+    ) -> Result<Phase, CommandError> {
+        if let Err(why) = self.at_start_of(&motion) {
+            return self.refuse(name, why);
+        }
+        self.start_motion(motion, kind);
+        self.fault = None;
+        self.set_phase(phase, events);
+        Ok(self.phase)
+    }
+
+    fn resume(
+        &mut self,
+        frame: &SensorFrame,
+        events: &mut dyn FnMut(Event),
+    ) -> Result<Phase, CommandError> {
+        let name = "resume";
+        if let Some(d) = self.fault_present {
+            return self.refuse(
+                name,
+                format!("fault {} is present: {}", d.code.code(), d.code.advice()),
+            );
+        }
+        let Some(target) = self.resume_phase else {
+            return self.refuse(name, "there is nothing to resume");
+        };
+        match (self.phase, self.hold_cause) {
+            (Phase::Paused, _) => {}
+            (Phase::Held, Some(HoldCause::EmergencyStopReleased)) => {
+                let Some(e) = self.executor.as_ref() else {
+                    self.hold_cause = None;
+                    self.set_phase(target, events);
+                    return Ok(self.phase);
+                };
+                let at = e.hold_point().pos;
+                let off = (0..AXES)
+                    .filter(|i| !matches!(*i, SLEW | PITCH | YAW))
+                    .map(|i| (at[i] - self.measured[i]).abs())
+                    .fold(0.0, f64::max);
+                if off > RESUME_TOLERANCE_M {
+                    return self.refuse(name, format!("the robot stopped {:.0} mm from its path; abort or use a recovery lowering", off * 1000.0));
+                }
+                self.monitor.reset_motion();
+            }
+            (Phase::Held, _) => {
+                return self.refuse(name, "after a fault the way on is a recovery lowering");
+            }
+            _ => return self.refuse(name, "nothing is paused"),
+        }
+        let _ = frame;
+        if let Some(e) = self.executor.as_mut() {
+            e.resume();
+        }
+        self.last_heartbeat_s = self.t_s;
+        self.pause_cause = None;
+        self.hold_cause = None;
+        self.set_phase(target, events);
+        Ok(self.phase)
+    }
+
+    fn abort(&mut self, events: &mut dyn FnMut(Event)) -> Result<Phase, CommandError> {
+        let name = "abort";
+        if self.pending_abort {
+            return self.refuse(name, "already aborting");
+        }
+        let under = self.underlying_phase();
+        match (self.phase, self.hold_cause) {
+            (Phase::Held, Some(HoldCause::Fault(code))) => {
+                if self.person_in_sling {
+                    return self.refuse(
+                        name,
+                        format!(
+                            "a person is in the sling after fault {}: use a recovery lowering",
+                            code.code()
+                        ),
+                    );
+                }
+                self.executor = None;
+                self.set_phase(Phase::Aborted, events);
+                return Ok(self.phase);
+            }
+            (Phase::Held | Phase::Paused, _)
+            | (
+                Phase::Approach
+                | Phase::AwaitingSling
+                | Phase::Lift
+                | Phase::SteadyTransport
+                | Phase::Lower,
+                _,
+            ) => {}
+            _ => return self.refuse(name, "there is no transfer to abort"),
+        }
+        if !matches!(
+            under,
+            Phase::Approach
+                | Phase::AwaitingSling
+                | Phase::Lift
+                | Phase::SteadyTransport
+                | Phase::Lower
+        ) {
+            return self.refuse(name, "there is no transfer to abort");
+        }
+        if under == Phase::AwaitingSling || self.executor.is_none() {
+            self.executor = None;
+            self.set_phase(Phase::Aborted, events);
+            return Ok(self.phase);
+        }
+        if let Some(e) = self.executor.as_mut() {
+            e.pause();
+        }
+        self.resume_phase = Some(under);
+        self.pending_abort = true;
+        self.hold_cause = None;
+        self.pause_cause = None;
+        self.set_phase(Phase::Aborting, events);
+        Ok(self.phase)
+    }
+
+    /// Moves the executor on and handles what its progress means for the phase. Returns the
+    /// setpoint to command, with whether to brake (the motion's clock is stopped).
+    fn advance(&mut self, events: &mut dyn FnMut(Event)) -> Option<(Setpoint, bool)> {
+        if matches!(self.phase, Phase::Held | Phase::EmergencyStopped) {
+            return None;
+        }
+        let executor = self.executor.as_mut()?;
+        let sp = executor.step(self.dt_s);
+        let moved_on = executor.advance_cursor();
+        let kind = executor.kind();
+        let stage = executor.segment().map(|s| s.stage);
+        let stopped = executor.stopped();
+        if moved_on
+            && kind == MotionKind::Transfer
+            && !matches!(self.phase, Phase::Paused | Phase::Aborting)
+        {
+            if let Some(stage) = stage {
+                let phase = match stage {
+                    Stage::Approach => Phase::Approach,
+                    Stage::Lift => Phase::Lift,
+                    Stage::SteadyTransport => Phase::SteadyTransport,
+                    Stage::Lower => Phase::Lower,
+                };
+                self.set_phase(phase, events);
+            }
+        }
+        if self.pending_abort && stopped {
+            self.pending_abort = false;
+            let under = self.resume_phase.unwrap_or(Phase::Approach);
+            match under {
+                Phase::Lift => {
+                    let back = self.executor.as_ref().and_then(Executor::reversed);
+                    match back {
+                        Some(m) => self.start_motion(m, MotionKind::ReturnToSource),
+                        None => {
+                            self.executor = None;
+                            self.person_in_sling = false;
+                            self.set_phase(Phase::Aborted, events);
+                        }
+                    }
+                }
+                Phase::SteadyTransport | Phase::Lower => {
+                    self.set_phase(Phase::AbortHold, events);
+                }
+                _ => {
+                    self.executor = None;
+                    self.set_phase(Phase::Aborted, events);
+                }
+            }
+            return Some((sp, true));
+        }
+        let executor = self.executor.as_ref()?;
+        if executor.done() {
+            let kind = executor.kind();
+            self.executor = None;
+            let next = match kind {
+                MotionKind::Approach => Phase::AwaitingSling,
+                MotionKind::Transfer => Phase::Completed,
+                MotionKind::ReturnToSource | MotionKind::Lowering => Phase::Aborted,
+                MotionKind::Recovery => Phase::Recovered,
+            };
+            if kind != MotionKind::Approach {
+                self.person_in_sling = false;
+            }
+            self.set_phase(next, events);
+            return Some((Setpoint::at_rest(sp.pos), true));
+        }
+        Some((sp, stopped))
+    }
+
+    /// Keeps the current stage's summary and emits it when the stage changes or motion ends.
+    fn track_stage(&mut self, frame: &SensorFrame, events: &mut dyn FnMut(Event)) {
+        let segment = self.executor.as_ref().and_then(Executor::segment);
+        let now_stage = match self.phase {
+            Phase::Held | Phase::EmergencyStopped | Phase::Paused | Phase::AbortHold => {
+                self.stage.map(|s| s.stage)
+            }
+            _ => segment.map(|s| s.stage),
+        };
+        self.survey = match self.phase {
+            Phase::Held | Phase::EmergencyStopped => None,
+            _ => segment
+                .and_then(|s| s.survey)
+                .or(if self.phase == Phase::Paused {
+                    self.survey
+                } else {
+                    None
+                }),
+        };
+        let forces = frame.rods.map(|r| r.force_n);
+        let body = self
+            .mechanism
+            .body_angle_rad(self.pose.pitch_rad())
+            .to_degrees();
+        match (&mut self.stage, now_stage) {
+            (Some(s), Some(stage)) if s.stage == stage => {
+                for i in 0..LEGS {
+                    s.max_force_n[i] = s.max_force_n[i].max(forces[i]);
+                    s.min_force_n[i] = s.min_force_n[i].min(forces[i]);
+                }
+                s.body_angle_deg = (s.body_angle_deg.0.min(body), s.body_angle_deg.1.max(body));
+                s.end_s = self.t_s;
+            }
+            (current, next) => {
+                if let Some(mut done) = current.take() {
+                    done.end_s = self.t_s;
+                    events(Event::StageEnded(done));
+                }
+                *current = next.map(|stage| StageSummary {
+                    stage,
+                    start_s: self.t_s,
+                    end_s: self.t_s,
+                    max_force_n: forces,
+                    min_force_n: forces,
+                    body_angle_deg: (body, body),
+                });
+            }
+        }
+    }
+}

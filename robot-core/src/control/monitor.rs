@@ -1,0 +1,329 @@
+//! Fault detection from the signals, as on hardware: a stalled rod is one that does not follow its
+//! command, a dropped encoder is one that stops giving valid readings, and so on. Nothing here is
+//! told that a fault was injected. Fixed-size buffers, allocated once: the loop never allocates.
+
+use crate::config::{MechanismParams, RobotParams};
+use crate::hardware::{ActuatorFrame, ChassisCommand, SensorFrame};
+use crate::mechanism::LEGS;
+
+/// What a fault is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum FaultCode {
+    /// A rod commanded to move did not follow.
+    RodStall,
+    /// A rod force beyond its rating.
+    Overload,
+    /// An encoder stopped giving valid readings.
+    EncoderDropout,
+    /// The tactile array stopped sending frames.
+    PressureDropout,
+    /// Vision lost track while it was needed.
+    VisionLost,
+    /// Something in the way of the moving chassis.
+    Obstacle,
+    /// The emergency stop (button or command).
+    EmergencyStop,
+    /// A measured value outside a hard limit (rod beyond its stroke).
+    LimitViolation,
+}
+
+impl FaultCode {
+    /// Every code.
+    pub const ALL: [FaultCode; 8] = [
+        Self::RodStall,
+        Self::Overload,
+        Self::EncoderDropout,
+        Self::PressureDropout,
+        Self::VisionLost,
+        Self::Obstacle,
+        Self::EmergencyStop,
+        Self::LimitViolation,
+    ];
+
+    /// The code recorded and reported.
+    pub fn code(self) -> &'static str {
+        match self {
+            Self::RodStall => "rod_stall",
+            Self::Overload => "overload",
+            Self::EncoderDropout => "encoder_dropout",
+            Self::PressureDropout => "pressure_dropout",
+            Self::VisionLost => "vision_lost",
+            Self::Obstacle => "obstacle",
+            Self::EmergencyStop => "emergency_stop",
+            Self::LimitViolation => "limit_violation",
+        }
+    }
+
+    /// What a nurse should know and do.
+    pub fn advice(self) -> &'static str {
+        match self {
+            Self::RodStall => {
+                "a spreader rod stopped moving; the robot is holding the person with its brakes on. Call an engineer before a recovery lowering."
+            }
+            Self::Overload => {
+                "a rod carried more than its rating; check nothing presses on the sling, then lower the person with a recovery lowering."
+            }
+            Self::EncoderDropout => {
+                "a position sensor stopped answering; the robot is holding. Call an engineer."
+            }
+            Self::PressureDropout => {
+                "the back-pressure sensor stopped; the robot is holding. Check its cable, then lower the person with a recovery lowering."
+            }
+            Self::VisionLost => {
+                "the cameras lost sight of the person or the surface; clear their view, then continue with a recovery lowering."
+            }
+            Self::Obstacle => {
+                "something is in the robot's way; clear the path, then lower the person with a recovery lowering."
+            }
+            Self::EmergencyStop => {
+                "the emergency stop is on; release it when it is safe, then decide how to continue."
+            }
+            Self::LimitViolation => {
+                "a rod went beyond its safe length; the robot is holding. Call an engineer."
+            }
+        }
+    }
+
+    /// A stable number for the snapshot (0 = none).
+    pub fn number(self) -> u8 {
+        Self::ALL
+            .iter()
+            .position(|c| *c == self)
+            .map_or(0, |i| i as u8 + 1)
+    }
+
+    /// The code for a snapshot number.
+    pub fn from_number(n: u8) -> Option<Self> {
+        n.checked_sub(1)
+            .and_then(|i| Self::ALL.get(i as usize).copied())
+    }
+}
+
+/// Slack on the stroke before a measured rod length is a limit violation, m (ours): encoder noise
+/// and servo overshoot stay well inside it.
+const STROKE_SLACK_M: f64 = 0.002;
+/// Chassis speed command above which it counts as moving, m/s (ours).
+const CHASSIS_MOVING_M_S: f64 = 0.001;
+
+/// Detection state carried from tick to tick.
+#[derive(Debug, Clone)]
+pub struct Monitor {
+    stall_min_move_m: f64,
+    follow_ratio: f64,
+    overload_ticks: u32,
+    encoder_ticks: u32,
+    pressure_ticks: u64,
+    vision_ticks: u32,
+    obstacle_m: f64,
+    force_max_n: f64,
+    rod_min_m: f64,
+    rod_max_m: f64,
+    /// Ring of (commanded, measured) rod lengths over the stall window.
+    ring: Vec<[[f64; 2]; LEGS]>,
+    ring_len: usize,
+    ring_head: usize,
+    last_measured: [f64; LEGS],
+    over_force: [u32; LEGS],
+    encoder_missing: [u32; LEGS + 4],
+    ticks_since_frame: u64,
+    seen_frame: bool,
+    vision_missing: u32,
+}
+
+/// What the monitor saw this tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Detection {
+    /// The fault.
+    pub code: FaultCode,
+    /// Its rod (1–4), if it is a rod's.
+    pub rod: Option<usize>,
+}
+
+/// What the engine tells the monitor about the tick.
+#[derive(Debug, Clone, Copy)]
+pub struct MonitorContext {
+    /// A planned motion is being executed (rods may be commanded to move).
+    pub moving: bool,
+    /// Vision is needed now (approach, transport, lower).
+    pub vision_needed: bool,
+}
+
+impl Monitor {
+    /// A monitor for these parameters at a loop rate.
+    pub fn new(mechanism: &MechanismParams, robot: &RobotParams, rate_hz: f64) -> Self {
+        let f = &robot.faults;
+        let ticks = |ms: f64| ((ms / 1000.0) * rate_hz).round().max(1.0);
+        let stall_window = ticks(f.stall_window_ms) as usize;
+        Self {
+            stall_min_move_m: f.stall_min_speed_mm_s / 1000.0 * stall_window as f64 / rate_hz,
+            follow_ratio: f.stall_follow_ratio,
+            overload_ticks: ticks(f.overload_debounce_ms) as u32,
+            encoder_ticks: ticks(f.encoder_timeout_ms) as u32,
+            pressure_ticks: ticks(f.pressure_timeout_ms) as u64,
+            vision_ticks: ticks(f.vision_timeout_ms) as u32,
+            obstacle_m: f.obstacle_stop_distance_m,
+            force_max_n: mechanism.limits.rod_force_max_n,
+            rod_min_m: mechanism.limits.rod_min_m,
+            rod_max_m: mechanism.limits.rod_max_m,
+            ring: vec![[[0.0; 2]; LEGS]; stall_window + 1],
+            ring_len: 0,
+            ring_head: 0,
+            last_measured: [f64::NAN; LEGS],
+            over_force: [0; LEGS],
+            encoder_missing: [0; LEGS + 4],
+            ticks_since_frame: 0,
+            seen_frame: false,
+            vision_missing: 0,
+        }
+    }
+
+    /// Forgets the stall history (after a hold: the next motion starts a new window).
+    pub fn reset_motion(&mut self) {
+        self.ring_len = 0;
+    }
+
+    /// Checks one tick: `commanded` is what the rods were told last tick. Returns the first fault
+    /// seen, emergency stop first.
+    pub fn check(
+        &mut self,
+        frame: &SensorFrame,
+        commanded: &ActuatorFrame,
+        ctx: MonitorContext,
+    ) -> Option<Detection> {
+        let mut found: Option<Detection> = None;
+        let mut note = |d: Detection| {
+            if found.is_none() {
+                found = Some(d);
+            }
+        };
+        if frame.safety.estop_pressed {
+            note(Detection {
+                code: FaultCode::EmergencyStop,
+                rod: None,
+            });
+        }
+        for i in 0..LEGS {
+            let rod = Some(i + 1);
+            match frame.rods[i].length_m {
+                Some(l) => {
+                    self.encoder_missing[i] = 0;
+                    self.last_measured[i] = l;
+                    if l < self.rod_min_m - STROKE_SLACK_M || l > self.rod_max_m + STROKE_SLACK_M {
+                        note(Detection {
+                            code: FaultCode::LimitViolation,
+                            rod,
+                        });
+                    }
+                }
+                None => {
+                    self.encoder_missing[i] += 1;
+                    if self.encoder_missing[i] > self.encoder_ticks {
+                        note(Detection {
+                            code: FaultCode::EncoderDropout,
+                            rod,
+                        });
+                    }
+                }
+            }
+            if frame.rods[i].force_n.abs() > self.force_max_n {
+                self.over_force[i] += 1;
+                if self.over_force[i] >= self.overload_ticks {
+                    note(Detection {
+                        code: FaultCode::Overload,
+                        rod,
+                    });
+                }
+            } else {
+                self.over_force[i] = 0;
+            }
+        }
+        let axes = [
+            frame.slide.position,
+            frame.lift.position,
+            frame.slewing.position,
+            frame.chassis.position_m,
+        ];
+        for (k, p) in axes.iter().enumerate() {
+            if p.is_some() {
+                self.encoder_missing[LEGS + k] = 0;
+            } else {
+                self.encoder_missing[LEGS + k] += 1;
+                if self.encoder_missing[LEGS + k] > self.encoder_ticks {
+                    note(Detection {
+                        code: FaultCode::EncoderDropout,
+                        rod: None,
+                    });
+                }
+            }
+        }
+        if frame.tactile_frame.is_some() {
+            self.seen_frame = true;
+            self.ticks_since_frame = 0;
+        } else {
+            self.ticks_since_frame += 1;
+            if self.seen_frame && self.ticks_since_frame > self.pressure_ticks {
+                note(Detection {
+                    code: FaultCode::PressureDropout,
+                    rod: None,
+                });
+            }
+        }
+        if ctx.vision_needed && !frame.vision.tracking {
+            self.vision_missing += 1;
+            if self.vision_missing > self.vision_ticks {
+                note(Detection {
+                    code: FaultCode::VisionLost,
+                    rod: None,
+                });
+            }
+        } else {
+            self.vision_missing = 0;
+        }
+        let chassis_commanded = matches!(commanded.chassis, ChassisCommand::Track { speed_m_s, .. } if speed_m_s.abs() > CHASSIS_MOVING_M_S);
+        if (chassis_commanded || frame.chassis.speed_m_s.abs() > CHASSIS_MOVING_M_S)
+            && frame.chassis.obstacle_distance_m < self.obstacle_m
+        {
+            note(Detection {
+                code: FaultCode::Obstacle,
+                rod: None,
+            });
+        }
+        if ctx.moving {
+            if let Some(rod) = self.stall(commanded) {
+                note(Detection {
+                    code: FaultCode::RodStall,
+                    rod: Some(rod),
+                });
+            }
+        } else {
+            self.ring_len = 0;
+        }
+        found
+    }
+
+    /// Pushes this tick's commanded and measured lengths; a rod whose command moved more than the
+    /// minimum over the window while it moved less than the follow ratio of that has stalled.
+    fn stall(&mut self, commanded: &ActuatorFrame) -> Option<usize> {
+        let entry: [[f64; 2]; LEGS] =
+            std::array::from_fn(|i| [commanded.rods[i].length_m, self.last_measured[i]]);
+        let cap = self.ring.len();
+        self.ring[self.ring_head] = entry;
+        self.ring_head = (self.ring_head + 1) % cap;
+        self.ring_len = (self.ring_len + 1).min(cap);
+        if self.ring_len < cap {
+            return None;
+        }
+        // The oldest entry is the one the head now points at.
+        let oldest = self.ring[self.ring_head];
+        for i in 0..LEGS {
+            let commanded_move = (entry[i][0] - oldest[i][0]).abs();
+            let measured_move = (entry[i][1] - oldest[i][1]).abs();
+            if commanded_move >= self.stall_min_move_m
+                && measured_move < self.follow_ratio * commanded_move
+            {
+                return Some(i + 1);
+            }
+        }
+        None
+    }
+}

@@ -1,0 +1,480 @@
+//! The transfer state machine, driven through the real loop on the simulated robot: every
+//! transition, and the refused ones.
+
+use super::*;
+use crate::config::{MechanismParams, RobotParams};
+use crate::hardware::sim::{
+    FaultKind, InjectedFault, PersonPlace, Scenario, SimHandle, simulated_backend,
+};
+use crate::plan::{Patient, Planner, Surface, SurfaceKind, TransferRequest};
+use std::sync::mpsc::sync_channel;
+
+struct Rig {
+    runner: Runner,
+    handle: LoopHandle,
+    sim: SimHandle,
+    planner: Planner,
+    plan: Plan,
+}
+
+impl Rig {
+    fn new() -> Self {
+        Self::with(RobotParams::shipped(), false)
+    }
+
+    fn with(robot: RobotParams, heartbeat_required: bool) -> Self {
+        let mechanism = MechanismParams::shipped();
+        let planner = Planner::new(mechanism.clone(), robot.clone());
+        let request = TransferRequest::new(
+            Patient::new(1700.0, 72.0, &robot).unwrap(),
+            Surface::new(SurfaceKind::Chair, None, &robot, "from").unwrap(),
+            Surface::new(SurfaceKind::Bed, None, &robot, "to").unwrap(),
+            Some(1.5),
+            &robot,
+        )
+        .unwrap();
+        let start = planner.parked();
+        let plan = planner.plan(&request, &start).unwrap();
+        let (hardware, sim) = simulated_backend(mechanism.clone(), robot.clone(), 3);
+        sim.set_scenario(Scenario::from_plan(&planner, &plan));
+        let engine = Engine::new(
+            mechanism,
+            robot.clone(),
+            EngineConfig {
+                rate_hz: robot.control.rate_hz,
+                heartbeat_required,
+            },
+            start,
+        );
+        let (ends, handle) = loop_channels(&robot.control);
+        let runner = Runner::new(
+            engine,
+            hardware,
+            ends,
+            &handle,
+            robot.control.rate_hz,
+            (robot.tactile.rows, robot.tactile.cols),
+        )
+        .unwrap();
+        let mut rig = Self {
+            runner,
+            handle,
+            sim,
+            planner,
+            plan,
+        };
+        rig.run_for(0.05);
+        rig
+    }
+
+    fn send(&mut self, command: Command) -> Result<Phase, CommandError> {
+        let (tx, rx) = sync_channel(1);
+        self.handle
+            .commands
+            .try_send(CommandEnvelope {
+                command,
+                reply: Some(tx),
+            })
+            .unwrap();
+        self.step();
+        rx.try_recv()
+            .expect("the loop answers a command in the tick it takes it")
+    }
+
+    fn step(&mut self) {
+        self.runner.step();
+        while self.handle.telemetry.try_recv().is_ok() {}
+        while self.handle.pressure.try_recv().is_ok() {}
+        while self.handle.events.try_recv().is_ok() {}
+    }
+
+    fn phase(&self) -> Phase {
+        self.runner.engine().phase()
+    }
+
+    fn run_for(&mut self, seconds: f64) {
+        let ticks = (seconds * 1000.0).round() as usize;
+        for _ in 0..ticks {
+            self.step();
+        }
+    }
+
+    /// Runs until the phase is `want`, or fails after `max_s` simulated seconds.
+    fn run_until(&mut self, want: Phase, max_s: f64) {
+        let ticks = (max_s * 1000.0) as usize;
+        for _ in 0..ticks {
+            if self.phase() == want {
+                return;
+            }
+            self.step();
+        }
+        panic!("phase {:?} after {max_s} s, wanted {want:?}", self.phase());
+    }
+
+    fn start(&mut self) {
+        let plan = Box::new(self.plan.clone());
+        assert_eq!(self.send(Command::Start(plan)), Ok(Phase::Approach));
+    }
+
+    fn start_and_lift(&mut self) {
+        self.start();
+        self.run_until(Phase::AwaitingSling, 60.0);
+        assert_eq!(self.send(Command::ConfirmSling), Ok(Phase::Lift));
+    }
+
+    fn rods_still(&self) -> bool {
+        self.sim
+            .truth()
+            .rod_speeds_m_s
+            .iter()
+            .all(|v| v.abs() < 1e-6)
+    }
+
+    fn lowering_from_here(&self, kind: SurfaceKind, fraction: f64) -> Box<crate::plan::Motion> {
+        let robot = self.planner.robot();
+        let surface = Surface::new(kind, None, robot, "surface").unwrap();
+        let from = self.runner.engine().measured_axes();
+        let motion = self
+            .planner
+            .lowering(
+                &from,
+                &surface,
+                &self.plan.request.patient,
+                Stage::Lower,
+                fraction,
+            )
+            .unwrap();
+        // Bring the surface where the lowering ends.
+        let end = motion.end().unwrap();
+        self.sim
+            .add_surface(&surface, self.planner.sling_position_m(&end));
+        Box::new(motion)
+    }
+}
+
+fn refused(result: Result<Phase, CommandError>) -> CommandError {
+    result.expect_err("the command should be refused")
+}
+
+#[test]
+fn a_whole_transfer_walks_every_stage_and_ends_completed() {
+    let mut rig = Rig::new();
+    assert_eq!(rig.phase(), Phase::Idle);
+    rig.start();
+    rig.run_until(Phase::AwaitingSling, 60.0);
+    assert_eq!(rig.send(Command::ConfirmSling), Ok(Phase::Lift));
+    assert!(rig.runner.engine().person_in_sling());
+    rig.run_until(Phase::SteadyTransport, 60.0);
+    rig.run_until(Phase::Lower, 60.0);
+    rig.run_until(Phase::Completed, 60.0);
+    assert!(!rig.runner.engine().person_in_sling());
+    assert_eq!(rig.sim.truth().person, Some(PersonPlace::Seated(1)));
+    // A new transfer may start from Completed (a plan from here).
+    assert!(rig.phase().can_start());
+}
+
+#[test]
+fn commands_out_of_turn_are_refused_with_the_reason() {
+    let mut rig = Rig::new();
+    for c in [
+        Command::ConfirmSling,
+        Command::Pause,
+        Command::Resume,
+        Command::Abort,
+        Command::ReleaseEmergencyStop,
+    ] {
+        let err = refused(rig.send(c));
+        assert_eq!(err.phase, "idle");
+        assert!(!err.reason.is_empty());
+    }
+    let err = refused(rig.send(Command::Recover(
+        rig.lowering_from_here(SurfaceKind::Bed, 0.3),
+    )));
+    assert!(err.reason.contains("hold"), "{err}");
+    rig.start();
+    let err = refused(rig.send(Command::Start(Box::new(rig.plan.clone()))));
+    assert!(err.reason.contains("under way"), "{err}");
+    let err = refused(rig.send(Command::ConfirmSling));
+    assert!(err.reason.contains("not waiting"), "{err}");
+    let err = refused(rig.send(Command::LowerOnto(
+        rig.lowering_from_here(SurfaceKind::Bed, 0.3),
+    )));
+    assert!(err.reason.contains("abort"), "{err}");
+}
+
+#[test]
+fn a_plan_made_from_somewhere_else_is_refused() {
+    let mut rig = Rig::new();
+    rig.start_and_lift();
+    rig.run_until(Phase::Completed, 200.0);
+    // The old plan starts at the parked position; the robot is now at the destination.
+    let err = refused(rig.send(Command::Start(Box::new(rig.plan.clone()))));
+    assert!(err.reason.contains("plan again"), "{err}");
+}
+
+#[test]
+fn pause_stops_smoothly_and_resume_goes_on() {
+    let mut rig = Rig::new();
+    rig.start_and_lift();
+    rig.run_for(3.0);
+    assert_eq!(rig.send(Command::Pause), Ok(Phase::Paused));
+    assert_eq!(
+        rig.runner.engine().pause_cause(),
+        Some(PauseCause::Requested)
+    );
+    rig.run_for(1.0);
+    assert!(rig.rods_still());
+    let err = refused(rig.send(Command::Pause));
+    assert!(err.reason.contains("nothing is moving"), "{err}");
+    assert_eq!(rig.send(Command::Resume), Ok(Phase::Lift));
+    rig.run_until(Phase::Completed, 200.0);
+}
+
+#[test]
+fn abort_before_the_lift_stops_where_it_is() {
+    let mut rig = Rig::new();
+    rig.start();
+    rig.run_for(2.0);
+    assert_eq!(rig.send(Command::Abort), Ok(Phase::Aborting));
+    rig.run_until(Phase::Aborted, 5.0);
+    rig.run_for(0.5);
+    assert!(rig.sim.truth().axis_speeds.iter().all(|v| v.abs() < 1e-6));
+    assert_eq!(rig.sim.truth().person, Some(PersonPlace::Seated(0)));
+
+    let mut rig = Rig::new();
+    rig.start();
+    rig.run_until(Phase::AwaitingSling, 60.0);
+    assert_eq!(rig.send(Command::Abort), Ok(Phase::Aborted));
+}
+
+#[test]
+fn abort_during_the_lift_lowers_the_person_back_onto_the_source() {
+    let mut rig = Rig::new();
+    rig.start_and_lift();
+    rig.run_for(12.0);
+    assert_eq!(rig.sim.truth().person, Some(PersonPlace::InSling));
+    assert_eq!(rig.send(Command::Abort), Ok(Phase::Aborting));
+    let err = refused(rig.send(Command::Abort));
+    assert!(err.reason.contains("already"), "{err}");
+    rig.run_until(Phase::Aborted, 120.0);
+    assert_eq!(rig.sim.truth().person, Some(PersonPlace::Seated(0)));
+    assert!(!rig.runner.engine().person_in_sling());
+}
+
+#[test]
+fn abort_in_transport_holds_until_a_surface_is_given_then_lowers_onto_it() {
+    let mut rig = Rig::new();
+    rig.start_and_lift();
+    rig.run_until(Phase::SteadyTransport, 120.0);
+    rig.run_for(5.0);
+    assert_eq!(rig.send(Command::Abort), Ok(Phase::Aborting));
+    rig.run_until(Phase::AbortHold, 5.0);
+    rig.run_for(1.0);
+    assert!(rig.sim.truth().axis_speeds.iter().all(|v| v.abs() < 1e-6));
+    assert_eq!(rig.sim.truth().person, Some(PersonPlace::InSling));
+    let err = refused(rig.send(Command::Resume));
+    assert!(!err.reason.is_empty());
+    let lowering = rig.lowering_from_here(
+        SurfaceKind::Wheelchair,
+        rig.planner.robot().planner.speed_fraction,
+    );
+    assert_eq!(rig.send(Command::LowerOnto(lowering)), Ok(Phase::Aborting));
+    rig.run_until(Phase::Aborted, 120.0);
+    assert_eq!(rig.sim.truth().person, Some(PersonPlace::Seated(2)));
+}
+
+#[test]
+fn an_emergency_stop_acts_on_the_next_tick_and_release_never_moves() {
+    let mut rig = Rig::new();
+    rig.start_and_lift();
+    rig.run_for(5.0);
+    let before = rig.sim.truth();
+    assert_eq!(
+        rig.send(Command::EmergencyStop),
+        Ok(Phase::EmergencyStopped)
+    );
+    let out = *rig.runner.last_command();
+    assert!(out.brakes);
+    assert!(matches!(
+        out.chassis,
+        crate::hardware::ChassisCommand::Stop { .. }
+    ));
+    assert_eq!(
+        rig.runner.engine().fault().map(|f| f.code),
+        Some(FaultCode::EmergencyStop)
+    );
+    rig.run_for(1.0);
+    let stopped = rig.sim.truth();
+    for i in 0..4 {
+        // Rods at 7 mm/s at most stop within a millimetre.
+        assert!((stopped.rod_lengths_m[i] - before.rod_lengths_m[i]).abs() < 0.002);
+    }
+    // Motion commands are refused while stopped; a second stop is harmless.
+    assert!(rig.send(Command::Resume).is_err());
+    assert_eq!(
+        rig.send(Command::EmergencyStop),
+        Ok(Phase::EmergencyStopped)
+    );
+    assert_eq!(rig.send(Command::ReleaseEmergencyStop), Ok(Phase::Held));
+    rig.run_for(2.0);
+    let after = rig.sim.truth();
+    assert_eq!(
+        after.rod_lengths_m, stopped.rod_lengths_m,
+        "release must not move anything"
+    );
+    // Still on its path (the lift does not drive the chassis): it may resume and finish.
+    assert_eq!(rig.send(Command::Resume), Ok(Phase::Lift));
+    rig.run_until(Phase::Completed, 200.0);
+}
+
+#[test]
+fn the_emergency_stop_button_must_be_released_by_hand_first() {
+    let mut rig = Rig::new();
+    rig.start();
+    rig.run_for(1.0);
+    let t = rig.runner.next_time_s();
+    rig.sim.inject(InjectedFault {
+        kind: FaultKind::EmergencyStop,
+        rod: None,
+        at_s: t,
+    });
+    rig.step();
+    assert_eq!(rig.phase(), Phase::EmergencyStopped);
+    let err = refused(rig.send(Command::ReleaseEmergencyStop));
+    assert!(err.reason.contains("twist"), "{err}");
+    rig.sim.clear_faults();
+    assert_eq!(rig.send(Command::ReleaseEmergencyStop), Ok(Phase::Held));
+}
+
+#[test]
+fn an_emergency_stop_with_nothing_moving_returns_to_rest_on_release() {
+    let mut rig = Rig::new();
+    assert_eq!(
+        rig.send(Command::EmergencyStop),
+        Ok(Phase::EmergencyStopped)
+    );
+    let err = refused(rig.send(Command::Start(Box::new(rig.plan.clone()))));
+    assert!(!err.reason.is_empty());
+    assert_eq!(rig.send(Command::ReleaseEmergencyStop), Ok(Phase::Idle));
+}
+
+#[test]
+fn a_fault_holds_and_only_a_recovery_lowering_goes_on() {
+    let mut rig = Rig::new();
+    rig.start_and_lift();
+    rig.run_until(Phase::SteadyTransport, 120.0);
+    rig.run_for(5.0);
+    let t = rig.runner.next_time_s();
+    rig.sim.inject(InjectedFault {
+        kind: FaultKind::Overload,
+        rod: Some(3),
+        at_s: t,
+    });
+    rig.run_for(0.1);
+    assert_eq!(rig.phase(), Phase::Held);
+    assert_eq!(
+        rig.runner.engine().hold_cause(),
+        Some(HoldCause::Fault(FaultCode::Overload))
+    );
+    let fault = rig.runner.engine().fault().unwrap();
+    assert_eq!((fault.code, fault.rod), (FaultCode::Overload, Some(3)));
+    let err = refused(rig.send(Command::Resume));
+    assert!(err.reason.contains("recovery"), "{err}");
+    let err = refused(rig.send(Command::Abort));
+    assert!(err.reason.contains("recovery"), "{err}");
+    rig.run_for(1.0);
+    // The overload is still there: recovery is refused until it is cleared.
+    let err = refused(rig.send(Command::Recover(
+        rig.lowering_from_here(SurfaceKind::Bed, 0.3),
+    )));
+    assert!(err.reason.contains("still present"), "{err}");
+    rig.sim.clear_faults();
+    rig.run_for(0.1);
+    let fraction = rig.planner.robot().planner.recovery_speed_fraction;
+    assert_eq!(
+        rig.send(Command::Recover(
+            rig.lowering_from_here(SurfaceKind::Bed, fraction)
+        )),
+        Ok(Phase::Recovering)
+    );
+    rig.run_until(Phase::Recovered, 300.0);
+    assert!(matches!(
+        rig.sim.truth().person,
+        Some(PersonPlace::Seated(_))
+    ));
+}
+
+#[test]
+fn a_fault_before_anyone_is_in_the_sling_can_be_aborted() {
+    let mut rig = Rig::new();
+    rig.start();
+    rig.run_for(2.0);
+    let t = rig.runner.next_time_s();
+    rig.sim.inject(InjectedFault {
+        kind: FaultKind::VisionLost,
+        rod: None,
+        at_s: t,
+    });
+    rig.run_for(0.5);
+    assert_eq!(rig.phase(), Phase::Held);
+    let err = refused(rig.send(Command::Recover(
+        rig.lowering_from_here(SurfaceKind::Chair, 0.3),
+    )));
+    assert!(err.reason.contains("nobody"), "{err}");
+    assert_eq!(rig.send(Command::Abort), Ok(Phase::Aborted));
+}
+
+#[test]
+fn a_lapsed_heartbeat_pauses_and_a_fresh_one_resumes() {
+    let mut rig = Rig::with(RobotParams::shipped(), true);
+    rig.start();
+    for _ in 0..20 {
+        rig.run_for(0.2);
+        rig.send(Command::Heartbeat).unwrap();
+    }
+    assert_eq!(rig.phase(), Phase::Approach);
+    rig.run_for(0.6);
+    assert_eq!(rig.phase(), Phase::Paused);
+    assert_eq!(
+        rig.runner.engine().pause_cause(),
+        Some(PauseCause::HeartbeatLapse)
+    );
+    rig.run_for(1.0);
+    assert!(rig.sim.truth().axis_speeds.iter().all(|v| v.abs() < 1e-6));
+    assert_eq!(rig.send(Command::Resume), Ok(Phase::Approach));
+    assert_eq!(
+        rig.send(Command::RequireHeartbeat(false)),
+        Ok(Phase::Approach)
+    );
+    rig.run_until(Phase::AwaitingSling, 60.0);
+}
+
+#[test]
+fn recovery_required_at_start_up_leads_to_a_recovery_lowering() {
+    let mut rig = Rig::new();
+    assert_eq!(
+        rig.send(Command::MarkRecoveryRequired),
+        Ok(Phase::RecoveryRequired)
+    );
+    assert!(
+        refused(rig.send(Command::Start(Box::new(rig.plan.clone()))))
+            .reason
+            .contains("held")
+    );
+    assert!(rig.runner.engine().person_in_sling());
+    let lowering = rig.lowering_from_here(SurfaceKind::Bed, 0.3);
+    assert_eq!(rig.send(Command::Recover(lowering)), Ok(Phase::Recovering));
+    rig.run_until(Phase::Recovered, 300.0);
+}
+
+#[test]
+fn telemetry_drops_are_counted_when_nobody_reads() {
+    let mut rig = Rig::new();
+    let capacity = rig.planner.robot().control.telemetry_queue as u64;
+    for _ in 0..(capacity + 100) {
+        rig.runner.step();
+    }
+    let stats = rig.handle.counters.stats();
+    assert_eq!(stats.telemetry_dropped, 100);
+    assert!(stats.ticks > capacity);
+}
