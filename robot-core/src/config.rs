@@ -93,6 +93,9 @@ mod bounds {
 /// The largest tactile array a robot file may configure, taxels.
 pub const MAX_TAXELS: usize = bounds::MAX_TAXELS;
 
+/// The control-loop rates a robot file (or a command line) may ask for, Hz.
+pub const RATE_RANGE_HZ: (f64, f64) = (bounds::RATE_MIN_HZ, bounds::RATE_MAX_HZ);
+
 /// A value check: `lo <(=) value <(=) hi`, refused with the key and the range in words.
 struct Check<'a> {
     key: &'a str,

@@ -409,10 +409,11 @@ impl Simulation {
                         report_f.matters_at_s = Some(t);
                     }
                 }
-                if let (Some(d), None) = (detected_tick, report_f.stop_commanded_within_ticks) {
-                    if out.brakes && matches!(out.chassis, ChassisCommand::Stop { .. }) {
-                        report_f.stop_commanded_within_ticks = Some(tick.saturating_sub(d));
-                    }
+                if let (Some(d), None) = (detected_tick, report_f.stop_commanded_within_ticks)
+                    && out.brakes
+                    && matches!(out.chassis, ChassisCommand::Stop { .. })
+                {
+                    report_f.stop_commanded_within_ticks = Some(tick.saturating_sub(d));
                 }
             }
 

@@ -205,6 +205,10 @@ pub struct StageStats {
     pub maps: usize,
 }
 
+/// A map counts as "carrying" for the minimum pressure when its mean is at least this share of
+/// the stage's highest map mean (ours): the brief loading and unloading ramps are left out.
+pub const CARRYING_SHARE: f64 = 0.75;
+
 /// Interval between the maps the statistics use, s: 10 Hz, the rate maps are stored at.
 pub const STATS_INTERVAL_S: f64 = 0.1;
 
@@ -271,10 +275,10 @@ impl ComfortAccumulator {
     /// Offers a map taken at `t_s` during `stage`; maps closer than [`STATS_INTERVAL_S`] to the
     /// last one used are skipped. Returns whether the map was used.
     pub fn offer(&mut self, stage: SurveyStage, t_s: f64, map: &PressureMap) -> bool {
-        if let Some((_, last_t, _)) = &self.last {
-            if t_s - last_t < STATS_INTERVAL_S - 1e-9 {
-                return false;
-            }
+        if let Some((_, last_t, _)) = &self.last
+            && t_s - last_t < STATS_INTERVAL_S - 1e-9
+        {
+            return false;
         }
         let threshold = self.loaded_threshold_kpa;
         let acc = &mut self.stages[stage.index()];
@@ -295,21 +299,21 @@ impl ComfortAccumulator {
             let b = mean_bucket(mean);
             acc.lowest_by_mean[b] = acc.lowest_by_mean[b].min(lowest_loaded);
         }
-        if let Some((last_stage, last_t, last_map)) = &self.last {
-            if *last_stage == stage {
-                let dt = t_s - last_t;
-                let mut sum = 0.0;
-                let mut n = 0usize;
-                for (a, b) in last_map.taxels().iter().zip(taxels) {
-                    if *a > threshold || *b > threshold {
-                        sum += (b - a).abs() as f64;
-                        n += 1;
-                    }
+        if let Some((last_stage, last_t, last_map)) = &self.last
+            && *last_stage == stage
+        {
+            let dt = t_s - last_t;
+            let mut sum = 0.0;
+            let mut n = 0usize;
+            for (a, b) in last_map.taxels().iter().zip(taxels) {
+                if *a > threshold || *b > threshold {
+                    sum += (b - a).abs() as f64;
+                    n += 1;
                 }
-                if n > 0 && dt > 0.0 {
-                    acc.rate_sum += sum / n as f64 / dt;
-                    acc.rate_pairs += 1;
-                }
+            }
+            if n > 0 && dt > 0.0 {
+                acc.rate_sum += sum / n as f64 / dt;
+                acc.rate_pairs += 1;
             }
         }
         self.last = Some((stage, t_s, *map));
@@ -326,8 +330,8 @@ impl ComfortAccumulator {
         let max_variation = (0..n)
             .map(|i| (acc.taxel_max[i] - acc.taxel_min[i]) as f64)
             .fold(0.0, f64::max);
-        // "While carrying": maps whose mean is at least half the stage's highest mean.
-        let first = mean_bucket(acc.best_mean / 2.0);
+        // "While carrying": maps whose mean is at least CARRYING_SHARE of the stage's highest.
+        let first = mean_bucket(acc.best_mean * CARRYING_SHARE);
         let min_kpa = acc.lowest_by_mean[first..]
             .iter()
             .fold(f32::INFINITY, |m, &v| m.min(v)) as f64;
@@ -447,8 +451,9 @@ mod tests {
             "{}",
             s.mean_rate_kpa_s
         );
-        // The lowest loaded taxel while carrying (map mean at least half the highest mean).
-        assert!((s.min_kpa - 2.0).abs() < 1e-6, "{}", s.min_kpa);
+        // The lowest loaded taxel while carrying (map mean at least 3/4 of the highest mean):
+        // taxel 0 at 6 kPa or more, from the map mean of 5.25 kPa on.
+        assert!((s.min_kpa - 5.0).abs() < 1e-6, "{}", s.min_kpa);
         assert!(acc.stats(SurveyStage::Steady).is_none());
     }
 }

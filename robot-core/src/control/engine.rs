@@ -892,16 +892,15 @@ impl Engine {
         if moved_on
             && kind == MotionKind::Transfer
             && !matches!(self.phase, Phase::Paused | Phase::Aborting)
+            && let Some(stage) = stage
         {
-            if let Some(stage) = stage {
-                let phase = match stage {
-                    Stage::Approach => Phase::Approach,
-                    Stage::Lift => Phase::Lift,
-                    Stage::SteadyTransport => Phase::SteadyTransport,
-                    Stage::Lower => Phase::Lower,
-                };
-                self.set_phase(phase, events);
-            }
+            let phase = match stage {
+                Stage::Approach => Phase::Approach,
+                Stage::Lift => Phase::Lift,
+                Stage::SteadyTransport => Phase::SteadyTransport,
+                Stage::Lower => Phase::Lower,
+            };
+            self.set_phase(phase, events);
         }
         if self.pending_abort && stopped {
             self.pending_abort = false;
@@ -973,9 +972,9 @@ impl Engine {
             .to_degrees();
         match (&mut self.stage, now_stage) {
             (Some(s), Some(stage)) if s.stage == stage => {
-                for i in 0..LEGS {
-                    s.max_force_n[i] = s.max_force_n[i].max(forces[i]);
-                    s.min_force_n[i] = s.min_force_n[i].min(forces[i]);
+                for (i, f) in forces.iter().enumerate() {
+                    s.max_force_n[i] = s.max_force_n[i].max(*f);
+                    s.min_force_n[i] = s.min_force_n[i].min(*f);
                 }
                 s.body_angle_deg = (s.body_angle_deg.0.min(body), s.body_angle_deg.1.max(body));
                 s.end_s = self.t_s;

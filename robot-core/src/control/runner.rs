@@ -14,9 +14,7 @@ use crate::config::Control;
 use crate::hardware::{ActuatorFrame, Hardware, HardwareError, SensorFrame};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{
-    Receiver, Sender, SyncSender, TryRecvError, TrySendError, channel, sync_channel,
-};
+use std::sync::mpsc::{Receiver, Sender, SyncSender, TrySendError, channel, sync_channel};
 
 /// A source of time and a way to wait for it. The real one lives with the binary; robot-core
 /// itself reads no clock.
@@ -255,10 +253,7 @@ impl Runner {
         let t_s = self.tick as f64 * self.period_ns as f64 * 1e-9;
         self.hardware.read(t_s, &mut self.frame);
         let commands = &self.ends.commands;
-        let mut next_command = || match commands.try_recv() {
-            Ok(c) => Some(c),
-            Err(TryRecvError::Empty | TryRecvError::Disconnected) => None,
-        };
+        let mut next_command = || commands.try_recv().ok();
         let events = &self.ends.events;
         // The receiver may be gone at shutdown; events then have nowhere to go.
         let mut emit = |e: Event| {

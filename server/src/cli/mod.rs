@@ -1,4 +1,4 @@
-//! The command line: `nursebot pose`, `nursebot fk` and `nursebot workspace`.
+//! The command line: `nursebot pose`, `nursebot fk`, `nursebot workspace` and `nursebot simulate`.
 //!
 //! `pose` and `fk` read JSON lines on stdin and answer each with one JSON line on stdout (see
 //! [`jsonl`]); `workspace` prints a table or, with `--json`, one JSON report. Parameter files are
@@ -8,6 +8,7 @@ mod fields;
 mod fk;
 mod jsonl;
 mod pose;
+mod simulate;
 mod workspace;
 
 use anyhow::Context;
@@ -52,6 +53,26 @@ enum Command {
     /// its volume and largest inscribed cylinder, and whether spreader + slide + lift cover the
     /// paper's 640 mm × 280 mm minimum trajectory range at every body angle of the band.
     Workspace(WorkspaceArgs),
+    /// One whole transfer on the simulated robot in simulated time, with a report.
+    ///
+    /// Plans the transfer (refusing it with the constraint, the time and the value when it is
+    /// infeasible), runs the control loop as fast as it goes, confirms the sling when the robot
+    /// asks, injects the faults, and reports the outcome, stage timings, rod extremes, body angle,
+    /// back-pressure statistics per stage and, for a fault, when it was detected and how the robot
+    /// stopped. Exit status 0 when the simulation ran (completed, held or aborted), 1 when the
+    /// transfer was refused, 2 for bad input (naming the flag and its limit).
+    Simulate(SimulateCommand),
+}
+
+#[derive(Debug, clap::Args)]
+struct SimulateCommand {
+    #[command(flatten)]
+    simulate: simulate::SimulateArgs,
+    #[command(flatten)]
+    mechanism: MechanismArg,
+    /// Robot parameter file; the shipped defaults (config/robot.toml) without it.
+    #[arg(long, value_name = "FILE")]
+    robot: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -93,6 +114,11 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let mechanism = load_mechanism(args.mechanism.mechanism.as_deref())?;
             let robot = load_robot(args.robot.as_deref())?;
             workspace::run(&mechanism, &robot, args.step_mm, args.json)
+        }
+        Command::Simulate(args) => {
+            let mechanism = load_mechanism(args.mechanism.mechanism.as_deref())?;
+            let robot = load_robot(args.robot.as_deref())?;
+            simulate::run(mechanism.params(), &robot, &args.simulate)
         }
     }
 }
