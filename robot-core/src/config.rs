@@ -1066,6 +1066,13 @@ mod tests {
     }
 
     #[test]
+    fn an_unknown_backend_is_refused_with_the_ones_there_are() {
+        let text = SHIPPED_ROBOT_TOML.replace("backend = \"simulated\"", "backend = \"ros\"");
+        let err = RobotParams::from_toml(&text).unwrap_err().to_string();
+        assert!(err.contains("ros") && err.contains("simulated"), "{err}");
+    }
+
+    #[test]
     fn the_robot_file_refuses_an_inverted_patient_range() {
         let text = SHIPPED_ROBOT_TOML.replace("weight_max_kg = 90.0", "weight_max_kg = 40.0");
         let err = RobotParams::from_toml(&text).unwrap_err().to_string();

@@ -12,7 +12,7 @@ use crate::control::{
     TelemetrySample, loop_channels,
 };
 use crate::hardware::ChassisCommand;
-use crate::hardware::sim::{FaultKind, InjectedFault, Scenario, SimHandle, simulated_backend};
+use crate::hardware::sim::{FaultKind, InjectedFault, Scenario, SimHandle};
 use crate::mechanism::{LEGS, Mechanism};
 use crate::plan::{PlanError, Planner, Stage, TransferRequest};
 use crate::tactile::{StageStats, SurveyStage};
@@ -207,7 +207,17 @@ impl Simulation {
         let plan = planner
             .plan(&spec.request, &start)
             .map_err(|e| Box::new(refused_report(&spec, &e)))?;
-        let (hardware, sim) = simulated_backend(mechanism.clone(), robot.clone(), spec.seed);
+        let (hardware, sim) = match crate::hardware::build(mechanism, &robot, spec.seed) {
+            (hardware, Some(sim)) => (hardware, sim),
+            (_, None) => {
+                let why = PlanError::InvalidInput {
+                    field: "hardware.backend".into(),
+                    value: 0.0,
+                    limit: "simulate needs the simulated backend".into(),
+                };
+                return Err(Box::new(refused_report(&spec, &why)));
+            }
+        };
         sim.set_scenario(Scenario::from_plan(&planner, &plan));
         for f in &spec.faults {
             sim.inject(*f);

@@ -1,4 +1,6 @@
-//! nursebot-server: the `nursebot` binary's library. Today it holds the command-line tools over
-//! the mechanism model (`pose`, `fk`, `workspace`); the on-board server grows here.
+//! nursebot-server: the `nursebot` binary's library: the command-line tools over the mechanism
+//! model and the transfer engine (`pose`, `fk`, `workspace`, `simulate`) and the real-time clock the
+//! control loop runs against. The on-board server grows here.
 
 pub mod cli;
+pub mod realtime;

@@ -478,3 +478,45 @@ fn telemetry_drops_are_counted_when_nobody_reads() {
     assert_eq!(stats.telemetry_dropped, 100);
     assert!(stats.ticks > capacity);
 }
+
+#[test]
+fn abort_while_paused_follows_the_stage_it_paused_in() {
+    let mut rig = Rig::new();
+    rig.start_and_lift();
+    rig.run_until(Phase::SteadyTransport, 120.0);
+    rig.run_for(5.0);
+    assert_eq!(rig.send(Command::Pause), Ok(Phase::Paused));
+    rig.run_for(1.0);
+    assert_eq!(rig.send(Command::Abort), Ok(Phase::Aborting));
+    rig.run_until(Phase::AbortHold, 2.0);
+    let err = refused(rig.send(Command::Pause));
+    assert!(!err.reason.is_empty());
+}
+
+#[test]
+fn the_loop_keeps_running_against_a_clock_until_told_to_stop() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let mut rig = Rig::new();
+    let stop = std::sync::Arc::new(AtomicBool::new(false));
+    let counters = rig.handle.counters.clone();
+    let watcher = {
+        let stop = stop.clone();
+        let counters = counters.clone();
+        std::thread::spawn(move || {
+            while counters.ticks.load(Ordering::Relaxed) < 5_000 {
+                std::thread::yield_now();
+            }
+            stop.store(true, Ordering::Relaxed);
+        })
+    };
+    let mut clock = SimulatedClock::default();
+    rig.runner.run(&mut clock, &stop);
+    watcher.join().unwrap();
+    let stats = counters.stats();
+    assert!(stats.ticks >= 5_000);
+    // A simulated clock is never late.
+    assert_eq!(stats.deadline_misses, 0);
+    assert_eq!(stats.lateness_max_us, 0.0);
+    assert_eq!(stats.lateness_p99_us, LATENESS_BUCKET_US as f64);
+    assert_eq!(rig.runner.snapshot().tick, stats.ticks);
+}

@@ -10,6 +10,7 @@
 
 pub mod sim;
 
+use crate::config::{Backend, MechanismParams, RobotParams};
 use crate::mechanism::LEGS;
 use crate::tactile::PressureMap;
 
@@ -350,5 +351,20 @@ impl Hardware {
         self.slewing.write(t_s, &out.slewing);
         self.chassis.write(t_s, &out.chassis);
         self.vision.write(t_s, out.vision);
+    }
+}
+
+/// Builds the backend the robot file's `[hardware] backend` names, with a handle on the simulated
+/// world when the backend is the simulated one.
+pub fn build(
+    mechanism: &MechanismParams,
+    robot: &RobotParams,
+    seed: u64,
+) -> (Hardware, Option<sim::SimHandle>) {
+    match robot.hardware.backend {
+        Backend::Simulated => {
+            let (hardware, handle) = sim::simulated_backend(mechanism.clone(), robot.clone(), seed);
+            (hardware, Some(handle))
+        }
     }
 }

@@ -9,6 +9,8 @@ mod fk;
 mod jsonl;
 mod pose;
 mod simulate;
+
+pub use simulate::{CSV_HEADER, csv_row};
 mod workspace;
 
 use anyhow::Context;
