@@ -6,7 +6,7 @@
 //! values; its pressure figures are what the robot measured.
 
 use crate::config::{MechanismParams, RobotParams};
-use crate::control::Command;
+use crate::control::{Command, FaultCode};
 use crate::control::{
     CommandEnvelope, Engine, EngineConfig, Event, FaultRecord, LoopHandle, Phase, Runner,
     TelemetrySample, loop_channels,
@@ -28,6 +28,19 @@ const TIMEOUT_MARGIN_S: f64 = 60.0;
 const SLEW_MM_PER_RAD: f64 = 1000.0;
 /// Chassis speed command that counts as moving, m/s (as the monitor counts it).
 const CHASSIS_MOVING_M_S: f64 = 0.001;
+
+/// The code the robot should record for an injected fault kind.
+pub fn code_for(kind: FaultKind) -> FaultCode {
+    match kind {
+        FaultKind::RodStall => FaultCode::RodStall,
+        FaultKind::Overload => FaultCode::Overload,
+        FaultKind::EncoderDropout => FaultCode::EncoderDropout,
+        FaultKind::PressureDropout => FaultCode::PressureDropout,
+        FaultKind::VisionLost => FaultCode::VisionLost,
+        FaultKind::Obstacle => FaultCode::Obstacle,
+        FaultKind::EmergencyStop => FaultCode::EmergencyStop,
+    }
+}
 
 /// What to simulate.
 #[derive(Debug, Clone, PartialEq)]
@@ -314,15 +327,7 @@ impl Simulation {
             max_length_m: [f64::MIN; LEGS],
         };
         let mut fault = first_fault.map(|f| FaultReport {
-            code: match f.kind {
-                FaultKind::RodStall => "rod_stall",
-                FaultKind::Overload => "overload",
-                FaultKind::EncoderDropout => "encoder_dropout",
-                FaultKind::PressureDropout => "pressure_dropout",
-                FaultKind::VisionLost => "vision_lost",
-                FaultKind::Obstacle => "obstacle",
-                FaultKind::EmergencyStop => "emergency_stop",
-            },
+            code: code_for(f.kind).code(),
             rod: f.rod,
             injected_at_s: f.at_s,
             matters_at_s: None,
@@ -399,15 +404,9 @@ impl Simulation {
                             .rod
                             .is_some_and(|r| before_out.rods[r - 1].speed_m_s.abs() > stall_speed),
                         FaultKind::VisionLost => {
-                            matches!(
-                                before_phase,
-                                Phase::Approach
-                                    | Phase::Lift
-                                    | Phase::SteadyTransport
-                                    | Phase::Lower
-                                    | Phase::Aborting
-                                    | Phase::Recovering
-                            ) && before_stage.is_some_and(|s| s != Stage::Lift)
+                            before_phase.is_motion()
+                                && before_phase != Phase::Paused
+                                && before_stage.is_some_and(|s| s != Stage::Lift)
                         }
                         FaultKind::Obstacle => {
                             matches!(before_out.chassis, ChassisCommand::Track { speed_m_s, .. } if speed_m_s.abs() > CHASSIS_MOVING_M_S)

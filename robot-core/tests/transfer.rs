@@ -4,7 +4,7 @@
 use robot_core::config::{MechanismParams, RobotParams};
 use robot_core::hardware::sim::{FaultKind, InjectedFault};
 use robot_core::plan::{PAPER_SUBJECTS, Patient, Stage, Surface, SurfaceKind, TransferRequest};
-use robot_core::simulation::{Outcome, Simulation, SimulationReport, SimulationSpec};
+use robot_core::simulation::{Outcome, Simulation, SimulationReport, SimulationSpec, code_for};
 use robot_core::tactile::SurveyStage;
 
 const RATE_HZ: f64 = 1000.0;
@@ -199,15 +199,7 @@ fn every_fault_in_every_motion_stage_is_detected_stopped_and_recorded() {
                         "{what}: {} mm after rest",
                         r.motion_after_rest_mm
                     );
-                    let code = match kind {
-                        FaultKind::RodStall => "rod_stall",
-                        FaultKind::Overload => "overload",
-                        FaultKind::EncoderDropout => "encoder_dropout",
-                        FaultKind::PressureDropout => "pressure_dropout",
-                        FaultKind::VisionLost => "vision_lost",
-                        FaultKind::Obstacle => "obstacle",
-                        FaultKind::EmergencyStop => "emergency_stop",
-                    };
+                    let code = code_for(kind).code();
                     assert_eq!(f.code, code, "{what}");
                     assert_eq!(r.faults_detected[0].code.code(), code, "{what}");
                     if kind.needs_rod() {

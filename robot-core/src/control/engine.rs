@@ -186,6 +186,23 @@ impl Engine {
         self.executor.as_ref().map_or(0.0, Executor::progress)
     }
 
+    /// Measured chassis, slewing, slide and lift positions.
+    fn measured_robot_axes(&self) -> [f64; 4] {
+        [
+            self.measured[CHASSIS],
+            self.measured[SLEW],
+            self.measured[SLIDE],
+            self.measured[LIFT],
+        ]
+    }
+
+    /// The body angle of the measured pose, degrees.
+    fn body_angle_deg(&self) -> f64 {
+        self.mechanism
+            .body_angle_rad(self.pose.pitch_rad())
+            .to_degrees()
+    }
+
     /// The state for the snapshot.
     pub fn snapshot(&self, frame: &SensorFrame) -> Snapshot {
         let fault = self.fault;
@@ -202,16 +219,8 @@ impl Engine {
             progress: self.progress(),
             rod_lengths_m: frame.rods.map(|r| r.length_m.unwrap_or(f64::NAN)),
             rod_forces_n: frame.rods.map(|r| r.force_n),
-            axes: [
-                self.measured[CHASSIS],
-                self.measured[SLEW],
-                self.measured[SLIDE],
-                self.measured[LIFT],
-            ],
-            body_angle_deg: self
-                .mechanism
-                .body_angle_rad(self.pose.pitch_rad())
-                .to_degrees(),
+            axes: self.measured_robot_axes(),
+            body_angle_deg: self.body_angle_deg(),
             fault: fault.map_or(0, |f| f.code.number()),
             fault_rod: fault.and_then(|f| f.rod).map_or(0, |r| r as u8),
             fault_t_s: fault.map_or(0.0, |f| f.t_s),
@@ -297,16 +306,8 @@ impl Engine {
             rod_lengths_m: frame.rods.map(|r| r.length_m.unwrap_or(f64::NAN)),
             rod_forces_n: frame.rods.map(|r| r.force_n),
             rod_commands_m: out.rods.map(|r| r.length_m),
-            axes: [
-                self.measured[CHASSIS],
-                self.measured[SLEW],
-                self.measured[SLIDE],
-                self.measured[LIFT],
-            ],
-            body_angle_deg: self
-                .mechanism
-                .body_angle_rad(self.pose.pitch_rad())
-                .to_degrees(),
+            axes: self.measured_robot_axes(),
+            body_angle_deg: self.body_angle_deg(),
             pressure_peak_kpa: self.last_map_peak,
             pressure_mean_kpa: self.last_map_mean,
         }
@@ -340,16 +341,7 @@ impl Engine {
     }
 
     fn is_motion_phase(&self) -> bool {
-        matches!(
-            self.phase,
-            Phase::Approach
-                | Phase::Lift
-                | Phase::SteadyTransport
-                | Phase::Lower
-                | Phase::Aborting
-                | Phase::Recovering
-                | Phase::Paused
-        )
+        self.phase.is_motion()
     }
 
     fn moving(&self) -> bool {

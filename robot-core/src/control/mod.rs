@@ -107,6 +107,20 @@ impl Phase {
         }
     }
 
+    /// Whether a motion is under way or paused in it (the phases that carry a motion).
+    pub fn is_motion(self) -> bool {
+        matches!(
+            self,
+            Self::Approach
+                | Self::Lift
+                | Self::SteadyTransport
+                | Self::Lower
+                | Self::Aborting
+                | Self::Recovering
+                | Self::Paused
+        )
+    }
+
     /// Whether a new transfer may start from here.
     pub fn can_start(self) -> bool {
         matches!(
