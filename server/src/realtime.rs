@@ -58,3 +58,96 @@ mod tests {
         }
     }
 }
+
+/// The simulated-time factor the control loop runs at, shared with the API: 1 is real time, 0
+/// as fast as possible.
+#[derive(Debug)]
+pub struct SpeedSetting(std::sync::atomic::AtomicU64);
+
+impl SpeedSetting {
+    /// A setting at this factor.
+    pub fn new(factor: f64) -> Self {
+        Self(std::sync::atomic::AtomicU64::new(factor.to_bits()))
+    }
+    /// The factor.
+    pub fn get(&self) -> f64 {
+        f64::from_bits(self.0.load(std::sync::atomic::Ordering::Relaxed))
+    }
+    /// Sets the factor.
+    pub fn set(&self, factor: f64) {
+        self.0
+            .store(factor.to_bits(), std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+/// Robot time that runs at a factor of real time, or as fast as the loop goes, changeable while
+/// the loop runs. At a factor it waits like [`MonotonicClock`] (sleep, then spin the last
+/// `spin_us` of real time); as fast as possible it jumps to each deadline.
+#[derive(Debug)]
+pub struct ScaledClock {
+    real: MonotonicClock,
+    speed: std::sync::Arc<SpeedSetting>,
+    factor: f64,
+    anchor_real_ns: u64,
+    anchor_robot_ns: u64,
+    robot_now_ns: u64,
+}
+
+impl ScaledClock {
+    /// A clock starting at robot time 0.
+    pub fn new(spin_us: f64, speed: std::sync::Arc<SpeedSetting>) -> Self {
+        let mut real = MonotonicClock::new(spin_us);
+        let factor = speed.get();
+        let anchor_real_ns = real.now_ns();
+        Self {
+            real,
+            speed,
+            factor,
+            anchor_real_ns,
+            anchor_robot_ns: 0,
+            robot_now_ns: 0,
+        }
+    }
+
+    fn robot_at(&self, real_ns: u64) -> u64 {
+        if self.factor > 0.0 {
+            self.anchor_robot_ns
+                + ((real_ns.saturating_sub(self.anchor_real_ns)) as f64 * self.factor) as u64
+        } else {
+            self.robot_now_ns
+        }
+    }
+
+    /// Picks up a changed factor, continuing robot time from where it is.
+    fn sync(&mut self) {
+        let wanted = self.speed.get();
+        if wanted != self.factor {
+            let real = self.real.now_ns();
+            let now = self.robot_at(real).max(self.robot_now_ns);
+            self.factor = wanted;
+            self.anchor_real_ns = real;
+            self.anchor_robot_ns = now;
+            self.robot_now_ns = now;
+        }
+    }
+}
+
+impl Clock for ScaledClock {
+    fn now_ns(&mut self) -> u64 {
+        self.sync();
+        let real = self.real.now_ns();
+        self.robot_now_ns = self.robot_at(real).max(self.robot_now_ns);
+        self.robot_now_ns
+    }
+
+    fn sleep_until_ns(&mut self, deadline_ns: u64) {
+        self.sync();
+        if self.factor <= 0.0 {
+            self.robot_now_ns = self.robot_now_ns.max(deadline_ns);
+            return;
+        }
+        let real_deadline = self.anchor_real_ns
+            + ((deadline_ns.saturating_sub(self.anchor_robot_ns)) as f64 / self.factor) as u64;
+        self.real.sleep_until_ns(real_deadline);
+    }
+}

@@ -1,10 +1,13 @@
-//! Helpers for the end-to-end tests: find (and build, if needed) the real `nursebot` binary and
-//! run it the way a user's script would.
+//! Helpers for the end-to-end tests: find (and build, if needed) the real `nursebot` binary, run
+//! its commands the way a user's script would, and start servers on free loopback ports with a
+//! fresh database.
 
-use std::io::Write;
-use std::path::PathBuf;
-use std::process::{Command, Output, Stdio};
+use std::io::{BufRead, BufReader, Write};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
 use std::sync::OnceLock;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 /// The `nursebot` binary of this workspace, built once per test process so the tests never run a
 /// stale one. `NURSEBOT_BIN` overrides it (e.g. to test a release build).
@@ -73,4 +76,209 @@ pub fn json_lines(out: &Output) -> Vec<serde_json::Value> {
 /// The repository's root directory.
 pub fn repo_root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// A fresh, empty directory for one test.
+pub fn temp_dir(label: &str) -> PathBuf {
+    static N: AtomicU64 = AtomicU64::new(0);
+    let dir = std::env::temp_dir().join(format!(
+        "nursebot-{label}-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    ));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("a temporary directory");
+    dir
+}
+
+/// A running `nursebot serve` on free loopback ports.
+pub struct TestServer {
+    child: Option<Child>,
+    /// REST address.
+    pub http: SocketAddr,
+    /// gRPC address.
+    pub grpc: SocketAddr,
+    /// The admin token printed on first start (empty on a restart).
+    pub admin_token: String,
+    /// The database file.
+    pub db: PathBuf,
+    /// The robot file the server runs with.
+    pub robot_file: PathBuf,
+    /// The test's directory.
+    pub dir: PathBuf,
+    /// What the server printed on stderr is collected here when it exits.
+    pub stderr_path: PathBuf,
+}
+
+/// The shipped robot file with the loop's busy-wait off, so many test servers share two cores.
+fn test_robot_file(dir: &Path) -> PathBuf {
+    let text =
+        std::fs::read_to_string(repo_root().join("config/robot.toml")).expect("config/robot.toml");
+    let text = text
+        .lines()
+        .map(|l| {
+            if l.starts_with("spin_us") {
+                "spin_us = 0.0".to_string()
+            } else {
+                l.to_string()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    let path = dir.join("robot.toml");
+    std::fs::write(&path, text).expect("writing the test robot file");
+    path
+}
+
+impl TestServer {
+    /// Starts a server with a fresh database in a fresh directory.
+    pub fn start() -> Self {
+        let dir = temp_dir("server");
+        let db = dir.join("nursebot.db");
+        Self::start_on(&dir, &db)
+    }
+
+    /// Starts a server on an existing directory and database (a restart).
+    pub fn start_on(dir: &Path, db: &Path) -> Self {
+        let robot_file = test_robot_file(dir);
+        let stderr_path = dir.join(format!(
+            "stderr-{}.log",
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_nanos())
+                .unwrap_or(0)
+        ));
+        let stderr = std::fs::File::create(&stderr_path).expect("a log file");
+        let mut child = Command::new(nursebot_bin())
+            .args([
+                "serve",
+                "--http",
+                "127.0.0.1:0",
+                "--grpc",
+                "127.0.0.1:0",
+                "--db",
+            ])
+            .arg(db)
+            .arg("--config")
+            .arg(&robot_file)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(stderr)
+            .spawn()
+            .expect("nursebot serve starts");
+        let stdout = child.stdout.take().expect("stdout is piped");
+        let mut lines = BufReader::new(stdout).lines();
+        let mut admin_token = String::new();
+        let (http, grpc) = loop {
+            let line = match lines.next() {
+                Some(Ok(l)) => l,
+                _ => panic!(
+                    "the server exited before listening: {}",
+                    std::fs::read_to_string(&stderr_path).unwrap_or_default()
+                ),
+            };
+            if let Some(t) = line.strip_prefix("admin token: ") {
+                admin_token = t.trim().to_string();
+            }
+            if let Some(rest) = line.strip_prefix("nursebot listening: ") {
+                let mut http = None;
+                let mut grpc = None;
+                for part in rest.split_whitespace() {
+                    if let Some(a) = part.strip_prefix("http=") {
+                        http = a.parse().ok();
+                    }
+                    if let Some(a) = part.strip_prefix("grpc=") {
+                        grpc = a.parse().ok();
+                    }
+                }
+                break (
+                    http.expect("an http address"),
+                    grpc.expect("a grpc address"),
+                );
+            }
+        };
+        // Keep draining stdout so the server never blocks on a full pipe.
+        std::thread::spawn(move || for _ in lines {});
+        Self {
+            child: Some(child),
+            http,
+            grpc,
+            admin_token,
+            db: db.to_path_buf(),
+            robot_file,
+            dir: dir.to_path_buf(),
+            stderr_path,
+        }
+    }
+
+    /// `http://ADDR/PATH`.
+    pub fn url(&self, path: &str) -> String {
+        format!("http://{}{}", self.http, path)
+    }
+
+    /// `http://ADDR` of the gRPC listener.
+    pub fn grpc_url(&self) -> String {
+        format!("http://{}", self.grpc)
+    }
+
+    /// Creates a token of a role with `nursebot token create`.
+    pub fn token(&self, role: &str, name: &str) -> String {
+        let out = run(
+            &[
+                "token",
+                "create",
+                "--role",
+                role,
+                "--name",
+                name,
+                "--db",
+                self.db.to_str().expect("a UTF-8 path"),
+            ],
+            "",
+        );
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .last()
+            .expect("the token on the last line")
+            .trim()
+            .to_string()
+    }
+
+    /// Kills the server with SIGKILL (no cleanup at all).
+    pub fn kill9(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+
+    /// Stops the server with SIGTERM and waits for it; returns whether it exited cleanly.
+    pub fn terminate(&mut self) -> bool {
+        match self.child.take() {
+            Some(mut c) => {
+                let _ = Command::new("kill")
+                    .arg("-TERM")
+                    .arg(c.id().to_string())
+                    .status();
+                c.wait().map(|s| s.success()).unwrap_or(false)
+            }
+            None => false,
+        }
+    }
+
+    /// What the server logged.
+    pub fn stderr(&self) -> String {
+        std::fs::read_to_string(&self.stderr_path).unwrap_or_default()
+    }
+}
+
+impl Drop for TestServer {
+    fn drop(&mut self) {
+        self.kill9();
+    }
 }

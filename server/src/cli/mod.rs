@@ -64,6 +64,71 @@ enum Command {
     /// stopped. Exit status 0 when the simulation ran (completed, held or aborted), 1 when the
     /// transfer was refused, 2 for bad input (naming the flag and its limit).
     Simulate(SimulateCommand),
+    /// The on-board server: the robot (simulated by default) with its REST API and web app, its
+    /// gRPC API and its SQLite records.
+    ///
+    /// On a first start with no users it creates an admin token and prints it once. It prints
+    /// `nursebot listening: http=ADDR grpc=ADDR` when both listeners are bound (port 0 picks free
+    /// ports). SIGTERM or Ctrl-C stops taking commands, brings the robot to a braked hold, flushes
+    /// telemetry and closes the database. Logs go to stderr (RUST_LOG sets the level).
+    Serve(ServeArgs),
+    /// Bearer tokens: create, list, revoke.
+    Token(TokenArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct ServeArgs {
+    /// Robot parameter file; the shipped defaults (config/robot.toml) without it.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    #[command(flatten)]
+    mechanism: MechanismArg,
+    /// REST and web app address.
+    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:8080")]
+    http: std::net::SocketAddr,
+    /// gRPC address.
+    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:50051")]
+    grpc: std::net::SocketAddr,
+    /// SQLite database file, created and migrated on first start.
+    #[arg(long, value_name = "PATH", default_value = "data/nursebot.db")]
+    db: PathBuf,
+    /// Noise seed of the simulated robot.
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    seed: u64,
+}
+
+#[derive(Debug, clap::Args)]
+struct TokenArgs {
+    #[command(subcommand)]
+    action: TokenAction,
+    /// SQLite database file.
+    #[arg(
+        long,
+        value_name = "PATH",
+        default_value = "data/nursebot.db",
+        global = true
+    )]
+    db: PathBuf,
+}
+
+#[derive(Debug, Subcommand)]
+enum TokenAction {
+    /// Creates a token and prints it on the last line (the only time it is shown).
+    Create {
+        /// nurse, reviewer, engineer or admin.
+        #[arg(long)]
+        role: String,
+        /// Who holds it (shown in the audit log).
+        #[arg(long)]
+        name: String,
+    },
+    /// Lists tokens' holders and roles (never the tokens).
+    List,
+    /// Revokes a token by its holder's id (from `token list`).
+    Revoke {
+        /// The id.
+        id: i64,
+    },
 }
 
 #[derive(Debug, clap::Args)]
@@ -117,6 +182,12 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let robot = load_robot(args.robot.as_deref())?;
             workspace::run(&mechanism, &robot, args.step_mm, args.json)
         }
+        Command::Serve(args) => {
+            let mechanism = load_mechanism(args.mechanism.mechanism.as_deref())?;
+            let robot = load_robot(args.config.as_deref())?;
+            runtime()?.block_on(serve(mechanism.params().clone(), robot, args))
+        }
+        Command::Token(args) => runtime()?.block_on(token(args)),
         Command::Simulate(args) => {
             let mechanism = load_mechanism(args.mechanism.mechanism.as_deref())?;
             let robot = load_robot(args.robot.as_deref())?;
@@ -145,4 +216,100 @@ fn load_robot(path: Option<&Path>) -> anyhow::Result<RobotParams> {
         Some(path) => RobotParams::from_toml(&read(path, "robot")?)
             .with_context(|| format!("robot file {}", path.display())),
     }
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
+async fn serve(
+    mechanism: MechanismParams,
+    robot: RobotParams,
+    args: ServeArgs,
+) -> anyhow::Result<ExitCode> {
+    use std::io::Write;
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .try_init();
+    let config = crate::app::ServeConfig {
+        robot: crate::robot::RobotConfig {
+            mechanism,
+            robot,
+            seed: args.seed,
+        },
+        http: args.http,
+        grpc: args.grpc,
+        db: args.db,
+    };
+    let app = crate::app::Application::build(config).await?;
+    let mut out = std::io::stdout().lock();
+    if let Some(token) = &app.first_admin_token {
+        writeln!(
+            out,
+            "first start: an admin token was created; it is shown only now:\nadmin token: {token}"
+        )?;
+    }
+    writeln!(
+        out,
+        "nursebot listening: http={} grpc={}",
+        app.http_addr()?,
+        app.grpc_addr()?
+    )?;
+    out.flush()?;
+    drop(out);
+    app.run_until_stopped().await?;
+    Ok(ExitCode::SUCCESS)
+}
+
+async fn token(args: TokenArgs) -> anyhow::Result<ExitCode> {
+    let db = crate::db::Db::open(&args.db)
+        .await
+        .with_context(|| format!("opening the database {}", args.db.display()))?;
+    match args.action {
+        TokenAction::Create { role, name } => {
+            let role = crate::auth::Role::parse(&role)
+                .ok_or_else(|| anyhow::anyhow!("--role `{role}` is not a role; expected one of nurse, reviewer, engineer, admin"))?;
+            if name.trim().is_empty() {
+                anyhow::bail!("--name must not be empty");
+            }
+            let token = crate::auth::Auth::new(db.clone())
+                .create(name.trim(), role)
+                .await?;
+            println!(
+                "created a {} token for {}; it is shown only now:",
+                role.name(),
+                name.trim()
+            );
+            println!("{token}");
+        }
+        TokenAction::List => {
+            for u in db.list_users().await? {
+                println!(
+                    "{}\t{}\t{}\t{}{}",
+                    u.id,
+                    u.role,
+                    u.name,
+                    u.created_at,
+                    u.revoked_at
+                        .map_or(String::new(), |r| format!("\trevoked {r}"))
+                );
+            }
+        }
+        TokenAction::Revoke { id } => {
+            if !db.revoke_user(id).await? {
+                anyhow::bail!("no active token with id {id} (see `nursebot token list`)");
+            }
+            println!("revoked token {id}");
+        }
+    }
+    db.close().await;
+    Ok(ExitCode::SUCCESS)
 }

@@ -1,0 +1,163 @@
+//! `Application::build(config)`: opens the database, starts the robot, binds the REST and gRPC
+//! listeners (two ports, so tonic keeps its own HTTP/2 transport settings such as keep-alive) and
+//! reports the ports it bound; `run_until_stopped` serves until SIGTERM or Ctrl-C, then brings the
+//! robot to a braked hold, flushes the records and closes the database.
+
+use crate::auth::{Auth, Role};
+use crate::db::Db;
+use crate::robot::{Robot, RobotConfig};
+use anyhow::Context;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// What `nursebot serve` needs.
+#[derive(Debug, Clone)]
+pub struct ServeConfig {
+    /// The robot's parameters and seed.
+    pub robot: RobotConfig,
+    /// REST and web app address.
+    pub http: SocketAddr,
+    /// gRPC address.
+    pub grpc: SocketAddr,
+    /// SQLite file.
+    pub db: PathBuf,
+}
+
+/// What the API layers share.
+#[derive(Clone)]
+pub struct AppState {
+    /// The robot.
+    pub robot: Robot,
+    /// Token checks.
+    pub auth: Arc<Auth>,
+    /// When the server started.
+    pub started: Instant,
+    /// Request counters for `/metrics`.
+    pub metrics: Arc<crate::metrics::Metrics>,
+}
+
+/// A built application: bound, not yet serving.
+pub struct Application {
+    state: AppState,
+    http: tokio::net::TcpListener,
+    grpc: tokio::net::TcpListener,
+    /// The admin token created on a first start with no users (printed once, never stored).
+    pub first_admin_token: Option<String>,
+}
+
+impl Application {
+    /// Opens the database, starts the robot and binds both listeners.
+    pub async fn build(config: ServeConfig) -> anyhow::Result<Self> {
+        let db = Db::open(&config.db)
+            .await
+            .with_context(|| format!("opening the database {}", config.db.display()))?;
+        let auth = Arc::new(Auth::new(db.clone()));
+        let first_admin_token = if db.active_user_count().await? == 0 {
+            Some(
+                auth.create("admin", Role::Admin)
+                    .await
+                    .context("creating the first admin token")?,
+            )
+        } else {
+            None
+        };
+        let robot = Robot::start(config.robot, db)
+            .await
+            .context("starting the robot")?;
+        let http = tokio::net::TcpListener::bind(config.http)
+            .await
+            .with_context(|| format!("binding REST to {}", config.http))?;
+        let grpc = tokio::net::TcpListener::bind(config.grpc)
+            .await
+            .with_context(|| format!("binding gRPC to {}", config.grpc))?;
+        let state = AppState {
+            robot,
+            auth,
+            started: Instant::now(),
+            metrics: Arc::new(crate::metrics::Metrics::default()),
+        };
+        Ok(Self {
+            state,
+            http,
+            grpc,
+            first_admin_token,
+        })
+    }
+
+    /// The REST address bound.
+    pub fn http_addr(&self) -> std::io::Result<SocketAddr> {
+        self.http.local_addr()
+    }
+
+    /// The gRPC address bound.
+    pub fn grpc_addr(&self) -> std::io::Result<SocketAddr> {
+        self.grpc.local_addr()
+    }
+
+    /// The shared state (for in-process tests and benchmarks).
+    pub fn state(&self) -> &AppState {
+        &self.state
+    }
+
+    /// Serves until `shutdown` resolves, then shuts the robot down safely.
+    pub async fn run_until(
+        self,
+        shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+    ) -> anyhow::Result<()> {
+        let (tx, _) = tokio::sync::broadcast::channel::<()>(1);
+        let mut http_stop = tx.subscribe();
+        let mut grpc_stop = tx.subscribe();
+        let rest = crate::rest::router(self.state.clone());
+        let grpc = crate::grpc::serve(self.state.clone(), self.grpc, async move {
+            let _ = grpc_stop.recv().await;
+        });
+        let http = axum::serve(
+            self.http,
+            rest.into_make_service_with_connect_info::<SocketAddr>(),
+        )
+        .with_graceful_shutdown(async move {
+            let _ = http_stop.recv().await;
+        });
+        let trigger = tokio::spawn(async move {
+            shutdown.await;
+            let _ = tx.send(());
+        });
+        let served = tokio::try_join!(async { http.await.context("REST server") }, async {
+            grpc.await.context("gRPC server")
+        });
+        trigger.abort();
+        tracing::info!("stopping: bringing the robot to a braked hold");
+        self.state.robot.shut_down().await;
+        self.state.robot.db().close().await;
+        served.map(|_| ())
+    }
+
+    /// Serves until SIGTERM or Ctrl-C.
+    pub async fn run_until_stopped(self) -> anyhow::Result<()> {
+        self.run_until(shutdown_signal()).await
+    }
+}
+
+/// Resolves on SIGTERM or Ctrl-C.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+}

@@ -1,0 +1,898 @@
+//! The SQLite records: users and their hashed tokens, patients, transfers, the safety event log,
+//! stage and pressure summaries, batched telemetry, compact pressure maps and surveys. WAL mode;
+//! migrations embedded from `migrations/`. Queries are plain SQL with bound parameters, portable
+//! to PostgreSQL but for the placeholders.
+
+use serde_json::Value;
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteRow, SqliteSynchronous,
+};
+use sqlx::{Row, SqlitePool};
+use std::path::Path;
+use std::str::FromStr;
+
+/// Why a database operation failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum DbError {
+    /// The database itself failed (I/O, corruption, a bug in a query).
+    #[error("database: {0}")]
+    Sqlx(#[from] sqlx::Error),
+    /// A migration failed.
+    #[error("database migration: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    /// A row the caller named does not exist.
+    #[error("{what} {id} does not exist")]
+    NotFound {
+        /// What kind of record.
+        what: &'static str,
+        /// Its id.
+        id: i64,
+    },
+    /// A record that may exist only once already does.
+    #[error("{0}")]
+    Conflict(String),
+}
+
+/// Now, as RFC 3339 UTC with milliseconds.
+pub fn now_rfc3339() -> String {
+    let d = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default();
+    rfc3339(d.as_secs() as i64, d.subsec_millis())
+}
+
+/// Formats seconds since the epoch (civil-from-days, proleptic Gregorian).
+pub fn rfc3339(secs: i64, millis: u32) -> String {
+    let days = secs.div_euclid(86_400);
+    let rem = secs.rem_euclid(86_400);
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}.{millis:03}Z",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
+}
+
+/// A user (a token holder).
+#[derive(Debug, Clone, PartialEq)]
+pub struct UserRow {
+    /// Id.
+    pub id: i64,
+    /// Name.
+    pub name: String,
+    /// Role name.
+    pub role: String,
+    /// When created.
+    pub created_at: String,
+    /// When revoked, if it was.
+    pub revoked_at: Option<String>,
+}
+
+/// A patient.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PatientRow {
+    /// Id.
+    pub id: i64,
+    /// Ward code (no names: nothing identifies a person outside the ward).
+    pub ward_code: String,
+    /// Height, mm.
+    pub height_mm: f64,
+    /// Weight, kg.
+    pub weight_kg: f64,
+    /// When created.
+    pub created_at: String,
+    /// When last changed.
+    pub updated_at: String,
+}
+
+/// A transfer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TransferRow {
+    /// Id.
+    pub id: i64,
+    /// Patient.
+    pub patient_id: i64,
+    /// Source kind.
+    pub from_kind: String,
+    /// Source seat height, mm.
+    pub from_seat_mm: f64,
+    /// Destination kind.
+    pub to_kind: String,
+    /// Destination seat height, mm.
+    pub to_seat_mm: f64,
+    /// Distance, m.
+    pub distance_m: f64,
+    /// Planned motion time, s.
+    pub planned_duration_s: f64,
+    /// in_progress, completed, aborted, held, recovered or interrupted.
+    pub outcome: String,
+    /// Who started it.
+    pub started_by: Option<i64>,
+    /// When.
+    pub started_at: String,
+    /// When it ended.
+    pub ended_at: Option<String>,
+}
+
+/// One logged event.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EventRow {
+    /// Id.
+    pub id: i64,
+    /// The transfer, if one was under way.
+    pub transfer_id: Option<i64>,
+    /// phase, fault, command, lease, stage.
+    pub kind: String,
+    /// The event's name (a phase, a fault code, a command).
+    pub name: String,
+    /// Details, JSON.
+    pub detail: Value,
+    /// Who, for commands and lease changes.
+    pub user_id: Option<i64>,
+    /// Robot time, s.
+    pub robot_time_s: Option<f64>,
+    /// Wall time.
+    pub created_at: String,
+}
+
+/// A survey.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SurveyRow {
+    /// The transfer.
+    pub transfer_id: i64,
+    /// The nurse who submitted it.
+    pub nurse_id: Option<i64>,
+    /// Level per stage.
+    pub starting: String,
+    /// Level.
+    pub lifting: String,
+    /// Level.
+    pub steady: String,
+    /// Level.
+    pub lowering: String,
+    /// Overall level.
+    pub overall: String,
+    /// Free text.
+    pub comment: String,
+    /// When.
+    pub submitted_at: String,
+}
+
+/// One telemetry row as stored (50 Hz by default).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TelemetryRow {
+    /// Tick.
+    pub tick: i64,
+    /// Robot time, s.
+    pub robot_time_s: f64,
+    /// Phase.
+    pub phase: String,
+    /// Stage.
+    pub stage: Option<String>,
+    /// Rod lengths, m.
+    pub rod_lengths_m: [f64; 4],
+    /// Rod forces, N.
+    pub rod_forces_n: [f64; 4],
+    /// Chassis, slewing (degrees), slide, lift.
+    pub axes: [f64; 4],
+    /// Body angle, degrees.
+    pub body_angle_deg: f64,
+    /// Pressure peak, kPa.
+    pub pressure_peak_kpa: f64,
+    /// Pressure mean, kPa.
+    pub pressure_mean_kpa: f64,
+}
+
+/// Filters for the transfer list.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TransferFilter {
+    /// Only this patient's.
+    pub patient_id: Option<i64>,
+    /// Started at or after (RFC 3339).
+    pub since: Option<String>,
+    /// Started before (RFC 3339).
+    pub until: Option<String>,
+    /// Only this outcome.
+    pub outcome: Option<String>,
+}
+
+/// The database.
+#[derive(Debug, Clone)]
+pub struct Db {
+    pool: SqlitePool,
+}
+
+fn transfer_row(r: &SqliteRow) -> Result<TransferRow, sqlx::Error> {
+    Ok(TransferRow {
+        id: r.try_get("id")?,
+        patient_id: r.try_get("patient_id")?,
+        from_kind: r.try_get("from_kind")?,
+        from_seat_mm: r.try_get("from_seat_mm")?,
+        to_kind: r.try_get("to_kind")?,
+        to_seat_mm: r.try_get("to_seat_mm")?,
+        distance_m: r.try_get("distance_m")?,
+        planned_duration_s: r.try_get("planned_duration_s")?,
+        outcome: r.try_get("outcome")?,
+        started_by: r.try_get("started_by")?,
+        started_at: r.try_get("started_at")?,
+        ended_at: r.try_get("ended_at")?,
+    })
+}
+
+fn patient_row(r: &SqliteRow) -> Result<PatientRow, sqlx::Error> {
+    Ok(PatientRow {
+        id: r.try_get("id")?,
+        ward_code: r.try_get("ward_code")?,
+        height_mm: r.try_get("height_mm")?,
+        weight_kg: r.try_get("weight_kg")?,
+        created_at: r.try_get("created_at")?,
+        updated_at: r.try_get("updated_at")?,
+    })
+}
+
+fn survey_row(r: &SqliteRow) -> Result<SurveyRow, sqlx::Error> {
+    Ok(SurveyRow {
+        transfer_id: r.try_get("transfer_id")?,
+        nurse_id: r.try_get("nurse_id")?,
+        starting: r.try_get("starting")?,
+        lifting: r.try_get("lifting")?,
+        steady: r.try_get("steady")?,
+        lowering: r.try_get("lowering")?,
+        overall: r.try_get("overall")?,
+        comment: r.try_get("comment")?,
+        submitted_at: r.try_get("submitted_at")?,
+    })
+}
+
+impl Db {
+    /// Opens (creating if needed) and migrates the database at `path`, in WAL mode.
+    pub async fn open(path: &Path) -> Result<Self, DbError> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| DbError::Sqlx(sqlx::Error::Io(e)))?;
+        }
+        let options =
+            SqliteConnectOptions::from_str(&format!("sqlite://{}?mode=rwc", path.display()))?
+                .journal_mode(SqliteJournalMode::Wal)
+                .synchronous(SqliteSynchronous::Normal)
+                .foreign_keys(true)
+                .busy_timeout(std::time::Duration::from_secs(5));
+        let pool = SqlitePoolOptions::new()
+            .max_connections(4)
+            .connect_with(options)
+            .await?;
+        sqlx::migrate!("../migrations").run(&pool).await?;
+        Ok(Self { pool })
+    }
+
+    /// Closes the pool, waiting for queries under way.
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+
+    /// `PRAGMA integrity_check`'s answer ("ok" when sound).
+    pub async fn integrity_check(&self) -> Result<String, DbError> {
+        Ok(sqlx::query_scalar("PRAGMA integrity_check")
+            .fetch_one(&self.pool)
+            .await?)
+    }
+
+    // --- users -------------------------------------------------------------------------------
+
+    /// Number of users that have not been revoked.
+    pub async fn active_user_count(&self) -> Result<i64, DbError> {
+        Ok(
+            sqlx::query_scalar("SELECT COUNT(*) FROM users WHERE revoked_at IS NULL")
+                .fetch_one(&self.pool)
+                .await?,
+        )
+    }
+
+    /// Stores a user with a token's hash.
+    pub async fn create_user(
+        &self,
+        name: &str,
+        role: &str,
+        token_hash: &str,
+    ) -> Result<i64, DbError> {
+        let r = sqlx::query(
+            "INSERT INTO users (name, role, token_hash, created_at) VALUES (?, ?, ?, ?)",
+        )
+        .bind(name)
+        .bind(role)
+        .bind(token_hash)
+        .bind(now_rfc3339())
+        .execute(&self.pool)
+        .await?;
+        Ok(r.last_insert_rowid())
+    }
+
+    /// The active user holding a token hash.
+    pub async fn user_by_token_hash(&self, token_hash: &str) -> Result<Option<UserRow>, DbError> {
+        let row = sqlx::query("SELECT id, name, role, created_at, revoked_at FROM users WHERE token_hash = ? AND revoked_at IS NULL")
+            .bind(token_hash)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row
+            .map(|r| -> Result<UserRow, sqlx::Error> {
+                Ok(UserRow {
+                    id: r.try_get("id")?,
+                    name: r.try_get("name")?,
+                    role: r.try_get("role")?,
+                    created_at: r.try_get("created_at")?,
+                    revoked_at: r.try_get("revoked_at")?,
+                })
+            })
+            .transpose()?)
+    }
+
+    /// Every user, oldest first.
+    pub async fn list_users(&self) -> Result<Vec<UserRow>, DbError> {
+        let rows =
+            sqlx::query("SELECT id, name, role, created_at, revoked_at FROM users ORDER BY id")
+                .fetch_all(&self.pool)
+                .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(UserRow {
+                    id: r.try_get("id")?,
+                    name: r.try_get("name")?,
+                    role: r.try_get("role")?,
+                    created_at: r.try_get("created_at")?,
+                    revoked_at: r.try_get("revoked_at")?,
+                })
+            })
+            .collect::<Result<_, sqlx::Error>>()
+            .map_err(DbError::from)
+    }
+
+    /// Revokes a user's token by id; false if there was no such active user.
+    pub async fn revoke_user(&self, id: i64) -> Result<bool, DbError> {
+        let r = sqlx::query("UPDATE users SET revoked_at = ? WHERE id = ? AND revoked_at IS NULL")
+            .bind(now_rfc3339())
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(r.rows_affected() == 1)
+    }
+
+    // --- patients ----------------------------------------------------------------------------
+
+    /// Stores a patient.
+    pub async fn create_patient(
+        &self,
+        ward_code: &str,
+        height_mm: f64,
+        weight_kg: f64,
+    ) -> Result<PatientRow, DbError> {
+        let now = now_rfc3339();
+        let r = sqlx::query("INSERT INTO patients (ward_code, height_mm, weight_kg, created_at, updated_at) VALUES (?, ?, ?, ?, ?)")
+            .bind(ward_code)
+            .bind(height_mm)
+            .bind(weight_kg)
+            .bind(&now)
+            .bind(&now)
+            .execute(&self.pool)
+            .await?;
+        self.patient(r.last_insert_rowid()).await
+    }
+
+    /// One patient.
+    pub async fn patient(&self, id: i64) -> Result<PatientRow, DbError> {
+        let row = sqlx::query("SELECT * FROM patients WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
+        match row {
+            Some(r) => Ok(patient_row(&r)?),
+            None => Err(DbError::NotFound {
+                what: "patient",
+                id,
+            }),
+        }
+    }
+
+    /// Patients, optionally of one ward code, by id.
+    pub async fn list_patients(&self, ward_code: Option<&str>) -> Result<Vec<PatientRow>, DbError> {
+        let rows = match ward_code {
+            Some(w) => {
+                sqlx::query("SELECT * FROM patients WHERE ward_code = ? ORDER BY id")
+                    .bind(w)
+                    .fetch_all(&self.pool)
+                    .await?
+            }
+            None => {
+                sqlx::query("SELECT * FROM patients ORDER BY id")
+                    .fetch_all(&self.pool)
+                    .await?
+            }
+        };
+        rows.iter()
+            .map(patient_row)
+            .collect::<Result<_, _>>()
+            .map_err(DbError::from)
+    }
+
+    /// Changes a patient's ward code, height or weight.
+    pub async fn update_patient(
+        &self,
+        id: i64,
+        ward_code: &str,
+        height_mm: f64,
+        weight_kg: f64,
+    ) -> Result<PatientRow, DbError> {
+        let r = sqlx::query("UPDATE patients SET ward_code = ?, height_mm = ?, weight_kg = ?, updated_at = ? WHERE id = ?")
+            .bind(ward_code)
+            .bind(height_mm)
+            .bind(weight_kg)
+            .bind(now_rfc3339())
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        if r.rows_affected() == 0 {
+            return Err(DbError::NotFound {
+                what: "patient",
+                id,
+            });
+        }
+        self.patient(id).await
+    }
+
+    // --- transfers ---------------------------------------------------------------------------
+
+    /// Records a transfer that is starting.
+    #[allow(clippy::too_many_arguments)]
+    pub async fn create_transfer(
+        &self,
+        patient_id: i64,
+        from: (&str, f64),
+        to: (&str, f64),
+        distance_m: f64,
+        planned_duration_s: f64,
+        started_by: Option<i64>,
+    ) -> Result<i64, DbError> {
+        let r = sqlx::query(
+            "INSERT INTO transfers (patient_id, from_kind, from_seat_mm, to_kind, to_seat_mm, distance_m, planned_duration_s, outcome, started_by, started_at) VALUES (?, ?, ?, ?, ?, ?, ?, 'in_progress', ?, ?)",
+        )
+        .bind(patient_id)
+        .bind(from.0)
+        .bind(from.1)
+        .bind(to.0)
+        .bind(to.1)
+        .bind(distance_m)
+        .bind(planned_duration_s)
+        .bind(started_by)
+        .bind(now_rfc3339())
+        .execute(&self.pool)
+        .await?;
+        Ok(r.last_insert_rowid())
+    }
+
+    /// Sets a transfer's outcome (and its end time unless it is still in progress).
+    pub async fn set_outcome(&self, id: i64, outcome: &str) -> Result<(), DbError> {
+        let ended = (outcome != "in_progress" && outcome != "held").then(now_rfc3339);
+        sqlx::query(
+            "UPDATE transfers SET outcome = ?, ended_at = COALESCE(?, ended_at) WHERE id = ?",
+        )
+        .bind(outcome)
+        .bind(ended)
+        .bind(id)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// Transfers left unfinished by a server that did not stop cleanly: in progress or held.
+    pub async fn unfinished_transfers(&self) -> Result<Vec<TransferRow>, DbError> {
+        let rows = sqlx::query(
+            "SELECT * FROM transfers WHERE outcome IN ('in_progress', 'held') ORDER BY id",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(transfer_row)
+            .collect::<Result<_, _>>()
+            .map_err(DbError::from)
+    }
+
+    /// One transfer.
+    pub async fn transfer(&self, id: i64) -> Result<TransferRow, DbError> {
+        let row = sqlx::query("SELECT * FROM transfers WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
+        match row {
+            Some(r) => Ok(transfer_row(&r)?),
+            None => Err(DbError::NotFound {
+                what: "transfer",
+                id,
+            }),
+        }
+    }
+
+    fn filter_sql(f: &TransferFilter) -> (String, Vec<String>) {
+        let mut clauses = Vec::new();
+        let mut binds = Vec::new();
+        if let Some(p) = f.patient_id {
+            clauses.push("patient_id = ?");
+            binds.push(p.to_string());
+        }
+        if let Some(s) = &f.since {
+            clauses.push("started_at >= ?");
+            binds.push(s.clone());
+        }
+        if let Some(u) = &f.until {
+            clauses.push("started_at < ?");
+            binds.push(u.clone());
+        }
+        if let Some(o) = &f.outcome {
+            clauses.push("outcome = ?");
+            binds.push(o.clone());
+        }
+        let sql = if clauses.is_empty() {
+            String::new()
+        } else {
+            format!(" WHERE {}", clauses.join(" AND "))
+        };
+        (sql, binds)
+    }
+
+    /// Transfers matching a filter, newest first, with the total count.
+    pub async fn list_transfers(
+        &self,
+        f: &TransferFilter,
+        limit: i64,
+        offset: i64,
+    ) -> Result<(Vec<TransferRow>, i64), DbError> {
+        let (clause, binds) = Self::filter_sql(f);
+        let sql = format!("SELECT * FROM transfers{clause} ORDER BY id DESC LIMIT ? OFFSET ?");
+        // Only fixed clause text is formatted in; every value is bound.
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for b in &binds {
+            q = q.bind(b);
+        }
+        let rows = q.bind(limit).bind(offset).fetch_all(&self.pool).await?;
+        let count_sql = format!("SELECT COUNT(*) FROM transfers{clause}");
+        let mut c = sqlx::query_scalar::<_, i64>(sqlx::AssertSqlSafe(count_sql));
+        for b in &binds {
+            c = c.bind(b);
+        }
+        let total = c.fetch_one(&self.pool).await?;
+        Ok((
+            rows.iter().map(transfer_row).collect::<Result<_, _>>()?,
+            total,
+        ))
+    }
+
+    // --- events ------------------------------------------------------------------------------
+
+    /// Logs an event, committed at once.
+    pub async fn log_event(
+        &self,
+        transfer_id: Option<i64>,
+        kind: &str,
+        name: &str,
+        detail: &Value,
+        user_id: Option<i64>,
+        robot_time_s: Option<f64>,
+    ) -> Result<(), DbError> {
+        sqlx::query("INSERT INTO events (transfer_id, kind, name, detail, user_id, robot_time_s, created_at) VALUES (?, ?, ?, ?, ?, ?, ?)")
+            .bind(transfer_id)
+            .bind(kind)
+            .bind(name)
+            .bind(detail.to_string())
+            .bind(user_id)
+            .bind(robot_time_s)
+            .bind(now_rfc3339())
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// A transfer's events, in order (or those of no transfer with `None`).
+    pub async fn events(&self, transfer_id: i64) -> Result<Vec<EventRow>, DbError> {
+        let rows = sqlx::query("SELECT * FROM events WHERE transfer_id = ? ORDER BY id")
+            .bind(transfer_id)
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter()
+            .map(|r| {
+                let detail: String = r.try_get("detail")?;
+                Ok(EventRow {
+                    id: r.try_get("id")?,
+                    transfer_id: r.try_get("transfer_id")?,
+                    kind: r.try_get("kind")?,
+                    name: r.try_get("name")?,
+                    detail: serde_json::from_str(&detail).unwrap_or(Value::Null),
+                    user_id: r.try_get("user_id")?,
+                    robot_time_s: r.try_get("robot_time_s")?,
+                    created_at: r.try_get("created_at")?,
+                })
+            })
+            .collect::<Result<_, sqlx::Error>>()
+            .map_err(DbError::from)
+    }
+
+    // --- summaries ---------------------------------------------------------------------------
+
+    /// Stores a stage's summary.
+    pub async fn store_stage_summary(
+        &self,
+        transfer_id: i64,
+        s: &robot_core::control::StageSummary,
+    ) -> Result<(), DbError> {
+        sqlx::query("INSERT INTO stage_summaries (transfer_id, stage, start_s, end_s, max_force_n, min_force_n, body_angle_min_deg, body_angle_max_deg) VALUES (?, ?, ?, ?, ?, ?, ?, ?)")
+            .bind(transfer_id)
+            .bind(s.stage.name())
+            .bind(s.start_s)
+            .bind(s.end_s)
+            .bind(serde_json::json!(s.max_force_n).to_string())
+            .bind(serde_json::json!(s.min_force_n).to_string())
+            .bind(s.body_angle_deg.0)
+            .bind(s.body_angle_deg.1)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// A transfer's stage summaries as JSON objects, in order.
+    pub async fn stage_summaries(&self, transfer_id: i64) -> Result<Vec<Value>, DbError> {
+        let rows =
+            sqlx::query("SELECT * FROM stage_summaries WHERE transfer_id = ? ORDER BY start_s")
+                .bind(transfer_id)
+                .fetch_all(&self.pool)
+                .await?;
+        rows.iter()
+            .map(|r| {
+                let max: String = r.try_get("max_force_n")?;
+                let min: String = r.try_get("min_force_n")?;
+                Ok(serde_json::json!({
+                    "stage": r.try_get::<String, _>("stage")?,
+                    "start_s": r.try_get::<f64, _>("start_s")?,
+                    "end_s": r.try_get::<f64, _>("end_s")?,
+                    "max_force_n": serde_json::from_str::<Value>(&max).unwrap_or(Value::Null),
+                    "min_force_n": serde_json::from_str::<Value>(&min).unwrap_or(Value::Null),
+                    "body_angle_min_deg": r.try_get::<f64, _>("body_angle_min_deg")?,
+                    "body_angle_max_deg": r.try_get::<f64, _>("body_angle_max_deg")?,
+                }))
+            })
+            .collect::<Result<_, sqlx::Error>>()
+            .map_err(DbError::from)
+    }
+
+    /// Stores (or replaces) a survey stage's pressure statistics.
+    pub async fn store_pressure_summary(
+        &self,
+        transfer_id: i64,
+        stage: &str,
+        s: &robot_core::tactile::StageStats,
+    ) -> Result<(), DbError> {
+        sqlx::query("INSERT OR REPLACE INTO pressure_summaries (transfer_id, survey_stage, peak_kpa, min_kpa, max_variation_kpa, mean_rate_kpa_s, maps) VALUES (?, ?, ?, ?, ?, ?, ?)")
+            .bind(transfer_id)
+            .bind(stage)
+            .bind(s.peak_kpa)
+            .bind(s.min_kpa)
+            .bind(s.max_variation_kpa)
+            .bind(s.mean_rate_kpa_s)
+            .bind(s.maps as i64)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// A transfer's pressure statistics as JSON objects.
+    pub async fn pressure_summaries(&self, transfer_id: i64) -> Result<Vec<Value>, DbError> {
+        let rows = sqlx::query("SELECT * FROM pressure_summaries WHERE transfer_id = ?")
+            .bind(transfer_id)
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(serde_json::json!({
+                    "survey_stage": r.try_get::<String, _>("survey_stage")?,
+                    "peak_kpa": r.try_get::<f64, _>("peak_kpa")?,
+                    "min_kpa": r.try_get::<f64, _>("min_kpa")?,
+                    "max_variation_kpa": r.try_get::<f64, _>("max_variation_kpa")?,
+                    "mean_rate_kpa_s": r.try_get::<f64, _>("mean_rate_kpa_s")?,
+                    "maps": r.try_get::<i64, _>("maps")?,
+                }))
+            })
+            .collect::<Result<_, sqlx::Error>>()
+            .map_err(DbError::from)
+    }
+
+    // --- telemetry ---------------------------------------------------------------------------
+
+    /// Stores a batch of telemetry rows in one transaction.
+    pub async fn insert_telemetry(
+        &self,
+        transfer_id: i64,
+        rows: &[TelemetryRow],
+    ) -> Result<(), DbError> {
+        let mut tx = self.pool.begin().await?;
+        for r in rows {
+            sqlx::query("INSERT INTO telemetry (transfer_id, tick, robot_time_s, phase, stage, rod1_m, rod2_m, rod3_m, rod4_m, force1_n, force2_n, force3_n, force4_n, chassis_m, slewing_deg, slide_m, lift_m, body_angle_deg, pressure_peak_kpa, pressure_mean_kpa) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
+                .bind(transfer_id)
+                .bind(r.tick)
+                .bind(r.robot_time_s)
+                .bind(&r.phase)
+                .bind(&r.stage)
+                .bind(r.rod_lengths_m[0])
+                .bind(r.rod_lengths_m[1])
+                .bind(r.rod_lengths_m[2])
+                .bind(r.rod_lengths_m[3])
+                .bind(r.rod_forces_n[0])
+                .bind(r.rod_forces_n[1])
+                .bind(r.rod_forces_n[2])
+                .bind(r.rod_forces_n[3])
+                .bind(r.axes[0])
+                .bind(r.axes[1])
+                .bind(r.axes[2])
+                .bind(r.axes[3])
+                .bind(r.body_angle_deg)
+                .bind(r.pressure_peak_kpa)
+                .bind(r.pressure_mean_kpa)
+                .execute(&mut *tx)
+                .await?;
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// A transfer's telemetry, in tick order.
+    pub async fn telemetry(&self, transfer_id: i64) -> Result<Vec<TelemetryRow>, DbError> {
+        let rows = sqlx::query("SELECT * FROM telemetry WHERE transfer_id = ? ORDER BY tick")
+            .bind(transfer_id)
+            .fetch_all(&self.pool)
+            .await?;
+        let f = |r: &SqliteRow, c: &str| {
+            r.try_get::<Option<f64>, _>(c)
+                .map(|v| v.unwrap_or(f64::NAN))
+        };
+        rows.iter()
+            .map(|r| {
+                Ok(TelemetryRow {
+                    tick: r.try_get("tick")?,
+                    robot_time_s: r.try_get("robot_time_s")?,
+                    phase: r.try_get("phase")?,
+                    stage: r.try_get("stage")?,
+                    rod_lengths_m: [
+                        f(r, "rod1_m")?,
+                        f(r, "rod2_m")?,
+                        f(r, "rod3_m")?,
+                        f(r, "rod4_m")?,
+                    ],
+                    rod_forces_n: [
+                        f(r, "force1_n")?,
+                        f(r, "force2_n")?,
+                        f(r, "force3_n")?,
+                        f(r, "force4_n")?,
+                    ],
+                    axes: [
+                        f(r, "chassis_m")?,
+                        f(r, "slewing_deg")?,
+                        f(r, "slide_m")?,
+                        f(r, "lift_m")?,
+                    ],
+                    body_angle_deg: f(r, "body_angle_deg")?,
+                    pressure_peak_kpa: f(r, "pressure_peak_kpa")?,
+                    pressure_mean_kpa: f(r, "pressure_mean_kpa")?,
+                })
+            })
+            .collect::<Result<_, sqlx::Error>>()
+            .map_err(DbError::from)
+    }
+
+    /// Stores a batch of pressure maps (rows × cols u16 LE, 0.01 kPa) in one transaction.
+    pub async fn insert_pressure_maps(
+        &self,
+        transfer_id: i64,
+        maps: &[(i64, f64, Option<String>, usize, usize, Vec<u8>)],
+    ) -> Result<(), DbError> {
+        let mut tx = self.pool.begin().await?;
+        for (tick, t, stage, rows, cols, blob) in maps {
+            sqlx::query("INSERT INTO pressure_maps (transfer_id, tick, robot_time_s, survey_stage, rows, cols, centi_kpa) VALUES (?, ?, ?, ?, ?, ?, ?)")
+                .bind(transfer_id)
+                .bind(tick)
+                .bind(t)
+                .bind(stage)
+                .bind(*rows as i64)
+                .bind(*cols as i64)
+                .bind(blob)
+                .execute(&mut *tx)
+                .await?;
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// How many pressure maps a transfer has.
+    pub async fn pressure_map_count(&self, transfer_id: i64) -> Result<i64, DbError> {
+        Ok(
+            sqlx::query_scalar("SELECT COUNT(*) FROM pressure_maps WHERE transfer_id = ?")
+                .bind(transfer_id)
+                .fetch_one(&self.pool)
+                .await?,
+        )
+    }
+
+    // --- surveys -----------------------------------------------------------------------------
+
+    /// Stores a transfer's survey; a second one is a conflict.
+    pub async fn insert_survey(&self, s: &SurveyRow) -> Result<SurveyRow, DbError> {
+        let r = sqlx::query("INSERT INTO surveys (transfer_id, nurse_id, starting, lifting, steady, lowering, overall, comment, submitted_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)")
+            .bind(s.transfer_id)
+            .bind(s.nurse_id)
+            .bind(&s.starting)
+            .bind(&s.lifting)
+            .bind(&s.steady)
+            .bind(&s.lowering)
+            .bind(&s.overall)
+            .bind(&s.comment)
+            .bind(now_rfc3339())
+            .execute(&self.pool)
+            .await;
+        match r {
+            Err(sqlx::Error::Database(e)) if e.is_unique_violation() => Err(DbError::Conflict(
+                format!("transfer {} already has a survey", s.transfer_id),
+            )),
+            Err(e) => Err(e.into()),
+            Ok(_) => self.survey(s.transfer_id).await?.ok_or(DbError::NotFound {
+                what: "survey",
+                id: s.transfer_id,
+            }),
+        }
+    }
+
+    /// A transfer's survey.
+    pub async fn survey(&self, transfer_id: i64) -> Result<Option<SurveyRow>, DbError> {
+        let row = sqlx::query("SELECT * FROM surveys WHERE transfer_id = ?")
+            .bind(transfer_id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row.as_ref().map(survey_row).transpose()?)
+    }
+
+    /// Surveys of the transfers matching a filter.
+    pub async fn surveys(&self, f: &TransferFilter) -> Result<Vec<SurveyRow>, DbError> {
+        let (clause, binds) = Self::filter_sql(f);
+        let sql = format!(
+            "SELECT s.* FROM surveys s JOIN transfers t ON t.id = s.transfer_id{} ORDER BY s.transfer_id",
+            clause
+                .replace("patient_id", "t.patient_id")
+                .replace("started_at", "t.started_at")
+                .replace("outcome", "t.outcome")
+        );
+        // Only fixed clause text is formatted in; every value is bound.
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for b in &binds {
+            q = q.bind(b);
+        }
+        let rows = q.fetch_all(&self.pool).await?;
+        rows.iter()
+            .map(survey_row)
+            .collect::<Result<_, _>>()
+            .map_err(DbError::from)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rfc3339_formats_known_instants() {
+        assert_eq!(rfc3339(0, 0), "1970-01-01T00:00:00.000Z");
+        assert_eq!(rfc3339(951_782_400, 5), "2000-02-29T00:00:00.005Z");
+        assert_eq!(rfc3339(1_797_076_800, 250), "2026-12-12T12:00:00.250Z");
+    }
+}

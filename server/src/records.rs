@@ -1,0 +1,334 @@
+//! The records logic both interfaces share: patients (validated once, here), transfer details,
+//! surveys and the comfort report (the paper's Figure 16 counts).
+
+use crate::db::{PatientRow, SurveyRow, TransferFilter, TransferRow};
+use crate::robot::{Robot, RobotError};
+use serde_json::{Value, json};
+
+/// Survey levels, worst first.
+pub const LEVELS: [&str; 4] = ["uncomfortable", "acceptable", "good", "comfortable"];
+/// Survey stages, in order, then the overall answer.
+pub const SURVEY_FIELDS: [&str; 5] = ["starting", "lifting", "steady", "lowering", "overall"];
+/// Longest ward code (ours).
+pub const WARD_CODE_MAX: usize = 32;
+/// Longest survey comment, characters (ours).
+pub const COMMENT_MAX: usize = 2000;
+/// Default and largest page of a transfer list (ours).
+pub const PAGE_DEFAULT: i64 = 50;
+/// Largest page.
+pub const PAGE_MAX: i64 = 500;
+
+fn invalid(field: &str, message: impl Into<String>) -> RobotError {
+    RobotError::Invalid {
+        field: field.to_string(),
+        message: message.into(),
+    }
+}
+
+/// A ward code: 1–32 letters, digits, `-` or `_`; it identifies nobody outside the ward.
+pub fn ward_code(raw: &str) -> Result<String, RobotError> {
+    let code = raw.trim();
+    if code.is_empty()
+        || code.len() > WARD_CODE_MAX
+        || !code
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+    {
+        return Err(invalid(
+            "ward_code",
+            format!("must be 1–{WARD_CODE_MAX} letters, digits, '-' or '_' (no names)"),
+        ));
+    }
+    Ok(code.to_string())
+}
+
+/// Validates and stores a patient (height and weight within the robot file's range).
+pub async fn create_patient(
+    robot: &Robot,
+    ward: &str,
+    height_mm: f64,
+    weight_kg: f64,
+) -> Result<PatientRow, RobotError> {
+    let ward = ward_code(ward)?;
+    robot_core::plan::Patient::new(height_mm, weight_kg, robot.params())?;
+    Ok(robot
+        .db()
+        .create_patient(&ward, height_mm, weight_kg)
+        .await?)
+}
+
+/// Validates and changes a patient.
+pub async fn update_patient(
+    robot: &Robot,
+    id: i64,
+    ward: &str,
+    height_mm: f64,
+    weight_kg: f64,
+) -> Result<PatientRow, RobotError> {
+    let ward = ward_code(ward)?;
+    robot_core::plan::Patient::new(height_mm, weight_kg, robot.params())?;
+    Ok(robot
+        .db()
+        .update_patient(id, &ward, height_mm, weight_kg)
+        .await?)
+}
+
+/// A page size and offset, checked.
+pub fn page(limit: Option<i64>, offset: Option<i64>) -> Result<(i64, i64), RobotError> {
+    let limit = limit.unwrap_or(PAGE_DEFAULT);
+    if !(1..=PAGE_MAX).contains(&limit) {
+        return Err(invalid("limit", format!("must be 1–{PAGE_MAX}")));
+    }
+    let offset = offset.unwrap_or(0);
+    if offset < 0 {
+        return Err(invalid("offset", "must be 0 or more"));
+    }
+    Ok((limit, offset))
+}
+
+/// An outcome filter, checked.
+pub fn outcome(raw: Option<&str>) -> Result<Option<String>, RobotError> {
+    const OUTCOMES: [&str; 7] = [
+        "in_progress",
+        "completed",
+        "aborted",
+        "held",
+        "recovered",
+        "interrupted",
+        "refused",
+    ];
+    match raw.map(str::trim).filter(|s| !s.is_empty()) {
+        None => Ok(None),
+        Some(o) if OUTCOMES.contains(&o) => Ok(Some(o.to_string())),
+        Some(_) => Err(invalid(
+            "outcome",
+            format!("must be one of {}", OUTCOMES.join(", ")),
+        )),
+    }
+}
+
+/// An RFC 3339 time bound, checked for shape (YYYY-MM-DD, optionally with a time).
+pub fn time_bound(field: &str, raw: Option<&str>) -> Result<Option<String>, RobotError> {
+    match raw.map(str::trim).filter(|s| !s.is_empty()) {
+        None => Ok(None),
+        Some(t) => {
+            let b = t.as_bytes();
+            let date_ok = b.len() >= 10
+                && b[..10].iter().enumerate().all(|(i, c)| {
+                    if i == 4 || i == 7 {
+                        *c == b'-'
+                    } else {
+                        c.is_ascii_digit()
+                    }
+                });
+            if !date_ok {
+                return Err(invalid(
+                    field,
+                    "must be an RFC 3339 date or time, e.g. 2026-12-01 or 2026-12-01T08:00:00Z",
+                ));
+            }
+            Ok(Some(t.to_string()))
+        }
+    }
+}
+
+/// A transfer as JSON.
+pub fn transfer_json(t: &TransferRow) -> Value {
+    json!({
+        "id": t.id,
+        "patient_id": t.patient_id,
+        "from": {"kind": t.from_kind, "seat_mm": t.from_seat_mm},
+        "to": {"kind": t.to_kind, "seat_mm": t.to_seat_mm},
+        "distance_m": t.distance_m,
+        "planned_duration_s": t.planned_duration_s,
+        "outcome": t.outcome,
+        "started_at": t.started_at,
+        "ended_at": t.ended_at,
+    })
+}
+
+/// A survey as JSON.
+pub fn survey_json(s: &SurveyRow) -> Value {
+    json!({
+        "transfer_id": s.transfer_id,
+        "starting": s.starting,
+        "lifting": s.lifting,
+        "steady": s.steady,
+        "lowering": s.lowering,
+        "overall": s.overall,
+        "comment": s.comment,
+        "submitted_at": s.submitted_at,
+    })
+}
+
+/// One transfer with its stages, faults, rod-force and pressure summaries and its survey.
+pub async fn transfer_detail(robot: &Robot, id: i64) -> Result<Value, RobotError> {
+    let db = robot.db();
+    let t = db.transfer(id).await?;
+    let events = db.events(id).await?;
+    let faults: Vec<Value> = events
+        .iter()
+        .filter(|e| e.kind == "fault")
+        .map(|e| json!({"code": e.name, "rod": e.detail.get("rod"), "robot_time_s": e.robot_time_s, "advice": e.detail.get("advice"), "at": e.created_at}))
+        .collect();
+    let phases: Vec<Value> = events
+        .iter()
+        .filter(|e| e.kind == "phase")
+        .map(|e| json!({"phase": e.name, "robot_time_s": e.robot_time_s, "at": e.created_at}))
+        .collect();
+    let mut out = transfer_json(&t);
+    out["stages"] = Value::Array(db.stage_summaries(id).await?);
+    out["pressure"] = Value::Array(db.pressure_summaries(id).await?);
+    out["faults"] = Value::Array(faults);
+    out["phases"] = Value::Array(phases);
+    out["survey"] = db
+        .survey(id)
+        .await?
+        .as_ref()
+        .map_or(Value::Null, survey_json);
+    Ok(out)
+}
+
+/// What a nurse submits.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SurveyInput {
+    /// Level per stage and overall, in [`SURVEY_FIELDS`] order.
+    pub levels: [String; 5],
+    /// Free text.
+    pub comment: String,
+}
+
+/// Validates and stores a finished transfer's survey.
+pub async fn submit_survey(
+    robot: &Robot,
+    nurse_id: i64,
+    transfer_id: i64,
+    input: &SurveyInput,
+) -> Result<SurveyRow, RobotError> {
+    for (field, level) in SURVEY_FIELDS.iter().zip(&input.levels) {
+        if !LEVELS.contains(&level.as_str()) {
+            return Err(invalid(
+                field,
+                format!(
+                    "`{level}` is not a level; expected one of {}",
+                    LEVELS.join(", ")
+                ),
+            ));
+        }
+    }
+    if input.comment.chars().count() > COMMENT_MAX {
+        return Err(invalid(
+            "comment",
+            format!("must be at most {COMMENT_MAX} characters"),
+        ));
+    }
+    let t = robot.db().transfer(transfer_id).await?;
+    if t.outcome == "in_progress" || t.outcome == "held" {
+        return Err(RobotError::Conflict(format!(
+            "transfer {transfer_id} is not finished; survey it when it is"
+        )));
+    }
+    let [starting, lifting, steady, lowering, overall] = input.levels.clone();
+    let row = SurveyRow {
+        transfer_id,
+        nurse_id: Some(nurse_id),
+        starting,
+        lifting,
+        steady,
+        lowering,
+        overall,
+        comment: input.comment.clone(),
+        submitted_at: String::new(),
+    };
+    let stored = robot.db().insert_survey(&row).await?;
+    robot
+        .db()
+        .log_event(
+            Some(transfer_id),
+            "survey",
+            "submitted",
+            &survey_json(&stored),
+            Some(nurse_id),
+            None,
+        )
+        .await?;
+    Ok(stored)
+}
+
+/// Counts per stage and level over the filter (the paper's Figure 16), with the share of good and
+/// comfortable answers.
+pub async fn comfort_report(robot: &Robot, filter: &TransferFilter) -> Result<Value, RobotError> {
+    let surveys = robot.db().surveys(filter).await?;
+    let stages: Vec<Value> = SURVEY_FIELDS
+        .iter()
+        .map(|field| {
+            let levels: Vec<&str> = surveys
+                .iter()
+                .map(|s| match *field {
+                    "starting" => s.starting.as_str(),
+                    "lifting" => s.lifting.as_str(),
+                    "steady" => s.steady.as_str(),
+                    "lowering" => s.lowering.as_str(),
+                    _ => s.overall.as_str(),
+                })
+                .collect();
+            let count = |l: &str| levels.iter().filter(|x| **x == l).count() as u64;
+            let good = count("good") + count("comfortable");
+            json!({
+                "stage": field,
+                "uncomfortable": count("uncomfortable"),
+                "acceptable": count("acceptable"),
+                "good": count("good"),
+                "comfortable": count("comfortable"),
+                "good_or_comfortable_share": if levels.is_empty() { 0.0 } else { good as f64 / levels.len() as f64 },
+            })
+        })
+        .collect();
+    Ok(json!({"surveys": surveys.len(), "stages": stages}))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ward_codes_refuse_names_and_odd_characters() {
+        assert_eq!(ward_code(" W3-12 ").unwrap(), "W3-12");
+        assert!(ward_code("Jane Doe").is_err());
+        assert!(ward_code("").is_err());
+        assert!(ward_code(&"x".repeat(33)).is_err());
+    }
+
+    #[test]
+    fn paging_and_filters_name_the_field() {
+        assert_eq!(page(None, None).unwrap(), (PAGE_DEFAULT, 0));
+        assert!(
+            page(Some(0), None)
+                .unwrap_err()
+                .to_string()
+                .contains("limit")
+        );
+        assert!(
+            page(Some(10), Some(-1))
+                .unwrap_err()
+                .to_string()
+                .contains("offset")
+        );
+        assert!(
+            outcome(Some("exploded"))
+                .unwrap_err()
+                .to_string()
+                .contains("outcome")
+        );
+        assert!(
+            time_bound("since", Some("yesterday"))
+                .unwrap_err()
+                .to_string()
+                .contains("since")
+        );
+        assert_eq!(
+            time_bound("since", Some("2026-12-01")).unwrap().as_deref(),
+            Some("2026-12-01")
+        );
+    }
+}

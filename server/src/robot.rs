@@ -1,0 +1,1030 @@
+//! The application core both interfaces hold an `Arc` to: it runs the control loop on its own OS
+//! thread, keeps the lease, turns API calls into loop commands (and audits them with who gave
+//! them), records safety events as they happen and telemetry in batches, and restores a safe
+//! state after an unclean shutdown.
+
+use crate::auth::{Role, User};
+use crate::db::{Db, DbError, TelemetryRow, TransferFilter};
+use crate::realtime::{ScaledClock, SpeedSetting};
+use robot_core::control::{
+    Command, CommandEnvelope, CommandError, Engine, EngineConfig, Event, LoopCounters, Phase,
+    PressureFrame, Runner, Snapshot, SnapshotCell, TelemetrySample, loop_channels,
+};
+use robot_core::hardware::sim::{InjectedFault, Scenario, SimHandle};
+use robot_core::mechanism::{LEGS, Mechanism};
+use robot_core::plan::{
+    AXES, Axes, CHASSIS, LIFT, PITCH, Patient, PlanError, Planner, SLEW, SLIDE, Stage, Surface,
+    TransferRequest, X, YAW, Z,
+};
+use robot_core::tactile::{ComfortAccumulator, SurveyStage};
+use robot_core::{MechanismParams, RobotParams};
+use serde_json::json;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, sync_channel};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+use tokio::sync::broadcast;
+
+/// How long an API call waits for the loop to answer a command (ours: a tick is at most 10 ms at
+/// the slowest speed factor).
+const COMMAND_TIMEOUT: Duration = Duration::from_secs(2);
+/// Stored telemetry rate, Hz (issue: 50 Hz for rods and forces).
+pub const TELEMETRY_STORE_HZ: f64 = 50.0;
+/// Stored pressure-map rate, Hz (issue: 10 Hz).
+pub const PRESSURE_STORE_HZ: f64 = 10.0;
+/// Telemetry is written in batches this long in robot time (so a crash loses at most this), s.
+pub const TELEMETRY_BATCH_S: f64 = 0.2;
+/// Capacity of the live broadcast to streams (a slow stream skips, it never slows the loop).
+const BROADCAST_CAPACITY: usize = 4096;
+/// Phases in which a person may be in the sling.
+const CARRYING: [Phase; 10] = [
+    Phase::Lift,
+    Phase::SteadyTransport,
+    Phase::Lower,
+    Phase::Paused,
+    Phase::Aborting,
+    Phase::AbortHold,
+    Phase::Held,
+    Phase::EmergencyStopped,
+    Phase::Recovering,
+    Phase::RecoveryRequired,
+];
+
+/// Why the robot did not do what was asked.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum RobotError {
+    /// The state machine refused the command.
+    #[error("{0}")]
+    Refused(CommandError),
+    /// A motion command came without the current lease.
+    #[error("{0}")]
+    NoLease(String),
+    /// Bad input: the field and its limit.
+    #[error("{field}: {message}")]
+    Invalid {
+        /// The field.
+        field: String,
+        /// What is wrong, with the limit.
+        message: String,
+    },
+    /// The planner refused the transfer.
+    #[error("{0}")]
+    Infeasible(String),
+    /// A record that does not exist.
+    #[error("{what} {id} does not exist")]
+    NotFound {
+        /// What.
+        what: &'static str,
+        /// Its id.
+        id: i64,
+    },
+    /// A record that exists already.
+    #[error("{0}")]
+    Conflict(String),
+    /// Simulation commands on real hardware.
+    #[error("the robot is not simulated: simulation commands are refused")]
+    NotSimulated,
+    /// The loop did not take or answer the command.
+    #[error("the control loop is busy; try again")]
+    Busy,
+    /// Something inside failed; details are logged, not returned.
+    #[error("internal error")]
+    Internal(String),
+}
+
+impl From<DbError> for RobotError {
+    fn from(e: DbError) -> Self {
+        match e {
+            DbError::NotFound { what, id } => Self::NotFound { what, id },
+            DbError::Conflict(m) => Self::Conflict(m),
+            other => Self::Internal(other.to_string()),
+        }
+    }
+}
+
+impl From<PlanError> for RobotError {
+    fn from(e: PlanError) -> Self {
+        match e {
+            PlanError::InvalidInput {
+                field,
+                value,
+                limit,
+            } => Self::Invalid {
+                field,
+                message: format!("{value} is out of range: {limit}"),
+            },
+            other => Self::Infeasible(other.to_string()),
+        }
+    }
+}
+
+/// The control lease.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LeaseInfo {
+    /// The lease id the holder sends with every motion command.
+    pub lease_id: String,
+    /// Who holds it.
+    pub holder: String,
+    /// Their user id.
+    pub user_id: i64,
+    /// For how long, s.
+    pub held_for_s: f64,
+}
+
+#[derive(Debug, Clone)]
+struct LeaseState {
+    id: String,
+    holder: String,
+    user_id: i64,
+    since: Instant,
+}
+
+/// What the server was built with.
+#[derive(Debug, Clone)]
+pub struct RobotConfig {
+    /// The mechanism file.
+    pub mechanism: MechanismParams,
+    /// The robot file.
+    pub robot: RobotParams,
+    /// Noise seed of the simulated backend.
+    pub seed: u64,
+}
+
+/// Shared by the loop's helper threads.
+struct Inner {
+    db: Db,
+    planner: Planner,
+    mechanism: Mechanism,
+    robot: RobotParams,
+    snapshot: Arc<SnapshotCell>,
+    counters: Arc<LoopCounters>,
+    commands: std::sync::mpsc::SyncSender<CommandEnvelope>,
+    sim: Option<SimHandle>,
+    speed: Arc<SpeedSetting>,
+    lease: Mutex<Option<LeaseState>>,
+    transfer: Mutex<Option<i64>>,
+    telemetry: broadcast::Sender<TelemetrySample>,
+    pressure: broadcast::Sender<PressureFrame>,
+    stop: Arc<AtomicBool>,
+    rt: tokio::runtime::Handle,
+    /// When the lease holder last showed up, in wall time.
+    last_heartbeat: Mutex<Instant>,
+}
+
+/// The application core.
+#[derive(Clone)]
+pub struct Robot {
+    inner: Arc<Inner>,
+    threads: Arc<Mutex<Vec<JoinHandle<()>>>>,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl Robot {
+    /// Starts the robot: hardware up, the control loop on its own thread, the recorders; marks
+    /// transfers an unclean shutdown left in motion as interrupted, and starts recovery-required
+    /// when a person may still be in the sling.
+    pub async fn start(config: RobotConfig, db: Db) -> anyhow::Result<Self> {
+        let robot = config.robot.clone();
+        let planner = Planner::new(config.mechanism.clone(), robot.clone());
+        let mechanism = Mechanism::new(config.mechanism.clone());
+        let rate = robot.control.rate_hz;
+        let start = planner.parked();
+        let (hardware, sim) = robot_core::hardware::build(&config.mechanism, &robot, config.seed);
+        let engine = Engine::new(
+            config.mechanism.clone(),
+            robot.clone(),
+            EngineConfig {
+                rate_hz: rate,
+                heartbeat_required: true,
+            },
+            start,
+        );
+        let (ends, handle) = loop_channels(&robot.control);
+        let mut runner = Runner::new(
+            engine,
+            hardware,
+            ends,
+            &handle,
+            rate,
+            (robot.tactile.rows, robot.tactile.cols),
+        )
+        .map_err(|e| anyhow::anyhow!("hardware did not come up: {e}"))?;
+        let (telemetry, _) = broadcast::channel(BROADCAST_CAPACITY);
+        let (pressure, _) = broadcast::channel(BROADCAST_CAPACITY);
+        let speed = Arc::new(SpeedSetting::new(1.0));
+        let inner = Arc::new(Inner {
+            db,
+            planner,
+            mechanism,
+            snapshot: handle.snapshot.clone(),
+            counters: handle.counters.clone(),
+            commands: handle.commands.clone(),
+            sim,
+            speed: speed.clone(),
+            lease: Mutex::new(None),
+            transfer: Mutex::new(None),
+            telemetry,
+            pressure,
+            stop: Arc::new(AtomicBool::new(false)),
+            rt: tokio::runtime::Handle::current(),
+            last_heartbeat: Mutex::new(Instant::now()),
+            robot,
+        });
+        let recovery = inner.restore_after_crash().await?;
+
+        let mut threads = Vec::new();
+        let stop = inner.stop.clone();
+        let spin_us = inner.robot.control.spin_us;
+        threads.push(
+            std::thread::Builder::new()
+                .name("control-loop".into())
+                .spawn(move || {
+                    let mut clock = ScaledClock::new(spin_us, speed);
+                    runner.run(&mut clock, &stop);
+                    // Brakes on, devices down: the loop is the last to touch the hardware.
+                    if let Err(e) = runner.shut_down() {
+                        tracing::error!(error = %e, "hardware shutdown");
+                    }
+                })?,
+        );
+        let robot_core::control::LoopHandle {
+            telemetry: telemetry_rx,
+            pressure: pressure_rx,
+            events: events_rx,
+            ..
+        } = handle;
+        let i = inner.clone();
+        threads.push(
+            std::thread::Builder::new()
+                .name("events".into())
+                .spawn(move || i.record_events(events_rx))?,
+        );
+        let i = inner.clone();
+        threads.push(
+            std::thread::Builder::new()
+                .name("telemetry".into())
+                .spawn(move || i.record_telemetry(telemetry_rx))?,
+        );
+        let i = inner.clone();
+        threads.push(
+            std::thread::Builder::new()
+                .name("pressure".into())
+                .spawn(move || i.record_pressure(pressure_rx))?,
+        );
+        let me = Self {
+            inner,
+            threads: Arc::new(Mutex::new(threads)),
+        };
+        tokio::spawn(me.clone().watch_heartbeat());
+        if let Some(transfer_id) = recovery {
+            *lock(&me.inner.transfer) = Some(transfer_id);
+            me.send(Command::MarkRecoveryRequired).await?;
+        }
+        Ok(me)
+    }
+
+    /// The database.
+    pub fn db(&self) -> &Db {
+        &self.inner.db
+    }
+    /// The robot file.
+    pub fn params(&self) -> &RobotParams {
+        &self.inner.robot
+    }
+    /// The planner.
+    pub fn planner(&self) -> &Planner {
+        &self.inner.planner
+    }
+    /// The loop's counters.
+    pub fn counters(&self) -> &LoopCounters {
+        &self.inner.counters
+    }
+    /// The latest state.
+    pub fn snapshot(&self) -> Snapshot {
+        self.inner.snapshot.read()
+    }
+    /// The transfer in progress.
+    pub fn current_transfer(&self) -> Option<i64> {
+        *lock(&self.inner.transfer)
+    }
+    /// Live telemetry.
+    pub fn subscribe_telemetry(&self) -> broadcast::Receiver<TelemetrySample> {
+        self.inner.telemetry.subscribe()
+    }
+    /// Live pressure frames.
+    pub fn subscribe_pressure(&self) -> broadcast::Receiver<PressureFrame> {
+        self.inner.pressure.subscribe()
+    }
+    /// Whether the backend is simulated.
+    pub fn simulated(&self) -> bool {
+        self.inner.sim.is_some()
+    }
+    /// The simulated time factor (0 = as fast as possible).
+    pub fn speed_factor(&self) -> f64 {
+        self.inner.speed.get()
+    }
+
+    /// Sends a command and waits for the loop's answer.
+    async fn send(&self, command: Command) -> Result<Phase, RobotError> {
+        let (tx, rx) = sync_channel(1);
+        self.inner
+            .commands
+            .try_send(CommandEnvelope {
+                command,
+                reply: Some(tx),
+            })
+            .map_err(|_| RobotError::Busy)?;
+        let reply = tokio::task::spawn_blocking(move || rx.recv_timeout(COMMAND_TIMEOUT))
+            .await
+            .map_err(|e| RobotError::Internal(e.to_string()))?
+            .map_err(|_| RobotError::Busy)?;
+        reply.map_err(RobotError::Refused)
+    }
+
+    /// Sends a command on a user's behalf and audits it, accepted or refused.
+    pub async fn command(&self, user: &User, command: Command) -> Result<Phase, RobotError> {
+        let name = command.name();
+        let result = self.send(command).await;
+        let detail = match &result {
+            Ok(p) => json!({"accepted": true, "phase": p.name()}),
+            Err(e) => json!({"accepted": false, "reason": e.to_string()}),
+        };
+        let t = self.snapshot().t_s;
+        if let Err(e) = self
+            .inner
+            .db
+            .log_event(
+                self.current_transfer(),
+                "command",
+                name,
+                &detail,
+                Some(user.id),
+                Some(t),
+            )
+            .await
+        {
+            tracing::error!(error = %e, "audit log");
+        }
+        result
+    }
+
+    // --- the lease -----------------------------------------------------------------------------
+
+    fn note_heartbeat(&self) {
+        *lock(&self.inner.last_heartbeat) = Instant::now();
+    }
+
+    /// The dead-man watchdog in wall time: while anything moves, the lease holder must show up
+    /// every `control.heartbeat_timeout_ms` or the robot pauses. (The loop checks the same in
+    /// robot time, which is wall time only at speed 1; this one holds at any simulation speed.)
+    async fn watch_heartbeat(self) {
+        let timeout =
+            Duration::from_secs_f64(self.inner.robot.control.heartbeat_timeout_ms / 1000.0);
+        let mut tick = tokio::time::interval(Duration::from_millis(20));
+        loop {
+            tick.tick().await;
+            if self.inner.stop.load(Ordering::Relaxed) {
+                return;
+            }
+            let phase = self.snapshot().phase();
+            let moving = phase.is_motion() && phase != Phase::Paused;
+            let lapsed =
+                lock(&self.inner.last_heartbeat).elapsed() > timeout || self.lease().is_none();
+            if moving && lapsed {
+                if let Ok(p) = self.send(Command::Pause).await {
+                    let detail =
+                        json!({"phase": p.name(), "lease_holder": self.lease().map(|l| l.holder)});
+                    if let Err(e) = self
+                        .inner
+                        .db
+                        .log_event(
+                            self.current_transfer(),
+                            "heartbeat",
+                            "lapse",
+                            &detail,
+                            None,
+                            Some(self.snapshot().t_s),
+                        )
+                        .await
+                    {
+                        tracing::error!(error = %e, "logging a heartbeat lapse");
+                    }
+                }
+            }
+        }
+    }
+
+    /// The current lease.
+    pub fn lease(&self) -> Option<LeaseInfo> {
+        lock(&self.inner.lease).as_ref().map(|l| LeaseInfo {
+            lease_id: l.id.clone(),
+            holder: l.holder.clone(),
+            user_id: l.user_id,
+            held_for_s: l.since.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Takes the lease; take-over needs a reason and is audited.
+    pub async fn acquire_lease(
+        &self,
+        user: &User,
+        holder: &str,
+        take_over: bool,
+        reason: &str,
+    ) -> Result<LeaseInfo, RobotError> {
+        user.require(&[Role::Nurse, Role::Engineer, Role::Admin])
+            .map_err(|e| RobotError::NoLease(e.to_string()))?;
+        let holder = if holder.trim().is_empty() {
+            user.name.clone()
+        } else {
+            holder.trim().to_string()
+        };
+        let previous = {
+            let mut lease = lock(&self.inner.lease);
+            if let Some(current) = lease.as_ref() {
+                if current.user_id != user.id && !take_over {
+                    return Err(RobotError::NoLease(format!(
+                        "the lease is held by {} for {:.0} s; take it over with a reason",
+                        current.holder,
+                        current.since.elapsed().as_secs_f64()
+                    )));
+                }
+                if current.user_id != user.id && reason.trim().is_empty() {
+                    return Err(RobotError::Invalid {
+                        field: "reason".into(),
+                        message: "a take-over needs a reason".into(),
+                    });
+                }
+            }
+            let id = crate::auth::new_token().map_err(|e| RobotError::Internal(e.to_string()))?;
+            let previous = lease.replace(LeaseState {
+                id: id.replacen(crate::auth::TOKEN_PREFIX, "lease_", 1),
+                holder: holder.clone(),
+                user_id: user.id,
+                since: Instant::now(),
+            });
+            previous
+        };
+        let detail = json!({"holder": holder, "take_over": previous.as_ref().is_some_and(|p| p.user_id != user.id), "from": previous.map(|p| p.holder), "reason": reason});
+        self.inner
+            .db
+            .log_event(
+                self.current_transfer(),
+                "lease",
+                "acquire",
+                &detail,
+                Some(user.id),
+                Some(self.snapshot().t_s),
+            )
+            .await?;
+        // The new holder's heartbeat starts now.
+        self.note_heartbeat();
+        let _ = self.send(Command::Heartbeat).await;
+        self.lease()
+            .ok_or_else(|| RobotError::Internal("the lease vanished".into()))
+    }
+
+    /// Checks that a lease id is the current lease.
+    pub fn check_lease(&self, lease_id: &str) -> Result<(), RobotError> {
+        match lock(&self.inner.lease).as_ref() {
+            Some(l) if l.id == lease_id && !lease_id.is_empty() => Ok(()),
+            Some(l) => Err(RobotError::NoLease(format!(
+                "this command needs the control lease, held by {}",
+                l.holder
+            ))),
+            None => Err(RobotError::NoLease(
+                "this command needs the control lease; acquire it first".into(),
+            )),
+        }
+    }
+
+    /// Gives the lease back.
+    pub async fn release_lease(&self, user: &User, lease_id: &str) -> Result<(), RobotError> {
+        self.check_lease(lease_id)?;
+        lock(&self.inner.lease).take();
+        self.inner
+            .db
+            .log_event(
+                self.current_transfer(),
+                "lease",
+                "release",
+                &json!({}),
+                Some(user.id),
+                Some(self.snapshot().t_s),
+            )
+            .await?;
+        Ok(())
+    }
+
+    /// The lease holder is there.
+    pub async fn heartbeat(&self, lease_id: &str) -> Result<(), RobotError> {
+        self.check_lease(lease_id)?;
+        self.note_heartbeat();
+        self.inner
+            .commands
+            .try_send(CommandEnvelope::fire(Command::Heartbeat))
+            .map_err(|_| RobotError::Busy)
+    }
+
+    /// A motion command with the lease.
+    pub async fn leased(
+        &self,
+        user: &User,
+        lease_id: &str,
+        command: Command,
+    ) -> Result<Phase, RobotError> {
+        self.check_lease(lease_id)?;
+        self.note_heartbeat();
+        self.command(user, command).await
+    }
+
+    // --- transfers ---------------------------------------------------------------------------
+
+    /// Where the robot is: the measured axes with the spreader's pose from its rods.
+    fn measured_axes(&self) -> Axes {
+        let s = self.snapshot();
+        let mut a: Axes = [0.0; AXES];
+        a[CHASSIS] = s.axes[0];
+        a[SLEW] = s.axes[1];
+        a[SLIDE] = s.axes[2];
+        a[LIFT] = s.axes[3];
+        let home = self.inner.mechanism.home();
+        let pose = self
+            .inner
+            .mechanism
+            .forward_kinematics(&s.rod_lengths_m, &home)
+            .map(|f| f.pose)
+            .unwrap_or(home);
+        a[X] = pose.x_m();
+        a[Z] = pose.z_m();
+        a[PITCH] = pose.pitch_rad();
+        a[YAW] = pose.yaw_rad();
+        a
+    }
+
+    /// Plans a transfer for a stored patient without moving.
+    pub async fn plan(
+        &self,
+        patient: Patient,
+        from: Surface,
+        to: Surface,
+        distance_m: Option<f64>,
+    ) -> Result<robot_core::plan::Plan, RobotError> {
+        let request = TransferRequest::new(patient, from, to, distance_m, &self.inner.robot)?;
+        let start = self.measured_axes();
+        let planner = self.inner.planner.clone();
+        tokio::task::spawn_blocking(move || planner.plan(&request, &start))
+            .await
+            .map_err(|e| RobotError::Internal(e.to_string()))?
+            .map_err(RobotError::from)
+    }
+
+    /// A stored patient as the planner's patient (refused if outside the robot's range).
+    pub async fn patient(&self, patient_id: i64) -> Result<Patient, RobotError> {
+        let p = self.inner.db.patient(patient_id).await?;
+        Ok(Patient::new(p.height_mm, p.weight_kg, &self.inner.robot)?)
+    }
+
+    /// Plans and starts a transfer.
+    pub async fn start_transfer(
+        &self,
+        user: &User,
+        lease_id: &str,
+        patient_id: i64,
+        from: Surface,
+        to: Surface,
+        distance_m: Option<f64>,
+    ) -> Result<(i64, Phase, f64), RobotError> {
+        self.check_lease(lease_id)?;
+        if !self.snapshot().phase().can_start() {
+            return Err(RobotError::Refused(CommandError {
+                command: "start",
+                phase: self.snapshot().phase().name(),
+                reason: "a transfer is already under way or the robot is held".into(),
+            }));
+        }
+        self.note_heartbeat();
+        let patient = self.patient(patient_id).await?;
+        let plan = self.plan(patient, from, to, distance_m).await?;
+        if let Some(sim) = &self.inner.sim {
+            sim.set_scenario(Scenario::from_plan(&self.inner.planner, &plan));
+        }
+        let duration = plan.duration_s();
+        let r = &plan.request;
+        let id = self
+            .inner
+            .db
+            .create_transfer(
+                patient_id,
+                (r.source.kind().name(), r.source.seat_height_m() * 1000.0),
+                (
+                    r.destination.kind().name(),
+                    r.destination.seat_height_m() * 1000.0,
+                ),
+                r.distance_m,
+                duration,
+                Some(user.id),
+            )
+            .await?;
+        *lock(&self.inner.transfer) = Some(id);
+        self.inner
+            .db
+            .log_event(
+                Some(id),
+                "transfer",
+                "created",
+                &json!({"patient_id": patient_id, "planned_duration_s": duration}),
+                Some(user.id),
+                Some(self.snapshot().t_s),
+            )
+            .await?;
+        match self.command(user, Command::Start(Box::new(plan))).await {
+            Ok(phase) => Ok((id, phase, duration)),
+            Err(e) => {
+                self.inner.db.set_outcome(id, "refused").await?;
+                *lock(&self.inner.transfer) = None;
+                Err(e)
+            }
+        }
+    }
+
+    /// A planned lowering from where the robot is onto a surface within reach: after an abort in
+    /// transport (`recovery` false) or as a recovery (true, at the recovery speed).
+    pub async fn lower_onto(
+        &self,
+        user: &User,
+        lease_id: &str,
+        surface: Surface,
+        recovery: bool,
+    ) -> Result<Phase, RobotError> {
+        self.check_lease(lease_id)?;
+        let transfer = self.current_transfer().ok_or(RobotError::Invalid {
+            field: "transfer".into(),
+            message: "no transfer is in progress".into(),
+        })?;
+        let patient_id = self.inner.db.transfer(transfer).await?.patient_id;
+        let patient = self.patient(patient_id).await?;
+        let from = self.measured_axes();
+        let p = &self.inner.robot.planner;
+        let fraction = if recovery {
+            p.recovery_speed_fraction
+        } else {
+            p.speed_fraction
+        };
+        let planner = self.inner.planner.clone();
+        let motion = tokio::task::spawn_blocking(move || {
+            planner.lowering(&from, &surface, &patient, Stage::Lower, fraction)
+        })
+        .await
+        .map_err(|e| RobotError::Internal(e.to_string()))??;
+        if let (Some(sim), Some(end)) = (&self.inner.sim, motion.end()) {
+            sim.add_surface(&surface, self.inner.planner.sling_position_m(&end));
+        }
+        let command = if recovery {
+            Command::Recover(Box::new(motion))
+        } else {
+            Command::LowerOnto(Box::new(motion))
+        };
+        self.note_heartbeat();
+        self.command(user, command).await
+    }
+
+    // --- simulation --------------------------------------------------------------------------
+
+    fn sim(&self) -> Result<&SimHandle, RobotError> {
+        self.inner.sim.as_ref().ok_or(RobotError::NotSimulated)
+    }
+
+    /// Sets the simulated time factor (0 = as fast as possible).
+    pub async fn set_speed(&self, user: &User, factor: f64) -> Result<f64, RobotError> {
+        self.sim()?;
+        if !(factor == 0.0 || (0.1..=1000.0).contains(&factor)) {
+            return Err(RobotError::Invalid {
+                field: "factor".into(),
+                message: format!("{factor} is out of range: 0.1–1000, or as fast as possible"),
+            });
+        }
+        self.inner.speed.set(factor);
+        // Robot time is wall time only at speed 1; elsewhere the wall-time watchdog alone keeps
+        // the dead-man.
+        let _ = self.send(Command::RequireHeartbeat(factor == 1.0)).await;
+        self.note_heartbeat();
+        self.inner
+            .db
+            .log_event(
+                self.current_transfer(),
+                "simulation",
+                "set_speed",
+                &json!({"factor": factor}),
+                Some(user.id),
+                Some(self.snapshot().t_s),
+            )
+            .await?;
+        Ok(factor)
+    }
+
+    /// Injects a fault `T` seconds of robot time from now.
+    pub async fn inject_fault(&self, user: &User, spec: &str) -> Result<f64, RobotError> {
+        let sim = self.sim()?;
+        let mut fault = InjectedFault::parse(spec).map_err(|m| RobotError::Invalid {
+            field: "spec".into(),
+            message: m,
+        })?;
+        fault.at_s += self.snapshot().t_s;
+        sim.inject(fault);
+        self.inner
+            .db
+            .log_event(
+                self.current_transfer(),
+                "simulation",
+                "inject_fault",
+                &json!({"spec": spec, "at_s": fault.at_s}),
+                Some(user.id),
+                Some(self.snapshot().t_s),
+            )
+            .await?;
+        Ok(fault.at_s)
+    }
+
+    /// Clears every injected fault.
+    pub async fn clear_faults(&self, user: &User) -> Result<(), RobotError> {
+        self.sim()?.clear_faults();
+        self.inner
+            .db
+            .log_event(
+                self.current_transfer(),
+                "simulation",
+                "clear_faults",
+                &json!({}),
+                Some(user.id),
+                Some(self.snapshot().t_s),
+            )
+            .await?;
+        Ok(())
+    }
+
+    // --- shutdown ------------------------------------------------------------------------------
+
+    /// Stops taking commands, brings the robot to a braked hold, stops the loop and flushes the
+    /// recorders. A transfer under way is left `held` (and shows as interrupted on the next start
+    /// if it is never finished).
+    pub async fn shut_down(&self) {
+        if self.snapshot().phase().is_motion() {
+            // A pause ramps the motion down along its path and brakes when stopped.
+            let _ = self.send(Command::Pause).await;
+            let until = Instant::now() + Duration::from_secs(3);
+            while Instant::now() < until && !self.at_rest().await {}
+        }
+        self.inner.stop.store(true, Ordering::Relaxed);
+        let threads: Vec<JoinHandle<()>> = lock(&self.threads).drain(..).collect();
+        let _ = tokio::task::spawn_blocking(move || {
+            for t in threads {
+                let _ = t.join();
+            }
+        })
+        .await;
+    }
+
+    /// Whether nothing moved over a short wait.
+    async fn at_rest(&self) -> bool {
+        let a = self.snapshot();
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let b = self.snapshot();
+        (0..LEGS).all(|i| (a.rod_lengths_m[i] - b.rod_lengths_m[i]).abs() < 1e-5)
+            && (0..4).all(|i| (a.axes[i] - b.axes[i]).abs() < 1e-4)
+    }
+
+    /// Transfers matching a filter (for the records APIs).
+    pub async fn transfers(
+        &self,
+        f: &TransferFilter,
+        limit: i64,
+        offset: i64,
+    ) -> Result<(Vec<crate::db::TransferRow>, i64), RobotError> {
+        Ok(self.inner.db.list_transfers(f, limit, offset).await?)
+    }
+}
+
+impl Inner {
+    fn transfer(&self) -> Option<i64> {
+        *lock(&self.transfer)
+    }
+
+    /// Marks transfers left in motion as interrupted; returns the one whose person may still be
+    /// in the sling.
+    async fn restore_after_crash(&self) -> Result<Option<i64>, DbError> {
+        let mut recovery = None;
+        for t in self.db.unfinished_transfers().await? {
+            let events = self.db.events(t.id).await?;
+            let last_phase = events
+                .iter()
+                .rev()
+                .find(|e| e.kind == "phase")
+                .and_then(|e| Phase::ALL.into_iter().find(|p| p.name() == e.name));
+            let carrying = last_phase.is_some_and(|p| CARRYING.contains(&p));
+            self.db.set_outcome(t.id, "interrupted").await?;
+            self.db
+                .log_event(Some(t.id), "transfer", "interrupted", &json!({"last_phase": last_phase.map(|p| p.name()), "person_may_be_in_sling": carrying}), None, None)
+                .await?;
+            if carrying {
+                recovery = Some(t.id);
+            }
+        }
+        Ok(recovery)
+    }
+
+    fn record_events(self: Arc<Self>, rx: Receiver<Event>) {
+        for event in rx {
+            let transfer = self.transfer();
+            let result = self.rt.block_on(async {
+                match &event {
+                    Event::PhaseChanged { from, to, t_s } => {
+                        self.db
+                            .log_event(
+                                transfer,
+                                "phase",
+                                to.name(),
+                                &json!({"from": from.name()}),
+                                None,
+                                Some(*t_s),
+                            )
+                            .await?;
+                        if let Some(id) = transfer {
+                            let outcome = match to {
+                                Phase::Completed => Some("completed"),
+                                Phase::Aborted => Some("aborted"),
+                                Phase::Recovered => Some("recovered"),
+                                Phase::Held | Phase::EmergencyStopped => Some("held"),
+                                p if p.is_motion()
+                                    || *p == Phase::AwaitingSling
+                                    || *p == Phase::AbortHold =>
+                                {
+                                    Some("in_progress")
+                                }
+                                _ => None,
+                            };
+                            if let Some(o) = outcome {
+                                self.db.set_outcome(id, o).await?;
+                            }
+                            if matches!(to, Phase::Completed | Phase::Aborted | Phase::Recovered) {
+                                *lock(&self.transfer) = None;
+                            }
+                        }
+                        Ok(())
+                    }
+                    Event::Fault(f) => {
+                        self.db
+                            .log_event(
+                                transfer,
+                                "fault",
+                                f.code.code(),
+                                &json!({"rod": f.rod, "tick": f.tick, "advice": f.code.advice()}),
+                                None,
+                                Some(f.t_s),
+                            )
+                            .await
+                    }
+                    Event::StageEnded(s) => match transfer {
+                        Some(id) => self.db.store_stage_summary(id, s).await,
+                        None => Ok(()),
+                    },
+                    // Commands are audited where they are given, with who gave them.
+                    Event::Command { .. } => Ok(()),
+                }
+            });
+            if let Err(e) = result {
+                tracing::error!(error = %e, "recording a safety event");
+            }
+        }
+    }
+
+    fn record_telemetry(self: Arc<Self>, rx: Receiver<TelemetrySample>) {
+        let every_s = 1.0 / TELEMETRY_STORE_HZ;
+        let mut next_store_s = 0.0;
+        let mut batch: Vec<TelemetryRow> = Vec::with_capacity(64);
+        let mut batch_transfer: Option<i64> = None;
+        let mut batch_start_s = 0.0;
+        let flush = |this: &Self, transfer: Option<i64>, batch: &mut Vec<TelemetryRow>| {
+            if let (Some(id), false) = (transfer, batch.is_empty()) {
+                if let Err(e) = this.rt.block_on(this.db.insert_telemetry(id, batch)) {
+                    tracing::error!(error = %e, "storing telemetry");
+                }
+            }
+            batch.clear();
+        };
+        for s in rx {
+            // Streams may lag and skip; the loop never waits for them.
+            let _ = self.telemetry.send(s);
+            let transfer = self.transfer();
+            if transfer != batch_transfer {
+                flush(&self, batch_transfer, &mut batch);
+                batch_transfer = transfer;
+                batch_start_s = s.t_s;
+            }
+            if transfer.is_none() || s.t_s + 1e-9 < next_store_s {
+                continue;
+            }
+            next_store_s = s.t_s + every_s;
+            batch.push(TelemetryRow {
+                tick: s.tick as i64,
+                robot_time_s: s.t_s,
+                phase: s.phase.name().to_string(),
+                stage: s.stage.map(|x| x.name().to_string()),
+                rod_lengths_m: s.rod_lengths_m,
+                rod_forces_n: s.rod_forces_n,
+                axes: [s.axes[0], s.axes[1].to_degrees(), s.axes[2], s.axes[3]],
+                body_angle_deg: s.body_angle_deg,
+                pressure_peak_kpa: s.pressure_peak_kpa,
+                pressure_mean_kpa: s.pressure_mean_kpa,
+            });
+            if s.t_s - batch_start_s >= TELEMETRY_BATCH_S {
+                flush(&self, batch_transfer, &mut batch);
+                batch_start_s = s.t_s;
+            }
+        }
+        flush(&self, batch_transfer, &mut batch);
+    }
+
+    fn record_pressure(self: Arc<Self>, rx: Receiver<PressureFrame>) {
+        let every_s = 1.0 / PRESSURE_STORE_HZ;
+        let mut next_store_s = 0.0;
+        let mut comfort = ComfortAccumulator::new(&self.robot.comfort);
+        let mut stage: Option<SurveyStage> = None;
+        let mut current: Option<i64> = None;
+        let mut batch: Vec<(i64, f64, Option<String>, usize, usize, Vec<u8>)> = Vec::new();
+        let store_stats = |this: &Self,
+                           id: Option<i64>,
+                           comfort: &ComfortAccumulator,
+                           stage: Option<SurveyStage>| {
+            if let (Some(id), Some(st)) = (id, stage) {
+                if let Some(stats) = comfort.stats(st) {
+                    if let Err(e) =
+                        this.rt
+                            .block_on(this.db.store_pressure_summary(id, st.name(), &stats))
+                    {
+                        tracing::error!(error = %e, "storing a pressure summary");
+                    }
+                }
+            }
+        };
+        let flush =
+            |this: &Self,
+             id: Option<i64>,
+             batch: &mut Vec<(i64, f64, Option<String>, usize, usize, Vec<u8>)>| {
+                if let (Some(id), false) = (id, batch.is_empty()) {
+                    if let Err(e) = this.rt.block_on(this.db.insert_pressure_maps(id, batch)) {
+                        tracing::error!(error = %e, "storing pressure maps");
+                    }
+                }
+                batch.clear();
+            };
+        for f in rx {
+            let _ = self.pressure.send(f);
+            let transfer = self.transfer();
+            if transfer != current {
+                store_stats(&self, current, &comfort, stage);
+                flush(&self, current, &mut batch);
+                comfort = ComfortAccumulator::new(&self.robot.comfort);
+                current = transfer;
+                stage = None;
+            }
+            if f.survey != stage {
+                store_stats(&self, current, &comfort, stage);
+                stage = f.survey.or(stage);
+            }
+            if let Some(st) = f.survey {
+                comfort.offer(st, f.t_s, &f.map);
+            }
+            if current.is_none() || f.t_s + 1e-9 < next_store_s {
+                continue;
+            }
+            next_store_s = f.t_s + every_s;
+            let blob: Vec<u8> = f
+                .map
+                .taxels()
+                .iter()
+                .flat_map(|p| {
+                    ((p.max(0.0) * 100.0).round().min(u16::MAX as f32) as u16).to_le_bytes()
+                })
+                .collect();
+            batch.push((
+                f.tick as i64,
+                f.t_s,
+                f.survey.map(|s| s.name().to_string()),
+                f.map.rows,
+                f.map.cols,
+                blob,
+            ));
+            if batch.len() >= 10 {
+                flush(&self, current, &mut batch);
+            }
+        }
+        store_stats(&self, current, &comfort, stage);
+        flush(&self, current, &mut batch);
+    }
+}
