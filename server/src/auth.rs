@@ -175,7 +175,8 @@ impl Auth {
         }) {
             Some(u) => Ok(u),
             None => {
-                if let Some(ip) = peer {
+                // Only a wrong token counts toward the limit: a request with none is not a guess.
+                if let (Some(ip), Some(_)) = (peer, token) {
                     let mut f = self.failures();
                     let entry = f.entry(ip).or_insert((0, Instant::now()));
                     entry.0 += 1;

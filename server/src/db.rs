@@ -193,6 +193,47 @@ pub struct TelemetryRow {
     pub pressure_mean_kpa: f64,
 }
 
+/// One stored pressure map: rows × cols little-endian u16 in units of 0.01 kPa.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PressureMapRow {
+    /// Tick.
+    pub tick: i64,
+    /// Robot time, s.
+    pub robot_time_s: f64,
+    /// Survey stage.
+    pub survey_stage: Option<String>,
+    /// Rows.
+    pub rows: usize,
+    /// Columns.
+    pub cols: usize,
+    /// The taxels.
+    pub centi_kpa: Vec<u8>,
+}
+
+impl PressureMapRow {
+    /// A map in its stored form.
+    pub fn from_map(
+        tick: i64,
+        robot_time_s: f64,
+        survey_stage: Option<String>,
+        map: &robot_core::tactile::PressureMap,
+    ) -> Self {
+        let centi_kpa = map
+            .taxels()
+            .iter()
+            .flat_map(|p| ((p.max(0.0) * 100.0).round().min(u16::MAX as f32) as u16).to_le_bytes())
+            .collect();
+        Self {
+            tick,
+            robot_time_s,
+            survey_stage,
+            rows: map.rows,
+            cols: map.cols,
+            centi_kpa,
+        }
+    }
+}
+
 /// Filters for the transfer list.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct TransferFilter {
@@ -792,22 +833,22 @@ impl Db {
             .map_err(DbError::from)
     }
 
-    /// Stores a batch of pressure maps (rows × cols u16 LE, 0.01 kPa) in one transaction.
+    /// Stores a batch of pressure maps in one transaction.
     pub async fn insert_pressure_maps(
         &self,
         transfer_id: i64,
-        maps: &[(i64, f64, Option<String>, usize, usize, Vec<u8>)],
+        maps: &[PressureMapRow],
     ) -> Result<(), DbError> {
         let mut tx = self.pool.begin().await?;
-        for (tick, t, stage, rows, cols, blob) in maps {
+        for m in maps {
             sqlx::query("INSERT INTO pressure_maps (transfer_id, tick, robot_time_s, survey_stage, rows, cols, centi_kpa) VALUES (?, ?, ?, ?, ?, ?, ?)")
                 .bind(transfer_id)
-                .bind(tick)
-                .bind(t)
-                .bind(stage)
-                .bind(*rows as i64)
-                .bind(*cols as i64)
-                .bind(blob)
+                .bind(m.tick)
+                .bind(m.robot_time_s)
+                .bind(&m.survey_stage)
+                .bind(m.rows as i64)
+                .bind(m.cols as i64)
+                .bind(&m.centi_kpa)
                 .execute(&mut *tx)
                 .await?;
         }

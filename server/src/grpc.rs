@@ -1,21 +1,205 @@
-//! The gRPC services (being built).
+//! The gRPC API (package `nursebot.v1`, `proto/nursebot/v1/nursebot.proto`) over the shared
+//! application core: robot control, telemetry, simulation, kinematics and records, with gRPC
+//! health (every service SERVING) and reflection.
+//!
+//! Every call is authenticated from its `authorization` metadata and its peer address, checked
+//! against the one role table ([`grpc_role_matrix`]) and counted in the metrics by method and
+//! status code. Streams end when their client goes away or the server shuts down; a slow client
+//! only ever slows its own stream, never the control loop.
+
+mod control;
+mod convert;
+mod kinematics;
+mod records;
+mod roles;
+mod simulation;
+mod telemetry;
+
+pub use roles::{allowed_roles, grpc_role_matrix};
 
 use crate::app::AppState;
+use crate::auth::User;
+use crate::proto::{
+    kinematics_server::KinematicsServer, records_server::RecordsServer,
+    robot_control_server::RobotControlServer, simulation_server::SimulationServer,
+    telemetry_server::TelemetryServer,
+};
+use std::time::Duration;
+use tokio::sync::{mpsc, watch};
+use tokio_stream::StreamExt as _;
+use tonic::{Request, Response, Status};
 
-/// Serves gRPC on a listener until `shutdown` resolves.
+/// HTTP/2 keep-alive pings, so streams to a vanished client end (ours).
+const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(10);
+/// How long a keep-alive ping may go unanswered (ours).
+const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(20);
+
+/// What every service holds: the application state and the shutdown signal its streams watch.
+#[derive(Clone)]
+struct Ctx {
+    state: AppState,
+    stop: watch::Receiver<bool>,
+}
+
+/// Serves gRPC on a listener until `shutdown` resolves. Open streams are ended first, so a
+/// graceful shutdown never waits on a client that keeps a stream open.
 pub async fn serve(
     state: AppState,
     listener: tokio::net::TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
-    let _ = state;
-    let (_reporter, health) = tonic_health::server::health_reporter();
+    let (stop_tx, stop) = watch::channel(false);
+    let ctx = Ctx { state, stop };
+
+    let (reporter, health) = tonic_health::server::health_reporter();
+    reporter
+        .set_serving::<RobotControlServer<control::RobotControlService>>()
+        .await;
+    reporter
+        .set_serving::<TelemetryServer<telemetry::TelemetryService>>()
+        .await;
+    reporter
+        .set_serving::<SimulationServer<simulation::SimulationService>>()
+        .await;
+    reporter
+        .set_serving::<KinematicsServer<kinematics::KinematicsService>>()
+        .await;
+    reporter
+        .set_serving::<RecordsServer<records::RecordsService>>()
+        .await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+
+    // Commands and heartbeats are small writes that must not wait for Nagle.
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener).map(|conn| {
+        if let Ok(stream) = &conn
+            && let Err(e) = stream.set_nodelay(true)
+        {
+            tracing::warn!(error = %e, "gRPC connection: cannot set TCP_NODELAY");
+        }
+        conn
+    });
+    let shutdown = async move {
+        shutdown.await;
+        let _ = stop_tx.send(true);
+    };
     tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(KEEPALIVE_INTERVAL))
+        .http2_keepalive_timeout(Some(KEEPALIVE_TIMEOUT))
         .add_service(health)
-        .serve_with_incoming_shutdown(
-            tokio_stream::wrappers::TcpListenerStream::new(listener),
-            shutdown,
-        )
+        .add_service(reflection)
+        .add_service(RobotControlServer::new(control::RobotControlService::new(
+            ctx.clone(),
+        )))
+        .add_service(TelemetryServer::new(telemetry::TelemetryService::new(
+            ctx.clone(),
+        )))
+        .add_service(SimulationServer::new(simulation::SimulationService::new(
+            ctx.clone(),
+        )))
+        .add_service(KinematicsServer::new(kinematics::KinematicsService::new(
+            ctx.clone(),
+        )))
+        .add_service(RecordsServer::new(records::RecordsService::new(ctx)))
+        .serve_with_incoming_shutdown(incoming, shutdown)
         .await?;
     Ok(())
+}
+
+/// Authenticates a call and checks the caller's role against the table for `method`.
+async fn authorize<T>(
+    state: &AppState,
+    method: &'static str,
+    request: &Request<T>,
+) -> Result<User, Status> {
+    // A value that is not visible ASCII cannot be a token: treated as no token.
+    let header = request
+        .metadata()
+        .get("authorization")
+        .and_then(|v| v.to_str().ok());
+    let peer = request.remote_addr().map(|a| a.ip());
+    let user = state
+        .auth
+        .authenticate(header, peer)
+        .await
+        .map_err(|e| convert::auth_status(e, method))?;
+    let roles = allowed_roles(method)
+        .ok_or_else(|| convert::internal("gRPC method missing from the role table", method))?;
+    user.require(roles)
+        .map_err(|e| convert::auth_status(e, method))?;
+    tracing::debug!(method, user = %user.name, role = user.role.name(), "gRPC call");
+    Ok(user)
+}
+
+/// Counts a finished call (0 for OK, else the gRPC status code) and wraps its reply.
+fn finish<R>(
+    state: &AppState,
+    method: &'static str,
+    result: Result<R, Status>,
+) -> Result<Response<R>, Status> {
+    let code = match &result {
+        Ok(_) => 0,
+        Err(s) => u16::try_from(i32::from(s.code())).unwrap_or(u16::MAX),
+    };
+    state.metrics.record("grpc", method, code);
+    result.map(Response::new)
+}
+
+/// Resolves once the server is shutting down (or can no longer say).
+async fn stopped(stop: &mut watch::Receiver<bool>) {
+    let _ = stop.wait_for(|s| *s).await;
+}
+
+/// The status a stream ends with when the server shuts down.
+fn shutting_down() -> Status {
+    Status::unavailable("the server is shutting down; reconnect when it is back")
+}
+
+/// Sends one stream item, waiting for a slow client but not past shutdown. Returns whether the
+/// stream goes on.
+async fn deliver<T>(
+    tx: &mpsc::Sender<Result<T, Status>>,
+    item: T,
+    stop: &mut watch::Receiver<bool>,
+) -> bool {
+    tokio::select! {
+        sent = tx.send(Ok(item)) => sent.is_ok(),
+        () = stopped(stop) => {
+            let _ = tx.try_send(Err(shutting_down()));
+            false
+        }
+    }
+}
+
+/// A stream rate from a request: 0 gives `default`, more than `max` is capped to it, anything
+/// else not above 0 is refused naming `field`.
+fn stream_rate(raw: f64, default: f64, max: f64, field: &str) -> Result<f64, Status> {
+    if raw == 0.0 {
+        return Ok(default);
+    }
+    if !(raw > 0.0) {
+        return Err(convert::invalid(
+            field,
+            format!("{raw} must be above 0 and at most {max} Hz (0 for the default {default} Hz)"),
+        ));
+    }
+    Ok(raw.min(max))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stream_rates_default_cap_and_refuse() {
+        assert_eq!(stream_rate(0.0, 10.0, 100.0, "rate_hz").unwrap(), 10.0);
+        assert_eq!(stream_rate(5.0, 10.0, 100.0, "rate_hz").unwrap(), 5.0);
+        assert_eq!(stream_rate(1e9, 10.0, 100.0, "rate_hz").unwrap(), 100.0);
+        let e = stream_rate(-1.0, 10.0, 100.0, "rate_hz").unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().starts_with("rate_hz"), "{}", e.message());
+        assert!(stream_rate(f64::NAN, 10.0, 100.0, "rate_hz").is_err());
+    }
 }

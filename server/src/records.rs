@@ -17,6 +17,8 @@ pub const COMMENT_MAX: usize = 2000;
 pub const PAGE_DEFAULT: i64 = 50;
 /// Largest page.
 pub const PAGE_MAX: i64 = 500;
+/// How long a survey waits for a just-finished transfer's outcome to be stored (ours).
+const SETTLE: std::time::Duration = std::time::Duration::from_secs(1);
 
 fn invalid(field: &str, message: impl Into<String>) -> RobotError {
     RobotError::Invalid {
@@ -222,7 +224,17 @@ pub async fn submit_survey(
             format!("must be at most {COMMENT_MAX} characters"),
         ));
     }
-    let t = robot.db().transfer(transfer_id).await?;
+    let mut t = robot.db().transfer(transfer_id).await?;
+    // The robot shows a transfer's end a moment before its recorder stores the outcome: while it
+    // is no longer the transfer in progress, or the robot is at rest at its end, give it that moment.
+    let until = std::time::Instant::now() + SETTLE;
+    while (t.outcome == "in_progress" || t.outcome == "held")
+        && std::time::Instant::now() < until
+        && (robot.current_transfer() != Some(transfer_id) || robot.snapshot().phase().can_start())
+    {
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        t = robot.db().transfer(transfer_id).await?;
+    }
     if t.outcome == "in_progress" || t.outcome == "held" {
         return Err(RobotError::Conflict(format!(
             "transfer {transfer_id} is not finished; survey it when it is"

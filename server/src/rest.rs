@@ -1,8 +1,565 @@
-//! The REST API under `/api/v1` (being built).
+//! The REST API for the nurses' tablets and the staff's history reviews: `/api/v1` (JSON, bearer
+//! tokens, the role matrix in [`rest_role_matrix`]), an OpenAPI 3.1 document generated from the
+//! code at `/api/v1/openapi.json`, and the unauthenticated `/healthz`, `/readyz` and `/metrics`.
+//!
+//! Status codes: 400 for every bad input (malformed JSON, a wrong type, a missing or unknown
+//! field, an out-of-range value; the body names the field), 401 without a valid token (with
+//! `WWW-Authenticate: Bearer`), 403 for a role that may not, 404 for unknown ids and routes, 409
+//! when the robot or the records refuse (`refused`, `no_lease`, `infeasible`, `conflict`,
+//! `not_simulated`), 429 after repeated token failures, 503 when the control loop is busy or a
+//! request takes longer than 30 s, and an opaque 500 for anything else (details in the log).
+
+mod error;
+mod input;
+mod records;
+mod robot;
+
+pub use error::{ApiError, ErrorBody, ErrorDetail};
+pub use robot::{LEASE_HEADER, RobotState, phase_code, robot_state};
 
 use crate::app::AppState;
+use crate::auth::Role;
+use axum::Router;
+use axum::extract::{MatchedPath, Request, State};
+use axum::http::{HeaderValue, Method, StatusCode, Version, header};
+use axum::middleware::{Next, from_fn, from_fn_with_state};
+use axum::response::{IntoResponse, Response};
+use serde_json::{Value, json};
+use std::any::Any;
+use std::net::SocketAddr;
+use std::sync::OnceLock;
+use std::time::Duration;
+use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::trace::{DefaultMakeSpan, TraceLayer};
+use utoipa::OpenApi;
+
+/// Longest a request may take (the event stream excepted).
+pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// The description of every 400 answer in the OpenAPI document.
+pub(crate) const BAD_INPUT: &str = "Bad input: malformed JSON (`malformed_json`), or a wrong type, a missing or unknown field or an out-of-range value (`invalid_argument`); `field` names it and the message gives the limit. Nothing stored changes.";
+
+/// Routes anyone may call, without a token.
+const PUBLIC: [&str; 4] = ["/healthz", "/readyz", "/metrics", "/api/v1/openapi.json"];
+
+use Role::{Admin, Engineer, Nurse, Reviewer};
+const EVERY_ROLE: &[Role] = &[Nurse, Reviewer, Engineer, Admin];
+/// Who may read the records (patients, transfers, surveys).
+const RECORDS_READ: &[Role] = &[Nurse, Reviewer, Admin];
+/// Who may store patients.
+const RECORDS_WRITE: &[Role] = &[Nurse, Admin];
+/// Who may read stored telemetry (engineers too: it names no patient).
+const TELEMETRY_READ: &[Role] = &[Nurse, Reviewer, Engineer, Admin];
+/// Who may take the lease and command the robot.
+const CONTROL: &[Role] = &[Nurse, Engineer, Admin];
+
+/// The REST role matrix: (method, route template, the roles that may). The one place it is
+/// written; the role check, the OpenAPI document and the tests all read it.
+const ROLE_MATRIX: &[(&str, &str, &[Role])] = &[
+    ("POST", "/api/v1/patients", RECORDS_WRITE),
+    ("GET", "/api/v1/patients", RECORDS_READ),
+    ("GET", "/api/v1/patients/{id}", RECORDS_READ),
+    ("PUT", "/api/v1/patients/{id}", RECORDS_WRITE),
+    ("GET", "/api/v1/transfers", RECORDS_READ),
+    ("GET", "/api/v1/transfers/{id}", RECORDS_READ),
+    ("GET", "/api/v1/transfers/{id}/telemetry", TELEMETRY_READ),
+    (
+        "GET",
+        "/api/v1/transfers/{id}/telemetry.csv",
+        TELEMETRY_READ,
+    ),
+    ("POST", "/api/v1/transfers/{id}/survey", &[Nurse]),
+    ("GET", "/api/v1/transfers/{id}/survey", RECORDS_READ),
+    ("GET", "/api/v1/surveys.csv", RECORDS_READ),
+    ("GET", "/api/v1/reports/comfort", RECORDS_READ),
+    ("GET", "/api/v1/robot/state", EVERY_ROLE),
+    ("GET", "/api/v1/robot/events", EVERY_ROLE),
+    ("POST", "/api/v1/robot/plan", EVERY_ROLE),
+    ("POST", "/api/v1/robot/emergency-stop", EVERY_ROLE),
+    ("POST", "/api/v1/robot/lease", CONTROL),
+    ("DELETE", "/api/v1/robot/lease", CONTROL),
+    ("POST", "/api/v1/robot/heartbeat", CONTROL),
+    ("POST", "/api/v1/robot/transfers", CONTROL),
+    ("POST", "/api/v1/robot/confirm-sling", CONTROL),
+    ("POST", "/api/v1/robot/pause", CONTROL),
+    ("POST", "/api/v1/robot/resume", CONTROL),
+    ("POST", "/api/v1/robot/abort", CONTROL),
+    ("POST", "/api/v1/robot/release-emergency-stop", CONTROL),
+    ("POST", "/api/v1/robot/lower-onto", CONTROL),
+    ("POST", "/api/v1/robot/recover", CONTROL),
+];
+
+/// The REST role matrix: every authenticated route as (method, route template, allowed roles).
+pub fn rest_role_matrix() -> Vec<(&'static str, &'static str, Vec<Role>)> {
+    ROLE_MATRIX
+        .iter()
+        .map(|(m, p, roles)| (*m, *p, roles.to_vec()))
+        .collect()
+}
+
+/// The roles that may call a route, `None` if the matrix does not list it.
+fn allowed(method: &Method, path: &str) -> Option<&'static [Role]> {
+    let method = if method == Method::HEAD {
+        "GET"
+    } else {
+        method.as_str()
+    };
+    ROLE_MATRIX
+        .iter()
+        .find(|(m, p, _)| *m == method && *p == path)
+        .map(|(_, _, roles)| *roles)
+}
 
 /// The REST router.
-pub fn router(state: AppState) -> axum::Router {
-    axum::Router::new().with_state(state)
+pub fn router(state: AppState) -> Router {
+    use axum::routing::{get, post};
+    let timed = Router::new()
+        .route(
+            "/api/v1/patients",
+            post(records::create_patient).get(records::list_patients),
+        )
+        .route(
+            "/api/v1/patients/{id}",
+            get(records::get_patient).put(records::update_patient),
+        )
+        .route("/api/v1/transfers", get(records::list_transfers))
+        .route("/api/v1/transfers/{id}", get(records::get_transfer))
+        .route(
+            "/api/v1/transfers/{id}/telemetry",
+            get(records::transfer_telemetry),
+        )
+        .route(
+            "/api/v1/transfers/{id}/telemetry.csv",
+            get(records::transfer_telemetry_csv),
+        )
+        .route(
+            "/api/v1/transfers/{id}/survey",
+            post(records::submit_survey).get(records::get_survey),
+        )
+        .route("/api/v1/surveys.csv", get(records::surveys_csv))
+        .route("/api/v1/reports/comfort", get(records::comfort_report))
+        .route("/api/v1/robot/state", get(robot::state))
+        .route("/api/v1/robot/plan", post(robot::plan))
+        .route("/api/v1/robot/emergency-stop", post(robot::emergency_stop))
+        .route(
+            "/api/v1/robot/lease",
+            post(robot::acquire_lease).delete(robot::release_lease),
+        )
+        .route("/api/v1/robot/heartbeat", post(robot::heartbeat))
+        .route("/api/v1/robot/transfers", post(robot::start_transfer))
+        .route("/api/v1/robot/confirm-sling", post(robot::confirm_sling))
+        .route("/api/v1/robot/pause", post(robot::pause))
+        .route("/api/v1/robot/resume", post(robot::resume))
+        .route("/api/v1/robot/abort", post(robot::abort))
+        .route(
+            "/api/v1/robot/release-emergency-stop",
+            post(robot::release_emergency_stop),
+        )
+        .route("/api/v1/robot/lower-onto", post(robot::lower_onto))
+        .route("/api/v1/robot/recover", post(robot::recover))
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .route("/api/v1/openapi.json", get(openapi))
+        .layer(from_fn(deadline));
+    // Added after the deadline layer: the event stream runs for as long as the client stays.
+    timed
+        .route("/api/v1/robot/events", get(robot::events))
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(from_fn_with_state(state.clone(), authorize))
+        .layer(CatchPanicLayer::custom(panic_response))
+        .layer(from_fn(close_on_refusal))
+        .layer(from_fn_with_state(state.clone(), count))
+        .layer(
+            TraceLayer::new_for_http()
+                .make_span_with(DefaultMakeSpan::new().include_headers(false)),
+        )
+        .with_state(state)
+}
+
+/// Runs a piece of a request on its own task, so that a client going away (or the deadline)
+/// cannot cancel a command or a record half-way.
+pub(crate) async fn detached<T: Send + 'static>(
+    f: impl Future<Output = Result<T, ApiError>> + Send + 'static,
+) -> Result<T, ApiError> {
+    tokio::spawn(f)
+        .await
+        .map_err(|e| ApiError::internal(format!("a request task failed: {e}")))?
+}
+
+// --- middleware --------------------------------------------------------------------------------
+
+/// The role check: authenticates the bearer token and checks the role against the matrix before
+/// any handler (or body parsing) runs, and hands the user to the handler.
+async fn authorize(State(state): State<AppState>, mut req: Request, next: Next) -> Response {
+    let Some(path) = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_string())
+    else {
+        // No route: the 404 fallback answers.
+        return next.run(req).await;
+    };
+    if PUBLIC.contains(&path.as_str()) {
+        return next.run(req).await;
+    }
+    let roles = match allowed(req.method(), &path) {
+        Some(roles) => roles,
+        // A known route with another method: the 405 fallback answers.
+        None if ROLE_MATRIX.iter().any(|(_, p, _)| *p == path) => return next.run(req).await,
+        None => {
+            tracing::error!(route = %path, method = %req.method(), "a route missing from the REST role matrix");
+            return ApiError::new(StatusCode::FORBIDDEN, "forbidden", "no role may do this")
+                .into_response();
+        }
+    };
+    let peer = req
+        .extensions()
+        .get::<axum::extract::ConnectInfo<SocketAddr>>()
+        .map(|c| c.0.ip());
+    // The scheme is case-insensitive (RFC 9110); the token is passed on as it came.
+    let header = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .map(|v| match (v.get(..7), v.get(7..)) {
+            (Some(scheme), Some(token)) if scheme.eq_ignore_ascii_case("bearer ") => {
+                format!("Bearer {token}")
+            }
+            _ => v.to_string(),
+        });
+    let user = match state.auth.authenticate(header.as_deref(), peer).await {
+        Ok(u) => u,
+        Err(e) => return ApiError::from(e).into_response(),
+    };
+    if let Err(e) = user.require(roles) {
+        return ApiError::from(e).into_response();
+    }
+    req.extensions_mut().insert(user);
+    next.run(req).await
+}
+
+/// Counts every request by route template and status.
+async fn count(State(state): State<AppState>, req: Request, next: Next) -> Response {
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map_or_else(|| "unmatched".to_string(), |p| p.as_str().to_string());
+    let response = next.run(req).await;
+    state
+        .metrics
+        .record("http", &route, response.status().as_u16());
+    response
+}
+
+/// A refusal may come before the request body was read (the role check, a bad path); hyper then
+/// closes the connection after the answer, and a client that reused it would see a reset. Saying
+/// `Connection: close` in such answers lets clients open a new connection instead.
+async fn close_on_refusal(req: Request, next: Next) -> Response {
+    let h = req.headers();
+    let has_body = req.version() <= Version::HTTP_11
+        && (h.contains_key(header::TRANSFER_ENCODING)
+            || h.get(header::CONTENT_LENGTH)
+                .and_then(|v| v.to_str().ok())
+                .and_then(|v| v.trim().parse::<u64>().ok())
+                .is_some_and(|n| n > 0));
+    let mut response = next.run(req).await;
+    let status = response.status();
+    if has_body && (status.is_client_error() || status.is_server_error()) {
+        response
+            .headers_mut()
+            .insert(header::CONNECTION, HeaderValue::from_static("close"));
+    }
+    response
+}
+
+/// The request deadline, with a JSON answer.
+async fn deadline(req: Request, next: Next) -> Response {
+    match tokio::time::timeout(REQUEST_TIMEOUT, next.run(req)).await {
+        Ok(r) => r,
+        Err(_) => ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "timeout",
+            format!(
+                "the request took longer than {} s; try again",
+                REQUEST_TIMEOUT.as_secs()
+            ),
+        )
+        .into_response(),
+    }
+}
+
+fn panic_response(err: Box<dyn Any + Send + 'static>) -> Response {
+    let what = err
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| err.downcast_ref::<&str>().copied())
+        .unwrap_or("(no message)");
+    ApiError::internal(format!("a request handler panicked: {what}")).into_response()
+}
+
+async fn not_found(method: Method, uri: axum::http::Uri) -> ApiError {
+    let path: String = uri.path().chars().take(200).collect();
+    ApiError::not_found(format!(
+        "no route {method} {path}; the routes are listed in /api/v1/openapi.json"
+    ))
+}
+
+async fn method_not_allowed(method: Method, uri: axum::http::Uri) -> ApiError {
+    let path: String = uri.path().chars().take(200).collect();
+    ApiError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        format!("{method} is not allowed on {path}; see /api/v1/openapi.json"),
+    )
+}
+
+// --- health, readiness, metrics, the document --------------------------------------------------
+
+/// The process runs.
+#[utoipa::path(
+    get,
+    path = "/healthz",
+    tag = "operations",
+    responses((status = 200, description = "`ok`", body = String, content_type = "text/plain"))
+)]
+async fn healthz() -> &'static str {
+    "ok"
+}
+
+/// The database answers and the control loop ticks.
+#[utoipa::path(
+    get,
+    path = "/readyz",
+    tag = "operations",
+    responses(
+        (status = 200, description = "`ready`", body = String, content_type = "text/plain"),
+        (status = 503, description = "Not ready (`not_ready`), saying what is not", body = ErrorBody),
+    )
+)]
+async fn readyz(State(state): State<AppState>) -> Response {
+    let db =
+        tokio::time::timeout(Duration::from_secs(2), state.robot.db().active_user_count()).await;
+    let ticks = || {
+        state
+            .robot
+            .counters()
+            .ticks
+            .load(std::sync::atomic::Ordering::Relaxed)
+    };
+    let before = ticks();
+    tokio::time::sleep(Duration::from_millis(25)).await;
+    let ticking = ticks() > before;
+    let not_ready =
+        |m: &str| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "not_ready", m).into_response();
+    match db {
+        Ok(Ok(_)) if ticking => "ready".into_response(),
+        Ok(Ok(_)) => not_ready("the control loop is not ticking"),
+        Ok(Err(e)) => {
+            tracing::error!(error = %e, "readiness: the database failed");
+            not_ready("the database does not answer")
+        }
+        Err(_) => not_ready("the database does not answer"),
+    }
+}
+
+/// Prometheus metrics: tick lateness, deadline misses, telemetry drops, requests.
+#[utoipa::path(
+    get,
+    path = "/metrics",
+    tag = "operations",
+    responses((status = 200, description = "Prometheus text format", body = String, content_type = "text/plain"))
+)]
+async fn metrics(State(state): State<AppState>) -> Response {
+    let body = state.metrics.render(
+        &state.robot.counters().stats(),
+        state.started.elapsed().as_secs_f64(),
+    );
+    (
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        body,
+    )
+        .into_response()
+}
+
+/// This document.
+#[utoipa::path(
+    get,
+    path = "/api/v1/openapi.json",
+    tag = "operations",
+    responses((status = 200, description = "The OpenAPI 3.1 document", body = Object))
+)]
+async fn openapi() -> Response {
+    static DOC: OnceLock<String> = OnceLock::new();
+    let doc = DOC.get_or_init(|| openapi_document().to_string());
+    ([(header::CONTENT_TYPE, "application/json")], doc.as_str()).into_response()
+}
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "nursebot REST API",
+        description = "The on-board server of the patient-transfer nursing robot: patients, transfers, surveys, the comfort report, and the robot's state and commands for the tablet.\n\nEvery `/api/v1` route but this document needs `Authorization: Bearer <token>`. Status codes: 400 for bad input (the body names the field), 401 without a valid token, 403 for a role that may not, 404 for unknown ids, 409 when the robot or the records refuse, 429 after repeated token failures, 503 when the control loop is busy. Errors are `{\"error\": {\"code\", \"message\", \"field\"?}}`."
+    ),
+    paths(
+        records::create_patient,
+        records::list_patients,
+        records::get_patient,
+        records::update_patient,
+        records::list_transfers,
+        records::get_transfer,
+        records::transfer_telemetry,
+        records::transfer_telemetry_csv,
+        records::submit_survey,
+        records::get_survey,
+        records::surveys_csv,
+        records::comfort_report,
+        robot::state,
+        robot::events,
+        robot::plan,
+        robot::emergency_stop,
+        robot::acquire_lease,
+        robot::release_lease,
+        robot::heartbeat,
+        robot::start_transfer,
+        robot::confirm_sling,
+        robot::pause,
+        robot::resume,
+        robot::abort,
+        robot::release_emergency_stop,
+        robot::lower_onto,
+        robot::recover,
+        healthz,
+        readyz,
+        metrics,
+        openapi,
+    ),
+    components(schemas(ErrorBody, ErrorDetail, robot::LiveSample, RobotState)),
+    tags(
+        (name = "patients", description = "Patients, by ward code (no names)"),
+        (name = "transfers", description = "Stored transfers and their telemetry"),
+        (name = "surveys", description = "Comfort surveys and the comfort report"),
+        (name = "robot", description = "The robot's state and commands, for the tablet"),
+        (name = "operations", description = "Health, readiness, metrics and this document"),
+    )
+)]
+struct ApiDoc;
+
+/// The OpenAPI document, with each operation's roles, security and auth errors from the matrix.
+pub fn openapi_document() -> Value {
+    let mut doc = serde_json::to_value(ApiDoc::openapi()).unwrap_or_else(|e| {
+        tracing::error!(error = %e, "serialising the OpenAPI document");
+        json!({"openapi": "3.1.0", "info": {"title": "nursebot REST API", "version": env!("CARGO_PKG_VERSION")}, "paths": {}})
+    });
+    let error = |description: &str| {
+        json!({
+            "description": description,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}
+        })
+    };
+    for (method, path, roles) in ROLE_MATRIX {
+        let Some(op) = doc
+            .pointer_mut(&format!(
+                "/paths/{}/{}",
+                path.replace('~', "~0").replace('/', "~1"),
+                method.to_ascii_lowercase()
+            ))
+            .and_then(Value::as_object_mut)
+        else {
+            continue;
+        };
+        let names: Vec<&str> = roles.iter().map(|r| r.name()).collect();
+        let note = format!("Roles: {}.", names.join(", "));
+        let description = match op.get("description").and_then(Value::as_str) {
+            Some(d) if !d.is_empty() => format!("{d}\n\n{note}"),
+            _ => note,
+        };
+        op.insert("description".into(), Value::String(description));
+        op.insert("security".into(), json!([{"bearer": []}]));
+        op.insert("x-roles".into(), json!(names));
+        if let Some(responses) = op.get_mut("responses").and_then(Value::as_object_mut) {
+            responses.insert(
+                "401".into(),
+                error("No valid bearer token (`unauthenticated`); `WWW-Authenticate: Bearer`"),
+            );
+            responses.insert(
+                "403".into(),
+                error(&format!(
+                    "The token's role may not do this (`forbidden`); it needs one of: {}",
+                    names.join(", ")
+                )),
+            );
+            responses.insert(
+                "429".into(),
+                error("Too many failed token checks from this client (`rate_limited`); `Retry-After` says when to try again"),
+            );
+        }
+    }
+    for path in PUBLIC {
+        if let Some(op) = doc
+            .pointer_mut(&format!("/paths/{}/get", path.replace('/', "~1")))
+            .and_then(Value::as_object_mut)
+        {
+            op.insert("security".into(), json!([]));
+        }
+    }
+    if let Some(root) = doc.as_object_mut() {
+        let components = root.entry("components").or_insert_with(|| json!({}));
+        if let Some(c) = components.as_object_mut() {
+            c.insert(
+                "securitySchemes".into(),
+                json!({"bearer": {"type": "http", "scheme": "bearer", "description": "A token from `nursebot token create` (printed once)"}}),
+            );
+        }
+    }
+    doc
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeSet;
+
+    #[test]
+    fn the_document_and_the_role_matrix_list_the_same_routes() {
+        let doc = openapi_document();
+        assert_eq!(doc["openapi"], "3.1.0");
+        let mut documented = BTreeSet::new();
+        for (path, item) in doc["paths"].as_object().unwrap() {
+            for method in item.as_object().unwrap().keys() {
+                documented.insert((method.to_ascii_uppercase(), path.clone()));
+            }
+        }
+        let mut listed: BTreeSet<(String, String)> = ROLE_MATRIX
+            .iter()
+            .map(|(m, p, _)| (m.to_string(), p.to_string()))
+            .collect();
+        assert_eq!(listed.len(), ROLE_MATRIX.len(), "a route listed twice");
+        for p in PUBLIC {
+            listed.insert(("GET".into(), p.into()));
+        }
+        assert_eq!(documented, listed);
+        let op = &doc["paths"]["/api/v1/patients"]["post"];
+        assert_eq!(op["security"], json!([{"bearer": []}]));
+        assert!(op["description"].as_str().unwrap().contains("nurse, admin"));
+        assert!(op["responses"]["403"].is_object());
+        assert!(doc["components"]["schemas"]["ErrorBody"].is_object());
+    }
+
+    #[test]
+    fn the_matrix_answers_head_as_get() {
+        assert_eq!(
+            allowed(&Method::HEAD, "/api/v1/robot/state"),
+            Some(EVERY_ROLE)
+        );
+        assert_eq!(allowed(&Method::PATCH, "/api/v1/patients"), None);
+        assert_eq!(
+            allowed(&Method::POST, "/api/v1/transfers/{id}/survey"),
+            Some(&[Nurse][..])
+        );
+    }
 }

@@ -4,7 +4,7 @@
 //! state after an unclean shutdown.
 
 use crate::auth::{Role, User};
-use crate::db::{Db, DbError, TelemetryRow, TransferFilter};
+use crate::db::{Db, DbError, PressureMapRow, TelemetryRow, TransferFilter};
 use crate::realtime::{ScaledClock, SpeedSetting};
 use robot_core::control::{
     Command, CommandEnvelope, CommandError, Engine, EngineConfig, Event, LoopCounters, Phase,
@@ -171,6 +171,9 @@ struct Inner {
     rt: tokio::runtime::Handle,
     /// When the lease holder last showed up, in wall time.
     last_heartbeat: Mutex<Instant>,
+    /// The transfer that just ended: the loop reports a stage's end in the tick after the phase
+    /// that ended the transfer, and its summary still belongs to it.
+    ended_transfer: Mutex<Option<i64>>,
 }
 
 /// The application core.
@@ -233,6 +236,7 @@ impl Robot {
             stop: Arc::new(AtomicBool::new(false)),
             rt: tokio::runtime::Handle::current(),
             last_heartbeat: Mutex::new(Instant::now()),
+            ended_transfer: Mutex::new(None),
             robot,
         });
         let recovery = inner.restore_after_crash().await?;
@@ -395,8 +399,11 @@ impl Robot {
             let moving = phase.is_motion() && phase != Phase::Paused;
             let lapsed =
                 lock(&self.inner.last_heartbeat).elapsed() > timeout || self.lease().is_none();
-            if moving && lapsed {
-                if let Ok(p) = self.send(Command::Pause).await {
+            if moving
+                && lapsed
+                && let Ok(p) = self.send(Command::Pause).await
+            {
+                {
                     let detail =
                         json!({"phase": p.name(), "lease_holder": self.lease().map(|l| l.holder)});
                     if let Err(e) = self
@@ -462,13 +469,12 @@ impl Robot {
                 }
             }
             let id = crate::auth::new_token().map_err(|e| RobotError::Internal(e.to_string()))?;
-            let previous = lease.replace(LeaseState {
+            lease.replace(LeaseState {
                 id: id.replacen(crate::auth::TOKEN_PREFIX, "lease_", 1),
                 holder: holder.clone(),
                 user_id: user.id,
                 since: Instant::now(),
-            });
-            previous
+            })
         };
         let detail = json!({"holder": holder, "take_over": previous.as_ref().is_some_and(|p| p.user_id != user.id), "from": previous.map(|p| p.holder), "reason": reason});
         self.inner
@@ -841,6 +847,7 @@ impl Inner {
     fn record_events(self: Arc<Self>, rx: Receiver<Event>) {
         for event in rx {
             let transfer = self.transfer();
+            let ended = *lock(&self.ended_transfer);
             let result = self.rt.block_on(async {
                 match &event {
                     Event::PhaseChanged { from, to, t_s } => {
@@ -872,6 +879,7 @@ impl Inner {
                                 self.db.set_outcome(id, o).await?;
                             }
                             if matches!(to, Phase::Completed | Phase::Aborted | Phase::Recovered) {
+                                *lock(&self.ended_transfer) = Some(id);
                                 *lock(&self.transfer) = None;
                             }
                         }
@@ -889,7 +897,7 @@ impl Inner {
                             )
                             .await
                     }
-                    Event::StageEnded(s) => match transfer {
+                    Event::StageEnded(s) => match transfer.or(ended) {
                         Some(id) => self.db.store_stage_summary(id, s).await,
                         None => Ok(()),
                     },
@@ -910,10 +918,10 @@ impl Inner {
         let mut batch_transfer: Option<i64> = None;
         let mut batch_start_s = 0.0;
         let flush = |this: &Self, transfer: Option<i64>, batch: &mut Vec<TelemetryRow>| {
-            if let (Some(id), false) = (transfer, batch.is_empty()) {
-                if let Err(e) = this.rt.block_on(this.db.insert_telemetry(id, batch)) {
-                    tracing::error!(error = %e, "storing telemetry");
-                }
+            if let (Some(id), false) = (transfer, batch.is_empty())
+                && let Err(e) = this.rt.block_on(this.db.insert_telemetry(id, batch))
+            {
+                tracing::error!(error = %e, "storing telemetry");
             }
             batch.clear();
         };
@@ -956,33 +964,28 @@ impl Inner {
         let mut comfort = ComfortAccumulator::new(&self.robot.comfort);
         let mut stage: Option<SurveyStage> = None;
         let mut current: Option<i64> = None;
-        let mut batch: Vec<(i64, f64, Option<String>, usize, usize, Vec<u8>)> = Vec::new();
+        let mut batch: Vec<PressureMapRow> = Vec::new();
         let store_stats = |this: &Self,
                            id: Option<i64>,
                            comfort: &ComfortAccumulator,
                            stage: Option<SurveyStage>| {
-            if let (Some(id), Some(st)) = (id, stage) {
-                if let Some(stats) = comfort.stats(st) {
-                    if let Err(e) =
-                        this.rt
-                            .block_on(this.db.store_pressure_summary(id, st.name(), &stats))
-                    {
-                        tracing::error!(error = %e, "storing a pressure summary");
-                    }
-                }
+            if let (Some(id), Some(st)) = (id, stage)
+                && let Some(stats) = comfort.stats(st)
+                && let Err(e) =
+                    this.rt
+                        .block_on(this.db.store_pressure_summary(id, st.name(), &stats))
+            {
+                tracing::error!(error = %e, "storing a pressure summary");
             }
         };
-        let flush =
-            |this: &Self,
-             id: Option<i64>,
-             batch: &mut Vec<(i64, f64, Option<String>, usize, usize, Vec<u8>)>| {
-                if let (Some(id), false) = (id, batch.is_empty()) {
-                    if let Err(e) = this.rt.block_on(this.db.insert_pressure_maps(id, batch)) {
-                        tracing::error!(error = %e, "storing pressure maps");
-                    }
-                }
-                batch.clear();
-            };
+        let flush = |this: &Self, id: Option<i64>, batch: &mut Vec<PressureMapRow>| {
+            if let (Some(id), false) = (id, batch.is_empty())
+                && let Err(e) = this.rt.block_on(this.db.insert_pressure_maps(id, batch))
+            {
+                tracing::error!(error = %e, "storing pressure maps");
+            }
+            batch.clear();
+        };
         for f in rx {
             let _ = self.pressure.send(f);
             let transfer = self.transfer();
@@ -1004,21 +1007,11 @@ impl Inner {
                 continue;
             }
             next_store_s = f.t_s + every_s;
-            let blob: Vec<u8> = f
-                .map
-                .taxels()
-                .iter()
-                .flat_map(|p| {
-                    ((p.max(0.0) * 100.0).round().min(u16::MAX as f32) as u16).to_le_bytes()
-                })
-                .collect();
-            batch.push((
+            batch.push(PressureMapRow::from_map(
                 f.tick as i64,
                 f.t_s,
                 f.survey.map(|s| s.name().to_string()),
-                f.map.rows,
-                f.map.cols,
-                blob,
+                &f.map,
             ));
             if batch.len() >= 10 {
                 flush(&self, current, &mut batch);

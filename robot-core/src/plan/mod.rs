@@ -403,6 +403,8 @@ impl Planner {
 
     /// Plans a whole transfer from the robot's current axes.
     pub fn plan(&self, request: &TransferRequest, start: &Axes) -> Result<Plan, PlanError> {
+        // A measured start carries encoder noise; keep it inside the axes' travel.
+        let start = &self.within_travel(start);
         let p = &self.robot.planner;
         let mm = |v: f64| v / 1000.0;
         let patient = request.patient;

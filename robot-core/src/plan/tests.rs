@@ -248,3 +248,20 @@ fn a_lowering_from_a_stopped_pose_ends_on_the_surface() {
         .unwrap();
     assert!(m.duration_s() > fast.duration_s());
 }
+
+#[test]
+fn a_start_with_encoder_noise_just_outside_the_travel_still_plans() {
+    let p = planner();
+    let mut start = p.parked();
+    start[LIFT] = -6e-6;
+    start[SLIDE] += 3e-6;
+    let req = request(
+        &p,
+        1700.0,
+        72.0,
+        (SurfaceKind::Chair, None),
+        (SurfaceKind::Bed, None),
+    );
+    p.plan(&req, &start)
+        .expect("a few micrometres of noise must not refuse a transfer");
+}

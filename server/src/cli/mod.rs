@@ -11,7 +11,7 @@ mod pose;
 mod simulate;
 
 pub use simulate::{CSV_HEADER, csv_row};
-mod workspace;
+pub(crate) mod workspace;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};

@@ -61,7 +61,7 @@ fn extent_json(e: &Option<Extent>) -> Value {
     }
 }
 
-fn report_json(r: &WorkspaceReport, robot: &RobotParams) -> Value {
+pub(crate) fn report_json(r: &WorkspaceReport, robot: &RobotParams) -> Value {
     let sagittal: Vec<Value> = r
         .sagittal
         .iter()

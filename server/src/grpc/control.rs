@@ -1,0 +1,319 @@
+//! `nursebot.v1.RobotControl`: the lease, the heartbeat, the transfer commands, the emergency stop
+//! and the robot's state, once or as a stream.
+
+use super::convert::{self, command_reply, robot_status};
+use super::roles::*;
+use super::{Ctx, authorize, deliver, finish, stopped, stream_rate};
+use crate::proto::robot_control_server::RobotControl;
+use crate::proto::{
+    AcquireLeaseRequest, CommandReply, EmergencyStopRequest, GetStateRequest, HeartbeatReply,
+    Lease, LeaseCommand, RobotState, StartTransferReply, StartTransferRequest, StreamStateRequest,
+    SurfaceCommand,
+};
+use robot_core::control::Command;
+use serde_json::json;
+use std::time::Duration;
+use tokio::sync::mpsc;
+use tokio::time::MissedTickBehavior;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status};
+
+/// StreamState's rate when none is asked for, Hz (proto).
+const STATE_RATE_DEFAULT_HZ: f64 = 10.0;
+/// StreamState's highest rate, Hz (proto).
+const STATE_RATE_MAX_HZ: f64 = 100.0;
+/// Longest emergency-stop reason kept, characters (ours; a longer one is cut, never refused).
+const REASON_MAX: usize = 500;
+
+/// The RobotControl service.
+pub(super) struct RobotControlService {
+    ctx: Ctx,
+}
+
+impl RobotControlService {
+    pub(super) fn new(ctx: Ctx) -> Self {
+        Self { ctx }
+    }
+
+    /// A motion command that needs the lease.
+    async fn leased(
+        &self,
+        method: &'static str,
+        request: Request<LeaseCommand>,
+        command: Command,
+    ) -> Result<Response<CommandReply>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            let user = authorize(s, method, &request).await?;
+            let phase = s
+                .robot
+                .leased(&user, &request.get_ref().lease_id, command)
+                .await
+                .map_err(robot_status)?;
+            Ok(command_reply(phase))
+        }
+        .await;
+        finish(s, method, result)
+    }
+
+    /// A lowering onto a surface: after an abort in transport, or as a recovery.
+    async fn lower(
+        &self,
+        method: &'static str,
+        request: Request<SurfaceCommand>,
+        recovery: bool,
+    ) -> Result<Response<CommandReply>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            let user = authorize(s, method, &request).await?;
+            let r = request.get_ref();
+            let surface = convert::surface(r.surface.as_ref(), "surface", s.robot.params())?;
+            let phase = s
+                .robot
+                .lower_onto(&user, &r.lease_id, surface, recovery)
+                .await
+                .map_err(robot_status)?;
+            Ok(command_reply(phase))
+        }
+        .await;
+        finish(s, method, result)
+    }
+}
+
+#[tonic::async_trait]
+impl RobotControl for RobotControlService {
+    async fn acquire_lease(
+        &self,
+        request: Request<AcquireLeaseRequest>,
+    ) -> Result<Response<Lease>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            let user = authorize(s, ACQUIRE_LEASE, &request).await?;
+            let r = request.get_ref();
+            let lease = s
+                .robot
+                .acquire_lease(&user, &r.holder, r.take_over, &r.reason)
+                .await
+                .map_err(robot_status)?;
+            Ok(convert::lease(Some(lease), None))
+        }
+        .await;
+        finish(s, ACQUIRE_LEASE, result)
+    }
+
+    async fn release_lease(
+        &self,
+        request: Request<LeaseCommand>,
+    ) -> Result<Response<Lease>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            let user = authorize(s, RELEASE_LEASE, &request).await?;
+            s.robot
+                .release_lease(&user, &request.get_ref().lease_id)
+                .await
+                .map_err(robot_status)?;
+            Ok(convert::lease(s.robot.lease(), Some(&user)))
+        }
+        .await;
+        finish(s, RELEASE_LEASE, result)
+    }
+
+    async fn heartbeat(
+        &self,
+        request: Request<LeaseCommand>,
+    ) -> Result<Response<HeartbeatReply>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            authorize(s, HEARTBEAT, &request).await?;
+            s.robot
+                .heartbeat(&request.get_ref().lease_id)
+                .await
+                .map_err(robot_status)?;
+            Ok(HeartbeatReply {
+                heartbeat_timeout_ms: s.robot.params().control.heartbeat_timeout_ms,
+            })
+        }
+        .await;
+        finish(s, HEARTBEAT, result)
+    }
+
+    async fn start_transfer(
+        &self,
+        request: Request<StartTransferRequest>,
+    ) -> Result<Response<StartTransferReply>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            let user = authorize(s, START_TRANSFER, &request).await?;
+            let r = request.get_ref();
+            if r.patient_id <= 0 {
+                return Err(convert::invalid(
+                    "patient_id",
+                    "a stored patient's id is required (see Records.CreatePatient)",
+                ));
+            }
+            let from = convert::surface(r.from.as_ref(), "from", s.robot.params())?;
+            let to = convert::surface(r.to.as_ref(), "to", s.robot.params())?;
+            let (transfer_id, phase, planned_duration_s) = s
+                .robot
+                .start_transfer(&user, &r.lease_id, r.patient_id, from, to, r.distance_m)
+                .await
+                .map_err(robot_status)?;
+            Ok(StartTransferReply {
+                transfer_id,
+                phase: convert::phase(phase).into(),
+                phase_name: phase.name().to_string(),
+                planned_duration_s,
+            })
+        }
+        .await;
+        finish(s, START_TRANSFER, result)
+    }
+
+    async fn confirm_sling(
+        &self,
+        request: Request<LeaseCommand>,
+    ) -> Result<Response<CommandReply>, Status> {
+        self.leased(CONFIRM_SLING, request, Command::ConfirmSling)
+            .await
+    }
+
+    async fn pause(
+        &self,
+        request: Request<LeaseCommand>,
+    ) -> Result<Response<CommandReply>, Status> {
+        self.leased(PAUSE, request, Command::Pause).await
+    }
+
+    async fn resume(
+        &self,
+        request: Request<LeaseCommand>,
+    ) -> Result<Response<CommandReply>, Status> {
+        self.leased(RESUME, request, Command::Resume).await
+    }
+
+    async fn abort(
+        &self,
+        request: Request<LeaseCommand>,
+    ) -> Result<Response<CommandReply>, Status> {
+        self.leased(ABORT, request, Command::Abort).await
+    }
+
+    async fn lower_onto(
+        &self,
+        request: Request<SurfaceCommand>,
+    ) -> Result<Response<CommandReply>, Status> {
+        self.lower(LOWER_ONTO, request, false).await
+    }
+
+    async fn recover(
+        &self,
+        request: Request<SurfaceCommand>,
+    ) -> Result<Response<CommandReply>, Status> {
+        self.lower(RECOVER, request, true).await
+    }
+
+    async fn emergency_stop(
+        &self,
+        request: Request<EmergencyStopRequest>,
+    ) -> Result<Response<CommandReply>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            let user = authorize(s, EMERGENCY_STOP, &request).await?;
+            // Stop first, record after: nothing may delay the stop.
+            let stopped = s.robot.command(&user, Command::EmergencyStop).await;
+            let reason: String = request
+                .get_ref()
+                .reason
+                .trim()
+                .chars()
+                .take(REASON_MAX)
+                .collect();
+            tracing::warn!(user = %user.name, role = user.role.name(), reason = %reason, accepted = stopped.is_ok(), "emergency stop over gRPC");
+            let robot = s.robot.clone();
+            let detail = json!({"reason": reason, "accepted": stopped.is_ok(), "via": "grpc"});
+            if let Err(e) = robot
+                .db()
+                .log_event(
+                    robot.current_transfer(),
+                    "command",
+                    "emergency_stop_reason",
+                    &detail,
+                    Some(user.id),
+                    Some(robot.snapshot().t_s),
+                )
+                .await
+            {
+                tracing::error!(error = %e, "recording an emergency stop's reason");
+            }
+            Ok(command_reply(stopped.map_err(robot_status)?))
+        }
+        .await;
+        finish(s, EMERGENCY_STOP, result)
+    }
+
+    async fn release_emergency_stop(
+        &self,
+        request: Request<LeaseCommand>,
+    ) -> Result<Response<CommandReply>, Status> {
+        self.leased(
+            RELEASE_EMERGENCY_STOP,
+            request,
+            Command::ReleaseEmergencyStop,
+        )
+        .await
+    }
+
+    async fn get_state(
+        &self,
+        request: Request<GetStateRequest>,
+    ) -> Result<Response<RobotState>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            let user = authorize(s, GET_STATE, &request).await?;
+            Ok(convert::robot_state(&s.robot, &user))
+        }
+        .await;
+        finish(s, GET_STATE, result)
+    }
+
+    type StreamStateStream = ReceiverStream<Result<RobotState, Status>>;
+
+    async fn stream_state(
+        &self,
+        request: Request<StreamStateRequest>,
+    ) -> Result<Response<Self::StreamStateStream>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            let user = authorize(s, STREAM_STATE, &request).await?;
+            let rate = stream_rate(
+                request.get_ref().rate_hz,
+                STATE_RATE_DEFAULT_HZ,
+                STATE_RATE_MAX_HZ,
+                "rate_hz",
+            )?;
+            let (tx, rx) = mpsc::channel(4);
+            let robot = s.robot.clone();
+            let mut stop = self.ctx.stop.clone();
+            tokio::spawn(async move {
+                let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / rate));
+                tick.set_missed_tick_behavior(MissedTickBehavior::Skip);
+                loop {
+                    tokio::select! {
+                        _ = tick.tick() => {}
+                        () = tx.closed() => return,
+                        () = stopped(&mut stop) => {
+                            let _ = tx.try_send(Err(super::shutting_down()));
+                            return;
+                        }
+                    }
+                    if !deliver(&tx, convert::robot_state(&robot, &user), &mut stop).await {
+                        return;
+                    }
+                }
+            });
+            Ok(ReceiverStream::new(rx))
+        }
+        .await;
+        finish(s, STREAM_STATE, result)
+    }
+}

@@ -1,0 +1,188 @@
+//! `nursebot.v1.Records`: patients, transfers, surveys and the comfort report, through the records
+//! logic the REST API shares (`crate::records`).
+
+use super::convert::{self, robot_status};
+use super::roles::{
+    COMFORT_REPORT, CREATE_PATIENT, GET_TRANSFER, LIST_PATIENTS, LIST_TRANSFERS, SUBMIT_SURVEY,
+};
+use super::{Ctx, authorize, finish};
+use crate::db::TransferFilter;
+use crate::proto::records_server::Records;
+use crate::proto::{
+    ComfortReportReply, ComfortReportRequest, CreatePatientRequest, GetTransferRequest,
+    ListPatientsReply, ListPatientsRequest, ListTransfersReply, ListTransfersRequest, Patient,
+    SubmitSurveyRequest, Survey, TransferDetail,
+};
+use crate::records;
+use tonic::{Request, Response, Status};
+
+/// The Records service.
+pub(super) struct RecordsService {
+    ctx: Ctx,
+}
+
+impl RecordsService {
+    pub(super) fn new(ctx: Ctx) -> Self {
+        Self { ctx }
+    }
+}
+
+/// A filter's time bounds and patient, checked.
+fn filter(
+    patient_id: i64,
+    since: &str,
+    until: &str,
+    outcome: Option<String>,
+) -> Result<TransferFilter, Status> {
+    if patient_id < 0 {
+        return Err(convert::invalid(
+            "patient_id",
+            "must be a patient's id, or 0 for every patient",
+        ));
+    }
+    Ok(TransferFilter {
+        patient_id: (patient_id != 0).then_some(patient_id),
+        since: records::time_bound("since", Some(since)).map_err(robot_status)?,
+        until: records::time_bound("until", Some(until)).map_err(robot_status)?,
+        outcome,
+    })
+}
+
+#[tonic::async_trait]
+impl Records for RecordsService {
+    async fn create_patient(
+        &self,
+        request: Request<CreatePatientRequest>,
+    ) -> Result<Response<Patient>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            authorize(s, CREATE_PATIENT, &request).await?;
+            let r = request.get_ref();
+            let row = records::create_patient(&s.robot, &r.ward_code, r.height_mm, r.weight_kg)
+                .await
+                .map_err(robot_status)?;
+            Ok(convert::patient(row))
+        }
+        .await;
+        finish(s, CREATE_PATIENT, result)
+    }
+
+    async fn list_patients(
+        &self,
+        request: Request<ListPatientsRequest>,
+    ) -> Result<Response<ListPatientsReply>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            authorize(s, LIST_PATIENTS, &request).await?;
+            let raw = request.get_ref().ward_code.trim();
+            let ward = if raw.is_empty() {
+                None
+            } else {
+                Some(records::ward_code(raw).map_err(robot_status)?)
+            };
+            let rows = s
+                .robot
+                .db()
+                .list_patients(ward.as_deref())
+                .await
+                .map_err(|e| robot_status(e.into()))?;
+            Ok(ListPatientsReply {
+                patients: rows.into_iter().map(convert::patient).collect(),
+            })
+        }
+        .await;
+        finish(s, LIST_PATIENTS, result)
+    }
+
+    async fn list_transfers(
+        &self,
+        request: Request<ListTransfersRequest>,
+    ) -> Result<Response<ListTransfersReply>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            authorize(s, LIST_TRANSFERS, &request).await?;
+            let r = request.get_ref();
+            let outcome = records::outcome(Some(&r.outcome)).map_err(robot_status)?;
+            let f = filter(r.patient_id, &r.since, &r.until, outcome)?;
+            let limit = (r.limit != 0).then_some(i64::from(r.limit));
+            let (limit, offset) =
+                records::page(limit, Some(i64::from(r.offset))).map_err(robot_status)?;
+            let (rows, total) = s
+                .robot
+                .transfers(&f, limit, offset)
+                .await
+                .map_err(robot_status)?;
+            Ok(ListTransfersReply {
+                transfers: rows.into_iter().map(convert::transfer).collect(),
+                total: u64::try_from(total).unwrap_or(0),
+            })
+        }
+        .await;
+        finish(s, LIST_TRANSFERS, result)
+    }
+
+    async fn get_transfer(
+        &self,
+        request: Request<GetTransferRequest>,
+    ) -> Result<Response<TransferDetail>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            authorize(s, GET_TRANSFER, &request).await?;
+            let id = request.get_ref().transfer_id;
+            let db = s.robot.db();
+            let db_status = |e: crate::db::DbError| robot_status(e.into());
+            let transfer = db.transfer(id).await.map_err(db_status)?;
+            let stages = db.stage_summaries(id).await.map_err(db_status)?;
+            let events = db.events(id).await.map_err(db_status)?;
+            let survey = db.survey(id).await.map_err(db_status)?;
+            Ok(TransferDetail {
+                transfer: Some(convert::transfer(transfer)),
+                stages: stages.iter().map(convert::stage_summary).collect(),
+                faults: events.iter().filter_map(convert::fault_record).collect(),
+                survey: survey.map(convert::survey),
+            })
+        }
+        .await;
+        finish(s, GET_TRANSFER, result)
+    }
+
+    async fn submit_survey(
+        &self,
+        request: Request<SubmitSurveyRequest>,
+    ) -> Result<Response<Survey>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            let user = authorize(s, SUBMIT_SURVEY, &request).await?;
+            let r = request.into_inner();
+            let input = records::SurveyInput {
+                levels: [r.starting, r.lifting, r.steady, r.lowering, r.overall]
+                    .map(|l| l.trim().to_string()),
+                comment: r.comment,
+            };
+            let row = records::submit_survey(&s.robot, user.id, r.transfer_id, &input)
+                .await
+                .map_err(robot_status)?;
+            Ok(convert::survey(row))
+        }
+        .await;
+        finish(s, SUBMIT_SURVEY, result)
+    }
+
+    async fn comfort_report(
+        &self,
+        request: Request<ComfortReportRequest>,
+    ) -> Result<Response<ComfortReportReply>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            authorize(s, COMFORT_REPORT, &request).await?;
+            let r = request.get_ref();
+            let f = filter(r.patient_id, &r.since, &r.until, None)?;
+            let report = records::comfort_report(&s.robot, &f)
+                .await
+                .map_err(robot_status)?;
+            Ok(convert::comfort_report(&report))
+        }
+        .await;
+        finish(s, COMFORT_REPORT, result)
+    }
+}

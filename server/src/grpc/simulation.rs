@@ -1,0 +1,84 @@
+//! `nursebot.v1.Simulation`: simulated time's speed, fault injection and clearing. Refused
+//! (FAILED_PRECONDITION) on real hardware.
+
+use super::convert::{self, robot_status};
+use super::roles::{CLEAR_FAULTS, INJECT_FAULT, SET_SPEED};
+use super::{Ctx, authorize, finish};
+use crate::proto::simulation_server::Simulation;
+use crate::proto::{
+    ClearFaultsReply, ClearFaultsRequest, InjectFaultReply, InjectFaultRequest, SetSpeedReply,
+    SetSpeedRequest,
+};
+use tonic::{Request, Response, Status};
+
+/// The Simulation service.
+pub(super) struct SimulationService {
+    ctx: Ctx,
+}
+
+impl SimulationService {
+    pub(super) fn new(ctx: Ctx) -> Self {
+        Self { ctx }
+    }
+}
+
+#[tonic::async_trait]
+impl Simulation for SimulationService {
+    async fn set_speed(
+        &self,
+        request: Request<SetSpeedRequest>,
+    ) -> Result<Response<SetSpeedReply>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            let user = authorize(s, SET_SPEED, &request).await?;
+            let r = request.get_ref();
+            // The core takes 0 for "as fast as possible"; the API says so with its own flag.
+            if !r.as_fast_as_possible && r.factor == 0.0 {
+                return Err(convert::invalid(
+                    "factor",
+                    "0 is out of range: 0.1–1000 times real time; set as_fast_as_possible to run as fast as the loop goes",
+                ));
+            }
+            let asked = if r.as_fast_as_possible { 0.0 } else { r.factor };
+            let factor = s.robot.set_speed(&user, asked).await.map_err(robot_status)?;
+            Ok(SetSpeedReply {
+                factor,
+                as_fast_as_possible: factor == 0.0,
+            })
+        }
+        .await;
+        finish(s, SET_SPEED, result)
+    }
+
+    async fn inject_fault(
+        &self,
+        request: Request<InjectFaultRequest>,
+    ) -> Result<Response<InjectFaultReply>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            let user = authorize(s, INJECT_FAULT, &request).await?;
+            let at_robot_time_s = s
+                .robot
+                .inject_fault(&user, request.get_ref().spec.trim())
+                .await
+                .map_err(robot_status)?;
+            Ok(InjectFaultReply { at_robot_time_s })
+        }
+        .await;
+        finish(s, INJECT_FAULT, result)
+    }
+
+    async fn clear_faults(
+        &self,
+        request: Request<ClearFaultsRequest>,
+    ) -> Result<Response<ClearFaultsReply>, Status> {
+        let s = &self.ctx.state;
+        let result = async {
+            let user = authorize(s, CLEAR_FAULTS, &request).await?;
+            s.robot.clear_faults(&user).await.map_err(robot_status)?;
+            Ok(ClearFaultsReply {})
+        }
+        .await;
+        finish(s, CLEAR_FAULTS, result)
+    }
+}

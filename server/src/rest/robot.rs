@@ -1,0 +1,1070 @@
+//! The robot endpoints for the tablet: state, the lease and heartbeat, the transfer commands, the
+//! planner's verdict without moving, the emergency stop, and a server-sent event stream of state
+//! and telemetry. The same commands as gRPC's `RobotControl`, with the same core behind them.
+
+use super::error::{ApiError, ErrorBody};
+use super::input::{Caller, Fields, JsonBody, kind};
+use super::{BAD_INPUT, detached};
+use crate::app::AppState;
+use crate::robot::{Robot, RobotError};
+use axum::Json;
+use axum::body::Bytes;
+use axum::extract::State;
+use axum::extract::rejection::BytesRejection;
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use robot_core::control::{Command, Phase, TelemetrySample};
+use robot_core::plan::{Patient, Surface, SurfaceKind};
+use serde::Serialize;
+use serde_json::json;
+use std::convert::Infallible;
+use std::time::{Duration, Instant};
+use tokio::sync::broadcast::error::RecvError;
+use tokio_stream::StreamExt as _;
+use tokio_stream::wrappers::ReceiverStream;
+use utoipa::ToSchema;
+
+/// State events per second on the event stream.
+pub const STATE_EVENTS_HZ: f64 = 10.0;
+/// Most telemetry events per second on the event stream (in robot time and in wall time).
+pub const TELEMETRY_EVENTS_HZ: f64 = 20.0;
+/// Keep-alive comment interval on the event stream.
+const KEEP_ALIVE: Duration = Duration::from_secs(10);
+/// Events queued for one slow client before the stream skips telemetry (ours).
+const STREAM_QUEUE: usize = 16;
+/// The lease id header `DELETE /api/v1/robot/lease` also accepts.
+pub const LEASE_HEADER: &str = "x-lease-id";
+
+/// The gRPC `Phase` enum number of a phase (`PHASE_IDLE` = 1 …).
+pub fn phase_code(p: Phase) -> i32 {
+    i32::from(p.code()) + 1
+}
+
+fn finite(x: f64) -> Option<f64> {
+    x.is_finite().then_some(x)
+}
+
+/// Shows at most 40 characters of something a client sent, for an error message.
+fn shown(s: &str) -> String {
+    let mut out: String = s.chars().take(40).collect();
+    if s.chars().count() > 40 {
+        out.push('…');
+    }
+    out
+}
+
+// --- state -------------------------------------------------------------------------------------
+
+/// The latest fault.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct FaultState {
+    /// rod_stall, overload, encoder_dropout, pressure_dropout, vision_lost, obstacle,
+    /// emergency_stop or limit_violation.
+    pub code: String,
+    /// Its rod (1–4), for rod faults.
+    pub rod: Option<u8>,
+    /// Robot time of detection, s.
+    pub at_s: f64,
+    /// What a nurse should know and do.
+    pub advice: String,
+}
+
+/// Who holds the control lease (never its id: only the holder has that).
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct LeaseHolder {
+    /// Who.
+    pub holder: String,
+    /// For how long, s.
+    pub held_for_s: f64,
+}
+
+/// The robot now. Measured values without a reading are null.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct RobotState {
+    /// idle, approach, awaiting_sling, lift, steady_transport, lower, paused, aborting,
+    /// abort_hold, held, emergency_stopped, recovering, recovery_required, completed, aborted or
+    /// recovered.
+    #[schema(example = "approach")]
+    pub phase: String,
+    /// The gRPC `Phase` enum number (PHASE_IDLE = 1 … PHASE_RECOVERED = 16).
+    pub phase_code: i32,
+    /// The transfer stage under way: approach, lift, steady_transport or lower.
+    pub stage: Option<String>,
+    /// Share of the current motion done, 0–1.
+    pub progress: f64,
+    /// Robot time, s since the server started.
+    pub robot_time_s: f64,
+    /// Control-loop tick.
+    pub tick: u64,
+    /// Measured rod lengths 1–4, m.
+    pub rod_lengths_m: Vec<Option<f64>>,
+    /// Measured rod forces 1–4, N.
+    pub rod_forces_n: Vec<Option<f64>>,
+    /// Chassis position, m.
+    pub chassis_m: Option<f64>,
+    /// Slewing angle, degrees.
+    pub slewing_deg: Option<f64>,
+    /// Slide position, m.
+    pub slide_m: Option<f64>,
+    /// Lift position, m.
+    pub lift_m: Option<f64>,
+    /// Body angle, degrees.
+    pub body_angle_deg: Option<f64>,
+    /// Highest taxel, kPa.
+    pub pressure_peak_kpa: Option<f64>,
+    /// Mean taxel, kPa.
+    pub pressure_mean_kpa: Option<f64>,
+    /// The latest fault.
+    pub fault: Option<FaultState>,
+    /// A person is (or may be) in the sling.
+    pub person_in_sling: bool,
+    /// The emergency-stop input is pressed.
+    pub emergency_stop_input: bool,
+    /// Motion needs the lease holder's heartbeat.
+    pub heartbeat_required: bool,
+    /// The transfer in progress.
+    pub transfer_id: Option<i64>,
+    /// Who holds the control lease.
+    pub lease: Option<LeaseHolder>,
+    /// Simulated time runs this many times real time (0 = as fast as possible).
+    pub speed_factor: f64,
+    /// Whether the backend is the simulated one.
+    pub simulated: bool,
+}
+
+/// The robot's state now.
+pub fn robot_state(robot: &Robot) -> RobotState {
+    let s = robot.snapshot();
+    let phase = s.phase();
+    RobotState {
+        phase: phase.name().to_string(),
+        phase_code: phase_code(phase),
+        stage: s.stage().map(|x| x.name().to_string()),
+        progress: s.progress,
+        robot_time_s: s.t_s,
+        tick: s.tick,
+        rod_lengths_m: s.rod_lengths_m.iter().copied().map(finite).collect(),
+        rod_forces_n: s.rod_forces_n.iter().copied().map(finite).collect(),
+        chassis_m: finite(s.axes[0]),
+        slewing_deg: finite(s.axes[1].to_degrees()),
+        slide_m: finite(s.axes[2]),
+        lift_m: finite(s.axes[3]),
+        body_angle_deg: finite(s.body_angle_deg),
+        pressure_peak_kpa: finite(s.pressure_peak_kpa),
+        pressure_mean_kpa: finite(s.pressure_mean_kpa),
+        fault: s.fault().map(|c| FaultState {
+            code: c.code().to_string(),
+            rod: (s.fault_rod > 0).then_some(s.fault_rod),
+            at_s: s.fault_t_s,
+            advice: c.advice().to_string(),
+        }),
+        person_in_sling: s.person_in_sling,
+        emergency_stop_input: s.estop_input,
+        heartbeat_required: s.heartbeat_required,
+        transfer_id: robot.current_transfer(),
+        lease: robot.lease().map(|l| LeaseHolder {
+            holder: l.holder,
+            held_for_s: l.held_for_s,
+        }),
+        speed_factor: robot.speed_factor(),
+        simulated: robot.simulated(),
+    }
+}
+
+/// The robot's state now.
+#[utoipa::path(
+    get,
+    path = "/api/v1/robot/state",
+    tag = "robot",
+    responses((status = 200, description = "The state", body = RobotState))
+)]
+pub async fn state(State(s): State<AppState>, Caller(_caller): Caller) -> Json<RobotState> {
+    Json(robot_state(&s.robot))
+}
+
+// --- the lease ---------------------------------------------------------------------------------
+
+/// Taking the control lease.
+#[derive(Debug, Clone, Default, ToSchema)]
+pub struct AcquireLeaseInput {
+    /// Who is taking control, for the audit log (the token's name when absent).
+    pub holder: Option<String>,
+    /// Take the lease from its current holder.
+    pub take_over: Option<bool>,
+    /// Why, required with `take_over`.
+    pub reason: Option<String>,
+}
+
+/// The lease, with its id: send the id with every motion command and heartbeat.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct LeaseGranted {
+    /// The lease id.
+    pub lease_id: String,
+    /// Who holds it.
+    pub holder: String,
+    /// For how long, s.
+    pub held_for_s: f64,
+}
+
+/// A command only the lease holder may send.
+#[derive(Debug, Clone, ToSchema)]
+pub struct LeaseInput {
+    /// The lease id from `POST /api/v1/robot/lease`.
+    pub lease_id: String,
+}
+
+impl LeaseInput {
+    fn read(body: &JsonBody) -> Result<Self, ApiError> {
+        let f = body.fields(&["lease_id"])?;
+        Ok(Self {
+            lease_id: f.string("lease_id")?.to_string(),
+        })
+    }
+}
+
+/// Takes the control lease. Refused (409 `no_lease`, naming the holder) while someone else holds
+/// it, unless `take_over` is set with a `reason`; a take-over is audit-logged.
+#[utoipa::path(
+    post,
+    path = "/api/v1/robot/lease",
+    tag = "robot",
+    request_body = AcquireLeaseInput,
+    responses(
+        (status = 200, description = "The lease is yours", body = LeaseGranted),
+        (status = 400, description = BAD_INPUT, body = ErrorBody),
+        (status = 409, description = "Someone else holds the lease", body = ErrorBody),
+    )
+)]
+pub async fn acquire_lease(
+    State(s): State<AppState>,
+    Caller(user): Caller,
+    body: JsonBody,
+) -> Result<Json<LeaseGranted>, ApiError> {
+    let f = body.fields(&["holder", "take_over", "reason"])?;
+    let input = AcquireLeaseInput {
+        holder: Some(f.text("holder")?.to_string()),
+        take_over: Some(f.flag("take_over")?),
+        reason: Some(f.text("reason")?.to_string()),
+    };
+    let robot = s.robot.clone();
+    let lease = detached(async move {
+        Ok(robot
+            .acquire_lease(
+                &user,
+                input.holder.as_deref().unwrap_or(""),
+                input.take_over.unwrap_or(false),
+                input.reason.as_deref().unwrap_or(""),
+            )
+            .await?)
+    })
+    .await?;
+    Ok(Json(LeaseGranted {
+        lease_id: lease.lease_id,
+        holder: lease.holder,
+        held_for_s: lease.held_for_s,
+    }))
+}
+
+/// A released lease.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct Released {
+    /// Always true.
+    pub released: bool,
+}
+
+/// Gives the lease back: the lease id in the `X-Lease-Id` header or a `{"lease_id"}` body.
+#[utoipa::path(
+    delete,
+    path = "/api/v1/robot/lease",
+    tag = "robot",
+    params(("X-Lease-Id" = Option<String>, Header, description = "The lease id (or send it in the body)")),
+    request_body(content = Option<LeaseInput>, description = "The lease id (or send it in the header)"),
+    responses(
+        (status = 200, description = "Released", body = Released),
+        (status = 400, description = BAD_INPUT, body = ErrorBody),
+        (status = 409, description = "Not the current lease", body = ErrorBody),
+    )
+)]
+pub async fn release_lease(
+    State(s): State<AppState>,
+    Caller(user): Caller,
+    headers: HeaderMap,
+    body: JsonBody,
+) -> Result<Json<Released>, ApiError> {
+    let f = body.fields(&["lease_id"])?;
+    let from_body = f.opt_string("lease_id")?;
+    let from_header = match headers.get(LEASE_HEADER) {
+        None => None,
+        Some(v) => Some(
+            v.to_str()
+                .map_err(|_| ApiError::invalid("X-Lease-Id", "must be text"))?
+                .trim(),
+        ),
+    };
+    let lease_id = match (from_body, from_header) {
+        (Some(b), Some(h)) if b != h => {
+            return Err(ApiError::invalid(
+                "lease_id",
+                "the body and the X-Lease-Id header name different leases",
+            ));
+        }
+        (Some(id), _) | (None, Some(id)) => id.to_string(),
+        (None, None) => {
+            return Err(ApiError::invalid(
+                "lease_id",
+                "is required (in the body or the X-Lease-Id header)",
+            ));
+        }
+    };
+    let robot = s.robot.clone();
+    detached(async move { Ok(robot.release_lease(&user, &lease_id).await?) }).await?;
+    Ok(Json(Released { released: true }))
+}
+
+/// The heartbeat's answer.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct HeartbeatReply {
+    /// While anything moves, heartbeat at least this often, ms, or the robot pauses.
+    pub heartbeat_timeout_ms: f64,
+}
+
+/// The lease holder is present. While anything moves it must come at least every
+/// `heartbeat_timeout_ms` (500 ms by default) or the robot pauses and holds.
+#[utoipa::path(
+    post,
+    path = "/api/v1/robot/heartbeat",
+    tag = "robot",
+    request_body = LeaseInput,
+    responses(
+        (status = 200, description = "Noted", body = HeartbeatReply),
+        (status = 400, description = BAD_INPUT, body = ErrorBody),
+        (status = 409, description = "Not the current lease", body = ErrorBody),
+        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
+    )
+)]
+pub async fn heartbeat(
+    State(s): State<AppState>,
+    Caller(_caller): Caller,
+    body: JsonBody,
+) -> Result<Json<HeartbeatReply>, ApiError> {
+    let input = LeaseInput::read(&body)?;
+    s.robot.heartbeat(&input.lease_id).await?;
+    Ok(Json(HeartbeatReply {
+        heartbeat_timeout_ms: s.robot.params().control.heartbeat_timeout_ms,
+    }))
+}
+
+// --- transfers ---------------------------------------------------------------------------------
+
+/// A surface: its kind and seat height (the kind's default when absent).
+#[derive(Debug, Clone, ToSchema)]
+pub struct SurfaceInput {
+    /// chair, wheelchair, bed, sofa or commode.
+    #[schema(example = "bed")]
+    pub kind: String,
+    /// Seat height, mm, within the kind's range (the error names it).
+    pub seat_height_mm: Option<f64>,
+}
+
+impl SurfaceInput {
+    /// Reads the object `key` of `f`.
+    fn read(f: &Fields<'_>, key: &str) -> Result<Self, ApiError> {
+        let o = f.object_field(key, &["kind", "seat_height_mm"])?;
+        Ok(Self {
+            kind: o.string("kind")?.to_string(),
+            seat_height_mm: o.opt_number("seat_height_mm")?,
+        })
+    }
+
+    /// The surface, checked against the robot file; `key` names it in errors.
+    fn surface(&self, robot: &Robot, key: &str) -> Result<Surface, ApiError> {
+        let kind = SurfaceKind::parse(self.kind.trim()).ok_or_else(|| {
+            ApiError::invalid(
+                format!("{key}.kind"),
+                format!(
+                    "`{}` is not a surface kind; expected one of: {}",
+                    shown(&self.kind),
+                    SurfaceKind::ALL.map(|k| k.name()).join(", ")
+                ),
+            )
+        })?;
+        Surface::new(
+            kind,
+            self.seat_height_mm,
+            robot.params(),
+            &format!("{key}.seat_height_mm"),
+        )
+        .map_err(|e| RobotError::from(e).into())
+    }
+}
+
+/// Starting a transfer.
+#[derive(Debug, Clone, ToSchema)]
+pub struct StartTransferInput {
+    /// The lease id.
+    pub lease_id: String,
+    /// A stored patient.
+    pub patient_id: i64,
+    /// Where the person sits now.
+    pub from: SurfaceInput,
+    /// Where they go.
+    pub to: SurfaceInput,
+    /// Distance between the surfaces, m (the robot file's default when absent).
+    pub distance_m: Option<f64>,
+}
+
+/// A transfer under way.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct StartedTransfer {
+    /// Its id.
+    pub transfer_id: i64,
+    /// The phase now (approach).
+    pub phase: String,
+    /// The gRPC `Phase` enum number.
+    pub phase_code: i32,
+    /// Planned motion time, s (not counting the wait for the sling).
+    pub planned_duration_s: f64,
+}
+
+/// Plans a transfer for a stored patient and starts it (the approach). Refused (409
+/// `infeasible`) with the planner's reason when it is infeasible. Needs the lease.
+#[utoipa::path(
+    post,
+    path = "/api/v1/robot/transfers",
+    tag = "robot",
+    request_body = StartTransferInput,
+    responses(
+        (status = 201, description = "Started", body = StartedTransfer),
+        (status = 400, description = BAD_INPUT, body = ErrorBody),
+        (status = 404, description = "No such patient", body = ErrorBody),
+        (status = 409, description = "Not the current lease (`no_lease`), the robot cannot start now (`refused`), or the planner refused (`infeasible`)", body = ErrorBody),
+        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
+    )
+)]
+pub async fn start_transfer(
+    State(s): State<AppState>,
+    Caller(user): Caller,
+    body: JsonBody,
+) -> Result<(StatusCode, Json<StartedTransfer>), ApiError> {
+    let f = body.fields(&["lease_id", "patient_id", "from", "to", "distance_m"])?;
+    let input = StartTransferInput {
+        lease_id: f.string("lease_id")?.to_string(),
+        patient_id: f.integer("patient_id")?,
+        from: SurfaceInput::read(&f, "from")?,
+        to: SurfaceInput::read(&f, "to")?,
+        distance_m: f.opt_number("distance_m")?,
+    };
+    let from = input.from.surface(&s.robot, "from")?;
+    let to = input.to.surface(&s.robot, "to")?;
+    let StartTransferInput {
+        lease_id,
+        patient_id,
+        distance_m,
+        ..
+    } = input;
+    let robot = s.robot.clone();
+    let (transfer_id, phase, planned_duration_s) = detached(async move {
+        Ok(robot
+            .start_transfer(&user, &lease_id, patient_id, from, to, distance_m)
+            .await?)
+    })
+    .await?;
+    Ok((
+        StatusCode::CREATED,
+        Json(StartedTransfer {
+            transfer_id,
+            phase: phase.name().to_string(),
+            phase_code: phase_code(phase),
+            planned_duration_s,
+        }),
+    ))
+}
+
+/// What to plan: a stored patient (`patient_id`) or `height_mm` and `weight_kg` directly.
+#[derive(Debug, Clone, ToSchema)]
+pub struct PlanInput {
+    /// A stored patient.
+    pub patient_id: Option<i64>,
+    /// Height, mm (without `patient_id`).
+    pub height_mm: Option<f64>,
+    /// Weight, kg (without `patient_id`).
+    pub weight_kg: Option<f64>,
+    /// Where the person sits now.
+    pub from: SurfaceInput,
+    /// Where they go.
+    pub to: SurfaceInput,
+    /// Distance between the surfaces, m.
+    pub distance_m: Option<f64>,
+}
+
+/// A planned stage.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct PlannedStage {
+    /// approach, lift, steady_transport or lower.
+    pub name: String,
+    /// Its duration, s.
+    pub duration_s: f64,
+}
+
+/// The planner's verdict.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct PlanVerdict {
+    /// Whether the robot can do it.
+    pub feasible: bool,
+    /// Why not, naming the constraint, the time and the value.
+    pub reason: Option<String>,
+    /// Planned motion time, s (0 when infeasible).
+    pub duration_s: f64,
+    /// The stages, in order (empty when infeasible).
+    pub stages: Vec<PlannedStage>,
+}
+
+/// The planner's verdict and stages for a transfer, without moving. Planned from where the
+/// robot is now.
+#[utoipa::path(
+    post,
+    path = "/api/v1/robot/plan",
+    tag = "robot",
+    request_body = PlanInput,
+    responses(
+        (status = 200, description = "The verdict (feasible or not)", body = PlanVerdict),
+        (status = 400, description = BAD_INPUT, body = ErrorBody),
+        (status = 404, description = "No such patient", body = ErrorBody),
+    )
+)]
+pub async fn plan(
+    State(s): State<AppState>,
+    Caller(_caller): Caller,
+    body: JsonBody,
+) -> Result<Json<PlanVerdict>, ApiError> {
+    let f = body.fields(&[
+        "patient_id",
+        "height_mm",
+        "weight_kg",
+        "from",
+        "to",
+        "distance_m",
+    ])?;
+    let input = PlanInput {
+        patient_id: f.opt_integer("patient_id")?,
+        height_mm: f.opt_number("height_mm")?,
+        weight_kg: f.opt_number("weight_kg")?,
+        from: SurfaceInput::read(&f, "from")?,
+        to: SurfaceInput::read(&f, "to")?,
+        distance_m: f.opt_number("distance_m")?,
+    };
+    let from = input.from.surface(&s.robot, "from")?;
+    let to = input.to.surface(&s.robot, "to")?;
+    let patient = match (input.patient_id, input.height_mm, input.weight_kg) {
+        (Some(_), Some(_), _) | (Some(_), _, Some(_)) => {
+            return Err(ApiError::invalid(
+                "patient_id",
+                "give patient_id, or height_mm and weight_kg, not both",
+            ));
+        }
+        (Some(id), None, None) => s.robot.patient(id).await?,
+        (None, Some(h), Some(w)) => {
+            Patient::new(h, w, s.robot.params()).map_err(RobotError::from)?
+        }
+        (None, None, _) => {
+            return Err(ApiError::invalid(
+                "height_mm",
+                "is required (a number) unless patient_id is given",
+            ));
+        }
+        (None, Some(_), None) => {
+            return Err(ApiError::invalid(
+                "weight_kg",
+                "is required (a number) unless patient_id is given",
+            ));
+        }
+    };
+    match s.robot.plan(patient, from, to, input.distance_m).await {
+        Ok(plan) => {
+            let mut stages: Vec<PlannedStage> = Vec::new();
+            for seg in plan
+                .approach
+                .segments()
+                .iter()
+                .chain(plan.transfer.segments())
+            {
+                let name = seg.stage.name();
+                match stages.last_mut() {
+                    Some(last) if last.name == name => last.duration_s += seg.duration_s,
+                    _ => stages.push(PlannedStage {
+                        name: name.to_string(),
+                        duration_s: seg.duration_s,
+                    }),
+                }
+            }
+            Ok(Json(PlanVerdict {
+                feasible: true,
+                reason: None,
+                duration_s: plan.duration_s(),
+                stages,
+            }))
+        }
+        Err(RobotError::Infeasible(reason)) => Ok(Json(PlanVerdict {
+            feasible: false,
+            reason: Some(reason),
+            duration_s: 0.0,
+            stages: Vec::new(),
+        })),
+        Err(e) => Err(e.into()),
+    }
+}
+
+// --- commands ----------------------------------------------------------------------------------
+
+/// The phase after an accepted command.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct CommandReply {
+    /// The phase now.
+    pub phase: String,
+    /// The gRPC `Phase` enum number.
+    pub phase_code: i32,
+}
+
+impl From<Phase> for CommandReply {
+    fn from(p: Phase) -> Self {
+        Self {
+            phase: p.name().to_string(),
+            phase_code: phase_code(p),
+        }
+    }
+}
+
+async fn leased_command(
+    s: AppState,
+    user: crate::auth::User,
+    body: JsonBody,
+    command: Command,
+) -> Result<Json<CommandReply>, ApiError> {
+    let input = LeaseInput::read(&body)?;
+    let robot = s.robot.clone();
+    let phase =
+        detached(async move { Ok(robot.leased(&user, &input.lease_id, command).await?) }).await?;
+    Ok(Json(phase.into()))
+}
+
+/// The sling is fitted: lift. Needs the lease.
+#[utoipa::path(
+    post,
+    path = "/api/v1/robot/confirm-sling",
+    tag = "robot",
+    request_body = LeaseInput,
+    responses(
+        (status = 200, description = "Accepted", body = CommandReply),
+        (status = 400, description = BAD_INPUT, body = ErrorBody),
+        (status = 409, description = "Not the current lease (`no_lease`) or refused in this phase (`refused`)", body = ErrorBody),
+        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
+    )
+)]
+pub async fn confirm_sling(
+    State(s): State<AppState>,
+    Caller(user): Caller,
+    body: JsonBody,
+) -> Result<Json<CommandReply>, ApiError> {
+    leased_command(s, user, body, Command::ConfirmSling).await
+}
+
+/// Stops smoothly and holds. Needs the lease.
+#[utoipa::path(
+    post,
+    path = "/api/v1/robot/pause",
+    tag = "robot",
+    request_body = LeaseInput,
+    responses(
+        (status = 200, description = "Accepted", body = CommandReply),
+        (status = 400, description = BAD_INPUT, body = ErrorBody),
+        (status = 409, description = "Not the current lease (`no_lease`) or refused in this phase (`refused`)", body = ErrorBody),
+        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
+    )
+)]
+pub async fn pause(
+    State(s): State<AppState>,
+    Caller(user): Caller,
+    body: JsonBody,
+) -> Result<Json<CommandReply>, ApiError> {
+    leased_command(s, user, body, Command::Pause).await
+}
+
+/// Goes on after a pause (or a released emergency stop, if still on the path). Needs the lease.
+#[utoipa::path(
+    post,
+    path = "/api/v1/robot/resume",
+    tag = "robot",
+    request_body = LeaseInput,
+    responses(
+        (status = 200, description = "Accepted", body = CommandReply),
+        (status = 400, description = BAD_INPUT, body = ErrorBody),
+        (status = 409, description = "Not the current lease (`no_lease`) or refused in this phase (`refused`)", body = ErrorBody),
+        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
+    )
+)]
+pub async fn resume(
+    State(s): State<AppState>,
+    Caller(user): Caller,
+    body: JsonBody,
+) -> Result<Json<CommandReply>, ApiError> {
+    leased_command(s, user, body, Command::Resume).await
+}
+
+/// Aborts: before the lift it stops, during the lift it lowers back onto the source, in
+/// transport it holds until `lower-onto` gives a surface. Needs the lease.
+#[utoipa::path(
+    post,
+    path = "/api/v1/robot/abort",
+    tag = "robot",
+    request_body = LeaseInput,
+    responses(
+        (status = 200, description = "Accepted", body = CommandReply),
+        (status = 400, description = BAD_INPUT, body = ErrorBody),
+        (status = 409, description = "Not the current lease (`no_lease`) or refused in this phase (`refused`)", body = ErrorBody),
+        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
+    )
+)]
+pub async fn abort(
+    State(s): State<AppState>,
+    Caller(user): Caller,
+    body: JsonBody,
+) -> Result<Json<CommandReply>, ApiError> {
+    leased_command(s, user, body, Command::Abort).await
+}
+
+/// Releases the emergency stop; the robot stays held and never moves by itself. Needs the lease.
+#[utoipa::path(
+    post,
+    path = "/api/v1/robot/release-emergency-stop",
+    tag = "robot",
+    request_body = LeaseInput,
+    responses(
+        (status = 200, description = "Accepted", body = CommandReply),
+        (status = 400, description = BAD_INPUT, body = ErrorBody),
+        (status = 409, description = "Not the current lease (`no_lease`) or refused in this phase (`refused`)", body = ErrorBody),
+        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
+    )
+)]
+pub async fn release_emergency_stop(
+    State(s): State<AppState>,
+    Caller(user): Caller,
+    body: JsonBody,
+) -> Result<Json<CommandReply>, ApiError> {
+    leased_command(s, user, body, Command::ReleaseEmergencyStop).await
+}
+
+/// A lowering onto a surface within reach.
+#[derive(Debug, Clone, ToSchema)]
+pub struct SurfaceCommandInput {
+    /// The lease id.
+    pub lease_id: String,
+    /// The surface to lower onto.
+    pub surface: SurfaceInput,
+}
+
+async fn lowering(
+    s: AppState,
+    user: crate::auth::User,
+    body: JsonBody,
+    recovery: bool,
+) -> Result<Json<CommandReply>, ApiError> {
+    let f = body.fields(&["lease_id", "surface"])?;
+    let input = SurfaceCommandInput {
+        lease_id: f.string("lease_id")?.to_string(),
+        surface: SurfaceInput::read(&f, "surface")?,
+    };
+    let surface = input.surface.surface(&s.robot, "surface")?;
+    let lease_id = input.lease_id;
+    let robot = s.robot.clone();
+    let phase = detached(async move {
+        Ok(robot
+            .lower_onto(&user, &lease_id, surface, recovery)
+            .await?)
+    })
+    .await?;
+    Ok(Json(phase.into()))
+}
+
+/// After an abort in transport: lowers onto a surface brought within reach. Needs the lease.
+#[utoipa::path(
+    post,
+    path = "/api/v1/robot/lower-onto",
+    tag = "robot",
+    request_body = SurfaceCommandInput,
+    responses(
+        (status = 200, description = "Accepted", body = CommandReply),
+        (status = 400, description = BAD_INPUT, body = ErrorBody),
+        (status = 409, description = "Not the current lease, refused in this phase, or the surface is out of reach (`infeasible`)", body = ErrorBody),
+        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
+    )
+)]
+pub async fn lower_onto(
+    State(s): State<AppState>,
+    Caller(user): Caller,
+    body: JsonBody,
+) -> Result<Json<CommandReply>, ApiError> {
+    lowering(s, user, body, false).await
+}
+
+/// After a hold: a slow, planned lowering onto a surface within reach. Needs the lease.
+#[utoipa::path(
+    post,
+    path = "/api/v1/robot/recover",
+    tag = "robot",
+    request_body = SurfaceCommandInput,
+    responses(
+        (status = 200, description = "Accepted", body = CommandReply),
+        (status = 400, description = BAD_INPUT, body = ErrorBody),
+        (status = 409, description = "Not the current lease, refused in this phase, or the surface is out of reach (`infeasible`)", body = ErrorBody),
+        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
+    )
+)]
+pub async fn recover(
+    State(s): State<AppState>,
+    Caller(user): Caller,
+    body: JsonBody,
+) -> Result<Json<CommandReply>, ApiError> {
+    lowering(s, user, body, true).await
+}
+
+/// An emergency stop.
+#[derive(Debug, Clone, Default, ToSchema)]
+pub struct EmergencyStopInput {
+    /// Why, for the record (at most 500 characters; longer is cut).
+    pub reason: Option<String>,
+}
+
+/// The phase after an emergency stop.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct EmergencyStopReply {
+    /// The phase now (emergency_stopped).
+    pub phase: String,
+    /// The gRPC `Phase` enum number.
+    pub phase_code: i32,
+    /// Set when the body could not be read: the robot stopped, the reason was not recorded.
+    pub warning: Option<String>,
+}
+
+/// Stops every axis on the next tick and brakes. Any role; no lease. The stop never waits on
+/// the body: one that cannot be read is ignored (with a `warning`), never a reason to refuse.
+#[utoipa::path(
+    post,
+    path = "/api/v1/robot/emergency-stop",
+    tag = "robot",
+    request_body(content = Option<EmergencyStopInput>, description = "Optional"),
+    responses(
+        (status = 200, description = "Stopped", body = EmergencyStopReply),
+        (status = 409, description = "Refused in this phase", body = ErrorBody),
+        (status = 503, description = "The control loop is busy; try again at once", body = ErrorBody),
+    )
+)]
+pub async fn emergency_stop(
+    State(s): State<AppState>,
+    Caller(user): Caller,
+    body: Result<Bytes, BytesRejection>,
+) -> Result<Json<EmergencyStopReply>, ApiError> {
+    let robot = s.robot.clone();
+    let stop_user = user.clone();
+    // The stop first, detached so a client that goes away cannot cancel it.
+    let stopped =
+        detached(async move { Ok(robot.command(&stop_user, Command::EmergencyStop).await?) }).await;
+    let (input, warning) = match body
+        .map_err(|e| e.body_text())
+        .and_then(|b| JsonBody::parse(&b).map_err(|e| e.message().to_string()))
+    {
+        Ok(b) => match b.0.get("reason") {
+            None | Some(serde_json::Value::Null) => (EmergencyStopInput::default(), None),
+            Some(serde_json::Value::String(r)) => (
+                EmergencyStopInput {
+                    reason: Some(r.trim().chars().take(super::input::TEXT_MAX).collect()),
+                },
+                None,
+            ),
+            Some(v) => (
+                EmergencyStopInput::default(),
+                Some(format!(
+                    "reason must be a string, got {}; it was not recorded",
+                    kind(v)
+                )),
+            ),
+        },
+        Err(e) => (
+            EmergencyStopInput::default(),
+            Some(format!(
+                "the body could not be read ({e}); the reason was not recorded"
+            )),
+        ),
+    };
+    // Recorded as gRPC records it (`command` / `emergency_stop_reason`), accepted or not.
+    let reason = input.reason.unwrap_or_default();
+    let accepted = stopped.is_ok();
+    tracing::warn!(user = %user.name, role = user.role.name(), reason = %reason, accepted, "emergency stop over REST");
+    let robot = s.robot.clone();
+    let recorded = detached(async move {
+        Ok(robot
+            .db()
+            .log_event(
+                robot.current_transfer(),
+                "command",
+                "emergency_stop_reason",
+                &json!({"reason": reason, "accepted": accepted, "via": "rest"}),
+                Some(user.id),
+                Some(robot.snapshot().t_s),
+            )
+            .await
+            .map_err(|e| e.to_string()))
+    })
+    .await;
+    // A failed note must not make a stop look refused.
+    match recorded {
+        Ok(Err(e)) => tracing::error!(error = %e, "recording an emergency stop's reason"),
+        Err(e) => tracing::error!(error = ?e, "recording an emergency stop's reason"),
+        Ok(Ok(())) => {}
+    }
+    let phase = stopped?;
+    Ok(Json(EmergencyStopReply {
+        phase: phase.name().to_string(),
+        phase_code: phase_code(phase),
+        warning,
+    }))
+}
+
+// --- the event stream --------------------------------------------------------------------------
+
+/// One live telemetry sample on the event stream. Missing readings are null.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct LiveSample {
+    /// Control-loop tick.
+    pub tick: u64,
+    /// Robot time, s.
+    pub robot_time_s: f64,
+    /// Phase.
+    pub phase: String,
+    /// Transfer stage.
+    pub stage: Option<String>,
+    /// Survey stage, while the person is carried.
+    pub survey_stage: Option<String>,
+    /// Measured rod lengths 1–4, m.
+    pub rod_lengths_m: Vec<Option<f64>>,
+    /// Measured rod forces 1–4, N.
+    pub rod_forces_n: Vec<Option<f64>>,
+    /// Chassis position, m.
+    pub chassis_m: Option<f64>,
+    /// Slewing angle, degrees.
+    pub slewing_deg: Option<f64>,
+    /// Slide position, m.
+    pub slide_m: Option<f64>,
+    /// Lift position, m.
+    pub lift_m: Option<f64>,
+    /// Body angle, degrees.
+    pub body_angle_deg: Option<f64>,
+    /// Highest taxel, kPa.
+    pub pressure_peak_kpa: Option<f64>,
+    /// Mean taxel, kPa.
+    pub pressure_mean_kpa: Option<f64>,
+}
+
+impl From<&TelemetrySample> for LiveSample {
+    fn from(s: &TelemetrySample) -> Self {
+        Self {
+            tick: s.tick,
+            robot_time_s: s.t_s,
+            phase: s.phase.name().to_string(),
+            stage: s.stage.map(|x| x.name().to_string()),
+            survey_stage: s.survey.map(|x| x.name().to_string()),
+            rod_lengths_m: s.rod_lengths_m.iter().copied().map(finite).collect(),
+            rod_forces_n: s.rod_forces_n.iter().copied().map(finite).collect(),
+            chassis_m: finite(s.axes[0]),
+            slewing_deg: finite(s.axes[1].to_degrees()),
+            slide_m: finite(s.axes[2]),
+            lift_m: finite(s.axes[3]),
+            body_angle_deg: finite(s.body_angle_deg),
+            pressure_peak_kpa: finite(s.pressure_peak_kpa),
+            pressure_mean_kpa: finite(s.pressure_mean_kpa),
+        }
+    }
+}
+
+/// Server-sent events: `event: state` (a `RobotState`) at 10 Hz and `event: telemetry` (a
+/// `LiveSample`) at up to 20 Hz, spaced in robot time; keep-alive comments every 10 s. A slow
+/// client skips telemetry rather than queueing it. Any role.
+#[utoipa::path(
+    get,
+    path = "/api/v1/robot/events",
+    tag = "robot",
+    responses(
+        (status = 200, description = "An endless `text/event-stream` of `state` (RobotState JSON) and `telemetry` (LiveSample JSON) events", content_type = "text/event-stream", body = String),
+    )
+)]
+pub async fn events(
+    State(s): State<AppState>,
+    Caller(_caller): Caller,
+) -> Sse<impl tokio_stream::Stream<Item = Result<Event, Infallible>>> {
+    let (tx, rx) = tokio::sync::mpsc::channel::<Event>(STREAM_QUEUE);
+    tokio::spawn(stream_events(s.robot.clone(), tx));
+    Sse::new(ReceiverStream::new(rx).map(Ok)).keep_alive(KeepAlive::new().interval(KEEP_ALIVE))
+}
+
+/// Feeds one client's event stream until it goes away or the server stops.
+async fn stream_events(robot: Robot, tx: tokio::sync::mpsc::Sender<Event>) {
+    let mut telemetry = robot.subscribe_telemetry();
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / STATE_EVENTS_HZ));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let every = Duration::from_secs_f64(1.0 / TELEMETRY_EVENTS_HZ);
+    let mut next_robot_s = f64::NEG_INFINITY;
+    let mut next_wall = Instant::now();
+    let shutdown = crate::app::shutdown_signal();
+    tokio::pin!(shutdown);
+    loop {
+        let event = tokio::select! {
+            _ = tick.tick() => Event::default().event("state").json_data(robot_state(&robot)).ok(),
+            r = telemetry.recv() => match r {
+                Ok(sample) => {
+                    let now = Instant::now();
+                    if sample.t_s + 1e-9 >= next_robot_s && now >= next_wall {
+                        next_robot_s = sample.t_s + every.as_secs_f64();
+                        next_wall = now + every;
+                        Event::default()
+                            .event("telemetry")
+                            .json_data(LiveSample::from(&sample))
+                            .ok()
+                    } else {
+                        None
+                    }
+                }
+                // Behind: skip ahead to the newest sample rather than replay old ones.
+                Err(RecvError::Lagged(_)) => {
+                    telemetry = telemetry.resubscribe();
+                    None
+                }
+                Err(RecvError::Closed) => return,
+            },
+            () = tx.closed() => return,
+            () = &mut shutdown => return,
+        };
+        if let Some(event) = event
+            && tx.send(event).await.is_err()
+        {
+            return;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn phase_codes_are_the_grpc_enum_numbers() {
+        assert_eq!(phase_code(Phase::Idle), 1);
+        assert_eq!(phase_code(Phase::Approach), 2);
+        assert_eq!(phase_code(Phase::EmergencyStopped), 11);
+        assert_eq!(phase_code(Phase::Recovered), 16);
+    }
+
+    #[test]
+    fn echoed_input_is_cut_short() {
+        assert_eq!(shown("bed"), "bed");
+        assert_eq!(shown(&"x".repeat(100)).chars().count(), 41);
+    }
+}

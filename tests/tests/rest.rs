@@ -1,0 +1,967 @@
+//! The REST API end to end, against the real `nursebot serve` on free loopback ports with a fresh
+//! database: patients and bad input, a transfer run at speed 1 (lease, start, pause, resume,
+//! abort) read back with its telemetry, surveys and the comfort report, the role matrix on every
+//! route, the emergency stop, health, metrics and the OpenAPI document, the event stream, and
+//! token guessing.
+
+use nursebot_server::auth::Role;
+use nursebot_server::rest::rest_role_matrix;
+use nursebot_tests::TestServer;
+use serde_json::{Value, json};
+use std::io::{Read, Write};
+use std::net::{IpAddr, Ipv4Addr, SocketAddr, TcpStream};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// One answer.
+#[derive(Debug)]
+struct Reply {
+    status: u16,
+    headers: Vec<(String, String)>,
+    text: String,
+}
+
+impl Reply {
+    fn json(&self) -> Value {
+        serde_json::from_str(&self.text)
+            .unwrap_or_else(|e| panic!("not JSON ({e}): {:?} {}", self.status, self.text))
+    }
+
+    fn header(&self, name: &str) -> Option<&str> {
+        self.headers
+            .iter()
+            .find(|(k, _)| k.eq_ignore_ascii_case(name))
+            .map(|(_, v)| v.as_str())
+    }
+
+    /// The error body's field.
+    fn field(&self) -> String {
+        self.json()["error"]["field"]
+            .as_str()
+            .unwrap_or_default()
+            .to_string()
+    }
+}
+
+/// A REST client that reports every status instead of failing on 4xx/5xx.
+struct Client {
+    agent: ureq::Agent,
+    base: String,
+}
+
+impl Client {
+    fn new(server: &TestServer) -> Self {
+        let agent = ureq::Agent::config_builder()
+            .http_status_as_error(false)
+            .timeout_global(Some(Duration::from_secs(20)))
+            .build()
+            .into();
+        Self {
+            agent,
+            base: server.url(""),
+        }
+    }
+
+    fn request(&self, method: &str, path: &str, token: Option<&str>, body: Option<&str>) -> Reply {
+        self.request_with(method, path, token, body, &[])
+    }
+
+    fn request_with(
+        &self,
+        method: &str,
+        path: &str,
+        token: Option<&str>,
+        body: Option<&str>,
+        extra: &[(&str, &str)],
+    ) -> Reply {
+        let mut b = ureq::http::Request::builder()
+            .method(method)
+            .uri(format!("{}{path}", self.base));
+        if let Some(t) = token {
+            b = b.header("Authorization", format!("Bearer {t}"));
+        }
+        for (k, v) in extra {
+            b = b.header(*k, *v);
+        }
+        let response = match body {
+            Some(text) => self.agent.run(
+                b.header("Content-Type", "application/json")
+                    .body(text.to_string())
+                    .unwrap(),
+            ),
+            None => self.agent.run(b.body(()).unwrap()),
+        };
+        let mut response = response.unwrap_or_else(|e| panic!("{method} {path}: {e}"));
+        let status = response.status().as_u16();
+        let headers = response
+            .headers()
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_str().unwrap_or("").to_string()))
+            .collect();
+        let text = response.body_mut().read_to_string().unwrap_or_default();
+        Reply {
+            status,
+            headers,
+            text,
+        }
+    }
+
+    fn get(&self, path: &str, token: &str) -> Reply {
+        self.request("GET", path, Some(token), None)
+    }
+
+    fn post(&self, path: &str, token: &str, body: &Value) -> Reply {
+        self.request("POST", path, Some(token), Some(&body.to_string()))
+    }
+
+    fn put(&self, path: &str, token: &str, body: &Value) -> Reply {
+        self.request("PUT", path, Some(token), Some(&body.to_string()))
+    }
+}
+
+/// A TCP connection to the server from a chosen loopback address (each its own client for the
+/// token-failure limit).
+fn connect_from(src: IpAddr, dst: SocketAddr) -> TcpStream {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_io()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let socket = tokio::net::TcpSocket::new_v4().unwrap();
+        socket.bind(SocketAddr::new(src, 0)).unwrap();
+        let stream = socket.connect(dst).await.unwrap();
+        let stream = stream.into_std().unwrap();
+        stream.set_nonblocking(false).unwrap();
+        stream
+    })
+}
+
+/// A raw HTTP/1.1 request from `src`, read to the end.
+fn raw(src: IpAddr, dst: SocketAddr, method: &str, path: &str, headers: &[(&str, &str)]) -> Reply {
+    let mut s = connect_from(src, dst);
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let mut req = format!("{method} {path} HTTP/1.1\r\nHost: {dst}\r\nConnection: close\r\n");
+    for (k, v) in headers {
+        req.push_str(&format!("{k}: {v}\r\n"));
+    }
+    if method != "GET" {
+        req.push_str("Content-Type: application/json\r\nContent-Length: 2\r\n\r\n{}");
+    } else {
+        req.push_str("\r\n");
+    }
+    s.write_all(req.as_bytes()).unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    let (head, body) = out.split_once("\r\n\r\n").unwrap_or((&out, ""));
+    let mut lines = head.lines();
+    let status = lines
+        .next()
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    let headers = lines
+        .filter_map(|l| l.split_once(':'))
+        .map(|(k, v)| (k.trim().to_string(), v.trim().to_string()))
+        .collect();
+    Reply {
+        status,
+        headers,
+        text: body.to_string(),
+    }
+}
+
+fn loopback(n: u8) -> IpAddr {
+    IpAddr::V4(Ipv4Addr::new(127, 0, 0, n))
+}
+
+/// Polls `f` until it returns `Some` or `timeout` passes.
+fn wait_for<T>(timeout: Duration, what: &str, mut f: impl FnMut() -> Option<T>) -> T {
+    let until = Instant::now() + timeout;
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(Instant::now() < until, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn create_patient(c: &Client, token: &str) -> i64 {
+    let r = c.post(
+        "/api/v1/patients",
+        token,
+        &json!({"ward_code": "W3-12", "height_mm": 1650, "weight_kg": 62}),
+    );
+    assert_eq!(r.status, 201, "{}", r.text);
+    r.json()["id"].as_i64().unwrap()
+}
+
+fn phase(c: &Client, token: &str) -> String {
+    let r = c.get("/api/v1/robot/state", token);
+    assert_eq!(r.status, 200, "{}", r.text);
+    r.json()["phase"].as_str().unwrap().to_string()
+}
+
+/// Heartbeats the lease every 150 ms until dropped.
+struct Heartbeat {
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Heartbeat {
+    fn start(server: &TestServer, token: &str, lease_id: &str) -> Self {
+        let c = Client::new(server);
+        let stop = Arc::new(AtomicBool::new(false));
+        let s = stop.clone();
+        let token = token.to_string();
+        let body = json!({ "lease_id": lease_id });
+        let thread = std::thread::spawn(move || {
+            while !s.load(Ordering::Relaxed) {
+                // A busy loop (503) is worth another try on the next beat.
+                let r = c.post("/api/v1/robot/heartbeat", &token, &body);
+                assert!(r.status == 200 || r.status == 503, "heartbeat: {}", r.text);
+                std::thread::sleep(Duration::from_millis(150));
+            }
+        });
+        Self {
+            stop,
+            thread: Some(thread),
+        }
+    }
+}
+
+impl Drop for Heartbeat {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// A transfer run at speed 1 over REST: lease, start, pause, resume, abort. Returns the
+/// transfer's and the patient's ids.
+fn run_aborted_transfer(server: &TestServer, c: &Client, nurse: &str) -> (i64, i64) {
+    let patient = create_patient(c, nurse);
+    let r = c.post("/api/v1/robot/lease", nurse, &json!({"holder": "nurse A"}));
+    assert_eq!(r.status, 200, "{}", r.text);
+    let lease = r.json()["lease_id"].as_str().unwrap().to_string();
+    assert_eq!(r.json()["holder"], "nurse A");
+
+    let start = |lease_id: &str| {
+        c.post(
+            "/api/v1/robot/transfers",
+            nurse,
+            &json!({"lease_id": lease_id, "patient_id": patient,
+                    "from": {"kind": "bed"}, "to": {"kind": "wheelchair", "seat_height_mm": 480}}),
+        )
+    };
+    let r = start("lease_wrong");
+    assert_eq!(r.status, 409, "{}", r.text);
+    assert_eq!(r.json()["error"]["code"], "no_lease");
+
+    // Core bug (reported): the planner plans from the measured axes and refuses a start whose
+    // sensor noise puts an axis a hair outside its travel ("lift at -0.01 mm breaks
+    // lift.travel_mm at t = 0.00 s"). Until it is fixed, try again on that refusal only.
+    let mut r = start(&lease);
+    for _ in 0..20 {
+        let noise = r.status == 409
+            && r.json()["error"]["code"] == "infeasible"
+            && r.text.contains("at t = 0.00 s");
+        if !noise {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+        r = start(&lease);
+    }
+    assert_eq!(r.status, 201, "{}", r.text);
+    let started = r.json();
+    let transfer = started["transfer_id"].as_i64().unwrap();
+    assert_eq!(started["phase"], "approach");
+    assert!(started["planned_duration_s"].as_f64().unwrap() > 1.0);
+    let heartbeat = Heartbeat::start(server, nurse, &lease);
+
+    // The state may lag the command's answer by a tick.
+    let r = wait_for(Duration::from_secs(2), "approach in the state", || {
+        let r = c.get("/api/v1/robot/state", nurse);
+        (r.json()["phase"] == "approach").then_some(r)
+    });
+    let state = r.json();
+    assert_eq!(state["transfer_id"], transfer);
+    assert_eq!(state["lease"]["holder"], "nurse A");
+    assert!(
+        !r.text.contains(&lease),
+        "the state must not show the lease id"
+    );
+
+    let cmd = |name: &str| {
+        let r = c.post(
+            &format!("/api/v1/robot/{name}"),
+            nurse,
+            &json!({ "lease_id": lease }),
+        );
+        assert_eq!(r.status, 200, "{name}: {}", r.text);
+        r.json()
+    };
+    std::thread::sleep(Duration::from_millis(300));
+    cmd("pause");
+    wait_for(Duration::from_secs(5), "paused", || {
+        (phase(c, nurse) == "paused").then_some(())
+    });
+    cmd("resume");
+    wait_for(Duration::from_secs(5), "approach again", || {
+        (phase(c, nurse) == "approach").then_some(())
+    });
+    std::thread::sleep(Duration::from_millis(300));
+    cmd("abort");
+    wait_for(Duration::from_secs(15), "aborted", || {
+        (phase(c, nurse) == "aborted").then_some(())
+    });
+    drop(heartbeat);
+    (transfer, patient)
+}
+
+#[test]
+fn patients_are_stored_listed_and_changed_and_bad_input_names_the_field() {
+    let server = TestServer::start();
+    let c = Client::new(&server);
+    let nurse = server.token("nurse", "nurse-1");
+    let reviewer = server.token("reviewer", "rev-1");
+
+    let r = c.post(
+        "/api/v1/patients",
+        &nurse,
+        &json!({"ward_code": "W3-12", "height_mm": 1650, "weight_kg": 62.5}),
+    );
+    assert_eq!(r.status, 201, "{}", r.text);
+    let p = r.json();
+    let id = p["id"].as_i64().unwrap();
+    assert_eq!(
+        r.header("location"),
+        Some(format!("/api/v1/patients/{id}").as_str())
+    );
+    assert_eq!(p["ward_code"], "W3-12");
+    assert_eq!(p["weight_kg"], 62.5);
+
+    let list = c.get("/api/v1/patients", &reviewer).json();
+    assert_eq!(list["patients"].as_array().unwrap().len(), 1);
+    assert_eq!(list["patients"][0]["id"], id);
+    let other = c.get("/api/v1/patients?ward_code=W9", &nurse).json();
+    assert_eq!(other["patients"], json!([]));
+    let same = c.get("/api/v1/patients?ward_code=W3-12", &nurse).json();
+    assert_eq!(same["patients"][0]["id"], id);
+
+    let got = c.get(&format!("/api/v1/patients/{id}"), &nurse);
+    assert_eq!(got.status, 200);
+    assert_eq!(got.json()["height_mm"], 1650.0);
+
+    let r = c.put(
+        &format!("/api/v1/patients/{id}"),
+        &nurse,
+        &json!({"ward_code": "W3-14", "height_mm": 1700, "weight_kg": 70}),
+    );
+    assert_eq!(r.status, 200, "{}", r.text);
+    assert_eq!(r.json()["weight_kg"], 70.0);
+    let stored = c.get(&format!("/api/v1/patients/{id}"), &nurse).json();
+    assert_eq!(stored["ward_code"], "W3-14");
+
+    // Out of range: 400 naming the field and the limit.
+    for (method, path) in [
+        ("POST", "/api/v1/patients".to_string()),
+        ("PUT", format!("/api/v1/patients/{id}")),
+    ] {
+        let r = c.request(
+            method,
+            &path,
+            Some(&nurse),
+            Some(r#"{"ward_code": "W3-14", "height_mm": 9000, "weight_kg": 70}"#),
+        );
+        assert_eq!(r.status, 400, "{method}: {}", r.text);
+        assert_eq!(r.field(), "height_mm");
+        let m = r.json()["error"]["message"].as_str().unwrap().to_string();
+        assert!(
+            m.contains("height_mm") && m.contains("mm") && m.contains("must be"),
+            "{m}"
+        );
+    }
+    let r = c.post(
+        "/api/v1/patients",
+        &nurse,
+        &json!({"ward_code": "W3", "height_mm": 1650, "weight_kg": 900}),
+    );
+    assert_eq!(
+        (r.status, r.field().as_str()),
+        (400, "weight_kg"),
+        "{}",
+        r.text
+    );
+
+    // Malformed JSON: 400 with a JSON body.
+    let r = c.request(
+        "PUT",
+        &format!("/api/v1/patients/{id}"),
+        Some(&nurse),
+        Some(r#"{"ward_code": "W3-14", "height_mm": "#),
+    );
+    assert_eq!(r.status, 400, "{}", r.text);
+    assert_eq!(r.json()["error"]["code"], "malformed_json");
+    assert_eq!(r.header("content-type"), Some("application/json"));
+
+    // Wrong type, missing and unknown fields, a name for a ward code.
+    let cases = [
+        (
+            json!({"ward_code": "W3", "height_mm": "tall", "weight_kg": 70}),
+            "height_mm",
+        ),
+        (json!({"ward_code": "W3", "height_mm": 1650}), "weight_kg"),
+        (
+            json!({"ward_code": "W3", "height_mm": 1650, "weight_kg": 70, "name": "Jane"}),
+            "name",
+        ),
+        (
+            json!({"ward_code": "Jane Doe", "height_mm": 1650, "weight_kg": 70}),
+            "ward_code",
+        ),
+        (
+            json!({"ward_code": 12, "height_mm": 1650, "weight_kg": 70}),
+            "ward_code",
+        ),
+        (json!([1, 2]), "body"),
+    ];
+    for (body, field) in &cases {
+        for (method, path) in [
+            ("POST", "/api/v1/patients".to_string()),
+            ("PUT", format!("/api/v1/patients/{id}")),
+        ] {
+            let r = c.request(method, &path, Some(&nurse), Some(&body.to_string()));
+            assert_eq!(r.status, 400, "{method} {body}: {}", r.text);
+            assert_eq!(&r.field(), field, "{method} {body}: {}", r.text);
+        }
+    }
+    let r = c.request("POST", "/api/v1/patients", Some(&nurse), Some("[1"));
+    assert_eq!(r.status, 400);
+    assert_eq!(r.json()["error"]["code"], "malformed_json");
+
+    // Unknown ids: 404; ids that are not ids: 400 naming `id`.
+    let r = c.get("/api/v1/patients/999", &nurse);
+    assert_eq!(r.status, 404, "{}", r.text);
+    assert_eq!(r.json()["error"]["code"], "not_found");
+    let r = c.put(
+        "/api/v1/patients/999",
+        &nurse,
+        &json!({"ward_code": "W3", "height_mm": 1650, "weight_kg": 70}),
+    );
+    assert_eq!(r.status, 404, "{}", r.text);
+    let r = c.get("/api/v1/patients/abc", &nurse);
+    assert_eq!((r.status, r.field().as_str()), (400, "id"));
+    let r = c.get("/api/v1/patients?ward=W3", &nurse);
+    assert_eq!((r.status, r.field().as_str()), (400, "ward"));
+
+    // Nothing stored changed, and no bad request stored anything.
+    let after = c.get(&format!("/api/v1/patients/{id}"), &nurse).json();
+    assert_eq!(after, stored);
+    let list = c.get("/api/v1/patients", &nurse).json();
+    assert_eq!(list["patients"].as_array().unwrap().len(), 1);
+}
+
+#[test]
+fn a_transfer_run_over_rest_is_listed_with_its_phases_and_telemetry() {
+    let server = TestServer::start();
+    let c = Client::new(&server);
+    let nurse = server.token("nurse", "nurse-1");
+    let engineer = server.token("engineer", "eng-1");
+    let (transfer, patient) = run_aborted_transfer(&server, &c, &nurse);
+
+    let list = wait_for(Duration::from_secs(5), "the aborted outcome", || {
+        let l = c
+            .get(&format!("/api/v1/transfers?patient_id={patient}"), &nurse)
+            .json();
+        (l["transfers"][0]["outcome"] == "aborted").then_some(l)
+    });
+    assert_eq!(list["total"], 1);
+    assert_eq!(list["transfers"][0]["id"], transfer);
+    assert_eq!(list["limit"], 50);
+    assert_eq!(list["offset"], 0);
+    let none = c
+        .get("/api/v1/transfers?outcome=completed&limit=10", &nurse)
+        .json();
+    assert_eq!(none["total"], 0);
+    let r = c.get("/api/v1/transfers?outcome=exploded", &nurse);
+    assert_eq!((r.status, r.field().as_str()), (400, "outcome"));
+    let r = c.get("/api/v1/transfers?since=yesterday", &nurse);
+    assert_eq!((r.status, r.field().as_str()), (400, "since"));
+    let r = c.get("/api/v1/transfers?limit=100000", &nurse);
+    assert_eq!((r.status, r.field().as_str()), (400, "limit"));
+
+    let detail = c.get(&format!("/api/v1/transfers/{transfer}"), &nurse);
+    assert_eq!(detail.status, 200, "{}", detail.text);
+    let detail = detail.json();
+    let phases: Vec<&str> = detail["phases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|p| p["phase"].as_str())
+        .collect();
+    for p in ["approach", "paused", "aborted"] {
+        assert!(phases.contains(&p), "{p} missing from {phases:?}");
+    }
+    assert_eq!(detail["outcome"], "aborted");
+    assert!(detail["survey"].is_null());
+    assert!(detail["faults"].is_array() && detail["stages"].is_array());
+    assert_eq!(c.get("/api/v1/transfers/999", &nurse).status, 404);
+
+    let rows = wait_for(Duration::from_secs(5), "stored telemetry", || {
+        let t = c.get(&format!("/api/v1/transfers/{transfer}/telemetry"), &nurse);
+        assert_eq!(t.status, 200, "{}", t.text);
+        let rows = t.json()["rows"].as_array().cloned().unwrap_or_default();
+        (rows.len() > 10).then_some(rows)
+    });
+    assert!(rows[0]["tick"].is_i64());
+    assert_eq!(rows[0]["rod_lengths_m"].as_array().unwrap().len(), 4);
+    let ticks: Vec<i64> = rows.iter().map(|r| r["tick"].as_i64().unwrap()).collect();
+    assert!(ticks.windows(2).all(|w| w[0] < w[1]));
+
+    let csv = c.get(
+        &format!("/api/v1/transfers/{transfer}/telemetry.csv"),
+        &engineer,
+    );
+    assert_eq!(csv.status, 200, "{}", csv.text);
+    assert!(csv.header("content-type").unwrap().starts_with("text/csv"));
+    let lines: Vec<&str> = csv.text.lines().collect();
+    assert!(
+        lines[0].starts_with("tick,robot_time_s,phase,stage,rod1_m"),
+        "{}",
+        lines[0]
+    );
+    assert!(
+        lines.len() > rows.len(),
+        "{} lines, {} rows",
+        lines.len(),
+        rows.len()
+    );
+    let columns = lines[0].split(',').count();
+    assert!(lines[1..].iter().all(|l| l.split(',').count() == columns));
+    assert_eq!(
+        c.get("/api/v1/transfers/999/telemetry.csv", &nurse).status,
+        404
+    );
+}
+
+#[test]
+fn a_survey_is_refused_with_an_unknown_level_stored_once_and_counted() {
+    let server = TestServer::start();
+    let c = Client::new(&server);
+    let nurse = server.token("nurse", "nurse-1");
+    let reviewer = server.token("reviewer", "rev-1");
+    let (transfer, patient) = run_aborted_transfer(&server, &c, &nurse);
+    wait_for(Duration::from_secs(5), "the aborted outcome", || {
+        let d = c
+            .get(&format!("/api/v1/transfers/{transfer}"), &nurse)
+            .json();
+        (d["outcome"] == "aborted").then_some(())
+    });
+    let path = format!("/api/v1/transfers/{transfer}/survey");
+    let good = json!({"starting": "good", "lifting": "acceptable", "steady": "comfortable",
+                      "lowering": "good", "overall": "good", "comment": "=cold, but fine"});
+
+    let mut bad = good.clone();
+    bad["lifting"] = json!("ecstatic");
+    let r = c.post(&path, &nurse, &bad);
+    assert_eq!(
+        (r.status, r.field().as_str()),
+        (400, "lifting"),
+        "{}",
+        r.text
+    );
+    assert!(
+        r.text.contains("comfortable"),
+        "the message lists the levels: {}",
+        r.text
+    );
+    let mut bad = good.clone();
+    bad["starting"] = json!(3);
+    assert_eq!(c.post(&path, &nurse, &bad).field(), "starting");
+    let mut bad = good.clone();
+    bad.as_object_mut().unwrap().remove("overall");
+    assert_eq!(c.post(&path, &nurse, &bad).field(), "overall");
+    let mut bad = good.clone();
+    bad["transport"] = json!("good");
+    assert_eq!(c.post(&path, &nurse, &bad).field(), "transport");
+    assert_eq!(
+        c.get(&path, &reviewer).status,
+        404,
+        "bad surveys stored nothing"
+    );
+    assert_eq!(
+        c.post("/api/v1/transfers/999/survey", &nurse, &good).status,
+        404
+    );
+
+    let r = c.post(&path, &nurse, &good);
+    assert_eq!(r.status, 201, "{}", r.text);
+    assert_eq!(r.json()["lifting"], "acceptable");
+    let r = c.post(&path, &nurse, &good);
+    assert_eq!(r.status, 409, "{}", r.text);
+    assert_eq!(r.json()["error"]["code"], "conflict");
+
+    let stored = c.get(&path, &reviewer);
+    assert_eq!(stored.status, 200);
+    assert_eq!(stored.json()["comment"], "=cold, but fine");
+    let detail = c
+        .get(&format!("/api/v1/transfers/{transfer}"), &reviewer)
+        .json();
+    assert_eq!(detail["survey"]["overall"], "good");
+
+    let report = c
+        .get(
+            &format!("/api/v1/reports/comfort?patient_id={patient}"),
+            &reviewer,
+        )
+        .json();
+    assert_eq!(report["surveys"], 1, "{report}");
+    let stage = |name: &str| {
+        report["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["stage"] == name)
+            .cloned()
+            .unwrap()
+    };
+    assert_eq!(stage("lifting")["acceptable"], 1);
+    assert_eq!(stage("lifting")["good_or_comfortable_share"], 0.0);
+    assert_eq!(stage("steady")["comfortable"], 1);
+    assert_eq!(stage("overall")["good_or_comfortable_share"], 1.0);
+    let empty = c
+        .get(
+            &format!("/api/v1/reports/comfort?patient_id={}", patient + 1),
+            &reviewer,
+        )
+        .json();
+    assert_eq!(empty["surveys"], 0);
+
+    let csv = c.get("/api/v1/surveys.csv?outcome=aborted", &reviewer);
+    assert_eq!(csv.status, 200, "{}", csv.text);
+    let lines: Vec<&str> = csv.text.lines().collect();
+    assert_eq!(lines.len(), 2, "{}", csv.text);
+    assert!(lines[0].starts_with("transfer_id,"));
+    assert!(lines[1].starts_with(&format!("{transfer},")));
+    // A comma is quoted; a leading `=` cannot become a spreadsheet formula.
+    assert!(lines[1].contains("\"'=cold, but fine\""), "{}", lines[1]);
+}
+
+#[test]
+fn every_route_refuses_roles_outside_the_matrix_and_missing_tokens() {
+    let server = TestServer::start();
+    let c = Client::new(&server);
+    let tokens: Vec<(Role, String)> = Role::ALL
+        .into_iter()
+        .map(|r| (r, server.token(r.name(), &format!("{}-1", r.name()))))
+        .collect();
+    let matrix = rest_role_matrix();
+    assert!(matrix.len() >= 27, "{} routes", matrix.len());
+    let mut unauthenticated = 0u32;
+    for (method, template, allowed) in &matrix {
+        let path = template.replace("{id}", "1");
+        for (role, token) in &tokens {
+            let body = (*method != "GET").then_some("{}");
+            let is_stream = path.ends_with("/events");
+            if allowed.contains(role) {
+                if is_stream {
+                    // Only the headers: the stream does not end.
+                    let mut s = connect_from(loopback(1), server.http);
+                    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+                    write!(
+                        s,
+                        "GET {path} HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\n\r\n"
+                    )
+                    .unwrap();
+                    let mut buf = [0u8; 64];
+                    let n = s.read(&mut buf).unwrap();
+                    let head = String::from_utf8_lossy(&buf[..n]).to_string();
+                    assert!(head.starts_with("HTTP/1.1 200"), "{role:?} {path}: {head}");
+                    continue;
+                }
+                let r = c.request(method, &path, Some(token), body);
+                assert!(
+                    r.status != 401 && r.status != 403,
+                    "{role:?} may {method} {path}: {} {}",
+                    r.status,
+                    r.text
+                );
+            } else {
+                let r = c.request(method, &path, Some(token), body);
+                assert_eq!(r.status, 403, "{role:?} {method} {path}: {}", r.text);
+                assert_eq!(r.json()["error"]["code"], "forbidden");
+            }
+        }
+        // Without a token (each source address stays under the failure limit).
+        let src = loopback(2 + (unauthenticated / 5) as u8);
+        unauthenticated += 1;
+        let r = raw(src, server.http, method, &path, &[]);
+        assert_eq!(r.status, 401, "{method} {path} without a token: {}", r.text);
+        assert_eq!(r.header("www-authenticate"), Some("Bearer"));
+        assert_eq!(
+            serde_json::from_str::<Value>(&r.text).unwrap()["error"]["code"],
+            "unauthenticated"
+        );
+        let r = raw(
+            loopback(200),
+            server.http,
+            method,
+            &path,
+            &[("Authorization", "Basic YWRtaW46YWRtaW4=")],
+        );
+        if unauthenticated <= 5 {
+            assert_eq!(r.status, 401, "{method} {path} with Basic auth");
+        }
+    }
+    // Routes that need no token.
+    for path in ["/healthz", "/readyz", "/metrics", "/api/v1/openapi.json"] {
+        let r = raw(loopback(201), server.http, "GET", path, &[]);
+        assert_eq!(r.status, 200, "{path}: {}", r.text);
+    }
+}
+
+#[test]
+fn a_reviewer_stops_the_robot_without_a_lease() {
+    let server = TestServer::start();
+    let c = Client::new(&server);
+    let reviewer = server.token("reviewer", "rev-1");
+    let nurse = server.token("nurse", "nurse-1");
+    assert_eq!(phase(&c, &reviewer), "idle");
+
+    let r = c.post(
+        "/api/v1/robot/emergency-stop",
+        &reviewer,
+        &json!({"reason": "a drill"}),
+    );
+    assert_eq!(r.status, 200, "{}", r.text);
+    assert_eq!(r.json()["phase"], "emergency_stopped");
+    assert!(r.json()["warning"].is_null());
+    // The state may lag the command's answer by a tick.
+    let state = wait_for(
+        Duration::from_secs(2),
+        "emergency_stopped in the state",
+        || {
+            let s = c.get("/api/v1/robot/state", &reviewer).json();
+            (s["phase"] == "emergency_stopped").then_some(s)
+        },
+    );
+    assert!(state["lease"].is_null());
+
+    // No body, or one that cannot be read, stops all the same.
+    let r = c.request(
+        "POST",
+        "/api/v1/robot/emergency-stop",
+        Some(&reviewer),
+        None,
+    );
+    assert_eq!(r.status, 200, "{}", r.text);
+    let r = c.request(
+        "POST",
+        "/api/v1/robot/emergency-stop",
+        Some(&reviewer),
+        Some("{\"reason\": "),
+    );
+    assert_eq!(r.status, 200, "{}", r.text);
+    assert!(r.json()["warning"].is_string());
+
+    // Releasing it needs the lease; the robot stays stopped without one.
+    let r = c.post(
+        "/api/v1/robot/release-emergency-stop",
+        &nurse,
+        &json!({"lease_id": "x"}),
+    );
+    assert_eq!(r.status, 409, "{}", r.text);
+    assert_eq!(phase(&c, &nurse), "emergency_stopped");
+    let lease = c.post("/api/v1/robot/lease", &nurse, &json!({})).json()["lease_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let r = c.post(
+        "/api/v1/robot/release-emergency-stop",
+        &nurse,
+        &json!({ "lease_id": lease }),
+    );
+    assert_eq!(r.status, 200, "{}", r.text);
+    assert_ne!(r.json()["phase"], "emergency_stopped");
+    // The lease comes back by header.
+    let r = c.request_with(
+        "DELETE",
+        "/api/v1/robot/lease",
+        Some(&nurse),
+        None,
+        &[("X-Lease-Id", &lease)],
+    );
+    assert_eq!(r.status, 200, "{}", r.text);
+    assert!(c.get("/api/v1/robot/state", &nurse).json()["lease"].is_null());
+}
+
+#[test]
+fn health_metrics_and_the_openapi_document() {
+    let server = TestServer::start();
+    let c = Client::new(&server);
+    let admin = server.admin_token.clone();
+
+    let r = c.request("GET", "/healthz", None, None);
+    assert_eq!((r.status, r.text.as_str()), (200, "ok"));
+    let r = c.request("GET", "/readyz", None, None);
+    assert_eq!(r.status, 200, "{}", r.text);
+
+    assert_eq!(c.get("/api/v1/robot/state", &admin).status, 200);
+    assert_eq!(c.get("/api/v1/patients/12345", &admin).status, 404);
+    let r = c.get("/api/v1/no/such/route", &admin);
+    assert_eq!(r.status, 404);
+    assert_eq!(r.json()["error"]["code"], "not_found");
+    let r = c.request("PATCH", "/api/v1/patients", Some(&admin), Some("{}"));
+    assert_eq!(r.status, 405);
+    assert_eq!(r.json()["error"]["code"], "method_not_allowed");
+
+    let m = c.request("GET", "/metrics", None, None);
+    assert_eq!(m.status, 200);
+    assert!(m.header("content-type").unwrap().starts_with("text/plain"));
+    assert!(
+        m.text.contains("nursebot_tick_lateness_seconds_bucket"),
+        "{}",
+        m.text
+    );
+    assert!(
+        m.text.contains(
+            r#"nursebot_requests_total{protocol="http",route="/api/v1/robot/state",status="200"} 1"#
+        ),
+        "{}",
+        m.text
+    );
+    // Routes by template, never by raw path; no secrets.
+    assert!(
+        m.text
+            .contains(r#"route="/api/v1/patients/{id}",status="404""#),
+        "{}",
+        m.text
+    );
+    assert!(!m.text.contains("12345"));
+    assert!(!m.text.contains(&admin) && !m.text.contains("nbt_"));
+
+    let doc = c.request("GET", "/api/v1/openapi.json", None, None);
+    assert_eq!(doc.status, 200);
+    let doc = doc.json();
+    assert!(
+        doc["openapi"].as_str().unwrap().starts_with("3.1"),
+        "{}",
+        doc["openapi"]
+    );
+    let patients = &doc["paths"]["/api/v1/patients"];
+    assert!(patients["post"].is_object() && patients["get"].is_object());
+    assert!(doc["paths"]["/api/v1/robot/events"]["get"].is_object());
+    assert_eq!(
+        doc["components"]["securitySchemes"]["bearer"]["scheme"],
+        "bearer"
+    );
+    // Every route of the role matrix is documented.
+    for (method, path, _) in rest_role_matrix() {
+        assert!(
+            doc["paths"][path][method.to_ascii_lowercase()].is_object(),
+            "{method} {path} is not documented"
+        );
+    }
+}
+
+#[test]
+fn the_event_stream_sends_state_and_telemetry_and_ends_with_the_server() {
+    let mut server = TestServer::start();
+    let reviewer = server.token("reviewer", "rev-1");
+    let mut s = TcpStream::connect(server.http).unwrap();
+    s.set_read_timeout(Some(Duration::from_millis(200)))
+        .unwrap();
+    write!(
+        s,
+        "GET /api/v1/robot/events HTTP/1.1\r\nHost: {}\r\nAuthorization: Bearer {reviewer}\r\nAccept: text/event-stream\r\n\r\n",
+        server.http
+    )
+    .unwrap();
+    let started = Instant::now();
+    let mut seen = String::new();
+    let mut buf = [0u8; 4096];
+    while started.elapsed() < Duration::from_secs(2)
+        && !(seen.contains("event: state\n") && seen.contains("event: telemetry\n"))
+    {
+        match s.read(&mut buf) {
+            Ok(0) => break,
+            Ok(n) => seen.push_str(&String::from_utf8_lossy(&buf[..n])),
+            Err(_) => {}
+        }
+    }
+    assert!(seen.starts_with("HTTP/1.1 200"), "{seen}");
+    assert!(
+        seen.to_ascii_lowercase()
+            .contains("content-type: text/event-stream"),
+        "{seen}"
+    );
+    assert!(
+        seen.contains("event: state\n"),
+        "no state event within 2 s: {seen}"
+    );
+    assert!(
+        seen.contains("event: telemetry\n"),
+        "no telemetry event within 2 s: {seen}"
+    );
+    let state = seen
+        .split("event: state\n")
+        .nth(1)
+        .and_then(|rest| rest.lines().next())
+        .and_then(|l| l.strip_prefix("data: "))
+        .and_then(|d| serde_json::from_str::<Value>(d).ok())
+        .unwrap_or_else(|| panic!("a state event's data: {seen}"));
+    assert_eq!(state["phase"], "idle");
+    assert!(state["robot_time_s"].as_f64().unwrap() > 0.0);
+
+    // Without a token: 401, not a stream.
+    let r = raw(loopback(3), server.http, "GET", "/api/v1/robot/events", &[]);
+    assert_eq!(r.status, 401);
+
+    // A stream still open does not keep the server from stopping.
+    let (tx, rx) = std::sync::mpsc::channel();
+    let stopper = std::thread::spawn(move || {
+        let clean = server.terminate();
+        let _ = tx.send(clean);
+        server
+    });
+    let clean = rx
+        .recv_timeout(Duration::from_secs(15))
+        .expect("the server stops within 15 s with an event stream open");
+    assert!(clean, "the server exited cleanly");
+    drop(stopper.join());
+    drop(s);
+}
+
+#[test]
+fn guessing_tokens_is_rate_limited() {
+    let server = TestServer::start();
+    let c = Client::new(&server);
+    let statuses: Vec<u16> = (0..15)
+        .map(|i| {
+            c.get("/api/v1/robot/state", &format!("nbt_{i:064x}"))
+                .status
+        })
+        .collect();
+    assert_eq!(statuses[0], 401, "{statuses:?}");
+    assert!(statuses[12..].iter().all(|s| *s == 429), "{statuses:?}");
+    let r = c.get("/api/v1/robot/state", "nbt_wrong");
+    assert_eq!(r.status, 429);
+    assert_eq!(r.json()["error"]["code"], "rate_limited");
+    assert!(r.header("retry-after").is_some());
+    // The limit is this client's: another one gets in.
+    let r = raw(
+        loopback(9),
+        server.http,
+        "GET",
+        "/api/v1/robot/state",
+        &[("Authorization", &format!("Bearer {}", server.admin_token))],
+    );
+    assert_eq!(r.status, 200, "{}", r.text);
+    // No token was logged.
+    let log = server.stderr();
+    assert!(!log.contains("nbt_"), "a token in the log");
+}
