@@ -261,20 +261,7 @@ fn run_aborted_transfer(server: &TestServer, c: &Client, nurse: &str) -> (i64, i
     assert_eq!(r.status, 409, "{}", r.text);
     assert_eq!(r.json()["error"]["code"], "no_lease");
 
-    // Core bug (reported): the planner plans from the measured axes and refuses a start whose
-    // sensor noise puts an axis a hair outside its travel ("lift at -0.01 mm breaks
-    // lift.travel_mm at t = 0.00 s"). Until it is fixed, try again on that refusal only.
-    let mut r = start(&lease);
-    for _ in 0..20 {
-        let noise = r.status == 409
-            && r.json()["error"]["code"] == "infeasible"
-            && r.text.contains("at t = 0.00 s");
-        if !noise {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(20));
-        r = start(&lease);
-    }
+    let r = start(&lease);
     assert_eq!(r.status, 201, "{}", r.text);
     let started = r.json();
     let transfer = started["transfer_id"].as_i64().unwrap();
