@@ -36,6 +36,17 @@ pub struct AppState {
     pub started: Instant,
     /// Request counters for `/metrics`.
     pub metrics: Arc<crate::metrics::Metrics>,
+    /// Turns true when the server starts shutting down: long-lived streams end on it, so a
+    /// graceful shutdown never waits on a client that keeps one open.
+    pub stopping: tokio::sync::watch::Receiver<bool>,
+}
+
+impl AppState {
+    /// Resolves once the server is shutting down (or can no longer say).
+    pub async fn stopped(&self) {
+        let mut stopping = self.stopping.clone();
+        let _ = stopping.wait_for(|s| *s).await;
+    }
 }
 
 /// A built application: bound, not yet serving.
@@ -43,6 +54,7 @@ pub struct Application {
     state: AppState,
     http: tokio::net::TcpListener,
     grpc: tokio::net::TcpListener,
+    stop: tokio::sync::watch::Sender<bool>,
     /// The admin token created on a first start with no users (printed once, never stored).
     pub first_admin_token: Option<String>,
 }
@@ -72,16 +84,19 @@ impl Application {
         let grpc = tokio::net::TcpListener::bind(config.grpc)
             .await
             .with_context(|| format!("binding gRPC to {}", config.grpc))?;
+        let (stop, stopping) = tokio::sync::watch::channel(false);
         let state = AppState {
             robot,
             auth,
             started: Instant::now(),
             metrics: Arc::new(crate::metrics::Metrics::default()),
+            stopping,
         };
         Ok(Self {
             state,
             http,
             grpc,
+            stop,
             first_admin_token,
         })
     }
@@ -106,23 +121,23 @@ impl Application {
         self,
         shutdown: impl std::future::Future<Output = ()> + Send + 'static,
     ) -> anyhow::Result<()> {
-        let (tx, _) = tokio::sync::broadcast::channel::<()>(1);
-        let mut http_stop = tx.subscribe();
-        let mut grpc_stop = tx.subscribe();
         let rest = crate::rest::router(self.state.clone());
+        let grpc_state = self.state.clone();
         let grpc = crate::grpc::serve(self.state.clone(), self.grpc, async move {
-            let _ = grpc_stop.recv().await;
+            grpc_state.stopped().await;
         });
+        let http_state = self.state.clone();
         let http = axum::serve(
             self.http,
             rest.into_make_service_with_connect_info::<SocketAddr>(),
         )
         .with_graceful_shutdown(async move {
-            let _ = http_stop.recv().await;
+            http_state.stopped().await;
         });
+        let stop = self.stop;
         let trigger = tokio::spawn(async move {
             shutdown.await;
-            let _ = tx.send(());
+            let _ = stop.send(true);
         });
         let served = tokio::try_join!(async { http.await.context("REST server") }, async {
             grpc.await.context("gRPC server")

@@ -16,6 +16,10 @@ pub const MAX_FAILURES: u32 = 10;
 pub const FAILURE_WINDOW: Duration = Duration::from_secs(60);
 /// Random bytes in a token (ours: 256 bits).
 const TOKEN_BYTES: usize = 32;
+/// How long a checked token is trusted without asking the database again (ours): a token revoked
+/// with `nursebot token revoke` stops working within this time.
+pub const CACHE_TTL: Duration = Duration::from_secs(2);
+
 /// Every token starts with this, so a leaked one is easy to recognise and scan for.
 pub const TOKEN_PREFIX: &str = "nbt_";
 
@@ -127,6 +131,8 @@ pub fn new_token() -> Result<String, getrandom::Error> {
 pub struct Auth {
     db: Db,
     failures: Mutex<HashMap<IpAddr, (u32, Instant)>>,
+    /// Token hash → user, with when it was checked.
+    cache: Mutex<HashMap<String, (User, Instant)>>,
 }
 
 impl Auth {
@@ -135,6 +141,7 @@ impl Auth {
         Self {
             db,
             failures: Mutex::new(HashMap::new()),
+            cache: Mutex::new(HashMap::new()),
         }
     }
 
@@ -162,8 +169,17 @@ impl Auth {
             .and_then(|h| h.strip_prefix("Bearer "))
             .map(str::trim)
             .filter(|t| !t.is_empty());
-        let user = match token {
-            Some(t) => self.db.user_by_token_hash(&hash_token(t)).await?,
+        let hash = token.map(hash_token);
+        if let Some(h) = &hash {
+            let cache = self.cache.lock().unwrap_or_else(|e| e.into_inner());
+            if let Some((user, at)) = cache.get(h)
+                && at.elapsed() < CACHE_TTL
+            {
+                return Ok(user.clone());
+            }
+        }
+        let user = match &hash {
+            Some(h) => self.db.user_by_token_hash(h).await?,
             None => None,
         };
         match user.and_then(|u| {
@@ -173,7 +189,17 @@ impl Auth {
                 role,
             })
         }) {
-            Some(u) => Ok(u),
+            Some(u) => {
+                if let Some(h) = hash {
+                    let mut cache = self.cache.lock().unwrap_or_else(|e| e.into_inner());
+                    // Forget stale entries now and then so the cache stays small.
+                    if cache.len() > 1024 {
+                        cache.retain(|_, (_, at)| at.elapsed() < CACHE_TTL);
+                    }
+                    cache.insert(h, (u.clone(), Instant::now()));
+                }
+                Ok(u)
+            }
             None => {
                 // Only a wrong token counts toward the limit: a request with none is not a guess.
                 if let (Some(ip), Some(_)) = (peer, token) {

@@ -77,7 +77,8 @@ impl Metrics {
         }
         let _ = writeln!(
             out,
-            "nursebot_tick_lateness_seconds_bucket{{le=\"+Inf\"}} {cumulative}\nnursebot_tick_lateness_seconds_count {cumulative}"
+            "nursebot_tick_lateness_seconds_bucket{{le=\"+Inf\"}} {cumulative}\nnursebot_tick_lateness_seconds_sum {}\nnursebot_tick_lateness_seconds_count {cumulative}",
+            loop_stats.lateness_sum_s
         );
         let _ = writeln!(
             out,

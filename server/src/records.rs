@@ -165,8 +165,12 @@ pub fn survey_json(s: &SurveyRow) -> Value {
 
 /// One transfer with its stages, faults, rod-force and pressure summaries and its survey.
 pub async fn transfer_detail(robot: &Robot, id: i64) -> Result<Value, RobotError> {
+    if let Some(cached) = robot.cached_detail(id) {
+        return Ok(cached);
+    }
     let db = robot.db();
     let t = db.transfer(id).await?;
+    let finished = FINISHED.contains(&t.outcome.as_str()) && robot.current_transfer() != Some(id);
     let events = db.events(id).await?;
     let faults: Vec<Value> = events
         .iter()
@@ -188,8 +192,22 @@ pub async fn transfer_detail(robot: &Robot, id: i64) -> Result<Value, RobotError
         .await?
         .as_ref()
         .map_or(Value::Null, survey_json);
+    // A finished transfer's record changes only when its survey arrives (or a recovery ends it
+    // again), and both drop the cached copy.
+    if finished {
+        robot.cache_detail(id, out.clone());
+    }
     Ok(out)
 }
+
+/// Outcomes after which a transfer's record no longer changes by itself.
+const FINISHED: [&str; 5] = [
+    "completed",
+    "aborted",
+    "recovered",
+    "refused",
+    "interrupted",
+];
 
 /// What a nurse submits.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -236,7 +254,7 @@ pub async fn submit_survey(
         t = robot.db().transfer(transfer_id).await?;
     }
     if t.outcome == "in_progress" || t.outcome == "held" {
-        return Err(RobotError::Conflict(format!(
+        return Err(RobotError::NotReady(format!(
             "transfer {transfer_id} is not finished; survey it when it is"
         )));
     }
@@ -253,6 +271,7 @@ pub async fn submit_survey(
         submitted_at: String::new(),
     };
     let stored = robot.db().insert_survey(&row).await?;
+    robot.invalidate_detail(transfer_id);
     robot
         .db()
         .log_event(

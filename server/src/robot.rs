@@ -83,6 +83,12 @@ pub enum RobotError {
     /// A record that exists already.
     #[error("{0}")]
     Conflict(String),
+    /// A record not yet in the state this needs (a survey of a transfer still under way).
+    #[error("{0}")]
+    NotReady(String),
+    /// The caller's role may not do this.
+    #[error("{0}")]
+    Forbidden(String),
     /// Simulation commands on real hardware.
     #[error("the robot is not simulated: simulation commands are refused")]
     NotSimulated,
@@ -174,6 +180,10 @@ struct Inner {
     /// The transfer that just ended: the loop reports a stage's end in the tick after the phase
     /// that ended the transfer, and its summary still belongs to it.
     ended_transfer: Mutex<Option<i64>>,
+    /// Details of finished transfers, as the records APIs serve them; dropped when one changes.
+    details: Mutex<std::collections::HashMap<i64, serde_json::Value>>,
+    /// Held while a transfer is being started, so two starts cannot both pass the checks.
+    starting: tokio::sync::Mutex<()>,
 }
 
 /// The application core.
@@ -237,6 +247,8 @@ impl Robot {
             rt: tokio::runtime::Handle::current(),
             last_heartbeat: Mutex::new(Instant::now()),
             ended_transfer: Mutex::new(None),
+            details: Mutex::new(std::collections::HashMap::new()),
+            starting: tokio::sync::Mutex::new(()),
             robot,
         });
         let recovery = inner.restore_after_crash().await?;
@@ -350,8 +362,17 @@ impl Robot {
         reply.map_err(RobotError::Refused)
     }
 
-    /// Sends a command on a user's behalf and audits it, accepted or refused.
+    /// Sends a command on a user's behalf and audits it, accepted or refused. Runs to the end
+    /// even if the caller goes away (a dropped request), so no command goes unaudited.
     pub async fn command(&self, user: &User, command: Command) -> Result<Phase, RobotError> {
+        let this = self.clone();
+        let user = user.clone();
+        tokio::spawn(async move { this.command_audited(&user, command).await })
+            .await
+            .map_err(|e| RobotError::Internal(e.to_string()))?
+    }
+
+    async fn command_audited(&self, user: &User, command: Command) -> Result<Phase, RobotError> {
         let name = command.name();
         let result = self.send(command).await;
         let detail = match &result {
@@ -445,7 +466,7 @@ impl Robot {
         reason: &str,
     ) -> Result<LeaseInfo, RobotError> {
         user.require(&[Role::Nurse, Role::Engineer, Role::Admin])
-            .map_err(|e| RobotError::NoLease(e.to_string()))?;
+            .map_err(|e| RobotError::Forbidden(e.to_string()))?;
         let holder = if holder.trim().is_empty() {
             user.name.clone()
         } else {
@@ -596,8 +617,30 @@ impl Robot {
         Ok(Patient::new(p.height_mm, p.weight_kg, &self.inner.robot)?)
     }
 
-    /// Plans and starts a transfer.
+    /// Plans and starts a transfer. Runs to the end even if the caller goes away, so a created
+    /// transfer is always either started or marked refused.
     pub async fn start_transfer(
+        &self,
+        user: &User,
+        lease_id: &str,
+        patient_id: i64,
+        from: Surface,
+        to: Surface,
+        distance_m: Option<f64>,
+    ) -> Result<(i64, Phase, f64), RobotError> {
+        let this = self.clone();
+        let user = user.clone();
+        let lease_id = lease_id.to_owned();
+        tokio::spawn(async move {
+            let _one_at_a_time = this.inner.starting.lock().await;
+            this.start_transfer_now(&user, &lease_id, patient_id, from, to, distance_m)
+                .await
+        })
+        .await
+        .map_err(|e| RobotError::Internal(e.to_string()))?
+    }
+
+    async fn start_transfer_now(
         &self,
         user: &User,
         lease_id: &str,
@@ -649,7 +692,10 @@ impl Robot {
                 Some(self.snapshot().t_s),
             )
             .await?;
-        match self.command(user, Command::Start(Box::new(plan))).await {
+        match self
+            .command_audited(user, Command::Start(Box::new(plan)))
+            .await
+        {
             Ok(phase) => Ok((id, phase, duration)),
             Err(e) => {
                 self.inner.db.set_outcome(id, "refused").await?;
@@ -805,6 +851,21 @@ impl Robot {
             && (0..4).all(|i| (a.axes[i] - b.axes[i]).abs() < 1e-4)
     }
 
+    /// A finished transfer's cached detail.
+    pub fn cached_detail(&self, id: i64) -> Option<serde_json::Value> {
+        lock(&self.inner.details).get(&id).cloned()
+    }
+
+    /// Caches a finished transfer's detail.
+    pub fn cache_detail(&self, id: i64, detail: serde_json::Value) {
+        lock(&self.inner.details).insert(id, detail);
+    }
+
+    /// Drops a transfer's cached detail (its record changed).
+    pub fn invalidate_detail(&self, id: i64) {
+        lock(&self.inner.details).remove(&id);
+    }
+
     /// Transfers matching a filter (for the records APIs).
     pub async fn transfers(
         &self,
@@ -834,6 +895,7 @@ impl Inner {
                 .and_then(|e| Phase::ALL.into_iter().find(|p| p.name() == e.name));
             let carrying = last_phase.is_some_and(|p| CARRYING.contains(&p));
             self.db.set_outcome(t.id, "interrupted").await?;
+            lock(&self.details).remove(&t.id);
             self.db
                 .log_event(Some(t.id), "transfer", "interrupted", &json!({"last_phase": last_phase.map(|p| p.name()), "person_may_be_in_sling": carrying}), None, None)
                 .await?;
@@ -877,6 +939,7 @@ impl Inner {
                             };
                             if let Some(o) = outcome {
                                 self.db.set_outcome(id, o).await?;
+                                lock(&self.details).remove(&id);
                             }
                             if matches!(to, Phase::Completed | Phase::Aborted | Phase::Recovered) {
                                 *lock(&self.ended_transfer) = Some(id);
@@ -898,7 +961,11 @@ impl Inner {
                             .await
                     }
                     Event::StageEnded(s) => match transfer.or(ended) {
-                        Some(id) => self.db.store_stage_summary(id, s).await,
+                        Some(id) => {
+                            let stored = self.db.store_stage_summary(id, s).await;
+                            lock(&self.details).remove(&id);
+                            stored
+                        }
                         None => Ok(()),
                     },
                     // Commands are audited where they are given, with who gave them.
@@ -976,6 +1043,9 @@ impl Inner {
                         .block_on(this.db.store_pressure_summary(id, st.name(), &stats))
             {
                 tracing::error!(error = %e, "storing a pressure summary");
+            }
+            if let Some(id) = id {
+                lock(&this.details).remove(&id);
             }
         };
         let flush = |this: &Self, id: Option<i64>, batch: &mut Vec<PressureMapRow>| {

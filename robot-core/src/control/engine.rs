@@ -85,7 +85,13 @@ pub struct Engine {
     survey: Option<SurveyStage>,
     last_map_peak: f64,
     last_map_mean: f64,
+    /// Results of this tick's commands, sent by [`Engine::send_replies`] once the tick's state is
+    /// published, so a caller who hears "accepted" then reads the state it caused.
+    replies: Vec<(Reply, Result<Phase, CommandError>)>,
 }
+
+/// Where a command's result goes.
+type Reply = std::sync::mpsc::SyncSender<Result<Phase, CommandError>>;
 
 impl Engine {
     /// An engine at rest in `Idle`, believing the robot parked at `start`.
@@ -128,12 +134,21 @@ impl Engine {
             survey: None,
             last_map_peak: 0.0,
             last_map_mean: 0.0,
+            replies: Vec::with_capacity(robot.control.command_queue),
             mechanism,
             robot,
         };
         engine.hold = engine.hold_frame();
         engine.last_out = engine.hold;
         engine
+    }
+
+    /// Sends the results of the last tick's commands. Call after publishing the tick's snapshot.
+    pub fn send_replies(&mut self) {
+        for (reply, result) in self.replies.drain(..) {
+            // The caller may have given up waiting; the result is in the event either way.
+            let _ = reply.try_send(result);
+        }
     }
 
     /// The phase.
@@ -258,8 +273,7 @@ impl Engine {
             let name = envelope.command.name();
             let result = self.apply(envelope.command, frame, events);
             if let Some(reply) = envelope.reply {
-                // The caller may have given up waiting; the result is in the event either way.
-                let _ = reply.try_send(result.clone());
+                self.replies.push((reply, result.clone()));
             }
             if name != "heartbeat" {
                 events(Event::Command {

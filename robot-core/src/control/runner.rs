@@ -58,6 +58,8 @@ pub struct LoopCounters {
     pub pressure_dropped: AtomicU64,
     /// Largest lateness seen, ns.
     pub lateness_max_ns: AtomicU64,
+    /// All lateness added up, ns.
+    pub lateness_sum_ns: AtomicU64,
     /// Lateness histogram, [`LATENESS_BUCKET_US`]-wide buckets.
     pub lateness_us: [AtomicU64; LATENESS_BUCKETS],
 }
@@ -70,6 +72,7 @@ impl Default for LoopCounters {
             telemetry_dropped: AtomicU64::new(0),
             pressure_dropped: AtomicU64::new(0),
             lateness_max_ns: AtomicU64::new(0),
+            lateness_sum_ns: AtomicU64::new(0),
             lateness_us: std::array::from_fn(|_| AtomicU64::new(0)),
         }
     }
@@ -92,6 +95,8 @@ pub struct LoopStats {
     pub lateness_p99_us: f64,
     /// Maximum.
     pub lateness_max_us: f64,
+    /// All lateness added up, s.
+    pub lateness_sum_s: f64,
     /// The histogram's counts.
     pub lateness_histogram: Vec<u64>,
 }
@@ -127,6 +132,7 @@ impl LoopCounters {
             lateness_p50_us: percentile(0.50),
             lateness_p99_us: percentile(0.99),
             lateness_max_us: self.lateness_max_ns.load(Ordering::Relaxed) as f64 / 1000.0,
+            lateness_sum_s: self.lateness_sum_ns.load(Ordering::Relaxed) as f64 * 1e-9,
             lateness_histogram: histogram,
         }
     }
@@ -135,6 +141,7 @@ impl LoopCounters {
         let bucket = ((ns / 1000) / LATENESS_BUCKET_US).min(LATENESS_BUCKETS as u64 - 1) as usize;
         self.lateness_us[bucket].fetch_add(1, Ordering::Relaxed);
         self.lateness_max_ns.fetch_max(ns, Ordering::Relaxed);
+        self.lateness_sum_ns.fetch_add(ns, Ordering::Relaxed);
     }
 }
 
@@ -264,6 +271,7 @@ impl Runner {
             .tick(&self.frame, &mut next_command, &mut self.out, &mut emit);
         self.hardware.write(t_s, &self.out);
         self.snapshot.publish(&self.engine.snapshot(&self.frame));
+        self.engine.send_replies();
         if let Err(TrySendError::Full(_)) = self.ends.telemetry.try_send(sample) {
             self.counters
                 .telemetry_dropped

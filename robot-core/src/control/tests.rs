@@ -520,3 +520,41 @@ fn the_loop_keeps_running_against_a_clock_until_told_to_stop() {
     assert_eq!(stats.lateness_p99_us, LATENESS_BUCKET_US as f64);
     assert_eq!(rig.runner.snapshot().tick, stats.ticks);
 }
+
+#[test]
+fn a_command_is_answered_only_after_the_state_it_caused_is_published() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::time::Duration;
+    let Rig {
+        mut runner, handle, ..
+    } = Rig::new();
+    let stop = Arc::new(AtomicBool::new(false));
+    let running = stop.clone();
+    let loop_thread = std::thread::spawn(move || {
+        while !running.load(Ordering::Relaxed) {
+            runner.step();
+        }
+    });
+    let send = |command: Command| {
+        let (tx, rx) = sync_channel(1);
+        handle
+            .commands
+            .send(CommandEnvelope {
+                command,
+                reply: Some(tx),
+            })
+            .unwrap();
+        rx.recv_timeout(Duration::from_secs(5)).unwrap()
+    };
+    // A client that hears "accepted" and reads the state at once must see what it caused.
+    for _ in 0..200 {
+        assert_eq!(send(Command::EmergencyStop), Ok(Phase::EmergencyStopped));
+        assert_eq!(handle.snapshot.read().phase(), Phase::EmergencyStopped);
+        assert_eq!(send(Command::ReleaseEmergencyStop), Ok(Phase::Idle));
+        assert_eq!(handle.snapshot.read().phase(), Phase::Idle);
+        while handle.events.try_recv().is_ok() {}
+    }
+    stop.store(true, Ordering::Relaxed);
+    loop_thread.join().unwrap();
+}

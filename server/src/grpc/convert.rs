@@ -34,7 +34,9 @@ pub(super) fn robot_status(e: RobotError) -> Status {
         RobotError::Refused(_)
         | RobotError::NoLease(_)
         | RobotError::Infeasible(_)
+        | RobotError::NotReady(_)
         | RobotError::NotSimulated => Status::failed_precondition(e.to_string()),
+        RobotError::Forbidden(_) => Status::permission_denied(e.to_string()),
         RobotError::Invalid { .. } => Status::invalid_argument(e.to_string()),
         RobotError::NotFound { .. } => Status::not_found(e.to_string()),
         RobotError::Conflict(_) => Status::already_exists(e.to_string()),
@@ -457,6 +459,14 @@ mod tests {
             ),
             (RobotError::Conflict("twice".into()), Code::AlreadyExists),
             (RobotError::Busy, Code::Unavailable),
+            (
+                RobotError::NotReady("later".into()),
+                Code::FailedPrecondition,
+            ),
+            (
+                RobotError::Forbidden("reviewer".into()),
+                Code::PermissionDenied,
+            ),
         ];
         for (e, code) in cases {
             assert_eq!(robot_status(e).code(), code);

@@ -132,6 +132,8 @@ impl From<RobotError> for ApiError {
             RobotError::Refused(c) => Self::new(StatusCode::CONFLICT, "refused", c.to_string()),
             RobotError::NoLease(m) => Self::new(StatusCode::CONFLICT, "no_lease", m),
             RobotError::Infeasible(m) => Self::new(StatusCode::CONFLICT, "infeasible", m),
+            RobotError::NotReady(m) => Self::new(StatusCode::CONFLICT, "not_ready", m),
+            RobotError::Forbidden(m) => Self::new(StatusCode::FORBIDDEN, "forbidden", m),
             RobotError::NotSimulated => {
                 Self::new(StatusCode::CONFLICT, "not_simulated", e.to_string())
             }
@@ -236,6 +238,8 @@ mod tests {
             (RobotError::Infeasible("no".into()), 409, "infeasible"),
             (RobotError::NotSimulated, 409, "not_simulated"),
             (RobotError::Busy, 503, "busy"),
+            (RobotError::NotReady("later".into()), 409, "not_ready"),
+            (RobotError::Forbidden("reviewer".into()), 403, "forbidden"),
             (
                 RobotError::Internal("secret detail".into()),
                 500,

@@ -1001,19 +1001,20 @@ pub async fn events(
     Caller(_caller): Caller,
 ) -> Sse<impl tokio_stream::Stream<Item = Result<Event, Infallible>>> {
     let (tx, rx) = tokio::sync::mpsc::channel::<Event>(STREAM_QUEUE);
-    tokio::spawn(stream_events(s.robot.clone(), tx));
+    tokio::spawn(stream_events(s, tx));
     Sse::new(ReceiverStream::new(rx).map(Ok)).keep_alive(KeepAlive::new().interval(KEEP_ALIVE))
 }
 
 /// Feeds one client's event stream until it goes away or the server stops.
-async fn stream_events(robot: Robot, tx: tokio::sync::mpsc::Sender<Event>) {
+async fn stream_events(state: AppState, tx: tokio::sync::mpsc::Sender<Event>) {
+    let robot = state.robot.clone();
     let mut telemetry = robot.subscribe_telemetry();
     let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / STATE_EVENTS_HZ));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let every = Duration::from_secs_f64(1.0 / TELEMETRY_EVENTS_HZ);
     let mut next_robot_s = f64::NEG_INFINITY;
     let mut next_wall = Instant::now();
-    let shutdown = crate::app::shutdown_signal();
+    let shutdown = state.stopped();
     tokio::pin!(shutdown);
     loop {
         let event = tokio::select! {
@@ -1042,10 +1043,12 @@ async fn stream_events(robot: Robot, tx: tokio::sync::mpsc::Sender<Event>) {
             () = tx.closed() => return,
             () = &mut shutdown => return,
         };
-        if let Some(event) = event
-            && tx.send(event).await.is_err()
-        {
-            return;
+        if let Some(event) = event {
+            // A client that stops reading must not hold up a shutdown.
+            tokio::select! {
+                sent = tx.send(event) => if sent.is_err() { return },
+                () = &mut shutdown => return,
+            }
         }
     }
 }
