@@ -1,6 +1,7 @@
 //! The REST API for the nurses' tablets and the staff's history reviews: `/api/v1` (JSON, bearer
 //! tokens, the role matrix in [`rest_role_matrix`]), an OpenAPI 3.1 document generated from the
-//! code at `/api/v1/openapi.json`, and the unauthenticated `/healthz`, `/readyz` and `/metrics`.
+//! code at `/api/v1/openapi.json`, the unauthenticated `/healthz`, `/readyz` and `/metrics`, and
+//! the operator web app at `/` and `/assets/…` (`crate::web`; no token: its API calls carry one).
 //!
 //! Status codes: 400 for every bad input (malformed JSON, a wrong type, a missing or unknown
 //! field, an out-of-range value; the body names the field), 401 without a valid token (with
@@ -10,11 +11,15 @@
 //! request takes longer than 30 s, and an opaque 500 for anything else (details in the log).
 
 mod error;
+mod figures;
+mod info;
 mod input;
 mod records;
 mod robot;
 
 pub use error::{ApiError, ErrorBody, ErrorDetail};
+pub use figures::SVG_CONTENT_TYPE;
+pub use info::{Limits, limits};
 pub use robot::{LEASE_HEADER, RobotState, phase_code, robot_state};
 
 use crate::app::AppState;
@@ -63,6 +68,8 @@ const ROLE_MATRIX: &[(&str, &str, &[Role])] = &[
     ("GET", "/api/v1/transfers", RECORDS_READ),
     ("GET", "/api/v1/transfers/{id}", RECORDS_READ),
     ("GET", "/api/v1/transfers/{id}/telemetry", TELEMETRY_READ),
+    ("GET", "/api/v1/transfers/{id}/forces.svg", TELEMETRY_READ),
+    ("GET", "/api/v1/transfers/{id}/pressure.svg", RECORDS_READ),
     (
         "GET",
         "/api/v1/transfers/{id}/telemetry.csv",
@@ -72,6 +79,9 @@ const ROLE_MATRIX: &[(&str, &str, &[Role])] = &[
     ("GET", "/api/v1/transfers/{id}/survey", RECORDS_READ),
     ("GET", "/api/v1/surveys.csv", RECORDS_READ),
     ("GET", "/api/v1/reports/comfort", RECORDS_READ),
+    ("GET", "/api/v1/reports/comfort.svg", RECORDS_READ),
+    ("GET", "/api/v1/me", EVERY_ROLE),
+    ("GET", "/api/v1/robot/limits", EVERY_ROLE),
     ("GET", "/api/v1/robot/state", EVERY_ROLE),
     ("GET", "/api/v1/robot/events", EVERY_ROLE),
     ("POST", "/api/v1/robot/plan", EVERY_ROLE),
@@ -133,11 +143,22 @@ pub fn router(state: AppState) -> Router {
             get(records::transfer_telemetry_csv),
         )
         .route(
+            "/api/v1/transfers/{id}/forces.svg",
+            get(figures::forces_svg),
+        )
+        .route(
+            "/api/v1/transfers/{id}/pressure.svg",
+            get(figures::pressure_svg),
+        )
+        .route(
             "/api/v1/transfers/{id}/survey",
             post(records::submit_survey).get(records::get_survey),
         )
         .route("/api/v1/surveys.csv", get(records::surveys_csv))
         .route("/api/v1/reports/comfort", get(records::comfort_report))
+        .route("/api/v1/reports/comfort.svg", get(figures::comfort_svg))
+        .route("/api/v1/me", get(info::me))
+        .route("/api/v1/robot/limits", get(info::robot_limits))
         .route("/api/v1/robot/state", get(robot::state))
         .route("/api/v1/robot/plan", post(robot::plan))
         .route("/api/v1/robot/emergency-stop", post(robot::emergency_stop))
@@ -161,6 +182,8 @@ pub fn router(state: AppState) -> Router {
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
         .route("/api/v1/openapi.json", get(openapi))
+        .route(crate::web::ROUTES[0], get(crate::web::index))
+        .route(crate::web::ROUTES[1], get(crate::web::file))
         .layer(from_fn(deadline));
     // Added after the deadline layer: the event stream runs for as long as the client stays.
     timed
@@ -201,7 +224,7 @@ async fn authorize(State(state): State<AppState>, mut req: Request, next: Next) 
         // No route: the 404 fallback answers.
         return next.run(req).await;
     };
-    if PUBLIC.contains(&path.as_str()) {
+    if PUBLIC.contains(&path.as_str()) || crate::web::ROUTES.contains(&path.as_str()) {
         return next.run(req).await;
     }
     let roles = match allowed(req.method(), &path) {
@@ -418,6 +441,11 @@ async fn openapi() -> Response {
         records::get_survey,
         records::surveys_csv,
         records::comfort_report,
+        figures::forces_svg,
+        figures::pressure_svg,
+        figures::comfort_svg,
+        info::me,
+        info::robot_limits,
         robot::state,
         robot::events,
         robot::plan,
@@ -438,7 +466,7 @@ async fn openapi() -> Response {
         metrics,
         openapi,
     ),
-    components(schemas(ErrorBody, ErrorDetail, robot::LiveSample, RobotState)),
+    components(schemas(ErrorBody, ErrorDetail, robot::LiveSample, robot::LiveMap, RobotState)),
     tags(
         (name = "patients", description = "Patients, by ward code (no names)"),
         (name = "transfers", description = "Stored transfers and their telemetry"),

@@ -310,10 +310,10 @@ pub struct FilterQuery {
     pub outcome: Option<String>,
 }
 
-const FILTERS: [&str; 4] = ["patient_id", "since", "until", "outcome"];
+pub(super) const FILTERS: [&str; 4] = ["patient_id", "since", "until", "outcome"];
 
 impl FilterQuery {
-    fn read(q: &QueryParams) -> Result<Self, ApiError> {
+    pub(super) fn read(q: &QueryParams) -> Result<Self, ApiError> {
         Ok(Self {
             patient_id: q.integer("patient_id")?,
             since: q.string("since").map(str::to_string),
@@ -322,7 +322,7 @@ impl FilterQuery {
         })
     }
 
-    fn filter(&self) -> Result<TransferFilter, ApiError> {
+    pub(super) fn filter(&self) -> Result<TransferFilter, ApiError> {
         Ok(TransferFilter {
             patient_id: self.patient_id,
             since: records::time_bound("since", self.since.as_deref())?,
@@ -546,7 +546,7 @@ pub struct TelemetryRows {
     pub rows: Vec<TelemetryPoint>,
 }
 
-async fn telemetry_rows(s: &AppState, id: i64) -> Result<Vec<TelemetryRow>, ApiError> {
+pub(super) async fn telemetry_rows(s: &AppState, id: i64) -> Result<Vec<TelemetryRow>, ApiError> {
     let db = s.robot.db();
     db.transfer(id)
         .await

@@ -13,7 +13,7 @@ use axum::extract::State;
 use axum::extract::rejection::BytesRejection;
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
-use robot_core::control::{Command, Phase, TelemetrySample};
+use robot_core::control::{Command, Phase, PressureFrame, TelemetrySample};
 use robot_core::plan::{Patient, Surface, SurfaceKind};
 use serde::Serialize;
 use serde_json::json;
@@ -28,6 +28,9 @@ use utoipa::ToSchema;
 pub const STATE_EVENTS_HZ: f64 = 10.0;
 /// Most telemetry events per second on the event stream (in robot time and in wall time).
 pub const TELEMETRY_EVENTS_HZ: f64 = 20.0;
+/// Most back-pressure maps per second on the event stream (in robot time and in wall time): the
+/// web app's heat map updates at this rate (ours; the issue asks for 10 updates a second).
+pub const PRESSURE_EVENTS_HZ: f64 = 10.0;
 /// Keep-alive comment interval on the event stream.
 const KEEP_ALIVE: Duration = Duration::from_secs(10);
 /// Events queued for one slow client before the stream skips telemetry (ours).
@@ -985,15 +988,80 @@ impl From<&TelemetrySample> for LiveSample {
     }
 }
 
-/// Server-sent events: `event: state` (a `RobotState`) at 10 Hz and `event: telemetry` (a
-/// `LiveSample`) at up to 20 Hz, spaced in robot time; keep-alive comments every 10 s. A slow
-/// client skips telemetry rather than queueing it. Any role.
+/// One back-pressure map on the event stream.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct LiveMap {
+    /// Control-loop tick.
+    pub tick: u64,
+    /// Robot time, s.
+    pub robot_time_s: f64,
+    /// Survey stage, while the person is carried.
+    pub survey_stage: Option<String>,
+    /// Rows, along the spine from the shoulders down.
+    pub rows: usize,
+    /// Columns, across the back.
+    pub cols: usize,
+    /// Taxel pressures row by row, kPa, to 0.01 kPa (the stored resolution).
+    pub kpa: Vec<f64>,
+}
+
+impl From<&PressureFrame> for LiveMap {
+    fn from(f: &PressureFrame) -> Self {
+        Self {
+            tick: f.tick,
+            robot_time_s: f.t_s,
+            survey_stage: f.survey.map(|x| x.name().to_string()),
+            rows: f.map.rows,
+            cols: f.map.cols,
+            kpa: f
+                .map
+                .taxels()
+                .iter()
+                .map(|&p| (f64::from(p.max(0.0)) * 100.0).round() / 100.0)
+                .collect(),
+        }
+    }
+}
+
+/// Spaces events of one kind to at most `hz` per second in robot time and in wall time.
+struct Throttle {
+    every: Duration,
+    next_robot_s: f64,
+    next_wall: Instant,
+}
+
+impl Throttle {
+    fn new(hz: f64) -> Self {
+        Self {
+            every: Duration::from_secs_f64(1.0 / hz),
+            next_robot_s: f64::NEG_INFINITY,
+            next_wall: Instant::now(),
+        }
+    }
+
+    /// Whether a sample at robot time `t_s` goes out now.
+    fn pass(&mut self, t_s: f64) -> bool {
+        let now = Instant::now();
+        if t_s + 1e-9 >= self.next_robot_s && now >= self.next_wall {
+            self.next_robot_s = t_s + self.every.as_secs_f64();
+            self.next_wall = now + self.every;
+            true
+        } else {
+            false
+        }
+    }
+}
+
+/// Server-sent events: `event: state` (a `RobotState`) at 10 Hz, `event: telemetry` (a
+/// `LiveSample`) at up to 20 Hz and `event: pressure` (a `LiveMap`) at up to 10 Hz, spaced in
+/// robot time; keep-alive comments every 10 s. A slow client skips telemetry and maps rather
+/// than queueing them. Any role.
 #[utoipa::path(
     get,
     path = "/api/v1/robot/events",
     tag = "robot",
     responses(
-        (status = 200, description = "An endless `text/event-stream` of `state` (RobotState JSON) and `telemetry` (LiveSample JSON) events", content_type = "text/event-stream", body = String),
+        (status = 200, description = "An endless `text/event-stream` of `state` (RobotState JSON), `telemetry` (LiveSample JSON) and `pressure` (LiveMap JSON) events", content_type = "text/event-stream", body = String),
     )
 )]
 pub async fn events(
@@ -1009,33 +1077,37 @@ pub async fn events(
 async fn stream_events(state: AppState, tx: tokio::sync::mpsc::Sender<Event>) {
     let robot = state.robot.clone();
     let mut telemetry = robot.subscribe_telemetry();
+    let mut pressure = robot.subscribe_pressure();
     let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / STATE_EVENTS_HZ));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    let every = Duration::from_secs_f64(1.0 / TELEMETRY_EVENTS_HZ);
-    let mut next_robot_s = f64::NEG_INFINITY;
-    let mut next_wall = Instant::now();
+    let mut telemetry_gate = Throttle::new(TELEMETRY_EVENTS_HZ);
+    let mut pressure_gate = Throttle::new(PRESSURE_EVENTS_HZ);
     let shutdown = state.stopped();
     tokio::pin!(shutdown);
     loop {
         let event = tokio::select! {
             _ = tick.tick() => Event::default().event("state").json_data(robot_state(&robot)).ok(),
             r = telemetry.recv() => match r {
-                Ok(sample) => {
-                    let now = Instant::now();
-                    if sample.t_s + 1e-9 >= next_robot_s && now >= next_wall {
-                        next_robot_s = sample.t_s + every.as_secs_f64();
-                        next_wall = now + every;
-                        Event::default()
-                            .event("telemetry")
-                            .json_data(LiveSample::from(&sample))
-                            .ok()
-                    } else {
-                        None
-                    }
-                }
+                Ok(sample) if telemetry_gate.pass(sample.t_s) => Event::default()
+                    .event("telemetry")
+                    .json_data(LiveSample::from(&sample))
+                    .ok(),
+                Ok(_) => None,
                 // Behind: skip ahead to the newest sample rather than replay old ones.
                 Err(RecvError::Lagged(_)) => {
                     telemetry = telemetry.resubscribe();
+                    None
+                }
+                Err(RecvError::Closed) => return,
+            },
+            r = pressure.recv() => match r {
+                Ok(frame) if pressure_gate.pass(frame.t_s) => Event::default()
+                    .event("pressure")
+                    .json_data(LiveMap::from(&frame))
+                    .ok(),
+                Ok(_) => None,
+                Err(RecvError::Lagged(_)) => {
+                    pressure = pressure.resubscribe();
                     None
                 }
                 Err(RecvError::Closed) => return,
