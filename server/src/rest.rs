@@ -579,6 +579,29 @@ mod tests {
     }
 
     #[test]
+    fn the_figures_have_the_roles_of_their_records_and_anyone_may_ask_who_they_are() {
+        let roles = |m: &str, p: &str| allowed(&Method::from_bytes(m.as_bytes()).unwrap(), p);
+        assert_eq!(
+            roles("GET", "/api/v1/transfers/{id}/forces.svg"),
+            roles("GET", "/api/v1/transfers/{id}/telemetry")
+        );
+        assert_eq!(
+            roles("GET", "/api/v1/transfers/{id}/pressure.svg"),
+            roles("GET", "/api/v1/transfers/{id}")
+        );
+        assert_eq!(
+            roles("GET", "/api/v1/reports/comfort.svg"),
+            roles("GET", "/api/v1/reports/comfort")
+        );
+        assert_eq!(roles("GET", "/api/v1/me"), Some(EVERY_ROLE));
+        assert_eq!(roles("GET", "/api/v1/robot/limits"), Some(EVERY_ROLE));
+        // The web app's routes are public and outside the matrix.
+        for route in crate::web::ROUTES {
+            assert!(ROLE_MATRIX.iter().all(|(_, p, _)| *p != route), "{route}");
+        }
+    }
+
+    #[test]
     fn the_matrix_answers_head_as_get() {
         assert_eq!(
             allowed(&Method::HEAD, "/api/v1/robot/state"),

@@ -134,6 +134,7 @@ function startLive() {
     state: onState,
     telemetry: (x) => emit('telemetry', x),
     pressure: (x) => emit('pressure', x),
+    refused: (status) => { if (status === 401) signOut('Your sign-in is no longer valid: sign in again.'); },
     connection: (up) => {
       if (up) clearAlert('connection');
       else {

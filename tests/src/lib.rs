@@ -1,6 +1,8 @@
 //! Helpers for the end-to-end tests: find (and build, if needed) the real `nursebot` binary, run
 //! its commands the way a user's script would, and start servers on free loopback ports with a
-//! fresh database.
+//! fresh database; `webdriver` drives headless Chromium for the web app's browser tests.
+
+pub mod webdriver;
 
 use std::io::{BufRead, BufReader, Write};
 use std::net::SocketAddr;
