@@ -84,6 +84,8 @@ mod bounds {
     pub const RATE_MAX_HZ: f64 = 20_000.0;
     /// Largest channel capacity.
     pub const QUEUE_MAX: usize = 1 << 20;
+    /// Highest SCHED_FIFO priority Linux allows.
+    pub const REALTIME_PRIORITY_MAX: f64 = 99.0;
     /// Largest side of the tactile array, taxels.
     pub const TAXEL_SIDE_MAX: usize = 64;
     /// Largest tactile array, taxels (the fixed size of a pressure map).
@@ -519,6 +521,8 @@ pub struct Control {
     pub telemetry_queue: usize,
     /// Real-time mode: busy-wait before each deadline, µs.
     pub spin_us: f64,
+    /// Real-time mode: the loop thread's SCHED_FIFO priority (1–99), or 0 for normal scheduling.
+    pub realtime_priority: u8,
     /// Heartbeat timeout while anything moves, ms.
     pub heartbeat_timeout_ms: f64,
 }
@@ -901,6 +905,11 @@ impl RobotParams {
             "",
         )?;
         check("control.spin_us", ct.spin_us).within(0.0, 1.0e6 / ct.rate_hz, "µs (one period)")?;
+        check("control.realtime_priority", f64::from(ct.realtime_priority)).within(
+            0.0,
+            REALTIME_PRIORITY_MAX,
+            "(SCHED_FIFO priority; 0 for normal scheduling)",
+        )?;
         check("control.heartbeat_timeout_ms", ct.heartbeat_timeout_ms)
             .above_up_to(0.0, 60_000.0, "ms")?;
         let f = &self.faults;

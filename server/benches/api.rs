@@ -8,7 +8,8 @@
 //! 4. the control loop's tick lateness and deadline misses while 1 and 2 load the API.
 //!
 //! `NURSEBOT_BENCH_SECONDS` sets each load phase's length (default 5); `NURSEBOT_BENCH_CONNECTIONS`
-//! the concurrent clients (default 16).
+//! the concurrent clients (default 16); `NURSEBOT_BENCH_SPIN_US` and `NURSEBOT_BENCH_PRIORITY`
+//! override the robot file's `control.spin_us` and `control.realtime_priority`.
 
 use nursebot_server::app::{Application, ServeConfig};
 use nursebot_server::auth::Role;
@@ -288,10 +289,22 @@ async fn telemetry_ingestion(dir: &std::path::Path) {
 async fn main() -> anyhow::Result<()> {
     let dir = std::env::temp_dir().join(format!("nursebot-api-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
+    let mut robot = RobotParams::shipped();
+    // Overrides for comparing loop settings under load.
+    if let Some(spin) = std::env::var("NURSEBOT_BENCH_SPIN_US").ok().and_then(|s| s.parse().ok()) {
+        robot.control.spin_us = spin;
+    }
+    if let Some(p) = std::env::var("NURSEBOT_BENCH_PRIORITY").ok().and_then(|s| s.parse().ok()) {
+        robot.control.realtime_priority = p;
+    }
+    println!(
+        "control loop: spin_us {}, realtime_priority {}",
+        robot.control.spin_us, robot.control.realtime_priority
+    );
     let config = ServeConfig {
         robot: RobotConfig {
             mechanism: MechanismParams::shipped(),
-            robot: RobotParams::shipped(),
+            robot,
             seed: 1,
         },
         http: "127.0.0.1:0".parse()?,
@@ -319,6 +332,8 @@ async fn main() -> anyhow::Result<()> {
             None,
         )
         .await?;
+    // Staff review finished transfers.
+    state.robot.db().set_outcome(transfer, "completed").await?;
     tokio::spawn(app.run_until(std::future::pending()));
 
     // Baselines: an axum hello-world returning JSON of the same size, and a bare tonic server.

@@ -119,11 +119,15 @@ fn real_time(robot: &RobotParams, moving: bool, seconds: f64) -> LoopStats {
     }
     let stop = Arc::new(AtomicBool::new(false));
     let spin_us = robot.control.spin_us;
+    let priority = robot.control.realtime_priority;
     let thread = {
         let stop = stop.clone();
         std::thread::Builder::new()
             .name("control-loop".into())
             .spawn(move || {
+                if let Err(e) = nursebot_server::realtime::make_current_thread_realtime(priority) {
+                    eprintln!("running without real-time priority {priority}: {e}");
+                }
                 let mut clock = MonotonicClock::new(spin_us);
                 runner.run(&mut clock, &stop);
             })

@@ -6,6 +6,26 @@
 use robot_core::control::Clock;
 use std::time::{Duration, Instant};
 
+/// Puts the calling thread under SCHED_FIFO at `priority` (1–99), so the control loop preempts
+/// every ordinary thread (the API's workers, the recorders, a compiler): without it a busy machine
+/// delays ticks by milliseconds. Needs root or `CAP_SYS_NICE`; 0 leaves the thread as it is.
+pub fn make_current_thread_realtime(priority: u8) -> Result<(), String> {
+    if priority == 0 {
+        return Ok(());
+    }
+    use thread_priority::{
+        RealtimeThreadSchedulePolicy, ThreadPriority, ThreadPriorityValue, ThreadSchedulePolicy,
+        set_thread_priority_and_policy, thread_native_id,
+    };
+    let value = ThreadPriorityValue::try_from(priority).map_err(|e| e.to_string())?;
+    set_thread_priority_and_policy(
+        thread_native_id(),
+        ThreadPriority::Crossplatform(value),
+        ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo),
+    )
+    .map_err(|e| format!("{e:?}"))
+}
+
 /// The monotonic clock with a final busy-wait.
 #[derive(Debug, Clone)]
 pub struct MonotonicClock {

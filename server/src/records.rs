@@ -163,14 +163,31 @@ pub fn survey_json(s: &SurveyRow) -> Value {
     })
 }
 
-/// One transfer with its stages, faults, rod-force and pressure summaries and its survey.
-pub async fn transfer_detail(robot: &Robot, id: i64) -> Result<Value, RobotError> {
+/// [`transfer_detail`] as JSON text, served from a cache once the transfer has finished: staff
+/// read finished transfers far more often than they change.
+pub async fn transfer_detail_json(
+    robot: &Robot,
+    id: i64,
+) -> Result<std::sync::Arc<str>, RobotError> {
     if let Some(cached) = robot.cached_detail(id) {
         return Ok(cached);
     }
+    // Anything that changes a record between here and the insert below bumps the generation,
+    // and a copy read before the change is then not kept.
+    let generation = robot.detail_generation();
+    let detail = transfer_detail(robot, id).await?;
+    let text: std::sync::Arc<str> = detail.to_string().into();
+    let outcome = detail["outcome"].as_str().unwrap_or_default();
+    if FINISHED.contains(&outcome) && robot.current_transfer() != Some(id) {
+        robot.cache_detail(id, text.clone(), generation);
+    }
+    Ok(text)
+}
+
+/// One transfer with its stages, faults, rod-force and pressure summaries and its survey.
+pub async fn transfer_detail(robot: &Robot, id: i64) -> Result<Value, RobotError> {
     let db = robot.db();
     let t = db.transfer(id).await?;
-    let finished = FINISHED.contains(&t.outcome.as_str()) && robot.current_transfer() != Some(id);
     let events = db.events(id).await?;
     let faults: Vec<Value> = events
         .iter()
@@ -192,15 +209,11 @@ pub async fn transfer_detail(robot: &Robot, id: i64) -> Result<Value, RobotError
         .await?
         .as_ref()
         .map_or(Value::Null, survey_json);
-    // A finished transfer's record changes only when its survey arrives (or a recovery ends it
-    // again), and both drop the cached copy.
-    if finished {
-        robot.cache_detail(id, out.clone());
-    }
     Ok(out)
 }
 
-/// Outcomes after which a transfer's record no longer changes by itself.
+/// Outcomes after which a transfer's record no longer changes by itself (only its survey, or a
+/// recovery ending it again, change it then, and both drop the cached copy).
 const FINISHED: [&str; 5] = [
     "completed",
     "aborted",

@@ -181,7 +181,9 @@ struct Inner {
     /// that ended the transfer, and its summary still belongs to it.
     ended_transfer: Mutex<Option<i64>>,
     /// Details of finished transfers, as the records APIs serve them; dropped when one changes.
-    details: Mutex<std::collections::HashMap<i64, serde_json::Value>>,
+    details: Mutex<std::collections::HashMap<i64, Arc<str>>>,
+    /// Bumped whenever a record changes, so a copy read before the change is not cached after it.
+    detail_generation: std::sync::atomic::AtomicU64,
     /// Held while a transfer is being started, so two starts cannot both pass the checks.
     starting: tokio::sync::Mutex<()>,
 }
@@ -248,6 +250,7 @@ impl Robot {
             last_heartbeat: Mutex::new(Instant::now()),
             ended_transfer: Mutex::new(None),
             details: Mutex::new(std::collections::HashMap::new()),
+            detail_generation: std::sync::atomic::AtomicU64::new(0),
             starting: tokio::sync::Mutex::new(()),
             robot,
         });
@@ -256,10 +259,14 @@ impl Robot {
         let mut threads = Vec::new();
         let stop = inner.stop.clone();
         let spin_us = inner.robot.control.spin_us;
+        let priority = inner.robot.control.realtime_priority;
         threads.push(
             std::thread::Builder::new()
                 .name("control-loop".into())
                 .spawn(move || {
+                    if let Err(e) = crate::realtime::make_current_thread_realtime(priority) {
+                        tracing::warn!(priority, error = %e, "the control loop runs without real-time priority: ticks may be late on a busy machine");
+                    }
                     let mut clock = ScaledClock::new(spin_us, speed);
                     runner.run(&mut clock, &stop);
                     // Brakes on, devices down: the loop is the last to touch the hardware.
@@ -851,19 +858,27 @@ impl Robot {
             && (0..4).all(|i| (a.axes[i] - b.axes[i]).abs() < 1e-4)
     }
 
-    /// A finished transfer's cached detail.
-    pub fn cached_detail(&self, id: i64) -> Option<serde_json::Value> {
+    /// A finished transfer's cached detail (JSON).
+    pub fn cached_detail(&self, id: i64) -> Option<Arc<str>> {
         lock(&self.inner.details).get(&id).cloned()
     }
 
-    /// Caches a finished transfer's detail.
-    pub fn cache_detail(&self, id: i64, detail: serde_json::Value) {
-        lock(&self.inner.details).insert(id, detail);
+    /// The records' generation: read it before reading a record to cache.
+    pub fn detail_generation(&self) -> u64 {
+        self.inner.detail_generation.load(Ordering::SeqCst)
+    }
+
+    /// Caches a finished transfer's detail, read at `generation`, unless a record changed since.
+    pub fn cache_detail(&self, id: i64, detail: Arc<str>, generation: u64) {
+        let mut details = lock(&self.inner.details);
+        if self.detail_generation() == generation {
+            details.insert(id, detail);
+        }
     }
 
     /// Drops a transfer's cached detail (its record changed).
     pub fn invalidate_detail(&self, id: i64) {
-        lock(&self.inner.details).remove(&id);
+        self.inner.invalidate_detail(id);
     }
 
     /// Transfers matching a filter (for the records APIs).
@@ -878,6 +893,12 @@ impl Robot {
 }
 
 impl Inner {
+    fn invalidate_detail(&self, id: i64) {
+        let mut details = lock(&self.details);
+        self.detail_generation.fetch_add(1, Ordering::SeqCst);
+        details.remove(&id);
+    }
+
     fn transfer(&self) -> Option<i64> {
         *lock(&self.transfer)
     }
@@ -895,7 +916,7 @@ impl Inner {
                 .and_then(|e| Phase::ALL.into_iter().find(|p| p.name() == e.name));
             let carrying = last_phase.is_some_and(|p| CARRYING.contains(&p));
             self.db.set_outcome(t.id, "interrupted").await?;
-            lock(&self.details).remove(&t.id);
+            self.invalidate_detail(t.id);
             self.db
                 .log_event(Some(t.id), "transfer", "interrupted", &json!({"last_phase": last_phase.map(|p| p.name()), "person_may_be_in_sling": carrying}), None, None)
                 .await?;
@@ -939,7 +960,7 @@ impl Inner {
                             };
                             if let Some(o) = outcome {
                                 self.db.set_outcome(id, o).await?;
-                                lock(&self.details).remove(&id);
+                                self.invalidate_detail(id);
                             }
                             if matches!(to, Phase::Completed | Phase::Aborted | Phase::Recovered) {
                                 *lock(&self.ended_transfer) = Some(id);
@@ -963,7 +984,7 @@ impl Inner {
                     Event::StageEnded(s) => match transfer.or(ended) {
                         Some(id) => {
                             let stored = self.db.store_stage_summary(id, s).await;
-                            lock(&self.details).remove(&id);
+                            self.invalidate_detail(id);
                             stored
                         }
                         None => Ok(()),
@@ -1045,7 +1066,7 @@ impl Inner {
                 tracing::error!(error = %e, "storing a pressure summary");
             }
             if let Some(id) = id {
-                lock(&this.details).remove(&id);
+                this.invalidate_detail(id);
             }
         };
         let flush = |this: &Self, id: Option<i64>, batch: &mut Vec<PressureMapRow>| {

@@ -110,7 +110,8 @@ pub struct TestServer {
     pub stderr_path: PathBuf,
 }
 
-/// The shipped robot file with the loop's busy-wait off, so many test servers share two cores.
+/// The shipped robot file with the loop's busy-wait and real-time priority off, so many test
+/// servers share two cores.
 fn test_robot_file(dir: &Path) -> PathBuf {
     let text =
         std::fs::read_to_string(repo_root().join("config/robot.toml")).expect("config/robot.toml");
@@ -119,6 +120,8 @@ fn test_robot_file(dir: &Path) -> PathBuf {
         .map(|l| {
             if l.starts_with("spin_us") {
                 "spin_us = 0.0".to_string()
+            } else if l.starts_with("realtime_priority") {
+                "realtime_priority = 0".to_string()
             } else {
                 l.to_string()
             }

@@ -478,8 +478,12 @@ pub async fn get_transfer(
     State(s): State<AppState>,
     Caller(_caller): Caller,
     IdPath(id): IdPath,
-) -> Result<Json<Value>, ApiError> {
-    Ok(Json(records::transfer_detail(&s.robot, id).await?))
+) -> Result<impl IntoResponse, ApiError> {
+    let body = records::transfer_detail_json(&s.robot, id).await?;
+    Ok((
+        [(header::CONTENT_TYPE, "application/json")],
+        body.as_bytes().to_vec(),
+    ))
 }
 
 /// One stored telemetry sample (50 Hz while a transfer is active). Missing readings are null.
