@@ -291,10 +291,16 @@ async fn main() -> anyhow::Result<()> {
     std::fs::create_dir_all(&dir)?;
     let mut robot = RobotParams::shipped();
     // Overrides for comparing loop settings under load.
-    if let Some(spin) = std::env::var("NURSEBOT_BENCH_SPIN_US").ok().and_then(|s| s.parse().ok()) {
+    if let Some(spin) = std::env::var("NURSEBOT_BENCH_SPIN_US")
+        .ok()
+        .and_then(|s| s.parse().ok())
+    {
         robot.control.spin_us = spin;
     }
-    if let Some(p) = std::env::var("NURSEBOT_BENCH_PRIORITY").ok().and_then(|s| s.parse().ok()) {
+    if let Some(p) = std::env::var("NURSEBOT_BENCH_PRIORITY")
+        .ok()
+        .and_then(|s| s.parse().ok())
+    {
         robot.control.realtime_priority = p;
     }
     println!(

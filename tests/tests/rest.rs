@@ -952,3 +952,37 @@ fn guessing_tokens_is_rate_limited() {
     let log = server.stderr();
     assert!(!log.contains("nbt_"), "a token in the log");
 }
+
+#[test]
+fn a_revoked_token_stops_working_within_the_cache_interval() {
+    let server = TestServer::start();
+    let c = Client::new(&server);
+    let nurse = server.token("nurse", "nurse-to-revoke");
+    assert_eq!(c.get("/api/v1/robot/state", &nurse).status, 200);
+    let db = server.db.to_str().expect("a UTF-8 path");
+    let list = nursebot_tests::run(&["token", "list", "--db", db], "");
+    let listing = String::from_utf8_lossy(&list.stdout);
+    let id = listing
+        .lines()
+        .find(|l| l.contains("nurse-to-revoke"))
+        .and_then(|l| l.split('\t').next())
+        .expect("the nurse in `token list`")
+        .to_string();
+    let revoked = nursebot_tests::run(&["token", "revoke", &id, "--db", db], "");
+    assert!(revoked.status.success(), "{revoked:?}");
+    let revoked_at = Instant::now();
+    wait_for(
+        Duration::from_secs(5),
+        "the revoked token to be refused",
+        || (c.get("/api/v1/robot/state", &nurse).status == 401).then_some(()),
+    );
+    assert!(
+        revoked_at.elapsed() <= nursebot_server::auth::CACHE_TTL + Duration::from_millis(500),
+        "refused only after {:?}",
+        revoked_at.elapsed()
+    );
+    assert_eq!(
+        c.get("/api/v1/robot/state", &server.admin_token).status,
+        200
+    );
+}
