@@ -29,6 +29,8 @@ use tokio::sync::broadcast;
 /// How long an API call waits for the loop to answer a command (ours: a tick is at most 10 ms at
 /// the slowest speed factor).
 const COMMAND_TIMEOUT: Duration = Duration::from_secs(2);
+/// Plans computed at once (ours): one core plans, the other serves the API.
+const CONCURRENT_PLANS: usize = 1;
 /// Stored telemetry rate, Hz (issue: 50 Hz for rods and forces).
 pub const TELEMETRY_STORE_HZ: f64 = 50.0;
 /// Stored pressure-map rate, Hz (issue: 10 Hz).
@@ -186,6 +188,9 @@ struct Inner {
     detail_generation: std::sync::atomic::AtomicU64,
     /// Held while a transfer is being started, so two starts cannot both pass the checks.
     starting: tokio::sync::Mutex<()>,
+    /// Plans run on the blocking pool one at a time: a plan checks a whole transfer and takes a
+    /// core for a while, and a flood of them must queue rather than take every core.
+    planning: tokio::sync::Semaphore,
 }
 
 /// The application core.
@@ -252,6 +257,7 @@ impl Robot {
             details: Mutex::new(std::collections::HashMap::new()),
             detail_generation: std::sync::atomic::AtomicU64::new(0),
             starting: tokio::sync::Mutex::new(()),
+            planning: tokio::sync::Semaphore::new(CONCURRENT_PLANS),
             robot,
         });
         let recovery = inner.restore_after_crash().await?;
@@ -610,8 +616,15 @@ impl Robot {
         distance_m: Option<f64>,
     ) -> Result<robot_core::plan::Plan, RobotError> {
         let request = TransferRequest::new(patient, from, to, distance_m, &self.inner.robot)?;
-        let start = self.measured_axes();
         let planner = self.inner.planner.clone();
+        let _turn = self
+            .inner
+            .planning
+            .acquire()
+            .await
+            .map_err(|e| RobotError::Internal(e.to_string()))?;
+        // Where the robot is once it is this plan's turn.
+        let start = self.measured_axes();
         tokio::task::spawn_blocking(move || planner.plan(&request, &start))
             .await
             .map_err(|e| RobotError::Internal(e.to_string()))?
