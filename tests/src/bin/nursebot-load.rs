@@ -442,7 +442,7 @@ async fn client(shared: Arc<Shared>, index: usize, of: usize, per_s: f64, mut c:
         let due = start + every * k;
         tokio::time::sleep_until(due.into()).await;
         let mut op = MIX[(index + k as usize) % MIX.len()];
-        if op == Op::GrpcPlan && (k / MIX.len() as u32) % PLAN_ONE_IN != 0 {
+        if op == Op::GrpcPlan && !(k / MIX.len() as u32).is_multiple_of(PLAN_ONE_IN) {
             op = Op::GrpcHeartbeat;
         }
         k += 1;
