@@ -23,7 +23,7 @@ use nursebot_server::proto::{
 };
 use std::net::SocketAddr;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpStream;
@@ -59,7 +59,7 @@ struct Args {
     #[arg(long, default_value_t = 60.0)]
     seconds: f64,
     /// Concurrent clients.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = 128)]
     clients: usize,
     /// Print the report as one JSON object.
     #[arg(long)]
@@ -87,6 +87,8 @@ struct Shared {
     transfer_id: AtomicI64,
     patient_id: i64,
     stop: AtomicBool,
+    /// Planning slots so far, over all clients.
+    plan_slots: AtomicU64,
 }
 
 /// The request kinds, in the order a client cycles through them: two reads for each command.
@@ -107,7 +109,7 @@ enum Op {
 /// Of the mix's planning slots, one in this many plans (a plan is seconds of CPU for a whole
 /// transfer's check; tablets ask for one before each transfer, not hundreds a second); the rest
 /// heartbeat over gRPC.
-const PLAN_ONE_IN: u32 = 100;
+const PLAN_ONE_IN: u64 = 200;
 
 const MIX: [Op; 9] = [
     Op::RestState,
@@ -442,7 +444,12 @@ async fn client(shared: Arc<Shared>, index: usize, of: usize, per_s: f64, mut c:
         let due = start + every * k;
         tokio::time::sleep_until(due.into()).await;
         let mut op = MIX[(index + k as usize) % MIX.len()];
-        if op == Op::GrpcPlan && !(k / MIX.len() as u32).is_multiple_of(PLAN_ONE_IN) {
+        if op == Op::GrpcPlan
+            && !shared
+                .plan_slots
+                .fetch_add(1, Ordering::Relaxed)
+                .is_multiple_of(PLAN_ONE_IN)
+        {
             op = Op::GrpcHeartbeat;
         }
         k += 1;
@@ -550,6 +557,7 @@ async fn run(args: Args) -> anyhow::Result<bool> {
         transfer_id: AtomicI64::new(0),
         patient_id: patient.id,
         stop: AtomicBool::new(false),
+        plan_slots: AtomicU64::new(0),
     });
     let driver = tokio::spawn(drive_transfers(shared.clone(), control.clone()));
     // Let the first transfer start so every read has something to read.
