@@ -58,12 +58,20 @@ pub fn run(args: &[&str], stdin: &str) -> Output {
         .stderr(Stdio::piped())
         .spawn()
         .expect("nursebot starts");
-    child
+    // A command that refuses its flags or files exits before reading its input; the pipe then
+    // breaks, and its exit status and stderr are the answer.
+    if let Err(e) = child
         .stdin
         .take()
         .expect("stdin is piped")
         .write_all(stdin.as_bytes())
-        .expect("nursebot reads its input");
+    {
+        assert_eq!(
+            e.kind(),
+            std::io::ErrorKind::BrokenPipe,
+            "writing nursebot's input: {e}"
+        );
+    }
     child.wait_with_output().expect("nursebot finishes")
 }
 

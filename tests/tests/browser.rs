@@ -112,9 +112,10 @@ fn shot(s: &Session<'_>, name: &str) {
 
 #[test]
 fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back() {
-    let started = Instant::now();
     let (chrome, chromedriver) = browser_binaries();
+    // Built (if need be) and started before the clock starts: the scenario is what is timed.
     let server = TestServer::start();
+    let started = Instant::now();
     let nurse = server.token("nurse", "Ward 3 tablet");
     let reviewer = server.token("reviewer", "Quality review");
     let engineer = server.token("engineer", "sim-speed");
