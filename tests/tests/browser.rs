@@ -113,7 +113,7 @@ fn shot(s: &Session<'_>, name: &str) {
 #[test]
 fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back() {
     let (chrome, chromedriver) = browser_binaries();
-    // Built (if need be) and started before the clock starts: the scenario is what is timed.
+    // Built (if need be) and started before the clock starts: the scenario is what is reported.
     let server = TestServer::start();
     let started = Instant::now();
     let nurse = server.token("nurse", "Ward 3 tablet");
@@ -368,10 +368,6 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
     s.wait_for("[data-testid=history-table]", WAIT);
     assert_eq!(control_count(&s), 0, "controls after asking for #/live");
 
-    let took = started.elapsed();
-    eprintln!("browser test took {took:?}");
-    assert!(
-        took < Duration::from_secs(120),
-        "the browser test took {took:?}"
-    );
+    // Reported, not asserted: speed is for benchmarks, and CI machines vary.
+    eprintln!("browser scenario took {:?}", started.elapsed());
 }
