@@ -3,7 +3,9 @@
 use std::path::PathBuf;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+    // Read at run time: a build script compiled for one checkout may be reused by another that
+    // shares the target directory, and `env!` would point it at the first.
+    let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR")?)
         .join("..")
         .join("proto");
     let files = ["nursebot/v1/nursebot.proto"];

@@ -7,6 +7,7 @@
 //! NURSEBOT_TOKEN=nbt_... cargo run -p nursebot-server --example ten_subjects -- http://127.0.0.1:50051
 //! ```
 
+use nursebot_server::grpc::Bearer;
 use nursebot_server::proto::records_client::RecordsClient;
 use nursebot_server::proto::robot_control_client::RobotControlClient;
 use nursebot_server::proto::simulation_client::SimulationClient;
@@ -15,9 +16,6 @@ use nursebot_server::proto::{
     Phase, SetSpeedRequest, StartTransferRequest, Surface, SurfaceKind,
 };
 use std::time::{Duration, Instant};
-use tonic::Request;
-use tonic::metadata::MetadataValue;
-use tonic::service::Interceptor;
 use tonic::transport::Channel;
 
 /// The paper's Table 3: height, mm, and weight, kg.
@@ -33,16 +31,6 @@ const PAIRS: [(SurfaceKind, SurfaceKind); 5] = [
 /// Longest a run may take in wall time.
 const RUN_TIMEOUT: Duration = Duration::from_secs(120);
 
-#[derive(Clone)]
-struct Bearer(MetadataValue<tonic::metadata::Ascii>);
-
-impl Interceptor for Bearer {
-    fn call(&mut self, mut req: Request<()>) -> Result<Request<()>, tonic::Status> {
-        req.metadata_mut().insert("authorization", self.0.clone());
-        Ok(req)
-    }
-}
-
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let addr = std::env::args()
@@ -50,7 +38,7 @@ async fn main() -> anyhow::Result<()> {
         .unwrap_or_else(|| "http://127.0.0.1:50051".to_string());
     let token = std::env::var("NURSEBOT_TOKEN")
         .map_err(|_| anyhow::anyhow!("set NURSEBOT_TOKEN to an admin token"))?;
-    let bearer = Bearer(format!("Bearer {token}").parse()?);
+    let bearer = Bearer::new(&token)?;
     let channel = Channel::from_shared(addr.clone())?.connect().await?;
     let mut control = RobotControlClient::with_interceptor(channel.clone(), bearer.clone());
     let mut records = RecordsClient::with_interceptor(channel.clone(), bearer.clone());

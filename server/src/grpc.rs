@@ -7,6 +7,7 @@
 //! status code. Streams end when their client goes away or the server shuts down; a slow client
 //! only ever slows its own stream, never the control loop.
 
+mod bearer;
 mod control;
 mod convert;
 mod kinematics;
@@ -15,6 +16,7 @@ mod roles;
 mod simulation;
 mod telemetry;
 
+pub use bearer::{AuthedChannel, Bearer};
 pub use roles::{allowed_roles, grpc_role_matrix};
 
 use crate::app::AppState;

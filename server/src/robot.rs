@@ -726,8 +726,27 @@ impl Robot {
     }
 
     /// A planned lowering from where the robot is onto a surface within reach: after an abort in
-    /// transport (`recovery` false) or as a recovery (true, at the recovery speed).
+    /// transport (`recovery` false) or as a recovery (true, at the recovery speed). Runs to the end
+    /// even if the caller goes away, so the simulated surface and the command stay together.
     pub async fn lower_onto(
+        &self,
+        user: &User,
+        lease_id: &str,
+        surface: Surface,
+        recovery: bool,
+    ) -> Result<Phase, RobotError> {
+        let this = self.clone();
+        let user = user.clone();
+        let lease_id = lease_id.to_owned();
+        tokio::spawn(async move {
+            this.lower_onto_now(&user, &lease_id, surface, recovery)
+                .await
+        })
+        .await
+        .map_err(|e| RobotError::Internal(e.to_string()))?
+    }
+
+    async fn lower_onto_now(
         &self,
         user: &User,
         lease_id: &str,

@@ -6,8 +6,8 @@
 
 use super::BAD_INPUT;
 use super::error::{ApiError, ErrorBody};
-use super::input::{Caller, IdPath, QueryParams};
-use super::records::{FILTERS, FilterQuery, telemetry_rows};
+use super::input::{Caller, IdPath};
+use super::records::{FilterQuery, telemetry_rows};
 use crate::app::AppState;
 use crate::plots::{self, ForceSample, StageComfort, StageMark, StagePressure};
 use crate::robot::RobotError;
@@ -153,8 +153,7 @@ pub async fn comfort_svg(
     Caller(_caller): Caller,
     uri: Uri,
 ) -> Result<Response, ApiError> {
-    let q = QueryParams::parse(&uri, &FILTERS)?;
-    let filter = FilterQuery::read(&q)?.filter()?;
+    let filter = FilterQuery::from_uri(&uri)?;
     let report = crate::records::comfort_report(&s.robot, &filter).await?;
     let surveys = report.get("surveys").and_then(Value::as_u64).unwrap_or(0);
     let stages: Vec<StageComfort> = report

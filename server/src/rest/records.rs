@@ -313,6 +313,11 @@ pub struct FilterQuery {
 pub(super) const FILTERS: [&str; 4] = ["patient_id", "since", "until", "outcome"];
 
 impl FilterQuery {
+    /// The transfer filter of a request that takes only the filters: unknown parameters refused.
+    pub(super) fn from_uri(uri: &Uri) -> Result<TransferFilter, ApiError> {
+        Self::read(&QueryParams::parse(uri, &FILTERS)?)?.filter()
+    }
+
     pub(super) fn read(q: &QueryParams) -> Result<Self, ApiError> {
         Ok(Self {
             patient_id: q.integer("patient_id")?,
@@ -839,8 +844,7 @@ pub async fn surveys_csv(
     Caller(_caller): Caller,
     uri: Uri,
 ) -> Result<Response, ApiError> {
-    let q = QueryParams::parse(&uri, &FILTERS)?;
-    let filter = FilterQuery::read(&q)?.filter()?;
+    let filter = FilterQuery::from_uri(&uri)?;
     let rows = s
         .robot
         .db()
@@ -911,8 +915,7 @@ pub async fn comfort_report(
     Caller(_caller): Caller,
     uri: Uri,
 ) -> Result<Json<Value>, ApiError> {
-    let q = QueryParams::parse(&uri, &FILTERS)?;
-    let filter = FilterQuery::read(&q)?.filter()?;
+    let filter = FilterQuery::from_uri(&uri)?;
     Ok(Json(records::comfort_report(&s.robot, &filter).await?))
 }
 

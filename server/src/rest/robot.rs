@@ -465,13 +465,11 @@ pub async fn start_transfer(
         distance_m,
         ..
     } = input;
-    let robot = s.robot.clone();
-    let (transfer_id, phase, planned_duration_s) = detached(async move {
-        Ok(robot
-            .start_transfer(&user, &lease_id, patient_id, from, to, distance_m)
-            .await?)
-    })
-    .await?;
+    // The core runs the start to the end even if this request is dropped.
+    let (transfer_id, phase, planned_duration_s) = s
+        .robot
+        .start_transfer(&user, &lease_id, patient_id, from, to, distance_m)
+        .await?;
     Ok((
         StatusCode::CREATED,
         Json(StartedTransfer {
@@ -644,9 +642,7 @@ async fn leased_command(
     command: Command,
 ) -> Result<Json<CommandReply>, ApiError> {
     let input = LeaseInput::read(&body)?;
-    let robot = s.robot.clone();
-    let phase =
-        detached(async move { Ok(robot.leased(&user, &input.lease_id, command).await?) }).await?;
+    let phase = s.robot.leased(&user, &input.lease_id, command).await?;
     Ok(Json(phase.into()))
 }
 
@@ -778,13 +774,10 @@ async fn lowering(
     };
     let surface = input.surface.surface(&s.robot, "surface")?;
     let lease_id = input.lease_id;
-    let robot = s.robot.clone();
-    let phase = detached(async move {
-        Ok(robot
-            .lower_onto(&user, &lease_id, surface, recovery)
-            .await?)
-    })
-    .await?;
+    let phase = s
+        .robot
+        .lower_onto(&user, &lease_id, surface, recovery)
+        .await?;
     Ok(Json(phase.into()))
 }
 
@@ -866,11 +859,12 @@ pub async fn emergency_stop(
     Caller(user): Caller,
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Json<EmergencyStopReply>, ApiError> {
-    let robot = s.robot.clone();
-    let stop_user = user.clone();
-    // The stop first, detached so a client that goes away cannot cancel it.
-    let stopped =
-        detached(async move { Ok(robot.command(&stop_user, Command::EmergencyStop).await?) }).await;
+    // The stop first; the core runs it to the end even if the client goes away.
+    let stopped = s
+        .robot
+        .command(&user, Command::EmergencyStop)
+        .await
+        .map_err(ApiError::from);
     let (input, warning) = match body
         .map_err(|e| e.body_text())
         .and_then(|b| JsonBody::parse(&b).map_err(|e| e.message().to_string()))

@@ -12,6 +12,7 @@
 //! Exit status 0 when every request succeeded, 1 when any failed, 2 when it could not start.
 
 use clap::Parser;
+use nursebot_server::grpc::Bearer;
 use nursebot_server::proto::kinematics_client::KinematicsClient;
 use nursebot_server::proto::records_client::RecordsClient;
 use nursebot_server::proto::robot_control_client::RobotControlClient;
@@ -27,10 +28,6 @@ use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpStream;
-use tonic::Request;
-use tonic::metadata::MetadataValue;
-use tonic::service::Interceptor;
-use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 
 /// How often the transfer driver heartbeats: well inside the server's 500 ms limit.
@@ -66,17 +63,7 @@ struct Args {
     json: bool,
 }
 
-#[derive(Clone)]
-struct Bearer(MetadataValue<tonic::metadata::Ascii>);
-
-impl Interceptor for Bearer {
-    fn call(&mut self, mut req: Request<()>) -> Result<Request<()>, tonic::Status> {
-        req.metadata_mut().insert("authorization", self.0.clone());
-        Ok(req)
-    }
-}
-
-type Authed = InterceptedService<Channel, Bearer>;
+type Authed = nursebot_server::grpc::AuthedChannel;
 
 /// What the clients share.
 struct Shared {
@@ -513,11 +500,7 @@ async fn run(args: Args) -> anyhow::Result<bool> {
         (1..=4096).contains(&args.clients),
         "--clients must be 1 to 4096"
     );
-    let bearer = Bearer(
-        format!("Bearer {}", args.token)
-            .parse()
-            .context("--token is not a valid header value")?,
-    );
+    let bearer = Bearer::new(&args.token).context("--token is not a valid header value")?;
     let channel = Channel::from_shared(format!("http://{}", args.grpc))?
         .connect()
         .await
