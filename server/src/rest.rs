@@ -45,7 +45,7 @@ pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
 pub(crate) const BAD_INPUT: &str = "Bad input: malformed JSON (`malformed_json`), or a wrong type, a missing or unknown field or an out-of-range value (`invalid_argument`); `field` names it and the message gives the limit. Nothing stored changes.";
 
 /// Routes anyone may call, without a token.
-const PUBLIC: [&str; 4] = ["/healthz", "/readyz", "/metrics", "/api/v1/openapi.json"];
+pub(crate) const PUBLIC: [&str; 4] = ["/healthz", "/readyz", "/metrics", "/api/v1/openapi.json"];
 
 use Role::{Admin, Engineer, Nurse, Reviewer};
 const EVERY_ROLE: &[Role] = &[Nurse, Reviewer, Engineer, Admin];

@@ -1,7 +1,9 @@
 //! Helpers for the end-to-end tests: find (and build, if needed) the real `nursebot` binary, run
 //! its commands the way a user's script would, and start servers on free loopback ports with a
-//! fresh database; `webdriver` drives headless Chromium for the web app's browser tests.
+//! fresh database; `crash` kills them at chosen moments of transfers and checks what survives;
+//! `webdriver` drives headless Chromium for the web app's browser tests.
 
+pub mod crash;
 pub mod webdriver;
 
 use std::io::{BufRead, BufReader, Write};
@@ -151,8 +153,20 @@ impl TestServer {
         Self::start_on(&dir, &db)
     }
 
+    /// Starts a server with a fresh database that logs at `filter` (`RUST_LOG` syntax), for
+    /// tests that read its log.
+    pub fn start_logging(filter: &str) -> Self {
+        let dir = temp_dir("server");
+        let db = dir.join("nursebot.db");
+        Self::start_with(&dir, &db, Some(filter))
+    }
+
     /// Starts a server on an existing directory and database (a restart).
     pub fn start_on(dir: &Path, db: &Path) -> Self {
+        Self::start_with(dir, db, None)
+    }
+
+    fn start_with(dir: &Path, db: &Path, log_filter: Option<&str>) -> Self {
         let robot_file = test_robot_file(dir);
         let stderr_path = dir.join(format!(
             "stderr-{}.log",
@@ -162,7 +176,11 @@ impl TestServer {
                 .unwrap_or(0)
         ));
         let stderr = std::fs::File::create(&stderr_path).expect("a log file");
-        let mut child = Command::new(nursebot_bin())
+        let mut command = Command::new(nursebot_bin());
+        if let Some(filter) = log_filter {
+            command.env("RUST_LOG", filter);
+        }
+        let mut child = command
             .args([
                 "serve",
                 "--http",

@@ -953,6 +953,185 @@ fn guessing_tokens_is_rate_limited() {
     assert!(!log.contains("nbt_"), "a token in the log");
 }
 
+/// What an error body must never contain: query text, file paths, panic or debug output.
+const INTERNALS: [&str; 12] = [
+    "sqlx",
+    "sqlite",
+    "SELECT ",
+    "INSERT ",
+    "UPDATE ",
+    "/tmp/",
+    "/work/",
+    "src/",
+    ".rs:",
+    "panicked",
+    "RUST_BACKTRACE",
+    "Error {",
+];
+
+#[test]
+fn logs_and_error_bodies_disclose_no_token_patient_data_or_internals() {
+    // The most the server ever logs.
+    let server = TestServer::start_logging("trace");
+    let c = Client::new(&server);
+    let nurse = server.token("nurse", "Nurse L");
+    let reviewer = server.token("reviewer", "Reviewer L");
+    let ward = "W7-PRIVATE-93";
+    let comment = "private-comment-5521";
+    let r = c.post(
+        "/api/v1/patients",
+        &nurse,
+        &json!({"ward_code": ward, "height_mm": 1712, "weight_kg": 66}),
+    );
+    assert_eq!(r.status, 201, "{}", r.text);
+    let (transfer, _) = run_aborted_transfer(&server, &c, &nurse);
+    wait_for(Duration::from_secs(5), "the aborted outcome", || {
+        let d = c
+            .get(&format!("/api/v1/transfers/{transfer}"), &nurse)
+            .json();
+        (d["outcome"] == "aborted").then_some(())
+    });
+    let r = c.post(
+        &format!("/api/v1/transfers/{transfer}/survey"),
+        &nurse,
+        &json!({"starting": "good", "lifting": "acceptable", "steady": "comfortable",
+                "lowering": "good", "overall": "good", "comment": comment}),
+    );
+    assert_eq!(r.status, 201, "{}", r.text);
+
+    // A run of bad requests: every answer is a typed error with no internals in it.
+    let bad: Vec<(&str, String, Option<&str>, Option<String>)> = vec![
+        (
+            "POST",
+            "/api/v1/patients".into(),
+            Some(&nurse),
+            Some("{\"ward_code\":".into()),
+        ),
+        (
+            "POST",
+            "/api/v1/patients".into(),
+            Some(&nurse),
+            Some(json!({"ward_code": ward, "height_mm": 9999, "weight_kg": 66}).to_string()),
+        ),
+        (
+            "POST",
+            "/api/v1/patients".into(),
+            Some(&nurse),
+            Some(json!({"ward_code": ward, "height_mm": "tall", "weight_kg": 66}).to_string()),
+        ),
+        (
+            "PUT",
+            "/api/v1/patients/999999".into(),
+            Some(&nurse),
+            Some(json!({"ward_code": ward, "height_mm": 1700, "weight_kg": 66}).to_string()),
+        ),
+        (
+            "GET",
+            "/api/v1/patients/not-a-number".into(),
+            Some(&nurse),
+            None,
+        ),
+        (
+            "GET",
+            "/api/v1/transfers?since=yesterday".into(),
+            Some(&nurse),
+            None,
+        ),
+        (
+            "GET",
+            "/api/v1/transfers?patient_id=1%27%20OR%201=1".into(),
+            Some(&nurse),
+            None,
+        ),
+        (
+            "GET",
+            "/api/v1/transfers/999999".into(),
+            Some(&reviewer),
+            None,
+        ),
+        (
+            "POST",
+            format!("/api/v1/transfers/{transfer}/survey"),
+            Some(&nurse),
+            Some(
+                json!({"starting": "good", "lifting": "good", "steady": "good",
+                        "lowering": "good", "overall": "good"})
+                .to_string(),
+            ),
+        ),
+        (
+            "POST",
+            "/api/v1/robot/lease".into(),
+            Some(&reviewer),
+            Some(json!({"holder": "r"}).to_string()),
+        ),
+        (
+            "POST",
+            "/api/v1/robot/pause".into(),
+            Some(&nurse),
+            Some(json!({"lease_id": "x"}).to_string()),
+        ),
+        (
+            "GET",
+            "/api/v1/robot/state".into(),
+            Some("nbt_not_a_token"),
+            None,
+        ),
+        ("GET", "/api/v1/nowhere".into(), Some(&nurse), None),
+        ("DELETE", "/api/v1/patients".into(), Some(&nurse), None),
+    ];
+    for (method, path, token, body) in &bad {
+        let r = c.request(method, path, *token, body.as_deref());
+        assert!(r.status >= 400, "{method} {path}: {}", r.status);
+        for leak in INTERNALS.iter().chain([&ward, &comment]) {
+            assert!(
+                !r.text.contains(leak),
+                "{method} {path} answered {} with `{leak}` in it: {}",
+                r.status,
+                r.text
+            );
+        }
+        if r.status != 404 && r.status != 405 {
+            assert!(
+                r.json()["error"]["code"].is_string(),
+                "{method} {path}: {}",
+                r.text
+            );
+        }
+    }
+
+    // The log names none of it.
+    let log = server.stderr();
+    assert!(!log.is_empty(), "the server logs");
+    for (what, secret) in [
+        ("the admin token", server.admin_token.as_str()),
+        ("the nurse's token", nurse.as_str()),
+        ("the reviewer's token", reviewer.as_str()),
+        ("the ward code", ward),
+        ("the survey comment", comment),
+    ] {
+        assert!(!log.contains(secret), "{what} is in the log");
+    }
+
+    // The audit log has every command of the transfer with who gave it.
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let db = nursebot_server::db::Db::open(&server.db).await.unwrap();
+        let users = db.list_users().await.unwrap();
+        let nurse_id = users.iter().find(|u| u.name == "Nurse L").unwrap().id;
+        let events = db.events(transfer).await.unwrap();
+        for command in ["start", "pause", "resume", "abort"] {
+            assert!(
+                events.iter().any(|e| e.kind == "command"
+                    && e.name == command
+                    && e.user_id == Some(nurse_id)),
+                "`{command}` is not audited with its nurse: {events:?}"
+            );
+        }
+        db.close().await;
+    });
+}
+
 #[test]
 fn a_revoked_token_stops_working_within_the_cache_interval() {
     let server = TestServer::start();

@@ -1,40 +1,29 @@
-//! The server's life: kill -9 in the middle of a transfer and restart (records intact, the
-//! transfer marked interrupted, the robot recovery-required and the recovery lowering working),
-//! and a clean SIGTERM shutdown.
+//! The server's life: SIGKILLs at four moments of transfers on one database, each followed by a
+//! restart and the checks of `nursebot_tests::crash` (records intact, the transfer in motion
+//! marked interrupted, recovery required exactly when a person may be in the sling, and the
+//! recovery lowering working; `scripts/crash-trials.sh` runs twenty at random), and a clean SIGTERM
+//! shutdown.
 
 use nursebot_server::db::Db;
+use nursebot_server::grpc::{AuthedChannel, Bearer};
 use nursebot_server::proto::records_client::RecordsClient;
 use nursebot_server::proto::robot_control_client::RobotControlClient;
 use nursebot_server::proto::simulation_client::SimulationClient;
 use nursebot_server::proto::{
     AcquireLeaseRequest, CreatePatientRequest, GetStateRequest, LeaseCommand, Phase, RobotState,
-    SetSpeedRequest, StartTransferRequest, Surface, SurfaceCommand, SurfaceKind,
+    SetSpeedRequest, StartTransferRequest, Surface, SurfaceKind,
 };
-use nursebot_server::robot::TELEMETRY_BATCH_S;
 use nursebot_tests::TestServer;
+use nursebot_tests::crash::{CrashRun, TrialPlan};
 use std::time::{Duration, Instant};
-use tonic::Request;
-use tonic::metadata::{Ascii, MetadataValue};
-use tonic::service::Interceptor;
-use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 
-#[derive(Clone)]
-struct Bearer(MetadataValue<Ascii>);
-
-impl Interceptor for Bearer {
-    fn call(&mut self, mut req: Request<()>) -> Result<Request<()>, tonic::Status> {
-        req.metadata_mut().insert("authorization", self.0.clone());
-        Ok(req)
-    }
-}
-
-type Control = RobotControlClient<InterceptedService<Channel, Bearer>>;
+type Control = RobotControlClient<AuthedChannel>;
 
 struct Clients {
     control: Control,
-    records: RecordsClient<InterceptedService<Channel, Bearer>>,
-    sim: SimulationClient<InterceptedService<Channel, Bearer>>,
+    records: RecordsClient<AuthedChannel>,
+    sim: SimulationClient<AuthedChannel>,
 }
 
 async fn clients(server: &TestServer, token: &str) -> Clients {
@@ -43,7 +32,7 @@ async fn clients(server: &TestServer, token: &str) -> Clients {
         .connect()
         .await
         .unwrap();
-    let bearer = Bearer(format!("Bearer {token}").parse().unwrap());
+    let bearer = Bearer::new(token).unwrap();
     Clients {
         control: RobotControlClient::with_interceptor(channel.clone(), bearer.clone()),
         records: RecordsClient::with_interceptor(channel.clone(), bearer.clone()),
@@ -176,95 +165,53 @@ async fn into_the_lift(server: &TestServer, factor: f64) -> (Clients, String, i6
     (c, lease, started.transfer_id, last)
 }
 
+/// Simulated time at ten times real time: a transfer takes about ten seconds.
+const SPEED_FACTOR: f64 = 10.0;
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn kill_9_mid_lift_then_restart_keeps_the_records_and_requires_recovery() {
-    let mut server = TestServer::start();
-    let (_c, _lease, transfer_id, last) = into_the_lift(&server, 20.0).await;
-    server.kill9();
-
-    // The database survived the kill.
-    let db = Db::open(&server.db).await.unwrap();
-    assert_eq!(db.integrity_check().await.unwrap(), "ok");
-    let t = db.transfer(transfer_id).await.unwrap();
-    assert_eq!(t.outcome, "in_progress");
-    let events = db.events(transfer_id).await.unwrap();
-    assert!(events.iter().any(|e| e.kind == "phase" && e.name == "lift"));
-    assert!(
-        events
-            .iter()
-            .any(|e| e.kind == "command" && e.name == "confirm_sling" && e.user_id.is_some())
-    );
-    // Telemetry lost is at most one batch interval (plus a storage period) before the last state seen.
-    let rows = db.telemetry(transfer_id).await.unwrap();
-    let last_row = rows.last().expect("telemetry was stored").robot_time_s;
-    assert!(
-        last_row >= last.robot_time_s - TELEMETRY_BATCH_S - 0.05,
-        "last stored {last_row} s, last seen {} s",
-        last.robot_time_s
-    );
-    db.close().await;
-
-    // Restart on the same database: not a first start, the transfer interrupted, recovery required.
-    let server = TestServer::start_on(&server.dir.clone(), &server.db.clone());
-    assert!(server.admin_token.is_empty());
-    let nurse = server.token("nurse", "Nurse C");
-    let engineer = server.token("engineer", "Engineer D");
-    let mut eng = clients(&server, &engineer).await;
-    eng.sim
-        .set_speed(SetSpeedRequest {
-            factor: 0.0,
-            as_fast_as_possible: true,
-        })
-        .await
-        .unwrap();
-    let mut c = clients(&server, &nurse).await;
-    let s = state(&mut c.control).await;
-    assert_eq!(s.phase, Phase::RecoveryRequired as i32, "{}", s.phase_name);
-    assert!(s.person_in_sling);
-    let db = Db::open(&server.db).await.unwrap();
-    assert_eq!(
-        db.transfer(transfer_id).await.unwrap().outcome,
-        "interrupted"
-    );
-    assert!(
-        db.events(transfer_id)
+async fn kills_at_four_moments_lose_nothing_acknowledged_and_the_robot_recovers() {
+    let mut run = CrashRun::start().await.unwrap();
+    let plans = [
+        // In the approach: nobody in the sling, so no recovery.
+        TrialPlan {
+            kill_at_fraction: 0.2,
+            speed_factor: SPEED_FACTOR,
+            fault: None,
+        },
+        // Mid-lift: the person is off the seat.
+        TrialPlan {
+            kill_at_fraction: 0.5,
+            speed_factor: SPEED_FACTOR,
+            fault: None,
+        },
+        // An overload in transport holds the robot with the person in the sling.
+        TrialPlan {
+            kill_at_fraction: 0.8,
+            speed_factor: SPEED_FACTOR,
+            fault: Some(("overload:1".into(), 0.7)),
+        },
+        // Just after completion and the survey.
+        TrialPlan {
+            kill_at_fraction: 1.1,
+            speed_factor: SPEED_FACTOR,
+            fault: None,
+        },
+    ];
+    let mut reports = Vec::new();
+    for plan in &plans {
+        let report = run
+            .trial(plan)
             .await
-            .unwrap()
-            .iter()
-            .any(|e| e.kind == "transfer" && e.name == "interrupted")
-    );
-
-    // The recovery lowering works.
-    let lease = c
-        .control
-        .acquire_lease(AcquireLeaseRequest {
-            holder: "Nurse C".into(),
-            take_over: false,
-            reason: String::new(),
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .lease_id;
-    let reply = c
-        .control
-        .recover(SurfaceCommand {
-            lease_id: lease.clone(),
-            surface: chair(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(reply.phase, Phase::Recovering as i32);
-    drive_until(
-        &mut c.control,
-        &lease,
-        Phase::Recovered,
-        false,
-        Duration::from_secs(60),
-    )
-    .await;
-    assert!(!state(&mut c.control).await.person_in_sling);
+            .unwrap_or_else(|e| panic!("{plan:?}: {e}"));
+        reports.push(report);
+    }
+    let required: Vec<bool> = reports.iter().map(|r| r.recovery_required).collect();
+    assert_eq!(required, [false, true, true, false], "{reports:#?}");
+    assert_eq!(reports[2].fault_seen.as_deref(), Some("overload"));
+    assert!(reports[..3].iter().all(|r| r.telemetry_lost_s.is_some()));
+    assert_eq!(reports[3].phase_at_kill, "completed");
+    assert_eq!(reports[3].surveys_intact, 1);
+    assert_eq!(reports[3].transfers_intact, 4);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -9,12 +9,16 @@ use crate::hardware::sim::{
 use crate::plan::{Patient, Planner, Surface, SurfaceKind, TransferRequest};
 use std::sync::mpsc::sync_channel;
 
+mod fault_matrix;
+
 struct Rig {
     runner: Runner,
     handle: LoopHandle,
     sim: SimHandle,
     planner: Planner,
     plan: Plan,
+    /// Every safety event the loop sent, in order.
+    events: Vec<Event>,
 }
 
 impl Rig {
@@ -62,6 +66,7 @@ impl Rig {
             sim,
             planner,
             plan,
+            events: Vec::new(),
         };
         rig.run_for(0.05);
         rig
@@ -85,7 +90,9 @@ impl Rig {
         self.runner.step();
         while self.handle.telemetry.try_recv().is_ok() {}
         while self.handle.pressure.try_recv().is_ok() {}
-        while self.handle.events.try_recv().is_ok() {}
+        while let Ok(e) = self.handle.events.try_recv() {
+            self.events.push(e);
+        }
     }
 
     fn phase(&self) -> Phase {

@@ -1,0 +1,105 @@
+//! Tables in docs/ that are generated from the code, and the test that keeps them true: the role
+//! matrix of every REST route and gRPC method (docs/SECURITY.md). A test fails when a table and the
+//! code differ; `NURSEBOT_WRITE_DOCS=1 cargo test -p nursebot-server docs_tables` rewrites it.
+
+use crate::auth::Role;
+use std::fmt::Write as _;
+use std::path::Path;
+
+/// The role table: one row per REST route and gRPC method, a column per role.
+pub(crate) fn role_table() -> String {
+    let mut out = String::from("| Route or method |");
+    for role in Role::ALL {
+        let _ = write!(out, " {} |", role.name());
+    }
+    out.push_str("\n|---|");
+    out.push_str(&":-:|".repeat(Role::ALL.len()));
+    out.push('\n');
+    let mut row = |name: String, roles: &[Role]| {
+        let _ = write!(out, "| {name} |");
+        for role in Role::ALL {
+            out.push_str(if roles.contains(&role) {
+                " ✓ |"
+            } else {
+                " |"
+            });
+        }
+        out.push('\n');
+    };
+    for path in crate::rest::PUBLIC {
+        row(format!("`GET {path}` (no token)"), &Role::ALL);
+    }
+    for path in crate::web::ROUTES {
+        row(format!("`GET {path}` (web app, no token)"), &Role::ALL);
+    }
+    for (method, path, roles) in crate::rest::rest_role_matrix() {
+        row(format!("`{method} {path}`"), &roles);
+    }
+    for (method, roles) in crate::grpc::grpc_role_matrix() {
+        row(format!("gRPC `{method}`"), &roles);
+    }
+    out
+}
+
+/// Replaces the text between `begin` and `end` in a doc; returns whether it changed.
+fn splice(doc: &str, begin: &str, end: &str, table: &str) -> Option<String> {
+    let (head, rest) = doc.split_once(begin)?;
+    let (_, tail) = rest.split_once(end)?;
+    Some(format!("{head}{begin}\n{table}{end}{tail}"))
+}
+
+/// Checks (or, with NURSEBOT_WRITE_DOCS set, rewrites) one generated table of a doc.
+pub(crate) fn check_doc(doc_name: &str, marker: &str, table: &str) -> Result<(), String> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../docs")
+        .join(doc_name);
+    let doc = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let begin = format!("<!-- {marker}:begin (generated; see server/src/docs_tables.rs) -->");
+    let end = format!("<!-- {marker}:end -->");
+    let updated = splice(&doc, &begin, &end, table)
+        .ok_or_else(|| format!("docs/{doc_name} has no `{begin}` … `{end}` markers"))?;
+    if updated == doc {
+        return Ok(());
+    }
+    if std::env::var_os("NURSEBOT_WRITE_DOCS").is_some() {
+        return std::fs::write(&path, updated).map_err(|e| e.to_string());
+    }
+    Err(format!(
+        "docs/{doc_name}'s {marker} table is not what the code says; rerun with \
+         NURSEBOT_WRITE_DOCS=1 to rewrite it. Generated:\n{table}"
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_security_docs_role_table_is_the_code() {
+        check_doc("SECURITY.md", "role-table", &role_table()).unwrap();
+    }
+
+    #[test]
+    fn the_role_table_has_a_row_for_every_route_and_method() {
+        let rows = role_table().lines().count() - 2;
+        assert_eq!(
+            rows,
+            crate::rest::PUBLIC.len()
+                + crate::web::ROUTES.len()
+                + crate::rest::rest_role_matrix().len()
+                + crate::grpc::grpc_role_matrix().len()
+        );
+        // The emergency stop is open to every role, over both APIs.
+        let table = role_table();
+        let stops: Vec<&str> = table
+            .lines()
+            .filter(|l| l.contains("/robot/emergency-stop`") || l.contains("/EmergencyStop`"))
+            .collect();
+        assert_eq!(stops.len(), 2, "{table}");
+        assert!(
+            stops
+                .iter()
+                .all(|l| l.matches('✓').count() == Role::ALL.len())
+        );
+    }
+}
