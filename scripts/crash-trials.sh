@@ -4,7 +4,6 @@
 # Usage: scripts/crash-trials.sh [TRIALS] [SEED] [SPEED_FACTOR]
 set -euo pipefail
 cd "$(dirname "$0")/.."
-cargo build --release --locked -p nursebot-server --bin nursebot
-cargo build --release --locked -p nursebot-tests --bin nursebot-crash
-NURSEBOT_BIN="$PWD/target/release/nursebot" exec target/release/nursebot-crash \
-  --trials "${1:-20}" --seed "${2:-1}" --speed-factor "${3:-10}"
+# The test profile's build (the one `cargo test` makes), so a tested tree needs no second build.
+cargo build --locked -p nursebot-server --bin nursebot -p nursebot-tests --bin nursebot-crash
+exec target/debug/nursebot-crash --trials "${1:-20}" --seed "${2:-1}" --speed-factor "${3:-10}"

@@ -21,8 +21,19 @@ pub fn nursebot_bin() -> PathBuf {
         if let Some(path) = std::env::var_os("NURSEBOT_BIN") {
             return PathBuf::from(path);
         }
-        // The test executable lives in <target>/<profile>/deps/.
         let exe = std::env::current_exe().expect("the test executable has a path");
+        let here = exe.parent().expect("the executable is in a directory");
+        if here.file_name().is_some_and(|d| d != "deps") {
+            // A binary of this package (`nursebot-crash`) sits beside `nursebot` in
+            // <target>/<profile>/.
+            let sibling = here.join(format!("nursebot{}", std::env::consts::EXE_SUFFIX));
+            assert!(
+                sibling.exists(),
+                "build the server first (cargo build -p nursebot-server), or set NURSEBOT_BIN"
+            );
+            return sibling;
+        }
+        // The test executable lives in <target>/<profile>/deps/.
         let profile_dir = exe
             .parent()
             .and_then(|deps| deps.parent())
