@@ -204,6 +204,16 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
+/// Runs `work` on a task of its own, so it is carried to its end even if the caller goes away
+/// (a dropped request) and nothing is left half-done or unaudited.
+async fn to_the_end<T: Send + 'static>(
+    work: impl Future<Output = Result<T, RobotError>> + Send + 'static,
+) -> Result<T, RobotError> {
+    tokio::spawn(work)
+        .await
+        .map_err(|e| RobotError::Internal(e.to_string()))?
+}
+
 impl Robot {
     /// Starts the robot: hardware up, the control loop on its own thread, the recorders; marks
     /// transfers an unclean shutdown left in motion as interrupted, and starts recovery-required
@@ -380,9 +390,7 @@ impl Robot {
     pub async fn command(&self, user: &User, command: Command) -> Result<Phase, RobotError> {
         let this = self.clone();
         let user = user.clone();
-        tokio::spawn(async move { this.command_audited(&user, command).await })
-            .await
-            .map_err(|e| RobotError::Internal(e.to_string()))?
+        to_the_end(async move { this.command_audited(&user, command).await }).await
     }
 
     async fn command_audited(&self, user: &User, command: Command) -> Result<Phase, RobotError> {
@@ -651,13 +659,12 @@ impl Robot {
         let this = self.clone();
         let user = user.clone();
         let lease_id = lease_id.to_owned();
-        tokio::spawn(async move {
+        to_the_end(async move {
             let _one_at_a_time = this.inner.starting.lock().await;
             this.start_transfer_now(&user, &lease_id, patient_id, from, to, distance_m)
                 .await
         })
         .await
-        .map_err(|e| RobotError::Internal(e.to_string()))?
     }
 
     async fn start_transfer_now(
@@ -738,12 +745,11 @@ impl Robot {
         let this = self.clone();
         let user = user.clone();
         let lease_id = lease_id.to_owned();
-        tokio::spawn(async move {
+        to_the_end(async move {
             this.lower_onto_now(&user, &lease_id, surface, recovery)
                 .await
         })
         .await
-        .map_err(|e| RobotError::Internal(e.to_string()))?
     }
 
     async fn lower_onto_now(
