@@ -17,6 +17,90 @@ mod telemetry;
 
 pub use roles::{allowed_roles, grpc_role_matrix};
 
+/// Entry points for the fuzz targets and their regression tests (`fuzz/`): arbitrary bytes
+/// decoded as a request message and turned into domain values as the handlers do, without the
+/// database, the lease or the control loop.
+#[doc(hidden)]
+pub mod fuzzing {
+    use super::{convert, kinematics};
+    use crate::proto as pb;
+    use prost::Message;
+    use robot_core::hardware::sim::InjectedFault;
+    use robot_core::mechanism::Payload;
+    use robot_core::plan::{Patient, Planner, TransferRequest};
+    use tonic::Status;
+
+    /// The messages a target can decode; the first byte of the input picks one.
+    pub const MESSAGES: usize = 6;
+
+    fn decoded<M: Message + Default>(bytes: &[u8]) -> Result<M, Status> {
+        M::decode(bytes).map_err(|e| Status::invalid_argument(e.to_string()))
+    }
+
+    /// Decodes `bytes` as message `which` (mod [`MESSAGES`]) and converts it as its handler does:
+    /// plans a `PlanTransferRequest` that converts, solves a `PoseRequest` or a
+    /// `ForwardKinematicsRequest`, parses an `InjectFaultRequest`'s spec.
+    pub fn command(planner: &Planner, which: u8, bytes: &[u8]) -> Result<(), Status> {
+        let robot = planner.robot();
+        match usize::from(which) % MESSAGES {
+            0 => {
+                let r: pb::PlanTransferRequest = decoded(bytes)?;
+                let patient = Patient::new(r.height_mm, r.weight_kg, robot)
+                    .map_err(|e| convert::robot_status(e.into()))?;
+                let from = convert::surface(r.from.as_ref(), "from", robot)?;
+                let to = convert::surface(r.to.as_ref(), "to", robot)?;
+                let request = TransferRequest::new(patient, from, to, r.distance_m, robot)
+                    .map_err(|e| convert::robot_status(e.into()))?;
+                let plan = planner
+                    .plan(&request, &planner.parked())
+                    .map_err(|e| convert::robot_status(e.into()))?;
+                let _ = convert::planned_stages(&plan);
+            }
+            1 => {
+                let r: pb::StartTransferRequest = decoded(bytes)?;
+                convert::surface(r.from.as_ref(), "from", robot)?;
+                convert::surface(r.to.as_ref(), "to", robot)?;
+            }
+            2 => {
+                let r: pb::SurfaceCommand = decoded(bytes)?;
+                convert::surface(r.surface.as_ref(), "surface", robot)?;
+            }
+            3 => {
+                let r: pb::PoseRequest = decoded(bytes)?;
+                let pose = kinematics::pose(&r, "")?;
+                let payload = Payload::new(r.payload_kg, 0.0)
+                    .map_err(|e| convert::mechanism_status(e, ""))?;
+                let m = planner.mechanism();
+                let analysis = m.analyse(&pose);
+                let _ = convert::condition(analysis.condition_number);
+                let _ = analysis.violations.iter().map(convert::violation).count();
+                if let Ok(f) = m.static_forces(&pose, &payload) {
+                    let _ = m.force_violations(&f);
+                }
+            }
+            4 => {
+                let r: pb::ForwardKinematicsRequest = decoded(bytes)?;
+                let rods: [f64; 4] =
+                    r.rod_lengths_m.as_slice().try_into().map_err(|_| {
+                        convert::invalid("rod_lengths_m", "4 rod lengths are needed")
+                    })?;
+                let m = planner.mechanism();
+                let guess = match &r.guess {
+                    Some(g) => kinematics::pose(g, "guess.")?,
+                    None => m.home(),
+                };
+                m.forward_kinematics(&rods, &guess)
+                    .map_err(|e| convert::mechanism_status(e, ""))?;
+            }
+            _ => {
+                let r: pb::InjectFaultRequest = decoded(bytes)?;
+                InjectedFault::parse(r.spec.trim()).map_err(Status::invalid_argument)?;
+            }
+        }
+        Ok(())
+    }
+}
+
 use crate::app::AppState;
 use crate::auth::User;
 use crate::proto::{

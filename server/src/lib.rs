@@ -6,6 +6,8 @@ pub mod app;
 pub mod auth;
 pub mod cli;
 pub mod db;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod grpc;
 pub mod metrics;
 pub mod plots;

@@ -22,6 +22,58 @@ pub use figures::SVG_CONTENT_TYPE;
 pub use info::{Limits, limits};
 pub use robot::{LEASE_HEADER, RobotState, phase_code, robot_state};
 
+/// Entry points for the fuzz targets and their regression tests (`fuzz/`): a request body or a
+/// query string read by the same readers the handlers use, and then checked as the records check
+/// it, without the database.
+#[doc(hidden)]
+pub mod fuzzing {
+    use super::error::ApiError;
+    use super::input::{JsonBody, QueryParams};
+    use super::{records, robot};
+    use robot_core::RobotParams;
+    use robot_core::plan::Patient;
+
+    /// The inputs a target can read; the first byte of the input picks one.
+    pub const INPUTS: usize = 5;
+
+    /// Reads `bytes` as input `which` (mod [`INPUTS`]): a patient, a survey, a lease command or a
+    /// start-transfer body's surfaces, or the transfer list's query string.
+    pub fn request(robot: &RobotParams, which: u8, bytes: &[u8]) -> Result<(), ApiError> {
+        let which = usize::from(which) % INPUTS;
+        if which == INPUTS - 1 {
+            let text =
+                std::str::from_utf8(bytes).map_err(|_| ApiError::invalid("query", "not UTF-8"))?;
+            let uri: axum::http::Uri = format!("/api/v1/transfers?{text}")
+                .parse()
+                .map_err(|_| ApiError::invalid("query", "not a URI"))?;
+            let q = QueryParams::parse(&uri, &records::FILTERS)?;
+            records::FilterQuery::read(&q)?.filter()?;
+            return Ok(());
+        }
+        let body = JsonBody::parse(bytes)?;
+        match which {
+            0 => {
+                let p = records::PatientInput::read(&body)?;
+                crate::records::ward_code(&p.ward_code)?;
+                Patient::new(p.height_mm, p.weight_kg, robot)
+                    .map_err(|e| ApiError::from(crate::robot::RobotError::from(e)))?;
+            }
+            1 => {
+                records::SurveyInput::read(&body)?;
+            }
+            2 => {
+                robot::LeaseInput::read(&body)?;
+            }
+            _ => {
+                let f = body.fields(&["lease_id", "patient_id", "from", "to", "distance_m"])?;
+                robot::SurfaceInput::read(&f, "from")?;
+                robot::SurfaceInput::read(&f, "to")?;
+            }
+        }
+        Ok(())
+    }
+}
+
 use crate::app::AppState;
 use crate::auth::Role;
 use axum::Router;

@@ -156,7 +156,8 @@ impl SurfaceKind {
         Self::ALL.into_iter().find(|k| k.name() == name)
     }
 
-    fn seat_range(self, robot: &RobotParams) -> &SeatRange {
+    /// The kind's seat heights in the robot file.
+    pub fn seat_range(self, robot: &RobotParams) -> &SeatRange {
         let s = &robot.surfaces;
         match self {
             Self::Chair => &s.chair,

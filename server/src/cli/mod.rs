@@ -13,6 +13,31 @@ mod simulate;
 pub use simulate::{CSV_HEADER, csv_row};
 pub(crate) mod workspace;
 
+/// Entry points for the fuzz targets and their regression tests (`fuzz/`): the JSON-lines tools
+/// exactly as `nursebot pose` and `nursebot fk` run them, on bytes instead of stdin.
+#[doc(hidden)]
+pub mod fuzzing {
+    use robot_core::Mechanism;
+
+    /// Answers `input` as `nursebot pose` would; returns the output and how many lines failed.
+    pub fn pose_lines(mechanism: &Mechanism, input: &[u8]) -> anyhow::Result<(Vec<u8>, usize)> {
+        let mut out = Vec::new();
+        let failed = super::jsonl::answer_stream(input, &mut out, |line| {
+            super::pose::answer(mechanism, line)
+        })?;
+        Ok((out, failed))
+    }
+
+    /// Answers `input` as `nursebot fk` would; returns the output and how many lines failed.
+    pub fn fk_lines(mechanism: &Mechanism, input: &[u8]) -> anyhow::Result<(Vec<u8>, usize)> {
+        let mut out = Vec::new();
+        let failed = super::jsonl::answer_stream(input, &mut out, |line| {
+            super::fk::answer(mechanism, line)
+        })?;
+        Ok((out, failed))
+    }
+}
+
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use robot_core::{Mechanism, MechanismParams, RobotParams};

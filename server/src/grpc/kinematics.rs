@@ -40,7 +40,7 @@ impl KinematicsService {
 }
 
 /// A pose from the API; `prefix` qualifies field names in errors (`guess.`).
-fn pose(r: &PoseRequest, prefix: &str) -> Result<Pose, Status> {
+pub(super) fn pose(r: &PoseRequest, prefix: &str) -> Result<Pose, Status> {
     Pose::from_degrees(r.x_m, r.z_m, r.pitch_deg, r.yaw_deg)
         .map_err(|e| mechanism_status(e, prefix))
 }

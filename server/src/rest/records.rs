@@ -64,7 +64,7 @@ pub struct PatientInput {
 }
 
 impl PatientInput {
-    fn read(body: &JsonBody) -> Result<Self, ApiError> {
+    pub(super) fn read(body: &JsonBody) -> Result<Self, ApiError> {
         let f = body.fields(&["ward_code", "height_mm", "weight_kg"])?;
         Ok(Self {
             ward_code: f.string("ward_code")?.to_string(),
@@ -732,7 +732,7 @@ pub struct SurveyInput {
 }
 
 impl SurveyInput {
-    fn read(body: &JsonBody) -> Result<Self, ApiError> {
+    pub(super) fn read(body: &JsonBody) -> Result<Self, ApiError> {
         let mut known = SURVEY_FIELDS.to_vec();
         known.push("comment");
         let f: Fields<'_> = body.fields(&known)?;

@@ -217,7 +217,7 @@ pub struct LeaseInput {
 }
 
 impl LeaseInput {
-    fn read(body: &JsonBody) -> Result<Self, ApiError> {
+    pub(super) fn read(body: &JsonBody) -> Result<Self, ApiError> {
         let f = body.fields(&["lease_id"])?;
         Ok(Self {
             lease_id: f.string("lease_id")?.to_string(),
@@ -371,7 +371,7 @@ pub struct SurfaceInput {
 
 impl SurfaceInput {
     /// Reads the object `key` of `f`.
-    fn read(f: &Fields<'_>, key: &str) -> Result<Self, ApiError> {
+    pub(super) fn read(f: &Fields<'_>, key: &str) -> Result<Self, ApiError> {
         let o = f.object_field(key, &["kind", "seat_height_mm"])?;
         Ok(Self {
             kind: o.string("kind")?.to_string(),
