@@ -17,9 +17,12 @@ fi
 run() {
     local t="$1"
     mkdir -p "fuzz/corpus/$t"
-    # The kept crashing inputs seed the corpus so that the run starts from what once broke.
+    # Valid inputs (fuzz/seeds/) and the kept crashing ones (fuzz/regressions/) seed the corpus,
+    # so that a run starts from well-formed files and from what once broke.
     local seeds=()
-    if [ -d "fuzz/regressions/$t" ]; then seeds=("fuzz/regressions/$t"); fi
+    for d in "fuzz/seeds/$t" "fuzz/regressions/$t"; do
+        if [ -d "$d" ]; then seeds+=("$d"); fi
+    done
     # One in-process fuzzer is one core (-jobs=N would only fork it into log files). An input that
     # takes over 10 s or makes the target use over 2 GB is a finding, as a panic is.
     cargo +nightly fuzz run "$t" "fuzz/corpus/$t" "${seeds[@]}" -- \

@@ -3,8 +3,9 @@
 #   scripts/schemathesis.sh [max examples per operation]      (default 50)
 # Builds the server (release), starts it on free ports with a temporary database, takes the admin
 # token it prints on its first start, runs schemathesis with that token, then stops the server.
-# Checks: no 5xx, responses as the document describes them (status, content type, headers,
-# schema), bad input rejected, and no response leaking internals (scripts/schemathesis_hooks.py).
+# The checks (scripts/schemathesis.toml): no 5xx, responses as the document describes them
+# (status, content type, headers, schema), bad input rejected, and no response leaking internals
+# (scripts/schemathesis_hooks.py).
 # The server's log is kept in the report directory and searched for panics too.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -51,10 +52,10 @@ fi
 echo "server at http://$http"
 
 status=0
-SCHEMATHESIS_HOOKS=schemathesis_hooks PYTHONPATH=scripts "$venv/bin/schemathesis" run \
+SCHEMATHESIS_HOOKS=schemathesis_hooks PYTHONPATH=scripts "$venv/bin/schemathesis" \
+    --config-file scripts/schemathesis.toml run \
     "http://$http/api/v1/openapi.json" \
     --header "Authorization: Bearer $token" \
-    --checks not_a_server_error,status_code_conformance,content_type_conformance,response_headers_conformance,response_schema_conformance,negative_data_rejection,no_internals_leaked \
     --max-examples "$examples" --workers 1 --seed 1 \
     --request-timeout 60 \
     --report junit,ndjson --report-dir "$report" \

@@ -20,7 +20,7 @@ mod robot;
 pub use error::{ApiError, ErrorBody, ErrorDetail};
 pub use figures::SVG_CONTENT_TYPE;
 pub use info::{Limits, limits};
-pub use robot::{LEASE_HEADER, RobotState, phase_code, robot_state};
+pub use robot::{LEASE_HEADER, RobotState, ServerEvent, phase_code, robot_state};
 
 /// Entry points for the fuzz targets and their regression tests (`fuzz/`): a request body or a
 /// query string read by the same readers the handlers use, and then checked as the records check

@@ -986,3 +986,49 @@ fn a_revoked_token_stops_working_within_the_cache_interval() {
         200
     );
 }
+
+// --- found by schemathesis (scripts/schemathesis.sh) ---------------------------------------------
+
+#[test]
+fn an_empty_integer_query_parameter_is_refused_and_an_empty_text_one_is_absent() {
+    let server = TestServer::start();
+    let c = Client::new(&server);
+    let admin = server.admin_token.clone();
+    // `patient_id` is an integer in the OpenAPI document; an empty one is none.
+    for query in ["patient_id=", "limit=", "offset="] {
+        let r = c.get(&format!("/api/v1/transfers?{query}"), &admin);
+        assert_eq!(r.status, 400, "{query}: {}", r.text);
+        assert_eq!(r.json()["error"]["code"], "invalid_argument", "{query}");
+        assert_eq!(r.field(), query.trim_end_matches('='), "{query}");
+    }
+    let r = c.get("/api/v1/transfers?since=&outcome=", &admin);
+    assert_eq!(r.status, 200, "{}", r.text);
+}
+
+#[test]
+fn the_openapi_document_describes_the_optional_lease_body_and_one_server_sent_event() {
+    let server = TestServer::start();
+    let c = Client::new(&server);
+    let doc = c.request("GET", "/api/v1/openapi.json", None, None).json();
+    // Taking the lease needs no body, and the server takes none.
+    let lease = &doc["paths"]["/api/v1/robot/lease"]["post"]["requestBody"];
+    assert_ne!(lease["required"], true, "{lease}");
+    let r = c.request(
+        "POST",
+        "/api/v1/robot/lease",
+        Some(&server.admin_token),
+        None,
+    );
+    assert_eq!(r.status, 200, "{}", r.text);
+    // The event stream is described event by event, as SSE clients read it.
+    let events = &doc["paths"]["/api/v1/robot/events"]["get"]["responses"]["200"]["content"]["text/event-stream"]
+        ["schema"];
+    assert_eq!(
+        events["$ref"], "#/components/schemas/ServerEvent",
+        "{events}"
+    );
+    let event = &doc["components"]["schemas"]["ServerEvent"];
+    for field in ["event", "data"] {
+        assert_eq!(event["properties"][field]["type"], "string", "{event}");
+    }
+}

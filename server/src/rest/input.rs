@@ -271,7 +271,8 @@ impl<'a> Fields<'a> {
     }
 }
 
-/// A query string's parameters. An empty value (`?since=`) counts as absent.
+/// A query string's parameters. An empty text value (`?since=`) counts as absent; an empty
+/// integer (`?patient_id=`) is no integer and is refused, as the OpenAPI document says.
 #[derive(Debug, Default)]
 pub struct QueryParams(BTreeMap<String, String>);
 
@@ -296,16 +297,18 @@ impl QueryParams {
                 return Err(ApiError::invalid(k, "given more than once"));
             }
         }
-        map.retain(|_, v: &mut String| !v.is_empty());
         Ok(Self(map))
     }
 
-    /// A parameter's text.
+    /// A parameter's text; an empty one counts as absent.
     pub fn string(&self, key: &str) -> Option<&str> {
-        self.0.get(key).map(String::as_str)
+        self.0
+            .get(key)
+            .map(String::as_str)
+            .filter(|v| !v.is_empty())
     }
 
-    /// An integer parameter.
+    /// An integer parameter (present and empty is refused).
     pub fn integer(&self, key: &str) -> Result<Option<i64>, ApiError> {
         self.0
             .get(key)

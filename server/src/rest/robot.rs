@@ -231,7 +231,7 @@ impl LeaseInput {
     post,
     path = "/api/v1/robot/lease",
     tag = "robot",
-    request_body = AcquireLeaseInput,
+    request_body(content = Option<AcquireLeaseInput>, description = "Optional: without a body the token's name holds the lease"),
     responses(
         (status = 200, description = "The lease is yours", body = LeaseGranted),
         (status = 400, description = BAD_INPUT, body = ErrorBody),
@@ -1052,6 +1052,17 @@ impl Throttle {
     }
 }
 
+/// One event of `GET /api/v1/robot/events` as an SSE client reads it: its name and its JSON
+/// text. (OpenAPI 3.1 has no words for a stream, so the schema is the one event's.)
+#[derive(Debug, Clone, ToSchema)]
+pub struct ServerEvent {
+    /// `state`, `telemetry` or `pressure`.
+    #[schema(example = "state")]
+    pub event: String,
+    /// The event's JSON: a RobotState, a LiveSample or a LiveMap.
+    pub data: String,
+}
+
 /// Server-sent events: `event: state` (a `RobotState`) at 10 Hz, `event: telemetry` (a
 /// `LiveSample`) at up to 20 Hz and `event: pressure` (a `LiveMap`) at up to 10 Hz, spaced in
 /// robot time; keep-alive comments every 10 s. A slow client skips telemetry and maps rather
@@ -1061,7 +1072,7 @@ impl Throttle {
     path = "/api/v1/robot/events",
     tag = "robot",
     responses(
-        (status = 200, description = "An endless `text/event-stream` of `state` (RobotState JSON), `telemetry` (LiveSample JSON) and `pressure` (LiveMap JSON) events", content_type = "text/event-stream", body = String),
+        (status = 200, description = "An endless `text/event-stream` of `state` (RobotState JSON), `telemetry` (LiveSample JSON) and `pressure` (LiveMap JSON) events", content_type = "text/event-stream", body = ServerEvent),
     )
 )]
 pub async fn events(
