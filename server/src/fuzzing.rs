@@ -5,7 +5,7 @@
 //! bound; what it returns is not the point.
 
 use robot_core::plan::{Patient, Planner, Surface, SurfaceKind, TransferRequest};
-use robot_core::{Mechanism, MechanismParams, Pose, RobotParams};
+use robot_core::{Mechanism, MechanismParams, RobotParams};
 use std::sync::OnceLock;
 
 /// A target's body.
@@ -58,7 +58,6 @@ pub fn config(data: &[u8]) {
     let planner = Planner::new(mechanism, robot);
     let m = planner.mechanism();
     let _ = m.analyse(&m.home());
-    let _ = Pose::from_degrees(0.0, m.home().z_m(), 0.0, 0.0);
     let r = planner.robot();
     let p = &r.patient;
     let Ok(patient) = Patient::new(
