@@ -1,6 +1,7 @@
-//! nursebot-server: the `nursebot` binary's library: the command-line tools over the mechanism
-//! model and the transfer engine (`pose`, `fk`, `workspace`, `simulate`) and the real-time clock the
-//! control loop runs against. The on-board server grows here.
+//! nursebot-server: the `nursebot` binary's library: the on-board server (the application core
+//! `robot`, REST and the web app, gRPC, the SQLite records, auth and metrics), the command-line
+//! tools over the mechanism model and the transfer engine (`pose`, `fk`, `workspace`,
+//! `simulate`), and the real-time clock the control loop runs against.
 
 pub mod app;
 pub mod auth;
@@ -8,6 +9,8 @@ pub mod cli;
 pub mod db;
 #[cfg(test)]
 mod docs_tables;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod grpc;
 pub mod metrics;
 pub mod plots;
