@@ -41,7 +41,7 @@ pub(crate) fn role_table() -> String {
     out
 }
 
-/// Replaces the text between `begin` and `end` in a doc; returns whether it changed.
+/// The doc with the text between `begin` and `end` replaced by `table`; None without the markers.
 fn splice(doc: &str, begin: &str, end: &str, table: &str) -> Option<String> {
     let (head, rest) = doc.split_once(begin)?;
     let (_, tail) = rest.split_once(end)?;
