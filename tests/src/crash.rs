@@ -39,6 +39,8 @@ const POLL: Duration = Duration::from_millis(20);
 const DURABLE_AFTER: Duration = Duration::from_millis(300);
 /// Real time one batch write may take, s (a loaded two-core machine; measured writes are ~ms).
 const WRITE_SLACK_S: f64 = 0.05;
+/// Added to a trial's longest wait for its kill moment, real time (connections, a slow start).
+const GIVE_UP_SLACK: Duration = Duration::from_secs(30);
 /// How long a recovery lowering may take at the fastest speed, real time.
 const RECOVERY_TIMEOUT: Duration = Duration::from_secs(120);
 
@@ -60,12 +62,14 @@ pub fn loss_bound_s(speed_factor: f64) -> f64 {
 /// One trial: when to kill, how fast simulated time runs, and what else happens first.
 #[derive(Debug, Clone)]
 pub struct TrialPlan {
-    /// When to kill, as a share of the planned transfer duration (above 1: after it completed,
-    /// and after its survey was submitted).
+    /// When to kill, as a share of the planned transfer duration in robot time (above 1: also
+    /// not before the transfer completed and its survey was acknowledged). Robot time, not wall
+    /// time, so that a loaded machine whose simulation runs slower than the speed factor still
+    /// kills in the intended stage.
     pub kill_at_fraction: f64,
     /// Simulated time runs this many times real time.
     pub speed_factor: f64,
-    /// A fault to inject (`overload:1`), at this share of the planned duration.
+    /// A fault to inject (`overload:1`), at this share of the planned duration (robot time).
     pub fault: Option<(String, f64)>,
 }
 
@@ -246,23 +250,42 @@ impl CrashRun {
         let id = started.transfer_id;
         self.ledger.transfers.push(id);
         self.ledger.commands.push((id, "command", "start"));
-        let real_s = |fraction: f64| fraction * started.planned_duration_s / plan.speed_factor;
-        let t0 = Instant::now();
-        let kill_at = t0 + Duration::from_secs_f64(real_s(plan.kill_at_fraction));
+        let mut last = state(&mut c.control).await?;
+        let mut seen_at = Instant::now();
+        let robot_s = |fraction: f64| last.robot_time_s + fraction * started.planned_duration_s;
+        let kill_at_robot_s = robot_s(plan.kill_at_fraction);
         let mut fault_at = plan
             .fault
             .as_ref()
-            .map(|(spec, f)| (spec.clone(), t0 + Duration::from_secs_f64(real_s(*f))));
-
-        let mut last = state(&mut c.control).await?;
-        let mut seen_at = Instant::now();
+            .map(|(spec, f)| (spec.clone(), robot_s(*f)));
+        let must_complete = plan.kill_at_fraction > 1.0;
+        // However slow the machine, a trial ends: the whole transfer at a tenth of its speed.
+        let give_up_at = seen_at
+            + Duration::from_secs_f64(
+                10.0 * plan.kill_at_fraction.max(1.0) * started.planned_duration_s
+                    / plan.speed_factor,
+            )
+            + GIVE_UP_SLACK;
         let mut fault_seen: Option<(String, Instant)> = None;
         let mut in_sling_seen: Option<Instant> = None;
         let mut completed_seen: Option<Instant> = None;
         let mut surveyed = false;
-        while Instant::now() < kill_at {
+        while last.robot_time_s < kill_at_robot_s || (must_complete && !surveyed) {
+            check(Instant::now() < give_up_at, || {
+                format!(
+                    "transfer {id} is {} at robot time {:.1} s: the kill at {kill_at_robot_s:.1} s \
+                     {}was never reached",
+                    last.phase_name,
+                    last.robot_time_s,
+                    if must_complete {
+                        "after completion "
+                    } else {
+                        ""
+                    }
+                )
+            })?;
             if let Some((spec, at)) = &fault_at
-                && Instant::now() >= *at
+                && last.robot_time_s >= *at
             {
                 eng.sim
                     .inject_fault(InjectFaultRequest {
