@@ -1,4 +1,4 @@
-//! The server's life: SIGKILLs at four moments of transfers on one database, each followed by a
+//! The server's life: SIGKILLs at five moments of transfers on one database, each followed by a
 //! restart and the checks of `nursebot_tests::crash` (records intact, the transfer in motion
 //! marked interrupted, recovery required exactly when a person may be in the sling, and the
 //! recovery lowering working; `scripts/crash-trials.sh` runs twenty at random), and a clean SIGTERM
@@ -169,7 +169,7 @@ async fn into_the_lift(server: &TestServer, factor: f64) -> (Clients, String, i6
 const SPEED_FACTOR: f64 = 10.0;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn kills_at_four_moments_lose_nothing_acknowledged_and_the_robot_recovers() {
+async fn kills_at_five_moments_lose_nothing_acknowledged_and_the_robot_recovers() {
     let mut run = CrashRun::start().await.unwrap();
     let plans = [
         // In the approach: nobody in the sling, so no recovery.
@@ -190,6 +190,13 @@ async fn kills_at_four_moments_lose_nothing_acknowledged_and_the_robot_recovers(
             speed_factor: SPEED_FACTOR,
             fault: Some(("overload:1".into(), 0.7)),
         },
+        // An emergency stop in the approach: the person is still seated, so no recovery, and
+        // the next trial's transfer shows the restarted robot is ready.
+        TrialPlan {
+            kill_at_fraction: 0.25,
+            speed_factor: SPEED_FACTOR,
+            fault: Some(("estop".into(), 0.1)),
+        },
         // Just after completion and the survey.
         TrialPlan {
             kill_at_fraction: 1.1,
@@ -206,12 +213,16 @@ async fn kills_at_four_moments_lose_nothing_acknowledged_and_the_robot_recovers(
         reports.push(report);
     }
     let required: Vec<bool> = reports.iter().map(|r| r.recovery_required).collect();
-    assert_eq!(required, [false, true, true, false], "{reports:#?}");
+    assert_eq!(required, [false, true, true, false, false], "{reports:#?}");
     assert_eq!(reports[2].fault_seen.as_deref(), Some("overload"));
-    assert!(reports[..3].iter().all(|r| r.telemetry_lost_s.is_some()));
-    assert_eq!(reports[3].phase_at_kill, "completed");
-    assert_eq!(reports[3].surveys_intact, 1);
-    assert_eq!(reports[3].transfers_intact, 4);
+    assert_eq!(
+        reports[3].phase_at_kill, "emergency_stopped",
+        "{reports:#?}"
+    );
+    assert!(reports[..4].iter().all(|r| r.telemetry_lost_s.is_some()));
+    assert_eq!(reports[4].phase_at_kill, "completed");
+    assert_eq!(reports[4].surveys_intact, 1);
+    assert_eq!(reports[4].transfers_intact, 5);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
