@@ -36,6 +36,12 @@ const HEARTBEAT_EVERY: Duration = Duration::from_millis(100);
 const REQUEST_TIMEOUT: Duration = Duration::from_secs(5);
 /// The loop-lateness target the report checks, µs (issue 6).
 const LATENESS_P99_TARGET_US: f64 = 1000.0;
+/// How long the tool waits, after the load, for the transfer in motion to end by itself. A
+/// transfer at real speed takes about 100 s; the tool must not leave the robot paused with a
+/// person in the sling when it lets go of the lease.
+const FINISH_TIMEOUT: Duration = Duration::from_secs(300);
+/// How long the first transfer has to start before the load begins.
+const FIRST_TRANSFER_TIMEOUT: Duration = Duration::from_secs(5);
 
 #[derive(Parser, Debug)]
 #[command(about = "Drive REST and gRPC load at a running nursebot serve while transfers run")]
@@ -271,7 +277,16 @@ fn surface(kind: SurfaceKind) -> Option<Surface> {
     })
 }
 
-/// Runs whole transfers back to back, at real speed, until told to stop.
+/// The phases a new transfer starts from.
+fn ready_for_a_transfer(phase: Phase) -> bool {
+    matches!(
+        phase,
+        Phase::Idle | Phase::Completed | Phase::Aborted | Phase::Recovered
+    )
+}
+
+/// Runs whole transfers back to back, at real speed. Once told to stop it starts no more, and
+/// returns when the one in motion has ended.
 async fn drive_transfers(
     shared: Arc<Shared>,
     mut control: RobotControlClient<Authed>,
@@ -279,7 +294,7 @@ async fn drive_transfers(
     let mut transfers = 0;
     let mut last_beat = Instant::now();
     let mut confirmed = false;
-    while !shared.stop.load(Ordering::Relaxed) {
+    loop {
         let lease = LeaseCommand {
             lease_id: shared.lease_id.clone(),
         };
@@ -289,7 +304,10 @@ async fn drive_transfers(
         }
         let state = control.get_state(GetStateRequest {}).await?.into_inner();
         match Phase::try_from(state.phase).unwrap_or(Phase::Unspecified) {
-            Phase::Idle | Phase::Completed | Phase::Aborted | Phase::Recovered => {
+            phase if ready_for_a_transfer(phase) => {
+                if shared.stop.load(Ordering::Relaxed) {
+                    return Ok(transfers);
+                }
                 let reply = control
                     .start_transfer(StartTransferRequest {
                         lease_id: shared.lease_id.clone(),
@@ -322,7 +340,6 @@ async fn drive_transfers(
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    Ok(transfers)
 }
 
 struct Clients {
@@ -508,6 +525,20 @@ async fn run(args: Args) -> anyhow::Result<bool> {
     let mut control = RobotControlClient::with_interceptor(channel.clone(), bearer.clone());
     let mut records = RecordsClient::with_interceptor(channel.clone(), bearer.clone());
     let mut sim = SimulationClient::with_interceptor(channel.clone(), bearer.clone());
+    // The tool drives its own transfers from rest; it does not take over one in progress.
+    let state = control
+        .get_state(GetStateRequest {})
+        .await
+        .context("reading the robot's state")?
+        .into_inner();
+    let phase = Phase::try_from(state.phase).unwrap_or(Phase::Unspecified);
+    anyhow::ensure!(
+        ready_for_a_transfer(phase),
+        "the robot is {} (stage {}), not ready for a new transfer: finish, abort or recover \
+         the one in progress first",
+        state.phase_name,
+        state.stage
+    );
     // Transfers at real speed: the loop's timing under load is what is measured.
     sim.set_speed(SetSpeedRequest {
         factor: 1.0,
@@ -544,8 +575,16 @@ async fn run(args: Args) -> anyhow::Result<bool> {
     });
     let driver = tokio::spawn(drive_transfers(shared.clone(), control.clone()));
     // Let the first transfer start so every read has something to read.
-    let until = Instant::now() + Duration::from_secs(5);
-    while shared.transfer_id.load(Ordering::Relaxed) == 0 && Instant::now() < until {
+    let until = Instant::now() + FIRST_TRANSFER_TIMEOUT;
+    while shared.transfer_id.load(Ordering::Relaxed) == 0 {
+        if driver.is_finished() || Instant::now() >= until {
+            shared.stop.store(true, Ordering::Relaxed);
+            let why = match tokio::time::timeout(Duration::from_secs(1), driver).await {
+                Ok(Ok(Err(e))) => format!("{e:#}"),
+                _ => format!("none within {FIRST_TRANSFER_TIMEOUT:?}"),
+            };
+            anyhow::bail!("the first transfer did not start: {why}");
+        }
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
 
@@ -591,11 +630,47 @@ async fn run(args: Args) -> anyhow::Result<bool> {
     }
     let elapsed = started.elapsed().as_secs_f64();
     let after = scrape(args.http, &args.token).await?;
-    let transfers = match driver.await {
-        Ok(Ok(n)) => Ok(n),
-        Ok(Err(e)) => Err(format!("{e:#}")),
-        Err(e) => Err(e.to_string()),
+    if !driver.is_finished() {
+        // The figures are taken; the simulated robot may now finish the transfer at full speed
+        // (a real backend refuses, and the tool waits at real speed).
+        let fast = sim
+            .set_speed(SetSpeedRequest {
+                factor: 1.0,
+                as_fast_as_possible: true,
+            })
+            .await
+            .is_ok();
+        eprintln!(
+            "nursebot-load: the load is over; waiting for transfer {} to end{} before letting go of the lease",
+            shared.transfer_id.load(Ordering::Relaxed),
+            if fast {
+                ", as fast as the simulation runs,"
+            } else {
+                ""
+            }
+        );
+    }
+    let transfers = match tokio::time::timeout(FINISH_TIMEOUT, driver).await {
+        Ok(Ok(Ok(n))) => Ok(n),
+        Ok(Ok(Err(e))) => Err(format!("{e:#}")),
+        Ok(Err(e)) => Err(e.to_string()),
+        Err(_) => Err(format!(
+            "transfer {} had not ended {FINISH_TIMEOUT:?} after the load",
+            shared.transfer_id.load(Ordering::Relaxed)
+        )),
     };
+    // Back to real time, as the tool set it; the robot is left as the report says.
+    let _ = sim
+        .set_speed(SetSpeedRequest {
+            factor: 1.0,
+            as_fast_as_possible: false,
+        })
+        .await;
+    let left_in = control
+        .get_state(GetStateRequest {})
+        .await
+        .map(|s| s.into_inner().phase_name)
+        .unwrap_or_else(|e| format!("unknown ({})", e.message()));
     let _ = control
         .release_lease(LeaseCommand {
             lease_id: lease.lease_id,
@@ -626,6 +701,7 @@ async fn run(args: Args) -> anyhow::Result<bool> {
         "first_errors": all.errors.iter().filter(|e| !e.is_empty()).take(10).collect::<Vec<_>>(),
         "transfers_started": transfers.as_ref().ok(),
         "transfer_driver_error": transfers.as_ref().err(),
+        "robot_left": left_in,
         "control_loop": {
             "ticks": after.ticks - before.ticks,
             "deadline_misses": misses,
@@ -654,6 +730,7 @@ async fn run(args: Args) -> anyhow::Result<bool> {
             Ok(n) => println!("transfers started while loaded: {n}"),
             Err(e) => println!("the transfer driver failed: {e}"),
         }
+        println!("the robot was left {left_in}");
         println!(
             "control loop: {} ticks, {misses} deadline misses, p99 tick lateness {p99_lateness_us} us (target {LATENESS_P99_TARGET_US} us), {} telemetry samples dropped",
             after.ticks - before.ticks,
