@@ -81,12 +81,10 @@ pub fn config(data: &[u8]) {
 /// JSON lines: an even first byte answers the rest as `nursebot pose` would, an odd one as
 /// `nursebot fk`.
 pub fn cli_jsonl(data: &[u8]) {
+    use crate::cli::fuzzing::{Tool, answer_lines};
     let (which, rest) = split(data);
-    let _ = if which % 2 == 0 {
-        crate::cli::fuzzing::pose_lines(shipped_mechanism(), rest)
-    } else {
-        crate::cli::fuzzing::fk_lines(shipped_mechanism(), rest)
-    };
+    let tool = if which % 2 == 0 { Tool::Pose } else { Tool::Fk };
+    let _ = answer_lines(tool, shipped_mechanism(), rest);
 }
 
 /// A gRPC request message (the first byte picks which) decoded from the rest and converted.

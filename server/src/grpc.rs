@@ -28,7 +28,6 @@ pub mod fuzzing {
     use crate::proto as pb;
     use prost::Message;
     use robot_core::hardware::sim::InjectedFault;
-    use robot_core::mechanism::Payload;
     use robot_core::plan::{Patient, Planner, TransferRequest};
     use tonic::Status;
 
@@ -40,8 +39,9 @@ pub mod fuzzing {
     }
 
     /// Decodes `bytes` as message `which` (mod [`MESSAGES`]) and converts it as its handler does:
-    /// plans a `PlanTransferRequest` that converts, solves a `PoseRequest` or a
-    /// `ForwardKinematicsRequest`, parses an `InjectFaultRequest`'s spec.
+    /// plans a `PlanTransferRequest` that converts, answers a `PoseRequest` or a
+    /// `ForwardKinematicsRequest` with the handler's own code, parses an `InjectFaultRequest`'s
+    /// spec.
     pub fn command(planner: &Planner, which: u8, bytes: &[u8]) -> Result<(), Status> {
         let robot = planner.robot();
         match usize::from(which) % MESSAGES {
@@ -68,31 +68,10 @@ pub mod fuzzing {
                 convert::surface(r.surface.as_ref(), "surface", robot)?;
             }
             3 => {
-                let r: pb::PoseRequest = decoded(bytes)?;
-                let pose = kinematics::pose(&r, "")?;
-                let payload = Payload::new(r.payload_kg, 0.0)
-                    .map_err(|e| convert::mechanism_status(e, ""))?;
-                let m = planner.mechanism();
-                let analysis = m.analyse(&pose);
-                let _ = convert::condition(analysis.condition_number);
-                let _ = analysis.violations.iter().map(convert::violation).count();
-                if let Ok(f) = m.static_forces(&pose, &payload) {
-                    let _ = m.force_violations(&f);
-                }
+                kinematics::pose_reply(planner.mechanism(), &decoded(bytes)?)?;
             }
             4 => {
-                let r: pb::ForwardKinematicsRequest = decoded(bytes)?;
-                let rods: [f64; 4] =
-                    r.rod_lengths_m.as_slice().try_into().map_err(|_| {
-                        convert::invalid("rod_lengths_m", "4 rod lengths are needed")
-                    })?;
-                let m = planner.mechanism();
-                let guess = match &r.guess {
-                    Some(g) => kinematics::pose(g, "guess.")?,
-                    None => m.home(),
-                };
-                m.forward_kinematics(&rods, &guess)
-                    .map_err(|e| convert::mechanism_status(e, ""))?;
+                kinematics::forward_kinematics_reply(planner.mechanism(), &decoded(bytes)?)?;
             }
             _ => {
                 let r: pb::InjectFaultRequest = decoded(bytes)?;

@@ -28,7 +28,7 @@ pub use robot::{LEASE_HEADER, RobotState, ServerEvent, phase_code, robot_state};
 #[doc(hidden)]
 pub mod fuzzing {
     use super::error::ApiError;
-    use super::input::{JsonBody, QueryParams};
+    use super::input::JsonBody;
     use super::{records, robot};
     use robot_core::RobotParams;
     use robot_core::plan::Patient;
@@ -37,7 +37,7 @@ pub mod fuzzing {
     pub const INPUTS: usize = 5;
 
     /// Reads `bytes` as input `which` (mod [`INPUTS`]): a patient, a survey, a lease command or a
-    /// start-transfer body's surfaces, or the transfer list's query string.
+    /// start-transfer body with its surfaces, or the transfer filters' query string.
     pub fn request(robot: &RobotParams, which: u8, bytes: &[u8]) -> Result<(), ApiError> {
         let which = usize::from(which) % INPUTS;
         if which == INPUTS - 1 {
@@ -46,8 +46,7 @@ pub mod fuzzing {
             let uri: axum::http::Uri = format!("/api/v1/transfers?{text}")
                 .parse()
                 .map_err(|_| ApiError::invalid("query", "not a URI"))?;
-            let q = QueryParams::parse(&uri, &records::FILTERS)?;
-            records::FilterQuery::read(&q)?.filter()?;
+            records::FilterQuery::from_uri(&uri)?;
             return Ok(());
         }
         let body = JsonBody::parse(bytes)?;
@@ -65,9 +64,9 @@ pub mod fuzzing {
                 robot::LeaseInput::read(&body)?;
             }
             _ => {
-                let f = body.fields(&["lease_id", "patient_id", "from", "to", "distance_m"])?;
-                robot::SurfaceInput::read(&f, "from")?;
-                robot::SurfaceInput::read(&f, "to")?;
+                let input = robot::StartTransferInput::read(&body)?;
+                input.from.surface(robot, "from")?;
+                input.to.surface(robot, "to")?;
             }
         }
         Ok(())

@@ -18,22 +18,29 @@ pub(crate) mod workspace;
 #[doc(hidden)]
 pub mod fuzzing {
     use robot_core::Mechanism;
+    use serde_json::Value;
 
-    /// Answers `input` as `nursebot pose` would; returns the output and how many lines failed.
-    pub fn pose_lines(mechanism: &Mechanism, input: &[u8]) -> anyhow::Result<(Vec<u8>, usize)> {
-        let mut out = Vec::new();
-        let failed = super::jsonl::answer_stream(input, &mut out, |line| {
-            super::pose::answer(mechanism, line)
-        })?;
-        Ok((out, failed))
+    /// Which JSON-lines tool answers.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub enum Tool {
+        /// `nursebot pose`.
+        Pose,
+        /// `nursebot fk`.
+        Fk,
     }
 
-    /// Answers `input` as `nursebot fk` would; returns the output and how many lines failed.
-    pub fn fk_lines(mechanism: &Mechanism, input: &[u8]) -> anyhow::Result<(Vec<u8>, usize)> {
+    /// Answers `input` as `tool` would; returns the output and how many lines failed.
+    pub fn answer_lines(
+        tool: Tool,
+        mechanism: &Mechanism,
+        input: &[u8],
+    ) -> anyhow::Result<(Vec<u8>, usize)> {
+        let answer: fn(&Mechanism, &str) -> Result<Value, String> = match tool {
+            Tool::Pose => super::pose::answer,
+            Tool::Fk => super::fk::answer,
+        };
         let mut out = Vec::new();
-        let failed = super::jsonl::answer_stream(input, &mut out, |line| {
-            super::fk::answer(mechanism, line)
-        })?;
+        let failed = super::jsonl::answer_stream(input, &mut out, |line| answer(mechanism, line))?;
         Ok((out, failed))
     }
 }

@@ -40,9 +40,69 @@ impl KinematicsService {
 }
 
 /// A pose from the API; `prefix` qualifies field names in errors (`guess.`).
-pub(super) fn pose(r: &PoseRequest, prefix: &str) -> Result<Pose, Status> {
+fn pose(r: &PoseRequest, prefix: &str) -> Result<Pose, Status> {
     Pose::from_degrees(r.x_m, r.z_m, r.pitch_deg, r.yaw_deg)
         .map_err(|e| mechanism_status(e, prefix))
+}
+
+/// The answer to a `Pose` request: the pose's inverse kinematics, condition, quasi-static rod
+/// forces and every limit it breaks.
+pub(super) fn pose_reply(m: &Mechanism, r: &PoseRequest) -> Result<PoseReply, Status> {
+    let pose = pose(r, "")?;
+    // Quasi-static forces do not depend on the payload's inertia, so no length is needed.
+    let payload = Payload::new(r.payload_kg, 0.0).map_err(|e| mechanism_status(e, ""))?;
+    let analysis = m.analyse(&pose);
+    let mut violations = analysis.violations.clone();
+    let forces = match m.static_forces(&pose, &payload) {
+        Ok(f) => {
+            violations.extend(m.force_violations(&f));
+            f.to_vec()
+        }
+        Err(_) => Vec::new(),
+    };
+    let (condition_number, singular) = convert::condition(analysis.condition_number);
+    let legs = &analysis.legs;
+    Ok(PoseReply {
+        rod_lengths_m: legs.rod_lengths_m.to_vec(),
+        u_joint_deg: legs.u_joint_rad.iter().map(|a| a.to_degrees()).collect(),
+        s_joint_deg: legs.s_joint_rad.iter().map(|a| a.to_degrees()).collect(),
+        condition_number,
+        singular,
+        within_limits: violations.is_empty(),
+        violations: violations.iter().map(convert::violation).collect(),
+        rod_forces_n: forces,
+    })
+}
+
+/// The answer to a `ForwardKinematics` request: the pose four rod lengths put the platform in.
+pub(super) fn forward_kinematics_reply(
+    m: &Mechanism,
+    r: &ForwardKinematicsRequest,
+) -> Result<ForwardKinematicsReply, Status> {
+    let rods: [f64; LEGS] = r.rod_lengths_m.as_slice().try_into().map_err(|_| {
+        convert::invalid(
+            "rod_lengths_m",
+            format!(
+                "{LEGS} rod lengths are needed (legs 1–{LEGS}, m), got {}",
+                r.rod_lengths_m.len()
+            ),
+        )
+    })?;
+    let guess = match &r.guess {
+        Some(g) => pose(g, "guess.")?,
+        None => m.home(),
+    };
+    let fk = m
+        .forward_kinematics(&rods, &guess)
+        .map_err(|e| mechanism_status(e, ""))?;
+    Ok(ForwardKinematicsReply {
+        x_m: fk.pose.x_m(),
+        y_m: fk.y_m,
+        z_m: fk.pose.z_m(),
+        pitch_deg: fk.pose.pitch_rad().to_degrees(),
+        yaw_deg: fk.pose.yaw_rad().to_degrees(),
+        iterations: u32::try_from(fk.iterations).unwrap_or(u32::MAX),
+    })
 }
 
 #[tonic::async_trait]
@@ -51,32 +111,7 @@ impl Kinematics for KinematicsService {
         let s = &self.ctx.state;
         let result = async {
             authorize(s, POSE, &request).await?;
-            let r = request.get_ref();
-            let pose = pose(r, "")?;
-            // Quasi-static forces do not depend on the payload's inertia, so no length is needed.
-            let payload = Payload::new(r.payload_kg, 0.0).map_err(|e| mechanism_status(e, ""))?;
-            let m = self.mechanism();
-            let analysis = m.analyse(&pose);
-            let mut violations = analysis.violations.clone();
-            let forces = match m.static_forces(&pose, &payload) {
-                Ok(f) => {
-                    violations.extend(m.force_violations(&f));
-                    f.to_vec()
-                }
-                Err(_) => Vec::new(),
-            };
-            let (condition_number, singular) = convert::condition(analysis.condition_number);
-            let legs = &analysis.legs;
-            Ok(PoseReply {
-                rod_lengths_m: legs.rod_lengths_m.to_vec(),
-                u_joint_deg: legs.u_joint_rad.iter().map(|a| a.to_degrees()).collect(),
-                s_joint_deg: legs.s_joint_rad.iter().map(|a| a.to_degrees()).collect(),
-                condition_number,
-                singular,
-                within_limits: violations.is_empty(),
-                violations: violations.iter().map(convert::violation).collect(),
-                rod_forces_n: forces,
-            })
+            pose_reply(self.mechanism(), request.get_ref())
         }
         .await;
         finish(s, POSE, result)
@@ -89,32 +124,7 @@ impl Kinematics for KinematicsService {
         let s = &self.ctx.state;
         let result = async {
             authorize(s, FORWARD_KINEMATICS, &request).await?;
-            let r = request.get_ref();
-            let rods: [f64; LEGS] = r.rod_lengths_m.as_slice().try_into().map_err(|_| {
-                convert::invalid(
-                    "rod_lengths_m",
-                    format!(
-                        "{LEGS} rod lengths are needed (legs 1–{LEGS}, m), got {}",
-                        r.rod_lengths_m.len()
-                    ),
-                )
-            })?;
-            let m = self.mechanism();
-            let guess = match &r.guess {
-                Some(g) => pose(g, "guess.")?,
-                None => m.home(),
-            };
-            let fk = m
-                .forward_kinematics(&rods, &guess)
-                .map_err(|e| mechanism_status(e, ""))?;
-            Ok(ForwardKinematicsReply {
-                x_m: fk.pose.x_m(),
-                y_m: fk.y_m,
-                z_m: fk.pose.z_m(),
-                pitch_deg: fk.pose.pitch_rad().to_degrees(),
-                yaw_deg: fk.pose.yaw_rad().to_degrees(),
-                iterations: u32::try_from(fk.iterations).unwrap_or(u32::MAX),
-            })
+            forward_kinematics_reply(self.mechanism(), request.get_ref())
         }
         .await;
         finish(s, FORWARD_KINEMATICS, result)

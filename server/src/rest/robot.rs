@@ -13,6 +13,7 @@ use axum::extract::State;
 use axum::extract::rejection::BytesRejection;
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
+use robot_core::RobotParams;
 use robot_core::control::{Command, Phase, PressureFrame, TelemetrySample};
 use robot_core::plan::{Patient, Surface, SurfaceKind};
 use serde::Serialize;
@@ -380,7 +381,7 @@ impl SurfaceInput {
     }
 
     /// The surface, checked against the robot file; `key` names it in errors.
-    fn surface(&self, robot: &Robot, key: &str) -> Result<Surface, ApiError> {
+    pub(super) fn surface(&self, robot: &RobotParams, key: &str) -> Result<Surface, ApiError> {
         let kind = SurfaceKind::parse(self.kind.trim()).ok_or_else(|| {
             ApiError::invalid(
                 format!("{key}.kind"),
@@ -394,7 +395,7 @@ impl SurfaceInput {
         Surface::new(
             kind,
             self.seat_height_mm,
-            robot.params(),
+            robot,
             &format!("{key}.seat_height_mm"),
         )
         .map_err(|e| RobotError::from(e).into())
@@ -414,6 +415,19 @@ pub struct StartTransferInput {
     pub to: SurfaceInput,
     /// Distance between the surfaces, m (the robot file's default when absent).
     pub distance_m: Option<f64>,
+}
+
+impl StartTransferInput {
+    pub(super) fn read(body: &JsonBody) -> Result<Self, ApiError> {
+        let f = body.fields(&["lease_id", "patient_id", "from", "to", "distance_m"])?;
+        Ok(Self {
+            lease_id: f.string("lease_id")?.to_string(),
+            patient_id: f.integer("patient_id")?,
+            from: SurfaceInput::read(&f, "from")?,
+            to: SurfaceInput::read(&f, "to")?,
+            distance_m: f.opt_number("distance_m")?,
+        })
+    }
 }
 
 /// A transfer under way.
@@ -449,16 +463,9 @@ pub async fn start_transfer(
     Caller(user): Caller,
     body: JsonBody,
 ) -> Result<(StatusCode, Json<StartedTransfer>), ApiError> {
-    let f = body.fields(&["lease_id", "patient_id", "from", "to", "distance_m"])?;
-    let input = StartTransferInput {
-        lease_id: f.string("lease_id")?.to_string(),
-        patient_id: f.integer("patient_id")?,
-        from: SurfaceInput::read(&f, "from")?,
-        to: SurfaceInput::read(&f, "to")?,
-        distance_m: f.opt_number("distance_m")?,
-    };
-    let from = input.from.surface(&s.robot, "from")?;
-    let to = input.to.surface(&s.robot, "to")?;
+    let input = StartTransferInput::read(&body)?;
+    let from = input.from.surface(s.robot.params(), "from")?;
+    let to = input.to.surface(s.robot.params(), "to")?;
     let StartTransferInput {
         lease_id,
         patient_id,
@@ -554,8 +561,8 @@ pub async fn plan(
         to: SurfaceInput::read(&f, "to")?,
         distance_m: f.opt_number("distance_m")?,
     };
-    let from = input.from.surface(&s.robot, "from")?;
-    let to = input.to.surface(&s.robot, "to")?;
+    let from = input.from.surface(s.robot.params(), "from")?;
+    let to = input.to.surface(s.robot.params(), "to")?;
     let patient = match (input.patient_id, input.height_mm, input.weight_kg) {
         (Some(_), Some(_), _) | (Some(_), _, Some(_)) => {
             return Err(ApiError::invalid(
@@ -772,7 +779,7 @@ async fn lowering(
         lease_id: f.string("lease_id")?.to_string(),
         surface: SurfaceInput::read(&f, "surface")?,
     };
-    let surface = input.surface.surface(&s.robot, "surface")?;
+    let surface = input.surface.surface(s.robot.params(), "surface")?;
     let lease_id = input.lease_id;
     let phase = s
         .robot
