@@ -62,6 +62,7 @@ pub struct Application {
 impl Application {
     /// Opens the database, starts the robot and binds both listeners.
     pub async fn build(config: ServeConfig) -> anyhow::Result<Self> {
+        survive_file_size_limit();
         let db = Db::open(&config.db)
             .await
             .with_context(|| format!("opening the database {}", config.db.display()))?;
@@ -152,6 +153,29 @@ impl Application {
     /// Serves until SIGTERM or Ctrl-C.
     pub async fn run_until_stopped(self) -> anyhow::Result<()> {
         self.run_until(shutdown_signal()).await
+    }
+}
+
+/// SIGXFSZ on Linux (signal(7)).
+#[cfg(unix)]
+const SIGXFSZ: i32 = 25;
+
+/// A write past the process's file-size limit (`ulimit -f`, a quota-like full disk) raises
+/// SIGXFSZ, whose default action kills the process. Handled, the write fails with EFBIG instead,
+/// and the safety log holds its records and refuses motion as for any failing disk.
+fn survive_file_size_limit() {
+    #[cfg(unix)]
+    match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::from_raw(SIGXFSZ)) {
+        Ok(mut s) => {
+            tokio::spawn(async move {
+                while s.recv().await.is_some() {
+                    tracing::error!("a write went past the file-size limit: it failed");
+                }
+            });
+        }
+        Err(e) => {
+            tracing::warn!(error = %e, "SIGXFSZ is not handled: a file-size limit ends the server")
+        }
     }
 }
 

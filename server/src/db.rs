@@ -251,6 +251,50 @@ pub struct TransferFilter {
 #[derive(Debug, Clone)]
 pub struct Db {
     pool: SqlitePool,
+    /// The storage layer's fault hook for tests: while this file exists, every write fails as a
+    /// full disk would (`NURSEBOT_FAIL_WRITES_WHILE`; unset in production).
+    fail_writes_while: Option<std::sync::Arc<std::path::PathBuf>>,
+}
+
+/// The environment variable naming the fault hook's file (tests only).
+pub const FAIL_WRITES_ENV: &str = "NURSEBOT_FAIL_WRITES_WHILE";
+
+/// Creates the database's directory 0700 when it does not exist yet (the directories above it
+/// too, as `create_dir_all` does, with the same mode), and the database file 0600, so SQLite
+/// creates its WAL and SHM files 0600 as well (it gives them the database file's mode); an
+/// existing database and its WAL and SHM are narrowed to 0600. They hold patient records and
+/// token hashes.
+fn create_private(path: &Path) -> std::io::Result<()> {
+    use std::os::unix::fs::{DirBuilderExt, OpenOptionsExt, PermissionsExt};
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty())
+        && !dir.exists()
+    {
+        std::fs::DirBuilder::new()
+            .recursive(true)
+            .mode(0o700)
+            .create(dir)?;
+    }
+    match std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(path)
+    {
+        Ok(_) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(e),
+    }
+    for suffix in ["", "-wal", "-shm"] {
+        let mut name = path.as_os_str().to_owned();
+        name.push(suffix);
+        let file = Path::new(&name);
+        if let Ok(meta) = std::fs::metadata(file)
+            && meta.permissions().mode() & 0o077 != 0
+        {
+            std::fs::set_permissions(file, std::fs::Permissions::from_mode(0o600))?;
+        }
+    }
+    Ok(())
 }
 
 fn transfer_row(r: &SqliteRow) -> Result<TransferRow, sqlx::Error> {
@@ -281,6 +325,35 @@ fn patient_row(r: &SqliteRow) -> Result<PatientRow, sqlx::Error> {
     })
 }
 
+fn telemetry_row(r: &SqliteRow) -> Result<TelemetryRow, sqlx::Error> {
+    let f = |c: &str| {
+        r.try_get::<Option<f64>, _>(c)
+            .map(|v| v.unwrap_or(f64::NAN))
+    };
+    Ok(TelemetryRow {
+        tick: r.try_get("tick")?,
+        robot_time_s: r.try_get("robot_time_s")?,
+        phase: r.try_get("phase")?,
+        stage: r.try_get("stage")?,
+        rod_lengths_m: [f("rod1_m")?, f("rod2_m")?, f("rod3_m")?, f("rod4_m")?],
+        rod_forces_n: [
+            f("force1_n")?,
+            f("force2_n")?,
+            f("force3_n")?,
+            f("force4_n")?,
+        ],
+        axes: [
+            f("chassis_m")?,
+            f("slewing_deg")?,
+            f("slide_m")?,
+            f("lift_m")?,
+        ],
+        body_angle_deg: f("body_angle_deg")?,
+        pressure_peak_kpa: f("pressure_peak_kpa")?,
+        pressure_mean_kpa: f("pressure_mean_kpa")?,
+    })
+}
+
 fn survey_row(r: &SqliteRow) -> Result<SurveyRow, sqlx::Error> {
     Ok(SurveyRow {
         transfer_id: r.try_get("transfer_id")?,
@@ -298,9 +371,7 @@ fn survey_row(r: &SqliteRow) -> Result<SurveyRow, sqlx::Error> {
 impl Db {
     /// Opens (creating if needed) and migrates the database at `path`, in WAL mode.
     pub async fn open(path: &Path) -> Result<Self, DbError> {
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(|e| DbError::Sqlx(sqlx::Error::Io(e)))?;
-        }
+        create_private(path).map_err(|e| DbError::Sqlx(sqlx::Error::Io(e)))?;
         let options =
             SqliteConnectOptions::from_str(&format!("sqlite://{}?mode=rwc", path.display()))?
                 .journal_mode(SqliteJournalMode::Wal)
@@ -312,7 +383,26 @@ impl Db {
             .connect_with(options)
             .await?;
         sqlx::migrate!("../migrations").run(&pool).await?;
-        Ok(Self { pool })
+        let fail_writes_while = std::env::var_os(FAIL_WRITES_ENV)
+            .filter(|v| !v.is_empty())
+            .map(|v| std::sync::Arc::new(std::path::PathBuf::from(v)));
+        Ok(Self {
+            pool,
+            fail_writes_while,
+        })
+    }
+
+    /// Fails as a full disk would while the fault hook's file exists.
+    fn writable(&self) -> Result<(), DbError> {
+        match &self.fail_writes_while {
+            Some(file) if file.exists() => Err(DbError::Sqlx(sqlx::Error::Io(
+                std::io::Error::other(format!(
+                    "disk I/O error (the test fault hook: {} exists)",
+                    file.display()
+                )),
+            ))),
+            _ => Ok(()),
+        }
     }
 
     /// Closes the pool, waiting for queries under way.
@@ -501,6 +591,7 @@ impl Db {
         planned_duration_s: f64,
         started_by: Option<i64>,
     ) -> Result<i64, DbError> {
+        self.writable()?;
         let r = sqlx::query(
             "INSERT INTO transfers (patient_id, from_kind, from_seat_mm, to_kind, to_seat_mm, distance_m, planned_duration_s, outcome, started_by, started_at) VALUES (?, ?, ?, ?, ?, ?, ?, 'in_progress', ?, ?)",
         )
@@ -520,6 +611,7 @@ impl Db {
 
     /// Sets a transfer's outcome (and its end time unless it is still in progress).
     pub async fn set_outcome(&self, id: i64, outcome: &str) -> Result<(), DbError> {
+        self.writable()?;
         let ended = (outcome != "in_progress" && outcome != "held").then(now_rfc3339);
         sqlx::query(
             "UPDATE transfers SET outcome = ?, ended_at = COALESCE(?, ended_at) WHERE id = ?",
@@ -626,6 +718,32 @@ impl Db {
         user_id: Option<i64>,
         robot_time_s: Option<f64>,
     ) -> Result<(), DbError> {
+        self.log_event_at(
+            transfer_id,
+            kind,
+            name,
+            detail,
+            user_id,
+            robot_time_s,
+            &now_rfc3339(),
+        )
+        .await
+    }
+
+    /// Logs an event that happened at `created_at` (a held safety record written late keeps the
+    /// time it happened), committed at once.
+    #[allow(clippy::too_many_arguments)]
+    pub async fn log_event_at(
+        &self,
+        transfer_id: Option<i64>,
+        kind: &str,
+        name: &str,
+        detail: &Value,
+        user_id: Option<i64>,
+        robot_time_s: Option<f64>,
+        created_at: &str,
+    ) -> Result<(), DbError> {
+        self.writable()?;
         sqlx::query("INSERT INTO events (transfer_id, kind, name, detail, user_id, robot_time_s, created_at) VALUES (?, ?, ?, ?, ?, ?, ?)")
             .bind(transfer_id)
             .bind(kind)
@@ -633,9 +751,45 @@ impl Db {
             .bind(detail.to_string())
             .bind(user_id)
             .bind(robot_time_s)
-            .bind(now_rfc3339())
+            .bind(created_at)
             .execute(&self.pool)
             .await?;
+        Ok(())
+    }
+
+    /// Logs a phase change and sets the outcome it implies in one transaction, so a reader sees
+    /// both or neither.
+    pub async fn log_phase(
+        &self,
+        transfer_id: Option<i64>,
+        to: &str,
+        from: &str,
+        robot_time_s: f64,
+        outcome: Option<&str>,
+        created_at: &str,
+    ) -> Result<(), DbError> {
+        self.writable()?;
+        let mut tx = self.pool.begin().await?;
+        sqlx::query("INSERT INTO events (transfer_id, kind, name, detail, user_id, robot_time_s, created_at) VALUES (?, 'phase', ?, ?, NULL, ?, ?)")
+            .bind(transfer_id)
+            .bind(to)
+            .bind(serde_json::json!({"from": from}).to_string())
+            .bind(robot_time_s)
+            .bind(created_at)
+            .execute(&mut *tx)
+            .await?;
+        if let (Some(id), Some(outcome)) = (transfer_id, outcome) {
+            let ended = (outcome != "in_progress" && outcome != "held").then_some(created_at);
+            sqlx::query(
+                "UPDATE transfers SET outcome = ?, ended_at = COALESCE(?, ended_at) WHERE id = ?",
+            )
+            .bind(outcome)
+            .bind(ended)
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        }
+        tx.commit().await?;
         Ok(())
     }
 
@@ -671,6 +825,7 @@ impl Db {
         transfer_id: i64,
         s: &robot_core::control::StageSummary,
     ) -> Result<(), DbError> {
+        self.writable()?;
         sqlx::query("INSERT INTO stage_summaries (transfer_id, stage, start_s, end_s, max_force_n, min_force_n, body_angle_min_deg, body_angle_max_deg) VALUES (?, ?, ?, ?, ?, ?, ?, ?)")
             .bind(transfer_id)
             .bind(s.stage.name())
@@ -717,6 +872,7 @@ impl Db {
         stage: &str,
         s: &robot_core::tactile::StageStats,
     ) -> Result<(), DbError> {
+        self.writable()?;
         sqlx::query("INSERT OR REPLACE INTO pressure_summaries (transfer_id, survey_stage, peak_kpa, min_kpa, max_variation_kpa, mean_rate_kpa_s, maps) VALUES (?, ?, ?, ?, ?, ?, ?)")
             .bind(transfer_id)
             .bind(stage)
@@ -759,6 +915,7 @@ impl Db {
         transfer_id: i64,
         rows: &[TelemetryRow],
     ) -> Result<(), DbError> {
+        self.writable()?;
         let mut tx = self.pool.begin().await?;
         for r in rows {
             sqlx::query("INSERT INTO telemetry (transfer_id, tick, robot_time_s, phase, stage, rod1_m, rod2_m, rod3_m, rod4_m, force1_n, force2_n, force3_n, force4_n, chassis_m, slewing_deg, slide_m, lift_m, body_angle_deg, pressure_peak_kpa, pressure_mean_kpa) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
@@ -791,44 +948,28 @@ impl Db {
 
     /// A transfer's telemetry, in tick order.
     pub async fn telemetry(&self, transfer_id: i64) -> Result<Vec<TelemetryRow>, DbError> {
-        let rows = sqlx::query("SELECT * FROM telemetry WHERE transfer_id = ? ORDER BY tick")
-            .bind(transfer_id)
-            .fetch_all(&self.pool)
-            .await?;
-        let f = |r: &SqliteRow, c: &str| {
-            r.try_get::<Option<f64>, _>(c)
-                .map(|v| v.unwrap_or(f64::NAN))
-        };
+        self.telemetry_page(transfer_id, None, i64::MAX).await
+    }
+
+    /// Up to `limit` of a transfer's telemetry rows after tick `after_tick` (from the first
+    /// without), in tick order: a page read through the `(transfer_id, tick)` index, so a long
+    /// transfer is read in bounded memory.
+    pub async fn telemetry_page(
+        &self,
+        transfer_id: i64,
+        after_tick: Option<i64>,
+        limit: i64,
+    ) -> Result<Vec<TelemetryRow>, DbError> {
+        let rows = sqlx::query(
+            "SELECT * FROM telemetry WHERE transfer_id = ? AND tick > ? ORDER BY tick LIMIT ?",
+        )
+        .bind(transfer_id)
+        .bind(after_tick.unwrap_or(i64::MIN))
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
         rows.iter()
-            .map(|r| {
-                Ok(TelemetryRow {
-                    tick: r.try_get("tick")?,
-                    robot_time_s: r.try_get("robot_time_s")?,
-                    phase: r.try_get("phase")?,
-                    stage: r.try_get("stage")?,
-                    rod_lengths_m: [
-                        f(r, "rod1_m")?,
-                        f(r, "rod2_m")?,
-                        f(r, "rod3_m")?,
-                        f(r, "rod4_m")?,
-                    ],
-                    rod_forces_n: [
-                        f(r, "force1_n")?,
-                        f(r, "force2_n")?,
-                        f(r, "force3_n")?,
-                        f(r, "force4_n")?,
-                    ],
-                    axes: [
-                        f(r, "chassis_m")?,
-                        f(r, "slewing_deg")?,
-                        f(r, "slide_m")?,
-                        f(r, "lift_m")?,
-                    ],
-                    body_angle_deg: f(r, "body_angle_deg")?,
-                    pressure_peak_kpa: f(r, "pressure_peak_kpa")?,
-                    pressure_mean_kpa: f(r, "pressure_mean_kpa")?,
-                })
-            })
+            .map(telemetry_row)
             .collect::<Result<_, sqlx::Error>>()
             .map_err(DbError::from)
     }
@@ -839,6 +980,7 @@ impl Db {
         transfer_id: i64,
         maps: &[PressureMapRow],
     ) -> Result<(), DbError> {
+        self.writable()?;
         let mut tx = self.pool.begin().await?;
         for m in maps {
             sqlx::query("INSERT INTO pressure_maps (transfer_id, tick, robot_time_s, survey_stage, rows, cols, centi_kpa) VALUES (?, ?, ?, ?, ?, ?, ?)")
@@ -856,6 +998,21 @@ impl Db {
         Ok(())
     }
 
+    /// A transfer's stored pressure maps as (tick, robot time, survey stage), in order.
+    pub async fn pressure_map_times(
+        &self,
+        transfer_id: i64,
+    ) -> Result<Vec<(i64, f64, Option<String>)>, DbError> {
+        let rows = sqlx::query("SELECT tick, robot_time_s, survey_stage FROM pressure_maps WHERE transfer_id = ? ORDER BY tick")
+            .bind(transfer_id)
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter()
+            .map(|r| Ok((r.try_get(0)?, r.try_get(1)?, r.try_get(2)?)))
+            .collect::<Result<_, sqlx::Error>>()
+            .map_err(DbError::from)
+    }
+
     /// How many pressure maps a transfer has.
     pub async fn pressure_map_count(&self, transfer_id: i64) -> Result<i64, DbError> {
         Ok(
@@ -870,6 +1027,7 @@ impl Db {
 
     /// Stores a transfer's survey; a second one is a conflict.
     pub async fn insert_survey(&self, s: &SurveyRow) -> Result<SurveyRow, DbError> {
+        self.writable()?;
         let r = sqlx::query("INSERT INTO surveys (transfer_id, nurse_id, starting, lifting, steady, lowering, overall, comment, submitted_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)")
             .bind(s.transfer_id)
             .bind(s.nurse_id)

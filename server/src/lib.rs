@@ -19,4 +19,5 @@ pub mod realtime;
 pub mod records;
 pub mod rest;
 pub mod robot;
+pub mod safety_log;
 pub mod web;

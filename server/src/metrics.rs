@@ -41,13 +41,23 @@ impl Metrics {
         );
         let _ = writeln!(
             out,
-            "# HELP nursebot_telemetry_dropped_total Telemetry samples dropped because the queue was full.\n# TYPE nursebot_telemetry_dropped_total counter\nnursebot_telemetry_dropped_total {}",
+            "# HELP nursebot_telemetry_dropped_total Live telemetry samples the streams' queue could not take (the stored path has its own).\n# TYPE nursebot_telemetry_dropped_total counter\nnursebot_telemetry_dropped_total {}",
             loop_stats.telemetry_dropped
         );
         let _ = writeln!(
             out,
             "# HELP nursebot_pressure_frames_dropped_total Pressure frames dropped because the queue was full.\n# TYPE nursebot_pressure_frames_dropped_total counter\nnursebot_pressure_frames_dropped_total {}",
             loop_stats.pressure_dropped
+        );
+        let _ = writeln!(
+            out,
+            "# HELP nursebot_stored_telemetry_dropped_total Stored telemetry samples the stored queue could not take (each run is a record_gap of its transfer).\n# TYPE nursebot_stored_telemetry_dropped_total counter\nnursebot_stored_telemetry_dropped_total {}",
+            loop_stats.stored_telemetry_dropped
+        );
+        let _ = writeln!(
+            out,
+            "# HELP nursebot_stored_pressure_maps_dropped_total Stored pressure maps the stored queue could not take.\n# TYPE nursebot_stored_pressure_maps_dropped_total counter\nnursebot_stored_pressure_maps_dropped_total {}",
+            loop_stats.stored_pressure_dropped
         );
         let _ = writeln!(
             out,

@@ -199,7 +199,14 @@ pub async fn transfer_detail(robot: &Robot, id: i64) -> Result<Value, RobotError
         .filter(|e| e.kind == "phase")
         .map(|e| json!({"phase": e.name, "robot_time_s": e.robot_time_s, "at": e.created_at}))
         .collect();
+    // Stored samples the loop's queue could not take: the record says how many and where.
+    let gaps: Vec<Value> = events
+        .iter()
+        .filter(|e| e.kind == "record_gap")
+        .map(|e| json!({"stream": e.name, "dropped": e.detail.get("dropped"), "from_s": e.detail.get("from_s"), "to_s": e.detail.get("to_s")}))
+        .collect();
     let mut out = transfer_json(&t);
+    out["gaps"] = Value::Array(gaps);
     out["stages"] = Value::Array(db.stage_summaries(id).await?);
     out["pressure"] = Value::Array(db.pressure_summaries(id).await?);
     out["faults"] = Value::Array(faults);

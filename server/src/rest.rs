@@ -427,6 +427,12 @@ async fn readyz(State(state): State<AppState>) -> Response {
     let ticking = ticks() > before;
     let not_ready =
         |m: &str| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "not_ready", m).into_response();
+    if let Some(fault) = state.robot.storage_fault() {
+        return not_ready(&format!(
+            "storage fault: the records cannot be written ({}); {} safety records held since {}; no new motion until they can",
+            fault.error, fault.held, fault.since
+        ));
+    }
     match db {
         Ok(Ok(_)) if ticking => "ready".into_response(),
         Ok(Ok(_)) => not_ready("the control loop is not ticking"),

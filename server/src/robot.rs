@@ -6,6 +6,7 @@
 use crate::auth::{Role, User};
 use crate::db::{Db, DbError, PressureMapRow, TelemetryRow, TransferFilter};
 use crate::realtime::{ScaledClock, SpeedSetting};
+use crate::safety_log::{Recorded, SafetyLog, SafetyRecord, StorageFault};
 use robot_core::control::{
     Command, CommandEnvelope, CommandError, Engine, EngineConfig, Event, LoopCounters, Phase,
     PressureFrame, Runner, Snapshot, SnapshotCell, TelemetrySample, loop_channels,
@@ -16,11 +17,10 @@ use robot_core::plan::{
     AXES, Axes, CHASSIS, LIFT, PITCH, Patient, PlanError, Planner, SLEW, SLIDE, Stage, Surface,
     TransferRequest, X, YAW, Z,
 };
-use robot_core::tactile::{ComfortAccumulator, SurveyStage};
 use robot_core::{MechanismParams, RobotParams};
 use serde_json::json;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{Receiver, sync_channel};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, sync_channel};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -31,12 +31,19 @@ use tokio::sync::broadcast;
 const COMMAND_TIMEOUT: Duration = Duration::from_secs(2);
 /// Plans computed at once (ours): one core plans, the other serves the API.
 const CONCURRENT_PLANS: usize = 1;
-/// Stored telemetry rate, Hz (issue: 50 Hz for rods and forces).
-pub const TELEMETRY_STORE_HZ: f64 = 50.0;
-/// Stored pressure-map rate, Hz (issue: 10 Hz).
-pub const PRESSURE_STORE_HZ: f64 = 10.0;
-/// Telemetry is written in batches this long in robot time (so a crash loses at most this), s.
+/// The stored rates: the loop decimates to them before anything is queued for storage.
+pub use robot_core::control::{PRESSURE_STORE_HZ, TELEMETRY_STORE_HZ};
+/// Telemetry is written in batches at most this long in robot time (so a crash loses at most
+/// this, plus what arrived during the write), s.
 pub const TELEMETRY_BATCH_S: f64 = 0.2;
+/// Pressure maps are written in batches at most this long in robot time, s (ours).
+pub const PRESSURE_BATCH_S: f64 = 1.0;
+/// A batch is written at the latest this long in wall time after its first sample arrived, ms
+/// (ours): at high speed factors a batch fills in robot time long before, at low ones this
+/// keeps the loss in a crash small.
+pub const BATCH_WALL_MS: u64 = 50;
+/// How long a recorder waits before writing a failed batch again, ms (ours).
+pub const STORE_RETRY_MS: u64 = 200;
 /// Capacity of the live broadcast to streams (a slow stream skips, it never slows the loop).
 const BROADCAST_CAPACITY: usize = 4096;
 /// Phases in which the person is off the seat.
@@ -177,6 +184,8 @@ pub struct RobotConfig {
 /// Shared by the loop's helper threads.
 struct Inner {
     db: Db,
+    /// Every safety record goes through it: held in memory while the database refuses them.
+    safety: Arc<SafetyLog>,
     planner: Planner,
     mechanism: Mechanism,
     robot: RobotParams,
@@ -261,8 +270,11 @@ impl Robot {
         let (telemetry, _) = broadcast::channel(BROADCAST_CAPACITY);
         let (pressure, _) = broadcast::channel(BROADCAST_CAPACITY);
         let speed = Arc::new(SpeedSetting::new(1.0));
+        let safety = Arc::new(SafetyLog::new(db.clone()));
+        tokio::spawn(safety.clone().retry_forever());
         let inner = Arc::new(Inner {
             db,
+            safety,
             planner,
             mechanism,
             snapshot: handle.snapshot.clone(),
@@ -308,6 +320,8 @@ impl Robot {
         let robot_core::control::LoopHandle {
             telemetry: telemetry_rx,
             pressure: pressure_rx,
+            stored_telemetry,
+            stored_pressure,
             events: events_rx,
             ..
         } = handle;
@@ -329,6 +343,18 @@ impl Robot {
                 .name("pressure".into())
                 .spawn(move || i.record_pressure(pressure_rx))?,
         );
+        let i = inner.clone();
+        threads.push(
+            std::thread::Builder::new()
+                .name("stored-telemetry".into())
+                .spawn(move || i.store_telemetry(stored_telemetry))?,
+        );
+        let i = inner.clone();
+        threads.push(
+            std::thread::Builder::new()
+                .name("stored-pressure".into())
+                .spawn(move || i.store_pressure(stored_pressure))?,
+        );
         let me = Self {
             inner,
             threads: Arc::new(Mutex::new(threads)),
@@ -336,6 +362,7 @@ impl Robot {
         tokio::spawn(me.clone().watch_heartbeat());
         if let Some(transfer_id) = recovery {
             *lock(&me.inner.transfer) = Some(transfer_id);
+            me.send(Command::FileUnder(transfer_id as u64)).await?;
             me.send(Command::MarkRecoveryRequired).await?;
         }
         Ok(me)
@@ -382,8 +409,79 @@ impl Robot {
         self.inner.speed.get()
     }
 
+    /// Records a safety event (held in memory, in order, if the database refuses it).
+    pub async fn log_safety(
+        &self,
+        transfer_id: Option<i64>,
+        kind: &str,
+        name: &str,
+        detail: &serde_json::Value,
+        user_id: Option<i64>,
+        robot_time_s: Option<f64>,
+    ) -> Recorded {
+        self.inner
+            .log(transfer_id, kind, name, detail, user_id, robot_time_s)
+            .await
+    }
+
+    /// The storage fault, while the records cannot be written.
+    pub fn storage_fault(&self) -> Option<StorageFault> {
+        self.inner.safety.fault()
+    }
+
+    /// Refuses a command that would start motion while the records cannot be written (the
+    /// emergency stop, pause and holds always go through), and any command but those while the
+    /// safety hold is full.
+    fn storage_allows(&self, command: &Command) -> Result<(), RobotError> {
+        let starts_motion = matches!(
+            command,
+            Command::Start(_)
+                | Command::ConfirmSling
+                | Command::Resume
+                | Command::Abort
+                | Command::LowerOnto(_)
+                | Command::Recover(_)
+        );
+        let stops = matches!(
+            command,
+            Command::EmergencyStop
+                | Command::Pause
+                | Command::Heartbeat
+                | Command::RequireHeartbeat(_)
+        );
+        self.storage_refusal(command.name(), starts_motion, stops)
+    }
+
+    fn storage_refusal(
+        &self,
+        name: &'static str,
+        starts_motion: bool,
+        stops: bool,
+    ) -> Result<(), RobotError> {
+        let refuse = |reason: String| {
+            Err(RobotError::Refused(CommandError {
+                command: name,
+                phase: self.snapshot().phase().name(),
+                reason,
+            }))
+        };
+        if let Some(fault) = self.storage_fault()
+            && starts_motion
+        {
+            return refuse(format!(
+                "the records cannot be written ({}; {} safety records held since {}): no new motion until they can; the emergency stop and pause still work",
+                fault.error, fault.held, fault.since
+            ));
+        }
+        if !stops && !self.inner.safety.has_room() {
+            return refuse("the records cannot be written and the safety hold is full: only the emergency stop and pause are taken".into());
+        }
+        Ok(())
+    }
+
     /// Sends a command and waits for the loop's answer.
     async fn send(&self, command: Command) -> Result<Phase, RobotError> {
+        self.storage_allows(&command)?;
         let (tx, rx) = sync_channel(1);
         self.inner
             .commands
@@ -415,10 +513,8 @@ impl Robot {
             Err(e) => json!({"accepted": false, "reason": e.to_string()}),
         };
         let t = self.snapshot().t_s;
-        if let Err(e) = self
-            .inner
-            .db
-            .log_event(
+        self.inner
+            .log(
                 self.current_transfer(),
                 "command",
                 name,
@@ -426,10 +522,7 @@ impl Robot {
                 Some(user.id),
                 Some(t),
             )
-            .await
-        {
-            tracing::error!(error = %e, "audit log");
-        }
+            .await;
         result
     }
 
@@ -462,10 +555,8 @@ impl Robot {
                 {
                     let detail =
                         json!({"phase": p.name(), "lease_holder": self.lease().map(|l| l.holder)});
-                    if let Err(e) = self
-                        .inner
-                        .db
-                        .log_event(
+                    self.inner
+                        .log(
                             self.current_transfer(),
                             "heartbeat",
                             "lapse",
@@ -473,10 +564,7 @@ impl Robot {
                             None,
                             Some(self.snapshot().t_s),
                         )
-                        .await
-                    {
-                        tracing::error!(error = %e, "logging a heartbeat lapse");
-                    }
+                        .await;
                 }
             }
         }
@@ -534,8 +622,7 @@ impl Robot {
         };
         let detail = json!({"holder": holder, "take_over": previous.as_ref().is_some_and(|p| p.user_id != user.id), "from": previous.map(|p| p.holder), "reason": reason});
         self.inner
-            .db
-            .log_event(
+            .log(
                 self.current_transfer(),
                 "lease",
                 "acquire",
@@ -543,7 +630,7 @@ impl Robot {
                 Some(user.id),
                 Some(self.snapshot().t_s),
             )
-            .await?;
+            .await;
         // The new holder's heartbeat starts now.
         self.note_heartbeat();
         let _ = self.send(Command::Heartbeat).await;
@@ -570,8 +657,7 @@ impl Robot {
         self.check_lease(lease_id)?;
         lock(&self.inner.lease).take();
         self.inner
-            .db
-            .log_event(
+            .log(
                 self.current_transfer(),
                 "lease",
                 "release",
@@ -579,7 +665,7 @@ impl Robot {
                 Some(user.id),
                 Some(self.snapshot().t_s),
             )
-            .await?;
+            .await;
         Ok(())
     }
 
@@ -691,6 +777,8 @@ impl Robot {
         distance_m: Option<f64>,
     ) -> Result<(i64, Phase, f64), RobotError> {
         self.check_lease(lease_id)?;
+        // Before anything is created: a refused start leaves no record behind.
+        self.storage_refusal("start", true, false)?;
         if !self.snapshot().phase().can_start() {
             return Err(RobotError::Refused(CommandError {
                 command: "start",
@@ -722,9 +810,10 @@ impl Robot {
             )
             .await?;
         *lock(&self.inner.transfer) = Some(id);
+        // Every sample of the transfer is tagged with its id in the loop, from the start's tick.
+        self.send(Command::FileUnder(id as u64)).await?;
         self.inner
-            .db
-            .log_event(
+            .log(
                 Some(id),
                 "transfer",
                 "created",
@@ -732,7 +821,7 @@ impl Robot {
                 Some(user.id),
                 Some(self.snapshot().t_s),
             )
-            .await?;
+            .await;
         match self
             .command_audited(user, Command::Start(Box::new(plan)))
             .await
@@ -826,8 +915,7 @@ impl Robot {
         let _ = self.send(Command::RequireHeartbeat(factor == 1.0)).await;
         self.note_heartbeat();
         self.inner
-            .db
-            .log_event(
+            .log(
                 self.current_transfer(),
                 "simulation",
                 "set_speed",
@@ -835,7 +923,7 @@ impl Robot {
                 Some(user.id),
                 Some(self.snapshot().t_s),
             )
-            .await?;
+            .await;
         Ok(factor)
     }
 
@@ -849,8 +937,7 @@ impl Robot {
         fault.at_s += self.snapshot().t_s;
         sim.inject(fault);
         self.inner
-            .db
-            .log_event(
+            .log(
                 self.current_transfer(),
                 "simulation",
                 "inject_fault",
@@ -858,7 +945,7 @@ impl Robot {
                 Some(user.id),
                 Some(self.snapshot().t_s),
             )
-            .await?;
+            .await;
         Ok(fault.at_s)
     }
 
@@ -866,8 +953,7 @@ impl Robot {
     pub async fn clear_faults(&self, user: &User) -> Result<(), RobotError> {
         self.sim()?.clear_faults();
         self.inner
-            .db
-            .log_event(
+            .log(
                 self.current_transfer(),
                 "simulation",
                 "clear_faults",
@@ -875,7 +961,7 @@ impl Robot {
                 Some(user.id),
                 Some(self.snapshot().t_s),
             )
-            .await?;
+            .await;
         Ok(())
     }
 
@@ -899,6 +985,13 @@ impl Robot {
             }
         })
         .await;
+        // The last try for safety records still held: after it they exist only in the log.
+        if !self.inner.safety.flush().await {
+            tracing::error!(
+                held = self.inner.safety.held(),
+                "stopping with safety records the database would not take"
+            );
+        }
     }
 
     /// Whether nothing moved over a short wait.
@@ -980,105 +1073,191 @@ impl Inner {
         Ok(recovery)
     }
 
+    /// Records a safety event through the safety log (held in memory if the database refuses).
+    async fn log(
+        &self,
+        transfer_id: Option<i64>,
+        kind: &str,
+        name: &str,
+        detail: &serde_json::Value,
+        user_id: Option<i64>,
+        robot_time_s: Option<f64>,
+    ) -> Recorded {
+        self.safety
+            .record(SafetyRecord::Event {
+                transfer_id,
+                kind: kind.to_string(),
+                name: name.to_string(),
+                detail: detail.clone(),
+                user_id,
+                robot_time_s,
+            })
+            .await
+    }
+
     fn record_events(self: Arc<Self>, rx: Receiver<Event>) {
         for event in rx {
             let transfer = self.transfer();
             let ended = *lock(&self.ended_transfer);
-            let result = self.rt.block_on(async {
-                match &event {
-                    Event::PhaseChanged { from, to, t_s } => {
-                        self.db
-                            .log_event(
-                                transfer,
-                                "phase",
-                                to.name(),
-                                &json!({"from": from.name()}),
-                                None,
-                                Some(*t_s),
-                            )
-                            .await?;
-                        if let Some(id) = transfer {
-                            let outcome = match to {
-                                Phase::Completed => Some("completed"),
-                                Phase::Aborted => Some("aborted"),
-                                Phase::Recovered => Some("recovered"),
-                                Phase::Held | Phase::EmergencyStopped => Some("held"),
-                                p if p.is_motion()
-                                    || *p == Phase::AwaitingSling
-                                    || *p == Phase::AbortHold =>
-                                {
-                                    Some("in_progress")
-                                }
-                                _ => None,
-                            };
-                            if let Some(o) = outcome {
-                                self.db.set_outcome(id, o).await?;
-                                self.invalidate_detail(id);
-                            }
-                            if matches!(to, Phase::Completed | Phase::Aborted | Phase::Recovered) {
-                                *lock(&self.ended_transfer) = Some(id);
-                                *lock(&self.transfer) = None;
-                            }
+            let record = match &event {
+                Event::PhaseChanged { from, to, t_s } => {
+                    let outcome = transfer.and_then(|_| match to {
+                        Phase::Completed => Some("completed"),
+                        Phase::Aborted => Some("aborted"),
+                        Phase::Recovered => Some("recovered"),
+                        Phase::Held | Phase::EmergencyStopped => Some("held"),
+                        p if p.is_motion()
+                            || *p == Phase::AwaitingSling
+                            || *p == Phase::AbortHold =>
+                        {
+                            Some("in_progress")
                         }
-                        Ok(())
+                        _ => None,
+                    });
+                    if let Some(id) = transfer
+                        && matches!(to, Phase::Completed | Phase::Aborted | Phase::Recovered)
+                    {
+                        *lock(&self.ended_transfer) = Some(id);
+                        *lock(&self.transfer) = None;
                     }
-                    Event::Fault(f) => {
-                        self.db
-                            .log_event(
-                                transfer,
-                                "fault",
-                                f.code.code(),
-                                &json!({"rod": f.rod, "tick": f.tick, "advice": f.code.advice()}),
-                                None,
-                                Some(f.t_s),
-                            )
-                            .await
-                    }
-                    Event::StageEnded(s) => match transfer.or(ended) {
-                        Some(id) => {
-                            let stored = self.db.store_stage_summary(id, s).await;
-                            self.invalidate_detail(id);
-                            stored
-                        }
-                        None => Ok(()),
-                    },
-                    // Commands are audited where they are given, with who gave them.
-                    Event::Command { .. } => Ok(()),
+                    Some(SafetyRecord::Phase {
+                        transfer_id: transfer,
+                        to: to.name(),
+                        from: from.name(),
+                        robot_time_s: *t_s,
+                        outcome,
+                    })
                 }
-            });
-            if let Err(e) = result {
-                tracing::error!(error = %e, "recording a safety event");
+                Event::Fault(f) => Some(SafetyRecord::Event {
+                    transfer_id: transfer,
+                    kind: "fault".into(),
+                    name: f.code.code().into(),
+                    detail: json!({"rod": f.rod, "tick": f.tick, "advice": f.code.advice()}),
+                    user_id: None,
+                    robot_time_s: Some(f.t_s),
+                }),
+                Event::StageEnded(s) => transfer.or(ended).map(|id| SafetyRecord::Stage {
+                    transfer_id: id,
+                    summary: *s,
+                }),
+                Event::ComfortStage {
+                    record,
+                    stage,
+                    stats,
+                } => record.map(|r| r as i64).or(transfer).or(ended).map(|id| {
+                    SafetyRecord::Comfort {
+                        transfer_id: id,
+                        stage: stage.name(),
+                        stats: *stats,
+                    }
+                }),
+                Event::RecordGap(g) => {
+                    tracing::warn!(
+                        transfer = g.record,
+                        stream = g.stream.name(),
+                        dropped = g.dropped,
+                        from_s = g.from_s,
+                        to_s = g.to_s,
+                        "the stored queue was full: a gap in the record"
+                    );
+                    Some(SafetyRecord::Event {
+                        transfer_id: Some(g.record as i64),
+                        kind: "record_gap".into(),
+                        name: g.stream.name().into(),
+                        detail: json!({"dropped": g.dropped, "from_tick": g.from_tick, "to_tick": g.to_tick, "from_s": g.from_s, "to_s": g.to_s}),
+                        user_id: None,
+                        robot_time_s: Some(g.from_s),
+                    })
+                }
+                // Commands are audited where they are given, with who gave them.
+                Event::Command { .. } => None,
+            };
+            if let Some(record) = record {
+                let id = record.transfer_id();
+                self.rt.block_on(self.safety.record(record));
+                if let Some(id) = id {
+                    self.invalidate_detail(id);
+                }
             }
         }
     }
 
+    /// The live telemetry: every tick to the streams, which may lag and skip.
     fn record_telemetry(self: Arc<Self>, rx: Receiver<TelemetrySample>) {
-        let every_s = 1.0 / TELEMETRY_STORE_HZ;
-        let mut next_store_s = 0.0;
-        let mut batch: Vec<TelemetryRow> = Vec::with_capacity(64);
-        let mut batch_transfer: Option<i64> = None;
-        let mut batch_start_s = 0.0;
-        let flush = |this: &Self, transfer: Option<i64>, batch: &mut Vec<TelemetryRow>| {
-            if let (Some(id), false) = (transfer, batch.is_empty())
-                && let Err(e) = this.rt.block_on(this.db.insert_telemetry(id, batch))
-            {
-                tracing::error!(error = %e, "storing telemetry");
-            }
-            batch.clear();
-        };
         for s in rx {
-            // Streams may lag and skip; the loop never waits for them.
             let _ = self.telemetry.send(s);
-            let transfer = self.transfer();
-            if transfer != batch_transfer {
-                flush(&self, batch_transfer, &mut batch);
-                batch_transfer = transfer;
+        }
+    }
+
+    /// The live pressure maps: every frame to the streams.
+    fn record_pressure(self: Arc<Self>, rx: Receiver<PressureFrame>) {
+        for f in rx {
+            let _ = self.pressure.send(f);
+        }
+    }
+
+    /// Writes one batch, trying again while the database refuses it; gives up (and says so) only
+    /// once the server is stopping, so a disk that comes back loses nothing. While it waits the
+    /// loop's stored queue holds what comes next (and reports a gap if that fills).
+    fn write_batch<F>(&self, what: &str, id: i64, rows: usize, mut write: F)
+    where
+        F: FnMut() -> Result<(), DbError>,
+    {
+        loop {
+            match write() {
+                Ok(()) => return,
+                Err(e) if self.stop.load(Ordering::Relaxed) => {
+                    tracing::error!(error = %e, transfer = id, rows, "storing {what} at shutdown: lost");
+                    return;
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, transfer = id, rows, "storing {what}; trying again");
+                    std::thread::sleep(Duration::from_millis(STORE_RETRY_MS));
+                }
+            }
+        }
+    }
+
+    /// The stored telemetry: tagged samples at the stored rate, written in batches of one
+    /// transfer each, at most [`TELEMETRY_BATCH_S`] of robot time or [`BATCH_WALL_MS`] of wall
+    /// time long. Ends when the loop is gone and everything it queued is written.
+    fn store_telemetry(self: Arc<Self>, rx: Receiver<TelemetrySample>) {
+        let mut batch: Vec<TelemetryRow> = Vec::with_capacity(64);
+        let mut batch_id: i64 = 0;
+        let mut batch_start_s = 0.0;
+        let mut deadline = Instant::now();
+        let flush = |this: &Self, id: i64, batch: &mut Vec<TelemetryRow>| {
+            if !batch.is_empty() {
+                this.write_batch("telemetry", id, batch.len(), || {
+                    this.rt.block_on(this.db.insert_telemetry(id, batch))
+                });
+                batch.clear();
+            }
+        };
+        loop {
+            let next = if batch.is_empty() {
+                rx.recv().map_err(|_| RecvTimeoutError::Disconnected)
+            } else {
+                rx.recv_timeout(deadline.saturating_duration_since(Instant::now()))
+            };
+            let s = match next {
+                Ok(s) => s,
+                Err(RecvTimeoutError::Timeout) => {
+                    flush(&self, batch_id, &mut batch);
+                    continue;
+                }
+                Err(RecvTimeoutError::Disconnected) => break,
+            };
+            let Some(record) = s.record else { continue };
+            let id = record as i64;
+            if id != batch_id {
+                flush(&self, batch_id, &mut batch);
+                batch_id = id;
+            }
+            if batch.is_empty() {
                 batch_start_s = s.t_s;
+                deadline = Instant::now() + Duration::from_millis(BATCH_WALL_MS);
             }
-            if transfer.is_none() || s.t_s + 1e-9 < next_store_s {
-                continue;
-            }
-            next_store_s = s.t_s + every_s;
             batch.push(TelemetryRow {
                 tick: s.tick as i64,
                 robot_time_s: s.t_s,
@@ -1091,78 +1270,62 @@ impl Inner {
                 pressure_peak_kpa: s.pressure_peak_kpa,
                 pressure_mean_kpa: s.pressure_mean_kpa,
             });
-            if s.t_s - batch_start_s >= TELEMETRY_BATCH_S {
-                flush(&self, batch_transfer, &mut batch);
-                batch_start_s = s.t_s;
+            if s.t_s - batch_start_s + 1e-9 >= TELEMETRY_BATCH_S {
+                flush(&self, batch_id, &mut batch);
             }
         }
-        flush(&self, batch_transfer, &mut batch);
+        flush(&self, batch_id, &mut batch);
     }
 
-    fn record_pressure(self: Arc<Self>, rx: Receiver<PressureFrame>) {
-        let every_s = 1.0 / PRESSURE_STORE_HZ;
-        let mut next_store_s = 0.0;
-        let mut comfort = ComfortAccumulator::new(&self.robot.comfort);
-        let mut stage: Option<SurveyStage> = None;
-        let mut current: Option<i64> = None;
-        let mut batch: Vec<PressureMapRow> = Vec::new();
-        let store_stats = |this: &Self,
-                           id: Option<i64>,
-                           comfort: &ComfortAccumulator,
-                           stage: Option<SurveyStage>| {
-            if let (Some(id), Some(st)) = (id, stage)
-                && let Some(stats) = comfort.stats(st)
-                && let Err(e) =
-                    this.rt
-                        .block_on(this.db.store_pressure_summary(id, st.name(), &stats))
-            {
-                tracing::error!(error = %e, "storing a pressure summary");
-            }
-            if let Some(id) = id {
-                this.invalidate_detail(id);
+    /// The stored pressure maps, batched like the telemetry (at most [`PRESSURE_BATCH_S`]).
+    fn store_pressure(self: Arc<Self>, rx: Receiver<PressureFrame>) {
+        let mut batch: Vec<PressureMapRow> = Vec::with_capacity(16);
+        let mut batch_id: i64 = 0;
+        let mut batch_start_s = 0.0;
+        let mut deadline = Instant::now();
+        let flush = |this: &Self, id: i64, batch: &mut Vec<PressureMapRow>| {
+            if !batch.is_empty() {
+                this.write_batch("pressure maps", id, batch.len(), || {
+                    this.rt.block_on(this.db.insert_pressure_maps(id, batch))
+                });
+                batch.clear();
             }
         };
-        let flush = |this: &Self, id: Option<i64>, batch: &mut Vec<PressureMapRow>| {
-            if let (Some(id), false) = (id, batch.is_empty())
-                && let Err(e) = this.rt.block_on(this.db.insert_pressure_maps(id, batch))
-            {
-                tracing::error!(error = %e, "storing pressure maps");
+        loop {
+            let next = if batch.is_empty() {
+                rx.recv().map_err(|_| RecvTimeoutError::Disconnected)
+            } else {
+                rx.recv_timeout(deadline.saturating_duration_since(Instant::now()))
+            };
+            let f = match next {
+                Ok(f) => f,
+                Err(RecvTimeoutError::Timeout) => {
+                    flush(&self, batch_id, &mut batch);
+                    continue;
+                }
+                Err(RecvTimeoutError::Disconnected) => break,
+            };
+            let Some(record) = f.record else { continue };
+            let id = record as i64;
+            if id != batch_id {
+                flush(&self, batch_id, &mut batch);
+                batch_id = id;
             }
-            batch.clear();
-        };
-        for f in rx {
-            let _ = self.pressure.send(f);
-            let transfer = self.transfer();
-            if transfer != current {
-                store_stats(&self, current, &comfort, stage);
-                flush(&self, current, &mut batch);
-                comfort = ComfortAccumulator::new(&self.robot.comfort);
-                current = transfer;
-                stage = None;
+            if batch.is_empty() {
+                batch_start_s = f.t_s;
+                deadline = Instant::now() + Duration::from_millis(BATCH_WALL_MS);
             }
-            if f.survey != stage {
-                store_stats(&self, current, &comfort, stage);
-                stage = f.survey.or(stage);
-            }
-            if let Some(st) = f.survey {
-                comfort.offer(st, f.t_s, &f.map);
-            }
-            if current.is_none() || f.t_s + 1e-9 < next_store_s {
-                continue;
-            }
-            next_store_s = f.t_s + every_s;
             batch.push(PressureMapRow::from_map(
                 f.tick as i64,
                 f.t_s,
                 f.survey.map(|s| s.name().to_string()),
                 &f.map,
             ));
-            if batch.len() >= 10 {
-                flush(&self, current, &mut batch);
+            if f.t_s - batch_start_s + 1e-9 >= PRESSURE_BATCH_S {
+                flush(&self, batch_id, &mut batch);
             }
         }
-        store_stats(&self, current, &comfort, stage);
-        flush(&self, current, &mut batch);
+        flush(&self, batch_id, &mut batch);
     }
 }
 

@@ -125,6 +125,19 @@ function onState(st) {
   }
   if (st.phase !== 'paused') clearAlert('paused');
   if (st.phase === 'emergency_stopped') clearAlert('estop-failed');
+  // The records cannot be written: the robot keeps its safety records in memory and starts no
+  // new motion until they can be written again.
+  const storage = st.storage_fault;
+  if (storage) {
+    showAlert('storage', {
+      level: 'danger',
+      title: 'The robot cannot save its records. It will not start any new movement.',
+      text: `Stop and pause still work. ${storage.held_safety_records} safety records are kept in memory until the storage works again (since ${storage.since}).`,
+      next: 'Call an engineer to check the robot’s storage. When it works again the robot saves everything and can go on.',
+    });
+  } else {
+    clearAlert('storage');
+  }
   emit('state', st);
 }
 

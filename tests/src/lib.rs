@@ -177,7 +177,23 @@ impl TestServer {
         Self::start_with(dir, db, None)
     }
 
+    /// Starts a server with a fresh database and these environment variables (a test hook).
+    pub fn start_env(vars: &[(&str, &std::ffi::OsStr)]) -> Self {
+        let dir = temp_dir("server");
+        let db = dir.join("nursebot.db");
+        Self::start_full(&dir, &db, None, vars)
+    }
+
     fn start_with(dir: &Path, db: &Path, log_filter: Option<&str>) -> Self {
+        Self::start_full(dir, db, log_filter, &[])
+    }
+
+    fn start_full(
+        dir: &Path,
+        db: &Path,
+        log_filter: Option<&str>,
+        vars: &[(&str, &std::ffi::OsStr)],
+    ) -> Self {
         let robot_file = test_robot_file(dir);
         let stderr_path = dir.join(format!(
             "stderr-{}.log",
@@ -190,6 +206,9 @@ impl TestServer {
         let mut command = Command::new(nursebot_bin());
         if let Some(filter) = log_filter {
             command.env("RUST_LOG", filter);
+        }
+        for (k, v) in vars {
+            command.env(k, v);
         }
         let mut child = command
             .args([

@@ -85,6 +85,10 @@ pub struct Engine {
     survey: Option<SurveyStage>,
     last_map_peak: f64,
     last_map_mean: f64,
+    /// The record the next transfer is filed under ([`Command::FileUnder`]).
+    pending_record: Option<u64>,
+    /// The record of the transfer under way, from its first tick to its last.
+    record: Option<u64>,
     /// Results of this tick's commands, sent by [`Engine::send_replies`] once the tick's state is
     /// published, so a caller who hears "accepted" then reads the state it caused.
     replies: Vec<(Reply, Result<Phase, CommandError>)>,
@@ -134,6 +138,8 @@ impl Engine {
             survey: None,
             last_map_peak: 0.0,
             last_map_mean: 0.0,
+            pending_record: None,
+            record: None,
             replies: Vec::with_capacity(robot.control.command_queue),
             mechanism,
             robot,
@@ -306,8 +312,32 @@ impl Engine {
                 self.comfort.offer(stage, self.t_s, &frame.pressure);
             }
         }
+        let survey_before = self.survey;
         self.track_stage(frame, events);
-        self.sample(frame, out)
+        if let Some(stage) = survey_before
+            && self.survey != survey_before
+            && let Some(stats) = self.comfort.stats(stage)
+        {
+            events(Event::ComfortStage {
+                record: self.record,
+                stage,
+                stats,
+            });
+        }
+        let sample = self.sample(frame, out);
+        // The tick that ends a transfer is its last: the next ones are of nobody's transfer.
+        if matches!(
+            self.phase,
+            Phase::Completed | Phase::Aborted | Phase::Recovered
+        ) {
+            self.record = None;
+        }
+        sample
+    }
+
+    /// The record of the transfer under way.
+    pub fn record(&self) -> Option<u64> {
+        self.record
     }
 
     fn sample(&self, frame: &SensorFrame, out: &ActuatorFrame) -> TelemetrySample {
@@ -324,6 +354,7 @@ impl Engine {
             body_angle_deg: self.body_angle_deg(),
             pressure_peak_kpa: self.last_map_peak,
             pressure_mean_kpa: self.last_map_mean,
+            record: self.record,
         }
     }
 
@@ -665,6 +696,7 @@ impl Engine {
                 self.fault = None;
                 self.comfort = ComfortAccumulator::new(&self.robot.comfort);
                 self.person_in_sling = false;
+                self.record = self.pending_record.take();
                 let approach = plan.approach.clone();
                 self.plan = Some(*plan);
                 if approach.segments().is_empty() {
@@ -753,7 +785,14 @@ impl Engine {
                     return self.refuse(name, "only at start-up");
                 }
                 self.person_in_sling = true;
+                if let Some(record) = self.pending_record.take() {
+                    self.record = Some(record);
+                }
                 self.set_phase(Phase::RecoveryRequired, events);
+                Ok(self.phase)
+            }
+            Command::FileUnder(record) => {
+                self.pending_record = Some(record);
                 Ok(self.phase)
             }
         }

@@ -17,14 +17,15 @@ mod snapshot;
 pub use engine::{Engine, EngineConfig, StageSummary};
 pub use monitor::FaultCode;
 pub use runner::{
-    Clock, LATENESS_BUCKET_US, LoopCounters, LoopEnds, LoopHandle, LoopStats, Runner,
-    SimulatedClock, loop_channels,
+    Clock, LATENESS_BUCKET_US, LoopCounters, LoopEnds, LoopHandle, LoopStats, PRESSURE_STORE_HZ,
+    Runner, STORED_QUEUE_S, SimulatedClock, TELEMETRY_STORE_HZ, loop_channels,
+    loop_channels_holding,
 };
 pub use snapshot::{Snapshot, SnapshotCell};
 
 use crate::mechanism::LEGS;
 use crate::plan::{Motion, Plan, Stage};
-use crate::tactile::{PressureMap, SurveyStage};
+use crate::tactile::{PressureMap, StageStats, SurveyStage};
 use std::sync::mpsc::SyncSender;
 
 /// Where the transfer is.
@@ -185,6 +186,10 @@ pub enum Command {
     RequireHeartbeat(bool),
     /// After an unclean shutdown: a person may be in the sling.
     MarkRecoveryRequired,
+    /// Files the next transfer (the next accepted `Start`, or `MarkRecoveryRequired`) under this
+    /// record: every sample of it carries the tag from its first tick to its last, so whoever
+    /// stores samples never has to guess which transfer they belong to.
+    FileUnder(u64),
 }
 
 impl Command {
@@ -203,6 +208,7 @@ impl Command {
             Self::Heartbeat => "heartbeat",
             Self::RequireHeartbeat(_) => "require_heartbeat",
             Self::MarkRecoveryRequired => "mark_recovery_required",
+            Self::FileUnder(_) => "file_under",
         }
     }
 }
@@ -276,6 +282,56 @@ pub enum Event {
     },
     /// A transfer stage ended.
     StageEnded(StageSummary),
+    /// A survey stage's comfort statistics, from every tactile frame of it (sent when the stage
+    /// ends; a stage entered again, as after a hold, is sent again with all its frames).
+    ComfortStage {
+        /// The record the transfer is filed under.
+        record: Option<u64>,
+        /// The stage.
+        stage: SurveyStage,
+        /// Its statistics.
+        stats: StageStats,
+    },
+    /// Samples of a transfer that the stored queue could not take: a visible gap in its record.
+    RecordGap(RecordGap),
+}
+
+/// Which stored stream a gap is in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StoredStream {
+    /// Rods, forces, axes at the stored telemetry rate.
+    Telemetry,
+    /// Tactile maps at the stored pressure rate.
+    Pressure,
+}
+
+impl StoredStream {
+    /// The name, for records.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Telemetry => "telemetry",
+            Self::Pressure => "pressure",
+        }
+    }
+}
+
+/// A run of stored samples dropped because the stored queue was full.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RecordGap {
+    /// The record the transfer is filed under.
+    pub record: u64,
+    /// The stream.
+    pub stream: StoredStream,
+    /// Samples dropped.
+    pub dropped: u64,
+    /// Tick and robot time of the first dropped sample, s.
+    pub from_tick: u64,
+    /// Robot time of the first dropped sample, s.
+    pub from_s: f64,
+    /// Tick of the last dropped sample.
+    pub to_tick: u64,
+    /// Robot time of the last dropped sample, s.
+    pub to_s: f64,
 }
 
 /// One tick's telemetry.
@@ -305,6 +361,9 @@ pub struct TelemetrySample {
     pub pressure_peak_kpa: f64,
     /// Mean of the latest tactile frame, kPa.
     pub pressure_mean_kpa: f64,
+    /// The record of the transfer this tick belongs to (see [`Command::FileUnder`]); `None`
+    /// outside a transfer.
+    pub record: Option<u64>,
 }
 
 /// A tactile frame with its time, for whoever stores maps.
@@ -316,6 +375,8 @@ pub struct PressureFrame {
     pub t_s: f64,
     /// Survey stage, if the person is carried.
     pub survey: Option<SurveyStage>,
+    /// The record of the transfer this frame belongs to; `None` outside a transfer.
+    pub record: Option<u64>,
     /// The map.
     pub map: PressureMap,
 }

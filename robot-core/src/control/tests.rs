@@ -10,6 +10,7 @@ use crate::plan::{Patient, Planner, Surface, SurfaceKind, TransferRequest};
 use std::sync::mpsc::sync_channel;
 
 mod fault_matrix;
+mod records;
 
 struct Rig {
     runner: Runner,
@@ -19,6 +20,12 @@ struct Rig {
     plan: Plan,
     /// Every safety event the loop sent, in order.
     events: Vec<Event>,
+    /// Every sample the stored path took, in order.
+    stored: Vec<TelemetrySample>,
+    /// Every map the stored path took, in order.
+    stored_maps: Vec<PressureFrame>,
+    /// Whether `step` takes what the stored path queued (off: a stalled recorder).
+    drain_stored: bool,
 }
 
 impl Rig {
@@ -27,6 +34,10 @@ impl Rig {
     }
 
     fn with(robot: RobotParams, heartbeat_required: bool) -> Self {
+        Self::holding(robot, heartbeat_required, STORED_QUEUE_S)
+    }
+
+    fn holding(robot: RobotParams, heartbeat_required: bool, stored_queue_s: f64) -> Self {
         let mechanism = MechanismParams::shipped();
         let planner = Planner::new(mechanism.clone(), robot.clone());
         let request = TransferRequest::new(
@@ -50,7 +61,7 @@ impl Rig {
             },
             start,
         );
-        let (ends, handle) = loop_channels(&robot.control);
+        let (ends, handle) = loop_channels_holding(&robot.control, stored_queue_s);
         let runner = Runner::new(
             engine,
             hardware,
@@ -67,6 +78,9 @@ impl Rig {
             planner,
             plan,
             events: Vec::new(),
+            stored: Vec::new(),
+            stored_maps: Vec::new(),
+            drain_stored: true,
         };
         rig.run_for(0.05);
         rig
@@ -92,6 +106,11 @@ impl Rig {
         while self.handle.pressure.try_recv().is_ok() {}
         while let Ok(e) = self.handle.events.try_recv() {
             self.events.push(e);
+        }
+        if self.drain_stored {
+            self.stored.extend(self.handle.stored_telemetry.try_iter());
+            self.stored_maps
+                .extend(self.handle.stored_pressure.try_iter());
         }
     }
 

@@ -231,9 +231,9 @@ impl RobotControl for RobotControlService {
             tracing::warn!(user = %user.name, role = user.role.name(), reason = %reason, accepted = stopped.is_ok(), "emergency stop over gRPC");
             let robot = s.robot.clone();
             let detail = json!({"reason": reason, "accepted": stopped.is_ok(), "via": "grpc"});
-            if let Err(e) = robot
-                .db()
-                .log_event(
+            // Through the safety log: held, not lost, if the database refuses it.
+            robot
+                .log_safety(
                     robot.current_transfer(),
                     "command",
                     "emergency_stop_reason",
@@ -241,10 +241,7 @@ impl RobotControl for RobotControlService {
                     Some(user.id),
                     Some(robot.snapshot().t_s),
                 )
-                .await
-            {
-                tracing::error!(error = %e, "recording an emergency stop's reason");
-            }
+                .await;
             Ok(command_reply(stopped.map_err(robot_status)?))
         }
         .await;

@@ -199,6 +199,8 @@ pub(super) fn robot_state(robot: &Robot, viewer: &User) -> pb::RobotState {
         transfer_id: robot.current_transfer().unwrap_or(0),
         lease: Some(lease(robot.lease(), Some(viewer))),
         speed_factor: robot.speed_factor(),
+        storage_fault: robot.storage_fault().map(|f| f.error).unwrap_or_default(),
+        held_safety_records: robot.storage_fault().map_or(0, |f| f.held as u32),
     }
 }
 

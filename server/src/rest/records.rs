@@ -546,13 +546,49 @@ impl From<&TelemetryRow> for TelemetryPoint {
     }
 }
 
-/// A transfer's stored telemetry.
+/// A page of a transfer's stored telemetry.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct TelemetryRows {
     /// The transfer.
     pub transfer_id: i64,
-    /// In tick order.
+    /// In tick order, after `after_tick` of the request.
     pub rows: Vec<TelemetryPoint>,
+    /// The cursor of the next page (its `after_tick`), or null on the last page.
+    pub next_after_tick: Option<i64>,
+}
+
+/// Rows of a telemetry page by default (ours: a minute of a transfer at 50 Hz).
+pub const TELEMETRY_PAGE_DEFAULT: i64 = 3000;
+/// Rows of a telemetry page at most (ours: about 2 MB of JSON).
+pub const TELEMETRY_PAGE_MAX: i64 = 10_000;
+/// Rows the CSV reads from the database at a time, so its memory stays bounded (ours).
+const CSV_PAGE: i64 = 1000;
+
+/// A telemetry page's cursor and size.
+#[derive(Debug, Clone, Default, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct TelemetryQuery {
+    /// Only rows after this tick (the previous page's `next_after_tick`); from the first without.
+    pub after_tick: Option<i64>,
+    /// Rows, 1–10000 (3000).
+    pub limit: Option<i64>,
+}
+
+impl TelemetryQuery {
+    fn from_uri(uri: &Uri) -> Result<Self, ApiError> {
+        let q = QueryParams::parse(uri, &["after_tick", "limit"])?;
+        let limit = q.integer("limit")?.unwrap_or(TELEMETRY_PAGE_DEFAULT);
+        if !(1..=TELEMETRY_PAGE_MAX).contains(&limit) {
+            return Err(ApiError::invalid(
+                "limit",
+                format!("must be 1–{TELEMETRY_PAGE_MAX}"),
+            ));
+        }
+        Ok(Self {
+            after_tick: q.integer("after_tick")?,
+            limit: Some(limit),
+        })
+    }
 }
 
 pub(super) async fn telemetry_rows(s: &AppState, id: i64) -> Result<Vec<TelemetryRow>, ApiError> {
@@ -566,14 +602,15 @@ pub(super) async fn telemetry_rows(s: &AppState, id: i64) -> Result<Vec<Telemetr
         .map_err(crate::robot::RobotError::from)?)
 }
 
-/// A transfer's stored telemetry as JSON.
+/// A transfer's stored telemetry as JSON, a page at a time: `limit` rows (3000 by default) after
+/// the tick `after_tick`; follow `next_after_tick` until it is null.
 #[utoipa::path(
     get,
     path = "/api/v1/transfers/{id}/telemetry",
     tag = "transfers",
-    params(("id" = i64, Path, description = "Transfer id")),
+    params(("id" = i64, Path, description = "Transfer id"), TelemetryQuery),
     responses(
-        (status = 200, description = "Telemetry rows", body = TelemetryRows),
+        (status = 200, description = "A page of telemetry rows", body = TelemetryRows),
         (status = 400, description = BAD_INPUT, body = ErrorBody),
         (status = 404, description = "No such transfer", body = ErrorBody),
     )
@@ -582,10 +619,24 @@ pub async fn transfer_telemetry(
     State(s): State<AppState>,
     Caller(_caller): Caller,
     IdPath(id): IdPath,
+    uri: Uri,
 ) -> Result<Json<TelemetryRows>, ApiError> {
-    let rows = telemetry_rows(&s, id).await?;
+    let TelemetryQuery { after_tick, limit } = TelemetryQuery::from_uri(&uri)?;
+    let limit = limit.unwrap_or(TELEMETRY_PAGE_DEFAULT);
+    let db = s.robot.db();
+    db.transfer(id)
+        .await
+        .map_err(crate::robot::RobotError::from)?;
+    // One row more than asked says whether another page follows.
+    let mut rows = db
+        .telemetry_page(id, after_tick, limit + 1)
+        .await
+        .map_err(crate::robot::RobotError::from)?;
+    let more = rows.len() as i64 > limit;
+    rows.truncate(limit as usize);
     Ok(Json(TelemetryRows {
         transfer_id: id,
+        next_after_tick: more.then(|| rows.last().map(|r| r.tick)).flatten(),
         rows: rows.iter().map(TelemetryPoint::from).collect(),
     }))
 }
@@ -644,35 +695,67 @@ pub async fn transfer_telemetry_csv(
     Caller(_caller): Caller,
     IdPath(id): IdPath,
 ) -> Result<Response, ApiError> {
-    let rows = telemetry_rows(&s, id).await?;
-    let mut out = String::with_capacity(160 * (rows.len() + 1));
-    out.push_str(TELEMETRY_CSV_HEADER);
-    out.push('\n');
-    for r in &rows {
-        let _ = write!(
-            out,
-            "{},{},{},{}",
-            r.tick,
-            r.robot_time_s,
-            csv_text(&r.phase),
-            csv_text(r.stage.as_deref().unwrap_or(""))
-        );
-        for x in r
-            .rod_lengths_m
-            .iter()
-            .chain(&r.rod_forces_n)
-            .chain(&r.axes)
-            .chain([
-                &r.body_angle_deg,
-                &r.pressure_peak_kpa,
-                &r.pressure_mean_kpa,
-            ])
-        {
-            csv_number(&mut out, *x);
-        }
+    let db = s.robot.db().clone();
+    db.transfer(id)
+        .await
+        .map_err(crate::robot::RobotError::from)?;
+    // Streamed a page at a time: the server holds one page, however long the transfer.
+    let (tx, rx) = tokio::sync::mpsc::channel::<Result<String, std::io::Error>>(2);
+    tokio::spawn(async move {
+        let mut out = String::with_capacity(160 * (CSV_PAGE as usize + 1));
+        out.push_str(TELEMETRY_CSV_HEADER);
         out.push('\n');
+        let mut after = None;
+        loop {
+            let rows = match db.telemetry_page(id, after, CSV_PAGE).await {
+                Ok(rows) => rows,
+                Err(e) => {
+                    tracing::error!(error = %e, transfer = id, "streaming telemetry CSV");
+                    let _ = tx
+                        .send(Err(std::io::Error::other("reading telemetry failed")))
+                        .await;
+                    return;
+                }
+            };
+            for r in &rows {
+                csv_row(&mut out, r);
+            }
+            let last = rows.len() < CSV_PAGE as usize;
+            after = rows.last().map(|r| r.tick).or(after);
+            if tx.send(Ok(std::mem::take(&mut out))).await.is_err() || last {
+                return;
+            }
+        }
+    });
+    let body = axum::body::Body::from_stream(tokio_stream::wrappers::ReceiverStream::new(rx));
+    let mut response = csv_response(String::new(), &format!("transfer-{id}-telemetry.csv"));
+    *response.body_mut() = body;
+    Ok(response)
+}
+
+fn csv_row(out: &mut String, r: &TelemetryRow) {
+    let _ = write!(
+        out,
+        "{},{},{},{}",
+        r.tick,
+        r.robot_time_s,
+        csv_text(&r.phase),
+        csv_text(r.stage.as_deref().unwrap_or(""))
+    );
+    for x in r
+        .rod_lengths_m
+        .iter()
+        .chain(&r.rod_forces_n)
+        .chain(&r.axes)
+        .chain([
+            &r.body_angle_deg,
+            &r.pressure_peak_kpa,
+            &r.pressure_mean_kpa,
+        ])
+    {
+        csv_number(out, *x);
     }
-    Ok(csv_response(out, &format!("transfer-{id}-telemetry.csv")))
+    out.push('\n');
 }
 
 // --- surveys -----------------------------------------------------------------------------------

@@ -134,6 +134,20 @@ pub struct RobotState {
     pub speed_factor: f64,
     /// Whether the backend is the simulated one.
     pub simulated: bool,
+    /// While the records cannot be written: safety records are held in memory and the robot
+    /// refuses to start new motion (the emergency stop and pause still work).
+    pub storage_fault: Option<StorageFaultState>,
+}
+
+/// The records cannot be written.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct StorageFaultState {
+    /// The database's error.
+    pub error: String,
+    /// Since when (RFC 3339).
+    pub since: String,
+    /// Safety records held in memory, waiting for the database.
+    pub held_safety_records: usize,
 }
 
 /// The robot's state now.
@@ -172,6 +186,11 @@ pub fn robot_state(robot: &Robot) -> RobotState {
         }),
         speed_factor: robot.speed_factor(),
         simulated: robot.simulated(),
+        storage_fault: robot.storage_fault().map(|f| StorageFaultState {
+            error: f.error,
+            since: f.since,
+            held_safety_records: f.held,
+        }),
     }
 }
 
@@ -905,9 +924,9 @@ pub async fn emergency_stop(
     tracing::warn!(user = %user.name, role = user.role.name(), reason = %reason, accepted, "emergency stop over REST");
     let robot = s.robot.clone();
     let recorded = detached(async move {
-        Ok(robot
-            .db()
-            .log_event(
+        // Through the safety log: held, not lost, if the database refuses it.
+        robot
+            .log_safety(
                 robot.current_transfer(),
                 "command",
                 "emergency_stop_reason",
@@ -915,15 +934,13 @@ pub async fn emergency_stop(
                 Some(user.id),
                 Some(robot.snapshot().t_s),
             )
-            .await
-            .map_err(|e| e.to_string()))
+            .await;
+        Ok(())
     })
     .await;
     // A failed note must not make a stop look refused.
-    match recorded {
-        Ok(Err(e)) => tracing::error!(error = %e, "recording an emergency stop's reason"),
-        Err(e) => tracing::error!(error = ?e, "recording an emergency stop's reason"),
-        Ok(Ok(())) => {}
+    if let Err(e) = recorded {
+        tracing::error!(error = ?e, "recording an emergency stop's reason");
     }
     let phase = stopped?;
     Ok(Json(EmergencyStopReply {

@@ -1,0 +1,598 @@
+//! The records a transfer leaves, end to end against the real server: scripted over gRPC at 1×,
+//! 10×, 20× and the highest speed the server accepts with a CPU hog on the other core, the stored
+//! telemetry and pressure maps cover the transfer from its first tick to its last at the stored
+//! rates, nothing of another transfer or of idle time, with its per-stage summaries; a clean stop
+//! drains everything; a kill at 20× loses at most one batch; the database is private; and when
+//! the database cannot be written (the storage layer's fault hook), safety records are held and
+//! stored in order afterwards while the robot refuses new motion.
+
+use nursebot_server::db::{Db, EventRow, FAIL_WRITES_ENV};
+use nursebot_server::grpc::{AuthedChannel, Bearer};
+use nursebot_server::proto::records_client::RecordsClient;
+use nursebot_server::proto::robot_control_client::RobotControlClient;
+use nursebot_server::proto::simulation_client::SimulationClient;
+use nursebot_server::proto::{
+    AcquireLeaseRequest, CreatePatientRequest, EmergencyStopRequest, GetStateRequest, LeaseCommand,
+    Phase, RobotState, SetSpeedRequest, StartTransferRequest, Surface, SurfaceCommand, SurfaceKind,
+};
+use nursebot_server::robot::{PRESSURE_STORE_HZ, TELEMETRY_STORE_HZ};
+use nursebot_tests::TestServer;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+use tonic::transport::Channel;
+
+/// The highest speed factor the server accepts (SERVER.md; `set_speed` refuses more).
+const MAX_SPEED: f64 = 1000.0;
+/// How often the client heartbeats and polls, well inside the 500 ms heartbeat timeout.
+const POLL: Duration = Duration::from_millis(20);
+
+type Control = RobotControlClient<AuthedChannel>;
+
+struct Clients {
+    control: Control,
+    records: RecordsClient<AuthedChannel>,
+    sim: SimulationClient<AuthedChannel>,
+}
+
+async fn clients(server: &TestServer, token: &str) -> Clients {
+    let channel = Channel::from_shared(server.grpc_url())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let bearer = Bearer::new(token).unwrap();
+    Clients {
+        control: RobotControlClient::with_interceptor(channel.clone(), bearer.clone()),
+        records: RecordsClient::with_interceptor(channel.clone(), bearer.clone()),
+        sim: SimulationClient::with_interceptor(channel, bearer),
+    }
+}
+
+async fn state(c: &mut Control) -> RobotState {
+    c.get_state(GetStateRequest {}).await.unwrap().into_inner()
+}
+
+fn surface(kind: SurfaceKind) -> Option<Surface> {
+    Some(Surface {
+        kind: kind as i32,
+        seat_height_mm: None,
+    })
+}
+
+/// Heartbeats and polls until `done` holds, confirming the sling when asked.
+async fn drive(
+    c: &mut Control,
+    lease: &str,
+    timeout: Duration,
+    mut done: impl FnMut(&RobotState) -> bool,
+) -> RobotState {
+    let until = Instant::now() + timeout;
+    loop {
+        let _ = c
+            .heartbeat(LeaseCommand {
+                lease_id: lease.into(),
+            })
+            .await;
+        let s = state(c).await;
+        if done(&s) {
+            return s;
+        }
+        if s.phase == Phase::AwaitingSling as i32 {
+            c.confirm_sling(LeaseCommand {
+                lease_id: lease.into(),
+            })
+            .await
+            .unwrap();
+        }
+        assert!(
+            Instant::now() < until,
+            "timed out in {} at robot time {:.1} s",
+            s.phase_name,
+            s.robot_time_s
+        );
+        tokio::time::sleep(POLL).await;
+    }
+}
+
+/// A server with a nurse, an engineer and a patient.
+struct Rig {
+    server: TestServer,
+    nurse: Clients,
+    engineer: Clients,
+    patient: i64,
+}
+
+impl Rig {
+    async fn on(server: TestServer) -> Self {
+        let nurse = server.token("nurse", "Records nurse");
+        let engineer = server.token("engineer", "Records engineer");
+        let mut nurse = clients(&server, &nurse).await;
+        let engineer = clients(&server, &engineer).await;
+        let patient = nurse
+            .records
+            .create_patient(CreatePatientRequest {
+                ward_code: "W2-07".into(),
+                height_mm: 1700.0,
+                weight_kg: 72.0,
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .id;
+        Self {
+            server,
+            nurse,
+            engineer,
+            patient,
+        }
+    }
+
+    async fn speed(&mut self, factor: f64) {
+        self.engineer
+            .sim
+            .set_speed(SetSpeedRequest {
+                factor,
+                as_fast_as_possible: false,
+            })
+            .await
+            .unwrap();
+    }
+
+    async fn lease(&mut self) -> String {
+        self.nurse
+            .control
+            .acquire_lease(AcquireLeaseRequest {
+                holder: "Records nurse".into(),
+                take_over: false,
+                reason: String::new(),
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .lease_id
+    }
+
+    async fn start(&mut self, lease: &str, distance_m: f64) -> (i64, f64) {
+        let r = self
+            .nurse
+            .control
+            .start_transfer(StartTransferRequest {
+                lease_id: lease.into(),
+                patient_id: self.patient,
+                from: surface(SurfaceKind::Chair),
+                to: surface(SurfaceKind::Bed),
+                distance_m: Some(distance_m),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        (r.transfer_id, r.planned_duration_s)
+    }
+}
+
+/// A CPU hog: one thread spinning for as long as it lives, so the server shares the other core.
+struct Hog(Arc<AtomicBool>, Option<std::thread::JoinHandle<()>>);
+
+impl Hog {
+    fn start() -> Self {
+        let stop = Arc::new(AtomicBool::new(false));
+        let s = stop.clone();
+        let t = std::thread::spawn(move || {
+            let mut x: u64 = 1;
+            while !s.load(Ordering::Relaxed) {
+                x = x.wrapping_mul(6364136223846793005).wrapping_add(1);
+                std::hint::black_box(x);
+            }
+        });
+        Self(stop, Some(t))
+    }
+}
+
+impl Drop for Hog {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+        if let Some(t) = self.1.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+fn phase_time(events: &[EventRow], name: &str) -> f64 {
+    events
+        .iter()
+        .find(|e| e.kind == "phase" && e.name == name)
+        .and_then(|e| e.robot_time_s)
+        .unwrap_or_else(|| panic!("no `{name}` phase in {events:?}"))
+}
+
+/// What the stored record of a transfer that ran from its start to `last_phase` must hold.
+/// `last_phase`: the phase that ended the transfer, whose tick is the last stored; `None` for a
+/// transfer the server stopped in, whose last stored tick is after its last phase change.
+async fn check_whole(db: &Db, id: i64, last_phase: Option<&str>, speed: f64) {
+    let events = db.events(id).await.unwrap();
+    // The start's phase change (approach, or awaiting the sling without one) is the first tick.
+    let start_s = events
+        .iter()
+        .find(|e| e.kind == "phase")
+        .and_then(|e| e.robot_time_s)
+        .expect("a phase change");
+    let last_change_s = events
+        .iter()
+        .rev()
+        .find(|e| e.kind == "phase" && last_phase.is_none_or(|p| e.name == p))
+        .and_then(|e| e.robot_time_s)
+        .unwrap_or_else(|| panic!("no `{last_phase:?}` phase"));
+    assert!(
+        !events.iter().any(|e| e.kind == "record_gap"),
+        "{speed}×: a gap was recorded: {events:?}"
+    );
+    let rows = db.telemetry(id).await.unwrap();
+    let period_s = 1.0 / TELEMETRY_STORE_HZ;
+    assert!(!rows.is_empty(), "{speed}×: no telemetry");
+    assert!(
+        (rows[0].robot_time_s - start_s).abs() < 1e-6,
+        "{speed}×: telemetry starts at {} s, the transfer at {start_s} s",
+        rows[0].robot_time_s
+    );
+    let last = rows.last().unwrap();
+    let end_s = match last_phase {
+        Some(_) => last_change_s,
+        None => last.robot_time_s,
+    };
+    assert!(
+        (last.robot_time_s - end_s).abs() < 1e-6 && end_s + 1e-9 >= last_change_s,
+        "{speed}×: telemetry ends at {} s, the transfer at {end_s} s ({} rows)",
+        last.robot_time_s,
+        rows.len()
+    );
+    for w in rows.windows(2) {
+        let dt = w[1].robot_time_s - w[0].robot_time_s;
+        assert!(
+            dt > 0.0 && dt <= 2.0 * period_s + 1e-9,
+            "{speed}×: a hole of {dt:.3} s at {:.3} s",
+            w[0].robot_time_s
+        );
+    }
+    assert!(
+        rows.iter().all(|r| r.phase != "idle"),
+        "{speed}×: idle rows were stored"
+    );
+    let expected = ((end_s - start_s) / period_s).floor() as usize + 1;
+    assert!(
+        rows.len() == expected || rows.len() == expected + 1,
+        "{speed}×: {} rows for {:.2} s at {TELEMETRY_STORE_HZ} Hz",
+        rows.len(),
+        end_s - start_s
+    );
+    let maps = db.pressure_map_times(id).await.unwrap();
+    let map_period_s = 1.0 / PRESSURE_STORE_HZ;
+    assert!(maps.len() > 10, "{speed}×: {} maps", maps.len());
+    assert!(maps[0].1 - start_s <= 2.0 * map_period_s);
+    assert!(end_s - maps.last().unwrap().1 <= 2.0 * map_period_s);
+    for w in maps.windows(2) {
+        let dt = w[1].1 - w[0].1;
+        assert!(
+            dt > 0.0 && dt <= 2.0 * map_period_s + 1e-9,
+            "{speed}×: maps {dt:.3} s apart at {:.3} s",
+            w[0].1
+        );
+    }
+    assert!(maps.iter().all(|m| m.1 >= start_s && m.1 <= end_s));
+}
+
+/// A whole transfer at each speed, with a CPU hog on the other core, then a clean stop.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_transfer_is_stored_whole_at_every_speed_on_a_busy_machine() {
+    let _hog = Hog::start();
+    let mut rig = Rig::on(TestServer::start()).await;
+    let lease = rig.lease().await;
+    let mut transfers = Vec::new();
+    for speed in [1.0, 10.0, 20.0, MAX_SPEED] {
+        rig.speed(speed).await;
+        // Idle between transfers: none of it may be stored.
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        // A short transfer at real speed, the usual one at the others.
+        let distance = if speed == 1.0 { 0.3 } else { 1.5 };
+        let (id, planned_s) = rig.start(&lease, distance).await;
+        let timeout = Duration::from_secs_f64(60.0 + 20.0 * planned_s / speed.min(20.0));
+        let end = drive(&mut rig.nurse.control, &lease, timeout, |s| {
+            s.phase == Phase::Completed as i32
+        })
+        .await;
+        assert_eq!(end.phase_name, "completed");
+        transfers.push((speed, id));
+    }
+    let (_, last) = transfers[transfers.len() - 1];
+    // Stored telemetry is served a page at a time, and as one streamed CSV.
+    let token = rig.server.token("reviewer", "Records reviewer");
+    let get = |path: &str| {
+        let mut r = ureq::get(&rig.server.url(path))
+            .header("Authorization", &format!("Bearer {token}"))
+            .config()
+            .http_status_as_error(false)
+            .build()
+            .call()
+            .unwrap();
+        let status = r.status().as_u16();
+        (status, r.body_mut().read_to_string().unwrap())
+    };
+    let mut ticks: Vec<i64> = Vec::new();
+    let mut cursor = String::new();
+    loop {
+        let (status, text) = get(&format!(
+            "/api/v1/transfers/{last}/telemetry?limit=500{cursor}"
+        ));
+        assert_eq!(status, 200, "{text}");
+        let page: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let rows = page["rows"].as_array().unwrap();
+        assert!(rows.len() <= 500);
+        ticks.extend(rows.iter().map(|r| r["tick"].as_i64().unwrap()));
+        match page["next_after_tick"].as_i64() {
+            Some(t) => cursor = format!("&after_tick={t}"),
+            None => break,
+        }
+    }
+    assert!(ticks.len() > 500, "more than one page: {}", ticks.len());
+    assert!(
+        ticks.windows(2).all(|w| w[0] < w[1]),
+        "pages in tick order, none twice"
+    );
+    let (status, csv) = get(&format!("/api/v1/transfers/{last}/telemetry.csv"));
+    assert_eq!(status, 200);
+    assert_eq!(
+        csv.lines().count(),
+        ticks.len() + 1,
+        "the CSV has every row"
+    );
+    let (status, text) = get(&format!("/api/v1/transfers/{last}/telemetry?limit=0"));
+    assert_eq!(status, 400);
+    assert!(text.contains("limit"), "{text}");
+    assert!(rig.server.terminate(), "a clean stop");
+    let db = Db::open(&rig.server.db).await.unwrap();
+    assert_eq!(db.telemetry(last).await.unwrap().len(), ticks.len());
+    for (speed, id) in &transfers {
+        check_whole(&db, *id, Some("completed"), *speed).await;
+        let t = db.transfer(*id).await.unwrap();
+        assert_eq!(t.outcome, "completed");
+        // Per-stage summaries: every stage, the lowering's ending where the transfer did.
+        let stages = db.stage_summaries(*id).await.unwrap();
+        let names: Vec<&str> = stages.iter().filter_map(|s| s["stage"].as_str()).collect();
+        for want in ["approach", "lift", "steady_transport", "lower"] {
+            assert!(
+                names.contains(&want),
+                "{speed}×: {want} missing from {names:?}"
+            );
+        }
+        let pressure = db.pressure_summaries(*id).await.unwrap();
+        let lowering = pressure
+            .iter()
+            .find(|p| p["survey_stage"] == "lowering")
+            .unwrap_or_else(|| panic!("{speed}×: no lowering summary in {pressure:?}"));
+        let lowering_maps = db
+            .pressure_map_times(*id)
+            .await
+            .unwrap()
+            .iter()
+            .filter(|m| m.2.as_deref() == Some("lowering"))
+            .count() as i64;
+        assert!(
+            lowering["maps"].as_i64().unwrap() + 2 >= lowering_maps,
+            "{speed}×: the lowering's summary is from {} maps, {lowering_maps} were stored",
+            lowering["maps"]
+        );
+    }
+}
+
+/// A clean stop in the middle of a transfer at 20× stores everything the loop made.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_clean_stop_mid_transfer_stores_everything() {
+    let mut rig = Rig::on(TestServer::start()).await;
+    let lease = rig.lease().await;
+    rig.speed(20.0).await;
+    let (id, _) = rig.start(&lease, 1.5).await;
+    drive(
+        &mut rig.nurse.control,
+        &lease,
+        Duration::from_secs(120),
+        |s| s.phase == Phase::SteadyTransport as i32,
+    )
+    .await;
+    assert!(rig.server.terminate(), "a clean stop");
+    let db = Db::open(&rig.server.db).await.unwrap();
+    let events = db.events(id).await.unwrap();
+    // The stop paused the robot: the record runs on to the loop's last tick.
+    check_whole(&db, id, None, 20.0).await;
+    let rows = db.telemetry(id).await.unwrap();
+    let last = rows.last().unwrap();
+    assert!(
+        last.robot_time_s >= phase_time(&events, "paused"),
+        "the telemetry stops before the pause at shutdown"
+    );
+}
+
+/// The database, its WAL and SHM are created 0600 and a data directory the server creates 0700.
+#[test]
+fn the_database_is_private() {
+    use std::os::unix::fs::PermissionsExt;
+    let base = nursebot_tests::temp_dir("private");
+    let dir = base.join("data").join("records");
+    let db = dir.join("nursebot.db");
+    let mut server = TestServer::start_on(&base, &db);
+    let mode = |p: &std::path::Path| {
+        std::fs::metadata(p)
+            .unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+            .permissions()
+            .mode()
+            & 0o777
+    };
+    assert_eq!(mode(&dir), 0o700, "the data directory");
+    assert_eq!(mode(&base.join("data")), 0o700, "the directory above it");
+    for suffix in ["", "-wal", "-shm"] {
+        let p = std::path::PathBuf::from(format!("{}{suffix}", db.display()));
+        assert_eq!(mode(&p), 0o600, "{}", p.display());
+    }
+    assert!(server.terminate());
+}
+
+/// Emergency stop, pause and release while writes fail; resume and a new start refused; the held
+/// events stored in order once writes work again, and the robot goes on.
+async fn storage_fault_trial(rig: &mut Rig, fail: impl Fn(bool)) {
+    let lease = rig.lease().await;
+    rig.speed(5.0).await;
+    let (id, _) = rig.start(&lease, 1.5).await;
+    drive(
+        &mut rig.nurse.control,
+        &lease,
+        Duration::from_secs(120),
+        |s| s.phase == Phase::Lift as i32,
+    )
+    .await;
+    fail(true);
+    let c = &mut rig.nurse.control;
+    let lc = || LeaseCommand {
+        lease_id: lease.clone(),
+    };
+    // Pause works, and the robot stops.
+    c.pause(lc()).await.expect("pause while writes fail");
+    let s = drive(c, &lease, Duration::from_secs(30), |s| {
+        s.phase == Phase::Paused as i32 && !s.storage_fault.is_empty()
+    })
+    .await;
+    assert!(s.held_safety_records > 0, "{s:?}");
+    let ready = ureq::get(&rig.server.url("/readyz"))
+        .config()
+        .http_status_as_error(false)
+        .build()
+        .call()
+        .unwrap();
+    assert_eq!(ready.status().as_u16(), 503);
+    let body = ready.into_body().read_to_string().unwrap();
+    assert!(body.contains("storage fault"), "{body}");
+    // No new motion.
+    let refused = c.resume(lc()).await.expect_err("resume while writes fail");
+    assert!(
+        refused.message().contains("records cannot be written"),
+        "{}",
+        refused.message()
+    );
+    // The emergency stop and its release still work.
+    c.emergency_stop(EmergencyStopRequest::default())
+        .await
+        .expect("the emergency stop while writes fail");
+    c.release_emergency_stop(lc())
+        .await
+        .expect("releasing it while writes fail");
+    drive(c, &lease, Duration::from_secs(10), |s| {
+        s.phase == Phase::Held as i32
+    })
+    .await;
+    let refused = c
+        .recover(SurfaceCommand {
+            lease_id: lease.clone(),
+            surface: surface(SurfaceKind::Bed),
+        })
+        .await
+        .expect_err("a recovery lowering while writes fail");
+    assert!(refused.message().contains("records cannot be written"));
+    fail(false);
+    let s = drive(c, &lease, Duration::from_secs(30), |s| {
+        s.storage_fault.is_empty()
+    })
+    .await;
+    assert_eq!(s.held_safety_records, 0);
+    // The robot goes on: a recovery lowering onto the bed.
+    c.recover(SurfaceCommand {
+        lease_id: lease.clone(),
+        surface: surface(SurfaceKind::Bed),
+    })
+    .await
+    .expect("the recovery once writes work");
+    drive(c, &lease, Duration::from_secs(120), |s| {
+        s.phase == Phase::Recovered as i32
+    })
+    .await;
+    assert!(rig.server.terminate());
+    let db = Db::open(&rig.server.db).await.unwrap();
+    let events = db.events(id).await.unwrap();
+    let seq: Vec<(String, String)> = events
+        .iter()
+        .filter(|e| e.kind == "phase" || e.kind == "command")
+        .map(|e| (e.kind.clone(), e.name.clone()))
+        .collect();
+    // Each phase change precedes the audit of the command that caused it (the command is
+    // audited once the loop answered).
+    let want = [
+        ("phase", "paused"),
+        ("command", "pause"),
+        ("command", "resume"),
+        ("phase", "emergency_stopped"),
+        ("command", "emergency_stop"),
+        ("phase", "held"),
+        ("command", "release_emergency_stop"),
+        ("command", "recover"),
+        ("phase", "recovering"),
+        ("command", "recover"),
+        ("phase", "recovered"),
+    ];
+    let mut at = 0;
+    for (kind, name) in want {
+        let found = seq[at..]
+            .iter()
+            .position(|(k, n)| k == kind && n == name)
+            .unwrap_or_else(|| panic!("{kind} {name} missing or out of order in {seq:?}"));
+        at += found + 1;
+    }
+    // Held events keep the time they happened: in order of id, their times never go back.
+    let times: Vec<f64> = events.iter().filter_map(|e| e.robot_time_s).collect();
+    assert!(times.windows(2).all(|w| w[1] + 1e-9 >= w[0]), "{times:?}");
+    let refused_resume = events
+        .iter()
+        .find(|e| e.kind == "command" && e.name == "resume")
+        .unwrap();
+    assert_eq!(refused_resume.detail["accepted"], false);
+    assert!(refused_resume.user_id.is_some());
+    assert_eq!(db.transfer(id).await.unwrap().outcome, "recovered");
+}
+
+/// With the storage layer's fault hook.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn safety_events_are_held_while_writes_fail_and_motion_is_refused() {
+    let dir = nursebot_tests::temp_dir("hook");
+    let flag = dir.join("fail-writes");
+    let server = TestServer::start_env(&[(FAIL_WRITES_ENV, flag.as_os_str())]);
+    let mut rig = Rig::on(server).await;
+    let f = flag.clone();
+    storage_fault_trial(&mut rig, move |on| {
+        if on {
+            std::fs::write(&f, b"").unwrap();
+        } else {
+            std::fs::remove_file(&f).unwrap();
+        }
+    })
+    .await;
+}
+
+/// The highest speed factor the crash bound is documented for (RELIABILITY.md: the crash trials).
+const CRASH_SPEED: f64 = 20.0;
+
+/// A kill -9 at the highest documented speed, mid-lift and in transport, loses at most one
+/// batch of telemetry (`crash::loss_bound_s`, checked inside each trial) and nothing acknowledged.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_kill_at_the_highest_documented_speed_loses_at_most_one_batch() {
+    use nursebot_tests::crash::{CrashRun, TrialPlan, loss_bound_s};
+    let mut run = CrashRun::start().await.unwrap();
+    for kill_at_fraction in [0.5, 0.75] {
+        let plan = TrialPlan {
+            kill_at_fraction,
+            speed_factor: CRASH_SPEED,
+            fault: None,
+        };
+        let report = run
+            .trial(&plan)
+            .await
+            .unwrap_or_else(|e| panic!("{plan:?}: {e}"));
+        let lost = report.telemetry_lost_s.expect("killed in motion");
+        assert!(lost <= loss_bound_s(CRASH_SPEED), "{report:?}");
+    }
+}
