@@ -39,6 +39,10 @@ pub fn code_for(kind: FaultKind) -> FaultCode {
         FaultKind::VisionLost => FaultCode::VisionLost,
         FaultKind::Obstacle => FaultCode::Obstacle,
         FaultKind::EmergencyStop => FaultCode::EmergencyStop,
+        FaultKind::DeviceTimeout => FaultCode::DeviceTimeout,
+        FaultKind::DeviceFault => FaultCode::DeviceFault,
+        FaultKind::DeviceDisconnected => FaultCode::DeviceDisconnected,
+        FaultKind::DeviceStale => FaultCode::DeviceStale,
     }
 }
 

@@ -3,7 +3,7 @@
 //! told that a fault was injected. Fixed-size buffers, allocated once: the loop never allocates.
 
 use crate::config::{MechanismParams, RobotParams};
-use crate::hardware::{ActuatorFrame, ChassisCommand, SensorFrame};
+use crate::hardware::{ActuatorFrame, ChassisCommand, DeviceError, DeviceId, SensorFrame};
 use crate::mechanism::LEGS;
 
 /// What a fault is.
@@ -25,11 +25,19 @@ pub enum FaultCode {
     EmergencyStop,
     /// A measured value outside a hard limit (rod beyond its stroke).
     LimitViolation,
+    /// A device did not answer within its timeout.
+    DeviceTimeout,
+    /// A device reported a fault of its own (a drive fault).
+    DeviceFault,
+    /// The link to a device is down.
+    DeviceDisconnected,
+    /// A device's newest sample is older than its budget.
+    DeviceStale,
 }
 
 impl FaultCode {
     /// Every code.
-    pub const ALL: [FaultCode; 8] = [
+    pub const ALL: [FaultCode; 12] = [
         Self::RodStall,
         Self::Overload,
         Self::EncoderDropout,
@@ -38,6 +46,10 @@ impl FaultCode {
         Self::Obstacle,
         Self::EmergencyStop,
         Self::LimitViolation,
+        Self::DeviceTimeout,
+        Self::DeviceFault,
+        Self::DeviceDisconnected,
+        Self::DeviceStale,
     ];
 
     /// The code recorded and reported.
@@ -51,6 +63,10 @@ impl FaultCode {
             Self::Obstacle => "obstacle",
             Self::EmergencyStop => "emergency_stop",
             Self::LimitViolation => "limit_violation",
+            Self::DeviceTimeout => "device_timeout",
+            Self::DeviceFault => "device_fault",
+            Self::DeviceDisconnected => "device_disconnected",
+            Self::DeviceStale => "device_stale",
         }
     }
 
@@ -81,6 +97,18 @@ impl FaultCode {
             Self::LimitViolation => {
                 "a rod went beyond its safe length; the robot is holding. Call an engineer."
             }
+            Self::DeviceTimeout => {
+                "a drive stopped answering; the robot is holding with its drives stopped. Check the drive's power and bus cable; once it answers, lower the person with a recovery lowering."
+            }
+            Self::DeviceFault => {
+                "a drive reported a fault; the robot is holding with its drives stopped. The fault is reset while the robot holds; if it returns, call an engineer before a recovery lowering."
+            }
+            Self::DeviceDisconnected => {
+                "the link to a drive is down; the robot is holding with its drives stopped. Check the bus cable or gateway; once it is back, lower the person with a recovery lowering."
+            }
+            Self::DeviceStale => {
+                "a drive's readings are out of date; the robot is holding. Check the bus; once readings are fresh, lower the person with a recovery lowering."
+            }
         }
     }
 
@@ -90,6 +118,16 @@ impl FaultCode {
             .iter()
             .position(|c| *c == self)
             .map_or(0, |i| i as u8 + 1)
+    }
+
+    /// The code for a device's failure.
+    pub fn for_device_error(error: &DeviceError) -> Self {
+        match error {
+            DeviceError::Timeout { .. } => Self::DeviceTimeout,
+            DeviceError::Fault { .. } => Self::DeviceFault,
+            DeviceError::Disconnected { .. } => Self::DeviceDisconnected,
+            DeviceError::Stale { .. } => Self::DeviceStale,
+        }
     }
 
     /// The code for a snapshot number.
@@ -201,6 +239,15 @@ impl Monitor {
                 code: FaultCode::EmergencyStop,
                 rod: None,
             });
+        }
+        // A failed device at once, before what its empty reading would show ticks later.
+        for id in DeviceId::ALL {
+            if let Some(e) = frame.devices[id.index()] {
+                note(Detection {
+                    code: FaultCode::for_device_error(&e),
+                    rod: (id == DeviceId::Rods).then_some(e.drive() as usize),
+                });
+            }
         }
         for i in 0..LEGS {
             let rod = Some(i + 1);
@@ -325,5 +372,59 @@ impl Monitor {
             }
         }
         None
+    }
+}
+
+#[cfg(test)]
+mod device_tests {
+    use super::*;
+    use crate::hardware::DEVICES;
+
+    #[test]
+    fn a_failed_device_is_a_fault_at_once_with_its_code_and_rod() {
+        let robot = RobotParams::shipped();
+        let mut m = Monitor::new(&MechanismParams::shipped(), &robot, 1000.0);
+        let mut frame = SensorFrame::new(16, 10);
+        let ctx = MonitorContext {
+            moving: false,
+            vision_needed: false,
+        };
+        let out = ActuatorFrame::default();
+        for (i, e) in [
+            DeviceError::Timeout {
+                drive: 2,
+                timeout_ms: 8,
+            },
+            DeviceError::Fault {
+                drive: 4,
+                code: 0x2310,
+            },
+            DeviceError::Disconnected { drive: 1 },
+            DeviceError::Stale {
+                drive: 3,
+                age_ms: 40,
+            },
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            frame.devices = [None; DEVICES];
+            frame.devices[DeviceId::Rods.index()] = Some(e);
+            let d = m
+                .check(&frame, &out, ctx)
+                .expect("detected on the first tick");
+            assert_eq!(d.code, FaultCode::for_device_error(&e));
+            assert_eq!(d.rod, Some(e.drive() as usize), "{i}");
+            // Not a rod's: no rod named.
+            frame.devices = [None; DEVICES];
+            frame.devices[DeviceId::Lift.index()] = Some(e);
+            assert_eq!(m.check(&frame, &out, ctx).map(|d| d.rod), Some(None));
+        }
+        // The emergency stop still comes first.
+        frame.safety.estop_pressed = true;
+        assert_eq!(
+            m.check(&frame, &out, ctx).map(|d| d.code),
+            Some(FaultCode::EmergencyStop)
+        );
     }
 }

@@ -8,9 +8,9 @@
 //! a dropped encoder reads `None`, an overload raises the measured force, and so on.
 
 use super::{
-    AxisCommand, AxisReading, Chassis, ChassisCommand, ChassisReading, Hardware, HardwareError,
-    Lifecycle, LifecycleState, PositionedAxis, RodCommand, RodReading, SafetyIo, SafetyReading,
-    SpreaderRods, TactileArray, Vision, VisionReading, VisionTarget,
+    AxisCommand, AxisReading, Chassis, ChassisCommand, ChassisReading, DeviceError, Hardware,
+    HardwareError, Lifecycle, LifecycleState, PositionedAxis, RodCommand, RodReading, SafetyIo,
+    SafetyReading, SpreaderRods, TactileArray, Vision, VisionReading, VisionTarget,
 };
 use crate::config::{MechanismParams, RobotParams};
 use crate::mechanism::{LEGS, Mechanism, MotionState, Payload, Pose};
@@ -44,11 +44,27 @@ pub enum FaultKind {
     Obstacle,
     /// Someone presses the emergency-stop button.
     EmergencyStop,
+    /// A rod's drive stops answering (its I/O times out).
+    DeviceTimeout,
+    /// A rod's drive reports a drive fault.
+    DeviceFault,
+    /// A rod's drive is disconnected.
+    DeviceDisconnected,
+    /// A rod's drive gives only stale samples.
+    DeviceStale,
 }
+
+/// The drive fault code a simulated drive fault reports (CiA 402 error code 0x2310, continuous
+/// over-current).
+pub const SIM_DRIVE_FAULT_CODE: u16 = 0x2310;
+/// The timeout a simulated drive timeout reports, ms (ours: the bus's default, docs/HARDWARE.md).
+const SIM_DEVICE_TIMEOUT_MS: u32 = 20;
+/// The age a simulated stale sample reports, ms (ours).
+const SIM_STALE_AGE_MS: u32 = 100;
 
 impl FaultKind {
     /// All kinds.
-    pub const ALL: [FaultKind; 7] = [
+    pub const ALL: [FaultKind; 11] = [
         Self::RodStall,
         Self::Overload,
         Self::EncoderDropout,
@@ -56,6 +72,10 @@ impl FaultKind {
         Self::VisionLost,
         Self::Obstacle,
         Self::EmergencyStop,
+        Self::DeviceTimeout,
+        Self::DeviceFault,
+        Self::DeviceDisconnected,
+        Self::DeviceStale,
     ];
 
     /// The name used in fault specs (`rod-stall:2@10`).
@@ -68,12 +88,25 @@ impl FaultKind {
             Self::VisionLost => "vision-lost",
             Self::Obstacle => "obstacle",
             Self::EmergencyStop => "estop",
+            Self::DeviceTimeout => "device-timeout",
+            Self::DeviceFault => "device-fault",
+            Self::DeviceDisconnected => "device-disconnected",
+            Self::DeviceStale => "device-stale",
         }
     }
 
     /// Whether the fault belongs to one rod.
     pub fn needs_rod(self) -> bool {
-        matches!(self, Self::RodStall | Self::Overload | Self::EncoderDropout)
+        matches!(
+            self,
+            Self::RodStall
+                | Self::Overload
+                | Self::EncoderDropout
+                | Self::DeviceTimeout
+                | Self::DeviceFault
+                | Self::DeviceDisconnected
+                | Self::DeviceStale
+        )
     }
 }
 
@@ -90,7 +123,8 @@ pub struct InjectedFault {
 
 impl InjectedFault {
     /// Parses `rod-stall:I@T`, `overload:I@T`, `encoder-dropout:I@T`, `pressure-dropout@T`,
-    /// `vision-lost@T`, `obstacle@T` or `estop@T` (rod I of 1–4, T seconds).
+    /// `vision-lost@T`, `obstacle@T`, `estop@T`, or a rod drive's I/O failing: `device-timeout:I@T`,
+    /// `device-fault:I@T`, `device-disconnected:I@T`, `device-stale:I@T` (rod I of 1–4, T seconds).
     pub fn parse(spec: &str) -> Result<Self, String> {
         let kinds: Vec<&str> = FaultKind::ALL.iter().map(|k| k.spec_name()).collect();
         let (head, time) = spec.rsplit_once('@').ok_or_else(|| {
@@ -300,6 +334,7 @@ pub struct SimWorld {
     stalled: [bool; LEGS],
     overloaded: [bool; LEGS],
     encoder_lost: [bool; LEGS],
+    device_error: [Option<DeviceError>; LEGS],
     pressure_lost: bool,
     vision_lost: bool,
     obstacle: bool,
@@ -371,6 +406,7 @@ impl SimWorld {
             stalled: [false; LEGS],
             overloaded: [false; LEGS],
             encoder_lost: [false; LEGS],
+            device_error: [None; LEGS],
             pressure_lost: false,
             vision_lost: false,
             obstacle: false,
@@ -462,6 +498,27 @@ impl SimWorld {
                 (FaultKind::VisionLost, _) => self.vision_lost = true,
                 (FaultKind::Obstacle, _) => self.obstacle = true,
                 (FaultKind::EmergencyStop, _) => self.estop_pressed = true,
+                (FaultKind::DeviceTimeout, Some(i)) => {
+                    self.device_error[i] = Some(DeviceError::Timeout {
+                        drive: i as u8 + 1,
+                        timeout_ms: SIM_DEVICE_TIMEOUT_MS,
+                    })
+                }
+                (FaultKind::DeviceFault, Some(i)) => {
+                    self.device_error[i] = Some(DeviceError::Fault {
+                        drive: i as u8 + 1,
+                        code: SIM_DRIVE_FAULT_CODE,
+                    })
+                }
+                (FaultKind::DeviceDisconnected, Some(i)) => {
+                    self.device_error[i] = Some(DeviceError::Disconnected { drive: i as u8 + 1 })
+                }
+                (FaultKind::DeviceStale, Some(i)) => {
+                    self.device_error[i] = Some(DeviceError::Stale {
+                        drive: i as u8 + 1,
+                        age_ms: SIM_STALE_AGE_MS,
+                    })
+                }
                 _ => {}
             }
         }
@@ -624,6 +681,7 @@ impl SimHandle {
         w.stalled = [false; LEGS];
         w.overloaded = [false; LEGS];
         w.encoder_lost = [false; LEGS];
+        w.device_error = [None; LEGS];
         w.pressure_lost = false;
         w.vision_lost = false;
         w.obstacle = false;
@@ -714,12 +772,15 @@ sim_device!(SimTactile, "tactile");
 sim_device!(SimSafety, "safety");
 
 impl SpreaderRods for SimRods {
-    fn read(&mut self, t_s: f64) -> [RodReading; LEGS] {
+    fn read(&mut self, t_s: f64) -> Result<[RodReading; LEGS], DeviceError> {
         let Some(mut w) = self.active_world(t_s) else {
-            return [RodReading::default(); LEGS];
+            return Ok([RodReading::default(); LEGS]);
         };
+        if let Some(e) = w.device_error.iter().flatten().next() {
+            return Err(*e);
+        }
         let sm = w.robot.simulation.clone();
-        std::array::from_fn(|i| {
+        Ok(std::array::from_fn(|i| {
             let length = w.rods[i].pos + sm.rod_position_noise_mm / 1000.0 * w.rng.normal();
             let extra = if w.overloaded[i] {
                 sm.overload_extra_n
@@ -731,14 +792,19 @@ impl SpreaderRods for SimRods {
                 length_m: (!w.encoder_lost[i]).then_some(length),
                 force_n: force,
             }
-        })
+        }))
     }
-    fn write(&mut self, t_s: f64, command: &[RodCommand; LEGS]) {
+    fn write(&mut self, t_s: f64, command: &[RodCommand; LEGS]) -> Result<(), DeviceError> {
         if let Some(mut w) = self.active_world(t_s) {
+            if let Some(e) = w.device_error.iter().flatten().next() {
+                // A drive that cannot be reached takes no command: it goes on with its last one.
+                return Err(*e);
+            }
             for (rod, c) in w.rods.iter_mut().zip(command) {
                 rod.command(c.length_m, c.speed_m_s);
             }
         }
+        Ok(())
     }
 }
 
@@ -752,16 +818,17 @@ fn read_axis(w: &mut SimWorld, axis: usize) -> AxisReading {
 macro_rules! sim_axis {
     ($ty:ident, $axis:expr) => {
         impl PositionedAxis for $ty {
-            fn read(&mut self, t_s: f64) -> AxisReading {
-                match self.active_world(t_s) {
+            fn read(&mut self, t_s: f64) -> Result<AxisReading, DeviceError> {
+                Ok(match self.active_world(t_s) {
                     Some(mut w) => read_axis(&mut w, $axis),
                     None => AxisReading::default(),
-                }
+                })
             }
-            fn write(&mut self, t_s: f64, command: &AxisCommand) {
+            fn write(&mut self, t_s: f64, command: &AxisCommand) -> Result<(), DeviceError> {
                 if let Some(mut w) = self.active_world(t_s) {
                     w.axes[$axis].command(command.position, command.velocity);
                 }
+                Ok(())
             }
         }
     };
@@ -772,13 +839,13 @@ sim_axis!(SimLift, LIFT);
 sim_axis!(SimSlewing, SLEW);
 
 impl Chassis for SimChassis {
-    fn read(&mut self, t_s: f64) -> ChassisReading {
+    fn read(&mut self, t_s: f64) -> Result<ChassisReading, DeviceError> {
         let Some(mut w) = self.active_world(t_s) else {
-            return ChassisReading::default();
+            return Ok(ChassisReading::default());
         };
         let position = read_axis(&mut w, CHASSIS).position;
         let sm = &w.robot.simulation;
-        ChassisReading {
+        Ok(ChassisReading {
             position_m: position,
             speed_m_s: w.axes[CHASSIS].vel,
             obstacle_distance_m: if w.obstacle {
@@ -786,9 +853,9 @@ impl Chassis for SimChassis {
             } else {
                 sm.clear_distance_m
             },
-        }
+        })
     }
-    fn write(&mut self, t_s: f64, command: &ChassisCommand) {
+    fn write(&mut self, t_s: f64, command: &ChassisCommand) -> Result<(), DeviceError> {
         if let Some(mut w) = self.active_world(t_s) {
             let c = &mut w.axes[CHASSIS];
             match *command {
@@ -803,16 +870,17 @@ impl Chassis for SimChassis {
                 }
             }
         }
+        Ok(())
     }
 }
 
 impl Vision for SimVision {
-    fn read(&mut self, t_s: f64) -> VisionReading {
+    fn read(&mut self, t_s: f64) -> Result<VisionReading, DeviceError> {
         let Some(w) = self.active_world(t_s) else {
-            return VisionReading::default();
+            return Ok(VisionReading::default());
         };
         if w.vision_lost {
-            return VisionReading::default();
+            return Ok(VisionReading::default());
         }
         let here = w.sling_position_m();
         let nearest = w.scenario.as_ref().and_then(|s| {
@@ -822,31 +890,37 @@ impl Vision for SimVision {
                     .total_cmp(&(b.position_m - here).abs())
             })
         });
-        VisionReading {
+        Ok(VisionReading {
             tracking: true,
             target_distance_m: nearest.map(|s| s.position_m - here),
             surface_height_m: nearest.map(|s| s.seat_height_m),
-        }
+        })
     }
-    fn write(&mut self, _t_s: f64, _target: VisionTarget) {}
+    fn write(&mut self, _t_s: f64, _target: VisionTarget) -> Result<(), DeviceError> {
+        Ok(())
+    }
 }
 
 impl TactileArray for SimTactile {
-    fn read(&mut self, t_s: f64, map: &mut PressureMap) -> Option<u64> {
-        let mut w = self.active_world(t_s)?;
+    fn read(&mut self, t_s: f64, map: &mut PressureMap) -> Result<Option<u64>, DeviceError> {
+        let Some(mut w) = self.active_world(t_s) else {
+            return Ok(None);
+        };
         if !w.frame_fresh {
-            return None;
+            return Ok(None);
         }
         w.frame_fresh = false;
         *map = w.frame;
-        Some(w.frame_seq)
+        Ok(Some(w.frame_seq))
     }
-    fn write(&mut self, _t_s: f64, _tare: bool) {}
+    fn write(&mut self, _t_s: f64, _tare: bool) -> Result<(), DeviceError> {
+        Ok(())
+    }
 }
 
 impl SafetyIo for SimSafety {
-    fn read(&mut self, t_s: f64) -> SafetyReading {
-        match self.active_world(t_s) {
+    fn read(&mut self, t_s: f64) -> Result<SafetyReading, DeviceError> {
+        Ok(match self.active_world(t_s) {
             Some(w) => SafetyReading {
                 estop_pressed: w.estop_pressed,
                 brakes_engaged: w.brakes,
@@ -855,12 +929,13 @@ impl SafetyIo for SimSafety {
                 estop_pressed: true,
                 brakes_engaged: true,
             },
-        }
+        })
     }
-    fn write(&mut self, t_s: f64, brakes: bool) {
+    fn write(&mut self, t_s: f64, brakes: bool) -> Result<(), DeviceError> {
         if let Some(mut w) = self.active_world(t_s) {
             w.brakes = brakes;
         }
+        Ok(())
     }
 }
 
@@ -906,6 +981,7 @@ pub fn simulated_backend(
             world: h(),
             state: unconfigured,
         }),
+        health: Default::default(),
     };
     (hardware, handle)
 }
@@ -965,11 +1041,17 @@ mod tests {
     fn devices_follow_the_lifecycle_and_read_nothing_until_active() {
         let (mut hw, _) = backend();
         assert!(hw.rods.activate().is_err());
-        let before = hw.rods.read(0.001);
+        let before = hw.rods.read(0.001).unwrap();
         assert!(before.iter().all(|r| r.length_m.is_none()));
         hw.bring_up().unwrap();
         assert!(hw.rods.configure().is_err());
-        assert!(hw.rods.read(0.002).iter().all(|r| r.length_m.is_some()));
+        assert!(
+            hw.rods
+                .read(0.002)
+                .unwrap()
+                .iter()
+                .all(|r| r.length_m.is_some())
+        );
         hw.shut_down().unwrap();
         assert_eq!(hw.rods.state(), LifecycleState::Inactive);
     }

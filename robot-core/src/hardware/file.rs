@@ -1,0 +1,748 @@
+//! The hardware file (`config/hardware.toml`, beside `robot.toml`): for each device, whether it is
+//! simulated or a CiA 402 drive on a Modbus bus, with the bus's transport and timing, each drive's
+//! unit id, its scaling, and the register map the drives' objects sit at. Parsed and validated here
+//! (text in, types out, no I/O); the server opens the buses. A bad file is refused naming the key.
+//!
+//! Without a hardware file every device is simulated ([`HardwareFile::all_simulated`]).
+
+use crate::config::ConfigError;
+use crate::mechanism::LEGS;
+use serde::Deserialize;
+use std::collections::BTreeMap;
+
+/// Bounds on the file's values (ours): they catch typos, not design limits.
+mod bounds {
+    /// Shortest bus cycle, ms (a Modbus TCP round trip on loopback is tens of µs; below 1 ms the
+    /// cycle is the I/O thread's scheduling, not the bus).
+    pub const CYCLE_MIN_MS: f64 = 1.0;
+    /// Longest bus cycle, ms (the loop holds on a sample older than a few cycles: at 1 s a fault
+    /// would take seconds to see).
+    pub const CYCLE_MAX_MS: f64 = 1000.0;
+    /// Shortest request timeout, ms.
+    pub const TIMEOUT_MIN_MS: f64 = 1.0;
+    /// Largest unit id a Modbus device can have (247; 0 is broadcast).
+    pub const UNIT_MAX: u8 = 247;
+    /// Most drives on one bus (Modbus RTU's 247 addresses; RS-485 loads limit it sooner).
+    pub const DRIVES_MAX: usize = 32;
+    /// Largest scaling, counts per m or rad.
+    pub const COUNTS_PER_UNIT_MAX: f64 = 1.0e9;
+    /// RTU baud rates accepted.
+    pub const BAUDS: [u32; 8] = [9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600];
+}
+
+/// How a bus is carried.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Transport {
+    /// Modbus TCP to a host:port (a drive with Ethernet, or an RS-485 gateway).
+    Tcp {
+        /// `host:port`.
+        address: String,
+    },
+    /// Modbus RTU on a serial port (RS-485), 8 data bits, no parity, 1 stop bit.
+    Rtu {
+        /// The serial device, e.g. `/dev/ttyUSB0`.
+        port: String,
+        /// Baud rate.
+        baud: u32,
+    },
+}
+
+/// One bus.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BusSpec {
+    /// Its name (the key under `[bus]`).
+    pub name: String,
+    /// How it is carried.
+    pub transport: Transport,
+    /// The I/O thread's cycle: every drive on the bus read and written once, ms.
+    pub cycle_ms: f64,
+    /// How long one request may take before the drive counts as not answering, ms.
+    pub timeout_ms: f64,
+    /// A sample older than this many cycles is stale.
+    pub stale_after_cycles: u32,
+    /// The drives' own communication watchdog, ms: a drive that hears nothing for this long
+    /// quick-stops and faults by itself (0 = not set; the drive's own default stands).
+    pub watchdog_ms: u32,
+}
+
+impl BusSpec {
+    /// The stale budget, ms.
+    pub fn stale_after_ms(&self) -> f64 {
+        self.cycle_ms * f64::from(self.stale_after_cycles)
+    }
+}
+
+/// The registers one drive's objects sit at (holding registers, 0-based addresses). A 32-bit object
+/// takes two registers, high word first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RegisterMap {
+    /// Controlword 0x6040 (16 bits).
+    pub controlword: u16,
+    /// Statusword 0x6041 (16 bits).
+    pub statusword: u16,
+    /// Modes of operation 0x6060 (16 bits).
+    pub modes_of_operation: u16,
+    /// Position actual value 0x6064 (32 bits).
+    pub position_actual: u16,
+    /// Target position 0x607A (32 bits).
+    pub target_position: u16,
+    /// Profile velocity 0x6081 (32 bits).
+    pub profile_velocity: u16,
+    /// Profile acceleration 0x6083 (32 bits).
+    pub profile_acceleration: u16,
+    /// Profile deceleration 0x6084 (32 bits).
+    pub profile_deceleration: u16,
+    /// Quick stop deceleration 0x6085 (32 bits).
+    pub quick_stop_deceleration: u16,
+    /// Current actual value 0x6078 (16 bits, per mille of rated current).
+    pub current_actual: u16,
+    /// Error code 0x603F (16 bits).
+    pub error_code: u16,
+    /// Communication watchdog, ms (16 bits; manufacturer-specific, 0x2010 in our layout).
+    pub watchdog_ms: u16,
+}
+
+impl RegisterMap {
+    /// The default layout (docs/HARDWARE.md): the objects the cycle reads first and contiguous
+    /// (statusword 0, position 1–2, current 3, error code 4: one read of five registers), then what
+    /// it writes each cycle (controlword 10, target position 11–12: one write of three), then the
+    /// parameters written once at bring-up.
+    pub const DEFAULT: RegisterMap = RegisterMap {
+        statusword: 0,
+        position_actual: 1,
+        current_actual: 3,
+        error_code: 4,
+        controlword: 10,
+        target_position: 11,
+        modes_of_operation: 20,
+        profile_velocity: 21,
+        profile_acceleration: 23,
+        profile_deceleration: 25,
+        quick_stop_deceleration: 27,
+        watchdog_ms: 29,
+    };
+
+    /// Every object with its key, its first register and its width in registers.
+    pub fn objects(&self) -> [(&'static str, u16, u16); 12] {
+        [
+            ("controlword", self.controlword, 1),
+            ("statusword", self.statusword, 1),
+            ("modes_of_operation", self.modes_of_operation, 1),
+            ("position_actual", self.position_actual, 2),
+            ("target_position", self.target_position, 2),
+            ("profile_velocity", self.profile_velocity, 2),
+            ("profile_acceleration", self.profile_acceleration, 2),
+            ("profile_deceleration", self.profile_deceleration, 2),
+            ("quick_stop_deceleration", self.quick_stop_deceleration, 2),
+            ("current_actual", self.current_actual, 1),
+            ("error_code", self.error_code, 1),
+            ("watchdog_ms", self.watchdog_ms, 1),
+        ]
+    }
+
+    /// Refuses two objects sharing a register (a 32-bit object's second register included).
+    fn check(&self) -> Result<(), ConfigError> {
+        let objects = self.objects();
+        for (i, (a, at_a, n_a)) in objects.iter().enumerate() {
+            if u32::from(*at_a) + u32::from(*n_a) > 0x1_0000 {
+                return Err(ConfigError::Parse(format!(
+                    "registers.{a} = {at_a}: a {n_a}-register object does not fit below 65536"
+                )));
+            }
+            for (b, at_b, n_b) in &objects[i + 1..] {
+                let overlap = at_a < &(at_b + n_b) && at_b < &(at_a + n_a);
+                if overlap {
+                    return Err(ConfigError::Parse(format!(
+                        "registers.{b} = {at_b} overlaps registers.{a} = {at_a} ({a} takes {n_a} register{}, {b} {n_b})",
+                        if *n_a == 1 { "" } else { "s" }
+                    )));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A device that is on a bus: which bus, the drives' unit ids, the scaling.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BusDevice {
+    /// The bus's name.
+    pub bus: String,
+    /// The unit id of each drive (four for the rods, in rod order; one for an axis).
+    pub units: Vec<u8>,
+    /// Position scaling: encoder counts per m (or per rad for the slewing device).
+    pub counts_per_unit: f64,
+    /// Force scaling for the rods: N per per-mille of rated current (0x6078), or `None` when the
+    /// rods' load cells are not on the drives (their force then comes from the simulated sensors).
+    pub newtons_per_permille: Option<f64>,
+}
+
+/// Where a device is.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub enum DeviceBackend {
+    /// In the simulated world.
+    #[default]
+    Simulated,
+    /// CiA 402 drives on a Modbus bus.
+    Bus(BusDevice),
+}
+
+/// The parsed, validated hardware file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HardwareFile {
+    /// The buses, by name.
+    pub buses: Vec<BusSpec>,
+    /// The register map every drive uses.
+    pub registers: RegisterMap,
+    /// The rods.
+    pub rods: DeviceBackend,
+    /// The linear slide.
+    pub slide: DeviceBackend,
+    /// The lifting device.
+    pub lift: DeviceBackend,
+    /// The slewing device.
+    pub slewing: DeviceBackend,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawFile {
+    #[serde(default)]
+    bus: BTreeMap<String, RawBus>,
+    registers: Option<RawRegisters>,
+    rods: Option<RawDevice>,
+    slide: Option<RawDevice>,
+    lift: Option<RawDevice>,
+    slewing: Option<RawDevice>,
+    chassis: Option<RawSimOnly>,
+    vision: Option<RawSimOnly>,
+    tactile: Option<RawSimOnly>,
+    safety: Option<RawSimOnly>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawBus {
+    transport: String,
+    address: Option<String>,
+    port: Option<String>,
+    baud: Option<u32>,
+    cycle_ms: f64,
+    timeout_ms: f64,
+    stale_after_cycles: u32,
+    #[serde(default)]
+    watchdog_ms: u32,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawDevice {
+    backend: String,
+    bus: Option<String>,
+    units: Option<Vec<i64>>,
+    counts_per_unit: Option<f64>,
+    newtons_per_permille: Option<f64>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSimOnly {
+    backend: String,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawRegisters {
+    controlword: Option<u16>,
+    statusword: Option<u16>,
+    modes_of_operation: Option<u16>,
+    position_actual: Option<u16>,
+    target_position: Option<u16>,
+    profile_velocity: Option<u16>,
+    profile_acceleration: Option<u16>,
+    profile_deceleration: Option<u16>,
+    quick_stop_deceleration: Option<u16>,
+    current_actual: Option<u16>,
+    error_code: Option<u16>,
+    watchdog_ms: Option<u16>,
+}
+
+fn bad(msg: String) -> ConfigError {
+    ConfigError::Parse(msg)
+}
+
+fn range(key: String, value: f64, ok: bool, limit: &str) -> Result<(), ConfigError> {
+    if ok && value.is_finite() {
+        Ok(())
+    } else {
+        Err(ConfigError::OutOfRange {
+            key,
+            value,
+            limit: limit.into(),
+        })
+    }
+}
+
+impl HardwareFile {
+    /// Every device simulated: what `nursebot serve` runs without a hardware file.
+    pub fn all_simulated() -> Self {
+        Self {
+            buses: Vec::new(),
+            registers: RegisterMap::DEFAULT,
+            rods: DeviceBackend::Simulated,
+            slide: DeviceBackend::Simulated,
+            lift: DeviceBackend::Simulated,
+            slewing: DeviceBackend::Simulated,
+        }
+    }
+
+    /// The bus of this name.
+    pub fn bus(&self, name: &str) -> Option<&BusSpec> {
+        self.buses.iter().find(|b| b.name == name)
+    }
+
+    /// Whether any device is on a bus.
+    pub fn any_on_a_bus(&self) -> bool {
+        [&self.rods, &self.slide, &self.lift, &self.slewing]
+            .iter()
+            .any(|d| matches!(d, DeviceBackend::Bus(_)))
+    }
+
+    /// Parses and validates a hardware file.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let raw: RawFile = toml::from_str(text)
+            .map_err(|e| ConfigError::Parse(e.to_string().trim_end().to_string()))?;
+        let mut buses = Vec::new();
+        for (name, b) in &raw.bus {
+            buses.push(parse_bus(name, b)?);
+        }
+        let registers = match &raw.registers {
+            None => RegisterMap::DEFAULT,
+            Some(r) => {
+                let d = RegisterMap::DEFAULT;
+                RegisterMap {
+                    controlword: r.controlword.unwrap_or(d.controlword),
+                    statusword: r.statusword.unwrap_or(d.statusword),
+                    modes_of_operation: r.modes_of_operation.unwrap_or(d.modes_of_operation),
+                    position_actual: r.position_actual.unwrap_or(d.position_actual),
+                    target_position: r.target_position.unwrap_or(d.target_position),
+                    profile_velocity: r.profile_velocity.unwrap_or(d.profile_velocity),
+                    profile_acceleration: r.profile_acceleration.unwrap_or(d.profile_acceleration),
+                    profile_deceleration: r.profile_deceleration.unwrap_or(d.profile_deceleration),
+                    quick_stop_deceleration: r
+                        .quick_stop_deceleration
+                        .unwrap_or(d.quick_stop_deceleration),
+                    current_actual: r.current_actual.unwrap_or(d.current_actual),
+                    error_code: r.error_code.unwrap_or(d.error_code),
+                    watchdog_ms: r.watchdog_ms.unwrap_or(d.watchdog_ms),
+                }
+            }
+        };
+        registers.check()?;
+        for (key, d) in [
+            ("chassis", &raw.chassis),
+            ("vision", &raw.vision),
+            ("tactile", &raw.tactile),
+            ("safety", &raw.safety),
+        ] {
+            if let Some(d) = d
+                && d.backend != "simulated"
+            {
+                return Err(bad(format!(
+                    "{key}.backend = \"{}\": the {key} can only be \"simulated\" so far (only the rods, slide, lift and slewing have a bus driver)",
+                    d.backend
+                )));
+            }
+        }
+        let file = Self {
+            rods: parse_device("rods", raw.rods.as_ref(), LEGS, &buses)?,
+            slide: parse_device("slide", raw.slide.as_ref(), 1, &buses)?,
+            lift: parse_device("lift", raw.lift.as_ref(), 1, &buses)?,
+            slewing: parse_device("slewing", raw.slewing.as_ref(), 1, &buses)?,
+            buses,
+            registers,
+        };
+        // One unit id answers for one drive on a bus.
+        let mut seen: Vec<(&str, u8, &str)> = Vec::new();
+        for (key, d) in [
+            ("rods", &file.rods),
+            ("slide", &file.slide),
+            ("lift", &file.lift),
+            ("slewing", &file.slewing),
+        ] {
+            if let DeviceBackend::Bus(b) = d {
+                for u in &b.units {
+                    if let Some((_, _, other)) = seen
+                        .iter()
+                        .find(|(bus, unit, _)| *bus == b.bus && unit == u)
+                    {
+                        return Err(bad(format!(
+                            "{key}.units: unit {u} on bus `{}` is already {other}'s",
+                            b.bus
+                        )));
+                    }
+                    seen.push((&b.bus, *u, key));
+                }
+            }
+        }
+        for bus in &file.buses {
+            let n = seen.iter().filter(|(b, _, _)| *b == bus.name).count();
+            if n > bounds::DRIVES_MAX {
+                return Err(bad(format!(
+                    "bus.{}: {n} drives, at most {} on one bus",
+                    bus.name,
+                    bounds::DRIVES_MAX
+                )));
+            }
+        }
+        Ok(file)
+    }
+}
+
+fn parse_bus(name: &str, b: &RawBus) -> Result<BusSpec, ConfigError> {
+    let key = |k: &str| format!("bus.{name}.{k}");
+    let transport = match b.transport.as_str() {
+        "tcp" => {
+            if b.port.is_some() || b.baud.is_some() {
+                return Err(bad(format!(
+                    "{}: a tcp bus takes `address`, not `port` or `baud`",
+                    key("transport")
+                )));
+            }
+            let address = b.address.clone().ok_or_else(|| {
+                bad(format!(
+                    "{}: missing (host:port) for transport = \"tcp\"",
+                    key("address")
+                ))
+            })?;
+            if address
+                .rsplit_once(':')
+                .is_none_or(|(h, p)| h.is_empty() || p.parse::<u16>().is_err())
+            {
+                return Err(bad(format!(
+                    "{} = \"{address}\": expected host:port, e.g. 127.0.0.1:502",
+                    key("address")
+                )));
+            }
+            Transport::Tcp { address }
+        }
+        "rtu" => {
+            if b.address.is_some() {
+                return Err(bad(format!(
+                    "{}: an rtu bus takes `port` and `baud`, not `address`",
+                    key("transport")
+                )));
+            }
+            let port = b.port.clone().filter(|p| !p.is_empty()).ok_or_else(|| {
+                bad(format!(
+                    "{}: missing (the serial device) for transport = \"rtu\"",
+                    key("port")
+                ))
+            })?;
+            let baud = b
+                .baud
+                .ok_or_else(|| bad(format!("{}: missing for transport = \"rtu\"", key("baud"))))?;
+            if !bounds::BAUDS.contains(&baud) {
+                return Err(ConfigError::OutOfRange {
+                    key: key("baud"),
+                    value: f64::from(baud),
+                    limit: format!("one of {:?}", bounds::BAUDS),
+                });
+            }
+            Transport::Rtu { port, baud }
+        }
+        other => {
+            return Err(bad(format!(
+                "{} = \"{other}\": expected \"tcp\" or \"rtu\"",
+                key("transport")
+            )));
+        }
+    };
+    range(
+        key("cycle_ms"),
+        b.cycle_ms,
+        (bounds::CYCLE_MIN_MS..=bounds::CYCLE_MAX_MS).contains(&b.cycle_ms),
+        &format!("{} to {} ms", bounds::CYCLE_MIN_MS, bounds::CYCLE_MAX_MS),
+    )?;
+    range(
+        key("timeout_ms"),
+        b.timeout_ms,
+        b.timeout_ms >= bounds::TIMEOUT_MIN_MS && b.timeout_ms <= b.cycle_ms,
+        &format!(
+            "{} ms to the cycle ({} ms): a drive that has not answered within a cycle is late",
+            bounds::TIMEOUT_MIN_MS,
+            b.cycle_ms
+        ),
+    )?;
+    range(
+        key("stale_after_cycles"),
+        f64::from(b.stale_after_cycles),
+        (1..=10).contains(&b.stale_after_cycles),
+        "1 to 10 cycles",
+    )?;
+    range(
+        key("watchdog_ms"),
+        f64::from(b.watchdog_ms),
+        b.watchdog_ms == 0
+            || (f64::from(b.watchdog_ms) >= 2.0 * b.cycle_ms
+                && b.watchdog_ms <= u32::from(u16::MAX)),
+        "0 (not set), or two cycles to 65535 ms",
+    )?;
+    Ok(BusSpec {
+        name: name.to_string(),
+        transport,
+        cycle_ms: b.cycle_ms,
+        timeout_ms: b.timeout_ms,
+        stale_after_cycles: b.stale_after_cycles,
+        watchdog_ms: b.watchdog_ms,
+    })
+}
+
+fn parse_device(
+    key: &str,
+    raw: Option<&RawDevice>,
+    drives: usize,
+    buses: &[BusSpec],
+) -> Result<DeviceBackend, ConfigError> {
+    let Some(d) = raw else {
+        return Ok(DeviceBackend::Simulated);
+    };
+    match d.backend.as_str() {
+        "simulated" => {
+            for (k, present) in [
+                ("bus", d.bus.is_some()),
+                ("units", d.units.is_some()),
+                ("counts_per_unit", d.counts_per_unit.is_some()),
+                ("newtons_per_permille", d.newtons_per_permille.is_some()),
+            ] {
+                if present {
+                    return Err(bad(format!(
+                        "{key}.{k}: only for backend = \"bus\" ({key} is simulated)"
+                    )));
+                }
+            }
+            Ok(DeviceBackend::Simulated)
+        }
+        "bus" => {
+            let bus = d
+                .bus
+                .clone()
+                .ok_or_else(|| bad(format!("{key}.bus: missing for backend = \"bus\"")))?;
+            if !buses.iter().any(|b| b.name == bus) {
+                return Err(bad(format!(
+                    "{key}.bus = \"{bus}\": no [bus.{bus}] in the file"
+                )));
+            }
+            let units = d
+                .units
+                .clone()
+                .ok_or_else(|| bad(format!("{key}.units: missing for backend = \"bus\"")))?;
+            if units.len() != drives {
+                return Err(bad(format!(
+                    "{key}.units: {} given, the {key} {} {drives} drive{}",
+                    units.len(),
+                    if drives == 1 { "is" } else { "are" },
+                    if drives == 1 { "" } else { "s" }
+                )));
+            }
+            let mut ids = Vec::with_capacity(units.len());
+            for (i, u) in units.iter().enumerate() {
+                let ok = (1..=i64::from(bounds::UNIT_MAX)).contains(u);
+                range(
+                    format!("{key}.units[{i}]"),
+                    *u as f64,
+                    ok,
+                    &format!("1 to {}", bounds::UNIT_MAX),
+                )?;
+                let id = *u as u8;
+                if ids.contains(&id) {
+                    return Err(bad(format!("{key}.units[{i}] = {u}: given twice")));
+                }
+                ids.push(id);
+            }
+            let counts = d.counts_per_unit.ok_or_else(|| {
+                bad(format!(
+                    "{key}.counts_per_unit: missing for backend = \"bus\""
+                ))
+            })?;
+            range(
+                format!("{key}.counts_per_unit"),
+                counts,
+                counts > 0.0 && counts <= bounds::COUNTS_PER_UNIT_MAX,
+                &format!("above 0, at most {:e} counts", bounds::COUNTS_PER_UNIT_MAX),
+            )?;
+            if let Some(n) = d.newtons_per_permille {
+                if drives != LEGS {
+                    return Err(bad(format!(
+                        "{key}.newtons_per_permille: only the rods measure force"
+                    )));
+                }
+                range(
+                    format!("{key}.newtons_per_permille"),
+                    n,
+                    n > 0.0,
+                    "above 0 N per per-mille",
+                )?;
+            }
+            Ok(DeviceBackend::Bus(BusDevice {
+                bus,
+                units: ids,
+                counts_per_unit: counts,
+                newtons_per_permille: d.newtons_per_permille,
+            }))
+        }
+        other => Err(bad(format!(
+            "{key}.backend = \"{other}\": expected \"simulated\" or \"bus\""
+        ))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TCP: &str = r#"
+[bus.main]
+transport = "tcp"
+address = "127.0.0.1:1502"
+cycle_ms = 10
+timeout_ms = 8
+stale_after_cycles = 3
+watchdog_ms = 100
+
+[rods]
+backend = "bus"
+bus = "main"
+units = [1, 2, 3, 4]
+counts_per_unit = 100000
+"#;
+
+    fn refused(text: &str) -> String {
+        HardwareFile::from_toml(text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn the_shipped_example_parses_and_the_rest_stays_simulated() {
+        let f = HardwareFile::from_toml(TCP).unwrap();
+        assert_eq!(f.registers, RegisterMap::DEFAULT);
+        let DeviceBackend::Bus(rods) = &f.rods else {
+            panic!("rods on the bus")
+        };
+        assert_eq!(rods.units, [1, 2, 3, 4]);
+        assert_eq!(f.slide, DeviceBackend::Simulated);
+        assert!(f.any_on_a_bus());
+        assert_eq!(f.bus("main").unwrap().stale_after_ms(), 30.0);
+        let shipped = include_str!("../../../config/hardware.example.toml");
+        let f = HardwareFile::from_toml(shipped).unwrap();
+        assert!(f.any_on_a_bus());
+        assert!(!HardwareFile::all_simulated().any_on_a_bus());
+    }
+
+    #[test]
+    fn an_rtu_bus_needs_its_port_and_a_standard_baud() {
+        let rtu = TCP.replace(
+            "transport = \"tcp\"\naddress = \"127.0.0.1:1502\"",
+            "transport = \"rtu\"\nport = \"/dev/ttyUSB0\"\nbaud = 19200",
+        );
+        let f = HardwareFile::from_toml(&rtu).unwrap();
+        assert_eq!(
+            f.buses[0].transport,
+            Transport::Rtu {
+                port: "/dev/ttyUSB0".into(),
+                baud: 19200
+            }
+        );
+        assert!(refused(&rtu.replace("19200", "12345")).contains("bus.main.baud"));
+        assert!(refused(&rtu.replace("port = \"/dev/ttyUSB0\"\n", "")).contains("bus.main.port"));
+    }
+
+    #[test]
+    fn bad_files_are_refused_naming_the_key() {
+        let cases = [
+            (
+                TCP.replace("transport = \"tcp\"", "transport = \"can\""),
+                "bus.main.transport",
+            ),
+            (
+                TCP.replace("127.0.0.1:1502", "localhost"),
+                "bus.main.address",
+            ),
+            (
+                TCP.replace("cycle_ms = 10", "cycle_ms = 0"),
+                "bus.main.cycle_ms",
+            ),
+            (
+                TCP.replace("timeout_ms = 8", "timeout_ms = 50"),
+                "bus.main.timeout_ms",
+            ),
+            (
+                TCP.replace("stale_after_cycles = 3", "stale_after_cycles = 0"),
+                "bus.main.stale_after_cycles",
+            ),
+            (
+                TCP.replace("watchdog_ms = 100", "watchdog_ms = 5"),
+                "bus.main.watchdog_ms",
+            ),
+            (TCP.replace("bus = \"main\"", "bus = \"other\""), "rods.bus"),
+            (TCP.replace("[1, 2, 3, 4]", "[1, 2, 3]"), "rods.units"),
+            (
+                TCP.replace("[1, 2, 3, 4]", "[1, 2, 3, 300]"),
+                "rods.units[3]",
+            ),
+            (TCP.replace("[1, 2, 3, 4]", "[1, 2, 2, 4]"), "rods.units[2]"),
+            (
+                TCP.replace("counts_per_unit = 100000", "counts_per_unit = -1"),
+                "rods.counts_per_unit",
+            ),
+            (
+                TCP.replace("backend = \"bus\"", "backend = \"ethercat\""),
+                "rods.backend",
+            ),
+            (
+                TCP.replace("counts_per_unit", "count_per_unit"),
+                "count_per_unit",
+            ),
+            (
+                format!("{TCP}\n[chassis]\nbackend = \"bus\"\n"),
+                "chassis.backend",
+            ),
+            (
+                format!(
+                    "{TCP}\n[lift]\nbackend = \"bus\"\nbus = \"main\"\nunits = [4]\ncounts_per_unit = 1000\n"
+                ),
+                "lift.units",
+            ),
+            (
+                format!("{TCP}\n[slide]\nbackend = \"simulated\"\nunits = [5]\n"),
+                "slide.units",
+            ),
+            (
+                format!("{TCP}\n[registers]\nprofile_acceleration = 22\n"),
+                "registers.profile_acceleration",
+            ),
+        ];
+        for (text, key) in cases {
+            let e = refused(&text);
+            assert!(e.contains(key), "expected `{key}` in: {e}");
+        }
+    }
+
+    #[test]
+    fn the_default_layout_has_no_overlaps_and_a_moved_object_is_checked() {
+        assert!(RegisterMap::DEFAULT.check().is_ok());
+        // 0x6083 and 0x6084 at consecutive registers would share one: refused.
+        let mut m = RegisterMap::DEFAULT;
+        m.profile_deceleration = m.profile_acceleration + 1;
+        let e = m.check().unwrap_err().to_string();
+        assert!(
+            e.contains("profile_deceleration") && e.contains("overlaps"),
+            "{e}"
+        );
+        // The read block is contiguous: one request reads it.
+        let d = RegisterMap::DEFAULT;
+        assert_eq!(d.position_actual, d.statusword + 1);
+        assert_eq!(d.current_actual, d.position_actual + 2);
+        assert_eq!(d.error_code, d.current_actual + 1);
+        assert_eq!(d.target_position, d.controlword + 1);
+    }
+}
