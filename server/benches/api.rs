@@ -312,6 +312,7 @@ async fn main() -> anyhow::Result<()> {
             mechanism: MechanismParams::shipped(),
             robot,
             seed: 1,
+            hardware: robot_core::hardware::file::HardwareFile::all_simulated(),
         },
         http: "127.0.0.1:0".parse()?,
         grpc: "127.0.0.1:0".parse()?,

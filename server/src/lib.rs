@@ -9,6 +9,7 @@ pub mod cli;
 pub mod db;
 #[cfg(test)]
 mod docs_tables;
+pub mod fieldbus;
 #[doc(hidden)]
 pub mod fuzzing;
 pub mod grpc;

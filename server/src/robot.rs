@@ -172,6 +172,8 @@ pub struct RobotConfig {
     pub robot: RobotParams,
     /// Noise seed of the simulated backend.
     pub seed: u64,
+    /// Which devices are on a fieldbus (all simulated without a hardware file).
+    pub hardware: robot_core::hardware::file::HardwareFile,
 }
 
 /// Shared by the loop's helper threads.
@@ -183,6 +185,8 @@ struct Inner {
     snapshot: Arc<SnapshotCell>,
     counters: Arc<LoopCounters>,
     commands: std::sync::mpsc::SyncSender<CommandEnvelope>,
+    /// Some devices are on a fieldbus (robot time must stay wall time).
+    on_bus: bool,
     sim: Option<SimHandle>,
     speed: Arc<SpeedSetting>,
     lease: Mutex<Option<LeaseState>>,
@@ -238,7 +242,11 @@ impl Robot {
         let mechanism = Mechanism::new(config.mechanism.clone());
         let rate = robot.control.rate_hz;
         let start = planner.parked();
-        let (hardware, sim) = robot_core::hardware::build(&config.mechanism, &robot, config.seed);
+        let (mut hardware, sim) =
+            robot_core::hardware::build(&config.mechanism, &robot, config.seed);
+        let mut fieldbus =
+            crate::fieldbus::attach(&mut hardware, &config.hardware, &config.mechanism, &robot)?;
+        let on_bus = fieldbus.is_some();
         let engine = Engine::new(
             config.mechanism.clone(),
             robot.clone(),
@@ -269,6 +277,7 @@ impl Robot {
             counters: handle.counters.clone(),
             commands: handle.commands.clone(),
             sim,
+            on_bus,
             speed: speed.clone(),
             lease: Mutex::new(None),
             transfer: Mutex::new(None),
@@ -302,6 +311,10 @@ impl Robot {
                     // Brakes on, devices down: the loop is the last to touch the hardware.
                     if let Err(e) = runner.shut_down() {
                         tracing::error!(error = %e, "hardware shutdown");
+                    }
+                    // Then the buses, whose last cycle quick-stops every drive.
+                    if let Some(f) = fieldbus.as_mut() {
+                        f.stop();
                     }
                 })?,
         );
@@ -814,6 +827,15 @@ impl Robot {
     /// Sets the simulated time factor (0 = as fast as possible).
     pub async fn set_speed(&self, user: &User, factor: f64) -> Result<f64, RobotError> {
         self.sim()?;
+        if self.inner.on_bus && factor != 1.0 {
+            // Drives on a bus move in wall time: robot time must be wall time too.
+            return Err(RobotError::Invalid {
+                field: "factor".into(),
+                message: format!(
+                    "{factor}: devices are on a fieldbus, which runs in real time; only 1 is accepted"
+                ),
+            });
+        }
         if !(factor == 0.0 || (0.1..=1000.0).contains(&factor)) {
             return Err(RobotError::Invalid {
                 field: "factor".into(),

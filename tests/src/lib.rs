@@ -4,6 +4,7 @@
 //! `webdriver` drives headless Chromium for the web app's browser tests.
 
 pub mod crash;
+pub mod drive_sim;
 pub mod webdriver;
 
 use std::io::{BufRead, BufReader, Write};
@@ -177,7 +178,21 @@ impl TestServer {
         Self::start_with(dir, db, None)
     }
 
+    /// Starts a server with a hardware file (`--hardware`), on a directory and database.
+    pub fn start_with_hardware(dir: &Path, db: &Path, hardware: &Path) -> Self {
+        Self::start_full(dir, db, None, Some(hardware))
+    }
+
     fn start_with(dir: &Path, db: &Path, log_filter: Option<&str>) -> Self {
+        Self::start_full(dir, db, log_filter, None)
+    }
+
+    fn start_full(
+        dir: &Path,
+        db: &Path,
+        log_filter: Option<&str>,
+        hardware: Option<&Path>,
+    ) -> Self {
         let robot_file = test_robot_file(dir);
         let stderr_path = dir.join(format!(
             "stderr-{}.log",
@@ -203,6 +218,12 @@ impl TestServer {
             .arg(db)
             .arg("--config")
             .arg(&robot_file)
+            .args(
+                hardware
+                    .map(|h| [std::ffi::OsStr::new("--hardware"), h.as_os_str()])
+                    .into_iter()
+                    .flatten(),
+            )
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(stderr)

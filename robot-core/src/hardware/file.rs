@@ -98,7 +98,7 @@ pub struct RegisterMap {
     pub current_actual: u16,
     /// Error code 0x603F (16 bits).
     pub error_code: u16,
-    /// Communication watchdog, ms (16 bits; manufacturer-specific, 0x2010 in our layout).
+    /// Communication watchdog, ms (16 bits; manufacturer-specific: drives differ).
     pub watchdog_ms: u16,
 }
 

@@ -127,6 +127,10 @@ struct ServeArgs {
     /// Noise seed of the simulated robot.
     #[arg(long, value_name = "N", default_value_t = 1)]
     seed: u64,
+    /// Hardware file (config/hardware.example.toml): which devices are drives on a fieldbus;
+    /// every device is simulated without it.
+    #[arg(long, value_name = "FILE")]
+    hardware: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -263,6 +267,11 @@ async fn serve(
     args: ServeArgs,
 ) -> anyhow::Result<ExitCode> {
     use std::io::Write;
+    let hardware = match &args.hardware {
+        None => robot_core::hardware::file::HardwareFile::all_simulated(),
+        Some(path) => robot_core::hardware::file::HardwareFile::from_toml(&read(path, "hardware")?)
+            .with_context(|| format!("hardware file {}", path.display()))?,
+    };
     let _ = tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -276,6 +285,7 @@ async fn serve(
             mechanism,
             robot,
             seed: args.seed,
+            hardware,
         },
         http: args.http,
         grpc: args.grpc,

@@ -1,0 +1,299 @@
+//! The robot's devices on a fieldbus: CiA 402 drives over Modbus TCP or RTU, chosen per device by
+//! the hardware file (`robot_core::hardware::file`). [`attach`] replaces the simulated devices the
+//! file puts on a bus with bus devices ([`device`]) and starts one I/O thread per bus ([`bus`]).
+//!
+//! The bus never runs inside the control tick: each bus's thread reads and writes every drive once
+//! a cycle and leaves the newest sample, with its time, in an [`Exchange`]; the loop's devices take
+//! the newest sample without waiting (a `try_lock` over a few words: if the bus thread holds it, the
+//! loop uses the copy it already has, which only ages) and leave their set-points there. Nothing on
+//! the loop's side allocates.
+//!
+//! A bus device keeps the simulated device it replaces and writes every command to it too, so the
+//! simulated rest of the world (the person, the surfaces, the pressure array, the rods' load cells)
+//! moves with the drives on the bus; its readings are the drives', except the rods' force, which is
+//! the simulated load cells' unless `newtons_per_permille` maps it to the drives' current.
+
+pub mod bus;
+pub mod device;
+
+use robot_core::config::{MechanismParams, RobotParams};
+use robot_core::hardware::file::{BusDevice, BusSpec, DeviceBackend, HardwareFile, RegisterMap};
+use robot_core::hardware::{DeviceError, Hardware, cia402};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// How long bring-up waits for a bus's first whole cycle before the robot starts anyway (its
+/// devices then report what they see, and the fault monitor holds the robot), ms (ours).
+const FIRST_CYCLE_WAIT_MS: u64 = 2000;
+
+/// What one drive answered in the last cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Link {
+    /// Not yet polled.
+    #[default]
+    NotYet,
+    /// Answered.
+    Ok,
+    /// No (valid) answer within the timeout; a corrupt frame is no answer.
+    Timeout,
+    /// Answered with a Modbus exception (its code).
+    Exception(u8),
+    /// The connection or port is down.
+    Disconnected,
+}
+
+/// One drive's newest sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct DriveSample {
+    /// How the last request went.
+    pub link: Link,
+    /// Statusword (0x6041).
+    pub statusword: u16,
+    /// Position actual value (0x6064), counts.
+    pub position: i32,
+    /// Current actual value (0x6078), per mille of rated current.
+    pub current: i16,
+    /// Error code (0x603F).
+    pub error_code: u16,
+}
+
+impl DriveSample {
+    /// The sample as a device error, if it is one (`drive` is the drive's number in its device).
+    pub fn error(&self, drive: u8, timeout_ms: u32) -> Option<DeviceError> {
+        match self.link {
+            Link::Ok => match cia402::State::from_statusword(self.statusword) {
+                cia402::State::Fault | cia402::State::FaultReactionActive => {
+                    Some(DeviceError::Fault {
+                        drive,
+                        code: self.error_code,
+                    })
+                }
+                _ => None,
+            },
+            Link::Timeout => Some(DeviceError::Timeout { drive, timeout_ms }),
+            // A Modbus exception is the drive answering that it could not: a device fault, its
+            // code the exception's (codes below 0x100 are Modbus exceptions, docs/HARDWARE.md).
+            Link::Exception(code) => Some(DeviceError::Fault {
+                drive,
+                code: u16::from(code),
+            }),
+            Link::Disconnected | Link::NotYet => Some(DeviceError::Disconnected { drive }),
+        }
+    }
+}
+
+/// What the loop and a bus's thread share.
+#[derive(Debug, Default)]
+pub struct Exchange {
+    /// Each drive's newest sample, in bus order.
+    pub samples: Vec<DriveSample>,
+    /// When the cycle that took them ended, ns since the bus's epoch (0 = never).
+    pub taken_ns: u64,
+    /// Cycles completed.
+    pub cycles: u64,
+    /// Each drive's target position from the loop, counts (`None` until the loop gives one).
+    pub targets: Vec<Option<i32>>,
+}
+
+/// One bus as both sides see it.
+#[derive(Debug)]
+pub struct Shared {
+    /// The bus's settings.
+    pub spec: BusSpec,
+    /// The samples and set-points.
+    pub exchange: Mutex<Exchange>,
+    /// The robot's brakes are on: every drive is held by a quick stop.
+    pub brakes: AtomicBool,
+    /// A device on the bus failed and has not been reset: every drive quick-stops at once, before
+    /// the controller's hold arrives.
+    pub failed: AtomicBool,
+    /// Bumped by each reset: the bus thread asks each faulted drive for a fault reset.
+    pub resets: AtomicU64,
+    /// The time base of `taken_ns`.
+    pub epoch: Instant,
+    /// Set at shutdown.
+    pub stop: AtomicBool,
+}
+
+impl Shared {
+    fn new(spec: BusSpec, drives: usize) -> Self {
+        Self {
+            spec,
+            exchange: Mutex::new(Exchange {
+                samples: vec![DriveSample::default(); drives],
+                taken_ns: 0,
+                cycles: 0,
+                targets: vec![None; drives],
+            }),
+            // Held until the controller releases the brakes.
+            brakes: AtomicBool::new(true),
+            failed: AtomicBool::new(false),
+            resets: AtomicU64::new(0),
+            epoch: Instant::now(),
+            stop: AtomicBool::new(false),
+        }
+    }
+
+    /// Nanoseconds since the epoch.
+    pub fn now_ns(&self) -> u64 {
+        self.epoch.elapsed().as_nanos() as u64
+    }
+
+    /// What every drive on the bus should be doing now.
+    pub fn goal(&self) -> cia402::Goal {
+        if self.brakes.load(Ordering::Relaxed) || self.failed.load(Ordering::Relaxed) {
+            cia402::Goal::QuickStop
+        } else {
+            cia402::Goal::Operate
+        }
+    }
+}
+
+/// One drive as the bus thread drives it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriveSpec {
+    /// Its unit id.
+    pub unit: u8,
+    /// Counts per m (or rad).
+    pub counts_per_unit: f64,
+    /// Profile velocity: the axis's rated speed, m/s (or rad/s).
+    pub speed_max: f64,
+    /// Profile acceleration and deceleration, and quick-stop deceleration: the axis's rated
+    /// acceleration, m/s² (or rad/s²), the one the planner's stop distances assume.
+    pub accel_max: f64,
+}
+
+/// The buses started for a robot: dropped (or [`Fieldbus::stop`]) at shutdown.
+pub struct Fieldbus {
+    buses: Vec<Arc<Shared>>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl Fieldbus {
+    /// Stops every bus thread (each quick-stops its drives on the way out) and waits for them.
+    pub fn stop(&mut self) {
+        for b in &self.buses {
+            b.stop.store(true, Ordering::Relaxed);
+        }
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for Fieldbus {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+/// Puts the devices the hardware file names on their buses, starting each bus's thread; `None`
+/// when every device is simulated. The robot must run at real time (robot time is the buses').
+pub fn attach(
+    hardware: &mut Hardware,
+    file: &HardwareFile,
+    mechanism: &MechanismParams,
+    robot: &RobotParams,
+) -> anyhow::Result<Option<Fieldbus>> {
+    if !file.any_on_a_bus() {
+        return Ok(None);
+    }
+    let rods = (
+        mechanism.limits.rod_speed_max_m_s,
+        robot.rods.accel_max_m_s2,
+    );
+    let slide = (
+        robot.slide.speed_max_mm_s / 1000.0,
+        robot.axes.slide_accel_max_mm_s2 / 1000.0,
+    );
+    let lift = (
+        robot.lift.speed_max_mm_s / 1000.0,
+        robot.axes.lift_accel_max_mm_s2 / 1000.0,
+    );
+    let slewing = (
+        robot.slewing.speed_max_deg_s.to_radians(),
+        robot.axes.slewing_accel_max_deg_s2.to_radians(),
+    );
+    let mut fieldbus = Fieldbus {
+        buses: Vec::new(),
+        threads: Vec::new(),
+    };
+    for spec in &file.buses {
+        // The drives on this bus, in the order the devices take them.
+        let mut drives: Vec<DriveSpec> = Vec::new();
+        let mut placed: Vec<(&'static str, usize, &BusDevice)> = Vec::new();
+        for (name, backend, (speed_max, accel_max)) in [
+            ("rods", &file.rods, rods),
+            ("slide", &file.slide, slide),
+            ("lift", &file.lift, lift),
+            ("slewing", &file.slewing, slewing),
+        ] {
+            if let DeviceBackend::Bus(b) = backend
+                && b.bus == spec.name
+            {
+                placed.push((name, drives.len(), b));
+                for unit in &b.units {
+                    drives.push(DriveSpec {
+                        unit: *unit,
+                        counts_per_unit: b.counts_per_unit,
+                        speed_max,
+                        accel_max,
+                    });
+                }
+            }
+        }
+        if drives.is_empty() {
+            continue;
+        }
+        let shared = Arc::new(Shared::new(spec.clone(), drives.len()));
+        for (name, first, b) in placed {
+            let link = device::DriveLink::new(shared.clone(), first, b.units.len());
+            let axis = match name {
+                "rods" => {
+                    let sim = std::mem::replace(&mut hardware.rods, Box::new(device::Placeholder));
+                    hardware.rods = Box::new(device::BusRods::new(link, b, sim));
+                    continue;
+                }
+                "slide" => &mut hardware.slide,
+                "lift" => &mut hardware.lift,
+                _ => &mut hardware.slewing,
+            };
+            let sim = std::mem::replace(axis, Box::new(device::Placeholder));
+            *axis = Box::new(device::BusAxis::new(name, link, b, sim));
+        }
+        let thread_shared = shared.clone();
+        let registers: RegisterMap = file.registers;
+        let thread = std::thread::Builder::new()
+            .name(format!("bus-{}", spec.name))
+            .spawn(move || bus::run(thread_shared, drives, registers))?;
+        fieldbus.threads.push(thread);
+        fieldbus.buses.push(shared);
+    }
+    // The brakes going on quick-stop every drive on every bus.
+    let safety = std::mem::replace(&mut hardware.safety, Box::new(device::Placeholder));
+    hardware.safety = Box::new(device::BrakeTap::new(safety, fieldbus.buses.clone()));
+    // Bring-up: wait (here, never in the loop) for each bus's first whole cycle.
+    let deadline = Instant::now() + Duration::from_millis(FIRST_CYCLE_WAIT_MS);
+    for b in &fieldbus.buses {
+        while Instant::now() < deadline {
+            let cycles = b.exchange.lock().map(|e| e.cycles).unwrap_or(0);
+            if cycles > 0 {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let (cycles, answered) = b
+            .exchange
+            .lock()
+            .map(|e| {
+                (
+                    e.cycles,
+                    e.samples.iter().filter(|s| s.link == Link::Ok).count(),
+                )
+            })
+            .unwrap_or((0, 0));
+        tracing::info!(bus = %b.spec.name, cycles, answered, "fieldbus up");
+    }
+    Ok(Some(fieldbus))
+}

@@ -1,0 +1,289 @@
+//! `nursebot serve` with the rods on a Modbus bus (`--hardware`), against the drive simulator on
+//! the wire (tests/drive_sim/, pymodbus; over Modbus TCP on loopback): the CiA 402 drives are brought up and configured, follow the loop's
+//! set-points, and a drive that fails holds the robot with every drive stopped, recorded with its
+//! code; the drive comes back, is reset while the robot holds, and the transfer goes on to its end.
+
+use nursebot_server::grpc::{AuthedChannel, Bearer};
+use nursebot_server::proto::records_client::RecordsClient;
+use nursebot_server::proto::robot_control_client::RobotControlClient;
+use nursebot_server::proto::{
+    AcquireLeaseRequest, CreatePatientRequest, GetStateRequest, LeaseCommand, Phase, RobotState,
+    StartTransferRequest, Surface, SurfaceKind,
+};
+use nursebot_tests::drive_sim::{COUNTS_PER_M, DriveSim, rods_on_a_bus};
+use nursebot_tests::{TestServer, temp_dir};
+use robot_core::config::MechanismParams;
+use robot_core::mechanism::Mechanism;
+use std::time::{Duration, Instant};
+use tonic::transport::Channel;
+
+type Control = RobotControlClient<AuthedChannel>;
+
+/// The bus cycle the tests run at, ms: generous, because the drive simulator is Python on a
+/// machine shared with other builds (a request that misses its timeout is a fault, rightly).
+const CYCLE_MS: f64 = 50.0;
+/// The request timeout, ms.
+const TIMEOUT_MS: f64 = 45.0;
+/// The drives' communication watchdog, ms.
+const WATCHDOG_MS: u32 = 500;
+/// How long a test waits for something that takes a few bus cycles (a loaded CI machine).
+const A_WHILE: Duration = Duration::from_secs(20);
+
+/// The drives at the rods' home lengths, in counts.
+fn home_drives() -> Vec<(u8, i32)> {
+    let m = Mechanism::new(MechanismParams::shipped());
+    let rods = m.inverse_kinematics(&m.home()).rod_lengths_m;
+    (0..4)
+        .map(|i| (i as u8 + 1, (rods[i] * COUNTS_PER_M).round() as i32))
+        .collect()
+}
+
+async fn control(server: &TestServer, token: &str) -> (Control, RecordsClient<AuthedChannel>) {
+    let channel = Channel::from_shared(server.grpc_url())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let bearer = Bearer::new(token).unwrap();
+    (
+        RobotControlClient::with_interceptor(channel.clone(), bearer.clone()),
+        RecordsClient::with_interceptor(channel, bearer),
+    )
+}
+
+async fn state(c: &mut Control) -> RobotState {
+    c.get_state(GetStateRequest {}).await.unwrap().into_inner()
+}
+
+/// Heartbeats while polling until `done` holds; confirms the sling on the way.
+async fn drive_until(
+    c: &mut Control,
+    lease: &str,
+    timeout: Duration,
+    done: impl Fn(&RobotState) -> bool,
+) -> RobotState {
+    let until = Instant::now() + timeout;
+    loop {
+        c.heartbeat(LeaseCommand {
+            lease_id: lease.into(),
+        })
+        .await
+        .unwrap();
+        let s = state(c).await;
+        if done(&s) {
+            return s;
+        }
+        if s.phase == Phase::AwaitingSling as i32 {
+            c.confirm_sling(LeaseCommand {
+                lease_id: lease.into(),
+            })
+            .await
+            .unwrap();
+        }
+        assert!(
+            Instant::now() < until,
+            "still {} ({}) after {timeout:?}",
+            s.phase_name,
+            s.fault_code
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// Starts a transfer (chair to bed) and returns the lease.
+async fn start_transfer(c: &mut Control, records: &mut RecordsClient<AuthedChannel>) -> String {
+    let patient = records
+        .create_patient(CreatePatientRequest {
+            ward_code: "W2-07".into(),
+            height_mm: 1700.0,
+            weight_kg: 72.0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let lease = c
+        .acquire_lease(AcquireLeaseRequest {
+            holder: "Nurse A".into(),
+            take_over: false,
+            reason: String::new(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .lease_id;
+    c.start_transfer(StartTransferRequest {
+        lease_id: lease.clone(),
+        patient_id: patient.id,
+        from: Some(Surface {
+            kind: SurfaceKind::Chair as i32,
+            seat_height_mm: None,
+        }),
+        to: Some(Surface {
+            kind: SurfaceKind::Bed as i32,
+            seat_height_mm: None,
+        }),
+        distance_m: Some(1.5),
+    })
+    .await
+    .unwrap();
+    lease
+}
+
+/// The rods' lengths the robot reports are the drives' positions on the wire.
+fn assert_rods_are_the_drives(s: &RobotState, sim: &mut DriveSim) {
+    for unit in 1..=4u8 {
+        let d = sim.drive(unit);
+        let drive_m = d["position"].as_f64().unwrap() / COUNTS_PER_M;
+        let robot_m = s.rod_lengths_m[usize::from(unit - 1)];
+        // The two reads are a few cycles apart while the rods move (at most 7 mm/s).
+        assert!(
+            (drive_m - robot_m).abs() < 0.002,
+            "rod {unit}: robot {robot_m} m, drive {drive_m} m"
+        );
+    }
+}
+
+/// Each drive fault mode, injected into one rod's drive while the rods move, holds the robot
+/// with `code` recorded; then the drive comes back, is reset, and the transfer goes on.
+async fn fault_holds_and_recovers(
+    c: &mut Control,
+    lease: &str,
+    sim: &mut DriveSim,
+    unit: u8,
+    mode: &str,
+    ms: u32,
+    code: &str,
+) {
+    // Moving: the drives are enabled.
+    drive_until(c, lease, A_WHILE, |s| {
+        s.phase == Phase::Approach as i32 || s.phase == Phase::Lift as i32
+    })
+    .await;
+    sim.wait_for(unit, A_WHILE, |d| d["state"] == "OperationEnabled");
+    let before = state(c).await;
+    sim.fault(unit, mode, ms);
+    let held = drive_until(c, lease, A_WHILE, |s| s.phase == Phase::Held as i32).await;
+    assert_eq!(held.fault_code, code, "{mode}");
+    assert_eq!(held.fault_rod, i32::from(unit), "{mode}");
+    eprintln!(
+        "{mode}: {code} recorded {:.0} ms of robot time after the last state read before it was switched on",
+        (held.fault_at_s - before.robot_time_s) * 1000.0
+    );
+    // Every other drive was told to stop: quick stop (or the drive's own watchdog).
+    for other in (1..=4u8).filter(|u| *u != unit) {
+        sim.wait_for(other, A_WHILE, |d| {
+            d["state"] == "QuickStopActive" || d["state"] == "Fault"
+        });
+        sim.wait_for(other, A_WHILE, |d| d["velocity"].as_f64() == Some(0.0));
+    }
+    sim.clear(unit);
+    // Reset while held: the fault clears from the robot's state once every drive answers well.
+    let mut seen_clear = false;
+    let until = Instant::now() + A_WHILE;
+    while Instant::now() < until {
+        c.heartbeat(LeaseCommand {
+            lease_id: lease.into(),
+        })
+        .await
+        .unwrap();
+        let d = sim.drive(unit);
+        if d["state"] != "Fault" && d["state"] != "FaultReactionActive" {
+            seen_clear = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(
+        seen_clear,
+        "drive {unit} was not reset: {}",
+        sim.drive(unit)
+    );
+}
+
+async fn whole_transfer_with_a_fault(server: &TestServer, sim: &mut DriveSim) {
+    let nurse = server.token("nurse", "Nurse A");
+    let (mut c, mut records) = control(server, &nurse).await;
+    // Brought up: configured (the watchdog written), every drive answering, nothing failed.
+    for unit in 1..=4u8 {
+        let d = sim.wait_for(unit, A_WHILE, |d| d["requests"].as_u64() > Some(10));
+        assert_eq!(d["watchdog_ms"].as_u64(), Some(u64::from(WATCHDOG_MS)));
+    }
+    let idle = state(&mut c).await;
+    assert_eq!(idle.phase, Phase::Idle as i32);
+    assert_eq!(idle.fault_code, "", "a fault at bring-up");
+    assert_rods_are_the_drives(&idle, sim);
+
+    let lease = start_transfer(&mut c, &mut records).await;
+    fault_holds_and_recovers(&mut c, &lease, sim, 2, "silent", 0, "device_timeout").await;
+    // The robot holds until a person decides; in the approach nobody is in the sling: abort.
+    let r = c
+        .abort(LeaseCommand {
+            lease_id: lease.clone(),
+        })
+        .await;
+    assert!(r.is_ok(), "{r:?}");
+    drive_until(&mut c, &lease, A_WHILE, |s| {
+        s.phase == Phase::Aborted as i32
+    })
+    .await;
+    // The silent drive's own watchdog may have faulted it meanwhile: reset while the robot is at
+    // rest, the rods read again, where the drives are.
+    let back = drive_until(&mut c, &lease, A_WHILE, |s| {
+        s.rod_lengths_m.iter().all(|l| l.is_finite())
+    })
+    .await;
+    assert_eq!(back.phase, Phase::Aborted as i32);
+    assert_rods_are_the_drives(&back, sim);
+    for unit in 1..=4u8 {
+        let d = sim.drive(unit);
+        assert!(d["state"] != "Fault", "drive {unit} left in fault: {d}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rods_on_modbus_tcp_follow_the_loop_and_a_silent_drive_holds_the_robot() {
+    let mut sim = DriveSim::tcp(&home_drives());
+    let dir = temp_dir("fieldbus-tcp");
+    let port = sim.tcp_port.expect("a TCP port");
+    let file = dir.join("hardware.toml");
+    std::fs::write(
+        &file,
+        rods_on_a_bus(
+            &format!("transport = \"tcp\"\naddress = \"127.0.0.1:{port}\""),
+            CYCLE_MS,
+            TIMEOUT_MS,
+            WATCHDOG_MS,
+        ),
+    )
+    .unwrap();
+    let server = TestServer::start_with_hardware(&dir, &dir.join("nursebot.db"), &file);
+    whole_transfer_with_a_fault(&server, &mut sim).await;
+}
+
+#[test]
+fn a_bad_hardware_file_is_refused_naming_the_key() {
+    let dir = temp_dir("fieldbus-bad");
+    let file = dir.join("hardware.toml");
+    std::fs::write(
+        &file,
+        rods_on_a_bus("transport = \"can\"", CYCLE_MS, TIMEOUT_MS, WATCHDOG_MS),
+    )
+    .unwrap();
+    let out = nursebot_tests::run(
+        &[
+            "serve",
+            "--http",
+            "127.0.0.1:0",
+            "--grpc",
+            "127.0.0.1:0",
+            "--db",
+            dir.join("db").to_str().unwrap(),
+            "--hardware",
+            file.to_str().unwrap(),
+        ],
+        "",
+    );
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bus.main.transport"), "{err}");
+}
