@@ -1,19 +1,22 @@
 //! Scripts the paper's ten subjects (its Table 3) through whole transfers over gRPC on a running
 //! `nursebot serve`, in accelerated simulated time, and prints each transfer's summary: the
-//! example an engineer would start a test script from.
+//! example an engineer would start a test script from. It puts back the simulation speed it
+//! found when it ends (or is interrupted with Ctrl-C), and a rerun reuses the subjects' patients
+//! by ward code (`SUBJ-1` … `SUBJ-10`) instead of storing them again.
 //!
 //! ```sh
 //! nursebot serve &                      # note the admin token it prints on first start
 //! NURSEBOT_TOKEN=nbt_... cargo run -p nursebot-server --example ten_subjects -- http://127.0.0.1:50051
 //! ```
 
-use nursebot_server::grpc::Bearer;
+use nursebot_server::grpc::{AuthedChannel, Bearer};
 use nursebot_server::proto::records_client::RecordsClient;
 use nursebot_server::proto::robot_control_client::RobotControlClient;
 use nursebot_server::proto::simulation_client::SimulationClient;
 use nursebot_server::proto::{
     AcquireLeaseRequest, CreatePatientRequest, GetStateRequest, GetTransferRequest, LeaseCommand,
-    Phase, SetSpeedRequest, StartTransferRequest, Surface, SurfaceKind,
+    ListPatientsRequest, Patient, Phase, SetSpeedRequest, StartTransferRequest, Surface,
+    SurfaceKind,
 };
 use std::time::{Duration, Instant};
 use tonic::transport::Channel;
@@ -44,11 +47,73 @@ async fn main() -> anyhow::Result<()> {
     let mut records = RecordsClient::with_interceptor(channel.clone(), bearer.clone());
     let mut sim = SimulationClient::with_interceptor(channel, bearer);
 
+    // The speed it found (0 = as fast as possible), put back however the runs end: a server
+    // left at "as fast as possible" burns a core with robot time racing ahead.
+    let found = control
+        .get_state(GetStateRequest {})
+        .await?
+        .into_inner()
+        .speed_factor;
     sim.set_speed(SetSpeedRequest {
         factor: 0.0,
         as_fast_as_possible: true,
     })
     .await?;
+    let result = tokio::select! {
+        r = run(&mut control, &mut records) => r,
+        _ = tokio::signal::ctrl_c() => Err(anyhow::anyhow!("interrupted")),
+    };
+    let restored = sim
+        .set_speed(SetSpeedRequest {
+            factor: found,
+            as_fast_as_possible: found == 0.0,
+        })
+        .await;
+    match &restored {
+        Ok(_) if found == 0.0 => println!("speed restored: as fast as possible"),
+        Ok(_) => println!("speed restored: {found}x real time"),
+        Err(e) => eprintln!("could not restore the speed ({found}x): {e}"),
+    }
+    result?;
+    restored?;
+    Ok(())
+}
+
+type Control = RobotControlClient<AuthedChannel>;
+type Records = RecordsClient<AuthedChannel>;
+
+/// The stored patient of a subject: the one with its ward code if a previous run made it (a
+/// rerun adds no duplicates), else a new one.
+async fn subject_patient(
+    records: &mut Records,
+    ward_code: String,
+    height_mm: f64,
+    weight_kg: f64,
+) -> anyhow::Result<Patient> {
+    let found = records
+        .list_patients(ListPatientsRequest {
+            ward_code: ward_code.clone(),
+        })
+        .await?
+        .into_inner()
+        .patients
+        .into_iter()
+        .find(|p| p.ward_code == ward_code);
+    if let Some(p) = found {
+        return Ok(p);
+    }
+    Ok(records
+        .create_patient(CreatePatientRequest {
+            ward_code,
+            height_mm,
+            weight_kg,
+        })
+        .await?
+        .into_inner())
+}
+
+/// The ten runs.
+async fn run(control: &mut Control, records: &mut Records) -> anyhow::Result<()> {
     let lease = control
         .acquire_lease(AcquireLeaseRequest {
             holder: "ten_subjects example".into(),
@@ -61,14 +126,8 @@ async fn main() -> anyhow::Result<()> {
         "subject  height  weight  from -> to               transfer  outcome     wall s  max rod force N"
     );
     for (i, (height_mm, weight_kg)) in SUBJECTS.into_iter().enumerate() {
-        let patient = records
-            .create_patient(CreatePatientRequest {
-                ward_code: format!("SUBJ-{}", i + 1),
-                height_mm,
-                weight_kg,
-            })
-            .await?
-            .into_inner();
+        let patient =
+            subject_patient(records, format!("SUBJ-{}", i + 1), height_mm, weight_kg).await?;
         let (from, to) = PAIRS[i % PAIRS.len()];
         let started = Instant::now();
         let reply = control

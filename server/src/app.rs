@@ -5,10 +5,11 @@
 
 use crate::auth::{Auth, Role};
 use crate::db::Db;
+use crate::db_lock::DbLock;
 use crate::robot::{Robot, RobotConfig};
 use anyhow::Context;
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -57,14 +58,29 @@ pub struct Application {
     stop: tokio::sync::watch::Sender<bool>,
     /// The admin token created on a first start with no users (printed once, never stored).
     pub first_admin_token: Option<String>,
+    /// The database, absolute.
+    db_path: PathBuf,
+    /// Held until the application is dropped (after the database is closed): one server per
+    /// database.
+    _db_lock: DbLock,
+    /// How long raw telemetry and pressure maps are kept (`with_retention`).
+    retention: crate::retention::Retention,
 }
 
 impl Application {
-    /// Opens the database, starts the robot and binds both listeners.
+    /// Takes the database's lock (refusing when another server holds it), opens the database
+    /// (creating it on a first start), starts the robot and binds both listeners.
     pub async fn build(config: ServeConfig) -> anyhow::Result<Self> {
-        let db = Db::open(&config.db)
+        let db_path = std::path::absolute(&config.db)
+            .with_context(|| format!("the database path {}", config.db.display()))?;
+        if let Some(dir) = db_path.parent() {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("creating the database directory {}", dir.display()))?;
+        }
+        let db_lock = DbLock::acquire(&db_path)?;
+        let db = Db::open(&db_path)
             .await
-            .with_context(|| format!("opening the database {}", config.db.display()))?;
+            .with_context(|| format!("opening the database {}", db_path.display()))?;
         let auth = Arc::new(Auth::new(db.clone()));
         let first_admin_token = if db.active_user_count().await? == 0 {
             Some(
@@ -98,7 +114,22 @@ impl Application {
             grpc,
             stop,
             first_admin_token,
+            db_path,
+            _db_lock: db_lock,
+            retention: crate::retention::Retention::default(),
         })
+    }
+
+    /// Sets how long raw telemetry and pressure maps are kept (the default is
+    /// `retention::DEFAULT_RETAIN_RAW_DAYS`); the server prunes at start and periodically.
+    pub fn with_retention(mut self, retention: crate::retention::Retention) -> Self {
+        self.retention = retention;
+        self
+    }
+
+    /// The database file, absolute.
+    pub fn db_path(&self) -> &Path {
+        &self.db_path
     }
 
     /// The REST address bound.
@@ -134,6 +165,12 @@ impl Application {
         .with_graceful_shutdown(async move {
             http_state.stopped().await;
         });
+        let retention_state = self.state.clone();
+        let retention = tokio::spawn(crate::retention::run_periodically(
+            self.state.robot.db().clone(),
+            self.retention,
+            async move { retention_state.stopped().await },
+        ));
         let stop = self.stop;
         let trigger = tokio::spawn(async move {
             shutdown.await;
@@ -143,6 +180,7 @@ impl Application {
             grpc.await.context("gRPC server")
         });
         trigger.abort();
+        let _ = retention.await;
         tracing::info!("stopping: bringing the robot to a braked hold");
         self.state.robot.shut_down().await;
         self.state.robot.db().close().await;

@@ -303,6 +303,10 @@ impl Db {
         }
         let options =
             SqliteConnectOptions::from_str(&format!("sqlite://{}?mode=rwc", path.display()))?
+                // Free pages go back to the file system on `PRAGMA incremental_vacuum`
+                // (retention); takes effect on a new database, or on an old one at its next
+                // VACUUM (`nursebot prune` runs one).
+                .auto_vacuum(sqlx::sqlite::SqliteAutoVacuum::Incremental)
                 .journal_mode(SqliteJournalMode::Wal)
                 .synchronous(SqliteSynchronous::Normal)
                 .foreign_keys(true)
@@ -313,6 +317,24 @@ impl Db {
             .await?;
         sqlx::migrate!("../migrations").run(&pool).await?;
         Ok(Self { pool })
+    }
+
+    /// Opens and migrates an existing database, never creating one: only `nursebot serve`
+    /// creates a database, so a command run in the wrong directory does not leave an empty one.
+    /// A missing file is an I/O error of kind `NotFound`.
+    pub async fn open_existing(path: &Path) -> Result<Self, DbError> {
+        if !path.is_file() {
+            return Err(DbError::Sqlx(sqlx::Error::Io(std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                format!("no database file at {}", path.display()),
+            ))));
+        }
+        Self::open(path).await
+    }
+
+    /// The connection pool, for modules with their own queries (retention).
+    pub(crate) fn pool(&self) -> &SqlitePool {
+        &self.pool
     }
 
     /// Closes the pool, waiting for queries under way.

@@ -102,4 +102,50 @@ mod tests {
                 .all(|l| l.matches('✓').count() == Role::ALL.len())
         );
     }
+
+    /// The README's words on roles agree with the role table: a role it says may do
+    /// "everything" may call every route and method; and what the admin may not do (the nurse's
+    /// comfort survey) is named there.
+    #[test]
+    fn the_readmes_words_on_roles_agree_with_the_role_table() {
+        let readme =
+            std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../README.md"))
+                .unwrap();
+        let roles = readme
+            .split("\nRoles: ")
+            .nth(1)
+            .and_then(|r| r.split(". ").next())
+            .expect("the README's `Roles: ` sentence");
+        let rest = crate::rest::rest_role_matrix();
+        let grpc = crate::grpc::grpc_role_matrix();
+        for role in Role::ALL {
+            let denied: Vec<String> = rest
+                .iter()
+                .filter(|(_, _, r)| !r.contains(&role))
+                .map(|(m, p, _)| format!("{m} {p}"))
+                .chain(
+                    grpc.iter()
+                        .filter(|(_, r)| !r.contains(&role))
+                        .map(|(m, _)| m.to_string()),
+                )
+                .collect();
+            let says = format!("`{}` (everything)", role.name());
+            assert!(
+                denied.is_empty() || !roles.contains(&says),
+                "the README says {says}, but the role may not call {denied:?}"
+            );
+        }
+        let admin_denied: Vec<_> = rest
+            .iter()
+            .filter(|(_, _, r)| !r.contains(&Role::Admin))
+            .map(|(_, p, _)| *p)
+            .collect();
+        for path in admin_denied {
+            let what = path.rsplit('/').next().unwrap_or(path);
+            assert!(
+                roles.contains(what),
+                "admin may not call {path}; the README's roles sentence does not say so: {roles}"
+            );
+        }
+    }
 }

@@ -7,6 +7,7 @@ pub mod app;
 pub mod auth;
 pub mod cli;
 pub mod db;
+pub mod db_lock;
 #[cfg(test)]
 mod docs_tables;
 #[doc(hidden)]
@@ -18,5 +19,6 @@ pub mod proto;
 pub mod realtime;
 pub mod records;
 pub mod rest;
+pub mod retention;
 pub mod robot;
 pub mod web;

@@ -653,6 +653,30 @@ impl Robot {
             .map_err(RobotError::from)
     }
 
+    /// For a refused transfer, the nearest seat height of one of its surfaces at which it would
+    /// plan from where the robot is now (`Planner::seat_advice`); `None` when it plans as it is
+    /// or no seat height cures it. Takes its turn with the other plans: it re-plans a dozen times.
+    pub async fn seat_advice(
+        &self,
+        patient: Patient,
+        from: Surface,
+        to: Surface,
+        distance_m: Option<f64>,
+    ) -> Result<Option<robot_core::plan::SeatAdvice>, RobotError> {
+        let request = TransferRequest::new(patient, from, to, distance_m, &self.inner.robot)?;
+        let planner = self.inner.planner.clone();
+        let _turn = self
+            .inner
+            .planning
+            .acquire()
+            .await
+            .map_err(|e| RobotError::Internal(e.to_string()))?;
+        let start = self.measured_axes();
+        tokio::task::spawn_blocking(move || planner.seat_advice(&request, &start))
+            .await
+            .map_err(|e| RobotError::Internal(e.to_string()))
+    }
+
     /// A stored patient as the planner's patient (refused if outside the robot's range).
     pub async fn patient(&self, patient_id: i64) -> Result<Patient, RobotError> {
         let p = self.inner.db.patient(patient_id).await?;
@@ -700,7 +724,18 @@ impl Robot {
         }
         self.note_heartbeat();
         let patient = self.patient(patient_id).await?;
-        let plan = self.plan(patient, from, to, distance_m).await?;
+        let plan = match self.plan(patient, from, to, distance_m).await {
+            // The refusal says what would work, when a seat height would.
+            Err(RobotError::Infeasible(reason)) => {
+                return Err(RobotError::Infeasible(
+                    match self.seat_advice(patient, from, to, distance_m).await {
+                        Ok(Some(advice)) => format!("{reason}; {advice}"),
+                        _ => reason,
+                    },
+                ));
+            }
+            other => other?,
+        };
         if let Some(sim) = &self.inner.sim {
             sim.set_scenario(Scenario::from_plan(&self.inner.planner, &plan));
         }

@@ -332,7 +332,40 @@ export class ForceChart {
   }
 }
 
-/** The body angle on a dial, the comfortable band marked. A fixed set of SVG nodes. */
+/**
+ * What the body angle means in each phase, in a nurse's words: the comfortable band is where the
+ * carry holds the patient; lifting and lowering pass through lower angles on purpose (the patient
+ * leans back into the band after leaving the seat, and forward again to sit down), so an angle
+ * below the band is normal there and only worth a word in the carry.
+ */
+export function bodyAngleWords(deg, phase, lo, hi) {
+  const band = `${lo}°–${hi}°`;
+  if (typeof deg !== 'number' || !Number.isFinite(deg)) return 'No reading';
+  const where = deg < lo ? 'below' : deg > hi ? 'above' : 'in';
+  switch (phase) {
+    case 'lift':
+      return where === 'in' ? `In the comfortable band (${band}): the carry can begin`
+        : `Normal while lifting: the patient leans back into the comfortable band (${band}) before the carry`;
+    case 'steady_transport':
+      return where === 'in' ? `In the comfortable band (${band}), as it should be while carrying`
+        : `Outside the comfortable band (${band}) while carrying: pause and check the patient`;
+    case 'lower':
+      return `Normal while lowering: the patient leans forward to sit down (the carry's band is ${band})`;
+    case 'approach': case 'awaiting_sling': case 'idle': case 'completed': case 'aborted': case 'recovered':
+      return `No one is carried now: the comfortable band (${band}) applies to the carry`;
+    default:
+      return where === 'in' ? `In the comfortable band (${band})`
+        : `${where === 'below' ? 'Below' : 'Above'} the carry's comfortable band (${band})`;
+  }
+}
+
+/** Smallest label on the live screen, CSS px: readable at arm's length on a tablet (ours). */
+export const LABEL_MIN_PX = 15;
+
+/**
+ * The body angle on a dial, the comfortable band marked. A fixed set of SVG nodes; the tick
+ * labels are HTML over the dial so they keep their size in CSS pixels however small the dial is.
+ */
 export class Gauge {
   constructor(bandMinDeg, bandMaxDeg) {
     // The dial's range, degrees (ours: the band with room on both sides).
@@ -341,22 +374,27 @@ export class Gauge {
     this.band = [bandMinDeg, bandMaxDeg];
     const cx = 110, cy = 110, r = 90;
     this.geom = { cx, cy, r };
-    const svg = s('svg', { viewBox: '-16 0 252 140', class: 'gauge', role: 'img', 'aria-label': 'Body angle' });
+    // The view box, as numbers, to place the HTML labels in percent of the dial.
+    const vb = [-30, -14, 280, 158];
+    const svg = s('svg', { viewBox: vb.join(' '), class: 'gauge', role: 'img', 'aria-label': 'Body angle' });
     svg.append(s('path', { d: this.arc(this.min, this.max, r), fill: 'none', stroke: '#c8ccd2', 'stroke-width': 18 }));
     svg.append(s('path', { d: this.arc(bandMinDeg, bandMaxDeg, r), fill: 'none', stroke: '#1b7837', 'stroke-width': 18 }));
+    const dial = h('div', { class: 'gauge-dial' }, svg);
     for (const v of [this.min, bandMinDeg, bandMaxDeg, this.max]) {
-      const [x, y] = this.point(v, r + 16);
-      const t = s('text', { x: x.toFixed(1), y: y.toFixed(1), 'text-anchor': 'middle', 'font-size': 12, fill: '#1a1a1a' });
-      t.textContent = `${v}°`;
-      svg.append(t);
+      const [x, y] = this.point(v, r + 22);
+      dial.append(h('span', {
+        class: 'gauge-tick', 'aria-hidden': 'true',
+        style: `left:${((x - vb[0]) / vb[2] * 100).toFixed(2)}%;top:${((y - vb[1]) / vb[3] * 100).toFixed(2)}%`,
+      }, `${v}°`));
     }
     this.needle = s('line', { x1: cx, y1: cy, x2: cx, y2: cy - r + 4, stroke: '#1a1a1a', 'stroke-width': 4, 'stroke-linecap': 'round' });
     svg.append(this.needle, s('circle', { cx, cy, r: 7, fill: '#1a1a1a' }));
-    this.value = s('text', { x: cx, y: cy + 26, 'text-anchor': 'middle', 'font-size': 22, 'font-weight': 'bold', fill: '#1a1a1a' });
+    this.value = s('text', { x: cx, y: cy + 28, 'text-anchor': 'middle', 'font-size': 26, 'font-weight': 'bold', fill: '#1a1a1a' });
     svg.append(this.value);
-    this.words = h('p', { class: 'gauge-words' });
-    this.el = h('div', { class: 'gauge-box' }, svg, this.words);
+    this.words = h('p', { class: 'gauge-words', 'data-testid': 'gauge-words' });
+    this.el = h('div', { class: 'gauge-box' }, dial, this.words);
     this.latest = null;
+    this.phase = null;
     this.painter = new Painter(() => this.draw());
     this.set(null);
   }
@@ -376,7 +414,8 @@ export class Gauge {
     return `M${x0.toFixed(1)},${y0.toFixed(1)} A${r},${r} 0 0 1 ${x1.toFixed(1)},${y1.toFixed(1)}`;
   }
 
-  set(deg) { this.latest = deg; this.painter.mark(); }
+  /** The angle, degrees, and the phase it was read in (what is normal depends on it). */
+  set(deg, phase) { this.latest = deg; this.phase = phase ?? null; this.painter.mark(); }
 
   draw() {
     const deg = this.latest;
@@ -385,8 +424,8 @@ export class Gauge {
     this.needle.setAttribute('transform', `rotate(${rot.toFixed(1)} ${this.geom.cx} ${this.geom.cy})`);
     this.value.textContent = ok ? `${deg.toFixed(1)}°` : '–';
     const [lo, hi] = this.band;
-    this.words.textContent = !ok ? 'No reading' : deg < lo ? `Below the comfortable band (${lo}°–${hi}°)`
-      : deg > hi ? `Above the comfortable band (${lo}°–${hi}°)` : `In the comfortable band (${lo}°–${hi}°)`;
+    const text = bodyAngleWords(deg, this.phase, lo, hi);
+    if (this.words.textContent !== text) this.words.textContent = text;
   }
 }
 
@@ -452,25 +491,28 @@ export class HeatMap {
   }
 }
 
-/** Where the robot is along the transfer: start, the patient's seat, the destination. */
+/**
+ * Where the robot is along the transfer: start, the patient's seat, the destination. The marks'
+ * labels are HTML under the track, in CSS pixels, pushed apart when the marks are close.
+ */
 export class PositionTrack {
   constructor(approachM) {
     this.approachM = approachM;
-    const svg = s('svg', { viewBox: '-20 0 340 70', class: 'track', role: 'img', 'aria-label': 'The robot\'s position along the transfer' });
+    this.vb = [-20, 0, 340, 52];
+    const svg = s('svg', { viewBox: this.vb.join(' '), class: 'track', role: 'img', 'aria-label': 'The robot\'s position along the transfer' });
     svg.append(s('line', { x1: 15, y1: 40, x2: 285, y2: 40, stroke: '#5f6368', 'stroke-width': 4, 'stroke-linecap': 'round' }));
-    this.marks = [0, 1, 2].map((i) => {
+    this.marks = [0, 1, 2].map(() => {
       const g = s('g', {});
       g.append(s('line', { x1: 0, y1: 30, x2: 0, y2: 50, stroke: '#1a1a1a', 'stroke-width': 2 }));
-      const t = s('text', { x: 0, y: 66, 'text-anchor': 'middle', 'font-size': 11, fill: '#1a1a1a' });
-      t.textContent = ['Start', 'Seat', 'Destination'][i];
-      g.append(t);
       svg.append(g);
       return g;
     });
+    this.labels = ['Start', 'Seat', 'Destination'].map((t) => h('span', { class: 'track-label' }, t));
     this.robot = s('rect', { x: -10, y: 22, width: 20, height: 14, rx: 3, fill: '#0b5cad' });
     svg.append(this.robot);
     this.numbers = h('p', { class: 'readout' });
-    this.el = h('div', { class: 'track-box' }, svg, this.numbers);
+    this.labelRow = h('div', { class: 'track-labels', 'aria-hidden': 'true' }, this.labels);
+    this.el = h('div', { class: 'track-box' }, svg, this.labelRow, this.numbers);
     this.plan = null;
     this.latest = null;
     this.painter = new Painter(() => this.draw());
@@ -481,13 +523,30 @@ export class PositionTrack {
 
   set(state) { this.latest = state; this.painter.mark(); }
 
+  /** Places the labels under their marks (fractions of the width), inside the row, apart. */
+  placeLabels(fractions) {
+    const width = this.labelRow.clientWidth;
+    if (!width) return;
+    const gap = 6;
+    const w = this.labels.map((l) => l.offsetWidth);
+    const left = fractions.map((f, i) => Math.min(Math.max(f * width - w[i] / 2, 0), width - w[i]));
+    for (let i = 1; i < left.length; i++) left[i] = Math.max(left[i], left[i - 1] + w[i - 1] + gap);
+    for (let i = left.length - 1; i >= 0; i--) {
+      const limit = i === left.length - 1 ? width - w[i] : left[i + 1] - gap - w[i];
+      left[i] = Math.max(Math.min(left[i], limit), 0);
+    }
+    this.labels.forEach((l, i) => { l.style.left = `${left[i].toFixed(1)}px`; });
+  }
+
   draw() {
     const st = this.latest;
-    if (!st) return;
     const plan = this.plan || { startM: 0, distanceM: 0 };
     const total = Math.max(this.approachM + plan.distanceM, 0.5);
     const x = (m) => 15 + Math.min(Math.max(m / total, 0), 1) * 270;
-    [0, this.approachM, this.approachM + plan.distanceM].forEach((m, i) => this.marks[i].setAttribute('transform', `translate(${x(m).toFixed(1)} 0)`));
+    const at = [0, this.approachM, this.approachM + plan.distanceM].map(x);
+    at.forEach((v, i) => this.marks[i].setAttribute('transform', `translate(${v.toFixed(1)} 0)`));
+    this.placeLabels(at.map((v) => (v - this.vb[0]) / this.vb[2]));
+    if (!st) return;
     const along = typeof st.chassis_m === 'number' ? st.chassis_m - plan.startM : 0;
     this.robot.setAttribute('transform', `translate(${x(along).toFixed(1)} 0)`);
     const mm = (v) => (typeof v === 'number' ? `${Math.round(v * 1000)} mm` : '–');

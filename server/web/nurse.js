@@ -96,7 +96,8 @@ export function setupScreen(app, main) {
     input.addEventListener('change', replan);
     box.append(group, seat);
     setKind(kind);
-    return { box, kind: () => checkedValue(group, `${key}-kind`), seat: () => numberValue(input) };
+    const setSeat = (mm) => { input.value = mm; replan(); };
+    return { box, kind: () => checkedValue(group, `${key}-kind`), seat: () => numberValue(input), setSeat };
   }
   const from = surfacePicker('from', 'From: where the patient sits now', 'chair');
   const to = surfacePicker('to', 'To: where the patient goes', 'bed');
@@ -200,10 +201,16 @@ export function setupScreen(app, main) {
           h('p', { class: 'hint' }, 'Nothing moves until you press Start.'));
       } else {
         verdictBox.className = 'verdict verdict-no';
+        // The planner's own answer to "what would work": the nearest seat height it can serve.
+        const a = v.seat_advice;
+        const picker = a ? (a.surface === 'from' ? from : to) : null;
         verdictBox.replaceChildren(
           h('p', { class: 'verdict-title' }, 'The robot cannot do this transfer.'),
-          h('p', {}, v.reason || ''),
-          h('p', { class: 'hint' }, 'Change the seat heights or the distance.'));
+          a ? h('p', { class: 'verdict-advice', 'data-testid': 'seat-advice' }, capital(a.message) + '.') : null,
+          a ? h('button', { type: 'button', class: 'btn', 'data-testid': 'use-seat-advice', onclick: () => picker.setSeat(Math.round(a.seat_mm)) },
+            `Use ${Math.round(a.seat_mm)} mm for the ${a.surface === 'from' ? 'seat' : 'destination'}`) : null,
+          h('p', { class: 'hint' }, v.reason || ''),
+          h('p', { class: 'hint' }, a ? 'Or change the other surface or the distance.' : 'Change the seat heights or the distance.'));
       }
     } catch (err) {
       if (seq !== planSeq) return;
@@ -450,7 +457,7 @@ export function liveScreen(app, main) {
       li.classList.toggle('passed', passed && !here && !!st.stage);
       if (here) li.setAttribute('aria-current', 'step'); else li.removeAttribute('aria-current');
     }
-    gauge.set(st.body_angle_deg);
+    gauge.set(st.body_angle_deg, phase);
     track.set(st);
     const mine = !!session.lease;
     const set = (key, enabled, visible = true) => {

@@ -10,22 +10,27 @@ import {
 
 /** Transfers per history page (ours: a tablet screen's worth). */
 const PAGE_SIZE = 20;
+/** This device's time zone, as the filters and the times in the tables use it. */
+const ZONE = Intl.DateTimeFormat().resolvedOptions().timeZone || 'local time';
 const OUTCOMES = ['completed', 'aborted', 'held', 'recovered', 'interrupted', 'refused', 'in_progress'];
 
-/** The day after a YYYY-MM-DD date, so "to" includes the whole day. */
-function dayAfter(date) {
-  const d = new Date(date + 'T00:00:00Z');
-  if (Number.isNaN(d.getTime())) return date;
-  d.setUTCDate(d.getUTCDate() + 1);
-  return d.toISOString().slice(0, 10);
+/**
+ * The start of a YYYY-MM-DD date in this device's time zone (plus `days`), as the RFC 3339 UTC
+ * instant the API filters on: the filters are local dates, as the times in the table are.
+ */
+function localDayStart(date, days = 0) {
+  const m = /^(\d{4})-(\d{2})-(\d{2})$/.exec(date || '');
+  if (!m) return date;
+  return new Date(Number(m[1]), Number(m[2]) - 1, Number(m[3]) + days).toISOString();
 }
 
 /** The filter's query for the API from the screen's own parameters. */
 function apiFilter(p) {
   return {
     patient_id: p.get('patient_id') || '',
-    since: p.get('since') || '',
-    until: p.get('until') ? dayAfter(p.get('until')) : '',
+    since: p.get('since') ? localDayStart(p.get('since')) : '',
+    // The day after, so "to" includes the whole day.
+    until: p.get('until') ? localDayStart(p.get('until'), 1) : '',
     outcome: p.get('outcome') || '',
   };
 }
@@ -46,8 +51,8 @@ function filterForm(params, patients, apply, { outcome = true } = {}) {
     [...patients.values()].map((p) => h('option', { value: p.id, selected: String(p.id) === params.get('patient_id') }, `${p.ward_code} (${p.id})`)));
   const form = h('form', { class: 'filters', novalidate: true, 'aria-label': 'Filters' },
     h('div', { class: 'field', 'data-field': 'patient_id' }, h('label', { for: 'f-patient' }, 'Patient'), patientSelect, h('p', { class: 'error' })),
-    field({ id: 'f-since', field: 'since', label: 'From (date, UTC)', type: 'date', value: params.get('since') || '' }),
-    field({ id: 'f-until', field: 'until', label: 'To (date, UTC, inclusive)', type: 'date', value: params.get('until') || '' }),
+    field({ id: 'f-since', field: 'since', label: `From (date, ${ZONE})`, type: 'date', value: params.get('since') || '' }),
+    field({ id: 'f-until', field: 'until', label: `To (date, ${ZONE}, inclusive)`, type: 'date', value: params.get('until') || '' }),
     outcome ? h('div', { class: 'field', 'data-field': 'outcome' }, h('label', { for: 'f-outcome' }, 'Outcome'),
       h('select', { id: 'f-outcome', name: 'outcome' }, h('option', { value: '' }, 'Any outcome'),
         OUTCOMES.map((o) => h('option', { value: o, selected: o === params.get('outcome') }, words(OUTCOME_WORDS, o)))),
@@ -186,7 +191,9 @@ export function transferScreen(app, main, id) {
         h('section', { class: 'panel', 'aria-labelledby': 'faults-h' }, h('h2', { id: 'faults-h' }, 'Faults'),
           t.faults.length ? h('ul', { class: 'faults', 'data-testid': 'faults' }, t.faults.map((f) => h('li', {},
             h('strong', {}, words(FAULT_WORDS, f.code) + (f.rod ? ` (rod ${f.rod})` : '')),
-            ` ${fmt(since(f.robot_time_s), 1)} s after the start`, f.advice ? h('br') : null, capital(f.advice || '')))) : h('p', { class: 'muted' }, 'None.'),
+            ` ${fmt(since(f.robot_time_s), 1)} s after the start`, f.advice ? h('br') : null,
+            // What the operator was told then, not an instruction now.
+            f.advice ? h('span', { class: 'muted', 'data-testid': 'fault-advice' }, `The operator was told then: “${capital(f.advice)}”`) : null))) : h('p', { class: 'muted' }, 'None.'),
           h('details', {}, h('summary', {}, `Phases (${phases.length})`),
             h('ol', { class: 'phases' }, phases.map((p) => h('li', {}, `${words(PHASE_WORDS, p.phase)}: ${fmt(since(p.robot_time_s), 1)} s`)))))),
       h('section', { class: 'panel', 'aria-labelledby': 'forces-h' }, h('h2', { id: 'forces-h' }, 'Rod forces over time'), forces),

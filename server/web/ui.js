@@ -196,9 +196,11 @@ export function fmt(v, digits = 0) {
   return typeof v === 'number' && Number.isFinite(v) ? v.toFixed(digits) : '–';
 }
 
-/** An RFC 3339 time as local date and time. */
+/** An RFC 3339 time as local date and time with its zone ("16 Dec 2026, 14:26:05 UTC"). */
 export function when(iso) {
   if (!iso) return '–';
   const d = new Date(iso);
-  return Number.isNaN(d.getTime()) ? iso : d.toLocaleString();
+  return Number.isNaN(d.getTime()) ? iso : d.toLocaleString(undefined, {
+    year: 'numeric', month: 'short', day: 'numeric', hour: '2-digit', minute: '2-digit', second: '2-digit', timeZoneName: 'short',
+  });
 }

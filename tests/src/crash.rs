@@ -432,7 +432,7 @@ impl CrashRun {
         db.close().await;
 
         // The restart.
-        self.server = TestServer::start_on(&self.server.dir.clone(), &self.server.db.clone());
+        self.server = self.server.restart();
         let mut eng = clients(&self.server, &self.engineer).await?;
         eng.sim
             .set_speed(SetSpeedRequest {

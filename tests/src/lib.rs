@@ -101,7 +101,7 @@ pub fn repo_root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-/// A fresh, empty directory for one test.
+/// A fresh, empty directory for one test. Prefer [`TempDir`], which removes it afterwards.
 pub fn temp_dir(label: &str) -> PathBuf {
     static N: AtomicU64 = AtomicU64::new(0);
     let dir = std::env::temp_dir().join(format!(
@@ -112,6 +112,36 @@ pub fn temp_dir(label: &str) -> PathBuf {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("a temporary directory");
     dir
+}
+
+/// A fresh temporary directory removed with everything in it when the guard is dropped, so a
+/// test leaves nothing behind whether it passes or fails (a failing test unwinds through the
+/// drop). `NURSEBOT_KEEP_TEST_DIRS=1` keeps them, to read a failed test's files.
+#[derive(Debug)]
+pub struct TempDir {
+    path: PathBuf,
+}
+
+impl TempDir {
+    /// A fresh, empty directory named after `label`.
+    pub fn new(label: &str) -> Self {
+        Self {
+            path: temp_dir(label),
+        }
+    }
+
+    /// The directory.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        if std::env::var_os("NURSEBOT_KEEP_TEST_DIRS").is_none() {
+            let _ = std::fs::remove_dir_all(&self.path);
+        }
+    }
 }
 
 /// A running `nursebot serve` on free loopback ports.
@@ -131,6 +161,10 @@ pub struct TestServer {
     pub dir: PathBuf,
     /// What the server printed on stderr is collected here when it exits.
     pub stderr_path: PathBuf,
+    /// What the server printed on stdout before its `nursebot listening` line.
+    pub startup: Vec<String>,
+    /// The temporary directory, removed when the last server started in it is dropped.
+    guard: Option<std::sync::Arc<TempDir>>,
 }
 
 /// The shipped robot file with the loop's busy-wait and real-time priority off, so many test
@@ -157,27 +191,51 @@ fn test_robot_file(dir: &Path) -> PathBuf {
 }
 
 impl TestServer {
-    /// Starts a server with a fresh database in a fresh directory.
+    /// Starts a server with a fresh database in a fresh temporary directory (removed when the
+    /// server, and every restart of it, is dropped).
     pub fn start() -> Self {
-        let dir = temp_dir("server");
-        let db = dir.join("nursebot.db");
-        Self::start_on(&dir, &db)
+        let dir = std::sync::Arc::new(TempDir::new("server"));
+        let db = dir.path().join("nursebot.db");
+        let mut server = Self::start_with(dir.path(), &db, None, &[]);
+        server.guard = Some(dir);
+        server
     }
 
     /// Starts a server with a fresh database that logs at `filter` (`RUST_LOG` syntax), for
     /// tests that read its log.
     pub fn start_logging(filter: &str) -> Self {
-        let dir = temp_dir("server");
-        let db = dir.join("nursebot.db");
-        Self::start_with(&dir, &db, Some(filter))
+        let dir = std::sync::Arc::new(TempDir::new("server"));
+        let db = dir.path().join("nursebot.db");
+        let mut server = Self::start_with(dir.path(), &db, Some(filter), &[]);
+        server.guard = Some(dir);
+        server
     }
 
-    /// Starts a server on an existing directory and database (a restart).
+    /// Starts a server on an existing directory and database (a restart); the directory is the
+    /// caller's to remove.
     pub fn start_on(dir: &Path, db: &Path) -> Self {
-        Self::start_with(dir, db, None)
+        Self::start_with(dir, db, None, &[])
     }
 
-    fn start_with(dir: &Path, db: &Path, log_filter: Option<&str>) -> Self {
+    /// Starts this server again on its directory and database (stop or kill it first: a
+    /// database takes one server at a time). The directory stays until both are dropped.
+    pub fn restart(&self) -> Self {
+        self.restart_with(&[])
+    }
+
+    /// As [`restart`](Self::restart), with more `serve` flags.
+    pub fn restart_with(&self, extra: &[&str]) -> Self {
+        let mut server = Self::start_with(&self.dir, &self.db, None, extra);
+        server.guard = self.guard.clone();
+        server
+    }
+
+    /// The server process's id, while it runs.
+    pub fn pid(&self) -> Option<u32> {
+        self.child.as_ref().map(Child::id)
+    }
+
+    fn start_with(dir: &Path, db: &Path, log_filter: Option<&str>, extra: &[&str]) -> Self {
         let robot_file = test_robot_file(dir);
         let stderr_path = dir.join(format!(
             "stderr-{}.log",
@@ -201,8 +259,9 @@ impl TestServer {
                 "--db",
             ])
             .arg(db)
-            .arg("--config")
+            .arg("--robot")
             .arg(&robot_file)
+            .args(extra)
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(stderr)
@@ -211,6 +270,7 @@ impl TestServer {
         let stdout = child.stdout.take().expect("stdout is piped");
         let mut lines = BufReader::new(stdout).lines();
         let mut admin_token = String::new();
+        let mut startup = Vec::new();
         let (http, grpc) = loop {
             let line = match lines.next() {
                 Some(Ok(l)) => l,
@@ -238,6 +298,7 @@ impl TestServer {
                     grpc.expect("a grpc address"),
                 );
             }
+            startup.push(line);
         };
         // Keep draining stdout so the server never blocks on a full pipe.
         std::thread::spawn(move || for _ in lines {});
@@ -250,6 +311,8 @@ impl TestServer {
             robot_file,
             dir: dir.to_path_buf(),
             stderr_path,
+            startup,
+            guard: None,
         }
     }
 

@@ -45,9 +45,10 @@ pub fn browser_binaries() -> (PathBuf, PathBuf) {
     match (chrome, driver) {
         (Some(c), Some(d)) => (c, d),
         (c, d) => panic!(
-            "the browser tests need headless Chromium and its driver, and {} missing: install Debian's \
-             `chromium chromium-driver` (apt-get install -y chromium chromium-driver; .ci/run does this), \
-             or point CHROME_BIN and CHROMEDRIVER at them",
+            "the browser tests need headless Chromium and its driver, and {} missing: run the \
+             README's test command, scripts/test, which installs Debian's chromium and \
+             chromium-driver when they are missing (or: sudo apt-get install -y chromium \
+             chromium-driver), or point CHROME_BIN and CHROMEDRIVER at them",
             match (c.is_none(), d.is_none()) {
                 (true, true) => "both are",
                 (true, false) => "chromium is",
@@ -226,6 +227,31 @@ impl Session<'_> {
             Some(json!({"width": width, "height": height})),
         )
         .map(drop)
+    }
+
+    /// Runs a Chrome DevTools Protocol command (chromedriver's `goog/cdp/execute`).
+    pub fn cdp(&self, cmd: &str, params: Value) -> Result<Value> {
+        self.call(
+            "POST",
+            "/goog/cdp/execute",
+            Some(json!({"cmd": cmd, "params": params})),
+        )
+    }
+
+    /// Sets the page's viewport to exactly `width` × `height` CSS pixels at scale 1, as a tablet
+    /// of that screen shows it (a window size would include the browser's own frame).
+    pub fn set_viewport(&self, width: u32, height: u32) -> Result<()> {
+        self.cdp(
+            "Emulation.setDeviceMetricsOverride",
+            json!({"width": width, "height": height, "deviceScaleFactor": 1, "mobile": false}),
+        )
+        .map(drop)
+    }
+
+    /// Runs the page in a time zone (an IANA name), as a device set to it would.
+    pub fn set_time_zone(&self, zone: &str) -> Result<()> {
+        self.cdp("Emulation.setTimezoneOverride", json!({"timezoneId": zone}))
+            .map(drop)
     }
 
     /// The first element matching a CSS selector, if any.

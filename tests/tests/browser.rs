@@ -4,12 +4,17 @@
 //! confirms the sling, presses the emergency stop in the middle of the lift and sees the robot
 //! held, releases it, completes the transfer and submits the survey; a reviewer then finds the
 //! transfer in the history, opens it, sees its force plot and survey, and sees no control buttons
-//! anywhere. The main screens are saved to `docs/screenshots/`.
+//! anywhere. It runs at the viewports of real landscape tablets (1280×800 and 1024×768) with the
+//! device in a time zone far from UTC: the live screen fits without scrolling at both, its labels
+//! are at least 14 px, the body angle's words say what is normal in the stage, and the history
+//! shows and filters local times with their zone. The main screens are saved to
+//! `target/screenshots/`; `NURSEBOT_WRITE_DOCS=1 cargo test -p nursebot-tests --test browser`
+//! refreshes the README's copies in `docs/screenshots/`.
 
 use nursebot_server::proto::SetSpeedRequest;
 use nursebot_server::proto::simulation_client::SimulationClient;
 use nursebot_tests::webdriver::{Driver, Session, browser_binaries};
-use nursebot_tests::{TestServer, repo_root, temp_dir};
+use nursebot_tests::{TempDir, TestServer, repo_root};
 use serde_json::{Value, json};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -22,8 +27,27 @@ const FAST: f64 = 40.0;
 /// 25 s of robot time: about 12 s of wall time at this speed).
 const LIFT_SPEED: f64 = 2.0;
 
+/// The tablets' screens, landscape, CSS px: the larger and the smaller the app is made for.
+const TABLET: (u32, u32) = (1280, 800);
+const SMALL_TABLET: (u32, u32) = (1024, 768);
+/// The device's time zone: far from UTC (UTC+13 in December), so a date filter or a time shown
+/// in UTC instead of local time shows.
+const TIME_ZONE: &str = "Pacific/Auckland";
+/// Smallest text on the live screen's gauge and track, px (the issue's arm's-length floor).
+const LABEL_MIN_PX: f64 = 14.0;
+
+/// Where the screenshots go: `target/screenshots/`, or the README's `docs/screenshots/` with
+/// `NURSEBOT_WRITE_DOCS` set (tests never rewrite tracked files unasked).
 fn screenshots() -> PathBuf {
-    repo_root().join("docs").join("screenshots")
+    if std::env::var_os("NURSEBOT_WRITE_DOCS").is_some() {
+        return repo_root().join("docs").join("screenshots");
+    }
+    // The test executable lives in <target>/<profile>/deps/.
+    std::env::current_exe()
+        .ok()
+        .and_then(|exe| Some(exe.parent()?.parent()?.parent()?.to_path_buf()))
+        .unwrap_or_else(|| repo_root().join("target"))
+        .join("screenshots")
 }
 
 /// Sets the simulated robot's speed over gRPC, as an engineer's script would.
@@ -99,6 +123,50 @@ fn page_width(s: &Session<'_>) -> u64 {
         .unwrap_or(u64::MAX)
 }
 
+/// The size the page needs and the viewport's, px.
+fn page_and_viewport(s: &Session<'_>) -> (u64, u64, u64, u64) {
+    let v = s
+        .execute(
+            "const e = document.documentElement; return [e.scrollWidth, e.scrollHeight, window.innerWidth, window.innerHeight]",
+            vec![],
+        )
+        .expect("a script");
+    let n = |i: usize| v[i].as_u64().unwrap_or(u64::MAX);
+    (n(0), n(1), n(2), n(3))
+}
+
+/// Sets a tablet viewport and waits until the page fits it without scrolling either way.
+fn fits_without_scrolling(s: &Session<'_>, (width, height): (u32, u32), what: &str) {
+    s.set_viewport(width, height).expect("a viewport");
+    let (width, height) = (u64::from(width), u64::from(height));
+    let until = Instant::now() + WAIT;
+    loop {
+        let (w, h, vw, vh) = page_and_viewport(s);
+        if vw == width && vh == height && w <= vw && h <= vh {
+            return;
+        }
+        assert!(
+            Instant::now() < until,
+            "{what} does not fit {width}×{height}: the page needs {w}×{h} px of a {vw}×{vh} viewport"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The smallest rendered font size of the elements matching `css`, px.
+fn smallest_font_px(s: &Session<'_>, css: &str) -> f64 {
+    s.execute(
+        &format!(
+            "const all = [...document.querySelectorAll('{css}')].filter(e => e.getClientRects().length);
+             return all.length ? Math.min(...all.map(e => parseFloat(getComputedStyle(e).fontSize) * (e.ownerSVGElement ? e.ownerSVGElement.getScreenCTM().a : 1))) : 0;"
+        ),
+        vec![],
+    )
+    .expect("a script")
+    .as_f64()
+    .unwrap_or(0.0)
+}
+
 fn shot(s: &Session<'_>, name: &str) {
     // Let the last frame paint (the charts redraw on animation frames).
     s.execute(
@@ -119,8 +187,12 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
     let nurse = server.token("nurse", "Ward 3 tablet");
     let reviewer = server.token("reviewer", "Quality review");
     let engineer = server.token("engineer", "sim-speed");
-    let driver = Driver::start(&chromedriver, &temp_dir("chromedriver"));
+    let driver_dir = TempDir::new("chromedriver");
+    let driver = Driver::start(&chromedriver, driver_dir.path());
     let s = driver.session(&chrome);
+    s.set_viewport(TABLET.0, TABLET.1)
+        .expect("the tablet viewport");
+    s.set_time_zone(TIME_ZONE).expect("the device's time zone");
 
     // --- sign in: the first screen is usable within a second on loopback -------------------
     let asked = Instant::now();
@@ -161,11 +233,12 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
     s.click_when_ready("[data-testid=take-lease]", WAIT);
     s.wait_text("[data-testid=lease-status]", "You have control", WAIT);
     // At the smaller tablet size the screen still fits without scrolling sideways.
-    s.resize(1024, 768).expect("resize");
+    s.set_viewport(SMALL_TABLET.0, SMALL_TABLET.1)
+        .expect("a viewport");
     s.wait(WAIT, "the 1024 px layout", |s| {
-        Ok((page_width(s) <= 1024).then_some(()))
+        Ok((page_width(s) <= u64::from(SMALL_TABLET.0)).then_some(()))
     });
-    s.resize(1280, 800).expect("resize");
+    s.set_viewport(TABLET.0, TABLET.1).expect("a viewport");
     shot(&s, "setup.png");
 
     // --- the transfer: approach, sling, lift ---------------------------------------------------
@@ -209,11 +282,20 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
         };
         Ok((pct >= 15.0).then_some(()))
     });
-    s.resize(1024, 768).expect("resize");
-    s.wait(WAIT, "the 1024 px live layout", |s| {
-        Ok((page_width(s) <= 1024).then_some(()))
-    });
-    s.resize(1280, 800).expect("resize");
+    // The live screen fits both tablets whole: no scrolling to reach the position panel.
+    fits_without_scrolling(&s, SMALL_TABLET, "the live screen");
+    fits_without_scrolling(&s, TABLET, "the live screen");
+    // Its dial and track labels read at arm's length.
+    for css in [".gauge-tick", ".track-label", ".gauge text"] {
+        let px = smallest_font_px(&s, css);
+        assert!(px >= LABEL_MIN_PX, "`{css}` text is {px:.1} px");
+    }
+    // Mid-lift the body angle is below the carry's band on purpose: the words say it is normal.
+    let angle_words = s.wait_text("[data-testid=gauge-words]", "lifting", WAIT);
+    assert!(
+        angle_words.starts_with("Normal while lifting") || angle_words.contains("carry can begin"),
+        "{angle_words}"
+    );
     shot(&s, "live.png");
 
     // --- the emergency stop in the middle of the lift: the robot is held --------------------------
@@ -326,6 +408,39 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
     s.wait_for("[data-testid=history-empty]", WAIT);
     s.goto(&server.url("/#/history?outcome=completed"))
         .expect("navigate");
+    let row = s.wait_for(&format!("[data-testid=transfer-row-{transfer_id}]"), WAIT);
+    // Times are the device's local time with the zone; the date filters are local dates.
+    let zone = s
+        .execute(
+            "return new Intl.DateTimeFormat(undefined, {timeZoneName: 'short'}).formatToParts(new Date()).find(p => p.type === 'timeZoneName').value",
+            vec![],
+        )
+        .expect("a script");
+    let zone = zone.as_str().expect("a zone name");
+    let row_text = s.text(&row).expect("the row's text");
+    assert!(row_text.contains(zone), "no {zone} in {row_text}");
+    let label = s.wait_text("label[for=f-since]", TIME_ZONE, WAIT);
+    assert!(label.contains(TIME_ZONE), "{label}");
+    let local_day = |days: i64| {
+        s.execute(
+            "const d = new Date(); d.setDate(d.getDate() + arguments[0]);
+             return [d.getFullYear(), String(d.getMonth() + 1).padStart(2, '0'), String(d.getDate()).padStart(2, '0')].join('-')",
+            vec![json!(days)],
+        )
+        .expect("a script")
+        .as_str()
+        .expect("a date")
+        .to_string()
+    };
+    let (today, yesterday) = (local_day(0), local_day(-1));
+    s.goto(&server.url(&format!("/#/history?since={today}&until={today}")))
+        .expect("navigate");
+    s.wait_for(&format!("[data-testid=transfer-row-{transfer_id}]"), WAIT);
+    s.goto(&server.url(&format!("/#/history?until={yesterday}")))
+        .expect("navigate");
+    s.wait_for("[data-testid=history-empty]", WAIT);
+    s.goto(&server.url("/#/history?outcome=completed"))
+        .expect("navigate");
     s.wait_for(&format!("[data-testid=transfer-row-{transfer_id}]"), WAIT);
     shot(&s, "history.png");
     s.click_when_ready(&format!("[data-testid=open-transfer-{transfer_id}]"), WAIT);
@@ -347,6 +462,9 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
     s.wait_for("[data-testid=pressure-plot] svg", WAIT);
     let faults = s.wait_text("[data-testid=faults]", "emergency stop", WAIT);
     assert!(!faults.is_empty());
+    // An old transfer's advice to its operator reads as what was said then.
+    let advice = s.wait_text("[data-testid=fault-advice]", "told then", WAIT);
+    assert!(advice.starts_with("The operator was told then"), "{advice}");
     assert_eq!(
         control_count(&s),
         0,

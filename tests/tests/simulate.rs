@@ -168,7 +168,8 @@ fn refused_input_exits_non_zero_naming_the_flag_and_its_limit() {
 
 #[test]
 fn telemetry_is_written_as_csv_with_a_row_per_tick() {
-    let path = std::env::temp_dir().join(format!("nursebot-telemetry-{}.csv", std::process::id()));
+    let dir = nursebot_tests::TempDir::new("telemetry");
+    let path = dir.path().join("telemetry.csv");
     let (out, r) = simulate(&[
         "--height-mm",
         "1550",
@@ -183,7 +184,11 @@ fn telemetry_is_written_as_csv_with_a_row_per_tick() {
     let text = std::fs::read_to_string(&path).unwrap();
     let mut lines = text.lines();
     let header = lines.next().unwrap();
-    assert!(header.starts_with("tick,t_s,phase,stage"), "{header}");
+    // The time column has the server's telemetry CSV's name.
+    assert!(
+        header.starts_with("tick,robot_time_s,phase,stage"),
+        "{header}"
+    );
     let columns = header.split(',').count();
     let rows: Vec<&str> = lines.collect();
     assert_eq!(
@@ -192,7 +197,36 @@ fn telemetry_is_written_as_csv_with_a_row_per_tick() {
     );
     assert!(rows.iter().all(|l| l.split(',').count() == columns));
     assert!(rows.iter().any(|l| l.contains(",steady_transport,steady,")));
-    std::fs::remove_file(&path).ok();
+}
+
+#[test]
+fn a_refused_transfer_reports_null_where_nothing_was_computed_and_says_by_how_much() {
+    let (out, r) = simulate(&[
+        "--height-mm",
+        "1700",
+        "--weight-kg",
+        "70",
+        "--from",
+        "bed:700",
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    assert_eq!(r["outcome"], "refused");
+    for key in [
+        "max_force_n",
+        "min_force_n",
+        "max_speed_m_s",
+        "max_force_step_n",
+        "min_length_m",
+        "max_length_m",
+    ] {
+        assert_eq!(r["rods"][key], Value::Null, "rods.{key}: {r}");
+    }
+    assert_eq!(r["max_joint_deg"], Value::Null);
+    let why = r["refused"].as_str().unwrap();
+    assert!(
+        why.contains(" above ") || why.contains(" below "),
+        "says by how much: {why}"
+    );
 }
 
 #[test]

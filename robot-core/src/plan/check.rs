@@ -33,12 +33,20 @@ pub struct Infeasible {
 
 impl std::fmt::Display for Infeasible {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Value and limit at four decimals can print the same ("0.6000 m breaks rod_max_m
+        // (0.6000 m)"), which reads as a contradiction: say by how much, with enough digits.
+        let side = if self.value > self.limit {
+            "above"
+        } else {
+            "below"
+        };
         write!(
             f,
-            "infeasible plan: {} at {:.4} {} breaks {} ({:.4} {}) at t = {:.2} s ({}: {})",
+            "infeasible plan: {} at {:.4} {} is {} {side} {} ({:.4} {}) at t = {:.2} s ({}: {})",
             self.subject,
             self.value,
             self.unit,
+            self.margin(),
             self.constraint,
             self.limit,
             self.unit,
@@ -47,6 +55,29 @@ impl std::fmt::Display for Infeasible {
             self.segment
         )
     }
+}
+
+impl Infeasible {
+    /// How far the value is past the limit, in words with its unit and three significant digits
+    /// (millimetres for lengths in metres): "0.0213 mm", "1.20 degrees".
+    pub fn margin(&self) -> String {
+        let (by, unit) = if self.unit == "m" {
+            ((self.value - self.limit).abs() * 1000.0, "mm")
+        } else {
+            ((self.value - self.limit).abs(), self.unit)
+        };
+        format!("{} {unit}", significant(by, 3))
+    }
+}
+
+/// `x` with `digits` significant digits, in plain notation (at most 12 decimals).
+fn significant(x: f64, digits: i32) -> String {
+    if x == 0.0 || !x.is_finite() {
+        return format!("{x}");
+    }
+    let magnitude = x.abs().log10().floor() as i32;
+    let decimals = (digits - 1 - magnitude).clamp(0, 12) as usize;
+    format!("{x:.decimals$}")
 }
 
 struct Breach<'a> {

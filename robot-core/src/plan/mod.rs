@@ -12,9 +12,11 @@
 //! `planner.speed_fraction`); the comfort governor then stretches it while the predicted
 //! back-pressure rate is above `comfort.pressure_rate_max_kpa_s`.
 
+mod advice;
 mod check;
 mod motion;
 
+pub use advice::{Bound, SeatAdvice, Side};
 pub use check::Infeasible;
 pub(crate) use motion::pose_velocity;
 pub use motion::{Motion, Segment, Setpoint};

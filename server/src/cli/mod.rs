@@ -1,4 +1,5 @@
-//! The command line: `nursebot pose`, `nursebot fk`, `nursebot workspace` and `nursebot simulate`.
+//! The command line: `nursebot pose`, `nursebot fk`, `nursebot workspace` and `nursebot simulate`;
+//! `serve`, `token` and `prune` (retention) for the server.
 //!
 //! `pose` and `fk` read JSON lines on stdin and answer each with one JSON line on stdout (see
 //! [`jsonl`]); `workspace` prints a table or, with `--json`, one JSON report. Parameter files are
@@ -71,8 +72,9 @@ enum Command {
     /// Reads JSON lines on stdin, one pose per line:
     /// {"x_m":0.05,"z_m":0.48,"pitch_deg":5,"yaw_deg":0,"payload_kg":80}
     /// (yaw_deg and payload_kg default to 0) and writes one JSON line per input line:
-    /// {"rod_lengths_m":[4],"u_joint_deg":[4],"s_joint_deg":[4],"condition_number":…,
-    /// "within_limits":bool,"violations":[…],"rod_forces_n":[4]}. Legs are in the order 1–4;
+    /// {"rod_lengths_m":[L1,L2,L3,L4],"u_joint_deg":[U1,U2,U3,U4],"s_joint_deg":[S1,S2,S3,S4],
+    /// "condition_number":K,"within_limits":true|false,"violations":[…],
+    /// "rod_forces_n":[F1,F2,F3,F4]} (four numbers each, one per leg). Legs are in the order 1–4;
     /// forces are quasi-static and positive when the rod pushes. A bad line is answered in place
     /// with {"line":N,"error":"…"}; the exit status is 1 if any line failed.
     Pose(MechanismArg),
@@ -106,12 +108,32 @@ enum Command {
     Serve(ServeArgs),
     /// Bearer tokens: create, list, revoke.
     Token(TokenArgs),
+    /// Retention now: deletes the raw telemetry and pressure maps of transfers that ended more
+    /// than DAYS days ago and gives the space back to the file system (VACUUM).
+    ///
+    /// Transfers, their stage and pressure summaries, surveys and the event log are kept for
+    /// ever; each pruned transfer is noted in the database with when and how much. A running
+    /// server prunes by itself (`serve --retain-raw-days`), so this is refused while one runs on
+    /// the database.
+    Prune(PruneArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct PruneArgs {
+    /// Prune the raw data of transfers that ended more than this many days ago (0–36500; 0:
+    /// every finished transfer).
+    #[arg(long, value_name = "DAYS")]
+    older_than_days: u32,
+    /// SQLite database file; it must exist.
+    #[arg(long, value_name = "PATH", default_value = "data/nursebot.db")]
+    db: PathBuf,
 }
 
 #[derive(Debug, clap::Args)]
 struct ServeArgs {
-    /// Robot parameter file; the shipped defaults (config/robot.toml) without it.
-    #[arg(long, value_name = "FILE")]
+    /// Robot parameter file; the shipped defaults (config/robot.toml) without it. (`--config`,
+    /// its old name, still works.)
+    #[arg(long = "robot", alias = "config", value_name = "FILE")]
     config: Option<PathBuf>,
     #[command(flatten)]
     mechanism: MechanismArg,
@@ -121,19 +143,25 @@ struct ServeArgs {
     /// gRPC address.
     #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:50051")]
     grpc: std::net::SocketAddr,
-    /// SQLite database file, created and migrated on first start.
+    /// SQLite database file, created and migrated on first start (only `serve` creates one).
+    /// One server per database: a second `serve` on it refuses to start.
     #[arg(long, value_name = "PATH", default_value = "data/nursebot.db")]
     db: PathBuf,
     /// Noise seed of the simulated robot.
     #[arg(long, value_name = "N", default_value_t = 1)]
     seed: u64,
+    /// Keep raw telemetry and pressure maps this many days after their transfer ended (0–36500),
+    /// or `forever`; pruned at start and every 6 hours. Summaries, surveys and the event log
+    /// are kept for ever.
+    #[arg(long, value_name = "DAYS", default_value_t = crate::retention::Retention::default())]
+    retain_raw_days: crate::retention::Retention,
 }
 
 #[derive(Debug, clap::Args)]
 struct TokenArgs {
     #[command(subcommand)]
     action: TokenAction,
-    /// SQLite database file.
+    /// SQLite database file; it must exist (`nursebot serve --db PATH` creates it).
     #[arg(
         long,
         value_name = "PATH",
@@ -220,6 +248,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             runtime()?.block_on(serve(mechanism.params().clone(), robot, args))
         }
         Command::Token(args) => runtime()?.block_on(token(args)),
+        Command::Prune(args) => runtime()?.block_on(prune(args)),
         Command::Simulate(args) => {
             let mechanism = load_mechanism(args.mechanism.mechanism.as_deref())?;
             let robot = load_robot(args.robot.as_deref())?;
@@ -281,13 +310,18 @@ async fn serve(
         grpc: args.grpc,
         db: args.db,
     };
-    let app = crate::app::Application::build(config).await?;
+    let retention = args.retain_raw_days;
+    let app = crate::app::Application::build(config)
+        .await?
+        .with_retention(retention);
     let mut out = std::io::stdout().lock();
-    if let Some(token) = &app.first_admin_token {
-        writeln!(
+    writeln!(out, "database: {}", app.db_path().display())?;
+    match &app.first_admin_token {
+        Some(token) => writeln!(
             out,
             "first start: an admin token was created; it is shown only now:\nadmin token: {token}"
-        )?;
+        )?,
+        None => writeln!(out, "{}", no_admin_token_note(app.db_path()))?,
     }
     writeln!(
         out,
@@ -301,10 +335,72 @@ async fn serve(
     Ok(ExitCode::SUCCESS)
 }
 
-async fn token(args: TokenArgs) -> anyhow::Result<ExitCode> {
-    let db = crate::db::Db::open(&args.db)
+/// What `serve` says when the database already has tokens: why no admin token is printed, and
+/// the command that makes one.
+fn no_admin_token_note(db: &Path) -> String {
+    format!(
+        "no admin token printed: this database already has tokens (one is printed only on the \
+         first start of a database with none); to make another admin token run\n  nursebot token \
+         create --role admin --name NAME --db {}",
+        db.display()
+    )
+}
+
+/// Opens the database of a command other than `serve`, refusing a missing one with the absolute
+/// path it looked for: only `serve` creates a database.
+async fn open_existing_db(path: &Path) -> anyhow::Result<crate::db::Db> {
+    let abs = std::path::absolute(path)
+        .with_context(|| format!("the database path {}", path.display()))?;
+    if !abs.is_file() {
+        anyhow::bail!(
+            "no database at {} (--db {}): only `nursebot serve` creates one, and on its first \
+             start prints an admin token; run `nursebot serve --db PATH` first, or give --db the \
+             path a running server uses",
+            abs.display(),
+            path.display()
+        );
+    }
+    crate::db::Db::open_existing(&abs)
         .await
-        .with_context(|| format!("opening the database {}", args.db.display()))?;
+        .with_context(|| format!("opening the database {}", abs.display()))
+}
+
+async fn prune(args: PruneArgs) -> anyhow::Result<ExitCode> {
+    use crate::retention::{MAX_RETAIN_RAW_DAYS, Reclaim, Retention};
+    if args.older_than_days > MAX_RETAIN_RAW_DAYS {
+        anyhow::bail!("--older-than-days must be 0–{MAX_RETAIN_RAW_DAYS}");
+    }
+    let db = open_existing_db(&args.db).await?;
+    let abs = std::path::absolute(&args.db).context("the database path")?;
+    // No server may write while the file is rewritten; a running one prunes by itself.
+    let _lock = crate::db_lock::DbLock::acquire(&abs).context(
+        "a running server prunes its own database (serve --retain-raw-days); stop it to prune now",
+    )?;
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default();
+    let cutoff = Retention::Days(args.older_than_days)
+        .cutoff(now)
+        .context("a cutoff")?;
+    let r = crate::retention::prune(&db, &cutoff, Reclaim::Full)
+        .await
+        .context("pruning")?;
+    db.close().await;
+    println!(
+        "pruned the raw data of {} transfers that ended before {cutoff}: {} telemetry rows, {} \
+         pressure maps; database {:.1} MB -> {:.1} MB{}",
+        r.transfers,
+        r.telemetry_rows,
+        r.pressure_maps,
+        r.bytes_before as f64 / 1e6,
+        r.bytes_after as f64 / 1e6,
+        if r.vacuumed { " (vacuumed)" } else { "" }
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+async fn token(args: TokenArgs) -> anyhow::Result<ExitCode> {
+    let db = open_existing_db(&args.db).await?;
     match args.action {
         TokenAction::Create { role, name } => {
             let role = crate::auth::Role::parse(&role)

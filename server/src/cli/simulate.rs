@@ -171,7 +171,7 @@ pub fn run(
 }
 
 /// The CSV header of the telemetry file.
-pub const CSV_HEADER: &str = "tick,t_s,phase,stage,survey_stage,rod1_m,rod2_m,rod3_m,rod4_m,force1_n,force2_n,force3_n,force4_n,cmd1_m,cmd2_m,cmd3_m,cmd4_m,chassis_m,slewing_deg,slide_m,lift_m,body_angle_deg,pressure_peak_kpa,pressure_mean_kpa";
+pub const CSV_HEADER: &str = "tick,robot_time_s,phase,stage,survey_stage,rod1_m,rod2_m,rod3_m,rod4_m,force1_n,force2_n,force3_n,force4_n,cmd1_m,cmd2_m,cmd3_m,cmd4_m,chassis_m,slewing_deg,slide_m,lift_m,body_angle_deg,pressure_peak_kpa,pressure_mean_kpa";
 
 /// One telemetry sample as a CSV row.
 pub fn csv_row(s: &TelemetrySample, out: &mut impl Write) -> std::io::Result<()> {
@@ -255,6 +255,7 @@ pub fn report_json(r: &SimulationReport, spec: &SimulationSpec, wall_time_s: f64
     });
     let surface =
         |s: &Surface| json!({"kind": s.kind().name(), "seat_mm": s.seat_height_m() * 1000.0});
+    let moved = |v: Value| if r.refused.is_some() { Value::Null } else { v };
     json!({
         "outcome": r.outcome.name(),
         "refused": r.refused,
@@ -272,15 +273,17 @@ pub fn report_json(r: &SimulationReport, spec: &SimulationSpec, wall_time_s: f64
         "wall_time_s": wall_time_s,
         "planned_duration_s": r.planned_duration_s,
         "stages": r.stages.iter().map(|s| json!({"name": s.stage.name(), "start_s": s.start_s, "end_s": s.end_s})).collect::<Vec<_>>(),
+        // A refused transfer never moved: its rod figures were not computed, so they are null
+        // (zeros would read as measured).
         "rods": {
-            "max_force_n": r.rods.max_force_n,
-            "min_force_n": r.rods.min_force_n,
-            "max_speed_m_s": r.rods.max_speed_m_s,
-            "max_force_step_n": r.rods.max_force_step_n,
-            "min_length_m": r.rods.min_length_m,
-            "max_length_m": r.rods.max_length_m,
+            "max_force_n": moved(json!(r.rods.max_force_n)),
+            "min_force_n": moved(json!(r.rods.min_force_n)),
+            "max_speed_m_s": moved(json!(r.rods.max_speed_m_s)),
+            "max_force_step_n": moved(json!(r.rods.max_force_step_n)),
+            "min_length_m": moved(json!(r.rods.min_length_m)),
+            "max_length_m": moved(json!(r.rods.max_length_m)),
         },
-        "max_joint_deg": r.max_joint_deg,
+        "max_joint_deg": moved(json!(r.max_joint_deg)),
         "body_angle_deg": {
             "steady_min": r.body_angle_steady_deg.map(|b| number(b.0)),
             "steady_max": r.body_angle_steady_deg.map(|b| number(b.1)),

@@ -104,6 +104,18 @@ pub(super) fn command_reply(p: Phase) -> pb::CommandReply {
     }
 }
 
+/// A surface kind as the proto's enum number.
+pub(super) fn surface_kind_code(kind: SurfaceKind) -> i32 {
+    match kind {
+        SurfaceKind::Chair => pb::SurfaceKind::Chair,
+        SurfaceKind::Wheelchair => pb::SurfaceKind::Wheelchair,
+        SurfaceKind::Bed => pb::SurfaceKind::Bed,
+        SurfaceKind::Sofa => pb::SurfaceKind::Sofa,
+        SurfaceKind::Commode => pb::SurfaceKind::Commode,
+    }
+    .into()
+}
+
 fn surface_kind(raw: i32, field: &str) -> Result<SurfaceKind, Status> {
     let names = || {
         SurfaceKind::ALL

@@ -211,13 +211,28 @@ impl Kinematics for KinematicsService {
                     reason: String::new(),
                     duration_s: plan.duration_s(),
                     stages: convert::planned_stages(&plan),
+                    seat_advice: None,
                 }),
-                Err(RobotError::Infeasible(reason)) => Ok(PlanTransferReply {
-                    feasible: false,
-                    reason,
-                    duration_s: 0.0,
-                    stages: Vec::new(),
-                }),
+                Err(RobotError::Infeasible(reason)) => {
+                    let advice = robot
+                        .seat_advice(patient, from, to, r.distance_m)
+                        .await
+                        .map_err(robot_status)?;
+                    Ok(PlanTransferReply {
+                        feasible: false,
+                        reason,
+                        duration_s: 0.0,
+                        stages: Vec::new(),
+                        seat_advice: advice.map(|a| crate::proto::SeatAdvice {
+                            surface: a.side.field().to_string(),
+                            kind: convert::surface_kind_code(a.kind),
+                            refused_mm: a.refused_mm,
+                            seat_mm: a.seat_mm,
+                            highest: a.bound == robot_core::plan::Bound::Highest,
+                            message: a.to_string(),
+                        }),
+                    })
+                }
                 Err(e) => Err(robot_status(e)),
             }
         }

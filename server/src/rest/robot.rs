@@ -525,6 +525,40 @@ pub struct PlanVerdict {
     pub duration_s: f64,
     /// The stages, in order (empty when infeasible).
     pub stages: Vec<PlannedStage>,
+    /// When infeasible: the nearest seat height of one surface at which the planner can serve
+    /// this patient, found by the planner (absent when it plans, or no seat height would).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub seat_advice: Option<SeatAdviceBody>,
+}
+
+/// A seat height at which a refused transfer plans.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct SeatAdviceBody {
+    /// Which surface to change: `from` or `to`.
+    pub surface: &'static str,
+    /// Its kind.
+    pub kind: &'static str,
+    /// The seat height refused, mm.
+    pub refused_mm: f64,
+    /// The seat height that plans, mm.
+    pub seat_mm: f64,
+    /// `highest` (the seat was too high) or `lowest` (too low).
+    pub bound: &'static str,
+    /// The advice in words.
+    pub message: String,
+}
+
+impl From<robot_core::plan::SeatAdvice> for SeatAdviceBody {
+    fn from(a: robot_core::plan::SeatAdvice) -> Self {
+        Self {
+            surface: a.side.field(),
+            kind: a.kind.name(),
+            refused_mm: a.refused_mm,
+            seat_mm: a.seat_mm,
+            bound: a.bound.name(),
+            message: a.to_string(),
+        }
+    }
 }
 
 /// The planner's verdict and stages for a transfer, without moving. Planned from where the
@@ -610,14 +644,22 @@ pub async fn plan(
                 reason: None,
                 duration_s: plan.duration_s(),
                 stages,
+                seat_advice: None,
             }))
         }
-        Err(RobotError::Infeasible(reason)) => Ok(Json(PlanVerdict {
-            feasible: false,
-            reason: Some(reason),
-            duration_s: 0.0,
-            stages: Vec::new(),
-        })),
+        Err(RobotError::Infeasible(reason)) => {
+            let advice = s
+                .robot
+                .seat_advice(patient, from, to, input.distance_m)
+                .await?;
+            Ok(Json(PlanVerdict {
+                feasible: false,
+                reason: Some(reason),
+                duration_s: 0.0,
+                stages: Vec::new(),
+                seat_advice: advice.map(SeatAdviceBody::from),
+            }))
+        }
         Err(e) => Err(e.into()),
     }
 }
