@@ -382,10 +382,11 @@ export class Gauge {
     const dial = h('div', { class: 'gauge-dial' }, svg);
     for (const v of [this.min, bandMinDeg, bandMaxDeg, this.max]) {
       const [x, y] = this.point(v, r + 22);
-      dial.append(h('span', {
-        class: 'gauge-tick', 'aria-hidden': 'true',
-        style: `left:${((x - vb[0]) / vb[2] * 100).toFixed(2)}%;top:${((y - vb[1]) / vb[3] * 100).toFixed(2)}%`,
-      }, `${v}°`));
+      const tick = h('span', { class: 'gauge-tick', 'aria-hidden': 'true' }, `${v}°`);
+      // Through the CSSOM: the page's Content-Security-Policy refuses style attributes.
+      tick.style.left = `${((x - vb[0]) / vb[2] * 100).toFixed(2)}%`;
+      tick.style.top = `${((y - vb[1]) / vb[3] * 100).toFixed(2)}%`;
+      dial.append(tick);
     }
     this.needle = s('line', { x1: cx, y1: cy, x2: cx, y2: cy - r + 4, stroke: '#1a1a1a', 'stroke-width': 4, 'stroke-linecap': 'round' });
     svg.append(this.needle, s('circle', { cx, cy, r: 7, fill: '#1a1a1a' }));
