@@ -265,14 +265,9 @@ pub const FAIL_WRITES_ENV: &str = "NURSEBOT_FAIL_WRITES_WHILE";
 /// existing database and its WAL and SHM are narrowed to 0600. They hold patient records and
 /// token hashes.
 fn create_private(path: &Path) -> std::io::Result<()> {
-    use std::os::unix::fs::{DirBuilderExt, OpenOptionsExt, PermissionsExt};
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty())
-        && !dir.exists()
-    {
-        std::fs::DirBuilder::new()
-            .recursive(true)
-            .mode(0o700)
-            .create(dir)?;
+    use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+    if let Some(dir) = path.parent() {
+        create_private_dir(dir)?;
     }
     match std::fs::OpenOptions::new()
         .write(true)
@@ -295,6 +290,19 @@ fn create_private(path: &Path) -> std::io::Result<()> {
         }
     }
     Ok(())
+}
+
+/// Creates a database directory 0700 when it does not exist yet (the directories above it too,
+/// as `create_dir_all` does, with the same mode); an existing one is left as it is.
+pub fn create_private_dir(dir: &Path) -> std::io::Result<()> {
+    use std::os::unix::fs::DirBuilderExt;
+    if dir.as_os_str().is_empty() || dir.exists() {
+        return Ok(());
+    }
+    std::fs::DirBuilder::new()
+        .recursive(true)
+        .mode(0o700)
+        .create(dir)
 }
 
 fn transfer_row(r: &SqliteRow) -> Result<TransferRow, sqlx::Error> {
@@ -374,6 +382,10 @@ impl Db {
         create_private(path).map_err(|e| DbError::Sqlx(sqlx::Error::Io(e)))?;
         let options =
             SqliteConnectOptions::from_str(&format!("sqlite://{}?mode=rwc", path.display()))?
+                // Free pages go back to the file system on `PRAGMA incremental_vacuum`
+                // (retention); takes effect on a new database, or on an old one at its next
+                // VACUUM (`nursebot prune` runs one).
+                .auto_vacuum(sqlx::sqlite::SqliteAutoVacuum::Incremental)
                 .journal_mode(SqliteJournalMode::Wal)
                 .synchronous(SqliteSynchronous::Normal)
                 .foreign_keys(true)
@@ -403,6 +415,24 @@ impl Db {
             ))),
             _ => Ok(()),
         }
+    }
+
+    /// Opens and migrates an existing database, never creating one: only `nursebot serve`
+    /// creates a database, so a command run in the wrong directory does not leave an empty one.
+    /// A missing file is an I/O error of kind `NotFound`.
+    pub async fn open_existing(path: &Path) -> Result<Self, DbError> {
+        if !path.is_file() {
+            return Err(DbError::Sqlx(sqlx::Error::Io(std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                format!("no database file at {}", path.display()),
+            ))));
+        }
+        Self::open(path).await
+    }
+
+    /// The connection pool, for modules with their own queries (retention).
+    pub(crate) fn pool(&self) -> &SqlitePool {
+        &self.pool
     }
 
     /// Closes the pool, waiting for queries under way.
