@@ -599,6 +599,28 @@ pub struct Simulation {
     pub sling_confirm_delay_s: f64,
 }
 
+/// `[load_check]`: how far the load the rods measure may be from the entered weight.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoadCheck {
+    /// Largest accepted |measured − entered| / entered once the person is off the seat.
+    pub margin_fraction: f64,
+}
+
+/// `[duty]`: the spreader rods' intermittent duty rating.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Duty {
+    /// The rod's rated duty cycle at full load (on-time share of a cycle).
+    pub rated_fraction: f64,
+    /// On-time a rod may build up before it must rest, s.
+    pub on_time_max_s: f64,
+    /// Rest that clears a full on-time budget, s.
+    pub off_time_s: f64,
+    /// A rod counts as on while it is commanded faster than this, mm/s.
+    pub on_speed_mm_s: f64,
+}
+
 /// A validated robot file.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -639,6 +661,10 @@ pub struct RobotParams {
     pub tactile: Tactile,
     /// Simulated backend.
     pub simulation: Simulation,
+    /// Measured load against the entered weight.
+    pub load_check: LoadCheck,
+    /// The rods' duty cycle.
+    pub duty: Duty,
 }
 
 impl RobotParams {
@@ -981,6 +1007,26 @@ impl RobotParams {
         check("simulation.vibration_hz", sm.vibration_hz).within(0.0, 100.0, "Hz")?;
         check("simulation.sling_confirm_delay_s", sm.sling_confirm_delay_s)
             .within(0.0, 600.0, "s")?;
+        check(
+            "load_check.margin_fraction",
+            self.load_check.margin_fraction,
+        )
+        .above_up_to(0.0, 1.0, "(a share of the entered weight)")?;
+        let d = &self.duty;
+        check("duty.rated_fraction", d.rated_fraction).above_up_to(0.0, 1.0, "(a share)")?;
+        check("duty.on_time_max_s", d.on_time_max_s).above_up_to(0.0, 86_400.0, "s")?;
+        check("duty.off_time_s", d.off_time_s).above_up_to(0.0, 86_400.0, "s")?;
+        check("duty.on_speed_mm_s", d.on_speed_mm_s).above_up_to(0.0, 1000.0, "mm/s")?;
+        // The budget's own duty cycle (on over on plus off) must stay within the rod's rating.
+        check(
+            "duty.on_time_max_s",
+            d.on_time_max_s / (d.on_time_max_s + d.off_time_s),
+        )
+        .within(
+            0.0,
+            d.rated_fraction,
+            "as a share of on_time_max_s + off_time_s (duty.rated_fraction)",
+        )?;
         Ok(())
     }
 

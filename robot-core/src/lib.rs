@@ -7,6 +7,7 @@
 
 pub mod config;
 pub mod control;
+pub mod duty;
 pub mod hardware;
 pub mod mechanism;
 pub mod plan;

@@ -13,6 +13,7 @@ use crate::control::{
 };
 use crate::hardware::ChassisCommand;
 use crate::hardware::sim::{FaultKind, InjectedFault, Scenario, SimHandle};
+use crate::hardware::world::PersonDraw;
 use crate::mechanism::{LEGS, Mechanism};
 use crate::plan::{PlanError, Planner, Stage, TransferRequest};
 use crate::tactile::{StageStats, SurveyStage};
@@ -53,6 +54,9 @@ pub struct SimulationSpec {
     pub faults: Vec<InjectedFault>,
     /// Loop rate, Hz.
     pub rate_hz: f64,
+    /// How the real person differs from the request's ([`PersonDraw::for_seed`] for a varied
+    /// person, [`PersonDraw::as_entered`] for exactly the one entered).
+    pub person: PersonDraw,
 }
 
 /// How the run ended.
@@ -164,6 +168,10 @@ pub struct SimulationReport {
     pub telemetry_dropped: u64,
     /// The plan's motion time, s (without the wait for the sling).
     pub planned_duration_s: f64,
+    /// How the simulated person differed from the entered one.
+    pub person: PersonDraw,
+    /// The carried mass the robot measured from its rod forces at the load check, kg.
+    pub measured_load_kg: Option<f64>,
 }
 
 /// A prepared run.
@@ -203,6 +211,8 @@ fn refused_report(spec: &SimulationSpec, error: &PlanError) -> SimulationReport 
         pressure: Vec::new(),
         telemetry_dropped: 0,
         planned_duration_s: 0.0,
+        person: spec.person,
+        measured_load_kg: None,
     }
 }
 
@@ -231,7 +241,7 @@ impl Simulation {
                 return Err(Box::new(refused_report(&spec, &why)));
             }
         };
-        sim.set_scenario(Scenario::from_plan(&planner, &plan));
+        sim.set_scenario(Scenario::from_plan(&planner, &plan).with_person(spec.person));
         for f in &spec.faults {
             sim.inject(*f);
         }
@@ -533,6 +543,7 @@ impl Simulation {
             .filter_map(|s| self.runner.engine().comfort_stats(s).map(|st| (s, st)))
             .collect();
         report.telemetry_dropped = self.handle.counters.stats().telemetry_dropped;
+        report.measured_load_kg = self.runner.engine().measured_load_kg();
         report
     }
 }

@@ -3,6 +3,7 @@
 
 use robot_core::config::{MechanismParams, RobotParams};
 use robot_core::hardware::sim::{FaultKind, InjectedFault};
+use robot_core::hardware::world::PersonDraw;
 use robot_core::plan::{PAPER_SUBJECTS, Patient, Stage, Surface, SurfaceKind, TransferRequest};
 use robot_core::simulation::{Outcome, Simulation, SimulationReport, SimulationSpec, code_for};
 use robot_core::tactile::SurveyStage;
@@ -37,6 +38,7 @@ fn run_with(
         seed,
         faults,
         rate_hz: RATE_HZ,
+        person: PersonDraw::for_seed(seed),
     };
     match Simulation::new(&MechanismParams::shipped(), robot, spec) {
         Ok(sim) => sim.run(),
@@ -67,6 +69,18 @@ fn the_papers_ten_subjects_complete_within_every_limit() {
         let r = run(request(&robot, h, w, from, to), vec![], i as u64);
         let who = format!("subject {} ({h} mm, {w} kg, {from:?} to {to:?})", i + 1);
         assert_eq!(r.outcome, Outcome::Completed, "{who}: {r:?}");
+        // The simulated person is not the one entered, and the robot weighed the real one.
+        assert_ne!(r.person, PersonDraw::as_entered(), "{who}");
+        let true_kg = w * r.person.weight_factor;
+        let measured = r.measured_load_kg.expect("the robot weighed the person");
+        eprintln!(
+            "{who}: true {true_kg:.1} kg, measured {measured:.1} kg, contact {:+.1} mm",
+            r.person.contact_offset_m * 1000.0
+        );
+        assert!(
+            (measured - true_kg).abs() < 0.03 * true_kg,
+            "{who}: measured {measured} kg, true {true_kg} kg"
+        );
         assert!(
             r.faults_detected.is_empty(),
             "{who}: {:?}",
@@ -276,4 +290,55 @@ fn an_infeasible_transfer_is_refused_before_anything_moves() {
         "{why}"
     );
     assert_eq!(r.ticks, 0);
+}
+
+/// A transfer of the first paper subject whose real weight is `factor` times the entered one.
+fn wrong_weight(factor: f64) -> SimulationReport {
+    let robot = RobotParams::shipped();
+    let (h, w) = PAPER_SUBJECTS[0];
+    let spec = SimulationSpec {
+        request: request(&robot, h, w, SurfaceKind::Chair, SurfaceKind::Bed),
+        seed: 3,
+        faults: vec![],
+        rate_hz: RATE_HZ,
+        person: PersonDraw::for_seed(3).with_weight_factor(factor),
+    };
+    match Simulation::new(&MechanismParams::shipped(), &robot, spec) {
+        Ok(sim) => sim.run(),
+        Err(report) => *report,
+    }
+}
+
+#[test]
+fn a_weight_entered_wrong_beyond_the_margin_holds_just_off_the_seat() {
+    let margin = RobotParams::shipped().load_check.margin_fraction;
+    for factor in [1.0 + margin + 0.1, 1.0 - margin - 0.1] {
+        let r = wrong_weight(factor);
+        assert_eq!(r.outcome, Outcome::Held, "factor {factor}: {r:?}");
+        let codes: Vec<&str> = r.faults_detected.iter().map(|f| f.code.code()).collect();
+        assert_eq!(codes, vec!["load_mismatch"], "factor {factor}");
+        // Held in the lift, before steady transport: the person is just off the seat.
+        assert!(
+            r.stages.iter().all(|s| s.stage != Stage::SteadyTransport),
+            "factor {factor}: {:?}",
+            r.stages
+        );
+        let measured = r.measured_load_kg.unwrap();
+        let (_, w) = PAPER_SUBJECTS[0];
+        assert!(
+            (measured - w * factor).abs() < 0.05 * w * factor,
+            "{measured}"
+        );
+        assert!(r.motion_after_rest_mm < 0.05, "{}", r.motion_after_rest_mm);
+    }
+}
+
+#[test]
+fn a_weight_entered_wrong_within_the_margin_completes() {
+    let margin = RobotParams::shipped().load_check.margin_fraction;
+    for factor in [1.0 + margin - 0.05, 1.0 - margin + 0.05] {
+        let r = wrong_weight(factor);
+        assert_eq!(r.outcome, Outcome::Completed, "factor {factor}: {r:?}");
+        assert!(r.faults_detected.is_empty(), "{:?}", r.faults_detected);
+    }
 }

@@ -44,6 +44,7 @@ fn simulated(robot: &RobotParams) {
             seed,
             faults: vec![],
             rate_hz: robot.control.rate_hz,
+            person: robot_core::hardware::world::PersonDraw::for_seed(seed),
         };
         let started = Instant::now();
         let mut sim = Simulation::new(&mech, robot, spec)

@@ -239,7 +239,7 @@ impl Robot {
         let rate = robot.control.rate_hz;
         let start = planner.parked();
         let (hardware, sim) = robot_core::hardware::build(&config.mechanism, &robot, config.seed);
-        let engine = Engine::new(
+        let mut engine = Engine::new(
             config.mechanism.clone(),
             robot.clone(),
             EngineConfig {
@@ -248,6 +248,8 @@ impl Robot {
             },
             start,
         );
+        // The rods' duty budget carries over a restart (issue 15; docs/SAFETY.md).
+        engine.set_duty_used(db.restored_rod_duty(&robot.duty).await?);
         let (ends, handle) = loop_channels(&robot.control);
         let mut runner = Runner::new(
             engine,
@@ -334,6 +336,11 @@ impl Robot {
             threads: Arc::new(Mutex::new(threads)),
         };
         tokio::spawn(me.clone().watch_heartbeat());
+        tokio::spawn(crate::db::duty::keep_saved(
+            me.inner.db.clone(),
+            me.inner.snapshot.clone(),
+            me.inner.stop.clone(),
+        ));
         if let Some(transfer_id) = recovery {
             *lock(&me.inner.transfer) = Some(transfer_id);
             me.send(Command::MarkRecoveryRequired).await?;
@@ -702,7 +709,10 @@ impl Robot {
         let patient = self.patient(patient_id).await?;
         let plan = self.plan(patient, from, to, distance_m).await?;
         if let Some(sim) = &self.inner.sim {
-            sim.set_scenario(Scenario::from_plan(&self.inner.planner, &plan));
+            // The simulated person behind a record is not quite the one entered, and is the
+            // same person every time (drawn from the patient's id): docs/CONTROL.md.
+            let person = robot_core::hardware::world::PersonDraw::for_seed(patient_id as u64);
+            sim.set_scenario(Scenario::from_plan(&self.inner.planner, &plan).with_person(person));
         }
         let duration = plan.duration_s();
         let r = &plan.request;
@@ -899,6 +909,9 @@ impl Robot {
             }
         })
         .await;
+        if let Err(e) = self.inner.db.save_rod_duty_of(&self.snapshot()).await {
+            tracing::warn!(error = %e, "cannot save the rods' duty budget");
+        }
     }
 
     /// Whether nothing moved over a short wait.

@@ -371,6 +371,9 @@ export function liveScreen(app, main) {
   ].filter(Boolean));
   const lowering = h('div', { class: 'lowering', hidden: true });
   const done = h('div', { class: 'done panel', hidden: true, 'data-testid': 'transfer-done' });
+  // Each rod's duty-cycle budget left (a transfer that would overrun one is refused) and the
+  // weight the rods measured in the sling.
+  const dutyEl = h('p', { class: 'muted', 'data-testid': 'rod-duty' });
 
   main.replaceChildren(
     h('h1', { tabindex: -1, class: 'live-title' }, 'Live transfer'),
@@ -386,7 +389,7 @@ export function liveScreen(app, main) {
       h('div', { class: 'live-col' },
         h('section', { class: 'panel', 'aria-labelledby': 'gauge-h' }, h('h2', { id: 'gauge-h' }, 'Body angle'), gauge.el),
         h('section', { class: 'panel', 'aria-labelledby': 'track-h' }, h('h2', { id: 'track-h' }, 'Position'), track.el)),
-      h('section', { class: 'panel', 'aria-labelledby': 'forces-h' }, h('h2', { id: 'forces-h' }, 'Rod forces'), chart.el),
+      h('section', { class: 'panel', 'aria-labelledby': 'forces-h' }, h('h2', { id: 'forces-h' }, 'Rod forces'), chart.el, dutyEl),
       h('section', { class: 'panel', 'aria-labelledby': 'heat-h' }, h('h2', { id: 'heat-h' }, 'Back pressure'), heat.el)));
 
   async function command(route, button, extra) {
@@ -452,6 +455,9 @@ export function liveScreen(app, main) {
     }
     gauge.set(st.body_angle_deg);
     track.set(st);
+    const duty = (st.rod_duty || []).map((d) => `Rod ${d.rod} ${Math.round(d.left_s)} s`).join(' · ');
+    const load = typeof st.measured_load_kg === 'number' ? ` · Weighed in the sling: ${st.measured_load_kg.toFixed(1)} kg` : '';
+    dutyEl.textContent = duty ? `Duty budget left: ${duty} (of ${Math.round(st.rod_duty[0].budget_s)} s)${load}` : '';
     const mine = !!session.lease;
     const set = (key, enabled, visible = true) => {
       const b = buttons[key];

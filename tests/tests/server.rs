@@ -246,3 +246,57 @@ async fn sigterm_brings_the_robot_to_a_braked_hold_and_closes_cleanly() {
     );
     assert!(server.stderr().contains("braked hold"));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_rods_duty_budget_survives_a_restart() {
+    let mut server = TestServer::start();
+    let (mut c, _lease, _transfer_id, _) = into_the_lift(&server, 5.0).await;
+    let before = state(&mut c.control).await;
+    assert_eq!(before.rod_duty_used_s.len(), 4, "{before:?}");
+    assert_eq!(before.rod_duty_left_s.len(), 4, "{before:?}");
+    assert!(
+        before.rod_duty_used_s.iter().sum::<f64>() > 0.5,
+        "the rods ran: {:?}",
+        before.rod_duty_used_s
+    );
+    for i in 0..4 {
+        let sum = before.rod_duty_used_s[i] + before.rod_duty_left_s[i];
+        assert!((sum - before.rod_duty_budget_s).abs() < 1e-9, "{before:?}");
+    }
+    assert!(server.terminate(), "{}", server.stderr());
+    let stopped = Instant::now();
+    // Saved on the way down: at least what the state showed before.
+    let saved = {
+        let db = Db::open(&server.db).await.unwrap();
+        let saved = db.rod_duty().await.unwrap().expect("the budget was saved");
+        db.close().await;
+        saved
+    };
+    for i in 0..4 {
+        assert!(
+            saved.used_s[i] + 1e-9 >= before.rod_duty_used_s[i],
+            "rod {}: saved {:?}, before {:?}",
+            i + 1,
+            saved.used_s,
+            before.rod_duty_used_s
+        );
+    }
+    let again = TestServer::start_on(&server.dir, &server.db);
+    let nurse = again.token("nurse", "Nurse C");
+    let mut c = clients(&again, &nurse).await;
+    let after = state(&mut c.control).await;
+    // The rods rested while the server was down, at the rated rate and no faster.
+    let rested_s = stopped.elapsed().as_secs_f64();
+    let duty = robot_core::RobotParams::shipped().duty;
+    let drain_per_s = duty.on_time_max_s / duty.off_time_s;
+    for i in 0..4 {
+        let (s, a) = (saved.used_s[i], after.rod_duty_used_s[i]);
+        assert!(a <= s + 1e-9, "rod {}: {a} after, {s} saved", i + 1);
+        assert!(
+            a + 1e-6 >= (s - drain_per_s * (rested_s + 1.0)).max(0.0),
+            "rod {}: {a} after, {s} saved, {rested_s} s down",
+            i + 1
+        );
+    }
+    assert!(after.rod_duty_used_s.iter().sum::<f64>() > 0.0, "{after:?}");
+}

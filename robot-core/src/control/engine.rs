@@ -8,6 +8,7 @@ use super::{
     Phase, Snapshot, TelemetrySample,
 };
 use crate::config::{MechanismParams, RobotParams};
+use crate::duty::DutyBudget;
 use crate::hardware::{
     ActuatorFrame, AxisCommand, ChassisCommand, RodCommand, SensorFrame, VisionTarget,
 };
@@ -85,6 +86,14 @@ pub struct Engine {
     survey: Option<SurveyStage>,
     last_map_peak: f64,
     last_map_mean: f64,
+    /// The lift's first segment just ended: weigh the person at this tick.
+    load_check_due: bool,
+    /// This transfer's person has been weighed.
+    load_checked: bool,
+    /// The carried mass measured at the load check, kg.
+    measured_load_kg: Option<f64>,
+    /// Each rod's duty-cycle budget, advanced by the commanded rod speeds every tick.
+    duty: DutyBudget,
     /// Results of this tick's commands, sent by [`Engine::send_replies`] once the tick's state is
     /// published, so a caller who hears "accepted" then reads the state it caused.
     replies: Vec<(Reply, Result<Phase, CommandError>)>,
@@ -134,6 +143,10 @@ impl Engine {
             survey: None,
             last_map_peak: 0.0,
             last_map_mean: 0.0,
+            load_check_due: false,
+            load_checked: false,
+            measured_load_kg: None,
+            duty: DutyBudget::new(&robot.duty),
             replies: Vec::with_capacity(robot.control.command_queue),
             mechanism,
             robot,
@@ -196,6 +209,18 @@ impl Engine {
     pub fn last_command(&self) -> &ActuatorFrame {
         &self.last_out
     }
+    /// The mass the rods measured in the sling at this transfer's load check, kg.
+    pub fn measured_load_kg(&self) -> Option<f64> {
+        self.measured_load_kg
+    }
+    /// The rods' duty-cycle budget.
+    pub fn duty(&self) -> &DutyBudget {
+        &self.duty
+    }
+    /// Restores each rod's used on-time, s (after a restart, before the loop starts).
+    pub fn set_duty_used(&mut self, used_s: [f64; LEGS]) {
+        self.duty = self.duty.with_used(used_s);
+    }
     /// Share of the current motion done.
     pub fn progress(&self) -> f64 {
         self.executor.as_ref().map_or(0.0, Executor::progress)
@@ -244,6 +269,8 @@ impl Engine {
             person_in_sling: self.person_in_sling,
             heartbeat_required: self.heartbeat_required,
             estop_input: frame.safety.estop_pressed,
+            duty_used_s: self.duty.used_s(),
+            measured_load_kg: self.measured_load_kg.unwrap_or(f64::NAN),
         }
     }
 
@@ -293,11 +320,16 @@ impl Engine {
         }
 
         let setpoint = self.advance(events);
+        if self.load_check_due {
+            self.load_check_due = false;
+            self.check_load(frame, events);
+        }
         match (self.phase, setpoint) {
             (Phase::Held | Phase::EmergencyStopped, _) | (_, None) => *out = self.hold,
             (_, Some((sp, braked))) => self.command_setpoint(&sp, braked, out),
         }
         self.last_out = *out;
+        self.duty.advance(self.dt_s, &out.rods.map(|r| r.speed_m_s));
 
         if frame.tactile_frame.is_some() {
             self.last_map_peak = frame.pressure.peak_kpa();
@@ -662,6 +694,11 @@ impl Engine {
                 if let Err(why) = self.at_start_of(first) {
                     return self.refuse(name, why);
                 }
+                // Only a new transfer waits for the rods to cool: a lowering or a recovery with
+                // a person in the sling always runs.
+                if let Err(over) = self.duty.check(&plan.rod_on_time_s) {
+                    return self.refuse(name, over.to_string());
+                }
                 self.fault = None;
                 self.comfort = ComfortAccumulator::new(&self.robot.comfort);
                 self.person_in_sling = false;
@@ -690,6 +727,8 @@ impl Engine {
                     return self.refuse(name, "no transfer is planned");
                 };
                 self.person_in_sling = true;
+                self.load_checked = false;
+                self.measured_load_kg = None;
                 self.start_motion(transfer, MotionKind::Transfer);
                 self.set_phase(Phase::Lift, events);
                 Ok(self.phase)
@@ -893,6 +932,12 @@ impl Engine {
         let sp = executor.step(self.dt_s);
         let moved_on = executor.advance_cursor();
         let kind = executor.kind();
+        if moved_on && kind == MotionKind::Transfer && !self.load_checked {
+            // The first segment ("leave the seat") ends at rest with the person planned fully on
+            // the sling: the moment to weigh them.
+            self.load_checked = true;
+            self.load_check_due = true;
+        }
         let stage = executor.segment().map(|s| s.stage);
         let stopped = executor.stopped();
         if moved_on
@@ -950,6 +995,33 @@ impl Engine {
             return Some((Setpoint::at_rest(sp.pos), true));
         }
         Some((sp, stopped))
+    }
+
+    /// Weighs the person from the measured holding forces at the measured pose and holds when
+    /// the result is further from the entered weight than `load_check.margin_fraction`: a wrong
+    /// entry, a sling that did not take the weight, or something else on it. Allocation-free.
+    fn check_load(&mut self, frame: &SensorFrame, events: &mut dyn FnMut(Event)) {
+        let Some(patient) = self.plan.as_ref().map(|p| p.request.patient) else {
+            return;
+        };
+        let forces = frame.rods.map(|r| r.force_n);
+        let measured = self
+            .mechanism
+            .payload_mass_from_forces_kg(&self.pose, &forces);
+        // A pose the model cannot solve counts as a load nobody can vouch for.
+        let kg = measured.unwrap_or(f64::NAN);
+        self.measured_load_kg = Some(kg);
+        let entered = patient.mass_kg();
+        let off = ((kg - entered) / entered).abs();
+        if !(off <= self.robot.load_check.margin_fraction) {
+            self.on_fault(
+                Detection {
+                    code: FaultCode::LoadMismatch,
+                    rod: None,
+                },
+                events,
+            );
+        }
     }
 
     /// Keeps the current stage's summary and emits it when the stage changes or motion ends.

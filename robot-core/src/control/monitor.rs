@@ -25,11 +25,14 @@ pub enum FaultCode {
     EmergencyStop,
     /// A measured value outside a hard limit (rod beyond its stroke).
     LimitViolation,
+    /// The load the rods measured once the person left the seat disagrees with the entered
+    /// weight by more than `load_check.margin_fraction`.
+    LoadMismatch,
 }
 
 impl FaultCode {
     /// Every code.
-    pub const ALL: [FaultCode; 8] = [
+    pub const ALL: [FaultCode; 9] = [
         Self::RodStall,
         Self::Overload,
         Self::EncoderDropout,
@@ -38,6 +41,7 @@ impl FaultCode {
         Self::Obstacle,
         Self::EmergencyStop,
         Self::LimitViolation,
+        Self::LoadMismatch,
     ];
 
     /// The code recorded and reported.
@@ -51,6 +55,7 @@ impl FaultCode {
             Self::Obstacle => "obstacle",
             Self::EmergencyStop => "emergency_stop",
             Self::LimitViolation => "limit_violation",
+            Self::LoadMismatch => "load_mismatch",
         }
     }
 
@@ -80,6 +85,9 @@ impl FaultCode {
             }
             Self::LimitViolation => {
                 "a rod went beyond its safe length; the robot is holding. Call an engineer."
+            }
+            Self::LoadMismatch => {
+                "the weight the robot measured in the sling differs from the weight entered; the robot is holding just off the seat. Lower the person back with a recovery lowering, check the sling and the entered weight, and plan again."
             }
         }
     }

@@ -44,6 +44,10 @@ pub struct Snapshot {
     pub heartbeat_required: bool,
     /// The emergency-stop input is pressed.
     pub estop_input: bool,
+    /// Each rod's used duty-cycle on-time, s (of `duty.on_time_max_s`).
+    pub duty_used_s: [f64; LEGS],
+    /// The mass the rods measured in the sling at the transfer's load check, kg (NaN before it).
+    pub measured_load_kg: f64,
 }
 
 impl Snapshot {
@@ -83,6 +87,10 @@ impl Snapshot {
         w[17] = self.fault_t_s.to_bits();
         w[18] = self.pressure_peak_kpa.to_bits();
         w[19] = self.pressure_mean_kpa.to_bits();
+        for i in 0..LEGS {
+            w[20 + i] = self.duty_used_s[i].to_bits();
+        }
+        w[24] = self.measured_load_kg.to_bits();
         w
     }
 
@@ -106,11 +114,13 @@ impl Snapshot {
             fault_t_s: f(w[17]),
             pressure_peak_kpa: f(w[18]),
             pressure_mean_kpa: f(w[19]),
+            duty_used_s: std::array::from_fn(|i| f(w[20 + i])),
+            measured_load_kg: f(w[24]),
         }
     }
 }
 
-const WORDS: usize = 20;
+const WORDS: usize = 25;
 
 /// A single-writer, many-reader cell holding the latest [`Snapshot`].
 #[derive(Debug, Default)]
@@ -174,6 +184,8 @@ mod tests {
             person_in_sling: true,
             heartbeat_required: true,
             estop_input: false,
+            duty_used_s: [1.5, 0.0, 119.0, 2.25],
+            measured_load_kg: 71.5,
         };
         let cell = SnapshotCell::default();
         cell.publish(&s);

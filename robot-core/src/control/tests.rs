@@ -27,6 +27,14 @@ impl Rig {
     }
 
     fn with(robot: RobotParams, heartbeat_required: bool) -> Self {
+        Self::with_engine(robot, heartbeat_required, |_| {})
+    }
+
+    fn with_engine(
+        robot: RobotParams,
+        heartbeat_required: bool,
+        edit: impl FnOnce(&mut Engine),
+    ) -> Self {
         let mechanism = MechanismParams::shipped();
         let planner = Planner::new(mechanism.clone(), robot.clone());
         let request = TransferRequest::new(
@@ -41,7 +49,7 @@ impl Rig {
         let plan = planner.plan(&request, &start).unwrap();
         let (hardware, sim) = simulated_backend(mechanism.clone(), robot.clone(), 3);
         sim.set_scenario(Scenario::from_plan(&planner, &plan));
-        let engine = Engine::new(
+        let mut engine = Engine::new(
             mechanism,
             robot.clone(),
             EngineConfig {
@@ -50,6 +58,7 @@ impl Rig {
             },
             start,
         );
+        edit(&mut engine);
         let (ends, handle) = loop_channels(&robot.control);
         let runner = Runner::new(
             engine,
@@ -564,4 +573,52 @@ fn a_command_is_answered_only_after_the_state_it_caused_is_published() {
     }
     stop.store(true, Ordering::Relaxed);
     loop_thread.join().unwrap();
+}
+
+#[test]
+fn a_transfer_that_would_overrun_a_rods_duty_budget_is_refused_naming_the_rod_and_the_wait() {
+    let robot = RobotParams::shipped();
+    let probe = Rig::new();
+    let needed = probe.plan.rod_on_time_s;
+    assert!(needed.iter().all(|s| *s > 0.0), "{needed:?}");
+    let max = robot.duty.on_time_max_s;
+    // Rod 3 has 5 s less left than the transfer needs.
+    let mut used = [0.0; 4];
+    used[2] = max - needed[2] + 5.0;
+    let mut rig = Rig::with_engine(robot.clone(), false, |e| e.set_duty_used(used));
+    let err = refused(rig.send(Command::Start(Box::new(rig.plan.clone()))));
+    assert!(err.reason.contains("rod 3"), "{err}");
+    assert!(err.reason.contains("wait"), "{err}");
+    // Nothing moved.
+    assert_eq!(rig.phase(), Phase::Idle);
+    // With the budget to spare, the same plan starts.
+    let mut rig = Rig::with_engine(robot, false, |e| e.set_duty_used([0.0; 4]));
+    rig.start();
+}
+
+#[test]
+fn a_transfer_uses_each_rods_duty_budget_by_its_on_time() {
+    let mut rig = Rig::new();
+    assert_eq!(rig.runner.engine().duty().used_s(), [0.0; 4]);
+    rig.start_and_lift();
+    rig.run_until(Phase::Completed, 120.0);
+    let used = rig.runner.engine().duty().used_s();
+    let planned = rig.plan.rod_on_time_s;
+    for i in 0..4 {
+        // On-time used as planned, less what the rods recovered while still (the wait for the
+        // sling, the pauses between segments), and a little servo tail.
+        assert!(
+            used[i] > 0.5 * planned[i],
+            "rod {}: {used:?} vs {planned:?}",
+            i + 1
+        );
+        assert!(
+            used[i] <= planned[i] + 1.0,
+            "rod {}: {used:?} vs {planned:?}",
+            i + 1
+        );
+    }
+    // The snapshot carries it for the server.
+    let frame = crate::hardware::SensorFrame::new(16, 10);
+    assert_eq!(rig.runner.engine().snapshot(&frame).duty_used_s, used);
 }

@@ -9,6 +9,7 @@
 //! happened; it has to see it in the signals.
 
 pub mod sim;
+pub mod world;
 
 use crate::config::{Backend, MechanismParams, RobotParams};
 use crate::mechanism::LEGS;

@@ -2,18 +2,24 @@
 //! forces from the dynamics model, the person and the surfaces, the back-pressure array) behind
 //! the same device traits a real robot's drivers implement. Deterministic for a seed.
 //!
+//! The world has its own truth ([`super::world`]): the person may differ from the record the
+//! plan was made for (weight, sling contact height, centre of mass), their weight passes to the
+//! sling by the world's own sling model, and the rod forces include the base's motion (the lift,
+//! slide, chassis and slewing accelerations and the transport vibration).
+//!
 //! Physics advances when the first device is read at a new time, with the commands written at the
 //! previous tick (a zero-order hold). Faults are injected at a time and change what the devices
 //! do or report, never what the controller is told: a stalled rod stops following its command,
 //! a dropped encoder reads `None`, an overload raises the measured force, and so on.
 
+use super::world::{self, PersonDraw, Sling};
 use super::{
     AxisCommand, AxisReading, Chassis, ChassisCommand, ChassisReading, Hardware, HardwareError,
     Lifecycle, LifecycleState, PositionedAxis, RodCommand, RodReading, SafetyIo, SafetyReading,
     SpreaderRods, TactileArray, Vision, VisionReading, VisionTarget,
 };
 use crate::config::{MechanismParams, RobotParams};
-use crate::mechanism::{LEGS, Mechanism, MotionState, Payload, Pose};
+use crate::mechanism::{BaseMotion, GRAVITY_M_S2, LEGS, Mechanism, MotionState, Payload, Pose};
 use crate::plan::{Patient, Plan, Planner, Surface};
 use crate::rng::Rng;
 use crate::tactile::{Contact, PressureMap, TactileModel};
@@ -24,8 +30,6 @@ use std::sync::{Arc, Mutex, MutexGuard};
 const SERVO_GAIN_PER_S: f64 = 30.0;
 /// How far along the line the sling may be from a seat and still be over it, m (ours).
 const OVER_SEAT_TOLERANCE_M: f64 = 0.15;
-/// Band around the contact height in which the nurse can fit the sling, m (ours).
-const FITTING_BAND_M: f64 = 0.02;
 
 /// The fault kinds the simulated backend can inject.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -203,7 +207,8 @@ impl Servo {
 pub struct SimSurface {
     /// Position of its seat along the transfer line, m.
     pub position_m: f64,
-    /// Platform height at which the sling meets the person seated there, m.
+    /// Platform height at which the sling would meet the person seated there by the
+    /// anthropometric estimate, m (the person's own deviation is [`PersonDraw::contact_offset_m`]).
     pub contact_height_m: f64,
     /// Seat height, m.
     pub seat_height_m: f64,
@@ -212,23 +217,37 @@ pub struct SimSurface {
 /// Who is in the room and where they sit.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scenario {
-    /// The person (seated on the first surface at the start).
+    /// The person as entered (seated on the first surface at the start).
     pub patient: Patient,
+    /// How the real person differs from the entry.
+    pub person: PersonDraw,
     /// The surfaces: the source first.
     pub surfaces: Vec<SimSurface>,
 }
 
+/// The anthropometric contact height of a person on a surface, m: the world's own estimate.
+fn nominal_contact_m(planner: &Planner, surface: &Surface, patient: &Patient) -> f64 {
+    world::contact_height_m(
+        surface.seat_height_m(),
+        patient.height_m(),
+        planner.robot().planner.sling_height_per_patient_height,
+        0.0,
+    )
+}
+
 impl Scenario {
-    /// The scenario a plan expects: the patient on the source, the destination where planned.
+    /// The scenario a plan expects: the patient exactly as entered on the source, the destination
+    /// where planned.
     pub fn from_plan(planner: &Planner, plan: &Plan) -> Self {
         let r = &plan.request;
         let surface = |s: &Surface, position_m: f64| SimSurface {
             position_m,
-            contact_height_m: planner.contact_height_m(s, &r.patient),
+            contact_height_m: nominal_contact_m(planner, s, &r.patient),
             seat_height_m: s.seat_height_m(),
         };
         Self {
             patient: r.patient,
+            person: PersonDraw::as_entered(),
             surfaces: vec![
                 surface(&r.source, plan.source_position_m),
                 surface(&r.destination, plan.destination_position_m),
@@ -236,11 +255,21 @@ impl Scenario {
         }
     }
 
+    /// The same room with a person who differs from the entry by `person`.
+    pub fn with_person(self, person: PersonDraw) -> Self {
+        Self { person, ..self }
+    }
+
+    /// The real person's mass, kg.
+    pub fn true_mass_kg(&self) -> f64 {
+        self.patient.mass_kg() * self.person.weight_factor
+    }
+
     /// Adds a surface (e.g. one brought for a lowering after an abort).
     pub fn add_surface(&mut self, planner: &Planner, surface: &Surface, position_m: f64) {
         self.surfaces.push(SimSurface {
             position_m,
-            contact_height_m: planner.contact_height_m(surface, &self.patient),
+            contact_height_m: nominal_contact_m(planner, surface, &self.patient),
             seat_height_m: surface.seat_height_m(),
         });
     }
@@ -274,6 +303,10 @@ pub struct Truth {
     pub axis_speeds: [f64; 4],
     /// Share of the person's weight on the sling.
     pub load_fraction: f64,
+    /// Mass the sling carries (the real person's, times the load share), kg.
+    pub carried_kg: f64,
+    /// The base's motion the rods felt (lift, slide, chassis, vibration, slewing).
+    pub base: BaseMotion,
     /// Where the person is (None without a scenario).
     pub person: Option<PersonPlace>,
     /// Whether the sling is fitted.
@@ -307,8 +340,9 @@ pub struct SimWorld {
     brakes: bool,
     scenario: Option<Scenario>,
     person: Option<PersonPlace>,
-    fitted: bool,
+    sling: Option<Sling>,
     load_fraction: f64,
+    base: BaseMotion,
     tactile: TactileModel,
     next_frame_s: f64,
     frame_seq: u64,
@@ -378,8 +412,9 @@ impl SimWorld {
             brakes: false,
             scenario: None,
             person: None,
-            fitted: false,
+            sling: None,
             load_fraction: 0.0,
+            base: BaseMotion::still(),
             tactile,
             next_frame_s: 0.0,
             frame_seq: 0,
@@ -474,6 +509,8 @@ impl SimWorld {
         };
         let height = self.platform_height_m();
         let here = self.sling_position_m();
+        let weight_n = scenario.true_mass_kg() * GRAVITY_M_S2;
+        let offset = scenario.person.contact_offset_m;
         let over = scenario
             .surfaces
             .iter()
@@ -486,22 +523,20 @@ impl SimWorld {
             });
         match (self.person, over) {
             (Some(PersonPlace::Seated(i)), Some((j, s))) if i == j => {
-                if height <= s.contact_height_m + FITTING_BAND_M
-                    && height >= s.contact_height_m - FITTING_BAND_M
-                {
-                    self.fitted = true;
+                if self.sling.is_none() {
+                    self.sling = Sling::fit(height, s.contact_height_m + offset, s.seat_height_m);
                 }
-                self.load_fraction = if self.fitted {
-                    self.planner.load_fraction(height, s.contact_height_m)
-                } else {
-                    0.0
-                };
+                self.load_fraction = self.sling.map_or(0.0, |sl| {
+                    sl.load_fraction(height, s.seat_height_m, weight_n)
+                });
                 if self.load_fraction >= 1.0 {
                     self.person = Some(PersonPlace::InSling);
                 }
             }
             (Some(PersonPlace::InSling), Some((j, s))) => {
-                self.load_fraction = self.planner.load_fraction(height, s.contact_height_m);
+                self.load_fraction = self.sling.map_or(1.0, |sl| {
+                    sl.load_fraction(height, s.seat_height_m, weight_n)
+                });
                 if self.load_fraction <= 0.0 {
                     self.person = Some(PersonPlace::Seated(j));
                 }
@@ -513,13 +548,23 @@ impl SimWorld {
 
     fn payload(&self) -> Payload {
         match &self.scenario {
-            Some(s) => Payload::new(
-                s.patient.mass_kg() * self.load_fraction,
-                s.patient.height_m(),
-            )
-            .unwrap_or_else(|_| Payload::none()),
+            Some(s) => Payload::new(s.true_mass_kg() * self.load_fraction, s.patient.height_m())
+                .map(|p| p.with_com_offset(s.person.com_offset_m))
+                .unwrap_or_else(|_| Payload::none()),
             None => Payload::none(),
         }
+    }
+
+    /// The base's motion from the axes' servos and the transport vibration.
+    fn base_motion(&self) -> BaseMotion {
+        let slew = &self.axes[SLEW];
+        BaseMotion::of_axes(
+            self.axes[CHASSIS].acc + self.axes[SLIDE].acc,
+            self.axes[LIFT].acc + self.vibration_m_s2(),
+            slew.pos,
+            slew.vel,
+            slew.acc,
+        )
     }
 
     fn update_forces(&mut self) {
@@ -528,9 +573,10 @@ impl SimWorld {
             velocity: self.qd,
             acceleration: self.qdd,
         };
-        if let Ok(f) = self
-            .mechanism
-            .inverse_dynamics_unchecked(&state, &self.payload())
+        self.base = self.base_motion();
+        if let Ok(f) =
+            self.mechanism
+                .inverse_dynamics_unchecked(&state, &self.payload(), &self.base)
         {
             self.forces_n = f;
         }
@@ -550,9 +596,9 @@ impl SimWorld {
             return;
         };
         let contact = Contact {
-            fitted: self.fitted,
+            fitted: self.sling.is_some(),
             load_fraction: self.load_fraction,
-            mass_kg: scenario.patient.mass_kg(),
+            mass_kg: scenario.true_mass_kg(),
             body_angle_deg: self
                 .mechanism
                 .body_angle_rad(self.pose.pitch_rad())
@@ -579,8 +625,10 @@ impl SimWorld {
             axes: self.axes.map(|a| a.pos),
             axis_speeds: self.axes.map(|a| a.vel),
             load_fraction: self.load_fraction,
+            carried_kg: self.payload().mass_kg(),
+            base: self.base,
             person: self.person,
-            fitted: self.fitted,
+            fitted: self.sling.is_some(),
         }
     }
 }
@@ -599,7 +647,7 @@ impl SimHandle {
     pub fn set_scenario(&self, scenario: Scenario) {
         let mut w = self.world();
         w.person = Some(PersonPlace::Seated(0));
-        w.fitted = false;
+        w.sling = None;
         w.scenario = Some(scenario);
     }
 

@@ -7,6 +7,13 @@
 //! of mass at `mass.payload_com_m`), and the four legs (point masses on the leg axis at
 //! `mass.leg_com_from_base_m` from the U joint; the file gives them no inertia). J is square here,
 //! so F is unique; a singular J is refused rather than answered with unbounded forces.
+//!
+//! A moving base ([`BaseMotion`]: the lift, the slide, the chassis and its vibration accelerate the
+//! spreader's base frame, the slewing device turns it) changes only the bodies' absolute
+//! accelerations: for a point at r with relative velocity v and acceleration a in the base frame,
+//! a_abs = a_B + α_B × r + ω_B × (ω_B × r) + 2·ω_B × v + a, and a body's absolute angular velocity
+//! and acceleration are ω_B + ω and α_B + ω_B × ω + ω̇. The virtual displacements stay relative
+//! to the base (the base's axes are driven, not free), so J and every J_b are unchanged.
 
 use super::{
     GRAVITY_M_S2, LEGS, Mechanism, MechanismError, Pose, SINGULAR_CONDITION, condition_number,
@@ -19,6 +26,8 @@ use nalgebra::{Matrix3, Matrix3x4, Vector3, Vector4};
 pub struct Payload {
     mass_kg: f64,
     height_m: f64,
+    /// Where the person's centre of mass sits relative to `mass.payload_com_m`, frame o, m.
+    com_offset_m: Vector3<f64>,
 }
 
 impl Payload {
@@ -33,7 +42,11 @@ impl Payload {
                 });
             }
         }
-        Ok(Self { mass_kg, height_m })
+        Ok(Self {
+            mass_kg,
+            height_m,
+            com_offset_m: Vector3::zeros(),
+        })
     }
 
     /// An empty sling.
@@ -41,6 +54,16 @@ impl Payload {
         Self {
             mass_kg: 0.0,
             height_m: 0.0,
+            com_offset_m: Vector3::zeros(),
+        }
+    }
+
+    /// The same payload with its centre of mass moved by `offset_m` (frame o) from the mechanism
+    /// file's `mass.payload_com_m`: a real person does not sit where the model assumes.
+    pub fn with_com_offset(self, offset_m: [f64; 3]) -> Self {
+        Self {
+            com_offset_m: Vector3::from(offset_m),
+            ..self
         }
     }
 
@@ -72,6 +95,64 @@ impl MotionState {
     }
 }
 
+/// The motion of the spreader's base frame (where the U joints sit) relative to the floor,
+/// expressed in the base frame: what the lift, the slide, the chassis (with its vibration) and
+/// the slewing device add to the platform's own motion. The slewing axis is the base frame's
+/// vertical axis through its origin (ours).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BaseMotion {
+    /// Acceleration of the base frame's origin, m/s², base-frame components.
+    pub acceleration_m_s2: Vector3<f64>,
+    /// Angular velocity of the base frame, rad/s.
+    pub angular_velocity_rad_s: Vector3<f64>,
+    /// Angular acceleration of the base frame, rad/s².
+    pub angular_acceleration_rad_s2: Vector3<f64>,
+}
+
+impl BaseMotion {
+    /// A base standing still.
+    pub fn still() -> Self {
+        Self {
+            acceleration_m_s2: Vector3::zeros(),
+            angular_velocity_rad_s: Vector3::zeros(),
+            angular_acceleration_rad_s2: Vector3::zeros(),
+        }
+    }
+
+    /// The base carried by the robot's axes: `horizontal_m_s2` along the transfer line (chassis
+    /// plus slide), `vertical_m_s2` upwards (lift plus vibration), turned by the slewing device to
+    /// `slew_rad` at `slew_rate_rad_s` and `slew_accel_rad_s2`. The floor-frame acceleration is
+    /// rotated into the (slewed) base frame.
+    pub fn of_axes(
+        horizontal_m_s2: f64,
+        vertical_m_s2: f64,
+        slew_rad: f64,
+        slew_rate_rad_s: f64,
+        slew_accel_rad_s2: f64,
+    ) -> Self {
+        let (s, c) = slew_rad.sin_cos();
+        Self {
+            acceleration_m_s2: Vector3::new(
+                c * horizontal_m_s2,
+                -s * horizontal_m_s2,
+                vertical_m_s2,
+            ),
+            angular_velocity_rad_s: Vector3::new(0.0, 0.0, slew_rate_rad_s),
+            angular_acceleration_rad_s2: Vector3::new(0.0, 0.0, slew_accel_rad_s2),
+        }
+    }
+
+    /// The absolute acceleration of a point at `r` (from the base origin) moving with `v` and
+    /// `a` relative to the base.
+    fn absolute(&self, r: &Vector3<f64>, v: &Vector3<f64>, a: &Vector3<f64>) -> Vector3<f64> {
+        let w = &self.angular_velocity_rad_s;
+        a + self.acceleration_m_s2
+            + self.angular_acceleration_rad_s2.cross(r)
+            + w.cross(&w.cross(r))
+            + w.cross(v) * 2.0
+    }
+}
+
 impl Mechanism {
     /// Quasi-static holding forces, N, positive when a rod pushes.
     pub fn static_forces(
@@ -88,13 +169,23 @@ impl Mechanism {
         state: &MotionState,
         payload: &Payload,
     ) -> Result<[f64; LEGS], MechanismError> {
+        self.inverse_dynamics_on(state, payload, &BaseMotion::still())
+    }
+
+    /// Rod forces, N, that drive the platform through `state` while its base moves with `base`.
+    pub fn inverse_dynamics_on(
+        &self,
+        state: &MotionState,
+        payload: &Payload,
+        base: &BaseMotion,
+    ) -> Result<[f64; LEGS], MechanismError> {
         let g = self.geometry(&state.pose);
         let jacobian = g.jacobian();
         let condition_number = condition_number(&jacobian);
         if !(condition_number <= SINGULAR_CONDITION) {
             return Err(MechanismError::Singular { condition_number });
         }
-        let load = self.generalised_load(&g, state, payload);
+        let load = self.generalised_load(&g, state, payload, base);
         let forces = jacobian
             .transpose()
             .lu()
@@ -109,9 +200,10 @@ impl Mechanism {
         &self,
         state: &MotionState,
         payload: &Payload,
+        base: &BaseMotion,
     ) -> Result<[f64; LEGS], MechanismError> {
         let g = self.geometry(&state.pose);
-        let load = self.generalised_load(&g, state, payload);
+        let load = self.generalised_load(&g, state, payload, base);
         let forces =
             g.jacobian()
                 .transpose()
@@ -121,6 +213,23 @@ impl Mechanism {
                     condition_number: f64::INFINITY,
                 })?;
         Ok([forces[0], forces[1], forces[2], forces[3]])
+    }
+
+    /// The carried mass, kg, that measured holding forces at a pose imply, whatever the
+    /// payload's centre of mass. By virtual work the payload's generalised gravity load is
+    /// J_cᵀ·m·g = m·J_pᵀ·g + Ωᵀ·(m·r_c × g); gravity is vertical, so its z component is −m·g
+    /// exactly and the centre of mass enters only the moments. Hence
+    /// m = [Jᵀ·(F_measured − F_empty)]_z / g, with F_empty the forces holding the empty sling.
+    /// For a platform at rest.
+    pub fn payload_mass_from_forces_kg(
+        &self,
+        pose: &Pose,
+        measured_n: &[f64; LEGS],
+    ) -> Result<f64, MechanismError> {
+        let empty = self.static_forces(pose, &Payload::none())?;
+        let delta = Vector4::from(*measured_n) - Vector4::from(empty);
+        let generalised = self.geometry(pose).jacobian().transpose() * delta;
+        Ok(generalised[1] / GRAVITY_M_S2)
     }
 
     /// Rod speeds ρ̇ = J·q̇, m/s.
@@ -135,6 +244,7 @@ impl Mechanism {
         g: &PoseGeometry,
         state: &MotionState,
         payload: &Payload,
+        base: &BaseMotion,
     ) -> Vector4<f64> {
         let m = &self.params().mass;
         let gravity = Vector3::new(0.0, 0.0, -GRAVITY_M_S2);
@@ -154,21 +264,27 @@ impl Mechanism {
             2.0 * xd * yawd * sec2 + 2.0 * g.x_minus_l * sec2 * g.tan_yaw * yawd * yawd;
         let p_dd = g.position_jacobian * qdd + Vector3::new(0.0, p_curvature, 0.0);
 
+        // Absolute angular velocity and acceleration of the platform (and payload).
+        let w_b = base.angular_velocity_rad_s;
+        let omega_abs = w_b + omega;
+        let omega_dot_abs = base.angular_acceleration_rad_s2 + w_b.cross(&omega) + omega_dot;
         let rotational = |inertia_body: Matrix3<f64>| -> Vector4<f64> {
             let inertia = g.rotation * inertia_body * g.rotation.transpose();
-            let moment = -(inertia * omega_dot) - omega.cross(&(inertia * omega));
+            let moment = -(inertia * omega_dot_abs) - omega_abs.cross(&(inertia * omega_abs));
             omega_jac.transpose() * moment
         };
 
         // The platform.
-        let mut load = g.position_jacobian.transpose() * ((gravity - p_dd) * m.platform_kg)
+        let p_d = g.position_jacobian * qd;
+        let p_abs = base.absolute(&g.position, &p_d, &p_dd);
+        let mut load = g.position_jacobian.transpose() * ((gravity - p_abs) * m.platform_kg)
             + rotational(Matrix3::from_diagonal(&Vector3::from(
                 m.platform_inertia_kg_m2,
             )));
 
         // The payload: a slender rod along the platform's x axis through its centre of mass.
         if payload.mass_kg > 0.0 {
-            let r_c = g.rotation * Vector3::from(m.payload_com_m);
+            let r_c = g.rotation * (Vector3::from(m.payload_com_m) + payload.com_offset_m);
             let mut j_c: Matrix3x4<f64> = g.position_jacobian;
             for j in 0..4 {
                 let omega_j: Vector3<f64> = omega_jac.column(j).into();
@@ -176,6 +292,7 @@ impl Mechanism {
                 col += omega_j.cross(&r_c);
             }
             let a_c = p_dd + omega_dot.cross(&r_c) + omega.cross(&omega.cross(&r_c));
+            let a_c = base.absolute(&(g.position + r_c), &(j_c * qd), &a_c);
             let i_rod = payload.mass_kg * payload.height_m * payload.height_m / 12.0;
             load += j_c.transpose() * ((gravity - a_c) * payload.mass_kg)
                 + rotational(Matrix3::from_diagonal(&Vector3::new(0.0, i_rod, i_rod)));
@@ -197,7 +314,12 @@ impl Mechanism {
                 let unit_dd = (b_dd - unit * rho_dd - unit_d * (2.0 * rho_d)) / rho;
                 let projector = Matrix3::identity() - unit * unit.transpose();
                 let j_leg = projector * anchor_jac * (d / rho);
-                load += j_leg.transpose() * ((gravity - unit_dd * d) * m.leg_kg);
+                let a_leg = base.absolute(
+                    &(self.base_anchors[leg] + unit * d),
+                    &(unit_d * d),
+                    &(unit_dd * d),
+                );
+                load += j_leg.transpose() * ((gravity - a_leg) * m.leg_kg);
             }
         }
         load

@@ -11,7 +11,7 @@ mod dynamics;
 mod forward;
 mod geometry;
 
-pub use dynamics::{MotionState, Payload};
+pub use dynamics::{BaseMotion, MotionState, Payload};
 pub use forward::FkSolution;
 
 use crate::config::{Geometry, MechanismParams};

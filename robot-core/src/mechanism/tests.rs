@@ -482,3 +482,185 @@ fn inverse_dynamics_balances_power_along_a_trajectory() {
         "the trajectory is too slow to test the inertial terms"
     );
 }
+
+// --- A moving base: a second formulation ---------------------------------------------------------
+
+/// vee of a skew-symmetric matrix.
+fn vee(w: &Matrix3<f64>) -> Vector3<f64> {
+    Vector3::new(w[(2, 1)], w[(0, 2)], w[(1, 0)])
+}
+
+fn rz(angle: f64) -> Matrix3<f64> {
+    let (s, c) = angle.sin_cos();
+    Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+}
+
+/// A body's centre of mass relative to the base, as a function of the pose.
+type BodyPosition<'a> = Box<dyn Fn(&Pose) -> Vector3<f64> + 'a>;
+
+#[test]
+fn a_moving_base_matches_finite_differences_of_floor_frame_positions() {
+    // The second formulation: every body's position and orientation in the floor frame from the
+    // design note's geometry (restated above) carried by the base's own motion, accelerations and
+    // angular rates by finite differences in time, virtual displacements by finite differences
+    // in q, and d'Alembert's principle in the floor frame. Nothing here uses the model's rotating
+    // frame terms.
+    let m = shipped();
+    let mass = m.params().mass.clone();
+    let (payload_kg, height_m) = (85.0, 1.80);
+    let com_offset = [0.02, -0.01, 0.015];
+    let payload = Payload::new(payload_kg, height_m)
+        .unwrap()
+        .with_com_offset(com_offset);
+    let w = 1.7;
+    let q_of = |t: f64| {
+        Vector4::new(
+            0.04 * (w * t).sin(),
+            0.46 + 0.03 * (1.3 * w * t).cos(),
+            0.12 + 0.08 * (0.7 * w * t).sin(),
+            0.10 * (0.9 * w * t).cos(),
+        )
+    };
+    let qd_of = |t: f64| {
+        Vector4::new(
+            0.04 * w * (w * t).cos(),
+            -0.03 * 1.3 * w * (1.3 * w * t).sin(),
+            0.08 * 0.7 * w * (0.7 * w * t).cos(),
+            -0.10 * 0.9 * w * (0.9 * w * t).sin(),
+        )
+    };
+    let qdd_of = |t: f64| {
+        Vector4::new(
+            -0.04 * w * w * (w * t).sin(),
+            -0.03 * 1.69 * w * w * (1.3 * w * t).cos(),
+            -0.08 * 0.49 * w * w * (0.7 * w * t).sin(),
+            -0.10 * 0.81 * w * w * (0.9 * w * t).cos(),
+        )
+    };
+    // The base: a braking chassis with a vibrating lift, slewing back and forth.
+    let (a_chassis, v_amp, v_hz) = (-0.5, 1.0, 3.0);
+    let omega_v = std::f64::consts::TAU * v_hz;
+    let base_at = |t: f64| {
+        Vector3::new(
+            0.3 * t + 0.5 * a_chassis * t * t,
+            0.0,
+            0.2 - v_amp / (omega_v * omega_v) * (omega_v * t).sin(),
+        )
+    };
+    let (slew_amp, slew_w) = (0.4, 0.8);
+    let slew_at = |t: f64| slew_amp * (slew_w * t).sin();
+    let pose_at = |t: f64| Pose::from_q(&q_of(t)).unwrap();
+    let to_floor = |t: f64, r: Vector3<f64>| base_at(t) + rz(slew_at(t)) * r;
+
+    // Positions relative to the base, from the restated geometry.
+    let payload_com = |p: &Pose| {
+        centre(&m, p)
+            + rotation(p) * (Vector3::from(mass.payload_com_m) + Vector3::from(com_offset))
+    };
+    let leg_com = |p: &Pose, i: usize| {
+        let s = platform_anchor(&m, p, i) - base_anchor(&m, i);
+        base_anchor(&m, i) + s.normalize() * mass.leg_com_from_base_m
+    };
+    let bodies: Vec<(f64, BodyPosition<'_>)> = {
+        let mut b: Vec<(f64, BodyPosition<'_>)> = vec![
+            (mass.platform_kg, Box::new(|p: &Pose| centre(&m, p))),
+            (payload_kg, Box::new(payload_com)),
+        ];
+        for i in 0..4 {
+            b.push((mass.leg_kg, Box::new(move |p: &Pose| leg_com(p, i))));
+        }
+        b
+    };
+    let floor_rotation = |t: f64| rz(slew_at(t)) * rotation(&pose_at(t));
+    let ht = 1e-4;
+    let omega_floor = |t: f64| {
+        let h = 1e-6;
+        let r_dot = (floor_rotation(t + h) - floor_rotation(t - h)) / (2.0 * h);
+        vee(&(r_dot * floor_rotation(t).transpose()))
+    };
+    let i_rod = payload_kg * height_m * height_m / 12.0;
+    let inertias = [
+        Matrix3::from_diagonal(&Vector3::from(mass.platform_inertia_kg_m2)),
+        Matrix3::from_diagonal(&Vector3::new(0.0, i_rod, i_rod)),
+    ];
+    let gravity = Vector3::new(0.0, 0.0, -GRAVITY_M_S2);
+    let mut base_mattered = false;
+    for k in 0..6 {
+        let t = 0.41 * k as f64 + 0.13;
+        let p = pose_at(t);
+        let rb = rz(slew_at(t));
+        let hq = 1e-6;
+        let shifted = |j: usize, d: f64| {
+            let mut q = p.q();
+            q[j] += d;
+            Pose::from_q(&q).unwrap()
+        };
+        // Generalised load Q_j and the rods' Jacobian, all by differences.
+        let mut load = Vector4::zeros();
+        let mut jac = nalgebra::Matrix4::zeros();
+        for j in 0..4 {
+            let (pp, pm) = (shifted(j, hq), shifted(j, -hq));
+            let (rp, rm) = (rods(&m, &pp), rods(&m, &pm));
+            for i in 0..4 {
+                jac[(i, j)] = (rp[i] - rm[i]) / (2.0 * hq);
+            }
+            for (mass_b, at) in &bodies {
+                let dx = rb * (at(&pp) - at(&pm)) / (2.0 * hq);
+                let x = |tt: f64| to_floor(tt, at(&pose_at(tt)));
+                let a = (x(t + ht) - x(t) * 2.0 + x(t - ht)) / (ht * ht);
+                load[j] += mass_b * (gravity - a).dot(&dx);
+            }
+            let dtheta = rb
+                * vee(&((rotation(&pp) - rotation(&pm)) / (2.0 * hq) * rotation(&p).transpose()));
+            let om = omega_floor(t);
+            let om_dot = (omega_floor(t + ht) - omega_floor(t - ht)) / (2.0 * ht);
+            for inertia in &inertias {
+                let i_w = floor_rotation(t) * inertia * floor_rotation(t).transpose();
+                let moment = -(i_w * om_dot) - om.cross(&(i_w * om));
+                load[j] += moment.dot(&dtheta);
+            }
+        }
+        let expected = jac.transpose().lu().solve(&(-load)).unwrap();
+        // The model, told the base's motion.
+        let base_acc = (base_at(t + ht) - base_at(t) * 2.0 + base_at(t - ht)) / (ht * ht);
+        let slew_rate = slew_amp * slew_w * (slew_w * t).cos();
+        let slew_acc = -slew_amp * slew_w * slew_w * (slew_w * t).sin();
+        let base = BaseMotion::of_axes(base_acc.x, base_acc.z, slew_at(t), slew_rate, slew_acc);
+        let state = MotionState {
+            pose: p,
+            velocity: qd_of(t),
+            acceleration: qdd_of(t),
+        };
+        let f = m.inverse_dynamics_on(&state, &payload, &base).unwrap();
+        let scale = f.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+        for i in 0..4 {
+            assert!(
+                (f[i] - expected[i]).abs() < 2e-4 * scale + 0.05,
+                "t={t} rod {}: model {} vs differences {}",
+                i + 1,
+                f[i],
+                expected[i]
+            );
+        }
+        let fixed = m.inverse_dynamics(&state, &payload).unwrap();
+        if (0..4).any(|i| (fixed[i] - f[i]).abs() > 0.01 * scale) {
+            base_mattered = true;
+        }
+    }
+    assert!(base_mattered, "the base's motion is too gentle to test");
+}
+
+#[test]
+fn holding_forces_give_back_the_carried_mass_wherever_its_centre_of_mass() {
+    let m = shipped();
+    for p in sample_poses() {
+        for kg in [50.0, 72.5, 99.0] {
+            for offset in [[0.0; 3], [0.03, -0.01, 0.02], [-0.03, 0.01, -0.02]] {
+                let payload = Payload::new(kg, 1.7).unwrap().with_com_offset(offset);
+                let f = m.static_forces(&p, &payload).unwrap();
+                let back = m.payload_mass_from_forces_kg(&p, &f).unwrap();
+                assert!((back - kg).abs() < 1e-9, "{p:?} {offset:?}: {back} vs {kg}");
+            }
+        }
+    }
+}

@@ -2,12 +2,18 @@
 //! limit: rod stroke, joint angles and conditioning; rod speed and acceleration; rod forces from
 //! inverse dynamics with the carried person; the other axes' travel and speed; the chassis speed
 //! of the stage; the body-angle band in steady transport. Also the comfort governor's prediction.
+//!
+//! The rod forces are those of the moving base: the planned chassis, slide, lift and slewing
+//! accelerations act on the spreader and its payload ([`BaseMotion`]), and so does the transport
+//! vibration, checked at both extremes of its amplitude (`simulation.transport_vibration_m_s2`,
+//! scaled by the chassis speed as the world scales it).
 
+use super::Setpoint;
 use super::motion::{pose, pose_velocity};
 use super::{
     AXIS_NAMES, CHASSIS, LIFT, PITCH, Patient, PlanError, Planner, SLEW, SLIDE, Segment, Stage, Z,
 };
-use crate::mechanism::{MotionState, Payload};
+use crate::mechanism::{BaseMotion, LEGS, MechanismError, MotionState, Payload, Pose};
 use crate::tactile::{Contact, PressureMap, STATS_INTERVAL_S, TactileModel};
 
 /// A planned sample that breaks a limit.
@@ -80,6 +86,58 @@ impl Breach<'_> {
 const SLACK: f64 = 1e-9;
 
 impl Planner {
+    /// The base's motion at a planned setpoint, with `vibration_m_s2` added vertically.
+    pub fn base_motion(&self, sp: &Setpoint, vibration_m_s2: f64) -> BaseMotion {
+        BaseMotion::of_axes(
+            sp.acc[CHASSIS] + sp.acc[SLIDE],
+            sp.acc[LIFT] + vibration_m_s2,
+            sp.pos[SLEW],
+            sp.vel[SLEW],
+            sp.acc[SLEW],
+        )
+    }
+
+    /// Amplitude of the transport vibration at a setpoint, m/s²: the robot file's amplitude at
+    /// full transport speed, in proportion below it.
+    pub fn vibration_amplitude_m_s2(&self, sp: &Setpoint) -> f64 {
+        let r = &self.robot;
+        let moving = (sp.vel[CHASSIS].abs() / r.chassis.transport_speed_max_m_s).min(1.0);
+        r.simulation.transport_vibration_m_s2 * moving
+    }
+
+    /// The rod forces, N, a planned setpoint needs with `payload` carried, at the vibration's
+    /// extreme that loads the rods most (the largest |F| of any rod).
+    pub fn planned_rod_forces_n(
+        &self,
+        pose: &Pose,
+        sp: &Setpoint,
+        payload: &Payload,
+    ) -> Result<[f64; LEGS], MechanismError> {
+        let state = MotionState {
+            pose: *pose,
+            velocity: pose_velocity(&sp.vel),
+            acceleration: pose_velocity(&sp.acc),
+        };
+        let amplitude = self.vibration_amplitude_m_s2(sp);
+        let worst = |f: &[f64; LEGS]| f.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let mut forces = self.mechanism.inverse_dynamics_on(
+            &state,
+            payload,
+            &self.base_motion(sp, amplitude),
+        )?;
+        if amplitude > 0.0 {
+            let other = self.mechanism.inverse_dynamics_on(
+                &state,
+                payload,
+                &self.base_motion(sp, -amplitude),
+            )?;
+            if worst(&other) > worst(&forces) {
+                forces = other;
+            }
+        }
+        Ok(forces)
+    }
+
     /// Checks every sample of a segment against every limit.
     pub(super) fn check(&self, s: &Segment, patient: &Patient) -> Result<(), PlanError> {
         let r = &self.robot;
@@ -147,12 +205,7 @@ impl Planner {
                 }
             }
             last_speeds = Some(speeds);
-            let state = MotionState {
-                pose,
-                velocity: pose_velocity(&sp.vel),
-                acceleration: pose_velocity(&sp.acc),
-            };
-            match mech.inverse_dynamics(&state, &payload) {
+            match self.planned_rod_forces_n(&pose, &sp, &payload) {
                 Ok(forces) => {
                     if let Some(v) = mech.force_violations(&forces).first() {
                         return Err(at.err(

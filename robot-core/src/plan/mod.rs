@@ -312,6 +312,8 @@ pub struct Plan {
     pub source_position_m: f64,
     /// Where the destination seat is, m.
     pub destination_position_m: f64,
+    /// How long each spreader rod runs over the whole plan, s (for its duty budget).
+    pub rod_on_time_s: [f64; crate::mechanism::LEGS],
 }
 
 impl Plan {
@@ -503,12 +505,15 @@ impl Planner {
             &patient,
             fraction,
         )?;
+        let on_approach = self.rod_on_time_s(&approach);
+        let on_transfer = self.rod_on_time_s(&transfer);
         Ok(Plan {
             request: *request,
             approach,
             transfer,
             source_position_m,
             destination_position_m,
+            rod_on_time_s: std::array::from_fn(|i| on_approach[i] + on_transfer[i]),
         })
     }
 
@@ -557,6 +562,34 @@ impl Planner {
             patient,
             speed_fraction,
         )
+    }
+
+    /// How long each rod of the spreader runs along a motion, s: the time its planned speed is
+    /// above `duty.on_speed_mm_s`, sampled at `planner.check_step_ms`.
+    pub fn rod_on_time_s(&self, planned: &Motion) -> [f64; crate::mechanism::LEGS] {
+        let on_speed = self.robot.duty.on_speed_mm_s / 1000.0;
+        let step = self.robot.planner.check_step_ms / 1000.0;
+        let mut on = [0.0; crate::mechanism::LEGS];
+        for s in planned.segments() {
+            let n = (s.duration_s / step).ceil().max(1.0) as usize;
+            let dt = s.duration_s / n as f64;
+            for k in 0..n {
+                // Midpoints: each sample stands for one step of the segment.
+                let sp = s.sample((k as f64 + 0.5) * dt);
+                let Some(pose) = motion::pose(&sp.pos) else {
+                    continue;
+                };
+                let v = self
+                    .mechanism
+                    .rod_speeds_m_s(&pose, &motion::pose_velocity(&sp.vel));
+                for (t, speed) in on.iter_mut().zip(v) {
+                    if speed.abs() > on_speed {
+                        *t += dt;
+                    }
+                }
+            }
+        }
+        on
     }
 
     /// The axes with the slide, lift and slewing inside their travel.

@@ -5,6 +5,7 @@ use super::jsonl::number;
 use anyhow::Context;
 use robot_core::control::TelemetrySample;
 use robot_core::hardware::sim::InjectedFault;
+use robot_core::hardware::world::PersonDraw;
 use robot_core::plan::{PlanError, Surface, SurfaceKind, TransferRequest};
 use robot_core::simulation::{Outcome, Simulation, SimulationReport, SimulationSpec};
 use robot_core::{MechanismParams, RobotParams};
@@ -48,6 +49,16 @@ pub struct SimulateArgs {
     /// Print the report as one JSON object.
     #[arg(long)]
     pub json: bool,
+    /// Whether the simulated person differs from the one entered (drawn from the seed: weight
+    /// within ±10%, sling contact height within ±30 mm, centre of mass off by a few cm); the
+    /// report gives the draws. `on` or `off`.
+    #[arg(
+        long,
+        value_name = "on|off",
+        default_value = "on",
+        value_parser = clap::builder::BoolishValueParser::new()
+    )]
+    pub patient_variation: bool,
 }
 
 /// A refused input: names the flag and its limit.
@@ -127,6 +138,11 @@ pub fn spec(args: &SimulateArgs, robot: &RobotParams) -> anyhow::Result<Simulati
         seed: args.seed,
         faults,
         rate_hz,
+        person: if args.patient_variation {
+            PersonDraw::for_seed(args.seed)
+        } else {
+            PersonDraw::as_entered()
+        },
     })
 }
 
@@ -287,6 +303,14 @@ pub fn report_json(r: &SimulationReport, spec: &SimulationSpec, wall_time_s: f64
         },
         "pressure": stage_stats_json(r),
         "telemetry_dropped": r.telemetry_dropped,
+        "patient_variation": {
+            "on": spec.person != PersonDraw::as_entered(),
+            "true_weight_kg": req.patient.mass_kg() * r.person.weight_factor,
+            "weight_factor": r.person.weight_factor,
+            "contact_offset_mm": r.person.contact_offset_m * 1000.0,
+            "com_offset_mm": r.person.com_offset_m.map(|v| v * 1000.0),
+        },
+        "measured_load_kg": r.measured_load_kg.map(number),
     })
 }
 
@@ -306,6 +330,31 @@ fn readable(r: &SimulationReport, spec: &SimulationSpec, wall_time_s: f64) -> St
         req.distance_m,
         spec.seed
     );
+    let p = &r.person;
+    if *p == PersonDraw::as_entered() {
+        let _ = writeln!(
+            t,
+            "Patient variation: off (the simulated person is the one entered)"
+        );
+    } else {
+        let _ = writeln!(
+            t,
+            "Patient variation: true weight {:.1} kg ({:+.1}%), sling contact {:+.1} mm, centre of mass offset ({:+.1}, {:+.1}, {:+.1}) mm",
+            req.patient.mass_kg() * p.weight_factor,
+            (p.weight_factor - 1.0) * 100.0,
+            p.contact_offset_m * 1000.0,
+            p.com_offset_m[0] * 1000.0,
+            p.com_offset_m[1] * 1000.0,
+            p.com_offset_m[2] * 1000.0
+        );
+    }
+    if let Some(kg) = r.measured_load_kg {
+        let _ = writeln!(
+            t,
+            "Load check: the rods measured {kg:.1} kg in the sling (entered {:.1} kg)",
+            req.patient.mass_kg()
+        );
+    }
     let _ = writeln!(t, "Outcome: {}", r.outcome.name());
     if let Some(why) = &r.refused {
         let _ = writeln!(t, "  {why}");

@@ -199,6 +199,18 @@ pub(super) fn robot_state(robot: &Robot, viewer: &User) -> pb::RobotState {
         transfer_id: robot.current_transfer().unwrap_or(0),
         lease: Some(lease(robot.lease(), Some(viewer))),
         speed_factor: robot.speed_factor(),
+        rod_duty_used_s: s.duty_used_s.to_vec(),
+        rod_duty_left_s: s
+            .duty_used_s
+            .iter()
+            .map(|u| (robot.params().duty.on_time_max_s - u).max(0.0))
+            .collect(),
+        rod_duty_budget_s: robot.params().duty.on_time_max_s,
+        measured_load_kg: if s.measured_load_kg.is_finite() {
+            s.measured_load_kg
+        } else {
+            0.0
+        },
     }
 }
 

@@ -73,6 +73,19 @@ pub struct FaultState {
     pub advice: String,
 }
 
+/// One spreader rod's duty-cycle budget (the robot file's `[duty]`).
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct RodDuty {
+    /// The rod, 1–4.
+    pub rod: u8,
+    /// On-time used, s.
+    pub used_s: f64,
+    /// On-time left before the rod must rest, s.
+    pub left_s: f64,
+    /// The budget, s (`duty.on_time_max_s`).
+    pub budget_s: f64,
+}
+
 /// Who holds the control lease (never its id: only the holder has that).
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct LeaseHolder {
@@ -134,6 +147,10 @@ pub struct RobotState {
     pub speed_factor: f64,
     /// Whether the backend is the simulated one.
     pub simulated: bool,
+    /// Each spreader rod's duty-cycle budget: a transfer that would overrun one is refused.
+    pub rod_duty: Vec<RodDuty>,
+    /// The mass the rods measured in the sling at the transfer's load check, kg.
+    pub measured_load_kg: Option<f64>,
 }
 
 /// The robot's state now.
@@ -172,6 +189,20 @@ pub fn robot_state(robot: &Robot) -> RobotState {
         }),
         speed_factor: robot.speed_factor(),
         simulated: robot.simulated(),
+        rod_duty: {
+            let budget_s = robot.params().duty.on_time_max_s;
+            s.duty_used_s
+                .iter()
+                .enumerate()
+                .map(|(i, &used_s)| RodDuty {
+                    rod: i as u8 + 1,
+                    used_s,
+                    left_s: (budget_s - used_s).max(0.0),
+                    budget_s,
+                })
+                .collect()
+        },
+        measured_load_kg: s.measured_load_kg.is_finite().then_some(s.measured_load_kg),
     }
 }
 
