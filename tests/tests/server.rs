@@ -263,9 +263,15 @@ async fn the_rods_duty_budget_survives_a_restart() {
         let sum = before.rod_duty_used_s[i] + before.rod_duty_left_s[i];
         assert!((sum - before.rod_duty_budget_s).abs() < 1e-9, "{before:?}");
     }
+    let before_at = Instant::now();
     assert!(server.terminate(), "{}", server.stderr());
     let stopped = Instant::now();
-    // Saved on the way down: at least what the state showed before.
+    let duty = robot_core::RobotParams::shipped().duty;
+    let drain_per_s = duty.on_time_max_s / duty.off_time_s;
+    // Saved on the way down: what the state showed before, less at most the rest since (the
+    // shutdown pauses the rods; robot time runs at 5x, plus a second of slack), more for any
+    // motion after it.
+    let rested_robot_s = (stopped - before_at).as_secs_f64() * 5.0 + 1.0;
     let saved = {
         let db = Db::open(&server.db).await.unwrap();
         let saved = db.rod_duty().await.unwrap().expect("the budget was saved");
@@ -274,7 +280,7 @@ async fn the_rods_duty_budget_survives_a_restart() {
     };
     for i in 0..4 {
         assert!(
-            saved.used_s[i] + 1e-9 >= before.rod_duty_used_s[i],
+            saved.used_s[i] + drain_per_s * rested_robot_s >= before.rod_duty_used_s[i],
             "rod {}: saved {:?}, before {:?}",
             i + 1,
             saved.used_s,
@@ -287,8 +293,6 @@ async fn the_rods_duty_budget_survives_a_restart() {
     let after = state(&mut c.control).await;
     // The rods rested while the server was down, at the rated rate and no faster.
     let rested_s = stopped.elapsed().as_secs_f64();
-    let duty = robot_core::RobotParams::shipped().duty;
-    let drain_per_s = duty.on_time_max_s / duty.off_time_s;
     for i in 0..4 {
         let (s, a) = (saved.used_s[i], after.rod_duty_used_s[i]);
         assert!(a <= s + 1e-9, "rod {}: {a} after, {s} saved", i + 1);
