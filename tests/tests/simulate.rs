@@ -217,3 +217,51 @@ fn the_readable_report_names_the_outcome_and_the_stages() {
     assert!(text.contains("steady_transport"));
     assert!(text.contains("Back pressure"));
 }
+
+#[test]
+fn the_patient_varies_by_default_the_report_gives_the_draws_and_off_is_the_one_entered() {
+    let base = ["--height-mm", "1700", "--weight-kg", "72", "--seed", "4"];
+    let (out, on) = simulate(&base);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(on["outcome"], "completed");
+    let v = &on["patient_variation"];
+    assert_eq!(v["on"], true, "{v}");
+    let factor = v["weight_factor"].as_f64().unwrap();
+    assert!((factor - 1.0).abs() <= 0.10 && factor != 1.0, "{v}");
+    assert!(
+        v["contact_offset_mm"].as_f64().unwrap().abs() <= 30.0,
+        "{v}"
+    );
+    assert_eq!(v["com_offset_mm"].as_array().unwrap().len(), 3, "{v}");
+    // The robot weighed the real person, not the entry.
+    let true_kg = v["true_weight_kg"].as_f64().unwrap();
+    let measured = on["measured_load_kg"].as_f64().unwrap();
+    assert!(
+        (measured - true_kg).abs() < 0.03 * true_kg,
+        "{measured} vs {true_kg}"
+    );
+
+    let mut off_args = base.to_vec();
+    off_args.extend(["--patient-variation", "off"]);
+    let (out, off) = simulate(&off_args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v = &off["patient_variation"];
+    assert_eq!(v["on"], false, "{v}");
+    assert_eq!(v["weight_factor"], 1.0, "{v}");
+    assert_eq!(v["true_weight_kg"], 72.0, "{v}");
+
+    let mut bad = base.to_vec();
+    bad.extend(["--patient-variation", "maybe"]);
+    let (out, _) = simulate(&bad);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("--patient-variation"), "{stderr}");
+}

@@ -56,6 +56,7 @@ pub struct SimulateArgs {
         long,
         value_name = "on|off",
         default_value = "on",
+        action = clap::ArgAction::Set,
         value_parser = clap::builder::BoolishValueParser::new()
     )]
     pub patient_variation: bool,
