@@ -256,7 +256,7 @@ impl Robot {
         let mut fieldbus =
             crate::fieldbus::attach(&mut hardware, &config.hardware, &config.mechanism, &robot)?;
         let on_bus = fieldbus.is_some();
-        let engine = Engine::new(
+        let mut engine = Engine::new(
             config.mechanism.clone(),
             robot.clone(),
             EngineConfig {
@@ -265,6 +265,8 @@ impl Robot {
             },
             start,
         );
+        // The rods' duty budget carries over a restart (issue 15; docs/SAFETY.md).
+        engine.set_duty_used(db.restored_rod_duty(&robot.duty).await?);
         let (ends, handle) = loop_channels(&robot.control);
         let mut runner = Runner::new(
             engine,
@@ -373,6 +375,11 @@ impl Robot {
             threads: Arc::new(Mutex::new(threads)),
         };
         tokio::spawn(me.clone().watch_heartbeat());
+        tokio::spawn(crate::db::duty::keep_saved(
+            me.inner.db.clone(),
+            me.inner.snapshot.clone(),
+            me.inner.stop.clone(),
+        ));
         if let Some(transfer_id) = recovery {
             *lock(&me.inner.transfer) = Some(transfer_id);
             me.send(Command::FileUnder(transfer_id as u64)).await?;
@@ -838,7 +845,10 @@ impl Robot {
             other => other?,
         };
         if let Some(sim) = &self.inner.sim {
-            sim.set_scenario(Scenario::from_plan(&self.inner.planner, &plan));
+            // The simulated person behind a record is not quite the one entered, and is the
+            // same person every time (drawn from the patient's id): docs/CONTROL.md.
+            let person = robot_core::hardware::world::PersonDraw::for_seed(patient_id as u64);
+            sim.set_scenario(Scenario::from_plan(&self.inner.planner, &plan).with_person(person));
         }
         let duration = plan.duration_s();
         let r = &plan.request;
@@ -1048,6 +1058,9 @@ impl Robot {
                 held = self.inner.safety.held(),
                 "stopping with safety records the database would not take"
             );
+        }
+        if let Err(e) = self.inner.db.save_rod_duty_of(&self.snapshot()).await {
+            tracing::warn!(error = %e, "cannot save the rods' duty budget");
         }
     }
 

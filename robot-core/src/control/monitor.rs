@@ -33,11 +33,14 @@ pub enum FaultCode {
     DeviceDisconnected,
     /// A device's newest sample is older than its budget.
     DeviceStale,
+    /// The load the rods measured once the person left the seat disagrees with the entered
+    /// weight by more than `load_check.margin_fraction`.
+    LoadMismatch,
 }
 
 impl FaultCode {
     /// Every code.
-    pub const ALL: [FaultCode; 12] = [
+    pub const ALL: [FaultCode; 13] = [
         Self::RodStall,
         Self::Overload,
         Self::EncoderDropout,
@@ -50,6 +53,7 @@ impl FaultCode {
         Self::DeviceFault,
         Self::DeviceDisconnected,
         Self::DeviceStale,
+        Self::LoadMismatch,
     ];
 
     /// The code recorded and reported.
@@ -67,6 +71,7 @@ impl FaultCode {
             Self::DeviceFault => "device_fault",
             Self::DeviceDisconnected => "device_disconnected",
             Self::DeviceStale => "device_stale",
+            Self::LoadMismatch => "load_mismatch",
         }
     }
 
@@ -108,6 +113,9 @@ impl FaultCode {
             }
             Self::DeviceStale => {
                 "a drive's readings are out of date; the robot is holding. Check the bus; once readings are fresh, lower the person with a recovery lowering."
+            }
+            Self::LoadMismatch => {
+                "the weight the robot measured in the sling differs from the weight entered; the robot is holding just off the seat. Lower the person back with a recovery lowering, check the sling and the entered weight, and plan again."
             }
         }
     }

@@ -20,6 +20,7 @@
 pub mod cia402;
 pub mod file;
 pub mod sim;
+pub mod world;
 
 use crate::config::{Backend, MechanismParams, RobotParams};
 use crate::mechanism::LEGS;

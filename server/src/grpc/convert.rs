@@ -213,6 +213,18 @@ pub(super) fn robot_state(robot: &Robot, viewer: &User) -> pb::RobotState {
         speed_factor: robot.speed_factor(),
         storage_fault: robot.storage_fault().map(|f| f.error).unwrap_or_default(),
         held_safety_records: robot.storage_fault().map_or(0, |f| f.held as u32),
+        rod_duty_used_s: s.duty_used_s.to_vec(),
+        rod_duty_left_s: s
+            .duty_used_s
+            .iter()
+            .map(|u| (robot.params().duty.on_time_max_s - u).max(0.0))
+            .collect(),
+        rod_duty_budget_s: robot.params().duty.on_time_max_s,
+        measured_load_kg: if s.measured_load_kg.is_finite() {
+            s.measured_load_kg
+        } else {
+            0.0
+        },
     }
 }
 
