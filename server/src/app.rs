@@ -127,8 +127,16 @@ impl Application {
             grpc_state.stopped().await;
         });
         let http_state = self.state.clone();
+        // Connection cap, head and idle timeouts (`crate::connections`). `tap_io` (a no-op) is
+        // what lets axum hand the peer's SocketAddr to the role check for this listener type.
+        use axum::serve::ListenerExt as _;
         let http = axum::serve(
-            self.http,
+            crate::connections::GuardedListener::new(
+                self.http,
+                crate::connections::Protocol::Http1,
+                crate::connections::Limits::default(),
+            )
+            .tap_io(|_| {}),
             rest.into_make_service_with_connect_info::<SocketAddr>(),
         )
         .with_graceful_shutdown(async move {

@@ -1,13 +1,14 @@
 //! Bearer tokens with roles: generated at random, shown once, stored only as SHA-256 hashes. The
 //! same check serves REST (`Authorization` header) and gRPC (`authorization` metadata). Repeated
-//! failures from one peer are rate-limited, so tokens cannot be guessed at speed. Tokens never
+//! wrong tokens from one peer lock that peer's wrong tokens out for a while (and are logged); a
+//! valid token always gets in, so nobody's guesses can block an emergency stop. Tokens never
 //! appear in logs: only a user's id, name and role do.
 
 use crate::db::{Db, DbError};
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;
 use std::net::IpAddr;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// Failed attempts one peer may make within [`FAILURE_WINDOW`] before it is refused (ours).
@@ -126,6 +127,14 @@ pub fn new_token() -> Result<String, getrandom::Error> {
     ))
 }
 
+/// The token of an `Authorization` value (`Bearer <token>`), if it has one.
+fn bearer(header: Option<&str>) -> Option<&str> {
+    header
+        .and_then(|h| h.strip_prefix("Bearer "))
+        .map(str::trim)
+        .filter(|t| !t.is_empty())
+}
+
 /// Checks tokens against the database, with per-peer failure limits.
 #[derive(Debug)]
 pub struct Auth {
@@ -150,64 +159,101 @@ impl Auth {
     }
 
     /// The user holding the bearer token in an `Authorization` value (`Bearer <token>`).
+    ///
+    /// A valid token is always let in, even from an address that is locked out: the lockout is
+    /// for guesses, and behind a ward's NAT or a reverse proxy every tablet shares one address,
+    /// so someone else's guesses must never refuse a nurse's emergency stop or heartbeat. Only a
+    /// wrong token from a locked-out address is refused with [`AuthError::RateLimited`]; a
+    /// lockout is logged (the address, never the tokens tried).
     pub async fn authenticate(
         &self,
         header: Option<&str>,
         peer: Option<IpAddr>,
     ) -> Result<User, AuthError> {
-        if let Some(ip) = peer {
+        let token = bearer(header);
+        let hash = token.map(hash_token);
+        if let Some(u) = self.lookup(hash.as_deref()).await? {
+            return Ok(u);
+        }
+        // Only a wrong token counts toward the limit: a request with none is not a guess.
+        if let (Some(ip), Some(_)) = (peer, token) {
             let mut f = self.failures();
-            if let Some((n, since)) = f.get(&ip).copied() {
-                if since.elapsed() > FAILURE_WINDOW {
-                    f.remove(&ip);
-                } else if n >= MAX_FAILURES {
-                    return Err(AuthError::RateLimited);
-                }
+            let entry = f.entry(ip).or_insert((0, Instant::now()));
+            if entry.1.elapsed() > FAILURE_WINDOW {
+                *entry = (0, Instant::now());
+            }
+            if entry.0 >= MAX_FAILURES {
+                return Err(AuthError::RateLimited);
+            }
+            entry.0 += 1;
+            if entry.0 == MAX_FAILURES {
+                tracing::warn!(
+                    peer = %ip,
+                    failures = MAX_FAILURES,
+                    window_s = FAILURE_WINDOW.as_secs(),
+                    "wrong tokens: this address is locked out (valid tokens still get in)"
+                );
             }
         }
-        let token = header
-            .and_then(|h| h.strip_prefix("Bearer "))
-            .map(str::trim)
-            .filter(|t| !t.is_empty());
-        let hash = token.map(hash_token);
-        if let Some(h) = &hash {
+        Err(AuthError::Unauthenticated)
+    }
+
+    /// The active user holding a token hash, from the cache or the database.
+    async fn lookup(&self, hash: Option<&str>) -> Result<Option<User>, AuthError> {
+        let Some(h) = hash else { return Ok(None) };
+        {
             let cache = self.cache.lock().unwrap_or_else(|e| e.into_inner());
             if let Some((user, at)) = cache.get(h)
                 && at.elapsed() < CACHE_TTL
             {
-                return Ok(user.clone());
+                return Ok(Some(user.clone()));
             }
         }
-        let user = match &hash {
-            Some(h) => self.db.user_by_token_hash(h).await?,
-            None => None,
-        };
-        match user.and_then(|u| {
+        let user = self.db.user_by_token_hash(h).await?.and_then(|u| {
             Role::parse(&u.role).map(|role| User {
                 id: u.id,
                 name: u.name,
                 role,
             })
-        }) {
-            Some(u) => {
-                if let Some(h) = hash {
-                    let mut cache = self.cache.lock().unwrap_or_else(|e| e.into_inner());
-                    // Forget stale entries now and then so the cache stays small.
-                    if cache.len() > 1024 {
-                        cache.retain(|_, (_, at)| at.elapsed() < CACHE_TTL);
-                    }
-                    cache.insert(h, (u.clone(), Instant::now()));
-                }
-                Ok(u)
+        });
+        if let Some(u) = &user {
+            let mut cache = self.cache.lock().unwrap_or_else(|e| e.into_inner());
+            // Forget stale entries now and then so the cache stays small.
+            if cache.len() > 1024 {
+                cache.retain(|_, (_, at)| at.elapsed() < CACHE_TTL);
             }
-            None => {
-                // Only a wrong token counts toward the limit: a request with none is not a guess.
-                if let (Some(ip), Some(_)) = (peer, token) {
-                    let mut f = self.failures();
-                    let entry = f.entry(ip).or_insert((0, Instant::now()));
-                    entry.0 += 1;
+            cache.insert(h.to_string(), (u.clone(), Instant::now()));
+        }
+        Ok(user)
+    }
+
+    /// Resolves once the token in `header` no longer names an active user (`nursebot token
+    /// revoke`), checked against the database itself every [`CACHE_TTL`]: a stream opened with
+    /// the token ends on it, within that interval of the revocation. A database that does not
+    /// answer is not a revocation (the check is tried again).
+    pub fn until_revoked(
+        self: &Arc<Self>,
+        header: Option<&str>,
+    ) -> impl Future<Output = ()> + Send + use<> {
+        let this = self.clone();
+        let hash = bearer(header).map(hash_token);
+        async move {
+            let Some(hash) = hash else { return };
+            let mut every = tokio::time::interval(CACHE_TTL);
+            every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            loop {
+                every.tick().await;
+                match this.db.user_by_token_hash(&hash).await {
+                    Ok(Some(_)) => {}
+                    Ok(None) => {
+                        this.cache
+                            .lock()
+                            .unwrap_or_else(|e| e.into_inner())
+                            .remove(&hash);
+                        return;
+                    }
+                    Err(e) => tracing::warn!(error = %e, "checking a stream's token"),
                 }
-                Err(AuthError::Unauthenticated)
             }
         }
     }

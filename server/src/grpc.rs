@@ -91,7 +91,6 @@ use crate::proto::{
 };
 use std::time::Duration;
 use tokio::sync::{mpsc, watch};
-use tokio_stream::StreamExt as _;
 use tonic::{Request, Response, Status};
 
 /// HTTP/2 keep-alive pings, so streams to a vanished client end (ours).
@@ -132,20 +131,25 @@ pub async fn serve(
     reporter
         .set_serving::<RecordsServer<records::RecordsService>>()
         .await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    // Both reflection services: v1, and v1alpha for the clients that still ask only for it
+    // (Python's grpcio-reflection, many GUI tools).
+    let reflection_builder = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection = reflection_builder().build_v1()?;
+    let reflection_v1alpha = reflection_builder().build_v1alpha()?;
 
-    // Commands and heartbeats are small writes that must not wait for Nagle.
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener).map(|conn| {
-        if let Ok(stream) = &conn
-            && let Err(e) = stream.set_nodelay(true)
-        {
-            tracing::warn!(error = %e, "gRPC connection: cannot set TCP_NODELAY");
-        }
-        conn
-    });
+    // Commands and heartbeats are small writes that must not wait for Nagle. The connections
+    // are capped and timed (`crate::connections`): a client that never finishes its preface, or
+    // goes silent, is closed.
+    let incoming = crate::connections::GuardedListener::new(
+        listener,
+        crate::connections::Protocol::Http2,
+        crate::connections::Limits::default(),
+    )
+    .into_stream(true);
     let shutdown = async move {
         shutdown.await;
         let _ = stop_tx.send(true);
@@ -153,8 +157,11 @@ pub async fn serve(
     tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(KEEPALIVE_INTERVAL))
         .http2_keepalive_timeout(Some(KEEPALIVE_TIMEOUT))
+        .max_concurrent_streams(Some(crate::connections::MAX_STREAMS_PER_CONNECTION))
+        .layer(tower::util::MapResponseLayer::new(undecodable_is_invalid))
         .add_service(health)
         .add_service(reflection)
+        .add_service(reflection_v1alpha)
         .add_service(RobotControlServer::new(control::RobotControlService::new(
             ctx.clone(),
         )))
@@ -171,6 +178,29 @@ pub async fn serve(
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await?;
     Ok(())
+}
+
+/// What tonic's protobuf decoder says (as the start of `grpc-message`, percent-encoded) when a
+/// request's bytes are not the message the method takes.
+const DECODE_FAILURE: &str = "failed to decode Protobuf message";
+
+/// tonic answers a request it cannot decode with INTERNAL; it is the caller's bad input, so it
+/// is INVALID_ARGUMENT (the message, saying what could not be decoded, stays). Every request
+/// here is one message, decoded before the handler runs, so the status is in the headers.
+fn undecodable_is_invalid(
+    mut response: axum::http::Response<tonic::body::Body>,
+) -> axum::http::Response<tonic::body::Body> {
+    let h = response.headers_mut();
+    let internal = h.get("grpc-status").is_some_and(|v| v.as_bytes() == b"13");
+    let undecodable = h.get("grpc-message").is_some_and(|v| {
+        String::from_utf8_lossy(v.as_bytes())
+            .replace("%20", " ")
+            .starts_with(DECODE_FAILURE)
+    });
+    if internal && undecodable {
+        h.insert("grpc-status", axum::http::HeaderValue::from_static("3"));
+    }
+    response
 }
 
 /// Authenticates a call and checks the caller's role against the table for `method`.
@@ -194,7 +224,7 @@ async fn authorize<T>(
         .ok_or_else(|| convert::internal("gRPC method missing from the role table", method))?;
     user.require(roles)
         .map_err(|e| convert::auth_status(e, method))?;
-    tracing::debug!(method, user = %user.name, role = user.role.name(), "gRPC call");
+    tracing::debug!(method, user = %crate::logsafe::escaped(&user.name), role = user.role.name(), "gRPC call");
     Ok(user)
 }
 
@@ -215,6 +245,21 @@ fn finish<R>(
 /// Resolves once the server is shutting down (or can no longer say).
 async fn stopped(stop: &mut watch::Receiver<bool>) {
     let _ = stop.wait_for(|s| *s).await;
+}
+
+/// Resolves once the token a call came with is revoked: its streams end on it.
+fn until_revoked<T>(state: &AppState, request: &Request<T>) -> impl Future<Output = ()> + use<T> {
+    state.auth.until_revoked(
+        request
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok()),
+    )
+}
+
+/// The status a stream ends with when its token is revoked.
+fn revoked() -> Status {
+    Status::unauthenticated("the token was revoked; this stream has ended")
 }
 
 /// The status a stream ends with when the server shuts down.

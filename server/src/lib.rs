@@ -6,12 +6,14 @@
 pub mod app;
 pub mod auth;
 pub mod cli;
+pub mod connections;
 pub mod db;
 #[cfg(test)]
 mod docs_tables;
 #[doc(hidden)]
 pub mod fuzzing;
 pub mod grpc;
+pub mod logsafe;
 pub mod metrics;
 pub mod plots;
 pub mod proto;
@@ -19,4 +21,5 @@ pub mod realtime;
 pub mod records;
 pub mod rest;
 pub mod robot;
+pub mod waiting;
 pub mod web;

@@ -243,6 +243,7 @@ pub fn router(state: AppState) -> Router {
         .method_not_allowed_fallback(method_not_allowed)
         .layer(from_fn_with_state(state.clone(), authorize))
         .layer(CatchPanicLayer::custom(panic_response))
+        .layer(from_fn(api_headers))
         .layer(from_fn(close_on_refusal))
         .layer(from_fn_with_state(state.clone(), count))
         .layer(
@@ -344,6 +345,25 @@ async fn close_on_refusal(req: Request, next: Next) -> Response {
         response
             .headers_mut()
             .insert(header::CONNECTION, HeaderValue::from_static("close"));
+    }
+    response
+}
+
+/// Every `/api/` answer (records, patient data, errors, the event stream) is marked not to be
+/// stored by a browser or a proxy (`Cache-Control: no-store`, a shared ward tablet keeps no copy)
+/// and not to be content-sniffed (`X-Content-Type-Options: nosniff`); a handler's own
+/// `Cache-Control` stands.
+async fn api_headers(req: Request, next: Next) -> Response {
+    let api = req.uri().path().starts_with("/api/");
+    let mut response = next.run(req).await;
+    if api {
+        let h = response.headers_mut();
+        h.entry(header::CACHE_CONTROL)
+            .or_insert(HeaderValue::from_static("no-store"));
+        h.insert(
+            header::X_CONTENT_TYPE_OPTIONS,
+            HeaderValue::from_static("nosniff"),
+        );
     }
     response
 }

@@ -7,8 +7,8 @@ use crate::auth::{Role, User};
 use crate::db::{Db, DbError, PressureMapRow, TelemetryRow, TransferFilter};
 use crate::realtime::{ScaledClock, SpeedSetting};
 use robot_core::control::{
-    Command, CommandEnvelope, CommandError, Engine, EngineConfig, Event, LoopCounters, Phase,
-    PressureFrame, Runner, Snapshot, SnapshotCell, TelemetrySample, loop_channels,
+    Command, CommandEnvelope, CommandError, Engine, EngineConfig, Event, LoopCounters, PauseCause,
+    Phase, PressureFrame, Runner, Snapshot, SnapshotCell, TelemetrySample, loop_channels,
 };
 use robot_core::hardware::sim::{InjectedFault, Scenario, SimHandle};
 use robot_core::mechanism::{LEGS, Mechanism};
@@ -29,6 +29,11 @@ use tokio::sync::broadcast;
 /// How long an API call waits for the loop to answer a command (ours: a tick is at most 10 ms at
 /// the slowest speed factor).
 const COMMAND_TIMEOUT: Duration = Duration::from_secs(2);
+/// Longest note kept with a lease in the audit log, characters (ours).
+const LEASE_NOTE_MAX: usize = 200;
+/// Plans one user may have waiting or running at once (ours): a flood of plans from one client
+/// waits behind its own cap, and the others' plans (and every start) still get their turn.
+pub const PLANS_PER_USER: usize = 4;
 /// Plans computed at once (ours): one core plans, the other serves the API.
 const CONCURRENT_PLANS: usize = 1;
 /// Stored telemetry rate, Hz (issue: 50 Hz for rods and forces).
@@ -105,6 +110,17 @@ pub enum RobotError {
     /// The caller's role may not do this.
     #[error("{0}")]
     Forbidden(String),
+    /// A start whose caller went away or waited past its deadline: nothing moved.
+    #[error("{0}")]
+    Abandoned(String),
+    /// The user has as many plans waiting as one user may.
+    #[error(
+        "at most {cap} plans per user may wait at once; wait for an answer before asking again"
+    )]
+    TooManyPlans {
+        /// The cap ([`PLANS_PER_USER`]).
+        cap: usize,
+    },
     /// Simulation commands on real hardware.
     #[error("the robot is not simulated: simulation commands are refused")]
     NotSimulated,
@@ -205,6 +221,8 @@ struct Inner {
     /// Plans run on the blocking pool one at a time: a plan checks a whole transfer and takes a
     /// core for a while, and a flood of them must queue rather than take every core.
     planning: tokio::sync::Semaphore,
+    /// Plans each user has waiting or running (user id → count), for [`PLANS_PER_USER`].
+    plans_waiting: Mutex<std::collections::HashMap<i64, usize>>,
 }
 
 /// The application core.
@@ -226,6 +244,42 @@ async fn to_the_end<T: Send + 'static>(
     tokio::spawn(work)
         .await
         .map_err(|e| RobotError::Internal(e.to_string()))?
+}
+
+/// One plan a user has waiting or running; counted in `Inner::plans_waiting` while it lives.
+struct PlanTicket<'a> {
+    waiting: &'a Mutex<std::collections::HashMap<i64, usize>>,
+    user_id: i64,
+}
+
+impl<'a> PlanTicket<'a> {
+    /// Counts a plan for `user_id`, refused once the user has [`PLANS_PER_USER`].
+    fn take(
+        waiting: &'a Mutex<std::collections::HashMap<i64, usize>>,
+        user_id: i64,
+    ) -> Result<Self, RobotError> {
+        let mut counts = lock(waiting);
+        let n = counts.entry(user_id).or_insert(0);
+        if *n >= PLANS_PER_USER {
+            return Err(RobotError::TooManyPlans {
+                cap: PLANS_PER_USER,
+            });
+        }
+        *n += 1;
+        Ok(Self { waiting, user_id })
+    }
+}
+
+impl Drop for PlanTicket<'_> {
+    fn drop(&mut self) {
+        let mut counts = lock(self.waiting);
+        if let Some(n) = counts.get_mut(&self.user_id) {
+            *n = n.saturating_sub(1);
+            if *n == 0 {
+                counts.remove(&self.user_id);
+            }
+        }
+    }
 }
 
 impl Robot {
@@ -282,6 +336,7 @@ impl Robot {
             detail_generation: std::sync::atomic::AtomicU64::new(0),
             starting: tokio::sync::Mutex::new(()),
             planning: tokio::sync::Semaphore::new(CONCURRENT_PLANS),
+            plans_waiting: Mutex::new(std::collections::HashMap::new()),
             robot,
         });
         let recovery = inner.restore_after_crash().await?;
@@ -492,32 +547,41 @@ impl Robot {
         })
     }
 
-    /// Takes the lease; take-over needs a reason and is audited.
+    /// Takes the lease; take-over needs a reason and is audited. The lease belongs to the user
+    /// (the token) that takes it, and its holder is shown by that user's name: `note` is only
+    /// recorded in the audit log (which tablet, say), never shown as the holder. Taking it again
+    /// while a transfer is under way, even as the same user, is a take-over: the old lease id
+    /// (perhaps on another tablet) stops working, so it needs `take_over` and a reason too.
     pub async fn acquire_lease(
         &self,
         user: &User,
-        holder: &str,
+        note: &str,
         take_over: bool,
         reason: &str,
     ) -> Result<LeaseInfo, RobotError> {
         user.require(&[Role::Nurse, Role::Engineer, Role::Admin])
             .map_err(|e| RobotError::Forbidden(e.to_string()))?;
-        let holder = if holder.trim().is_empty() {
-            user.name.clone()
-        } else {
-            holder.trim().to_string()
-        };
+        let holder = user.name.clone();
+        let note: String = note.trim().chars().take(LEASE_NOTE_MAX).collect();
+        let under_way = self.current_transfer().is_some();
         let previous = {
             let mut lease = lock(&self.inner.lease);
             if let Some(current) = lease.as_ref() {
-                if current.user_id != user.id && !take_over {
-                    return Err(RobotError::NoLease(format!(
-                        "the lease is held by {} for {:.0} s; take it over with a reason",
-                        current.holder,
-                        current.since.elapsed().as_secs_f64()
-                    )));
+                let other = current.user_id != user.id;
+                if (other || under_way) && !take_over {
+                    return Err(RobotError::NoLease(if other {
+                        format!(
+                            "the lease is held by {} for {:.0} s; take it over with a reason",
+                            current.holder,
+                            current.since.elapsed().as_secs_f64()
+                        )
+                    } else {
+                        "you hold the lease already and a transfer is under way; taking it \
+                         again ends your current lease id, so it is a take-over and needs a reason"
+                            .to_string()
+                    }));
                 }
-                if current.user_id != user.id && reason.trim().is_empty() {
+                if (other || under_way) && reason.trim().is_empty() {
                     return Err(RobotError::Invalid {
                         field: "reason".into(),
                         message: "a take-over needs a reason".into(),
@@ -532,7 +596,10 @@ impl Robot {
                 since: Instant::now(),
             })
         };
-        let detail = json!({"holder": holder, "take_over": previous.as_ref().is_some_and(|p| p.user_id != user.id), "from": previous.map(|p| p.holder), "reason": reason});
+        let took_over = previous
+            .as_ref()
+            .is_some_and(|p| p.user_id != user.id || under_way);
+        let detail = json!({"holder": holder, "note": note, "take_over": took_over, "from": previous.map(|p| p.holder), "reason": reason});
         self.inner
             .db
             .log_event(
@@ -551,10 +618,18 @@ impl Robot {
             .ok_or_else(|| RobotError::Internal("the lease vanished".into()))
     }
 
-    /// Checks that a lease id is the current lease.
-    pub fn check_lease(&self, lease_id: &str) -> Result<(), RobotError> {
+    /// Checks that a lease id is the current lease and that `user` (the token) took it: a lease
+    /// id seen over someone's shoulder, or in a log, is no use to anyone else.
+    pub fn check_lease(&self, user: &User, lease_id: &str) -> Result<(), RobotError> {
         match lock(&self.inner.lease).as_ref() {
-            Some(l) if l.id == lease_id && !lease_id.is_empty() => Ok(()),
+            Some(l) if l.id == lease_id && !lease_id.is_empty() && l.user_id == user.id => Ok(()),
+            Some(l) if l.id == lease_id && !lease_id.is_empty() => {
+                Err(RobotError::NoLease(format!(
+                    "this lease belongs to {}, who took it; take the lease yourself (a take-over \
+                 needs a reason)",
+                    l.holder
+                )))
+            }
             Some(l) => Err(RobotError::NoLease(format!(
                 "this command needs the control lease, held by {}",
                 l.holder
@@ -567,7 +642,7 @@ impl Robot {
 
     /// Gives the lease back.
     pub async fn release_lease(&self, user: &User, lease_id: &str) -> Result<(), RobotError> {
-        self.check_lease(lease_id)?;
+        self.check_lease(user, lease_id)?;
         lock(&self.inner.lease).take();
         self.inner
             .db
@@ -584,8 +659,8 @@ impl Robot {
     }
 
     /// The lease holder is there.
-    pub async fn heartbeat(&self, lease_id: &str) -> Result<(), RobotError> {
-        self.check_lease(lease_id)?;
+    pub async fn heartbeat(&self, user: &User, lease_id: &str) -> Result<(), RobotError> {
+        self.check_lease(user, lease_id)?;
         self.note_heartbeat();
         self.inner
             .commands
@@ -600,7 +675,7 @@ impl Robot {
         lease_id: &str,
         command: Command,
     ) -> Result<Phase, RobotError> {
-        self.check_lease(lease_id)?;
+        self.check_lease(user, lease_id)?;
         self.note_heartbeat();
         self.command(user, command).await
     }
@@ -629,23 +704,34 @@ impl Robot {
         a
     }
 
-    /// Plans a transfer for a stored patient without moving.
+    /// Plans a transfer for a stored patient without moving, on `user`'s behalf: plans take
+    /// turns (one at a time, see [`CONCURRENT_PLANS`]) and each user may have at most
+    /// [`PLANS_PER_USER`] waiting. Starts do not wait in this queue.
     pub async fn plan(
         &self,
+        user: &User,
         patient: Patient,
         from: Surface,
         to: Surface,
         distance_m: Option<f64>,
     ) -> Result<robot_core::plan::Plan, RobotError> {
         let request = TransferRequest::new(patient, from, to, distance_m, &self.inner.robot)?;
-        let planner = self.inner.planner.clone();
+        let _queued = PlanTicket::take(&self.inner.plans_waiting, user.id)?;
         let _turn = self
             .inner
             .planning
             .acquire()
             .await
             .map_err(|e| RobotError::Internal(e.to_string()))?;
-        // Where the robot is once it is this plan's turn.
+        self.plan_now(request).await
+    }
+
+    /// Plans from where the robot is now, without waiting for a turn.
+    async fn plan_now(
+        &self,
+        request: TransferRequest,
+    ) -> Result<robot_core::plan::Plan, RobotError> {
+        let planner = self.inner.planner.clone();
         let start = self.measured_axes();
         tokio::task::spawn_blocking(move || planner.plan(&request, &start))
             .await
@@ -659,8 +745,11 @@ impl Robot {
         Ok(Patient::new(p.height_mm, p.weight_kg, &self.inner.robot)?)
     }
 
-    /// Plans and starts a transfer. Runs to the end even if the caller goes away, so a created
-    /// transfer is always either started or marked refused.
+    /// Plans and starts a transfer. Runs on a task of its own, so a created transfer is always
+    /// either started or marked refused; but it moves the robot only while `waiting` says the
+    /// caller is still there and within its deadline (an abandoned start moves nothing and is
+    /// audited as refused). It plans at once, ahead of any queued [`Robot::plan`].
+    #[allow(clippy::too_many_arguments)]
     pub async fn start_transfer(
         &self,
         user: &User,
@@ -669,14 +758,43 @@ impl Robot {
         from: Surface,
         to: Surface,
         distance_m: Option<f64>,
+        waiting: crate::waiting::Waiting,
     ) -> Result<(i64, Phase, f64), RobotError> {
         let this = self.clone();
         let user = user.clone();
         let lease_id = lease_id.to_owned();
         to_the_end(async move {
+            let mut waiting = waiting;
             let _one_at_a_time = this.inner.starting.lock().await;
-            this.start_transfer_now(&user, &lease_id, patient_id, from, to, distance_m)
-                .await
+            let started = this
+                .start_transfer_now(
+                    &user,
+                    &lease_id,
+                    patient_id,
+                    (from, to, distance_m),
+                    &mut waiting,
+                )
+                .await;
+            if let Err(RobotError::Abandoned(why)) = &started {
+                tracing::warn!(user = %crate::logsafe::escaped(&user.name), "a start was abandoned before the robot moved");
+                let detail = json!({"accepted": false, "abandoned": true, "reason": why});
+                if let Err(e) = this
+                    .inner
+                    .db
+                    .log_event(
+                        None,
+                        "command",
+                        "start",
+                        &detail,
+                        Some(user.id),
+                        Some(this.snapshot().t_s),
+                    )
+                    .await
+                {
+                    tracing::error!(error = %e, "audit log");
+                }
+            }
+            started
         })
         .await
     }
@@ -686,11 +804,11 @@ impl Robot {
         user: &User,
         lease_id: &str,
         patient_id: i64,
-        from: Surface,
-        to: Surface,
-        distance_m: Option<f64>,
+        (from, to, distance_m): (Surface, Surface, Option<f64>),
+        waiting: &mut crate::waiting::Waiting,
     ) -> Result<(i64, Phase, f64), RobotError> {
-        self.check_lease(lease_id)?;
+        waiting.still_wanted().map_err(RobotError::Abandoned)?;
+        self.check_lease(user, lease_id)?;
         if !self.snapshot().phase().can_start() {
             return Err(RobotError::Refused(CommandError {
                 command: "start",
@@ -700,7 +818,11 @@ impl Robot {
         }
         self.note_heartbeat();
         let patient = self.patient(patient_id).await?;
-        let plan = self.plan(patient, from, to, distance_m).await?;
+        let request = TransferRequest::new(patient, from, to, distance_m, &self.inner.robot)?;
+        let plan = self.plan_now(request).await?;
+        // Nothing is created, and nothing moves, for a caller who is no longer there.
+        waiting.still_wanted().map_err(RobotError::Abandoned)?;
+        self.check_lease(user, lease_id)?;
         if let Some(sim) = &self.inner.sim {
             sim.set_scenario(Scenario::from_plan(&self.inner.planner, &plan));
         }
@@ -773,7 +895,7 @@ impl Robot {
         surface: Surface,
         recovery: bool,
     ) -> Result<Phase, RobotError> {
-        self.check_lease(lease_id)?;
+        self.check_lease(user, lease_id)?;
         let transfer = self.current_transfer().ok_or(RobotError::Invalid {
             field: "transfer".into(),
             message: "no transfer is in progress".into(),
@@ -1044,6 +1166,24 @@ impl Inner {
                     },
                     // Commands are audited where they are given, with who gave them.
                     Event::Command { .. } => Ok(()),
+                    // A pause nobody asked for: the loop caught a lapsed heartbeat in robot time
+                    // (at speed 1 it does so before the wall-time watchdog, which then finds the
+                    // robot paused already). A requested pause is audited as its command.
+                    Event::Paused {
+                        cause: PauseCause::HeartbeatLapse,
+                        t_s,
+                    } => self
+                        .db
+                        .log_event(
+                            transfer,
+                            "heartbeat",
+                            "lapse",
+                            &json!({"phase": Phase::Paused.name(), "caught_by": "control_loop"}),
+                            None,
+                            Some(*t_s),
+                        )
+                        .await,
+                    Event::Paused { .. } => Ok(()),
                 }
             });
             if let Err(e) = result {
@@ -1169,6 +1309,26 @@ impl Inner {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn each_user_may_have_only_so_many_plans_waiting() {
+        let waiting = Mutex::new(std::collections::HashMap::new());
+        let held: Vec<PlanTicket<'_>> = (0..PLANS_PER_USER)
+            .map(|_| PlanTicket::take(&waiting, 1).unwrap())
+            .collect();
+        let e = PlanTicket::take(&waiting, 1).err().unwrap();
+        assert!(matches!(e, RobotError::TooManyPlans { cap } if cap == PLANS_PER_USER));
+        assert!(
+            e.to_string()
+                .contains(&format!("at most {PLANS_PER_USER} plans"))
+        );
+        // Another user's plans are not held up by the first user's.
+        let other = PlanTicket::take(&waiting, 2).unwrap();
+        drop(held);
+        let again = PlanTicket::take(&waiting, 1).unwrap();
+        drop((other, again));
+        assert!(lock(&waiting).is_empty());
+    }
 
     #[test]
     fn a_stop_in_the_approach_leaves_the_person_seated() {

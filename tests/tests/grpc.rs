@@ -684,9 +684,17 @@ async fn repeated_wrong_tokens_are_rate_limited() {
             "{codes:?}"
         );
         assert_eq!(codes[10..], [Code::ResourceExhausted; 2]);
-        // The peer is refused for a while, even with a good token.
-        let good = api.control.get_state(req(&nurse, GetStateRequest {})).await;
-        assert_status(good, Code::ResourceExhausted, "wait");
+        // The peer's wrong tokens are refused for a while; a good token still gets in (behind
+        // a NAT the guesser's address is the nurse's too).
+        api.control
+            .get_state(req(&nurse, GetStateRequest {}))
+            .await
+            .expect("a good token from a locked-out address");
+        let wrong = api
+            .control
+            .get_state(req("nbt_wrong", GetStateRequest {}))
+            .await;
+        assert_status(wrong, Code::ResourceExhausted, "wait");
     })
     .await;
 }

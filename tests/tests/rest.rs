@@ -247,7 +247,8 @@ fn run_aborted_transfer(server: &TestServer, c: &Client, nurse: &str) -> (i64, i
     let r = c.post("/api/v1/robot/lease", nurse, &json!({"holder": "nurse A"}));
     assert_eq!(r.status, 200, "{}", r.text);
     let lease = r.json()["lease_id"].as_str().unwrap().to_string();
-    assert_eq!(r.json()["holder"], "nurse A");
+    // The holder shown is the token's user ("nurse-1"), never the text sent.
+    assert_eq!(r.json()["holder"], "nurse-1");
 
     let start = |lease_id: &str| {
         c.post(
@@ -276,7 +277,7 @@ fn run_aborted_transfer(server: &TestServer, c: &Client, nurse: &str) -> (i64, i
     });
     let state = r.json();
     assert_eq!(state["transfer_id"], transfer);
-    assert_eq!(state["lease"]["holder"], "nurse A");
+    assert_eq!(state["lease"]["holder"], "nurse-1");
     assert!(
         !r.text.contains(&lease),
         "the state must not show the lease id"

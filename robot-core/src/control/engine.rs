@@ -535,6 +535,10 @@ impl Engine {
         }
         self.pause_cause = Some(cause);
         self.set_phase(Phase::Paused, events);
+        events(Event::Paused {
+            cause,
+            t_s: self.t_s,
+        });
     }
 
     fn refuse(

@@ -276,6 +276,14 @@ pub enum Event {
     },
     /// A transfer stage ended.
     StageEnded(StageSummary),
+    /// The robot paused, and why (with the phase change to `paused`): a pause nobody asked for,
+    /// a lapsed heartbeat, is a safety record of its own.
+    Paused {
+        /// Why.
+        cause: PauseCause,
+        /// When, s.
+        t_s: f64,
+    },
 }
 
 /// One tick's telemetry.

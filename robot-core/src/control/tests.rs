@@ -446,6 +446,14 @@ fn a_lapsed_heartbeat_pauses_and_a_fresh_one_resumes() {
         rig.runner.engine().pause_cause(),
         Some(PauseCause::HeartbeatLapse)
     );
+    // The lapse is a safety record of its own, not only a phase change.
+    assert!(rig.events.iter().any(|e| matches!(
+        e,
+        Event::Paused {
+            cause: PauseCause::HeartbeatLapse,
+            ..
+        }
+    )));
     rig.run_for(1.0);
     assert!(rig.sim.truth().axis_speeds.iter().all(|v| v.abs() < 1e-6));
     assert_eq!(rig.send(Command::Resume), Ok(Phase::Approach));

@@ -124,9 +124,9 @@ impl RobotControl for RobotControlService {
     ) -> Result<Response<HeartbeatReply>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            authorize(s, HEARTBEAT, &request).await?;
+            let user = authorize(s, HEARTBEAT, &request).await?;
             s.robot
-                .heartbeat(&request.get_ref().lease_id)
+                .heartbeat(&user, &request.get_ref().lease_id)
                 .await
                 .map_err(robot_status)?;
             Ok(HeartbeatReply {
@@ -153,11 +153,33 @@ impl RobotControl for RobotControlService {
             }
             let from = convert::surface(r.from.as_ref(), "from", s.robot.params())?;
             let to = convert::surface(r.to.as_ref(), "to", s.robot.params())?;
+            // The start moves the robot only while this call waits (`presence` is dropped with
+            // it when the client goes or tonic ends it at its deadline), and never past the
+            // caller's `grpc-timeout` (or the default without one).
+            let now = std::time::Instant::now();
+            let deadline = crate::waiting::grpc_deadline(
+                request
+                    .metadata()
+                    .get("grpc-timeout")
+                    .and_then(|v| v.to_str().ok()),
+                now,
+            )
+            .unwrap_or(now + crate::waiting::START_DEADLINE);
+            let (presence, waiting) = crate::waiting::waiting(deadline);
             let (transfer_id, phase, planned_duration_s) = s
                 .robot
-                .start_transfer(&user, &r.lease_id, r.patient_id, from, to, r.distance_m)
+                .start_transfer(
+                    &user,
+                    &r.lease_id,
+                    r.patient_id,
+                    from,
+                    to,
+                    r.distance_m,
+                    waiting,
+                )
                 .await
                 .map_err(robot_status)?;
+            drop(presence);
             Ok(StartTransferReply {
                 transfer_id,
                 phase: convert::phase(phase).into(),
@@ -228,7 +250,8 @@ impl RobotControl for RobotControlService {
                 .chars()
                 .take(REASON_MAX)
                 .collect();
-            tracing::warn!(user = %user.name, role = user.role.name(), reason = %reason, accepted = stopped.is_ok(), "emergency stop over gRPC");
+            // The reason may name a patient: it goes to the audit log (below), never to stderr.
+            tracing::warn!(user = %crate::logsafe::escaped(&user.name), role = user.role.name(), reason_chars = reason.chars().count(), accepted = stopped.is_ok(), "emergency stop over gRPC");
             let robot = s.robot.clone();
             let detail = json!({"reason": reason, "accepted": stopped.is_ok(), "via": "grpc"});
             if let Err(e) = robot
@@ -294,13 +317,19 @@ impl RobotControl for RobotControlService {
             let (tx, rx) = mpsc::channel(4);
             let robot = s.robot.clone();
             let mut stop = self.ctx.stop.clone();
+            let revoked = super::until_revoked(s, &request);
             tokio::spawn(async move {
                 let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / rate));
                 tick.set_missed_tick_behavior(MissedTickBehavior::Skip);
+                tokio::pin!(revoked);
                 loop {
                     tokio::select! {
                         _ = tick.tick() => {}
                         () = tx.closed() => return,
+                        () = &mut revoked => {
+                            let _ = tx.try_send(Err(super::revoked()));
+                            return;
+                        }
                         () = stopped(&mut stop) => {
                             let _ = tx.try_send(Err(super::shutting_down()));
                             return;

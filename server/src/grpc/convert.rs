@@ -41,6 +41,8 @@ pub(super) fn robot_status(e: RobotError) -> Status {
         RobotError::NotFound { .. } => Status::not_found(e.to_string()),
         RobotError::Conflict(_) => Status::already_exists(e.to_string()),
         RobotError::Busy => Status::unavailable(e.to_string()),
+        RobotError::Abandoned(_) => Status::deadline_exceeded(e.to_string()),
+        RobotError::TooManyPlans { .. } => Status::resource_exhausted(e.to_string()),
         RobotError::Internal(detail) => internal("gRPC call failed inside the core", detail),
     }
 }

@@ -194,7 +194,7 @@ impl Kinematics for KinematicsService {
     ) -> Result<Response<PlanTransferReply>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            authorize(s, PLAN_TRANSFER, &request).await?;
+            let user = authorize(s, PLAN_TRANSFER, &request).await?;
             let r = request.get_ref();
             let robot = &s.robot;
             let patient = if r.patient_id != 0 {
@@ -205,7 +205,7 @@ impl Kinematics for KinematicsService {
             };
             let from = convert::surface(r.from.as_ref(), "from", robot.params())?;
             let to = convert::surface(r.to.as_ref(), "to", robot.params())?;
-            match robot.plan(patient, from, to, r.distance_m).await {
+            match robot.plan(&user, patient, from, to, r.distance_m).await {
                 Ok(plan) => Ok(PlanTransferReply {
                     feasible: true,
                     reason: String::new(),

@@ -11,6 +11,10 @@ use crate::proto::{
 };
 use tonic::{Request, Response, Status};
 
+/// Longest fault spec read, characters (ours: the longest real one, such as
+/// `encoder-dropout:4@86400.125`, is under 40).
+const SPEC_MAX_CHARS: usize = 100;
+
 /// The Simulation service.
 pub(super) struct SimulationService {
     ctx: Ctx,
@@ -57,9 +61,21 @@ impl Simulation for SimulationService {
         let s = &self.ctx.state;
         let result = async {
             let user = authorize(s, INJECT_FAULT, &request).await?;
+            let spec = request.get_ref().spec.trim();
+            // Refused before it is parsed, so no error echoes a huge spec back.
+            let chars = spec.chars().count();
+            if chars > SPEC_MAX_CHARS {
+                return Err(convert::invalid(
+                    "spec",
+                    format!(
+                        "is {chars} characters; a fault spec is at most {SPEC_MAX_CHARS} \
+                         (KIND[:ROD]@SECONDS, e.g. rod-stall:2@12.5)"
+                    ),
+                ));
+            }
             let at_robot_time_s = s
                 .robot
-                .inject_fault(&user, request.get_ref().spec.trim())
+                .inject_fault(&user, spec)
                 .await
                 .map_err(robot_status)?;
             Ok(InjectFaultReply { at_robot_time_s })

@@ -60,9 +60,11 @@ impl Telemetry for TelemetryService {
                 .then(|| s.robot.subscribe_pressure());
             let (tx, rx) = mpsc::channel(BUFFER);
             let mut stop = self.ctx.stop.clone();
+            let revoked = super::until_revoked(s, &request);
             tokio::spawn(async move {
                 let mut next_s = f64::NEG_INFINITY;
                 let mut latest: Option<Sample> = None;
+                tokio::pin!(revoked);
                 loop {
                     let item = tokio::select! {
                         got = next(&mut samples) => match got {
@@ -86,6 +88,10 @@ impl Telemetry for TelemetryService {
                             }
                         },
                         () = tx.closed() => return,
+                        () = &mut revoked => {
+                            let _ = tx.try_send(Err(super::revoked()));
+                            return;
+                        }
                         () = stopped(&mut stop) => {
                             let _ = tx.try_send(Err(super::shutting_down()));
                             return;

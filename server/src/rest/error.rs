@@ -138,6 +138,12 @@ impl From<RobotError> for ApiError {
                 Self::new(StatusCode::CONFLICT, "not_simulated", e.to_string())
             }
             RobotError::Busy => Self::new(StatusCode::SERVICE_UNAVAILABLE, "busy", e.to_string()),
+            RobotError::Abandoned(m) => Self::new(StatusCode::SERVICE_UNAVAILABLE, "abandoned", m),
+            RobotError::TooManyPlans { .. } => Self::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                "too_many_plans",
+                e.to_string(),
+            ),
             RobotError::Internal(d) => Self::internal(d),
         }
     }

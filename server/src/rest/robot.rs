@@ -191,7 +191,8 @@ pub async fn state(State(s): State<AppState>, Caller(_caller): Caller) -> Json<R
 /// Taking the control lease.
 #[derive(Debug, Clone, Default, ToSchema)]
 pub struct AcquireLeaseInput {
-    /// Who is taking control, for the audit log (the token's name when absent).
+    /// A note for the audit log (which tablet, say). The holder shown to everyone is always the
+    /// token's user name, never this text.
     pub holder: Option<String>,
     /// Take the lease from its current holder.
     pub take_over: Option<bool>,
@@ -226,8 +227,10 @@ impl LeaseInput {
     }
 }
 
-/// Takes the control lease. Refused (409 `no_lease`, naming the holder) while someone else holds
-/// it, unless `take_over` is set with a `reason`; a take-over is audit-logged.
+/// Takes the control lease for the token's user (shown by that user's name). Refused (409
+/// `no_lease`, naming the holder) while someone else holds it, or while a transfer is under way
+/// even for the same user, unless `take_over` is set with a `reason`; a take-over is audit-logged.
+/// Only the token that took the lease may use its id.
 #[utoipa::path(
     post,
     path = "/api/v1/robot/lease",
@@ -348,11 +351,11 @@ pub struct HeartbeatReply {
 )]
 pub async fn heartbeat(
     State(s): State<AppState>,
-    Caller(_caller): Caller,
+    Caller(user): Caller,
     body: JsonBody,
 ) -> Result<Json<HeartbeatReply>, ApiError> {
     let input = LeaseInput::read(&body)?;
-    s.robot.heartbeat(&input.lease_id).await?;
+    s.robot.heartbeat(&user, &input.lease_id).await?;
     Ok(Json(HeartbeatReply {
         heartbeat_timeout_ms: s.robot.params().control.heartbeat_timeout_ms,
     }))
@@ -455,7 +458,7 @@ pub struct StartedTransfer {
         (status = 400, description = BAD_INPUT, body = ErrorBody),
         (status = 404, description = "No such patient", body = ErrorBody),
         (status = 409, description = "Not the current lease (`no_lease`), the robot cannot start now (`refused`), or the planner refused (`infeasible`)", body = ErrorBody),
-        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
+        (status = 503, description = "The control loop is busy (`busy`), or the start waited longer than 10 s and did not move the robot (`abandoned`); try again", body = ErrorBody),
     )
 )]
 pub async fn start_transfer(
@@ -472,11 +475,15 @@ pub async fn start_transfer(
         distance_m,
         ..
     } = input;
-    // The core runs the start to the end even if this request is dropped.
+    // The core runs the start to the end even if this request is dropped, but moves the robot
+    // only while this request still waits (`presence`), for at most START_DEADLINE.
+    let (presence, waiting) =
+        crate::waiting::waiting(Instant::now() + crate::waiting::START_DEADLINE);
     let (transfer_id, phase, planned_duration_s) = s
         .robot
-        .start_transfer(&user, &lease_id, patient_id, from, to, distance_m)
+        .start_transfer(&user, &lease_id, patient_id, from, to, distance_m, waiting)
         .await?;
+    drop(presence);
     Ok((
         StatusCode::CREATED,
         Json(StartedTransfer {
@@ -538,11 +545,12 @@ pub struct PlanVerdict {
         (status = 200, description = "The verdict (feasible or not)", body = PlanVerdict),
         (status = 400, description = BAD_INPUT, body = ErrorBody),
         (status = 404, description = "No such patient", body = ErrorBody),
+        (status = 429, description = "This user already has 4 plans waiting (`too_many_plans`, naming the cap)", body = ErrorBody),
     )
 )]
 pub async fn plan(
     State(s): State<AppState>,
-    Caller(_caller): Caller,
+    Caller(user): Caller,
     body: JsonBody,
 ) -> Result<Json<PlanVerdict>, ApiError> {
     let f = body.fields(&[
@@ -587,7 +595,11 @@ pub async fn plan(
             ));
         }
     };
-    match s.robot.plan(patient, from, to, input.distance_m).await {
+    match s
+        .robot
+        .plan(&user, patient, from, to, input.distance_m)
+        .await
+    {
         Ok(plan) => {
             let mut stages: Vec<PlannedStage> = Vec::new();
             for seg in plan
@@ -902,7 +914,8 @@ pub async fn emergency_stop(
     // Recorded as gRPC records it (`command` / `emergency_stop_reason`), accepted or not.
     let reason = input.reason.unwrap_or_default();
     let accepted = stopped.is_ok();
-    tracing::warn!(user = %user.name, role = user.role.name(), reason = %reason, accepted, "emergency stop over REST");
+    // The reason may name a patient: it goes to the audit log (below), never to stderr.
+    tracing::warn!(user = %crate::logsafe::escaped(&user.name), role = user.role.name(), reason_chars = reason.chars().count(), accepted, "emergency stop over REST");
     let robot = s.robot.clone();
     let recorded = detached(async move {
         Ok(robot
@@ -1067,7 +1080,7 @@ pub struct ServerEvent {
 /// Server-sent events: `event: state` (a `RobotState`) at 10 Hz, `event: telemetry` (a
 /// `LiveSample`) at up to 20 Hz and `event: pressure` (a `LiveMap`) at up to 10 Hz, spaced in
 /// robot time; keep-alive comments every 10 s. A slow client skips telemetry and maps rather
-/// than queueing them. Any role.
+/// than queueing them. The stream ends within 2 s of its token being revoked. Any role.
 #[utoipa::path(
     get,
     path = "/api/v1/robot/events",
@@ -1079,14 +1092,30 @@ pub struct ServerEvent {
 pub async fn events(
     State(s): State<AppState>,
     Caller(_caller): Caller,
+    headers: HeaderMap,
 ) -> Sse<impl tokio_stream::Stream<Item = Result<Event, Infallible>>> {
     let (tx, rx) = tokio::sync::mpsc::channel::<Event>(STREAM_QUEUE);
-    tokio::spawn(stream_events(s, tx));
+    // The stream ends once its token is revoked (the role check let it in; this watches it).
+    let token = headers
+        .get(axum::http::header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| match (v.get(..7), v.get(7..)) {
+            (Some(scheme), Some(t)) if scheme.eq_ignore_ascii_case("bearer ") => {
+                Some(format!("Bearer {t}"))
+            }
+            _ => None,
+        });
+    let revoked = s.auth.until_revoked(token.as_deref());
+    tokio::spawn(stream_events(s, tx, revoked));
     Sse::new(ReceiverStream::new(rx).map(Ok)).keep_alive(KeepAlive::new().interval(KEEP_ALIVE))
 }
 
-/// Feeds one client's event stream until it goes away or the server stops.
-async fn stream_events(state: AppState, tx: tokio::sync::mpsc::Sender<Event>) {
+/// Feeds one client's event stream until it goes away, its token is revoked or the server stops.
+async fn stream_events(
+    state: AppState,
+    tx: tokio::sync::mpsc::Sender<Event>,
+    revoked: impl Future<Output = ()>,
+) {
     let robot = state.robot.clone();
     let mut telemetry = robot.subscribe_telemetry();
     let mut pressure = robot.subscribe_pressure();
@@ -1096,6 +1125,7 @@ async fn stream_events(state: AppState, tx: tokio::sync::mpsc::Sender<Event>) {
     let mut pressure_gate = Throttle::new(PRESSURE_EVENTS_HZ);
     let shutdown = state.stopped();
     tokio::pin!(shutdown);
+    tokio::pin!(revoked);
     loop {
         let event = tokio::select! {
             _ = tick.tick() => Event::default().event("state").json_data(robot_state(&robot)).ok(),
@@ -1126,6 +1156,7 @@ async fn stream_events(state: AppState, tx: tokio::sync::mpsc::Sender<Event>) {
             },
             () = tx.closed() => return,
             () = &mut shutdown => return,
+            () = &mut revoked => return,
         };
         if let Some(event) = event {
             // A client that stops reading must not hold up a shutdown.
