@@ -6,6 +6,7 @@
 pub mod app;
 pub mod auth;
 pub mod cli;
+pub mod connections;
 pub mod db;
 pub mod db_lock;
 #[cfg(test)]
@@ -14,6 +15,7 @@ pub mod fieldbus;
 #[doc(hidden)]
 pub mod fuzzing;
 pub mod grpc;
+pub mod logsafe;
 pub mod metrics;
 pub mod plots;
 pub mod proto;
@@ -23,4 +25,5 @@ pub mod rest;
 pub mod retention;
 pub mod robot;
 pub mod safety_log;
+pub mod waiting;
 pub mod web;

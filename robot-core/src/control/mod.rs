@@ -282,6 +282,14 @@ pub enum Event {
     },
     /// A transfer stage ended.
     StageEnded(StageSummary),
+    /// The robot paused, and why (with the phase change to `paused`): a pause nobody asked for,
+    /// a lapsed heartbeat, is a safety record of its own.
+    Paused {
+        /// Why.
+        cause: PauseCause,
+        /// When, s.
+        t_s: f64,
+    },
     /// A survey stage's comfort statistics, from every tactile frame of it (sent when the stage
     /// ends; a stage entered again, as after a hold, is sent again with all its frames).
     ComfortStage {
