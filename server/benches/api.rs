@@ -316,6 +316,8 @@ async fn main() -> anyhow::Result<()> {
         http: "127.0.0.1:0".parse()?,
         grpc: "127.0.0.1:0".parse()?,
         db: dir.join("nursebot.db"),
+        tls: None,
+        insecure_http: false,
     };
     let app = Application::build(config).await?;
     let (http, grpc) = (app.http_addr()?, app.grpc_addr()?);

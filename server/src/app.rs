@@ -23,6 +23,10 @@ pub struct ServeConfig {
     pub grpc: SocketAddr,
     /// SQLite file.
     pub db: PathBuf,
+    /// TLS certificate, key and optional gRPC client authority; plain HTTP without it.
+    pub tls: Option<crate::tls::TlsFiles>,
+    /// Serve plain HTTP on a non-loopback address anyway (`--insecure-http`).
+    pub insecure_http: bool,
 }
 
 /// What the API layers share.
@@ -55,6 +59,7 @@ pub struct Application {
     http: tokio::net::TcpListener,
     grpc: tokio::net::TcpListener,
     stop: tokio::sync::watch::Sender<bool>,
+    tls: Option<crate::tls::ServerTls>,
     /// The admin token created on a first start with no users (printed once, never stored).
     pub first_admin_token: Option<String>,
 }
@@ -62,9 +67,24 @@ pub struct Application {
 impl Application {
     /// Opens the database, starts the robot and binds both listeners.
     pub async fn build(config: ServeConfig) -> anyhow::Result<Self> {
+        // Refused before anything is opened: a misconfigured deployment changes nothing.
+        crate::tls::check_bind(
+            config.http,
+            config.grpc,
+            config.tls.is_some(),
+            config.insecure_http,
+        )?;
+        let tls = config
+            .tls
+            .as_ref()
+            .map(crate::tls::ServerTls::load)
+            .transpose()?;
         let db = Db::open(&config.db)
             .await
             .with_context(|| format!("opening the database {}", config.db.display()))?;
+        // A witness outside the database: a later head must extend this one (docs/SECURITY.md).
+        let (audit_entries, audit_head) = db.audit_head().await?;
+        tracing::info!(entries = audit_entries, head = %audit_head, "audit chain head");
         let auth = Arc::new(Auth::new(db.clone()));
         let first_admin_token = if db.active_user_count().await? == 0 {
             Some(
@@ -97,6 +117,7 @@ impl Application {
             http,
             grpc,
             stop,
+            tls,
             first_admin_token,
         })
     }
@@ -111,6 +132,11 @@ impl Application {
         self.grpc.local_addr()
     }
 
+    /// Whether both listeners serve TLS, and whether gRPC clients need a certificate.
+    pub fn tls(&self) -> (bool, bool) {
+        self.tls.as_ref().map_or((false, false), |t| (true, t.mtls))
+    }
+
     /// The shared state (for in-process tests and benchmarks).
     pub fn state(&self) -> &AppState {
         &self.state
@@ -123,17 +149,41 @@ impl Application {
     ) -> anyhow::Result<()> {
         let rest = crate::rest::router(self.state.clone());
         let grpc_state = self.state.clone();
-        let grpc = crate::grpc::serve(self.state.clone(), self.grpc, async move {
-            grpc_state.stopped().await;
-        });
+        let grpc = crate::grpc::serve(
+            self.state.clone(),
+            self.grpc,
+            self.tls.as_ref().map(|t| t.grpc.clone()),
+            async move {
+                grpc_state.stopped().await;
+            },
+        );
         let http_state = self.state.clone();
-        let http = axum::serve(
-            self.http,
-            rest.into_make_service_with_connect_info::<SocketAddr>(),
-        )
-        .with_graceful_shutdown(async move {
+        let http_stopped = async move {
             http_state.stopped().await;
-        });
+        };
+        let make_service = rest.into_make_service_with_connect_info::<SocketAddr>();
+        let http_listener = self.http;
+        let http_tls = self.tls.map(|t| t.rest);
+        // The same axum server with and without TLS: with it, the listener hands over
+        // connections whose handshake is complete (`tap_io` keeps the peer address available
+        // to the per-client limits).
+        let http = async move {
+            match http_tls {
+                None => {
+                    axum::serve(http_listener, make_service)
+                        .with_graceful_shutdown(http_stopped)
+                        .await
+                }
+                Some(acceptor) => {
+                    use axum::serve::ListenerExt as _;
+                    let listener =
+                        crate::tls::TlsListener::new(http_listener, acceptor)?.tap_io(|_| ());
+                    axum::serve(listener, make_service)
+                        .with_graceful_shutdown(http_stopped)
+                        .await
+                }
+            }
+        };
         let stop = self.stop;
         let trigger = tokio::spawn(async move {
             shutdown.await;

@@ -312,7 +312,76 @@ impl Db {
             .connect_with(options)
             .await?;
         sqlx::migrate!("../migrations").run(&pool).await?;
+        // A database from before the audit chain gets its existing records chained once.
+        let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+        let sealed = crate::audit::seal_existing(&mut tx).await?;
+        tx.commit().await?;
+        if sealed > 0 {
+            tracing::info!(
+                records = sealed,
+                "audit chain: sealed the records written before it existed"
+            );
+        }
         Ok(Self { pool })
+    }
+
+    /// Opens an existing database as it is: not created, not migrated, nothing sealed (for
+    /// `audit verify` and `backup`, which must not change what they look at). It may be in use by
+    /// a running server.
+    pub async fn open_existing(path: &Path) -> Result<Self, DbError> {
+        if !path.is_file() {
+            return Err(DbError::Sqlx(sqlx::Error::Io(std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                format!("{} is not a file", path.display()),
+            ))));
+        }
+        let options = SqliteConnectOptions::new()
+            .filename(path)
+            .create_if_missing(false)
+            .busy_timeout(std::time::Duration::from_secs(5));
+        let pool = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(options)
+            .await?;
+        Ok(Self { pool })
+    }
+
+    /// Checks the audit chain in one read transaction (a consistent snapshot even while the
+    /// server writes); `None` if this database has no chain (made before it, never migrated).
+    pub async fn audit_verify(&self) -> Result<Option<crate::audit::Report>, DbError> {
+        let mut tx = self.pool.begin().await?;
+        let has_chain: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM sqlite_master WHERE type = 'table' AND name = 'audit_chain'",
+        )
+        .fetch_one(&mut *tx)
+        .await?;
+        if has_chain == 0 {
+            return Ok(None);
+        }
+        let report = crate::audit::verify(&mut tx).await?;
+        tx.rollback().await?;
+        Ok(Some(report))
+    }
+
+    /// The audit chain's last entry: its number and hash (`0` and [`crate::audit::GENESIS`] when
+    /// the chain is empty).
+    pub async fn audit_head(&self) -> Result<(i64, String), DbError> {
+        let head: Option<(i64, String)> =
+            sqlx::query_as("SELECT seq, hash FROM audit_chain ORDER BY seq DESC LIMIT 1")
+                .fetch_optional(&self.pool)
+                .await?;
+        Ok(head.unwrap_or_else(|| (0, crate::audit::GENESIS.to_string())))
+    }
+
+    /// Writes a consistent copy of the whole database to `to` (which must not exist) with
+    /// `VACUUM INTO`: one read transaction, so the server keeps writing meanwhile and the copy
+    /// is the database as of one instant, compacted, in rollback-journal mode.
+    pub async fn backup_to(&self, to: &Path) -> Result<(), DbError> {
+        sqlx::query("VACUUM INTO ?")
+            .bind(to.to_string_lossy().into_owned())
+            .execute(&self.pool)
+            .await?;
+        Ok(())
     }
 
     /// Closes the pool, waiting for queries under way.
@@ -616,7 +685,7 @@ impl Db {
 
     // --- events ------------------------------------------------------------------------------
 
-    /// Logs an event, committed at once.
+    /// Logs an event, committed at once, with its audit chain entry in the same transaction.
     pub async fn log_event(
         &self,
         transfer_id: Option<i64>,
@@ -626,7 +695,9 @@ impl Db {
         user_id: Option<i64>,
         robot_time_s: Option<f64>,
     ) -> Result<(), DbError> {
-        sqlx::query("INSERT INTO events (transfer_id, kind, name, detail, user_id, robot_time_s, created_at) VALUES (?, ?, ?, ?, ?, ?, ?)")
+        // IMMEDIATE takes the write lock first, so no other writer extends the chain meanwhile.
+        let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
+        let r = sqlx::query("INSERT INTO events (transfer_id, kind, name, detail, user_id, robot_time_s, created_at) VALUES (?, ?, ?, ?, ?, ?, ?)")
             .bind(transfer_id)
             .bind(kind)
             .bind(name)
@@ -634,8 +705,10 @@ impl Db {
             .bind(user_id)
             .bind(robot_time_s)
             .bind(now_rfc3339())
-            .execute(&self.pool)
+            .execute(&mut *tx)
             .await?;
+        crate::audit::append(&mut tx, crate::audit::Table::Events, r.last_insert_rowid()).await?;
+        tx.commit().await?;
         Ok(())
     }
 
@@ -870,6 +943,7 @@ impl Db {
 
     /// Stores a transfer's survey; a second one is a conflict.
     pub async fn insert_survey(&self, s: &SurveyRow) -> Result<SurveyRow, DbError> {
+        let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
         let r = sqlx::query("INSERT INTO surveys (transfer_id, nurse_id, starting, lifting, steady, lowering, overall, comment, submitted_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)")
             .bind(s.transfer_id)
             .bind(s.nurse_id)
@@ -880,17 +954,21 @@ impl Db {
             .bind(&s.overall)
             .bind(&s.comment)
             .bind(now_rfc3339())
-            .execute(&self.pool)
+            .execute(&mut *tx)
             .await;
         match r {
             Err(sqlx::Error::Database(e)) if e.is_unique_violation() => Err(DbError::Conflict(
                 format!("transfer {} already has a survey", s.transfer_id),
             )),
             Err(e) => Err(e.into()),
-            Ok(_) => self.survey(s.transfer_id).await?.ok_or(DbError::NotFound {
-                what: "survey",
-                id: s.transfer_id,
-            }),
+            Ok(_) => {
+                crate::audit::append(&mut tx, crate::audit::Table::Surveys, s.transfer_id).await?;
+                tx.commit().await?;
+                self.survey(s.transfer_id).await?.ok_or(DbError::NotFound {
+                    what: "survey",
+                    id: s.transfer_id,
+                })
+            }
         }
     }
 

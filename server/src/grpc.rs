@@ -106,11 +106,12 @@ struct Ctx {
     stop: watch::Receiver<bool>,
 }
 
-/// Serves gRPC on a listener until `shutdown` resolves. Open streams are ended first, so a
+/// Serves gRPC on a listener (over TLS when `tls` is given) until `shutdown` resolves. Open streams are ended first, so a
 /// graceful shutdown never waits on a client that keeps a stream open.
 pub async fn serve(
     state: AppState,
     listener: tokio::net::TcpListener,
+    tls: Option<tonic::transport::ServerTlsConfig>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     let (stop_tx, stop) = watch::channel(false);
@@ -150,7 +151,11 @@ pub async fn serve(
         shutdown.await;
         let _ = stop_tx.send(true);
     };
-    tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = tls {
+        builder = builder.tls_config(tls)?;
+    }
+    builder
         .http2_keepalive_interval(Some(KEEPALIVE_INTERVAL))
         .http2_keepalive_timeout(Some(KEEPALIVE_TIMEOUT))
         .add_service(health)

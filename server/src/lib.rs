@@ -4,6 +4,7 @@
 //! `simulate`), and the real-time clock the control loop runs against.
 
 pub mod app;
+pub mod audit;
 pub mod auth;
 pub mod cli;
 pub mod db;
@@ -19,4 +20,5 @@ pub mod realtime;
 pub mod records;
 pub mod rest;
 pub mod robot;
+pub mod tls;
 pub mod web;

@@ -177,7 +177,22 @@ impl TestServer {
         Self::start_with(dir, db, None)
     }
 
+    /// Starts a server on an existing directory and database with more `serve` flags (TLS, a
+    /// configuration file).
+    pub fn start_with_args(dir: &Path, db: &Path, extra: &[std::ffi::OsString]) -> Self {
+        Self::start_full(dir, db, None, extra)
+    }
+
     fn start_with(dir: &Path, db: &Path, log_filter: Option<&str>) -> Self {
+        Self::start_full(dir, db, log_filter, &[])
+    }
+
+    fn start_full(
+        dir: &Path,
+        db: &Path,
+        log_filter: Option<&str>,
+        extra: &[std::ffi::OsString],
+    ) -> Self {
         let robot_file = test_robot_file(dir);
         let stderr_path = dir.join(format!(
             "stderr-{}.log",
@@ -203,6 +218,7 @@ impl TestServer {
             .arg(db)
             .arg("--config")
             .arg(&robot_file)
+            .args(extra)
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(stderr)

@@ -146,7 +146,13 @@ impl Driver {
 
     /// Opens a headless Chromium session with the tests' window size.
     pub fn session(&self, chrome: &Path) -> Session<'_> {
-        let args = [
+        self.session_with_args(chrome, &[])
+    }
+
+    /// Opens a headless Chromium session with more command-line switches (e.g. a certificate
+    /// to trust).
+    pub fn session_with_args(&self, chrome: &Path, extra: &[String]) -> Session<'_> {
+        let mut args = vec![
             "--headless=new".to_string(),
             "--no-sandbox".to_string(),
             "--disable-gpu".to_string(),
@@ -155,6 +161,7 @@ impl Driver {
             "--hide-scrollbars".to_string(),
             "--force-device-scale-factor=1".to_string(),
         ];
+        args.extend(extra.iter().cloned());
         let caps = json!({"capabilities": {"alwaysMatch": {
             "browserName": "chrome",
             "goog:chromeOptions": {"binary": chrome.to_string_lossy(), "args": args},

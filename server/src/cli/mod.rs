@@ -4,10 +4,12 @@
 //! [`jsonl`]); `workspace` prints a table or, with `--json`, one JSON report. Parameter files are
 //! read once, here, into validated types; without a flag the shipped defaults are used.
 
+mod deploy;
 mod fields;
 mod fk;
 mod jsonl;
 mod pose;
+pub mod serve_file;
 mod simulate;
 
 pub use simulate::{CSV_HEADER, csv_row};
@@ -106,27 +108,82 @@ enum Command {
     Serve(ServeArgs),
     /// Bearer tokens: create, list, revoke.
     Token(TokenArgs),
+    /// TLS certificates: `cert self-signed` makes a pair for a first install.
+    Cert(deploy::CertArgs),
+    /// The tamper-evident audit log: `audit verify` checks its hash chain.
+    Audit(deploy::AuditArgs),
+    /// A consistent copy of the database while the server runs (SQLite `VACUUM INTO`), checked
+    /// (integrity, audit chain) before it is put in place. Restoring: docs/DEPLOYMENT.md.
+    Backup(deploy::BackupArgs),
 }
 
 #[derive(Debug, clap::Args)]
 struct ServeArgs {
+    /// Serve configuration file (TOML; deploy/serve.toml is an example): every flag below has a
+    /// key of the same name (`robot` for --config); a flag given here overrides its key.
+    #[arg(long, value_name = "FILE")]
+    config_file: Option<PathBuf>,
+    /// Print the effective settings (flags over file over defaults) as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
     /// Robot parameter file; the shipped defaults (config/robot.toml) without it.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
     #[command(flatten)]
     mechanism: MechanismArg,
-    /// REST and web app address.
-    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:8080")]
-    http: std::net::SocketAddr,
-    /// gRPC address.
-    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:50051")]
-    grpc: std::net::SocketAddr,
-    /// SQLite database file, created and migrated on first start.
-    #[arg(long, value_name = "PATH", default_value = "data/nursebot.db")]
-    db: PathBuf,
-    /// Noise seed of the simulated robot.
-    #[arg(long, value_name = "N", default_value_t = 1)]
-    seed: u64,
+    /// REST and web app address [default: 127.0.0.1:8080].
+    #[arg(long, value_name = "ADDR")]
+    http: Option<std::net::SocketAddr>,
+    /// gRPC address [default: 127.0.0.1:50051].
+    #[arg(long, value_name = "ADDR")]
+    grpc: Option<std::net::SocketAddr>,
+    /// SQLite database file, created and migrated on first start [default: data/nursebot.db].
+    #[arg(long, value_name = "PATH")]
+    db: Option<PathBuf>,
+    /// Noise seed of the simulated robot [default: 1].
+    #[arg(long, value_name = "N")]
+    seed: Option<u64>,
+    /// PEM certificate (chain) both ports serve TLS with; needs --tls-key.
+    #[arg(long, value_name = "FILE")]
+    tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, value_name = "FILE")]
+    tls_key: Option<PathBuf>,
+    /// PEM certificate of the authority that signs gRPC clients' certificates: with it, every
+    /// gRPC client must present one (mTLS; the bearer token is still required).
+    #[arg(long, value_name = "FILE")]
+    grpc_client_ca: Option<PathBuf>,
+    /// Serve plain HTTP and gRPC on a non-loopback address (refused without it): only when
+    /// something else encrypts the traffic, e.g. a reverse proxy on this machine.
+    #[arg(long)]
+    insecure_http: bool,
+}
+
+impl ServeArgs {
+    /// The settings given on the command line (`None` where a flag was not given).
+    fn flags(&self) -> serve_file::ServeSettings {
+        serve_file::ServeSettings {
+            robot: self.config.clone(),
+            mechanism: self.mechanism.mechanism.clone(),
+            http: self.http,
+            grpc: self.grpc,
+            db: self.db.clone(),
+            seed: self.seed,
+            tls_cert: self.tls_cert.clone(),
+            tls_key: self.tls_key.clone(),
+            grpc_client_ca: self.grpc_client_ca.clone(),
+            insecure_http: self.insecure_http.then_some(true),
+        }
+    }
+
+    /// Flags over the configuration file over the defaults.
+    fn effective(&self) -> anyhow::Result<serve_file::Effective> {
+        let file = match &self.config_file {
+            Some(path) => serve_file::read(path)?,
+            None => serve_file::ServeSettings::default(),
+        };
+        self.flags().over(file).effective()
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -215,11 +272,19 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             workspace::run(&mechanism, &robot, args.step_mm, args.json)
         }
         Command::Serve(args) => {
-            let mechanism = load_mechanism(args.mechanism.mechanism.as_deref())?;
-            let robot = load_robot(args.config.as_deref())?;
-            runtime()?.block_on(serve(mechanism.params().clone(), robot, args))
+            let settings = args.effective()?;
+            if args.print_config {
+                print!("{}", settings.to_toml());
+                return Ok(ExitCode::SUCCESS);
+            }
+            let mechanism = load_mechanism(settings.mechanism.as_deref())?;
+            let robot = load_robot(settings.robot.as_deref())?;
+            runtime()?.block_on(serve(mechanism.params().clone(), robot, settings))
         }
         Command::Token(args) => runtime()?.block_on(token(args)),
+        Command::Cert(args) => deploy::cert(args),
+        Command::Audit(args) => runtime()?.block_on(deploy::audit(args)),
+        Command::Backup(args) => runtime()?.block_on(deploy::backup(args)),
         Command::Simulate(args) => {
             let mechanism = load_mechanism(args.mechanism.mechanism.as_deref())?;
             let robot = load_robot(args.robot.as_deref())?;
@@ -260,7 +325,7 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
 async fn serve(
     mechanism: MechanismParams,
     robot: RobotParams,
-    args: ServeArgs,
+    args: serve_file::Effective,
 ) -> anyhow::Result<ExitCode> {
     use std::io::Write;
     let _ = tracing_subscriber::fmt()
@@ -280,6 +345,8 @@ async fn serve(
         http: args.http,
         grpc: args.grpc,
         db: args.db,
+        tls: args.tls,
+        insecure_http: args.insecure_http,
     };
     let app = crate::app::Application::build(config).await?;
     let mut out = std::io::stdout().lock();
@@ -288,6 +355,18 @@ async fn serve(
             out,
             "first start: an admin token was created; it is shown only now:\nadmin token: {token}"
         )?;
+    }
+    match app.tls() {
+        (true, mtls) => writeln!(
+            out,
+            "TLS on both ports{}",
+            if mtls {
+                "; gRPC clients must present a certificate"
+            } else {
+                ""
+            }
+        )?,
+        (false, _) => writeln!(out, "TLS off: plain HTTP and gRPC")?,
     }
     writeln!(
         out,

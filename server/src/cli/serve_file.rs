@@ -1,0 +1,241 @@
+//! `nursebot serve --config-file serve.toml`: the serve configuration file, so a deployment is one
+//! file. Every `serve` flag has a key of the same name (dashes as underscores; the robot parameter
+//! file, flag `--config`, is the key `robot`); a flag given on the command line overrides its key;
+//! `--print-config` prints the effective settings. Unknown keys and bad values are refused naming
+//! the key. Relative paths in the file are taken from the file's own directory, so a deployment
+//! directory can be moved whole.
+
+use serde::{Deserialize, Serialize};
+use std::net::{IpAddr, Ipv4Addr, SocketAddr};
+use std::path::{Path, PathBuf};
+
+/// REST and web app address when neither flag nor file names one.
+pub const DEFAULT_HTTP: SocketAddr = SocketAddr::new(IpAddr::V4(Ipv4Addr::LOCALHOST), 8080);
+/// gRPC address when neither flag nor file names one.
+pub const DEFAULT_GRPC: SocketAddr = SocketAddr::new(IpAddr::V4(Ipv4Addr::LOCALHOST), 50051);
+/// Database file when neither flag nor file names one.
+pub const DEFAULT_DB: &str = "data/nursebot.db";
+/// Noise seed of the simulated robot when neither flag nor file names one.
+pub const DEFAULT_SEED: u64 = 1;
+
+/// One `serve` setting per flag, each optional: what a file or the command line says.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServeSettings {
+    /// Robot parameter file (flag `--config`).
+    pub robot: Option<PathBuf>,
+    /// Mechanism parameter file.
+    pub mechanism: Option<PathBuf>,
+    /// REST and web app address.
+    pub http: Option<SocketAddr>,
+    /// gRPC address.
+    pub grpc: Option<SocketAddr>,
+    /// SQLite database file.
+    pub db: Option<PathBuf>,
+    /// Noise seed of the simulated robot.
+    pub seed: Option<u64>,
+    /// PEM certificate chain for both ports.
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of the certificate.
+    pub tls_key: Option<PathBuf>,
+    /// PEM authority gRPC client certificates must be signed by (mTLS).
+    pub grpc_client_ca: Option<PathBuf>,
+    /// Serve plain HTTP on a non-loopback address anyway.
+    pub insecure_http: Option<bool>,
+}
+
+/// The settings `serve` runs with, every default filled in.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Effective {
+    /// Robot parameter file; the shipped defaults without it.
+    pub robot: Option<PathBuf>,
+    /// Mechanism parameter file; the shipped defaults without it.
+    pub mechanism: Option<PathBuf>,
+    /// REST and web app address.
+    pub http: SocketAddr,
+    /// gRPC address.
+    pub grpc: SocketAddr,
+    /// SQLite database file.
+    pub db: PathBuf,
+    /// Noise seed.
+    pub seed: u64,
+    /// TLS files, when both certificate and key are given.
+    pub tls: Option<crate::tls::TlsFiles>,
+    /// Plain HTTP on a network address allowed.
+    pub insecure_http: bool,
+}
+
+/// Reads a serve configuration file; an unknown key or a bad value is refused naming it.
+pub fn read(path: &Path) -> anyhow::Result<ServeSettings> {
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        anyhow::anyhow!("cannot read the serve config file {}: {e}", path.display())
+    })?;
+    let mut settings: ServeSettings = toml::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("serve config file {}: {e}", path.display()))?;
+    let base = path.parent().unwrap_or(Path::new(""));
+    for p in [
+        &mut settings.robot,
+        &mut settings.mechanism,
+        &mut settings.db,
+        &mut settings.tls_cert,
+        &mut settings.tls_key,
+        &mut settings.grpc_client_ca,
+    ]
+    .into_iter()
+    .flatten()
+    {
+        if p.is_relative() {
+            *p = base.join(&*p);
+        }
+    }
+    Ok(settings)
+}
+
+impl ServeSettings {
+    /// These settings where set, `file`'s elsewhere: the command line overrides the file.
+    pub fn over(self, file: ServeSettings) -> ServeSettings {
+        ServeSettings {
+            robot: self.robot.or(file.robot),
+            mechanism: self.mechanism.or(file.mechanism),
+            http: self.http.or(file.http),
+            grpc: self.grpc.or(file.grpc),
+            db: self.db.or(file.db),
+            seed: self.seed.or(file.seed),
+            tls_cert: self.tls_cert.or(file.tls_cert),
+            tls_key: self.tls_key.or(file.tls_key),
+            grpc_client_ca: self.grpc_client_ca.or(file.grpc_client_ca),
+            insecure_http: self.insecure_http.or(file.insecure_http),
+        }
+    }
+
+    /// Fills in the defaults and checks the TLS keys go together.
+    pub fn effective(self) -> anyhow::Result<Effective> {
+        let tls = match (self.tls_cert, self.tls_key) {
+            (Some(cert), Some(key)) => Some(crate::tls::TlsFiles {
+                cert,
+                key,
+                grpc_client_ca: self.grpc_client_ca,
+            }),
+            (Some(_), None) => {
+                anyhow::bail!(
+                    "tls_cert (--tls-cert) is set but tls_key (--tls-key) is not: give both"
+                )
+            }
+            (None, Some(_)) => {
+                anyhow::bail!(
+                    "tls_key (--tls-key) is set but tls_cert (--tls-cert) is not: give both"
+                )
+            }
+            (None, None) => {
+                if self.grpc_client_ca.is_some() {
+                    anyhow::bail!(
+                        "grpc_client_ca (--grpc-client-ca) needs TLS: set tls_cert and tls_key too"
+                    );
+                }
+                None
+            }
+        };
+        Ok(Effective {
+            robot: self.robot,
+            mechanism: self.mechanism,
+            http: self.http.unwrap_or(DEFAULT_HTTP),
+            grpc: self.grpc.unwrap_or(DEFAULT_GRPC),
+            db: self.db.unwrap_or_else(|| PathBuf::from(DEFAULT_DB)),
+            seed: self.seed.unwrap_or(DEFAULT_SEED),
+            tls,
+            insecure_http: self.insecure_http.unwrap_or(false),
+        })
+    }
+}
+
+fn toml_string(s: &str) -> String {
+    toml::Value::String(s.to_string()).to_string()
+}
+
+fn toml_path(p: &Path) -> String {
+    toml_string(&p.to_string_lossy())
+}
+
+impl Effective {
+    /// The effective settings as a serve configuration file (what `--print-config` prints): every
+    /// key, the unset ones as comments saying what is used instead.
+    pub fn to_toml(&self) -> String {
+        let unset = |key: &str, instead: &str| format!("# {key} is not set: {instead}\n");
+        let mut out =
+            String::from("# nursebot serve: effective settings (flags over file over defaults)\n");
+        match &self.robot {
+            Some(p) => out += &format!("robot = {}\n", toml_path(p)),
+            None => out += &unset("robot", "the shipped robot parameters (config/robot.toml)"),
+        }
+        match &self.mechanism {
+            Some(p) => out += &format!("mechanism = {}\n", toml_path(p)),
+            None => {
+                out += &unset(
+                    "mechanism",
+                    "the shipped mechanism parameters (config/mechanism.toml)",
+                )
+            }
+        }
+        out += &format!("http = {}\n", toml_string(&self.http.to_string()));
+        out += &format!("grpc = {}\n", toml_string(&self.grpc.to_string()));
+        out += &format!("db = {}\n", toml_path(&self.db));
+        out += &format!("seed = {}\n", self.seed);
+        match &self.tls {
+            Some(t) => {
+                out += &format!("tls_cert = {}\n", toml_path(&t.cert));
+                out += &format!("tls_key = {}\n", toml_path(&t.key));
+                match &t.grpc_client_ca {
+                    Some(ca) => out += &format!("grpc_client_ca = {}\n", toml_path(ca)),
+                    None => out += &unset("grpc_client_ca", "gRPC clients need no certificate"),
+                }
+            }
+            None => {
+                out += &unset(
+                    "tls_cert",
+                    "plain HTTP and gRPC (loopback only unless insecure_http)",
+                );
+                out += &unset("tls_key", "no TLS");
+                out += &unset("grpc_client_ca", "gRPC clients need no certificate");
+            }
+        }
+        out += &format!("insecure_http = {}\n", self.insecure_http);
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_override_the_file_and_the_printout_reads_back() {
+        let file: ServeSettings = toml::from_str(
+            "http = \"127.0.0.1:9000\"\nseed = 7\ndb = \"/var/lib/nursebot/n.db\"\n",
+        )
+        .unwrap();
+        let flags = ServeSettings {
+            http: Some("127.0.0.1:9001".parse().unwrap()),
+            ..Default::default()
+        };
+        let e = flags.over(file).effective().unwrap();
+        assert_eq!(e.http.port(), 9001);
+        assert_eq!(e.seed, 7);
+        assert_eq!(e.grpc.port(), 50051);
+        let back: ServeSettings = toml::from_str(&e.to_toml()).unwrap();
+        assert_eq!(back.clone().effective().unwrap(), e);
+    }
+
+    #[test]
+    fn an_unknown_key_and_a_bad_value_are_named() {
+        let e = toml::from_str::<ServeSettings>("htp = \"127.0.0.1:1\"\n").unwrap_err();
+        assert!(e.to_string().contains("htp"), "{e}");
+        let e = toml::from_str::<ServeSettings>("grpc = \"nowhere\"\n").unwrap_err();
+        assert!(e.to_string().contains("grpc"), "{e}");
+        let half = ServeSettings {
+            tls_cert: Some("c.pem".into()),
+            ..Default::default()
+        };
+        let e = half.effective().unwrap_err();
+        assert!(e.to_string().contains("tls_key"), "{e}");
+    }
+}
