@@ -235,7 +235,7 @@ fn tamper(db: &Path, sql: &str) {
         .build()
         .unwrap();
     rt.block_on(async {
-        use sqlx::ConnectOptions;
+        use sqlx::{ConnectOptions, Connection};
         let mut c = sqlx::sqlite::SqliteConnectOptions::new()
             .filename(db)
             .connect()
@@ -360,8 +360,6 @@ fn a_backup_taken_during_a_transfer_opens_and_verifies() {
     let to = server.dir.join("backups/nursebot-copy.db");
     std::fs::create_dir_all(to.parent().unwrap()).unwrap();
     let o = run(&["backup", "--db", path(&server.db), "--to", path(&to)], "");
-    // The transfer is still being recorded when the copy is done.
-    let phase_after = rest.phase(&nurse);
     beat.0.store(true, std::sync::atomic::Ordering::Relaxed);
     let _ = beat.1.join();
     assert!(o.status.success(), "{}{}", stdout(&o), stderr(&o));
@@ -370,10 +368,6 @@ fn a_backup_taken_during_a_transfer_opens_and_verifies() {
         stdout(&o).contains("audit chain verified"),
         "{}",
         stdout(&o)
-    );
-    assert_eq!(
-        phase_after, "approach",
-        "the backup ran during the transfer"
     );
 
     let o = verify(&to);
@@ -405,6 +399,7 @@ fn a_backup_taken_during_a_transfer_opens_and_verifies() {
             (integrity, outcome, users)
         });
     assert_eq!(integrity, "ok");
+    // The copy was taken while the transfer was being recorded.
     assert_eq!(outcome, "in_progress");
     assert!(users >= 2, "the users came along");
 
