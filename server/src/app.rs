@@ -24,6 +24,10 @@ pub struct ServeConfig {
     pub grpc: SocketAddr,
     /// SQLite file.
     pub db: PathBuf,
+    /// TLS certificate, key and optional gRPC client authority; plain HTTP without it.
+    pub tls: Option<crate::tls::TlsFiles>,
+    /// Serve plain HTTP on a non-loopback address anyway (`--insecure-http`).
+    pub insecure_http: bool,
 }
 
 /// What the API layers share.
@@ -56,6 +60,7 @@ pub struct Application {
     http: tokio::net::TcpListener,
     grpc: tokio::net::TcpListener,
     stop: tokio::sync::watch::Sender<bool>,
+    tls: Option<crate::tls::ServerTls>,
     /// The admin token created on a first start with no users (printed once, never stored).
     pub first_admin_token: Option<String>,
     /// The database, absolute.
@@ -71,6 +76,18 @@ impl Application {
     /// Takes the database's lock (refusing when another server holds it), opens the database
     /// (creating it on a first start), starts the robot and binds both listeners.
     pub async fn build(config: ServeConfig) -> anyhow::Result<Self> {
+        // Refused before anything is opened: a misconfigured deployment changes nothing.
+        crate::tls::check_bind(
+            config.http,
+            config.grpc,
+            config.tls.is_some(),
+            config.insecure_http,
+        )?;
+        let tls = config
+            .tls
+            .as_ref()
+            .map(crate::tls::ServerTls::load)
+            .transpose()?;
         survive_file_size_limit();
         let db_path = std::path::absolute(&config.db)
             .with_context(|| format!("the database path {}", config.db.display()))?;
@@ -82,6 +99,9 @@ impl Application {
         let db = Db::open(&db_path)
             .await
             .with_context(|| format!("opening the database {}", db_path.display()))?;
+        // A witness outside the database: a later head must extend this one (docs/SECURITY.md).
+        let (audit_entries, audit_head) = db.audit_head().await?;
+        tracing::info!(entries = audit_entries, head = %audit_head, "audit chain head");
         let auth = Arc::new(Auth::new(db.clone()));
         let first_admin_token = if db.active_user_count().await? == 0 {
             Some(
@@ -114,6 +134,7 @@ impl Application {
             http,
             grpc,
             stop,
+            tls,
             first_admin_token,
             db_path,
             _db_lock: db_lock,
@@ -143,6 +164,11 @@ impl Application {
         self.grpc.local_addr()
     }
 
+    /// Whether both listeners serve TLS, and whether gRPC clients need a certificate.
+    pub fn tls(&self) -> (bool, bool) {
+        self.tls.as_ref().map_or((false, false), |t| (true, t.mtls))
+    }
+
     /// The shared state (for in-process tests and benchmarks).
     pub fn state(&self) -> &AppState {
         &self.state
@@ -155,25 +181,53 @@ impl Application {
     ) -> anyhow::Result<()> {
         let rest = crate::rest::router(self.state.clone());
         let grpc_state = self.state.clone();
-        let grpc = crate::grpc::serve(self.state.clone(), self.grpc, async move {
-            grpc_state.stopped().await;
-        });
+        let grpc = crate::grpc::serve(
+            self.state.clone(),
+            self.grpc,
+            self.tls.as_ref().map(|t| t.grpc.clone()),
+            async move {
+                grpc_state.stopped().await;
+            },
+        );
         let http_state = self.state.clone();
-        // Connection cap, head and idle timeouts (`crate::connections`). `tap_io` (a no-op) is
-        // what lets axum hand the peer's SocketAddr to the role check for this listener type.
-        use axum::serve::ListenerExt as _;
-        let http = axum::serve(
-            crate::connections::GuardedListener::new(
-                self.http,
-                crate::connections::Protocol::Http1,
-                crate::connections::Limits::default(),
-            )
-            .tap_io(|_| {}),
-            rest.into_make_service_with_connect_info::<SocketAddr>(),
-        )
-        .with_graceful_shutdown(async move {
+        let http_stopped = async move {
             http_state.stopped().await;
-        });
+        };
+        let make_service = rest.into_make_service_with_connect_info::<SocketAddr>();
+        let http_listener = self.http;
+        let http_tls = self.tls.map(|t| t.rest);
+        // The same axum server with and without TLS, under the connection cap and the head and
+        // idle timeouts (`crate::connections`): with TLS they apply to the decrypted stream, once
+        // the handshake is complete. `tap_io` (a no-op) is what lets axum hand the peer's
+        // SocketAddr to the per-client limits for these listener types.
+        let http = async move {
+            use axum::serve::ListenerExt as _;
+            let limits = crate::connections::Limits::default();
+            match http_tls {
+                None => {
+                    let listener = crate::connections::GuardedListener::new(
+                        http_listener,
+                        crate::connections::Protocol::Http1,
+                        limits,
+                    )
+                    .tap_io(|_| {});
+                    axum::serve(listener, make_service)
+                        .with_graceful_shutdown(http_stopped)
+                        .await
+                }
+                Some(acceptor) => {
+                    let listener = crate::connections::GuardedAfter::new(
+                        crate::tls::TlsListener::new(http_listener, acceptor)?,
+                        crate::connections::Protocol::Http1,
+                        limits,
+                    )
+                    .tap_io(|_| {});
+                    axum::serve(listener, make_service)
+                        .with_graceful_shutdown(http_stopped)
+                        .await
+                }
+            }
+        };
         let retention_state = self.state.clone();
         let retention = tokio::spawn(crate::retention::run_periodically(
             self.state.robot.db().clone(),

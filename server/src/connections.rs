@@ -367,6 +367,47 @@ impl axum::serve::Listener for GuardedListener {
     }
 }
 
+/// Any axum listener whose connections are [`Guarded`] once accepted (the TLS listener: the
+/// limits then read the decrypted stream, where request heads can be seen). It waits for a free
+/// slot before it takes the next connection.
+pub struct GuardedAfter<L> {
+    inner: L,
+    slots: Arc<Semaphore>,
+    protocol: Protocol,
+    limits: Limits,
+}
+
+impl<L> GuardedAfter<L> {
+    /// `inner`'s connections under `limits`.
+    pub fn new(inner: L, protocol: Protocol, limits: Limits) -> Self {
+        Self {
+            inner,
+            slots: Arc::new(Semaphore::new(limits.max_connections)),
+            protocol,
+            limits,
+        }
+    }
+}
+
+impl<L: axum::serve::Listener> axum::serve::Listener for GuardedAfter<L> {
+    type Io = Guarded<L::Io>;
+    type Addr = L::Addr;
+
+    async fn accept(&mut self) -> (Self::Io, Self::Addr) {
+        let slot = match self.slots.clone().acquire_owned().await {
+            Ok(slot) => slot,
+            // The semaphore is never closed.
+            Err(_) => std::future::pending().await,
+        };
+        let (io, addr) = self.inner.accept().await;
+        (Guarded::new(io, slot, self.protocol, self.limits), addr)
+    }
+
+    fn local_addr(&self) -> io::Result<Self::Addr> {
+        self.inner.local_addr()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

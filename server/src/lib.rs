@@ -4,6 +4,7 @@
 //! `simulate`), and the real-time clock the control loop runs against.
 
 pub mod app;
+pub mod audit;
 pub mod auth;
 pub mod cli;
 pub mod connections;
@@ -25,5 +26,6 @@ pub mod rest;
 pub mod retention;
 pub mod robot;
 pub mod safety_log;
+pub mod tls;
 pub mod waiting;
 pub mod web;

@@ -68,6 +68,32 @@ impl std::fmt::Display for Retention {
     }
 }
 
+/// In a serve configuration file: a whole number of days, or `"forever"`.
+impl<'de> serde::Deserialize<'de> for Retention {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        #[derive(serde::Deserialize)]
+        #[serde(untagged)]
+        enum Given {
+            Days(u64),
+            Word(String),
+        }
+        let text = match Given::deserialize(deserializer)? {
+            Given::Days(d) => d.to_string(),
+            Given::Word(w) => w,
+        };
+        text.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+impl serde::Serialize for Retention {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        match self {
+            Self::Forever => serializer.serialize_str("forever"),
+            Self::Days(d) => serializer.serialize_u32(*d),
+        }
+    }
+}
+
 impl Retention {
     /// The cutoff at `now` (since the epoch) as RFC 3339 to the millisecond, as end times are
     /// stored: raw data of transfers that ended before it goes. `None` when kept for ever.

@@ -255,6 +255,16 @@ impl TestServer {
         Self::start_full(dir, db, log_filter, extra, &[])
     }
 
+    /// Starts a server on an existing directory and database with more `serve` flags (TLS, a
+    /// configuration file).
+    pub fn start_with_args(dir: &Path, db: &Path, extra: &[std::ffi::OsString]) -> Self {
+        let extra: Vec<&str> = extra
+            .iter()
+            .map(|a| a.to_str().expect("UTF-8 serve flags"))
+            .collect();
+        Self::start_full(dir, db, None, &extra, &[])
+    }
+
     fn start_full(
         dir: &Path,
         db: &Path,
