@@ -5,7 +5,7 @@
 //! and taking the lease works.
 
 use nursebot_tests::webdriver::{Driver, browser_binaries};
-use nursebot_tests::{TestServer, run, temp_dir};
+use nursebot_tests::{TempDir, TestServer, run};
 use sha2::{Digest, Sha256};
 use std::time::Duration;
 
@@ -44,7 +44,8 @@ fn base64_matches_the_standard_encoding() {
 fn the_web_app_works_over_https_with_a_self_signed_certificate() {
     use rcgen::PublicKeyData;
     let (chrome, chromedriver) = browser_binaries();
-    let dir = temp_dir("browser-tls");
+    let dir_guard = nursebot_tests::TempDir::new("browser-tls");
+    let dir = dir_guard.path().to_path_buf();
     let tls = dir.join("tls");
     let o = run(
         &[
@@ -74,7 +75,8 @@ fn the_web_app_works_over_https_with_a_self_signed_certificate() {
         ],
     );
     let nurse = server.token("nurse", "Ward 3 tablet");
-    let driver = Driver::start(&chromedriver, &temp_dir("chromedriver-tls"));
+    let driver_dir = TempDir::new("chromedriver-tls");
+    let driver = Driver::start(&chromedriver, driver_dir.path());
     let s = driver.session_with_args(
         &chrome,
         &[format!("--ignore-certificate-errors-spki-list={pin}")],

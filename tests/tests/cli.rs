@@ -8,12 +8,17 @@ fn shipped_mechanism() -> String {
     std::fs::read_to_string(repo_root().join("config/mechanism.toml")).unwrap()
 }
 
-fn temp_file(name: &str, text: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("nursebot-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join(name);
+/// A file in a temporary directory of its own, removed with it when dropped.
+struct TempFile {
+    _dir: nursebot_tests::TempDir,
+    path: std::path::PathBuf,
+}
+
+fn temp_file(name: &str, text: &str) -> TempFile {
+    let dir = nursebot_tests::TempDir::new("cli");
+    let path = dir.path().join(name);
     std::fs::write(&path, text).unwrap();
-    path
+    TempFile { _dir: dir, path }
 }
 
 fn four(v: &Value) -> [f64; 4] {
@@ -90,12 +95,12 @@ fn a_malformed_line_is_answered_in_place_and_the_rest_still_are() {
 
 #[test]
 fn the_papers_radial_layout_is_reported_singular_not_answered_with_huge_forces() {
-    let path = temp_file(
+    let file = temp_file(
         "radial.toml",
         &shipped_mechanism().replace("skew_deg = 45.0", "skew_deg = 0.0"),
     );
     let out = run(
-        &["pose", "--mechanism", path.to_str().unwrap()],
+        &["pose", "--mechanism", file.path.to_str().unwrap()],
         "{\"x_m\":0,\"z_m\":0.46,\"pitch_deg\":0,\"payload_kg\":90}\n",
     );
     let line = &json_lines(&out)[0];
@@ -185,9 +190,9 @@ fn a_bad_mechanism_file_exits_naming_the_key() {
         ),
     ];
     for (i, (text, key)) in cases.iter().enumerate() {
-        let path = temp_file(&format!("bad{i}.toml"), text);
+        let file = temp_file(&format!("bad{i}.toml"), text);
         let out = run(
-            &["pose", "--mechanism", path.to_str().unwrap()],
+            &["pose", "--mechanism", file.path.to_str().unwrap()],
             "{\"x_m\":0,\"z_m\":0.46,\"pitch_deg\":0}\n",
         );
         assert!(!out.status.success());

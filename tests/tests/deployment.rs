@@ -4,7 +4,7 @@
 //! removed or inserted with SQL behind the server's back), and `backup` while a transfer is being
 //! recorded (the copy opens, passes `integrity_check` and `audit verify`, and holds the transfer).
 
-use nursebot_tests::{TestServer, run, temp_dir};
+use nursebot_tests::{TestServer, run};
 use serde_json::{Value, json};
 use std::ffi::OsString;
 use std::path::Path;
@@ -25,7 +25,8 @@ fn path(p: &Path) -> &str {
 
 #[test]
 fn a_config_file_sets_every_flag_flags_override_it_and_bad_keys_are_named() {
-    let dir = temp_dir("serve-toml");
+    let dir_guard = nursebot_tests::TempDir::new("serve-toml");
+    let dir = dir_guard.path().to_path_buf();
     let (cert, key) = (dir.join("tls/cert.pem"), dir.join("tls/key.pem"));
     let o = run(
         &[

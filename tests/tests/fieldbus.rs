@@ -10,8 +10,8 @@ use nursebot_server::proto::{
     AcquireLeaseRequest, CreatePatientRequest, GetStateRequest, LeaseCommand, Phase, RobotState,
     StartTransferRequest, Surface, SurfaceKind,
 };
+use nursebot_tests::TestServer;
 use nursebot_tests::drive_sim::{COUNTS_PER_M, DriveSim, rods_on_a_bus};
-use nursebot_tests::{TestServer, temp_dir};
 use robot_core::config::MechanismParams;
 use robot_core::mechanism::Mechanism;
 use std::time::{Duration, Instant};
@@ -243,7 +243,8 @@ async fn whole_transfer_with_a_fault(server: &TestServer, sim: &mut DriveSim) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn rods_on_modbus_tcp_follow_the_loop_and_a_silent_drive_holds_the_robot() {
     let mut sim = DriveSim::tcp(&home_drives());
-    let dir = temp_dir("fieldbus-tcp");
+    let dir_guard = nursebot_tests::TempDir::new("fieldbus-tcp");
+    let dir = dir_guard.path().to_path_buf();
     let port = sim.tcp_port.expect("a TCP port");
     let file = dir.join("hardware.toml");
     std::fs::write(
@@ -262,7 +263,8 @@ async fn rods_on_modbus_tcp_follow_the_loop_and_a_silent_drive_holds_the_robot()
 
 #[test]
 fn a_bad_hardware_file_is_refused_naming_the_key() {
-    let dir = temp_dir("fieldbus-bad");
+    let dir_guard = nursebot_tests::TempDir::new("fieldbus-bad");
+    let dir = dir_guard.path().to_path_buf();
     let file = dir.join("hardware.toml");
     std::fs::write(
         &file,

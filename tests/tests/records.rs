@@ -415,7 +415,8 @@ async fn a_clean_stop_mid_transfer_stores_everything() {
 #[test]
 fn the_database_is_private() {
     use std::os::unix::fs::PermissionsExt;
-    let base = nursebot_tests::temp_dir("private");
+    let base_guard = nursebot_tests::TempDir::new("private");
+    let base = base_guard.path().to_path_buf();
     let dir = base.join("data").join("records");
     let db = dir.join("nursebot.db");
     let mut server = TestServer::start_on(&base, &db);
@@ -520,32 +521,59 @@ async fn storage_fault_trial(rig: &mut Rig, fail: impl Fn(bool)) {
         .filter(|e| e.kind == "phase" || e.kind == "command")
         .map(|e| (e.kind.clone(), e.name.clone()))
         .collect();
-    // Each phase change precedes the audit of the command that caused it (the command is
-    // audited once the loop answered).
-    let want = [
-        ("phase", "paused"),
-        ("command", "pause"),
-        ("command", "resume"),
-        ("phase", "emergency_stopped"),
-        ("command", "emergency_stop"),
-        ("phase", "held"),
-        ("command", "release_emergency_stop"),
-        ("command", "recover"),
-        ("phase", "recovering"),
-        ("command", "recover"),
-        ("phase", "recovered"),
-    ];
-    let mut at = 0;
-    for (kind, name) in want {
-        let found = seq[at..]
+    // Nothing held is lost, and each stream keeps its order: the commands as they were given
+    // (the refused recovery, then the accepted one), the phases as the loop went through them.
+    // A command's audit and the phase change it caused come from two threads, so their relative
+    // order is not part of the contract.
+    let in_order = |kind: &str, want: &[&str]| {
+        let got: Vec<&str> = seq
             .iter()
-            .position(|(k, n)| k == kind && n == name)
-            .unwrap_or_else(|| panic!("{kind} {name} missing or out of order in {seq:?}"));
-        at += found + 1;
+            .filter(|(k, _)| k == kind)
+            .map(|(_, n)| n.as_str())
+            .collect();
+        let mut at = 0;
+        for name in want {
+            let found = got[at..]
+                .iter()
+                .position(|n| n == name)
+                .unwrap_or_else(|| panic!("{kind} {name} missing or out of order in {seq:?}"));
+            at += found + 1;
+        }
+    };
+    in_order(
+        "command",
+        &[
+            "pause",
+            "resume",
+            "emergency_stop",
+            "release_emergency_stop",
+            "recover",
+            "recover",
+        ],
+    );
+    in_order(
+        "phase",
+        &[
+            "paused",
+            "emergency_stopped",
+            "held",
+            "recovering",
+            "recovered",
+        ],
+    );
+    // Held events keep the time they happened: in order of id, the times of each stream never
+    // go back (a command's audit and a phase change are stamped by two threads).
+    for kind in ["command", "phase"] {
+        let times: Vec<f64> = events
+            .iter()
+            .filter(|e| e.kind == kind)
+            .filter_map(|e| e.robot_time_s)
+            .collect();
+        assert!(
+            times.windows(2).all(|w| w[1] + 1e-9 >= w[0]),
+            "{kind}: {times:?}"
+        );
     }
-    // Held events keep the time they happened: in order of id, their times never go back.
-    let times: Vec<f64> = events.iter().filter_map(|e| e.robot_time_s).collect();
-    assert!(times.windows(2).all(|w| w[1] + 1e-9 >= w[0]), "{times:?}");
     let refused_resume = events
         .iter()
         .find(|e| e.kind == "command" && e.name == "resume")
@@ -558,7 +586,8 @@ async fn storage_fault_trial(rig: &mut Rig, fail: impl Fn(bool)) {
 /// With the storage layer's fault hook.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn safety_events_are_held_while_writes_fail_and_motion_is_refused() {
-    let dir = nursebot_tests::temp_dir("hook");
+    let dir_guard = nursebot_tests::TempDir::new("hook");
+    let dir = dir_guard.path().to_path_buf();
     let flag = dir.join("fail-writes");
     let server = TestServer::start_env(&[(FAIL_WRITES_ENV, flag.as_os_str())]);
     let mut rig = Rig::on(server).await;

@@ -247,8 +247,10 @@ fn run_aborted_transfer(server: &TestServer, c: &Client, nurse: &str) -> (i64, i
     let r = c.post("/api/v1/robot/lease", nurse, &json!({"holder": "nurse A"}));
     assert_eq!(r.status, 200, "{}", r.text);
     let lease = r.json()["lease_id"].as_str().unwrap().to_string();
-    // The holder shown is the token's user ("nurse-1"), never the text sent.
-    assert_eq!(r.json()["holder"], "nurse-1");
+    // The holder shown is the token's user, never the text sent.
+    let me = c.get("/api/v1/me", nurse).json();
+    assert_eq!(r.json()["holder"], me["name"]);
+    assert_ne!(r.json()["holder"], "nurse A");
 
     let start = |lease_id: &str| {
         c.post(

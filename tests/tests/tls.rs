@@ -6,7 +6,7 @@
 
 use nursebot_server::proto::GetStateRequest;
 use nursebot_server::proto::robot_control_client::RobotControlClient;
-use nursebot_tests::{TestServer, run, temp_dir};
+use nursebot_tests::{TestServer, run};
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -121,7 +121,8 @@ fn runtime() -> tokio::runtime::Runtime {
 
 #[test]
 fn rest_the_web_app_and_grpc_are_served_over_tls_to_clients_that_trust_the_certificate() {
-    let dir = temp_dir("tls");
+    let dir_guard = nursebot_tests::TempDir::new("tls");
+    let dir = dir_guard.path().to_path_buf();
     let (cert, key) = self_signed(&dir, "tls");
     let (other_cert, _) = self_signed(&dir, "other");
     #[cfg(unix)]
@@ -235,7 +236,8 @@ fn client_ca_and_cert(name: &str) -> (String, String, String) {
 
 #[test]
 fn with_a_client_authority_grpc_accepts_only_clients_with_a_certificate_it_signed() {
-    let dir = temp_dir("mtls");
+    let dir_guard = nursebot_tests::TempDir::new("mtls");
+    let dir = dir_guard.path().to_path_buf();
     let (cert, key) = self_signed(&dir, "tls");
     let (ca_pem, client_cert, client_key) = client_ca_and_cert("ward");
     let (_, stranger_cert, stranger_key) = client_ca_and_cert("stranger");
@@ -287,7 +289,8 @@ fn with_a_client_authority_grpc_accepts_only_clients_with_a_certificate_it_signe
 
 #[test]
 fn a_network_address_without_tls_is_refused_unless_insecure_http_is_given() {
-    let dir = temp_dir("insecure");
+    let dir_guard = nursebot_tests::TempDir::new("insecure");
+    let dir = dir_guard.path().to_path_buf();
     let db = dir.join("nursebot.db");
     let db_arg = db.to_str().unwrap();
     for (http, grpc, flag) in [
@@ -324,7 +327,8 @@ fn a_network_address_without_tls_is_refused_unless_insecure_http_is_given() {
 
 #[test]
 fn bad_certificate_files_are_refused_naming_the_flag() {
-    let dir = temp_dir("badcert");
+    let dir_guard = nursebot_tests::TempDir::new("badcert");
+    let dir = dir_guard.path().to_path_buf();
     let (cert, key) = self_signed(&dir, "tls");
     let (_, other_key) = self_signed(&dir, "other");
     let db = dir.join("nursebot.db");
