@@ -279,7 +279,7 @@ fn run_aborted_transfer(server: &TestServer, c: &Client, nurse: &str) -> (i64, i
     });
     let state = r.json();
     assert_eq!(state["transfer_id"], transfer);
-    assert_eq!(state["lease"]["holder"], "nurse-1");
+    assert_eq!(state["lease"]["holder"], me["name"]);
     assert!(
         !r.text.contains(&lease),
         "the state must not show the lease id"
