@@ -57,6 +57,64 @@ impl Role {
     }
 }
 
+/// What a caller asks to do: the one permission table, keyed by this, that both doors (REST's
+/// route table and gRPC's method table name an operation for each route and method), the core
+/// (the lease) and the generated role table in docs/SECURITY.md all read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Operation {
+    /// Stop every axis: anyone who can see the robot.
+    EmergencyStop,
+    /// Take the lease, send the heartbeat, start and command transfers, release the stop.
+    Control,
+    /// The robot's state, its event stream, its limits, who the caller is.
+    Observe,
+    /// Kinematics and plans that move nothing.
+    Kinematics,
+    /// Live telemetry of the robot in motion.
+    LiveTelemetry,
+    /// Stored telemetry (it names no patient).
+    StoredTelemetry,
+    /// The simulated backend's speed and faults.
+    Simulate,
+    /// Patients, transfers, surveys and the comfort report.
+    ReadRecords,
+    /// Storing and changing patients.
+    WritePatients,
+    /// Submitting a comfort survey.
+    SubmitSurvey,
+}
+
+impl Operation {
+    /// Every operation.
+    pub const ALL: [Operation; 10] = [
+        Self::EmergencyStop,
+        Self::Control,
+        Self::Observe,
+        Self::Kinematics,
+        Self::LiveTelemetry,
+        Self::StoredTelemetry,
+        Self::Simulate,
+        Self::ReadRecords,
+        Self::WritePatients,
+        Self::SubmitSurvey,
+    ];
+
+    /// The roles that may do it: the permission table.
+    pub fn roles(self) -> &'static [Role] {
+        use Role::{Admin, Engineer, Nurse, Reviewer};
+        match self {
+            Self::EmergencyStop | Self::Observe | Self::Kinematics | Self::StoredTelemetry => {
+                &Role::ALL
+            }
+            Self::Control | Self::LiveTelemetry => &[Nurse, Engineer, Admin],
+            Self::Simulate => &[Engineer, Admin],
+            Self::ReadRecords => &[Nurse, Reviewer, Admin],
+            Self::WritePatients => &[Nurse, Admin],
+            Self::SubmitSurvey => &[Nurse],
+        }
+    }
+}
+
 /// An authenticated user.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct User {
@@ -69,8 +127,13 @@ pub struct User {
 }
 
 impl User {
+    /// Refused unless the user's role may do `operation`.
+    pub fn may(&self, operation: Operation) -> Result<(), AuthError> {
+        self.require(operation.roles())
+    }
+
     /// Refused unless the user's role is one of `roles`.
-    pub fn require(&self, roles: &[Role]) -> Result<(), AuthError> {
+    fn require(&self, roles: &[Role]) -> Result<(), AuthError> {
         if roles.contains(&self.role) {
             Ok(())
         } else {

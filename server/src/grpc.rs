@@ -2,14 +2,16 @@
 //! application core: robot control, telemetry, simulation, kinematics and records, with gRPC
 //! health (every service SERVING) and reflection.
 //!
-//! Every call is authenticated from its `authorization` metadata and its peer address, checked
-//! against the one role table ([`grpc_role_matrix`]) and counted in the metrics by method and
-//! status code. Streams end when their client goes away or the server shuts down; a slow client
+//! Every call passes one tower layer (`grpc/gate.rs`) that authenticates it from its
+//! `authorization` metadata and its peer address, checks it against the one permission table (the
+//! method's operation, [`grpc_role_matrix`]) and counts it in the metrics by method and status
+//! code; the handlers only read the caller it let in. Streams end when their client goes away or the server shuts down; a slow client
 //! only ever slows its own stream, never the control loop.
 
 mod bearer;
 mod control;
 mod convert;
+mod gate;
 mod kinematics;
 mod records;
 mod roles;
@@ -163,6 +165,8 @@ pub async fn serve(
         .http2_keepalive_interval(Some(KEEPALIVE_INTERVAL))
         .http2_keepalive_timeout(Some(KEEPALIVE_TIMEOUT))
         .max_concurrent_streams(Some(crate::connections::MAX_STREAMS_PER_CONNECTION))
+        // Outermost: auth and metrics for every call, counting the status the client gets.
+        .layer(gate::GateLayer::new(ctx.state.clone()))
         .layer(tower::util::MapResponseLayer::new(undecodable_is_invalid))
         .add_service(health)
         .add_service(reflection)
@@ -208,42 +212,22 @@ fn undecodable_is_invalid(
     response
 }
 
-/// Authenticates a call and checks the caller's role against the table for `method`.
+/// The caller of a gRPC records handler, let in by the gate ([`gate`] authenticates, checks the
+/// role and counts every call once); kept in this shape for `grpc/records.rs`.
 async fn authorize<T>(
-    state: &AppState,
-    method: &'static str,
+    _state: &AppState,
+    _method: &'static str,
     request: &Request<T>,
 ) -> Result<User, Status> {
-    // A value that is not visible ASCII cannot be a token: treated as no token.
-    let header = request
-        .metadata()
-        .get("authorization")
-        .and_then(|v| v.to_str().ok());
-    let peer = request.remote_addr().map(|a| a.ip());
-    let user = state
-        .auth
-        .authenticate(header, peer)
-        .await
-        .map_err(|e| convert::auth_status(e, method))?;
-    let roles = allowed_roles(method)
-        .ok_or_else(|| convert::internal("gRPC method missing from the role table", method))?;
-    user.require(roles)
-        .map_err(|e| convert::auth_status(e, method))?;
-    tracing::debug!(method, user = %crate::logsafe::escaped(&user.name), role = user.role.name(), "gRPC call");
-    Ok(user)
+    gate::caller(request)
 }
 
-/// Counts a finished call (0 for OK, else the gRPC status code) and wraps its reply.
+/// A records handler's reply (the gate counts it).
 fn finish<R>(
-    state: &AppState,
-    method: &'static str,
+    _state: &AppState,
+    _method: &'static str,
     result: Result<R, Status>,
 ) -> Result<Response<R>, Status> {
-    let code = match &result {
-        Ok(_) => 0,
-        Err(s) => u16::try_from(i32::from(s.code())).unwrap_or(u16::MAX),
-    };
-    state.metrics.record("grpc", method, code);
     result.map(Response::new)
 }
 

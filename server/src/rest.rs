@@ -74,7 +74,7 @@ pub mod fuzzing {
 }
 
 use crate::app::AppState;
-use crate::auth::Role;
+use crate::auth::{Operation, Role};
 use axum::Router;
 use axum::extract::{MatchedPath, Request, State};
 use axum::http::{HeaderValue, Method, StatusCode, Version, header};
@@ -98,68 +98,63 @@ pub(crate) const BAD_INPUT: &str = "Bad input: malformed JSON (`malformed_json`)
 /// Routes anyone may call, without a token.
 pub(crate) const PUBLIC: [&str; 4] = ["/healthz", "/readyz", "/metrics", "/api/v1/openapi.json"];
 
-use Role::{Admin, Engineer, Nurse, Reviewer};
-const EVERY_ROLE: &[Role] = &[Nurse, Reviewer, Engineer, Admin];
-/// Who may read the records (patients, transfers, surveys).
-const RECORDS_READ: &[Role] = &[Nurse, Reviewer, Admin];
-/// Who may store patients.
-const RECORDS_WRITE: &[Role] = &[Nurse, Admin];
-/// Who may read stored telemetry (engineers too: it names no patient).
-const TELEMETRY_READ: &[Role] = &[Nurse, Reviewer, Engineer, Admin];
-/// Who may take the lease and command the robot.
-const CONTROL: &[Role] = &[Nurse, Engineer, Admin];
+use Operation::{
+    Control, EmergencyStop, Kinematics, Observe, ReadRecords, StoredTelemetry, SubmitSurvey,
+    WritePatients,
+};
 
-/// The REST role matrix: (method, route template, the roles that may). The one place it is
-/// written; the role check, the OpenAPI document and the tests all read it.
-const ROLE_MATRIX: &[(&str, &str, &[Role])] = &[
-    ("POST", "/api/v1/patients", RECORDS_WRITE),
-    ("GET", "/api/v1/patients", RECORDS_READ),
-    ("GET", "/api/v1/patients/{id}", RECORDS_READ),
-    ("PUT", "/api/v1/patients/{id}", RECORDS_WRITE),
-    ("GET", "/api/v1/transfers", RECORDS_READ),
-    ("GET", "/api/v1/transfers/{id}", RECORDS_READ),
-    ("GET", "/api/v1/transfers/{id}/telemetry", TELEMETRY_READ),
-    ("GET", "/api/v1/transfers/{id}/forces.svg", TELEMETRY_READ),
-    ("GET", "/api/v1/transfers/{id}/pressure.svg", RECORDS_READ),
+/// The REST routes: (method, route template, the operation it is). Who may do each operation is
+/// the one permission table ([`Operation::roles`], shared with gRPC); the role check, the OpenAPI
+/// document and the tests all read this.
+const ROLE_MATRIX: &[(&str, &str, Operation)] = &[
+    ("POST", "/api/v1/patients", WritePatients),
+    ("GET", "/api/v1/patients", ReadRecords),
+    ("GET", "/api/v1/patients/{id}", ReadRecords),
+    ("PUT", "/api/v1/patients/{id}", WritePatients),
+    ("GET", "/api/v1/transfers", ReadRecords),
+    ("GET", "/api/v1/transfers/{id}", ReadRecords),
+    ("GET", "/api/v1/transfers/{id}/telemetry", StoredTelemetry),
+    ("GET", "/api/v1/transfers/{id}/forces.svg", StoredTelemetry),
+    ("GET", "/api/v1/transfers/{id}/pressure.svg", ReadRecords),
     (
         "GET",
         "/api/v1/transfers/{id}/telemetry.csv",
-        TELEMETRY_READ,
+        StoredTelemetry,
     ),
-    ("POST", "/api/v1/transfers/{id}/survey", &[Nurse]),
-    ("GET", "/api/v1/transfers/{id}/survey", RECORDS_READ),
-    ("GET", "/api/v1/surveys.csv", RECORDS_READ),
-    ("GET", "/api/v1/reports/comfort", RECORDS_READ),
-    ("GET", "/api/v1/reports/comfort.svg", RECORDS_READ),
-    ("GET", "/api/v1/me", EVERY_ROLE),
-    ("GET", "/api/v1/robot/limits", EVERY_ROLE),
-    ("GET", "/api/v1/robot/state", EVERY_ROLE),
-    ("GET", "/api/v1/robot/events", EVERY_ROLE),
-    ("POST", "/api/v1/robot/plan", EVERY_ROLE),
-    ("POST", "/api/v1/robot/emergency-stop", EVERY_ROLE),
-    ("POST", "/api/v1/robot/lease", CONTROL),
-    ("DELETE", "/api/v1/robot/lease", CONTROL),
-    ("POST", "/api/v1/robot/heartbeat", CONTROL),
-    ("POST", "/api/v1/robot/transfers", CONTROL),
-    ("POST", "/api/v1/robot/confirm-sling", CONTROL),
-    ("POST", "/api/v1/robot/pause", CONTROL),
-    ("POST", "/api/v1/robot/resume", CONTROL),
-    ("POST", "/api/v1/robot/abort", CONTROL),
-    ("POST", "/api/v1/robot/release-emergency-stop", CONTROL),
-    ("POST", "/api/v1/robot/lower-onto", CONTROL),
-    ("POST", "/api/v1/robot/recover", CONTROL),
+    ("POST", "/api/v1/transfers/{id}/survey", SubmitSurvey),
+    ("GET", "/api/v1/transfers/{id}/survey", ReadRecords),
+    ("GET", "/api/v1/surveys.csv", ReadRecords),
+    ("GET", "/api/v1/reports/comfort", ReadRecords),
+    ("GET", "/api/v1/reports/comfort.svg", ReadRecords),
+    ("GET", "/api/v1/me", Observe),
+    ("GET", "/api/v1/robot/limits", Observe),
+    ("GET", "/api/v1/robot/state", Observe),
+    ("GET", "/api/v1/robot/events", Observe),
+    ("POST", "/api/v1/robot/plan", Kinematics),
+    ("POST", "/api/v1/robot/emergency-stop", EmergencyStop),
+    ("POST", "/api/v1/robot/lease", Control),
+    ("DELETE", "/api/v1/robot/lease", Control),
+    ("POST", "/api/v1/robot/heartbeat", Control),
+    ("POST", "/api/v1/robot/transfers", Control),
+    ("POST", "/api/v1/robot/confirm-sling", Control),
+    ("POST", "/api/v1/robot/pause", Control),
+    ("POST", "/api/v1/robot/resume", Control),
+    ("POST", "/api/v1/robot/abort", Control),
+    ("POST", "/api/v1/robot/release-emergency-stop", Control),
+    ("POST", "/api/v1/robot/lower-onto", Control),
+    ("POST", "/api/v1/robot/recover", Control),
 ];
 
 /// The REST role matrix: every authenticated route as (method, route template, allowed roles).
 pub fn rest_role_matrix() -> Vec<(&'static str, &'static str, Vec<Role>)> {
     ROLE_MATRIX
         .iter()
-        .map(|(m, p, roles)| (*m, *p, roles.to_vec()))
+        .map(|(m, p, op)| (*m, *p, op.roles().to_vec()))
         .collect()
 }
 
-/// The roles that may call a route, `None` if the matrix does not list it.
-fn allowed(method: &Method, path: &str) -> Option<&'static [Role]> {
+/// The operation a route is, `None` if the matrix does not list it.
+fn operation(method: &Method, path: &str) -> Option<Operation> {
     let method = if method == Method::HEAD {
         "GET"
     } else {
@@ -168,7 +163,7 @@ fn allowed(method: &Method, path: &str) -> Option<&'static [Role]> {
     ROLE_MATRIX
         .iter()
         .find(|(m, p, _)| *m == method && *p == path)
-        .map(|(_, _, roles)| *roles)
+        .map(|(_, _, op)| *op)
 }
 
 /// The REST router.
@@ -279,8 +274,8 @@ async fn authorize(State(state): State<AppState>, mut req: Request, next: Next) 
     if PUBLIC.contains(&path.as_str()) || crate::web::ROUTES.contains(&path.as_str()) {
         return next.run(req).await;
     }
-    let roles = match allowed(req.method(), &path) {
-        Some(roles) => roles,
+    let op = match operation(req.method(), &path) {
+        Some(op) => op,
         // A known route with another method: the 405 fallback answers.
         None if ROLE_MATRIX.iter().any(|(_, p, _)| *p == path) => return next.run(req).await,
         None => {
@@ -308,7 +303,7 @@ async fn authorize(State(state): State<AppState>, mut req: Request, next: Next) 
         Ok(u) => u,
         Err(e) => return ApiError::from(e).into_response(),
     };
-    if let Err(e) = user.require(roles) {
+    if let Err(e) = user.may(op) {
         return ApiError::from(e).into_response();
     }
     req.extensions_mut().insert(user);
@@ -566,7 +561,8 @@ pub fn openapi_document() -> Value {
             "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}
         })
     };
-    for (method, path, roles) in ROLE_MATRIX {
+    for (method, path, op) in ROLE_MATRIX {
+        let roles = op.roles();
         let Some(op) = doc
             .pointer_mut(&format!(
                 "/paths/{}/{}",
@@ -657,7 +653,9 @@ mod tests {
 
     #[test]
     fn the_figures_have_the_roles_of_their_records_and_anyone_may_ask_who_they_are() {
-        let roles = |m: &str, p: &str| allowed(&Method::from_bytes(m.as_bytes()).unwrap(), p);
+        let roles = |m: &str, p: &str| {
+            operation(&Method::from_bytes(m.as_bytes()).unwrap(), p).map(Operation::roles)
+        };
         assert_eq!(
             roles("GET", "/api/v1/transfers/{id}/forces.svg"),
             roles("GET", "/api/v1/transfers/{id}/telemetry")
@@ -670,8 +668,8 @@ mod tests {
             roles("GET", "/api/v1/reports/comfort.svg"),
             roles("GET", "/api/v1/reports/comfort")
         );
-        assert_eq!(roles("GET", "/api/v1/me"), Some(EVERY_ROLE));
-        assert_eq!(roles("GET", "/api/v1/robot/limits"), Some(EVERY_ROLE));
+        assert_eq!(roles("GET", "/api/v1/me"), Some(&Role::ALL[..]));
+        assert_eq!(roles("GET", "/api/v1/robot/limits"), Some(&Role::ALL[..]));
         // The web app's routes are public and outside the matrix.
         for route in crate::web::ROUTES {
             assert!(ROLE_MATRIX.iter().all(|(_, p, _)| *p != route), "{route}");
@@ -681,13 +679,13 @@ mod tests {
     #[test]
     fn the_matrix_answers_head_as_get() {
         assert_eq!(
-            allowed(&Method::HEAD, "/api/v1/robot/state"),
-            Some(EVERY_ROLE)
+            operation(&Method::HEAD, "/api/v1/robot/state"),
+            Some(Observe)
         );
-        assert_eq!(allowed(&Method::PATCH, "/api/v1/patients"), None);
+        assert_eq!(operation(&Method::PATCH, "/api/v1/patients"), None);
         assert_eq!(
-            allowed(&Method::POST, "/api/v1/transfers/{id}/survey"),
-            Some(&[Nurse][..])
+            operation(&Method::POST, "/api/v1/transfers/{id}/survey").map(Operation::roles),
+            Some(&[Role::Nurse][..])
         );
     }
 }

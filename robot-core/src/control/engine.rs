@@ -5,7 +5,7 @@ use super::executor::{Executor, MotionKind};
 use super::monitor::{Detection, Monitor, MonitorContext};
 use super::{
     Command, CommandEnvelope, CommandError, Event, FaultCode, FaultRecord, HoldCause, PauseCause,
-    Phase, Snapshot, TelemetrySample,
+    Phase, Reply, Snapshot, TelemetrySample,
 };
 use crate::config::{MechanismParams, RobotParams};
 use crate::duty::DutyBudget;
@@ -100,11 +100,24 @@ pub struct Engine {
     duty: DutyBudget,
     /// Results of this tick's commands, sent by [`Engine::send_replies`] once the tick's state is
     /// published, so a caller who hears "accepted" then reads the state it caused.
-    replies: Vec<(Reply, Result<Phase, CommandError>)>,
+    replies: Replies,
 }
 
-/// Where a command's result goes.
-type Reply = std::sync::mpsc::SyncSender<Result<Phase, CommandError>>;
+/// Results waiting to be sent. A copy of the engine owes nobody an answer: a clone starts empty
+/// (a reply is called once, by the engine that took the command).
+struct Replies(Vec<(Reply, Result<Phase, CommandError>)>);
+
+impl Clone for Replies {
+    fn clone(&self) -> Self {
+        Self(Vec::new())
+    }
+}
+
+impl std::fmt::Debug for Replies {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} replies waiting", self.0.len())
+    }
+}
 
 impl Engine {
     /// An engine at rest in `Idle`, believing the robot parked at `start`.
@@ -153,7 +166,7 @@ impl Engine {
             load_checked: false,
             measured_load_kg: None,
             duty: DutyBudget::new(&robot.duty),
-            replies: Vec::with_capacity(robot.control.command_queue),
+            replies: Replies(Vec::with_capacity(robot.control.command_queue)),
             mechanism,
             robot,
         };
@@ -164,9 +177,9 @@ impl Engine {
 
     /// Sends the results of the last tick's commands. Call after publishing the tick's snapshot.
     pub fn send_replies(&mut self) {
-        for (reply, result) in self.replies.drain(..) {
+        for (reply, result) in self.replies.0.drain(..) {
             // The caller may have given up waiting; the result is in the event either way.
-            let _ = reply.try_send(result);
+            reply(result);
         }
     }
 
@@ -306,7 +319,7 @@ impl Engine {
             let name = envelope.command.name();
             let result = self.apply(envelope.command, frame, events);
             if let Some(reply) = envelope.reply {
-                self.replies.push((reply, result.clone()));
+                self.replies.0.push((reply, result.clone()));
             }
             if name != "heartbeat" {
                 events(Event::Command {

@@ -225,13 +225,26 @@ pub struct CommandError {
     pub reason: String,
 }
 
+/// Where a command's result goes: called once on the loop's thread, after the tick's state is
+/// published, so it must not block (a channel's `try_send`, or an async runtime's one-shot
+/// `send`: the caller then waits without a thread of its own).
+pub type Reply = Box<dyn FnOnce(Result<Phase, CommandError>) + Send>;
+
 /// A command with an optional place to send its result.
-#[derive(Debug)]
 pub struct CommandEnvelope {
     /// The command.
     pub command: Command,
     /// Where to send whether it was accepted.
-    pub reply: Option<SyncSender<Result<Phase, CommandError>>>,
+    pub reply: Option<Reply>,
+}
+
+impl std::fmt::Debug for CommandEnvelope {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CommandEnvelope")
+            .field("command", &self.command)
+            .field("reply", &self.reply.is_some())
+            .finish()
+    }
 }
 
 impl CommandEnvelope {
@@ -241,6 +254,24 @@ impl CommandEnvelope {
             command,
             reply: None,
         }
+    }
+
+    /// A command whose result goes to `reply` (see [`Reply`]).
+    pub fn replying(
+        command: Command,
+        reply: impl FnOnce(Result<Phase, CommandError>) + Send + 'static,
+    ) -> Self {
+        Self {
+            command,
+            reply: Some(Box::new(reply)),
+        }
+    }
+
+    /// A command whose result goes to a channel (the caller gave up if it is full or gone).
+    pub fn to_channel(command: Command, tx: SyncSender<Result<Phase, CommandError>>) -> Self {
+        Self::replying(command, move |result| {
+            let _ = tx.try_send(result);
+        })
     }
 }
 

@@ -108,10 +108,7 @@ impl Rig {
         let (tx, rx) = sync_channel(1);
         self.handle
             .commands
-            .try_send(CommandEnvelope {
-                command,
-                reply: Some(tx),
-            })
+            .try_send(CommandEnvelope::to_channel(command, tx))
             .unwrap();
         self.step();
         rx.try_recv()
@@ -592,10 +589,7 @@ fn a_command_is_answered_only_after_the_state_it_caused_is_published() {
         let (tx, rx) = sync_channel(1);
         handle
             .commands
-            .send(CommandEnvelope {
-                command,
-                reply: Some(tx),
-            })
+            .send(CommandEnvelope::to_channel(command, tx))
             .unwrap();
         rx.recv_timeout(Duration::from_secs(5)).unwrap()
     };

@@ -2,16 +2,16 @@
 //! and the robot's state, once or as a stream.
 
 use super::convert::{self, command_reply, robot_status};
-use super::roles::*;
-use super::{Ctx, authorize, deliver, finish, stopped, stream_rate};
+use super::gate::caller;
+use super::{Ctx, deliver, stopped, stream_rate};
 use crate::proto::robot_control_server::RobotControl;
 use crate::proto::{
     AcquireLeaseRequest, CommandReply, EmergencyStopRequest, GetStateRequest, HeartbeatReply,
     Lease, LeaseCommand, RobotState, StartTransferReply, StartTransferRequest, StreamStateRequest,
     SurfaceCommand,
 };
+use crate::robot::Door;
 use robot_core::control::Command;
-use serde_json::json;
 use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio::time::MissedTickBehavior;
@@ -22,8 +22,6 @@ use tonic::{Request, Response, Status};
 const STATE_RATE_DEFAULT_HZ: f64 = 10.0;
 /// StreamState's highest rate, Hz (proto).
 const STATE_RATE_MAX_HZ: f64 = 100.0;
-/// Longest emergency-stop reason kept, characters (ours; a longer one is cut, never refused).
-const REASON_MAX: usize = 500;
 
 /// The RobotControl service.
 pub(super) struct RobotControlService {
@@ -38,13 +36,12 @@ impl RobotControlService {
     /// A motion command that needs the lease.
     async fn leased(
         &self,
-        method: &'static str,
         request: Request<LeaseCommand>,
         command: Command,
     ) -> Result<Response<CommandReply>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            let user = authorize(s, method, &request).await?;
+            let user = caller(&request)?;
             let phase = s
                 .robot
                 .leased(&user, &request.get_ref().lease_id, command)
@@ -53,19 +50,18 @@ impl RobotControlService {
             Ok(command_reply(phase))
         }
         .await;
-        finish(s, method, result)
+        result.map(Response::new)
     }
 
     /// A lowering onto a surface: after an abort in transport, or as a recovery.
     async fn lower(
         &self,
-        method: &'static str,
         request: Request<SurfaceCommand>,
         recovery: bool,
     ) -> Result<Response<CommandReply>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            let user = authorize(s, method, &request).await?;
+            let user = caller(&request)?;
             let r = request.get_ref();
             let surface = convert::surface(r.surface.as_ref(), "surface", s.robot.params())?;
             let phase = s
@@ -76,7 +72,7 @@ impl RobotControlService {
             Ok(command_reply(phase))
         }
         .await;
-        finish(s, method, result)
+        result.map(Response::new)
     }
 }
 
@@ -88,7 +84,7 @@ impl RobotControl for RobotControlService {
     ) -> Result<Response<Lease>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            let user = authorize(s, ACQUIRE_LEASE, &request).await?;
+            let user = caller(&request)?;
             let r = request.get_ref();
             let lease = s
                 .robot
@@ -98,7 +94,7 @@ impl RobotControl for RobotControlService {
             Ok(convert::lease(Some(lease), None))
         }
         .await;
-        finish(s, ACQUIRE_LEASE, result)
+        result.map(Response::new)
     }
 
     async fn release_lease(
@@ -107,7 +103,7 @@ impl RobotControl for RobotControlService {
     ) -> Result<Response<Lease>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            let user = authorize(s, RELEASE_LEASE, &request).await?;
+            let user = caller(&request)?;
             s.robot
                 .release_lease(&user, &request.get_ref().lease_id)
                 .await
@@ -115,7 +111,7 @@ impl RobotControl for RobotControlService {
             Ok(convert::lease(s.robot.lease(), Some(&user)))
         }
         .await;
-        finish(s, RELEASE_LEASE, result)
+        result.map(Response::new)
     }
 
     async fn heartbeat(
@@ -124,7 +120,7 @@ impl RobotControl for RobotControlService {
     ) -> Result<Response<HeartbeatReply>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            let user = authorize(s, HEARTBEAT, &request).await?;
+            let user = caller(&request)?;
             s.robot
                 .heartbeat(&user, &request.get_ref().lease_id)
                 .await
@@ -134,7 +130,7 @@ impl RobotControl for RobotControlService {
             })
         }
         .await;
-        finish(s, HEARTBEAT, result)
+        result.map(Response::new)
     }
 
     async fn start_transfer(
@@ -143,7 +139,7 @@ impl RobotControl for RobotControlService {
     ) -> Result<Response<StartTransferReply>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            let user = authorize(s, START_TRANSFER, &request).await?;
+            let user = caller(&request)?;
             let r = request.get_ref();
             if r.patient_id <= 0 {
                 return Err(convert::invalid(
@@ -188,99 +184,80 @@ impl RobotControl for RobotControlService {
             })
         }
         .await;
-        finish(s, START_TRANSFER, result)
+        result.map(Response::new)
     }
 
     async fn confirm_sling(
         &self,
         request: Request<LeaseCommand>,
     ) -> Result<Response<CommandReply>, Status> {
-        self.leased(CONFIRM_SLING, request, Command::ConfirmSling)
-            .await
+        self.leased(request, Command::ConfirmSling).await
     }
 
     async fn pause(
         &self,
         request: Request<LeaseCommand>,
     ) -> Result<Response<CommandReply>, Status> {
-        self.leased(PAUSE, request, Command::Pause).await
+        self.leased(request, Command::Pause).await
     }
 
     async fn resume(
         &self,
         request: Request<LeaseCommand>,
     ) -> Result<Response<CommandReply>, Status> {
-        self.leased(RESUME, request, Command::Resume).await
+        self.leased(request, Command::Resume).await
     }
 
     async fn abort(
         &self,
         request: Request<LeaseCommand>,
     ) -> Result<Response<CommandReply>, Status> {
-        self.leased(ABORT, request, Command::Abort).await
+        self.leased(request, Command::Abort).await
     }
 
     async fn lower_onto(
         &self,
         request: Request<SurfaceCommand>,
     ) -> Result<Response<CommandReply>, Status> {
-        self.lower(LOWER_ONTO, request, false).await
+        self.lower(request, false).await
     }
 
     async fn recover(
         &self,
         request: Request<SurfaceCommand>,
     ) -> Result<Response<CommandReply>, Status> {
-        self.lower(RECOVER, request, true).await
+        self.lower(request, true).await
     }
 
     async fn emergency_stop(
         &self,
         request: Request<EmergencyStopRequest>,
     ) -> Result<Response<CommandReply>, Status> {
-        let s = &self.ctx.state;
-        let result = async {
-            let user = authorize(s, EMERGENCY_STOP, &request).await?;
-            // Stop first, record after: nothing may delay the stop.
-            let stopped = s.robot.command(&user, Command::EmergencyStop).await;
-            let reason: String = request
-                .get_ref()
-                .reason
-                .trim()
-                .chars()
-                .take(REASON_MAX)
-                .collect();
-            // The reason may name a patient: it goes to the audit log (below), never to stderr.
-            tracing::warn!(user = %crate::logsafe::escaped(&user.name), role = user.role.name(), reason_chars = reason.chars().count(), accepted = stopped.is_ok(), "emergency stop over gRPC");
-            let robot = s.robot.clone();
-            let detail = json!({"reason": reason, "accepted": stopped.is_ok(), "via": "grpc"});
-            // Through the safety log: held, not lost, if the database refuses it.
-            robot
-                .log_safety(
-                    robot.current_transfer(),
-                    "command",
-                    "emergency_stop_reason",
-                    &detail,
-                    Some(user.id),
-                    Some(robot.snapshot().t_s),
-                )
-                .await;
-            Ok(command_reply(stopped.map_err(robot_status)?))
-        }
-        .await;
-        finish(s, EMERGENCY_STOP, result)
+        let user = caller(&request)?;
+        // The core stops first and then audits the reason.
+        let phase = self
+            .ctx
+            .state
+            .robot
+            .emergency_stop(&user, &request.get_ref().reason, Door::Grpc)
+            .await
+            .map_err(robot_status)?;
+        Ok(Response::new(command_reply(phase)))
     }
 
     async fn release_emergency_stop(
         &self,
         request: Request<LeaseCommand>,
     ) -> Result<Response<CommandReply>, Status> {
-        self.leased(
-            RELEASE_EMERGENCY_STOP,
-            request,
-            Command::ReleaseEmergencyStop,
-        )
-        .await
+        let user = caller(&request)?;
+        let phase = self
+            .ctx
+            .state
+            .robot
+            .release_emergency_stop(&user, &request.get_ref().lease_id)
+            .await
+            .map_err(robot_status)?;
+        Ok(Response::new(command_reply(phase)))
     }
 
     async fn get_state(
@@ -289,11 +266,11 @@ impl RobotControl for RobotControlService {
     ) -> Result<Response<RobotState>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            let user = authorize(s, GET_STATE, &request).await?;
+            let user = caller(&request)?;
             Ok(convert::robot_state(&s.robot, &user))
         }
         .await;
-        finish(s, GET_STATE, result)
+        result.map(Response::new)
     }
 
     type StreamStateStream = ReceiverStream<Result<RobotState, Status>>;
@@ -304,7 +281,7 @@ impl RobotControl for RobotControlService {
     ) -> Result<Response<Self::StreamStateStream>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            let user = authorize(s, STREAM_STATE, &request).await?;
+            let user = caller(&request)?;
             let rate = stream_rate(
                 request.get_ref().rate_hz,
                 STATE_RATE_DEFAULT_HZ,
@@ -340,6 +317,6 @@ impl RobotControl for RobotControlService {
             Ok(ReceiverStream::new(rx))
         }
         .await;
-        finish(s, STREAM_STATE, result)
+        result.map(Response::new)
     }
 }

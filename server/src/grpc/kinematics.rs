@@ -1,9 +1,9 @@
 //! `nursebot.v1.Kinematics`: the mechanism model and the planner without moving anything: a pose's
 //! inverse kinematics, forward kinematics, the workspace report and a transfer's plan.
 
+use super::Ctx;
 use super::convert::{self, mechanism_status, robot_status};
-use super::roles::{FORWARD_KINEMATICS, PLAN_TRANSFER, POSE, WORKSPACE};
-use super::{Ctx, authorize, finish};
+use super::gate::caller;
 use crate::proto::kinematics_server::Kinematics;
 use crate::proto::{
     ForwardKinematicsReply, ForwardKinematicsRequest, PlanTransferReply, PlanTransferRequest,
@@ -108,26 +108,14 @@ pub(super) fn forward_kinematics_reply(
 #[tonic::async_trait]
 impl Kinematics for KinematicsService {
     async fn pose(&self, request: Request<PoseRequest>) -> Result<Response<PoseReply>, Status> {
-        let s = &self.ctx.state;
-        let result = async {
-            authorize(s, POSE, &request).await?;
-            pose_reply(self.mechanism(), request.get_ref())
-        }
-        .await;
-        finish(s, POSE, result)
+        pose_reply(self.mechanism(), request.get_ref()).map(Response::new)
     }
 
     async fn forward_kinematics(
         &self,
         request: Request<ForwardKinematicsRequest>,
     ) -> Result<Response<ForwardKinematicsReply>, Status> {
-        let s = &self.ctx.state;
-        let result = async {
-            authorize(s, FORWARD_KINEMATICS, &request).await?;
-            forward_kinematics_reply(self.mechanism(), request.get_ref())
-        }
-        .await;
-        finish(s, FORWARD_KINEMATICS, result)
+        forward_kinematics_reply(self.mechanism(), request.get_ref()).map(Response::new)
     }
 
     async fn workspace(
@@ -136,7 +124,6 @@ impl Kinematics for KinematicsService {
     ) -> Result<Response<WorkspaceReply>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            authorize(s, WORKSPACE, &request).await?;
             let robot = s.robot.params().clone();
             let raw = request.get_ref().step_mm;
             let step_mm = if raw == 0.0 {
@@ -185,7 +172,7 @@ impl Kinematics for KinematicsService {
             })
         }
         .await;
-        finish(s, WORKSPACE, result)
+        result.map(Response::new)
     }
 
     async fn plan_transfer(
@@ -194,7 +181,7 @@ impl Kinematics for KinematicsService {
     ) -> Result<Response<PlanTransferReply>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            let user = authorize(s, PLAN_TRANSFER, &request).await?;
+            let user = caller(&request)?;
             let r = request.get_ref();
             let robot = &s.robot;
             let patient = if r.patient_id != 0 {
@@ -237,6 +224,6 @@ impl Kinematics for KinematicsService {
             }
         }
         .await;
-        finish(s, PLAN_TRANSFER, result)
+        result.map(Response::new)
     }
 }

@@ -1,78 +1,74 @@
-//! Who may call what: the one table of gRPC methods and the roles allowed to call each, as the
-//! proto's comments say. Every handler takes its method name from here, and every call is checked
-//! against this table before it does anything.
+//! The table of gRPC methods, each with the operation it is (the roles that may do each
+//! operation are the one permission table, [`Operation::roles`], shared with REST), as the
+//! proto's comments say. Every call is checked against it before it does anything.
 
-use crate::auth::Role;
-use Role::{Admin, Engineer, Nurse, Reviewer};
-
-/// Motion commands, the lease and the heartbeat.
-const OPERATORS: &[Role] = &[Nurse, Engineer, Admin];
-/// Every authenticated user.
-const EVERYONE: &[Role] = &Role::ALL;
-/// Simulation controls.
-const ENGINEERS: &[Role] = &[Engineer, Admin];
-/// Storing patients.
-const PATIENT_WRITERS: &[Role] = &[Nurse, Admin];
-/// Reading records: everyone but engineers.
-const RECORD_READERS: &[Role] = &[Nurse, Reviewer, Admin];
-/// Comfort surveys.
-const NURSES: &[Role] = &[Nurse];
+use crate::auth::{Operation, Role};
+use Operation::{
+    Control, EmergencyStop, Kinematics, LiveTelemetry, Observe, ReadRecords, Simulate,
+    SubmitSurvey, WritePatients,
+};
 
 macro_rules! methods {
-    ($($name:ident = $service:literal / $method:literal : $roles:expr;)*) => {
+    ($($name:ident = $service:literal / $method:literal : $op:expr;)*) => {
         $(
             #[doc = concat!("`/nursebot.v1.", $service, "/", $method, "`.")]
             pub const $name: &str = concat!("/nursebot.v1.", $service, "/", $method);
         )*
-        /// Every gRPC method with the roles that may call it.
-        const MATRIX: &[(&str, &[Role])] = &[$(($name, $roles)),*];
+        /// Every gRPC method with the operation it is (who may: [`Operation::roles`]).
+        const MATRIX: &[(&str, Operation)] = &[$(($name, $op)),*];
     };
 }
 
 methods! {
-    ACQUIRE_LEASE = "RobotControl" / "AcquireLease": OPERATORS;
-    RELEASE_LEASE = "RobotControl" / "ReleaseLease": OPERATORS;
-    HEARTBEAT = "RobotControl" / "Heartbeat": OPERATORS;
-    START_TRANSFER = "RobotControl" / "StartTransfer": OPERATORS;
-    CONFIRM_SLING = "RobotControl" / "ConfirmSling": OPERATORS;
-    PAUSE = "RobotControl" / "Pause": OPERATORS;
-    RESUME = "RobotControl" / "Resume": OPERATORS;
-    ABORT = "RobotControl" / "Abort": OPERATORS;
-    LOWER_ONTO = "RobotControl" / "LowerOnto": OPERATORS;
-    RECOVER = "RobotControl" / "Recover": OPERATORS;
-    EMERGENCY_STOP = "RobotControl" / "EmergencyStop": EVERYONE;
-    RELEASE_EMERGENCY_STOP = "RobotControl" / "ReleaseEmergencyStop": OPERATORS;
-    GET_STATE = "RobotControl" / "GetState": EVERYONE;
-    STREAM_STATE = "RobotControl" / "StreamState": EVERYONE;
-    STREAM_TELEMETRY = "Telemetry" / "StreamTelemetry": OPERATORS;
-    SET_SPEED = "Simulation" / "SetSpeed": ENGINEERS;
-    INJECT_FAULT = "Simulation" / "InjectFault": ENGINEERS;
-    CLEAR_FAULTS = "Simulation" / "ClearFaults": ENGINEERS;
-    POSE = "Kinematics" / "Pose": EVERYONE;
-    FORWARD_KINEMATICS = "Kinematics" / "ForwardKinematics": EVERYONE;
-    WORKSPACE = "Kinematics" / "Workspace": EVERYONE;
-    PLAN_TRANSFER = "Kinematics" / "PlanTransfer": EVERYONE;
-    CREATE_PATIENT = "Records" / "CreatePatient": PATIENT_WRITERS;
-    LIST_PATIENTS = "Records" / "ListPatients": RECORD_READERS;
-    LIST_TRANSFERS = "Records" / "ListTransfers": RECORD_READERS;
-    GET_TRANSFER = "Records" / "GetTransfer": RECORD_READERS;
-    SUBMIT_SURVEY = "Records" / "SubmitSurvey": NURSES;
-    COMFORT_REPORT = "Records" / "ComfortReport": RECORD_READERS;
+    ACQUIRE_LEASE = "RobotControl" / "AcquireLease": Control;
+    RELEASE_LEASE = "RobotControl" / "ReleaseLease": Control;
+    HEARTBEAT = "RobotControl" / "Heartbeat": Control;
+    START_TRANSFER = "RobotControl" / "StartTransfer": Control;
+    CONFIRM_SLING = "RobotControl" / "ConfirmSling": Control;
+    PAUSE = "RobotControl" / "Pause": Control;
+    RESUME = "RobotControl" / "Resume": Control;
+    ABORT = "RobotControl" / "Abort": Control;
+    LOWER_ONTO = "RobotControl" / "LowerOnto": Control;
+    RECOVER = "RobotControl" / "Recover": Control;
+    EMERGENCY_STOP = "RobotControl" / "EmergencyStop": EmergencyStop;
+    RELEASE_EMERGENCY_STOP = "RobotControl" / "ReleaseEmergencyStop": Control;
+    GET_STATE = "RobotControl" / "GetState": Observe;
+    STREAM_STATE = "RobotControl" / "StreamState": Observe;
+    STREAM_TELEMETRY = "Telemetry" / "StreamTelemetry": LiveTelemetry;
+    SET_SPEED = "Simulation" / "SetSpeed": Simulate;
+    INJECT_FAULT = "Simulation" / "InjectFault": Simulate;
+    CLEAR_FAULTS = "Simulation" / "ClearFaults": Simulate;
+    POSE = "Kinematics" / "Pose": Kinematics;
+    FORWARD_KINEMATICS = "Kinematics" / "ForwardKinematics": Kinematics;
+    WORKSPACE = "Kinematics" / "Workspace": Kinematics;
+    PLAN_TRANSFER = "Kinematics" / "PlanTransfer": Kinematics;
+    CREATE_PATIENT = "Records" / "CreatePatient": WritePatients;
+    LIST_PATIENTS = "Records" / "ListPatients": ReadRecords;
+    LIST_TRANSFERS = "Records" / "ListTransfers": ReadRecords;
+    GET_TRANSFER = "Records" / "GetTransfer": ReadRecords;
+    SUBMIT_SURVEY = "Records" / "SubmitSurvey": SubmitSurvey;
+    COMFORT_REPORT = "Records" / "ComfortReport": ReadRecords;
 }
 
 /// The roles that may call a method (full name, `/nursebot.v1.Service/Method`); `None` for a
 /// method that is not in the API.
 pub fn allowed_roles(method: &str) -> Option<&'static [Role]> {
-    MATRIX
-        .iter()
-        .find(|(m, _)| *m == method)
-        .map(|(_, roles)| *roles)
+    operation(method).map(|(_, op)| op.roles())
+}
+
+/// The operation a method (full name) is, with the table's own copy of the name; `None` for a
+/// method that is not in the API (health, reflection).
+pub(super) fn operation(method: &str) -> Option<(&'static str, Operation)> {
+    MATRIX.iter().find(|(m, _)| *m == method).copied()
 }
 
 /// The whole table, in the proto's order: each method's full name and the roles that may call it
 /// (for generating the role table in the docs, and for tests).
 pub fn grpc_role_matrix() -> Vec<(&'static str, Vec<Role>)> {
-    MATRIX.iter().map(|(m, r)| (*m, r.to_vec())).collect()
+    MATRIX
+        .iter()
+        .map(|(m, op)| (*m, op.roles().to_vec()))
+        .collect()
 }
 
 /// The method's short name (`AcquireLease`), for messages.

@@ -1,9 +1,9 @@
 //! `nursebot.v1.Simulation`: simulated time's speed, fault injection and clearing. Refused
 //! (FAILED_PRECONDITION) on real hardware.
 
+use super::Ctx;
 use super::convert::{self, robot_status};
-use super::roles::{CLEAR_FAULTS, INJECT_FAULT, SET_SPEED};
-use super::{Ctx, authorize, finish};
+use super::gate::caller;
 use crate::proto::simulation_server::Simulation;
 use crate::proto::{
     ClearFaultsReply, ClearFaultsRequest, InjectFaultReply, InjectFaultRequest, SetSpeedReply,
@@ -34,7 +34,7 @@ impl Simulation for SimulationService {
     ) -> Result<Response<SetSpeedReply>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            let user = authorize(s, SET_SPEED, &request).await?;
+            let user = caller(&request)?;
             let r = request.get_ref();
             // The core takes 0 for "as fast as possible"; the API says so with its own flag.
             if !r.as_fast_as_possible && r.factor == 0.0 {
@@ -51,7 +51,7 @@ impl Simulation for SimulationService {
             })
         }
         .await;
-        finish(s, SET_SPEED, result)
+        result.map(Response::new)
     }
 
     async fn inject_fault(
@@ -60,7 +60,7 @@ impl Simulation for SimulationService {
     ) -> Result<Response<InjectFaultReply>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            let user = authorize(s, INJECT_FAULT, &request).await?;
+            let user = caller(&request)?;
             let spec = request.get_ref().spec.trim();
             // Refused before it is parsed, so no error echoes a huge spec back.
             let chars = spec.chars().count();
@@ -81,7 +81,7 @@ impl Simulation for SimulationService {
             Ok(InjectFaultReply { at_robot_time_s })
         }
         .await;
-        finish(s, INJECT_FAULT, result)
+        result.map(Response::new)
     }
 
     async fn clear_faults(
@@ -90,11 +90,11 @@ impl Simulation for SimulationService {
     ) -> Result<Response<ClearFaultsReply>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            let user = authorize(s, CLEAR_FAULTS, &request).await?;
+            let user = caller(&request)?;
             s.robot.clear_faults(&user).await.map_err(robot_status)?;
             Ok(ClearFaultsReply {})
         }
         .await;
-        finish(s, CLEAR_FAULTS, result)
+        result.map(Response::new)
     }
 }

@@ -3,8 +3,7 @@
 //! through its own task and channel: a slow client skips samples, it never slows the loop.
 
 use super::convert;
-use super::roles::STREAM_TELEMETRY;
-use super::{Ctx, authorize, deliver, finish, stopped, stream_rate};
+use super::{Ctx, deliver, stopped, stream_rate};
 use crate::proto::telemetry_server::Telemetry;
 use crate::proto::{StreamTelemetryRequest, TelemetrySample};
 use robot_core::control::{PressureFrame, TelemetrySample as Sample};
@@ -49,7 +48,6 @@ impl Telemetry for TelemetryService {
     ) -> Result<Response<Self::StreamTelemetryStream>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            authorize(s, STREAM_TELEMETRY, &request).await?;
             let r = request.get_ref();
             let loop_hz = s.robot.params().control.rate_hz;
             let rate = stream_rate(r.rate_hz, RATE_DEFAULT_HZ.min(loop_hz), loop_hz, "rate_hz")?;
@@ -105,6 +103,6 @@ impl Telemetry for TelemetryService {
             Ok(ReceiverStream::new(rx))
         }
         .await;
-        finish(s, STREAM_TELEMETRY, result)
+        result.map(Response::new)
     }
 }

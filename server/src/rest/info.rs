@@ -41,7 +41,7 @@ pub struct Me {
 pub async fn me(Caller(user): Caller) -> Json<Me> {
     let allowed = ROLE_MATRIX
         .iter()
-        .filter(|(_, _, roles)| roles.contains(&user.role))
+        .filter(|(_, _, op)| op.roles().contains(&user.role))
         .map(|(method, path, _)| format!("{method} {path}"))
         .collect();
     Json(Me {

@@ -17,7 +17,6 @@ use robot_core::RobotParams;
 use robot_core::control::{Command, Phase, PressureFrame, TelemetrySample};
 use robot_core::plan::{Patient, Surface, SurfaceKind};
 use serde::Serialize;
-use serde_json::json;
 use std::convert::Infallible;
 use std::time::{Duration, Instant};
 use tokio::sync::broadcast::error::RecvError;
@@ -970,12 +969,7 @@ pub async fn emergency_stop(
     Caller(user): Caller,
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Json<EmergencyStopReply>, ApiError> {
-    // The stop first; the core runs it to the end even if the client goes away.
-    let stopped = s
-        .robot
-        .command(&user, Command::EmergencyStop)
-        .await
-        .map_err(ApiError::from);
+    // The body is already read; a bad one is ignored (with a warning), never a reason to refuse.
     let (input, warning) = match body
         .map_err(|e| e.body_text())
         .and_then(|b| JsonBody::parse(&b).map_err(|e| e.message().to_string()))
@@ -984,7 +978,7 @@ pub async fn emergency_stop(
             None | Some(serde_json::Value::Null) => (EmergencyStopInput::default(), None),
             Some(serde_json::Value::String(r)) => (
                 EmergencyStopInput {
-                    reason: Some(r.trim().chars().take(super::input::TEXT_MAX).collect()),
+                    reason: Some(r.clone()),
                 },
                 None,
             ),
@@ -1003,31 +997,16 @@ pub async fn emergency_stop(
             )),
         ),
     };
-    // Recorded as gRPC records it (`command` / `emergency_stop_reason`), accepted or not.
-    let reason = input.reason.unwrap_or_default();
-    let accepted = stopped.is_ok();
-    // The reason may name a patient: it goes to the audit log (below), never to stderr.
-    tracing::warn!(user = %crate::logsafe::escaped(&user.name), role = user.role.name(), reason_chars = reason.chars().count(), accepted, "emergency stop over REST");
-    let robot = s.robot.clone();
-    let recorded = detached(async move {
-        // Through the safety log: held, not lost, if the database refuses it.
-        robot
-            .log_safety(
-                robot.current_transfer(),
-                "command",
-                "emergency_stop_reason",
-                &json!({"reason": reason, "accepted": accepted, "via": "rest"}),
-                Some(user.id),
-                Some(robot.snapshot().t_s),
-            )
-            .await;
-        Ok(())
-    })
-    .await;
-    // A failed note must not make a stop look refused.
-    if let Err(e) = recorded {
-        tracing::error!(error = ?e, "recording an emergency stop's reason");
-    }
+    // The core stops first and then audits the reason, to the end even if the client goes away.
+    let stopped = s
+        .robot
+        .emergency_stop(
+            &user,
+            &input.reason.unwrap_or_default(),
+            crate::robot::Door::Rest,
+        )
+        .await
+        .map_err(ApiError::from);
     let phase = stopped?;
     Ok(Json(EmergencyStopReply {
         phase: phase.name().to_string(),

@@ -1,51 +1,48 @@
 //! Auditing: every record of who did what, and every safety event, goes through the safety
 //! log (held in memory, in order, while the database refuses it).
 
-use super::{Inner, Robot};
+use super::Robot;
+use crate::auth::User;
 use crate::safety_log::{Recorded, SafetyRecord, StorageFault};
 
 impl Robot {
-    /// Records a safety event (held in memory, in order, if the database refuses it).
-    pub async fn log_safety(
+    /// Audits what just happened, filed under the transfer in progress at the robot's time, with
+    /// who did it (`None`: the robot itself). Every audit of the core goes through here.
+    pub(super) async fn audit(
         &self,
-        transfer_id: Option<i64>,
+        user: Option<&User>,
         kind: &str,
         name: &str,
-        detail: &serde_json::Value,
-        user_id: Option<i64>,
-        robot_time_s: Option<f64>,
+        detail: serde_json::Value,
+    ) -> Recorded {
+        self.audit_under(self.current_transfer(), user, kind, name, detail)
+            .await
+    }
+
+    /// [`Robot::audit`] filed under `transfer` (`None`: under no transfer).
+    pub(super) async fn audit_under(
+        &self,
+        transfer: Option<i64>,
+        user: Option<&User>,
+        kind: &str,
+        name: &str,
+        detail: serde_json::Value,
     ) -> Recorded {
         self.inner
-            .log(transfer_id, kind, name, detail, user_id, robot_time_s)
+            .safety
+            .record(SafetyRecord::Event {
+                transfer_id: transfer,
+                kind: kind.to_string(),
+                name: name.to_string(),
+                detail,
+                user_id: user.map(|u| u.id),
+                robot_time_s: Some(self.snapshot().t_s),
+            })
             .await
     }
 
     /// The storage fault, while the records cannot be written.
     pub fn storage_fault(&self) -> Option<StorageFault> {
         self.inner.safety.fault()
-    }
-}
-
-impl Inner {
-    /// Records a safety event through the safety log (held in memory if the database refuses).
-    pub(super) async fn log(
-        &self,
-        transfer_id: Option<i64>,
-        kind: &str,
-        name: &str,
-        detail: &serde_json::Value,
-        user_id: Option<i64>,
-        robot_time_s: Option<f64>,
-    ) -> Recorded {
-        self.safety
-            .record(SafetyRecord::Event {
-                transfer_id,
-                kind: kind.to_string(),
-                name: name.to_string(),
-                detail: detail.clone(),
-                user_id,
-                robot_time_s,
-            })
-            .await
     }
 }

@@ -5,8 +5,8 @@ use super::{Robot, RobotError};
 use crate::auth::User;
 use robot_core::control::{Command, CommandEnvelope, CommandError, Phase};
 use serde_json::json;
-use std::sync::mpsc::sync_channel;
 use std::time::Duration;
+use tokio::sync::oneshot;
 
 /// How long an API call waits for the loop to answer a command (ours: a tick is at most 10 ms at
 /// the slowest speed factor).
@@ -76,17 +76,18 @@ impl Robot {
     /// Sends a command and waits for the loop's answer.
     pub(super) async fn send(&self, command: Command) -> Result<Phase, RobotError> {
         self.storage_allows(&command)?;
-        let (tx, rx) = sync_channel(1);
+        // The loop answers at the end of the tick that took the command, through a one-shot the
+        // caller awaits: no thread waits for it.
+        let (tx, rx) = oneshot::channel();
         self.inner
             .commands
-            .try_send(CommandEnvelope {
-                command,
-                reply: Some(tx),
-            })
+            .try_send(CommandEnvelope::replying(command, move |result| {
+                let _ = tx.send(result);
+            }))
             .map_err(|_| RobotError::Busy)?;
-        let reply = tokio::task::spawn_blocking(move || rx.recv_timeout(COMMAND_TIMEOUT))
+        let reply = tokio::time::timeout(COMMAND_TIMEOUT, rx)
             .await
-            .map_err(|e| RobotError::Internal(e.to_string()))?
+            .map_err(|_| RobotError::Busy)?
             .map_err(|_| RobotError::Busy)?;
         reply.map_err(RobotError::Refused)
     }
@@ -110,17 +111,72 @@ impl Robot {
             Ok(p) => json!({"accepted": true, "phase": p.name()}),
             Err(e) => json!({"accepted": false, "reason": e.to_string()}),
         };
-        let t = self.snapshot().t_s;
-        self.inner
-            .log(
-                self.current_transfer(),
-                "command",
-                name,
-                &detail,
-                Some(user.id),
-                Some(t),
-            )
-            .await;
+        self.audit(Some(user), "command", name, detail).await;
         result
+    }
+
+    /// The emergency stop, from any role and without the lease: stops first, then records who
+    /// stopped the robot and why (`reason` trimmed and cut at [`STOP_REASON_MAX`] characters,
+    /// never refused) through the audit, accepted or not. Runs to the end even if the caller goes
+    /// away. The reason may name a patient: it goes to the audit log, never to the server's log.
+    pub async fn emergency_stop(
+        &self,
+        user: &User,
+        reason: &str,
+        door: Door,
+    ) -> Result<Phase, RobotError> {
+        let this = self.clone();
+        let user = user.clone();
+        let reason: String = reason.trim().chars().take(STOP_REASON_MAX).collect();
+        to_the_end(async move {
+            // Nothing may delay the stop: it goes first, its reason after.
+            let stopped = this.command_audited(&user, Command::EmergencyStop).await;
+            tracing::warn!(user = %crate::logsafe::escaped(&user.name), role = user.role.name(), reason_chars = reason.chars().count(), accepted = stopped.is_ok(), "emergency stop over {}", door.label());
+            let detail = json!({"reason": reason, "accepted": stopped.is_ok(), "via": door.name()});
+            this.audit(Some(&user), "command", "emergency_stop_reason", detail)
+                .await;
+            stopped
+        })
+        .await
+    }
+
+    /// Releases the emergency stop (with the lease); the robot stays held.
+    pub async fn release_emergency_stop(
+        &self,
+        user: &User,
+        lease_id: &str,
+    ) -> Result<Phase, RobotError> {
+        self.leased(user, lease_id, Command::ReleaseEmergencyStop)
+            .await
+    }
+}
+
+/// Longest emergency-stop reason kept, characters (ours; a longer one is cut, never refused).
+pub const STOP_REASON_MAX: usize = 500;
+
+/// The door a command came through, as the audit log and the server's log name it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Door {
+    /// The REST API (and the web app).
+    Rest,
+    /// The gRPC API.
+    Grpc,
+}
+
+impl Door {
+    /// As the audit log's `via` says it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Rest => "rest",
+            Self::Grpc => "grpc",
+        }
+    }
+
+    /// As the server's log says it.
+    fn label(self) -> &'static str {
+        match self {
+            Self::Rest => "REST",
+            Self::Grpc => "gRPC",
+        }
     }
 }

@@ -2,7 +2,7 @@
 //! watchdog that pauses it when the holder stops showing up.
 
 use super::{Robot, RobotError, lock};
-use crate::auth::{Role, User};
+use crate::auth::{Operation, User};
 use robot_core::control::{Command, CommandEnvelope, Phase};
 use serde_json::json;
 use std::sync::atomic::Ordering;
@@ -60,16 +60,7 @@ impl Robot {
                 {
                     let detail =
                         json!({"phase": p.name(), "lease_holder": self.lease().map(|l| l.holder)});
-                    self.inner
-                        .log(
-                            self.current_transfer(),
-                            "heartbeat",
-                            "lapse",
-                            &detail,
-                            None,
-                            Some(self.snapshot().t_s),
-                        )
-                        .await;
+                    self.audit(None, "heartbeat", "lapse", detail).await;
                 }
             }
         }
@@ -97,7 +88,7 @@ impl Robot {
         take_over: bool,
         reason: &str,
     ) -> Result<LeaseInfo, RobotError> {
-        user.require(&[Role::Nurse, Role::Engineer, Role::Admin])
+        user.may(Operation::Control)
             .map_err(|e| RobotError::Forbidden(e.to_string()))?;
         let holder = user.name.clone();
         let note: String = note.trim().chars().take(LEASE_NOTE_MAX).collect();
@@ -138,16 +129,7 @@ impl Robot {
             .as_ref()
             .is_some_and(|p| p.user_id != user.id || under_way);
         let detail = json!({"holder": holder, "note": note, "take_over": took_over, "from": previous.map(|p| p.holder), "reason": reason});
-        self.inner
-            .log(
-                self.current_transfer(),
-                "lease",
-                "acquire",
-                &detail,
-                Some(user.id),
-                Some(self.snapshot().t_s),
-            )
-            .await;
+        self.audit(Some(user), "lease", "acquire", detail).await;
         // The new holder's heartbeat starts now.
         self.note_heartbeat();
         let _ = self.send(Command::Heartbeat).await;
@@ -181,16 +163,7 @@ impl Robot {
     pub async fn release_lease(&self, user: &User, lease_id: &str) -> Result<(), RobotError> {
         self.check_lease(user, lease_id)?;
         lock(&self.inner.lease).take();
-        self.inner
-            .log(
-                self.current_transfer(),
-                "lease",
-                "release",
-                &json!({}),
-                Some(user.id),
-                Some(self.snapshot().t_s),
-            )
-            .await;
+        self.audit(Some(user), "lease", "release", json!({})).await;
         Ok(())
     }
 

@@ -12,6 +12,7 @@ mod restore;
 mod simulation;
 mod transfers;
 
+pub use commands::{Door, STOP_REASON_MAX};
 pub use lease::LeaseInfo;
 pub use recorder::{BATCH_WALL_MS, PRESSURE_BATCH_S, STORE_RETRY_MS, TELEMETRY_BATCH_S};
 pub use transfers::PLANS_PER_USER;
@@ -311,13 +312,13 @@ impl Robot {
         threads.push(
             std::thread::Builder::new()
                 .name("stored-telemetry".into())
-                .spawn(move || i.store_telemetry(stored_telemetry))?,
+                .spawn(move || i.store(stored_telemetry))?,
         );
         let i = inner.clone();
         threads.push(
             std::thread::Builder::new()
                 .name("stored-pressure".into())
-                .spawn(move || i.store_pressure(stored_pressure))?,
+                .spawn(move || i.store(stored_pressure))?,
         );
         let me = Self {
             inner,

@@ -2,7 +2,7 @@
 //! the stored telemetry and pressure maps to the database in batches.
 
 use super::{Inner, lock};
-use crate::db::{DbError, PressureMapRow, TelemetryRow};
+use crate::db::{Db, DbError, PressureMapRow, TelemetryRow};
 use crate::safety_log::SafetyRecord;
 use robot_core::control::{Event, PauseCause, Phase, PressureFrame, TelemetrySample};
 use serde_json::json;
@@ -166,18 +166,18 @@ impl Inner {
         }
     }
 
-    /// The stored telemetry: tagged samples at the stored rate, written in batches of one
-    /// transfer each, at most [`TELEMETRY_BATCH_S`] of robot time or [`BATCH_WALL_MS`] of wall
-    /// time long. Ends when the loop is gone and everything it queued is written.
-    pub(super) fn store_telemetry(self: Arc<Self>, rx: Receiver<TelemetrySample>) {
-        let mut batch: Vec<TelemetryRow> = Vec::with_capacity(64);
+    /// A stored stream ([`Stored`]): tagged items at the stored rate, written in batches of one
+    /// transfer each, at most [`Stored::BATCH_S`] of robot time or [`BATCH_WALL_MS`] of wall time
+    /// long. Ends when the loop is gone and everything it queued is written.
+    pub(super) fn store<S: Stored>(self: Arc<Self>, rx: Receiver<S>) {
+        let mut batch: Vec<S::Row> = Vec::with_capacity(64);
         let mut batch_id: i64 = 0;
         let mut batch_start_s = 0.0;
         let mut deadline = Instant::now();
-        let flush = |this: &Self, id: i64, batch: &mut Vec<TelemetryRow>| {
+        let flush = |this: &Self, id: i64, batch: &mut Vec<S::Row>| {
             if !batch.is_empty() {
-                this.write_batch("telemetry", id, batch.len(), || {
-                    this.rt.block_on(this.db.insert_telemetry(id, batch))
+                this.write_batch(S::WHAT, id, batch.len(), || {
+                    this.rt.block_on(S::write(&this.db, id, batch))
                 });
                 batch.clear();
             }
@@ -188,91 +188,108 @@ impl Inner {
             } else {
                 rx.recv_timeout(deadline.saturating_duration_since(Instant::now()))
             };
-            let s = match next {
-                Ok(s) => s,
+            let item = match next {
+                Ok(item) => item,
                 Err(RecvTimeoutError::Timeout) => {
                     flush(&self, batch_id, &mut batch);
                     continue;
                 }
                 Err(RecvTimeoutError::Disconnected) => break,
             };
-            let Some(record) = s.record else { continue };
+            let Some(record) = item.record() else {
+                continue;
+            };
             let id = record as i64;
             if id != batch_id {
                 flush(&self, batch_id, &mut batch);
                 batch_id = id;
             }
+            let t_s = item.t_s();
             if batch.is_empty() {
-                batch_start_s = s.t_s;
+                batch_start_s = t_s;
                 deadline = Instant::now() + Duration::from_millis(BATCH_WALL_MS);
             }
-            batch.push(TelemetryRow {
-                tick: s.tick as i64,
-                robot_time_s: s.t_s,
-                phase: s.phase.name().to_string(),
-                stage: s.stage.map(|x| x.name().to_string()),
-                rod_lengths_m: s.rod_lengths_m,
-                rod_forces_n: s.rod_forces_n,
-                axes: [s.axes[0], s.axes[1].to_degrees(), s.axes[2], s.axes[3]],
-                body_angle_deg: s.body_angle_deg,
-                pressure_peak_kpa: s.pressure_peak_kpa,
-                pressure_mean_kpa: s.pressure_mean_kpa,
-            });
-            if s.t_s - batch_start_s + 1e-9 >= TELEMETRY_BATCH_S {
+            batch.push(item.row());
+            if t_s - batch_start_s + 1e-9 >= S::BATCH_S {
                 flush(&self, batch_id, &mut batch);
             }
         }
         flush(&self, batch_id, &mut batch);
     }
+}
 
-    /// The stored pressure maps, batched like the telemetry (at most [`PRESSURE_BATCH_S`]).
-    pub(super) fn store_pressure(self: Arc<Self>, rx: Receiver<PressureFrame>) {
-        let mut batch: Vec<PressureMapRow> = Vec::with_capacity(16);
-        let mut batch_id: i64 = 0;
-        let mut batch_start_s = 0.0;
-        let mut deadline = Instant::now();
-        let flush = |this: &Self, id: i64, batch: &mut Vec<PressureMapRow>| {
-            if !batch.is_empty() {
-                this.write_batch("pressure maps", id, batch.len(), || {
-                    this.rt.block_on(this.db.insert_pressure_maps(id, batch))
-                });
-                batch.clear();
-            }
-        };
-        loop {
-            let next = if batch.is_empty() {
-                rx.recv().map_err(|_| RecvTimeoutError::Disconnected)
-            } else {
-                rx.recv_timeout(deadline.saturating_duration_since(Instant::now()))
-            };
-            let f = match next {
-                Ok(f) => f,
-                Err(RecvTimeoutError::Timeout) => {
-                    flush(&self, batch_id, &mut batch);
-                    continue;
-                }
-                Err(RecvTimeoutError::Disconnected) => break,
-            };
-            let Some(record) = f.record else { continue };
-            let id = record as i64;
-            if id != batch_id {
-                flush(&self, batch_id, &mut batch);
-                batch_id = id;
-            }
-            if batch.is_empty() {
-                batch_start_s = f.t_s;
-                deadline = Instant::now() + Duration::from_millis(BATCH_WALL_MS);
-            }
-            batch.push(PressureMapRow::from_map(
-                f.tick as i64,
-                f.t_s,
-                f.survey.map(|s| s.name().to_string()),
-                &f.map,
-            ));
-            if f.t_s - batch_start_s + 1e-9 >= PRESSURE_BATCH_S {
-                flush(&self, batch_id, &mut batch);
-            }
+/// What the loop queues for storage: which transfer an item belongs to, its robot time, the row it
+/// becomes and how a batch of rows is written.
+pub(super) trait Stored: Send + 'static {
+    /// The stored row.
+    type Row;
+    /// What the rows are, for the log.
+    const WHAT: &'static str;
+    /// Longest batch in robot time, s.
+    const BATCH_S: f64;
+    /// The transfer it is filed under (`None`: not stored).
+    fn record(&self) -> Option<u64>;
+    /// Its robot time, s.
+    fn t_s(&self) -> f64;
+    /// Its row.
+    fn row(self) -> Self::Row;
+    /// Writes a batch of one transfer's rows.
+    async fn write(db: &Db, transfer_id: i64, rows: &[Self::Row]) -> Result<(), DbError>;
+}
+
+impl Stored for TelemetrySample {
+    type Row = TelemetryRow;
+    const WHAT: &'static str = "telemetry";
+    const BATCH_S: f64 = TELEMETRY_BATCH_S;
+    fn record(&self) -> Option<u64> {
+        self.record
+    }
+    fn t_s(&self) -> f64 {
+        self.t_s
+    }
+    fn row(self) -> TelemetryRow {
+        TelemetryRow {
+            tick: self.tick as i64,
+            robot_time_s: self.t_s,
+            phase: self.phase.name().to_string(),
+            stage: self.stage.map(|x| x.name().to_string()),
+            rod_lengths_m: self.rod_lengths_m,
+            rod_forces_n: self.rod_forces_n,
+            axes: [
+                self.axes[0],
+                self.axes[1].to_degrees(),
+                self.axes[2],
+                self.axes[3],
+            ],
+            body_angle_deg: self.body_angle_deg,
+            pressure_peak_kpa: self.pressure_peak_kpa,
+            pressure_mean_kpa: self.pressure_mean_kpa,
         }
-        flush(&self, batch_id, &mut batch);
+    }
+    async fn write(db: &Db, transfer_id: i64, rows: &[TelemetryRow]) -> Result<(), DbError> {
+        db.insert_telemetry(transfer_id, rows).await
+    }
+}
+
+impl Stored for PressureFrame {
+    type Row = PressureMapRow;
+    const WHAT: &'static str = "pressure maps";
+    const BATCH_S: f64 = PRESSURE_BATCH_S;
+    fn record(&self) -> Option<u64> {
+        self.record
+    }
+    fn t_s(&self) -> f64 {
+        self.t_s
+    }
+    fn row(self) -> PressureMapRow {
+        PressureMapRow::from_map(
+            self.tick as i64,
+            self.t_s,
+            self.survey.map(|s| s.name().to_string()),
+            &self.map,
+        )
+    }
+    async fn write(db: &Db, transfer_id: i64, rows: &[PressureMapRow]) -> Result<(), DbError> {
+        db.insert_pressure_maps(transfer_id, rows).await
     }
 }

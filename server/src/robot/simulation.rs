@@ -34,16 +34,13 @@ impl Robot {
         // the dead-man.
         let _ = self.send(Command::RequireHeartbeat(factor == 1.0)).await;
         self.note_heartbeat();
-        self.inner
-            .log(
-                self.current_transfer(),
-                "simulation",
-                "set_speed",
-                &json!({"factor": factor}),
-                Some(user.id),
-                Some(self.snapshot().t_s),
-            )
-            .await;
+        self.audit(
+            Some(user),
+            "simulation",
+            "set_speed",
+            json!({"factor": factor}),
+        )
+        .await;
         Ok(factor)
     }
 
@@ -56,31 +53,20 @@ impl Robot {
         })?;
         fault.at_s += self.snapshot().t_s;
         sim.inject(fault);
-        self.inner
-            .log(
-                self.current_transfer(),
-                "simulation",
-                "inject_fault",
-                &json!({"spec": spec, "at_s": fault.at_s}),
-                Some(user.id),
-                Some(self.snapshot().t_s),
-            )
-            .await;
+        self.audit(
+            Some(user),
+            "simulation",
+            "inject_fault",
+            json!({"spec": spec, "at_s": fault.at_s}),
+        )
+        .await;
         Ok(fault.at_s)
     }
 
     /// Clears every injected fault.
     pub async fn clear_faults(&self, user: &User) -> Result<(), RobotError> {
         self.sim()?.clear_faults();
-        self.inner
-            .log(
-                self.current_transfer(),
-                "simulation",
-                "clear_faults",
-                &json!({}),
-                Some(user.id),
-                Some(self.snapshot().t_s),
-            )
+        self.audit(Some(user), "simulation", "clear_faults", json!({}))
             .await;
         Ok(())
     }

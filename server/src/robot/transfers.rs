@@ -176,16 +176,7 @@ impl Robot {
             if let Err(RobotError::Abandoned(why)) = &started {
                 tracing::warn!(user = %crate::logsafe::escaped(&user.name), "a start was abandoned before the robot moved");
                 let detail = json!({"accepted": false, "abandoned": true, "reason": why});
-                this.inner
-                    .log(
-                        None,
-                        "command",
-                        "start",
-                        &detail,
-                        Some(user.id),
-                        Some(this.snapshot().t_s),
-                    )
-                    .await;
+                this.audit_under(None, Some(&user), "command", "start", detail).await;
             }
             started
         })
@@ -255,16 +246,14 @@ impl Robot {
         *lock(&self.inner.transfer) = Some(id);
         // Every sample of the transfer is tagged with its id in the loop, from the start's tick.
         self.send(Command::FileUnder(id as u64)).await?;
-        self.inner
-            .log(
-                Some(id),
-                "transfer",
-                "created",
-                &json!({"patient_id": patient_id, "planned_duration_s": duration}),
-                Some(user.id),
-                Some(self.snapshot().t_s),
-            )
-            .await;
+        self.audit_under(
+            Some(id),
+            Some(user),
+            "transfer",
+            "created",
+            json!({"patient_id": patient_id, "planned_duration_s": duration}),
+        )
+        .await;
         match self
             .command_audited(user, Command::Start(Box::new(plan)))
             .await

@@ -1,0 +1,146 @@
+//! The one tower layer in front of every gRPC service (tonic's `examples/src/tower` pattern): it
+//! authenticates each call from its `authorization` metadata and peer address, checks the
+//! caller's role against the permission table for the method's operation, hands the user to the
+//! handler in the request's extensions, and counts the finished call in the metrics by method and
+//! status code. Health and reflection, which are not in the table, pass through untouched.
+
+use super::{convert, roles};
+use crate::app::AppState;
+use crate::auth::User;
+use axum::http::{Request, Response};
+use std::net::IpAddr;
+use std::pin::Pin;
+use std::task::{Context, Poll};
+use tonic::Status;
+use tonic::body::Body;
+use tonic::transport::server::{TcpConnectInfo, TlsConnectInfo};
+
+/// The layer, added once on the server.
+#[derive(Clone)]
+pub(super) struct GateLayer {
+    state: AppState,
+}
+
+impl GateLayer {
+    pub(super) fn new(state: AppState) -> Self {
+        Self { state }
+    }
+}
+
+impl<S> tower::Layer<S> for GateLayer {
+    type Service = Gate<S>;
+
+    fn layer(&self, inner: S) -> Gate<S> {
+        Gate {
+            inner,
+            state: self.state.clone(),
+        }
+    }
+}
+
+/// The service the layer wraps around the router.
+#[derive(Clone)]
+pub(super) struct Gate<S> {
+    inner: S,
+    state: AppState,
+}
+
+impl<S, B> tower::Service<Request<B>> for Gate<S>
+where
+    S: tower::Service<Request<B>, Response = Response<Body>> + Clone + Send + 'static,
+    S::Future: Send + 'static,
+    B: Send + 'static,
+{
+    type Response = Response<Body>;
+    type Error = S::Error;
+    type Future = Pin<Box<dyn Future<Output = Result<Self::Response, Self::Error>> + Send>>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, mut request: Request<B>) -> Self::Future {
+        // The service that was polled ready is the one to call (tower's clone-and-swap).
+        let clone = self.inner.clone();
+        let mut inner = std::mem::replace(&mut self.inner, clone);
+        let state = self.state.clone();
+        let Some((method, operation)) = roles::operation(request.uri().path()) else {
+            return Box::pin(inner.call(request));
+        };
+        // A value that is not visible ASCII cannot be a token: treated as no token.
+        let header = request
+            .headers()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok())
+            .map(str::to_owned);
+        let peer = peer(request.extensions());
+        Box::pin(async move {
+            match admit(&state, method, operation, header.as_deref(), peer).await {
+                Ok(user) => {
+                    request.extensions_mut().insert(user);
+                }
+                Err(status) => {
+                    state.metrics.record("grpc", method, code_of(&status));
+                    return Ok(status.into_http());
+                }
+            }
+            let response = inner.call(request).await?;
+            // An error before the first message is a trailers-only answer, its status in the
+            // headers; a reply or an opened stream has none there and counts as OK.
+            let code = response
+                .headers()
+                .get("grpc-status")
+                .and_then(|v| v.to_str().ok())
+                .and_then(|v| v.parse::<u16>().ok())
+                .unwrap_or(0);
+            state.metrics.record("grpc", method, code);
+            Ok(response)
+        })
+    }
+}
+
+/// The gRPC status code as the metrics count it.
+fn code_of(status: &Status) -> u16 {
+    u16::try_from(i32::from(status.code())).unwrap_or(u16::MAX)
+}
+
+/// The peer's address, as tonic's connection layer put it in the extensions (over TLS or not).
+fn peer(extensions: &axum::http::Extensions) -> Option<IpAddr> {
+    extensions
+        .get::<TcpConnectInfo>()
+        .and_then(TcpConnectInfo::remote_addr)
+        .or_else(|| {
+            extensions
+                .get::<TlsConnectInfo<TcpConnectInfo>>()
+                .and_then(|t| t.get_ref().remote_addr())
+        })
+        .map(|a| a.ip())
+}
+
+/// Authenticates a call and checks its role for the method's operation.
+async fn admit(
+    state: &AppState,
+    method: &'static str,
+    operation: crate::auth::Operation,
+    header: Option<&str>,
+    peer: Option<IpAddr>,
+) -> Result<User, Status> {
+    let user = state
+        .auth
+        .authenticate(header, peer)
+        .await
+        .map_err(|e| convert::auth_status(e, method))?;
+    user.may(operation)
+        .map_err(|e| convert::auth_status(e, method))?;
+    tracing::debug!(method, user = %crate::logsafe::escaped(&user.name), role = user.role.name(), "gRPC call");
+    Ok(user)
+}
+
+/// The caller the gate let in (every method in the table passes the gate first).
+pub(super) fn caller<T>(request: &tonic::Request<T>) -> Result<User, Status> {
+    request
+        .extensions()
+        .get::<User>()
+        .cloned()
+        .ok_or_else(|| Status::internal("the call did not pass the authentication layer"))
+}
