@@ -212,7 +212,11 @@ async fn telemetry_ingestion(dir: &std::path::Path) {
         * 50;
     let db = Db::open(&dir.join("ingest.db")).await.expect("db");
     let patient = db
-        .create_patient("BENCH", 1700.0, 70.0)
+        .insert_patient(&nursebot_server::records::NewPatient {
+            ward_code: nursebot_server::records::WardCode::parse("BENCH").expect("a ward code"),
+            height_mm: 1700.0,
+            weight_kg: 70.0,
+        })
         .await
         .expect("patient");
     let transfer = db
@@ -327,7 +331,11 @@ async fn main() -> anyhow::Result<()> {
     let patient = state
         .robot
         .db()
-        .create_patient("BENCH", 1700.0, 70.0)
+        .insert_patient(&nursebot_server::records::NewPatient {
+            ward_code: nursebot_server::records::WardCode::parse("BENCH").expect("a ward code"),
+            height_mm: 1700.0,
+            weight_kg: 70.0,
+        })
         .await?;
     let transfer = state
         .robot
@@ -439,6 +447,7 @@ async fn main() -> anyhow::Result<()> {
 async fn summary_body(state: &nursebot_server::app::AppState, transfer: i64) -> String {
     nursebot_server::records::transfer_detail(&state.robot, transfer)
         .await
-        .map(|v| v.to_string())
+        .ok()
+        .and_then(|v| serde_json::to_string(&v).ok())
         .unwrap_or_default()
 }

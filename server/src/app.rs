@@ -35,6 +35,8 @@ pub struct ServeConfig {
 pub struct AppState {
     /// The robot.
     pub robot: Robot,
+    /// The records the review routes read and write (the robot's own store).
+    pub records: Arc<dyn crate::records::Records>,
     /// Token checks.
     pub auth: Arc<Auth>,
     /// When the server started.
@@ -123,6 +125,7 @@ impl Application {
             .with_context(|| format!("binding gRPC to {}", config.grpc))?;
         let (stop, stopping) = tokio::sync::watch::channel(false);
         let state = AppState {
+            records: Arc::new(robot.db().clone()),
             robot,
             auth,
             started: Instant::now(),

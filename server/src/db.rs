@@ -12,6 +12,9 @@ use std::path::Path;
 use std::str::FromStr;
 
 pub mod duty;
+mod records;
+
+pub use crate::records::{PatientRow, SurveyRow, TransferFilter, TransferRow};
 
 /// Why a database operation failed.
 #[derive(Debug, thiserror::Error)]
@@ -34,6 +37,9 @@ pub enum DbError {
     /// A record that may exist only once already does.
     #[error("{0}")]
     Conflict(String),
+    /// The store cannot answer this kind of question (a robot filter on one robot's store).
+    #[error("this store does not support {0}")]
+    Unsupported(&'static str),
 }
 
 /// Now, as RFC 3339 UTC with milliseconds.
@@ -80,52 +86,6 @@ pub struct UserRow {
     pub revoked_at: Option<String>,
 }
 
-/// A patient.
-#[derive(Debug, Clone, PartialEq)]
-pub struct PatientRow {
-    /// Id.
-    pub id: i64,
-    /// Ward code (no names: nothing identifies a person outside the ward).
-    pub ward_code: String,
-    /// Height, mm.
-    pub height_mm: f64,
-    /// Weight, kg.
-    pub weight_kg: f64,
-    /// When created.
-    pub created_at: String,
-    /// When last changed.
-    pub updated_at: String,
-}
-
-/// A transfer.
-#[derive(Debug, Clone, PartialEq)]
-pub struct TransferRow {
-    /// Id.
-    pub id: i64,
-    /// Patient.
-    pub patient_id: i64,
-    /// Source kind.
-    pub from_kind: String,
-    /// Source seat height, mm.
-    pub from_seat_mm: f64,
-    /// Destination kind.
-    pub to_kind: String,
-    /// Destination seat height, mm.
-    pub to_seat_mm: f64,
-    /// Distance, m.
-    pub distance_m: f64,
-    /// Planned motion time, s.
-    pub planned_duration_s: f64,
-    /// in_progress, completed, aborted, held, recovered or interrupted.
-    pub outcome: String,
-    /// Who started it.
-    pub started_by: Option<i64>,
-    /// When.
-    pub started_at: String,
-    /// When it ended.
-    pub ended_at: Option<String>,
-}
-
 /// One logged event.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EventRow {
@@ -145,29 +105,6 @@ pub struct EventRow {
     pub robot_time_s: Option<f64>,
     /// Wall time.
     pub created_at: String,
-}
-
-/// A survey.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SurveyRow {
-    /// The transfer.
-    pub transfer_id: i64,
-    /// The nurse who submitted it.
-    pub nurse_id: Option<i64>,
-    /// Level per stage.
-    pub starting: String,
-    /// Level.
-    pub lifting: String,
-    /// Level.
-    pub steady: String,
-    /// Level.
-    pub lowering: String,
-    /// Overall level.
-    pub overall: String,
-    /// Free text.
-    pub comment: String,
-    /// When.
-    pub submitted_at: String,
 }
 
 /// One telemetry row as stored (50 Hz by default).
@@ -236,19 +173,6 @@ impl PressureMapRow {
     }
 }
 
-/// Filters for the transfer list.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct TransferFilter {
-    /// Only this patient's.
-    pub patient_id: Option<i64>,
-    /// Started at or after (RFC 3339).
-    pub since: Option<String>,
-    /// Started before (RFC 3339).
-    pub until: Option<String>,
-    /// Only this outcome.
-    pub outcome: Option<String>,
-}
-
 /// The database.
 #[derive(Debug, Clone)]
 pub struct Db {
@@ -307,34 +231,6 @@ pub fn create_private_dir(dir: &Path) -> std::io::Result<()> {
         .create(dir)
 }
 
-fn transfer_row(r: &SqliteRow) -> Result<TransferRow, sqlx::Error> {
-    Ok(TransferRow {
-        id: r.try_get("id")?,
-        patient_id: r.try_get("patient_id")?,
-        from_kind: r.try_get("from_kind")?,
-        from_seat_mm: r.try_get("from_seat_mm")?,
-        to_kind: r.try_get("to_kind")?,
-        to_seat_mm: r.try_get("to_seat_mm")?,
-        distance_m: r.try_get("distance_m")?,
-        planned_duration_s: r.try_get("planned_duration_s")?,
-        outcome: r.try_get("outcome")?,
-        started_by: r.try_get("started_by")?,
-        started_at: r.try_get("started_at")?,
-        ended_at: r.try_get("ended_at")?,
-    })
-}
-
-fn patient_row(r: &SqliteRow) -> Result<PatientRow, sqlx::Error> {
-    Ok(PatientRow {
-        id: r.try_get("id")?,
-        ward_code: r.try_get("ward_code")?,
-        height_mm: r.try_get("height_mm")?,
-        weight_kg: r.try_get("weight_kg")?,
-        created_at: r.try_get("created_at")?,
-        updated_at: r.try_get("updated_at")?,
-    })
-}
-
 fn telemetry_row(r: &SqliteRow) -> Result<TelemetryRow, sqlx::Error> {
     let f = |c: &str| {
         r.try_get::<Option<f64>, _>(c)
@@ -361,20 +257,6 @@ fn telemetry_row(r: &SqliteRow) -> Result<TelemetryRow, sqlx::Error> {
         body_angle_deg: f("body_angle_deg")?,
         pressure_peak_kpa: f("pressure_peak_kpa")?,
         pressure_mean_kpa: f("pressure_mean_kpa")?,
-    })
-}
-
-fn survey_row(r: &SqliteRow) -> Result<SurveyRow, sqlx::Error> {
-    Ok(SurveyRow {
-        transfer_id: r.try_get("transfer_id")?,
-        nurse_id: r.try_get("nurse_id")?,
-        starting: r.try_get("starting")?,
-        lifting: r.try_get("lifting")?,
-        steady: r.try_get("steady")?,
-        lowering: r.try_get("lowering")?,
-        overall: r.try_get("overall")?,
-        comment: r.try_get("comment")?,
-        submitted_at: r.try_get("submitted_at")?,
     })
 }
 
@@ -600,88 +482,6 @@ impl Db {
         Ok(r.rows_affected() == 1)
     }
 
-    // --- patients ----------------------------------------------------------------------------
-
-    /// Stores a patient.
-    pub async fn create_patient(
-        &self,
-        ward_code: &str,
-        height_mm: f64,
-        weight_kg: f64,
-    ) -> Result<PatientRow, DbError> {
-        let now = now_rfc3339();
-        let r = sqlx::query("INSERT INTO patients (ward_code, height_mm, weight_kg, created_at, updated_at) VALUES (?, ?, ?, ?, ?)")
-            .bind(ward_code)
-            .bind(height_mm)
-            .bind(weight_kg)
-            .bind(&now)
-            .bind(&now)
-            .execute(&self.pool)
-            .await?;
-        self.patient(r.last_insert_rowid()).await
-    }
-
-    /// One patient.
-    pub async fn patient(&self, id: i64) -> Result<PatientRow, DbError> {
-        let row = sqlx::query("SELECT * FROM patients WHERE id = ?")
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?;
-        match row {
-            Some(r) => Ok(patient_row(&r)?),
-            None => Err(DbError::NotFound {
-                what: "patient",
-                id,
-            }),
-        }
-    }
-
-    /// Patients, optionally of one ward code, by id.
-    pub async fn list_patients(&self, ward_code: Option<&str>) -> Result<Vec<PatientRow>, DbError> {
-        let rows = match ward_code {
-            Some(w) => {
-                sqlx::query("SELECT * FROM patients WHERE ward_code = ? ORDER BY id")
-                    .bind(w)
-                    .fetch_all(&self.pool)
-                    .await?
-            }
-            None => {
-                sqlx::query("SELECT * FROM patients ORDER BY id")
-                    .fetch_all(&self.pool)
-                    .await?
-            }
-        };
-        rows.iter()
-            .map(patient_row)
-            .collect::<Result<_, _>>()
-            .map_err(DbError::from)
-    }
-
-    /// Changes a patient's ward code, height or weight.
-    pub async fn update_patient(
-        &self,
-        id: i64,
-        ward_code: &str,
-        height_mm: f64,
-        weight_kg: f64,
-    ) -> Result<PatientRow, DbError> {
-        let r = sqlx::query("UPDATE patients SET ward_code = ?, height_mm = ?, weight_kg = ?, updated_at = ? WHERE id = ?")
-            .bind(ward_code)
-            .bind(height_mm)
-            .bind(weight_kg)
-            .bind(now_rfc3339())
-            .bind(id)
-            .execute(&self.pool)
-            .await?;
-        if r.rows_affected() == 0 {
-            return Err(DbError::NotFound {
-                what: "patient",
-                id,
-            });
-        }
-        self.patient(id).await
-    }
-
     // --- transfers ---------------------------------------------------------------------------
 
     /// Records a transfer that is starting.
@@ -726,88 +526,6 @@ impl Db {
         .execute(&self.pool)
         .await?;
         Ok(())
-    }
-
-    /// Transfers left unfinished by a server that did not stop cleanly: in progress or held.
-    pub async fn unfinished_transfers(&self) -> Result<Vec<TransferRow>, DbError> {
-        let rows = sqlx::query(
-            "SELECT * FROM transfers WHERE outcome IN ('in_progress', 'held') ORDER BY id",
-        )
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter()
-            .map(transfer_row)
-            .collect::<Result<_, _>>()
-            .map_err(DbError::from)
-    }
-
-    /// One transfer.
-    pub async fn transfer(&self, id: i64) -> Result<TransferRow, DbError> {
-        let row = sqlx::query("SELECT * FROM transfers WHERE id = ?")
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?;
-        match row {
-            Some(r) => Ok(transfer_row(&r)?),
-            None => Err(DbError::NotFound {
-                what: "transfer",
-                id,
-            }),
-        }
-    }
-
-    fn filter_sql(f: &TransferFilter) -> (String, Vec<String>) {
-        let mut clauses = Vec::new();
-        let mut binds = Vec::new();
-        if let Some(p) = f.patient_id {
-            clauses.push("patient_id = ?");
-            binds.push(p.to_string());
-        }
-        if let Some(s) = &f.since {
-            clauses.push("started_at >= ?");
-            binds.push(s.clone());
-        }
-        if let Some(u) = &f.until {
-            clauses.push("started_at < ?");
-            binds.push(u.clone());
-        }
-        if let Some(o) = &f.outcome {
-            clauses.push("outcome = ?");
-            binds.push(o.clone());
-        }
-        let sql = if clauses.is_empty() {
-            String::new()
-        } else {
-            format!(" WHERE {}", clauses.join(" AND "))
-        };
-        (sql, binds)
-    }
-
-    /// Transfers matching a filter, newest first, with the total count.
-    pub async fn list_transfers(
-        &self,
-        f: &TransferFilter,
-        limit: i64,
-        offset: i64,
-    ) -> Result<(Vec<TransferRow>, i64), DbError> {
-        let (clause, binds) = Self::filter_sql(f);
-        let sql = format!("SELECT * FROM transfers{clause} ORDER BY id DESC LIMIT ? OFFSET ?");
-        // Only fixed clause text is formatted in; every value is bound.
-        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
-        for b in &binds {
-            q = q.bind(b);
-        }
-        let rows = q.bind(limit).bind(offset).fetch_all(&self.pool).await?;
-        let count_sql = format!("SELECT COUNT(*) FROM transfers{clause}");
-        let mut c = sqlx::query_scalar::<_, i64>(sqlx::AssertSqlSafe(count_sql));
-        for b in &binds {
-            c = c.bind(b);
-        }
-        let total = c.fetch_one(&self.pool).await?;
-        Ok((
-            rows.iter().map(transfer_row).collect::<Result<_, _>>()?,
-            total,
-        ))
     }
 
     // --- events ------------------------------------------------------------------------------
@@ -950,31 +668,6 @@ impl Db {
         Ok(())
     }
 
-    /// A transfer's stage summaries as JSON objects, in order.
-    pub async fn stage_summaries(&self, transfer_id: i64) -> Result<Vec<Value>, DbError> {
-        let rows =
-            sqlx::query("SELECT * FROM stage_summaries WHERE transfer_id = ? ORDER BY start_s")
-                .bind(transfer_id)
-                .fetch_all(&self.pool)
-                .await?;
-        rows.iter()
-            .map(|r| {
-                let max: String = r.try_get("max_force_n")?;
-                let min: String = r.try_get("min_force_n")?;
-                Ok(serde_json::json!({
-                    "stage": r.try_get::<String, _>("stage")?,
-                    "start_s": r.try_get::<f64, _>("start_s")?,
-                    "end_s": r.try_get::<f64, _>("end_s")?,
-                    "max_force_n": serde_json::from_str::<Value>(&max).unwrap_or(Value::Null),
-                    "min_force_n": serde_json::from_str::<Value>(&min).unwrap_or(Value::Null),
-                    "body_angle_min_deg": r.try_get::<f64, _>("body_angle_min_deg")?,
-                    "body_angle_max_deg": r.try_get::<f64, _>("body_angle_max_deg")?,
-                }))
-            })
-            .collect::<Result<_, sqlx::Error>>()
-            .map_err(DbError::from)
-    }
-
     /// Stores (or replaces) a survey stage's pressure statistics.
     pub async fn store_pressure_summary(
         &self,
@@ -994,27 +687,6 @@ impl Db {
             .execute(&self.pool)
             .await?;
         Ok(())
-    }
-
-    /// A transfer's pressure statistics as JSON objects.
-    pub async fn pressure_summaries(&self, transfer_id: i64) -> Result<Vec<Value>, DbError> {
-        let rows = sqlx::query("SELECT * FROM pressure_summaries WHERE transfer_id = ?")
-            .bind(transfer_id)
-            .fetch_all(&self.pool)
-            .await?;
-        rows.iter()
-            .map(|r| {
-                Ok(serde_json::json!({
-                    "survey_stage": r.try_get::<String, _>("survey_stage")?,
-                    "peak_kpa": r.try_get::<f64, _>("peak_kpa")?,
-                    "min_kpa": r.try_get::<f64, _>("min_kpa")?,
-                    "max_variation_kpa": r.try_get::<f64, _>("max_variation_kpa")?,
-                    "mean_rate_kpa_s": r.try_get::<f64, _>("mean_rate_kpa_s")?,
-                    "maps": r.try_get::<i64, _>("maps")?,
-                }))
-            })
-            .collect::<Result<_, sqlx::Error>>()
-            .map_err(DbError::from)
     }
 
     // --- telemetry ---------------------------------------------------------------------------
@@ -1131,71 +803,6 @@ impl Db {
                 .fetch_one(&self.pool)
                 .await?,
         )
-    }
-
-    // --- surveys -----------------------------------------------------------------------------
-
-    /// Stores a transfer's survey; a second one is a conflict.
-    pub async fn insert_survey(&self, s: &SurveyRow) -> Result<SurveyRow, DbError> {
-        self.writable()?;
-        let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
-        let r = sqlx::query("INSERT INTO surveys (transfer_id, nurse_id, starting, lifting, steady, lowering, overall, comment, submitted_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)")
-            .bind(s.transfer_id)
-            .bind(s.nurse_id)
-            .bind(&s.starting)
-            .bind(&s.lifting)
-            .bind(&s.steady)
-            .bind(&s.lowering)
-            .bind(&s.overall)
-            .bind(&s.comment)
-            .bind(now_rfc3339())
-            .execute(&mut *tx)
-            .await;
-        match r {
-            Err(sqlx::Error::Database(e)) if e.is_unique_violation() => Err(DbError::Conflict(
-                format!("transfer {} already has a survey", s.transfer_id),
-            )),
-            Err(e) => Err(e.into()),
-            Ok(_) => {
-                crate::audit::append(&mut tx, crate::audit::Table::Surveys, s.transfer_id).await?;
-                tx.commit().await?;
-                self.survey(s.transfer_id).await?.ok_or(DbError::NotFound {
-                    what: "survey",
-                    id: s.transfer_id,
-                })
-            }
-        }
-    }
-
-    /// A transfer's survey.
-    pub async fn survey(&self, transfer_id: i64) -> Result<Option<SurveyRow>, DbError> {
-        let row = sqlx::query("SELECT * FROM surveys WHERE transfer_id = ?")
-            .bind(transfer_id)
-            .fetch_optional(&self.pool)
-            .await?;
-        Ok(row.as_ref().map(survey_row).transpose()?)
-    }
-
-    /// Surveys of the transfers matching a filter.
-    pub async fn surveys(&self, f: &TransferFilter) -> Result<Vec<SurveyRow>, DbError> {
-        let (clause, binds) = Self::filter_sql(f);
-        let sql = format!(
-            "SELECT s.* FROM surveys s JOIN transfers t ON t.id = s.transfer_id{} ORDER BY s.transfer_id",
-            clause
-                .replace("patient_id", "t.patient_id")
-                .replace("started_at", "t.started_at")
-                .replace("outcome", "t.outcome")
-        );
-        // Only fixed clause text is formatted in; every value is bound.
-        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
-        for b in &binds {
-            q = q.bind(b);
-        }
-        let rows = q.fetch_all(&self.pool).await?;
-        rows.iter()
-            .map(survey_row)
-            .collect::<Result<_, _>>()
-            .map_err(DbError::from)
     }
 }
 

@@ -1,16 +1,20 @@
-//! The records logic both interfaces share: patients (validated once, here), transfer details,
-//! surveys and the comfort report (the paper's Figure 16 counts).
+//! The records logic both doors share: patients (validated once, here), paging and filters,
+//! transfer details, surveys. The typed vocabulary and rows are in [`types`], the interface every
+//! store implements in [`store`] (`Records`; the on-board SQLite is `crate::db::Db`).
 
-use crate::db::{PatientRow, SurveyRow, TransferFilter, TransferRow};
+mod store;
+mod types;
+
+pub use store::{ComfortReport, ComfortStage, Page, Records, TransferDetail, TransferFilter};
+pub use types::{
+    BadWardCode, ComfortLevel, EventKind, FaultRow, GapRow, LEVELS, NewPatient, NewSurvey, Outcome,
+    PatientRow, PerRod, PhaseRow, PressureSummaryRow, SURVEY_FIELDS, StageSummaryRow,
+    StoredSurface, SurveyRow, SurveyStage, TransferRow, TransferStage, TransferSummary,
+    UnknownName, WARD_CODE_MAX, WardCode,
+};
+
 use crate::robot::{Robot, RobotError};
-use serde_json::{Value, json};
 
-/// Survey levels, worst first.
-pub const LEVELS: [&str; 4] = ["uncomfortable", "acceptable", "good", "comfortable"];
-/// Survey stages, in order, then the overall answer.
-pub const SURVEY_FIELDS: [&str; 5] = ["starting", "lifting", "steady", "lowering", "overall"];
-/// Longest ward code (ours).
-pub const WARD_CODE_MAX: usize = 32;
 /// Longest survey comment, characters (ours).
 pub const COMMENT_MAX: usize = 2000;
 /// Default and largest page of a transfer list (ours).
@@ -27,56 +31,29 @@ fn invalid(field: &str, message: impl Into<String>) -> RobotError {
     }
 }
 
-/// A ward code: 1–32 letters, digits, `-` or `_`; it identifies nobody outside the ward.
-pub fn ward_code(raw: &str) -> Result<String, RobotError> {
-    let code = raw.trim();
-    if code.is_empty()
-        || code.len() > WARD_CODE_MAX
-        || !code
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
-    {
-        return Err(invalid(
-            "ward_code",
-            format!("must be 1–{WARD_CODE_MAX} letters, digits, '-' or '_' (no names)"),
-        ));
-    }
-    Ok(code.to_string())
+/// A ward code, refused naming `ward_code`.
+pub fn ward_code(raw: &str) -> Result<WardCode, RobotError> {
+    WardCode::parse(raw).map_err(|e| invalid("ward_code", e.to_string()))
 }
 
-/// Validates and stores a patient (height and weight within the robot file's range).
-pub async fn create_patient(
-    robot: &Robot,
-    ward: &str,
+/// A patient checked against the robot file's range (height and weight; the error names the
+/// field and the limit).
+pub fn new_patient(
+    robot: &robot_core::RobotParams,
+    ward_code: WardCode,
     height_mm: f64,
     weight_kg: f64,
-) -> Result<PatientRow, RobotError> {
-    let ward = ward_code(ward)?;
-    robot_core::plan::Patient::new(height_mm, weight_kg, robot.params())?;
-    Ok(robot
-        .db()
-        .create_patient(&ward, height_mm, weight_kg)
-        .await?)
-}
-
-/// Validates and changes a patient.
-pub async fn update_patient(
-    robot: &Robot,
-    id: i64,
-    ward: &str,
-    height_mm: f64,
-    weight_kg: f64,
-) -> Result<PatientRow, RobotError> {
-    let ward = ward_code(ward)?;
-    robot_core::plan::Patient::new(height_mm, weight_kg, robot.params())?;
-    Ok(robot
-        .db()
-        .update_patient(id, &ward, height_mm, weight_kg)
-        .await?)
+) -> Result<NewPatient, RobotError> {
+    robot_core::plan::Patient::new(height_mm, weight_kg, robot)?;
+    Ok(NewPatient {
+        ward_code,
+        height_mm,
+        weight_kg,
+    })
 }
 
 /// A page size and offset, checked.
-pub fn page(limit: Option<i64>, offset: Option<i64>) -> Result<(i64, i64), RobotError> {
+pub fn page(limit: Option<i64>, offset: Option<i64>) -> Result<Page, RobotError> {
     let limit = limit.unwrap_or(PAGE_DEFAULT);
     if !(1..=PAGE_MAX).contains(&limit) {
         return Err(invalid("limit", format!("must be 1–{PAGE_MAX}")));
@@ -85,28 +62,15 @@ pub fn page(limit: Option<i64>, offset: Option<i64>) -> Result<(i64, i64), Robot
     if offset < 0 {
         return Err(invalid("offset", "must be 0 or more"));
     }
-    Ok((limit, offset))
+    Ok(Page { limit, offset })
 }
 
-/// An outcome filter, checked.
-pub fn outcome(raw: Option<&str>) -> Result<Option<String>, RobotError> {
-    const OUTCOMES: [&str; 7] = [
-        "in_progress",
-        "completed",
-        "aborted",
-        "held",
-        "recovered",
-        "interrupted",
-        "refused",
-    ];
-    match raw.map(str::trim).filter(|s| !s.is_empty()) {
-        None => Ok(None),
-        Some(o) if OUTCOMES.contains(&o) => Ok(Some(o.to_string())),
-        Some(_) => Err(invalid(
-            "outcome",
-            format!("must be one of {}", OUTCOMES.join(", ")),
-        )),
-    }
+/// An outcome filter, checked (empty is none).
+pub fn outcome(raw: Option<&str>) -> Result<Option<Outcome>, RobotError> {
+    raw.map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|o| Outcome::parse(o).map_err(|e| invalid("outcome", e.to_string())))
+        .transpose()
 }
 
 /// An RFC 3339 time bound (`2026-12-01`, `2026-12-01T08:00:00Z`, `…T23:59:59+14:00`, with
@@ -231,37 +195,8 @@ fn parse_rfc3339(t: &str) -> Result<(i64, u32), String> {
     Ok((secs, millis as u32))
 }
 
-/// A transfer as JSON.
-pub fn transfer_json(t: &TransferRow) -> Value {
-    json!({
-        "id": t.id,
-        "patient_id": t.patient_id,
-        "from": {"kind": t.from_kind, "seat_mm": t.from_seat_mm},
-        "to": {"kind": t.to_kind, "seat_mm": t.to_seat_mm},
-        "distance_m": t.distance_m,
-        "planned_duration_s": t.planned_duration_s,
-        "outcome": t.outcome,
-        "started_at": t.started_at,
-        "ended_at": t.ended_at,
-    })
-}
-
-/// A survey as JSON.
-pub fn survey_json(s: &SurveyRow) -> Value {
-    json!({
-        "transfer_id": s.transfer_id,
-        "starting": s.starting,
-        "lifting": s.lifting,
-        "steady": s.steady,
-        "lowering": s.lowering,
-        "overall": s.overall,
-        "comment": s.comment,
-        "submitted_at": s.submitted_at,
-    })
-}
-
-/// [`transfer_detail`] as JSON text, served from a cache once the transfer has finished: staff
-/// read finished transfers far more often than they change.
+/// [`Records::transfer_detail`] as JSON text, served from the robot's cache once the transfer
+/// has finished: staff read finished transfers far more often than they change.
 pub async fn transfer_detail_json(
     robot: &Robot,
     id: i64,
@@ -273,64 +208,25 @@ pub async fn transfer_detail_json(
     // and a copy read before the change is then not kept.
     let generation = robot.detail_generation();
     let detail = transfer_detail(robot, id).await?;
-    let text: std::sync::Arc<str> = detail.to_string().into();
-    let outcome = detail["outcome"].as_str().unwrap_or_default();
-    if FINISHED.contains(&outcome) && robot.current_transfer() != Some(id) {
+    let text: std::sync::Arc<str> = serde_json::to_string(&detail)
+        .map_err(|e| RobotError::Internal(format!("transfer {id} as JSON: {e}")))?
+        .into();
+    if detail.transfer.outcome.is_finished() && robot.current_transfer() != Some(id) {
         robot.cache_detail(id, text.clone(), generation);
     }
     Ok(text)
 }
 
 /// One transfer with its stages, faults, rod-force and pressure summaries and its survey.
-pub async fn transfer_detail(robot: &Robot, id: i64) -> Result<Value, RobotError> {
-    let db = robot.db();
-    let t = db.transfer(id).await?;
-    let events = db.events(id).await?;
-    let faults: Vec<Value> = events
-        .iter()
-        .filter(|e| e.kind == "fault")
-        .map(|e| json!({"code": e.name, "rod": e.detail.get("rod"), "robot_time_s": e.robot_time_s, "advice": e.detail.get("advice"), "at": e.created_at}))
-        .collect();
-    let phases: Vec<Value> = events
-        .iter()
-        .filter(|e| e.kind == "phase")
-        .map(|e| json!({"phase": e.name, "robot_time_s": e.robot_time_s, "at": e.created_at}))
-        .collect();
-    // Stored samples the loop's queue could not take: the record says how many and where.
-    let gaps: Vec<Value> = events
-        .iter()
-        .filter(|e| e.kind == "record_gap")
-        .map(|e| json!({"stream": e.name, "dropped": e.detail.get("dropped"), "from_s": e.detail.get("from_s"), "to_s": e.detail.get("to_s")}))
-        .collect();
-    let mut out = transfer_json(&t);
-    out["gaps"] = Value::Array(gaps);
-    out["stages"] = Value::Array(db.stage_summaries(id).await?);
-    out["pressure"] = Value::Array(db.pressure_summaries(id).await?);
-    out["faults"] = Value::Array(faults);
-    out["phases"] = Value::Array(phases);
-    out["survey"] = db
-        .survey(id)
-        .await?
-        .as_ref()
-        .map_or(Value::Null, survey_json);
-    Ok(out)
+pub async fn transfer_detail(robot: &Robot, id: i64) -> Result<TransferDetail, RobotError> {
+    Ok(robot.db().transfer_detail(id).await?)
 }
 
-/// Outcomes after which a transfer's record no longer changes by itself (only its survey, or a
-/// recovery ending it again, change it then, and both drop the cached copy).
-const FINISHED: [&str; 5] = [
-    "completed",
-    "aborted",
-    "recovered",
-    "refused",
-    "interrupted",
-];
-
-/// What a nurse submits.
-#[derive(Debug, Clone, Default, PartialEq)]
+/// What a nurse submits, parsed.
+#[derive(Debug, Clone, PartialEq)]
 pub struct SurveyInput {
-    /// Level per stage and overall, in [`SURVEY_FIELDS`] order.
-    pub levels: [String; 5],
+    /// The answers in [`SURVEY_FIELDS`] order.
+    pub answers: [ComfortLevel; 5],
     /// Free text.
     pub comment: String,
 }
@@ -342,97 +238,50 @@ pub async fn submit_survey(
     transfer_id: i64,
     input: &SurveyInput,
 ) -> Result<SurveyRow, RobotError> {
-    for (field, level) in SURVEY_FIELDS.iter().zip(&input.levels) {
-        if !LEVELS.contains(&level.as_str()) {
-            return Err(invalid(
-                field,
-                format!(
-                    "`{level}` is not a level; expected one of {}",
-                    LEVELS.join(", ")
-                ),
-            ));
-        }
-    }
     if input.comment.chars().count() > COMMENT_MAX {
         return Err(invalid(
             "comment",
             format!("must be at most {COMMENT_MAX} characters"),
         ));
     }
-    let mut t = robot.db().transfer(transfer_id).await?;
+    let db = robot.db();
+    let mut t = db.transfer(transfer_id).await?;
     // The robot shows a transfer's end a moment before its recorder stores the outcome: while it
     // is no longer the transfer in progress, or the robot is at rest at its end, give it that moment.
     let until = std::time::Instant::now() + SETTLE;
-    while (t.outcome == "in_progress" || t.outcome == "held")
+    while !t.outcome.is_finished()
         && std::time::Instant::now() < until
         && (robot.current_transfer() != Some(transfer_id) || robot.snapshot().phase().can_start())
     {
         tokio::time::sleep(std::time::Duration::from_millis(10)).await;
-        t = robot.db().transfer(transfer_id).await?;
+        t = db.transfer(transfer_id).await?;
     }
-    if t.outcome == "in_progress" || t.outcome == "held" {
+    if !t.outcome.is_finished() {
         return Err(RobotError::NotReady(format!(
             "transfer {transfer_id} is not finished; survey it when it is"
         )));
     }
-    let [starting, lifting, steady, lowering, overall] = input.levels.clone();
-    let row = SurveyRow {
-        transfer_id,
-        nurse_id: Some(nurse_id),
-        starting,
-        lifting,
-        steady,
-        lowering,
-        overall,
-        comment: input.comment.clone(),
-        submitted_at: String::new(),
-    };
-    let stored = robot.db().insert_survey(&row).await?;
-    robot.invalidate_detail(transfer_id);
-    robot
-        .db()
-        .log_event(
-            Some(transfer_id),
-            "survey",
-            "submitted",
-            &survey_json(&stored),
-            Some(nurse_id),
-            None,
-        )
-        .await?;
-    Ok(stored)
-}
-
-/// Counts per stage and level over the filter (the paper's Figure 16), with the share of good and
-/// comfortable answers.
-pub async fn comfort_report(robot: &Robot, filter: &TransferFilter) -> Result<Value, RobotError> {
-    let surveys = robot.db().surveys(filter).await?;
-    let stages: Vec<Value> = SURVEY_FIELDS
-        .iter()
-        .map(|field| {
-            let levels: Vec<&str> = surveys
-                .iter()
-                .map(|s| match *field {
-                    "starting" => s.starting.as_str(),
-                    "lifting" => s.lifting.as_str(),
-                    "steady" => s.steady.as_str(),
-                    "lowering" => s.lowering.as_str(),
-                    _ => s.overall.as_str(),
-                })
-                .collect();
-            let count = |l: &str| levels.iter().filter(|x| **x == l).count() as u64;
-            let good = count("good") + count("comfortable");
-            json!({
-                "stage": field,
-                "uncomfortable": count("uncomfortable"),
-                "acceptable": count("acceptable"),
-                "good": count("good"),
-                "comfortable": count("comfortable"),
-                "good_or_comfortable_share": if levels.is_empty() { 0.0 } else { good as f64 / levels.len() as f64 },
-            })
+    let stored = db
+        .store_survey(&NewSurvey {
+            transfer_id,
+            nurse_id: Some(nurse_id),
+            answers: input.answers,
+            comment: input.comment.clone(),
         })
-        .collect();
-    Ok(json!({"surveys": surveys.len(), "stages": stages}))
+        .await?;
+    robot.invalidate_detail(transfer_id);
+    let detail = serde_json::to_value(&stored)
+        .map_err(|e| RobotError::Internal(format!("survey as JSON: {e}")))?;
+    db.log_event(
+        Some(transfer_id),
+        EventKind::Survey.name(),
+        "submitted",
+        &detail,
+        Some(nurse_id),
+        None,
+    )
+    .await?;
+    Ok(stored)
 }
 
 #[cfg(test)]
@@ -440,16 +289,20 @@ mod tests {
     use super::*;
 
     #[test]
-    fn ward_codes_refuse_names_and_odd_characters() {
-        assert_eq!(ward_code(" W3-12 ").unwrap(), "W3-12");
-        assert!(ward_code("Jane Doe").is_err());
-        assert!(ward_code("").is_err());
-        assert!(ward_code(&"x".repeat(33)).is_err());
-    }
-
-    #[test]
     fn paging_and_filters_name_the_field() {
-        assert_eq!(page(None, None).unwrap(), (PAGE_DEFAULT, 0));
+        assert_eq!(
+            page(None, None).unwrap(),
+            Page {
+                limit: PAGE_DEFAULT,
+                offset: 0
+            }
+        );
+        assert!(
+            ward_code("Jane Doe")
+                .unwrap_err()
+                .to_string()
+                .starts_with("ward_code")
+        );
         assert!(
             page(Some(0), None)
                 .unwrap_err()

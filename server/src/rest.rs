@@ -28,10 +28,9 @@ pub use robot::{LEASE_HEADER, RobotState, ServerEvent, phase_code, robot_state};
 #[doc(hidden)]
 pub mod fuzzing {
     use super::error::ApiError;
-    use super::input::JsonBody;
+    use super::input::{Body, JsonBody};
     use super::{records, robot};
     use robot_core::RobotParams;
-    use robot_core::plan::Patient;
 
     /// The inputs a target can read; the first byte of the input picks one.
     pub const INPUTS: usize = 5;
@@ -49,22 +48,20 @@ pub mod fuzzing {
             records::FilterQuery::from_uri(&uri)?;
             return Ok(());
         }
-        let body = JsonBody::parse(bytes)?;
         match which {
             0 => {
-                let p = records::PatientInput::read(&body)?;
-                crate::records::ward_code(&p.ward_code)?;
-                Patient::new(p.height_mm, p.weight_kg, robot)
-                    .map_err(|e| ApiError::from(crate::robot::RobotError::from(e)))?;
+                Body::<records::PatientInput>::parse(bytes)?
+                    .0
+                    .check(robot)?;
             }
             1 => {
-                records::SurveyInput::read(&body)?;
+                Body::<records::SurveyInput>::parse(bytes)?;
             }
             2 => {
-                robot::LeaseInput::read(&body)?;
+                robot::LeaseInput::read(&JsonBody::parse(bytes)?)?;
             }
             _ => {
-                let input = robot::StartTransferInput::read(&body)?;
+                let input = robot::StartTransferInput::read(&JsonBody::parse(bytes)?)?;
                 input.from.surface(robot, "from")?;
                 input.to.surface(robot, "to")?;
             }

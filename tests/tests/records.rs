@@ -357,7 +357,7 @@ async fn a_transfer_is_stored_whole_at_every_speed_on_a_busy_machine() {
         assert_eq!(t.outcome, "completed");
         // Per-stage summaries: every stage, the lowering's ending where the transfer did.
         let stages = db.stage_summaries(*id).await.unwrap();
-        let names: Vec<&str> = stages.iter().filter_map(|s| s["stage"].as_str()).collect();
+        let names: Vec<&str> = stages.iter().map(|s| s.stage.name()).collect();
         for want in ["approach", "lift", "steady_transport", "lower"] {
             assert!(
                 names.contains(&want),
@@ -367,7 +367,7 @@ async fn a_transfer_is_stored_whole_at_every_speed_on_a_busy_machine() {
         let pressure = db.pressure_summaries(*id).await.unwrap();
         let lowering = pressure
             .iter()
-            .find(|p| p["survey_stage"] == "lowering")
+            .find(|p| p.survey_stage == "lowering")
             .unwrap_or_else(|| panic!("{speed}×: no lowering summary in {pressure:?}"));
         let lowering_maps = db
             .pressure_map_times(*id)
@@ -377,9 +377,9 @@ async fn a_transfer_is_stored_whole_at_every_speed_on_a_busy_machine() {
             .filter(|m| m.2.as_deref() == Some("lowering"))
             .count() as i64;
         assert!(
-            lowering["maps"].as_i64().unwrap() + 2 >= lowering_maps,
+            lowering.maps + 2 >= lowering_maps,
             "{speed}×: the lowering's summary is from {} maps, {lowering_maps} were stored",
-            lowering["maps"]
+            lowering.maps
         );
     }
 }

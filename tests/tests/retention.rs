@@ -3,7 +3,8 @@
 //! the event log, leaves a transfer under way alone, gives the space back, and is refused while
 //! a server runs on the database; a server started with `--retain-raw-days 0` prunes by itself.
 
-use nursebot_server::db::{Db, PressureMapRow, SurveyRow, TelemetryRow};
+use nursebot_server::db::{Db, PressureMapRow, TelemetryRow};
+use nursebot_server::records::{ComfortLevel, NewPatient, NewSurvey, WardCode};
 use nursebot_server::retention;
 use nursebot_tests::{TestServer, run};
 use robot_core::control::StageSummary;
@@ -13,7 +14,14 @@ use std::time::{Duration, Instant};
 /// Stores a transfer with a stage summary, an event, 2000 telemetry rows and 200 maps; finished
 /// (with a survey) or still in progress.
 async fn stored_transfer(db: &Db, finished: bool) -> i64 {
-    let patient = db.create_patient("W3-01", 1700.0, 70.0).await.unwrap();
+    let patient = db
+        .insert_patient(&NewPatient {
+            ward_code: WardCode::parse("W3-01").unwrap(),
+            height_mm: 1700.0,
+            weight_kg: 70.0,
+        })
+        .await
+        .unwrap();
     let id = db
         .create_transfer(
             patient.id,
@@ -76,16 +84,11 @@ async fn stored_transfer(db: &Db, finished: bool) -> i64 {
     .unwrap();
     if finished {
         db.set_outcome(id, "completed").await.unwrap();
-        db.insert_survey(&SurveyRow {
+        db.store_survey(&NewSurvey {
             transfer_id: id,
             nurse_id: None,
-            starting: "comfortable".into(),
-            lifting: "comfortable".into(),
-            steady: "comfortable".into(),
-            lowering: "comfortable".into(),
-            overall: "comfortable".into(),
+            answers: [ComfortLevel::Comfortable; 5],
             comment: String::new(),
-            submitted_at: String::new(),
         })
         .await
         .unwrap();

@@ -2,14 +2,15 @@
 //! and status codes, and the API's requests into checked domain values.
 
 use crate::auth::{AuthError, User};
-use crate::db::{EventRow, PatientRow, SurveyRow, TransferRow};
 use crate::proto as pb;
+use crate::records::{
+    ComfortReport, FaultRow, PatientRow, StageSummaryRow, SurveyRow, TransferRow,
+};
 use crate::robot::{LeaseInfo, Robot, RobotError};
 use robot_core::RobotParams;
 use robot_core::control::{Phase, PressureFrame, TelemetrySample};
 use robot_core::mechanism::{MechanismError, SINGULAR_CONDITION, Violation};
 use robot_core::plan::{Plan, Stage, Surface, SurfaceKind};
-use serde_json::Value;
 use tonic::Status;
 
 /// The opaque message of an internal error (the details go to the log only).
@@ -322,7 +323,7 @@ pub(super) fn planned_stages(plan: &Plan) -> Vec<pb::PlannedStage> {
 pub(super) fn patient(p: PatientRow) -> pb::Patient {
     pb::Patient {
         id: p.id,
-        ward_code: p.ward_code,
+        ward_code: p.ward_code.into(),
         height_mm: p.height_mm,
         weight_kg: p.weight_kg,
         created_at: p.created_at,
@@ -339,7 +340,7 @@ pub(super) fn transfer(t: TransferRow) -> pb::Transfer {
         to_kind: t.to_kind,
         to_seat_mm: t.to_seat_mm,
         distance_m: t.distance_m,
-        outcome: t.outcome,
+        outcome: t.outcome.name().to_string(),
         started_at: t.started_at,
         ended_at: t.ended_at.unwrap_or_default(),
     }
@@ -349,69 +350,57 @@ pub(super) fn transfer(t: TransferRow) -> pb::Transfer {
 pub(super) fn survey(s: SurveyRow) -> pb::Survey {
     pb::Survey {
         transfer_id: s.transfer_id,
-        starting: s.starting,
-        lifting: s.lifting,
-        steady: s.steady,
-        lowering: s.lowering,
-        overall: s.overall,
+        starting: s.starting.name().to_string(),
+        lifting: s.lifting.name().to_string(),
+        steady: s.steady.name().to_string(),
+        lowering: s.lowering.name().to_string(),
+        overall: s.overall.name().to_string(),
         comment: s.comment,
         submitted_at: s.submitted_at,
     }
 }
 
-fn numbers(v: &Value) -> Vec<f64> {
-    v.as_array()
-        .map(|a| a.iter().map(|x| x.as_f64().unwrap_or(f64::NAN)).collect())
-        .unwrap_or_default()
+/// Per-rod values; a reading that was not a number is NaN.
+fn per_rod(v: &crate::records::PerRod) -> Vec<f64> {
+    v.0.iter().map(|x| x.unwrap_or(f64::NAN)).collect()
 }
 
-/// A stage summary as the database gives it (JSON).
-pub(super) fn stage_summary(v: &Value) -> pb::StageSummary {
+/// A stage summary.
+pub(super) fn stage_summary(v: &StageSummaryRow) -> pb::StageSummary {
     pb::StageSummary {
-        stage: v["stage"].as_str().unwrap_or_default().to_string(),
-        start_s: v["start_s"].as_f64().unwrap_or(0.0),
-        end_s: v["end_s"].as_f64().unwrap_or(0.0),
-        max_force_n: numbers(&v["max_force_n"]),
-        min_force_n: numbers(&v["min_force_n"]),
+        stage: v.stage.name().to_string(),
+        start_s: v.start_s,
+        end_s: v.end_s,
+        max_force_n: per_rod(&v.max_force_n),
+        min_force_n: per_rod(&v.min_force_n),
     }
 }
 
-/// A fault from the event log, if the event is one.
-pub(super) fn fault_record(e: &EventRow) -> Option<pb::FaultRecord> {
-    (e.kind == "fault").then(|| pb::FaultRecord {
-        code: e.name.clone(),
-        rod: e
-            .detail
-            .get("rod")
-            .and_then(Value::as_i64)
-            .and_then(|r| i32::try_from(r).ok())
-            .unwrap_or(0),
+/// A fault of a transfer.
+pub(super) fn fault_record(e: &FaultRow) -> pb::FaultRecord {
+    pb::FaultRecord {
+        code: e.code.clone(),
+        rod: e.rod.and_then(|r| i32::try_from(r).ok()).unwrap_or(0),
         robot_time_s: e.robot_time_s.unwrap_or(0.0),
-    })
+    }
 }
 
-/// The comfort report as `records::comfort_report` builds it (JSON).
-pub(super) fn comfort_report(v: &Value) -> pb::ComfortReportReply {
-    let count = |s: &Value, k: &str| s[k].as_u64().unwrap_or(0);
+/// The comfort report.
+pub(super) fn comfort_report(v: &ComfortReport) -> pb::ComfortReportReply {
     pb::ComfortReportReply {
-        surveys: v["surveys"].as_u64().unwrap_or(0),
-        stages: v["stages"]
-            .as_array()
-            .map(|a| {
-                a.iter()
-                    .map(|s| pb::LevelCounts {
-                        stage: s["stage"].as_str().unwrap_or_default().to_string(),
-                        uncomfortable: count(s, "uncomfortable"),
-                        acceptable: count(s, "acceptable"),
-                        good: count(s, "good"),
-                        comfortable: count(s, "comfortable"),
-                        good_or_comfortable_share: s["good_or_comfortable_share"]
-                            .as_f64()
-                            .unwrap_or(0.0),
-                    })
-                    .collect()
+        surveys: v.surveys,
+        stages: v
+            .stages
+            .iter()
+            .map(|s| pb::LevelCounts {
+                stage: s.stage.clone(),
+                uncomfortable: s.uncomfortable,
+                acceptable: s.acceptable,
+                good: s.good,
+                comfortable: s.comfortable,
+                good_or_comfortable_share: s.good_or_comfortable_share,
             })
-            .unwrap_or_default(),
+            .collect(),
     }
 }
 

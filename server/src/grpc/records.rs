@@ -6,14 +6,13 @@ use super::roles::{
     COMFORT_REPORT, CREATE_PATIENT, GET_TRANSFER, LIST_PATIENTS, LIST_TRANSFERS, SUBMIT_SURVEY,
 };
 use super::{Ctx, authorize, finish};
-use crate::db::TransferFilter;
 use crate::proto::records_server::Records;
 use crate::proto::{
     ComfortReportReply, ComfortReportRequest, CreatePatientRequest, GetTransferRequest,
     ListPatientsReply, ListPatientsRequest, ListTransfersReply, ListTransfersRequest, Patient,
     SubmitSurveyRequest, Survey, TransferDetail,
 };
-use crate::records;
+use crate::records::{self, ComfortLevel, TransferFilter};
 use tonic::{Request, Response, Status};
 
 /// The Records service.
@@ -32,7 +31,7 @@ fn filter(
     patient_id: i64,
     since: &str,
     until: &str,
-    outcome: Option<String>,
+    outcome: Option<records::Outcome>,
 ) -> Result<TransferFilter, Status> {
     if patient_id < 0 {
         return Err(convert::invalid(
@@ -45,7 +44,12 @@ fn filter(
         since: records::time_bound("since", Some(since)).map_err(robot_status)?,
         until: records::time_bound("until", Some(until)).map_err(robot_status)?,
         outcome,
+        robot: None,
     })
+}
+
+fn db_status(e: crate::db::DbError) -> Status {
+    robot_status(e.into())
 }
 
 #[tonic::async_trait]
@@ -58,9 +62,10 @@ impl Records for RecordsService {
         let result = async {
             authorize(s, CREATE_PATIENT, &request).await?;
             let r = request.get_ref();
-            let row = records::create_patient(&s.robot, &r.ward_code, r.height_mm, r.weight_kg)
-                .await
+            let ward = records::ward_code(&r.ward_code).map_err(robot_status)?;
+            let p = records::new_patient(s.robot.params(), ward, r.height_mm, r.weight_kg)
                 .map_err(robot_status)?;
+            let row = s.records.create_patient(&p).await.map_err(db_status)?;
             Ok(convert::patient(row))
         }
         .await;
@@ -80,12 +85,7 @@ impl Records for RecordsService {
             } else {
                 Some(records::ward_code(raw).map_err(robot_status)?)
             };
-            let rows = s
-                .robot
-                .db()
-                .list_patients(ward.as_deref())
-                .await
-                .map_err(|e| robot_status(e.into()))?;
+            let rows = s.records.patients(ward.as_ref()).await.map_err(db_status)?;
             Ok(ListPatientsReply {
                 patients: rows.into_iter().map(convert::patient).collect(),
             })
@@ -105,13 +105,8 @@ impl Records for RecordsService {
             let outcome = records::outcome(Some(&r.outcome)).map_err(robot_status)?;
             let f = filter(r.patient_id, &r.since, &r.until, outcome)?;
             let limit = (r.limit != 0).then_some(i64::from(r.limit));
-            let (limit, offset) =
-                records::page(limit, Some(i64::from(r.offset))).map_err(robot_status)?;
-            let (rows, total) = s
-                .robot
-                .transfers(&f, limit, offset)
-                .await
-                .map_err(robot_status)?;
+            let page = records::page(limit, Some(i64::from(r.offset))).map_err(robot_status)?;
+            let (rows, total) = s.records.transfers(&f, page).await.map_err(db_status)?;
             Ok(ListTransfersReply {
                 transfers: rows.into_iter().map(convert::transfer).collect(),
                 total: u64::try_from(total).unwrap_or(0),
@@ -129,16 +124,15 @@ impl Records for RecordsService {
         let result = async {
             authorize(s, GET_TRANSFER, &request).await?;
             let id = request.get_ref().transfer_id;
-            let db = s.robot.db();
-            let db_status = |e: crate::db::DbError| robot_status(e.into());
-            let transfer = db.transfer(id).await.map_err(db_status)?;
-            let stages = db.stage_summaries(id).await.map_err(db_status)?;
-            let events = db.events(id).await.map_err(db_status)?;
-            let survey = db.survey(id).await.map_err(db_status)?;
+            let store = &s.records;
+            let transfer = store.transfer(id).await.map_err(db_status)?;
+            let stages = store.stage_summaries(id).await.map_err(db_status)?;
+            let faults = store.faults(id).await.map_err(db_status)?;
+            let survey = store.survey(id).await.map_err(db_status)?;
             Ok(TransferDetail {
                 transfer: Some(convert::transfer(transfer)),
                 stages: stages.iter().map(convert::stage_summary).collect(),
-                faults: events.iter().filter_map(convert::fault_record).collect(),
+                faults: faults.iter().map(convert::fault_record).collect(),
                 survey: survey.map(convert::survey),
             })
         }
@@ -154,9 +148,18 @@ impl Records for RecordsService {
         let result = async {
             let user = authorize(s, SUBMIT_SURVEY, &request).await?;
             let r = request.into_inner();
+            let level = |field: &str, given: &str| {
+                ComfortLevel::parse(given.trim()).map_err(|e| convert::invalid(field, e))
+            };
+            let answers = [
+                level("starting", &r.starting)?,
+                level("lifting", &r.lifting)?,
+                level("steady", &r.steady)?,
+                level("lowering", &r.lowering)?,
+                level("overall", &r.overall)?,
+            ];
             let input = records::SurveyInput {
-                levels: [r.starting, r.lifting, r.steady, r.lowering, r.overall]
-                    .map(|l| l.trim().to_string()),
+                answers,
                 comment: r.comment,
             };
             let row = records::submit_survey(&s.robot, user.id, r.transfer_id, &input)
@@ -177,9 +180,7 @@ impl Records for RecordsService {
             authorize(s, COMFORT_REPORT, &request).await?;
             let r = request.get_ref();
             let f = filter(r.patient_id, &r.since, &r.until, None)?;
-            let report = records::comfort_report(&s.robot, &f)
-                .await
-                .map_err(robot_status)?;
+            let report = s.records.comfort_report(&f).await.map_err(db_status)?;
             Ok(convert::comfort_report(&report))
         }
         .await;

@@ -10,11 +10,9 @@ use super::input::{Caller, IdPath};
 use super::records::{FilterQuery, telemetry_rows};
 use crate::app::AppState;
 use crate::plots::{self, ForceSample, StageComfort, StageMark, StagePressure};
-use crate::robot::RobotError;
 use axum::extract::State;
 use axum::http::{HeaderValue, StatusCode, Uri, header};
 use axum::response::{IntoResponse, Response};
-use serde_json::Value;
 
 /// The content type of every figure.
 pub const SVG_CONTENT_TYPE: &str = "image/svg+xml";
@@ -38,10 +36,6 @@ fn svg_response(body: String) -> Response {
         HeaderValue::from_static("default-src 'none'"),
     );
     r
-}
-
-fn number(v: &Value, key: &str) -> f64 {
-    v.get(key).and_then(Value::as_f64).unwrap_or(f64::NAN)
 }
 
 /// A transfer's four rod-force curves over time against the rod rating, its stages marked (the
@@ -71,17 +65,13 @@ pub async fn forces_svg(
         })
         .collect();
     let stages: Vec<StageMark> = s
-        .robot
-        .db()
+        .records
         .stage_summaries(id)
-        .await
-        .map_err(RobotError::from)?
+        .await?
         .iter()
-        .filter_map(|st| {
-            Some(StageMark {
-                name: st.get("stage")?.as_str()?.to_string(),
-                start_s: number(st, "start_s"),
-            })
+        .map(|st| StageMark {
+            name: st.stage.name().to_string(),
+            start_s: st.start_s,
         })
         .collect();
     let rating_n = s
@@ -115,21 +105,18 @@ pub async fn pressure_svg(
     Caller(_caller): Caller,
     IdPath(id): IdPath,
 ) -> Result<Response, ApiError> {
-    let db = s.robot.db();
-    db.transfer(id).await.map_err(RobotError::from)?;
-    let stats: Vec<StagePressure> = db
+    s.records.transfer(id).await?;
+    let stats: Vec<StagePressure> = s
+        .records
         .pressure_summaries(id)
-        .await
-        .map_err(RobotError::from)?
+        .await?
         .iter()
-        .filter_map(|p| {
-            Some(StagePressure {
-                stage: p.get("survey_stage")?.as_str()?.to_string(),
-                peak_kpa: number(p, "peak_kpa"),
-                min_kpa: number(p, "min_kpa"),
-                max_variation_kpa: number(p, "max_variation_kpa"),
-                mean_rate_kpa_s: number(p, "mean_rate_kpa_s"),
-            })
+        .map(|p| StagePressure {
+            stage: p.survey_stage.name().to_string(),
+            peak_kpa: p.peak_kpa,
+            min_kpa: p.min_kpa,
+            max_variation_kpa: p.max_variation_kpa,
+            mean_rate_kpa_s: p.mean_rate_kpa_s,
         })
         .collect();
     let title = format!("Back pressure of transfer {id} by stage (cf. the paper's Figure 15)");
@@ -154,24 +141,16 @@ pub async fn comfort_svg(
     uri: Uri,
 ) -> Result<Response, ApiError> {
     let filter = FilterQuery::from_uri(&uri)?;
-    let report = crate::records::comfort_report(&s.robot, &filter).await?;
-    let surveys = report.get("surveys").and_then(Value::as_u64).unwrap_or(0);
+    let report = s.records.comfort_report(&filter).await?;
+    let surveys = report.surveys;
     let stages: Vec<StageComfort> = report
-        .get("stages")
-        .and_then(Value::as_array)
-        .map(|stages| {
-            stages
-                .iter()
-                .filter_map(|st| {
-                    let count = |level: &str| st.get(level).and_then(Value::as_u64).unwrap_or(0);
-                    Some(StageComfort {
-                        stage: st.get("stage")?.as_str()?.to_string(),
-                        counts: plots::LEVELS.map(count),
-                    })
-                })
-                .collect()
+        .stages
+        .iter()
+        .map(|st| StageComfort {
+            stage: st.stage.clone(),
+            counts: st.counts(),
         })
-        .unwrap_or_default();
+        .collect();
     let title = format!(
         "Comfort by stage, {surveys} survey{} (cf. the paper's Figure 16)",
         if surveys == 1 { "" } else { "s" }

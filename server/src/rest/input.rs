@@ -1,7 +1,7 @@
-//! Reading requests with errors that name the field: the JSON body (read as a
-//! `serde_json::Value`, then field by field, since serde's own type errors do not say which key),
-//! the `{id}` path parameter, the query string, and the authenticated caller the role check put
-//! on the request.
+//! Reading requests with errors that name the field: a typed JSON body ([`Body`], through
+//! `serde_path_to_error`, so that a wrong type, a missing or an unknown field names its path), the
+//! robot commands' bodies still read field by field ([`JsonBody`]), the `{id}` path parameter,
+//! the query string, and the authenticated caller the role check put on the request.
 
 use super::error::ApiError;
 use crate::auth::User;
@@ -102,30 +102,104 @@ impl<S: Send + Sync> FromRequest<S> for JsonBody {
     type Rejection = ApiError;
 
     async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
-        if !is_json(req.headers()) {
-            return Err(ApiError::new(
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                "unsupported_media_type",
-                "send the body as JSON (Content-Type: application/json)",
-            ));
-        }
-        let bytes = Bytes::from_request(req, state).await.map_err(|e| {
-            if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-                ApiError::new(
-                    StatusCode::PAYLOAD_TOO_LARGE,
-                    "payload_too_large",
-                    "the body is too large",
-                )
-            } else {
-                ApiError::new(
-                    StatusCode::BAD_REQUEST,
-                    "malformed_json",
-                    format!("the body could not be read: {}", e.body_text()),
-                )
-            }
-        })?;
-        Self::parse(&bytes)
+        Self::parse(&body_bytes(req, state).await?)
     }
+}
+
+/// A JSON object body read into `T` (`deny_unknown_fields`): an empty body reads as `{}`; a
+/// body that is not JSON is `malformed_json`; anything else wrong is a 400 naming the field.
+#[derive(Debug, Clone)]
+pub struct Body<T>(pub T);
+
+impl<T: serde::de::DeserializeOwned> Body<T> {
+    /// Parses bytes as `T`.
+    pub fn parse(bytes: &[u8]) -> Result<Self, ApiError> {
+        let bytes: &[u8] = if bytes.iter().all(u8::is_ascii_whitespace) {
+            b"{}"
+        } else {
+            bytes
+        };
+        if bytes.iter().find(|b| !b.is_ascii_whitespace()) != Some(&b'{') {
+            // serde would read a struct from an array too; the contract is an object.
+            return Err(
+                match serde_json::from_slice::<serde::de::IgnoredAny>(bytes) {
+                    Err(e) => ApiError::malformed(format!("the body is not valid JSON: {e}")),
+                    Ok(_) => ApiError::invalid("body", "must be a JSON object"),
+                },
+            );
+        }
+        let mut de = serde_json::Deserializer::from_slice(bytes);
+        let value = serde_path_to_error::deserialize(&mut de).map_err(field_error)?;
+        de.end()
+            .map_err(|e| ApiError::malformed(format!("the body is not valid JSON: {e}")))?;
+        Ok(Self(value))
+    }
+}
+
+/// The field a serde error is about: its path, and for a missing or unknown field the field's
+/// own name (serde reports those at the object that lacks or has it).
+fn field_error(e: serde_path_to_error::Error<serde_json::Error>) -> ApiError {
+    use serde_json::error::Category;
+    let path = e.path().to_string();
+    let inner = e.into_inner();
+    if !matches!(inner.classify(), Category::Data) {
+        return ApiError::malformed(format!("the body is not valid JSON: {inner}"));
+    }
+    let message = inner.to_string();
+    // serde_json appends " at line L column C"; the field says where.
+    let message = message
+        .rsplit_once(" at line ")
+        .map_or(message.as_str(), |(m, _)| m)
+        .to_string();
+    let named = ["missing field `", "unknown field `"]
+        .iter()
+        .find_map(|p| message.strip_prefix(p))
+        .and_then(|rest| rest.split_once('`'))
+        .map(|(name, _)| name.to_string());
+    // An unknown key is already the last step of the path; a missing one is not.
+    let field = match (path.as_str(), named) {
+        (".", Some(name)) => name,
+        (".", None) => "body".to_string(),
+        (p, Some(name)) if p != name && !p.ends_with(&format!(".{name}")) => {
+            format!("{p}.{name}")
+        }
+        (p, _) => p.to_string(),
+    };
+    ApiError::invalid(field, message)
+}
+
+impl<S: Send + Sync, T: serde::de::DeserializeOwned> FromRequest<S> for Body<T> {
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
+        Self::parse(&body_bytes(req, state).await?)
+    }
+}
+
+/// A request's body bytes, refused unless JSON and within the size limit.
+async fn body_bytes<S: Send + Sync>(req: Request, state: &S) -> Result<Bytes, ApiError> {
+    if !is_json(req.headers()) {
+        return Err(ApiError::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+            "send the body as JSON (Content-Type: application/json)",
+        ));
+    }
+    Bytes::from_request(req, state).await.map_err(|e| {
+        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            ApiError::new(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "payload_too_large",
+                "the body is too large",
+            )
+        } else {
+            ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "malformed_json",
+                format!("the body could not be read: {}", e.body_text()),
+            )
+        }
+    })
 }
 
 /// What kind of JSON value this is, in words.
@@ -216,12 +290,6 @@ impl<'a> Fields<'a> {
             ));
         }
         Ok(s)
-    }
-
-    /// A required number.
-    pub fn number(&self, key: &str) -> Result<f64, ApiError> {
-        self.opt_number(key)?
-            .ok_or_else(|| self.missing(key, "a number"))
     }
 
     /// An optional number.
@@ -334,17 +402,71 @@ mod tests {
         assert_eq!(e.field(), Some("body"));
     }
 
+    #[derive(Debug, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    #[allow(dead_code)] // Read only for its errors.
+    struct Inner {
+        kind: String,
+    }
+
+    #[derive(Debug, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    #[allow(dead_code)] // Read only for its errors.
+    struct Outer {
+        height_mm: f64,
+        from: Inner,
+        note: Option<String>,
+    }
+
+    #[test]
+    fn typed_bodies_name_the_field_at_fault() {
+        let field = |body: &str| {
+            let e = Body::<Outer>::parse(body.as_bytes()).unwrap_err();
+            (e.code(), e.field().unwrap_or_default().to_string())
+        };
+        let ok = r#"{"height_mm": 1650, "from": {"kind": "bed"}, "note": null}"#;
+        assert_eq!(
+            Body::<Outer>::parse(ok.as_bytes()).unwrap().0.height_mm,
+            1650.0
+        );
+        let bad =
+            |b: &str, f: &str| assert_eq!(field(b), ("invalid_argument", f.to_string()), "{b}");
+        bad(
+            r#"{"height_mm": "tall", "from": {"kind": "bed"}}"#,
+            "height_mm",
+        );
+        bad(r#"{"from": {"kind": "bed"}}"#, "height_mm");
+        bad(
+            r#"{"height_mm": 1, "from": {"kind": "bed"}, "name": "J"}"#,
+            "name",
+        );
+        bad(r#"{"height_mm": 1, "from": {"kind": 3}}"#, "from.kind");
+        bad(r#"{"height_mm": 1, "from": {}}"#, "from.kind");
+        bad(
+            r#"{"height_mm": 1, "from": {"kind": "bed", "x": 1}}"#,
+            "from.x",
+        );
+        bad("[1, 2]", "body");
+        bad("", "height_mm");
+        assert_eq!(field("[1").0, "malformed_json");
+        assert_eq!(field(r#"{"height_mm": "#).0, "malformed_json");
+        assert_eq!(
+            field(r#"{"height_mm": 1, "from": {"kind": "b"}} x"#).0,
+            "malformed_json"
+        );
+    }
+
     #[test]
     fn field_errors_name_the_field() {
         let v = json!({"height_mm": "tall", "from": {"kind": 3}, "n": 2.5, "none": null});
         let f = Fields::object(&v, "", &["height_mm", "from", "n", "none", "w"]).unwrap();
-        let e = f.number("height_mm").unwrap_err();
+        let e = f.opt_number("height_mm").unwrap_err();
         assert_eq!(e.field(), Some("height_mm"));
         assert!(
             e.to_string().contains("must be a number, got a string"),
             "{e}"
         );
-        assert_eq!(f.number("w").unwrap_err().field(), Some("w"));
+        assert_eq!(f.string("w").unwrap_err().field(), Some("w"));
         assert_eq!(f.opt_number("none").unwrap(), None);
         assert_eq!(f.integer("n").unwrap_err().field(), Some("n"));
         let from = f.object_field("from", &["kind"]).unwrap();

@@ -3,58 +3,30 @@
 //! requests and shapes the answers.
 
 use super::error::{ApiError, ErrorBody};
-use super::input::{Caller, Fields, IdPath, JsonBody, QueryParams};
+use super::input::{Body, Caller, IdPath, QueryParams};
 use super::{BAD_INPUT, detached};
 use crate::app::AppState;
-use crate::db::{PatientRow, SurveyRow, TelemetryRow, TransferFilter, TransferRow};
-use crate::records::{self, SURVEY_FIELDS};
+use crate::db::TelemetryRow;
+use crate::records::{
+    self, ComfortLevel, ComfortReport, PatientRow, SurveyRow, TransferDetail, TransferFilter,
+    TransferSummary, WardCode,
+};
 use axum::Json;
 use axum::extract::State;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, Uri, header};
 use axum::response::{IntoResponse, Response};
-use serde::Serialize;
-use serde_json::Value;
+use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 use utoipa::{IntoParams, ToSchema};
 
 // --- patients ----------------------------------------------------------------------------------
 
-/// A stored patient (no names: a ward code, height and weight).
-#[derive(Debug, Clone, Serialize, ToSchema)]
-pub struct Patient {
-    /// Id.
-    pub id: i64,
-    /// Ward code: 1–32 letters, digits, `-` or `_`.
-    pub ward_code: String,
-    /// Height, mm.
-    pub height_mm: f64,
-    /// Weight, kg.
-    pub weight_kg: f64,
-    /// When stored (RFC 3339).
-    pub created_at: String,
-    /// When last changed (RFC 3339).
-    pub updated_at: String,
-}
-
-impl From<PatientRow> for Patient {
-    fn from(p: PatientRow) -> Self {
-        Self {
-            id: p.id,
-            ward_code: p.ward_code,
-            height_mm: p.height_mm,
-            weight_kg: p.weight_kg,
-            created_at: p.created_at,
-            updated_at: p.updated_at,
-        }
-    }
-}
-
 /// A patient to store or change: every field is required.
-#[derive(Debug, Clone, ToSchema)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
 pub struct PatientInput {
     /// Ward code: 1–32 letters, digits, `-` or `_` (no names).
-    #[schema(example = "W3-12")]
-    pub ward_code: String,
+    pub ward_code: WardCode,
     /// Height, mm, within the robot file's patient range (the error names the limit).
     #[schema(example = 1650.0)]
     pub height_mm: f64,
@@ -64,13 +36,17 @@ pub struct PatientInput {
 }
 
 impl PatientInput {
-    pub(super) fn read(body: &JsonBody) -> Result<Self, ApiError> {
-        let f = body.fields(&["ward_code", "height_mm", "weight_kg"])?;
-        Ok(Self {
-            ward_code: f.string("ward_code")?.to_string(),
-            height_mm: f.number("height_mm")?,
-            weight_kg: f.number("weight_kg")?,
-        })
+    /// The patient, checked against the robot file's range.
+    pub(super) fn check(
+        self,
+        robot: &robot_core::RobotParams,
+    ) -> Result<records::NewPatient, ApiError> {
+        Ok(records::new_patient(
+            robot,
+            self.ward_code,
+            self.height_mm,
+            self.weight_kg,
+        )?)
     }
 }
 
@@ -78,7 +54,7 @@ impl PatientInput {
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct PatientList {
     /// By id.
-    pub patients: Vec<Patient>,
+    pub patients: Vec<PatientRow>,
 }
 
 /// Patient filters.
@@ -96,23 +72,20 @@ pub struct PatientQuery {
     tag = "patients",
     request_body = PatientInput,
     responses(
-        (status = 201, description = "Stored; `Location` names it", body = Patient),
+        (status = 201, description = "Stored; `Location` names it", body = PatientRow),
         (status = 400, description = BAD_INPUT, body = ErrorBody),
     )
 )]
 pub async fn create_patient(
     State(s): State<AppState>,
     Caller(_caller): Caller,
-    body: JsonBody,
+    Body(p): Body<PatientInput>,
 ) -> Result<Response, ApiError> {
-    let p = PatientInput::read(&body)?;
-    let robot = s.robot.clone();
-    let row = detached(async move {
-        Ok(records::create_patient(&robot, &p.ward_code, p.height_mm, p.weight_kg).await?)
-    })
-    .await?;
+    let p = p.check(s.robot.params())?;
+    let store = s.records.clone();
+    let row = detached(async move { Ok(store.create_patient(&p).await?) }).await?;
     let location = format!("/api/v1/patients/{}", row.id);
-    let mut response = (StatusCode::CREATED, Json(Patient::from(row))).into_response();
+    let mut response = (StatusCode::CREATED, Json(row)).into_response();
     if let Ok(v) = HeaderValue::from_str(&location) {
         response.headers_mut().insert(header::LOCATION, v);
     }
@@ -144,15 +117,8 @@ pub async fn list_patients(
         .as_deref()
         .map(records::ward_code)
         .transpose()?;
-    let rows = s
-        .robot
-        .db()
-        .list_patients(ward.as_deref())
-        .await
-        .map_err(crate::robot::RobotError::from)?;
-    Ok(Json(PatientList {
-        patients: rows.into_iter().map(Patient::from).collect(),
-    }))
+    let patients = s.records.patients(ward.as_ref()).await?;
+    Ok(Json(PatientList { patients }))
 }
 
 /// One patient.
@@ -162,7 +128,7 @@ pub async fn list_patients(
     tag = "patients",
     params(("id" = i64, Path, description = "Patient id")),
     responses(
-        (status = 200, description = "The patient", body = Patient),
+        (status = 200, description = "The patient", body = PatientRow),
         (status = 400, description = BAD_INPUT, body = ErrorBody),
         (status = 404, description = "No such patient", body = ErrorBody),
     )
@@ -171,14 +137,8 @@ pub async fn get_patient(
     State(s): State<AppState>,
     Caller(_caller): Caller,
     IdPath(id): IdPath,
-) -> Result<Json<Patient>, ApiError> {
-    let row = s
-        .robot
-        .db()
-        .patient(id)
-        .await
-        .map_err(crate::robot::RobotError::from)?;
-    Ok(Json(row.into()))
+) -> Result<Json<PatientRow>, ApiError> {
+    Ok(Json(s.records.patient(id).await?))
 }
 
 /// Changes a patient (all fields; nothing changes when one is refused).
@@ -189,7 +149,7 @@ pub async fn get_patient(
     params(("id" = i64, Path, description = "Patient id")),
     request_body = PatientInput,
     responses(
-        (status = 200, description = "Changed", body = Patient),
+        (status = 200, description = "Changed", body = PatientRow),
         (status = 400, description = BAD_INPUT, body = ErrorBody),
         (status = 404, description = "No such patient", body = ErrorBody),
     )
@@ -198,72 +158,16 @@ pub async fn update_patient(
     State(s): State<AppState>,
     Caller(_caller): Caller,
     IdPath(id): IdPath,
-    body: JsonBody,
-) -> Result<Json<Patient>, ApiError> {
-    let p = PatientInput::read(&body)?;
-    let robot = s.robot.clone();
-    let row = detached(async move {
-        Ok(records::update_patient(&robot, id, &p.ward_code, p.height_mm, p.weight_kg).await?)
-    })
-    .await?;
-    Ok(Json(row.into()))
+    Body(p): Body<PatientInput>,
+) -> Result<Json<PatientRow>, ApiError> {
+    let p = p.check(s.robot.params())?;
+    let store = s.records.clone();
+    Ok(Json(
+        detached(async move { Ok(store.update_patient(id, &p).await?) }).await?,
+    ))
 }
 
 // --- transfers ---------------------------------------------------------------------------------
-
-/// A surface of a stored transfer.
-#[derive(Debug, Clone, Serialize, ToSchema)]
-pub struct StoredSurface {
-    /// chair, wheelchair, bed, sofa or commode.
-    pub kind: String,
-    /// Seat height, mm.
-    pub seat_mm: f64,
-}
-
-/// A transfer as listed (the same shape as `crate::records::transfer_json`).
-#[derive(Debug, Clone, Serialize, ToSchema)]
-pub struct TransferSummary {
-    /// Id.
-    pub id: i64,
-    /// Patient.
-    pub patient_id: i64,
-    /// Source.
-    pub from: StoredSurface,
-    /// Destination.
-    pub to: StoredSurface,
-    /// Distance between the surfaces, m.
-    pub distance_m: f64,
-    /// Planned motion time, s.
-    pub planned_duration_s: f64,
-    /// in_progress, completed, aborted, held, recovered, interrupted or refused.
-    pub outcome: String,
-    /// When it started (RFC 3339).
-    pub started_at: String,
-    /// When it ended.
-    pub ended_at: Option<String>,
-}
-
-impl From<&TransferRow> for TransferSummary {
-    fn from(t: &TransferRow) -> Self {
-        Self {
-            id: t.id,
-            patient_id: t.patient_id,
-            from: StoredSurface {
-                kind: t.from_kind.clone(),
-                seat_mm: t.from_seat_mm,
-            },
-            to: StoredSurface {
-                kind: t.to_kind.clone(),
-                seat_mm: t.to_seat_mm,
-            },
-            distance_m: t.distance_m,
-            planned_duration_s: t.planned_duration_s,
-            outcome: t.outcome.clone(),
-            started_at: t.started_at.clone(),
-            ended_at: t.ended_at.clone(),
-        }
-    }
-}
 
 /// A page of transfers, newest first.
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -333,6 +237,7 @@ impl FilterQuery {
             since: records::time_bound("since", self.since.as_deref())?,
             until: records::time_bound("until", self.until.as_deref())?,
             outcome: records::outcome(self.outcome.as_deref())?,
+            robot: None,
         })
     }
 }
@@ -371,100 +276,14 @@ pub async fn list_transfers(
         outcome: query.outcome.clone(),
     }
     .filter()?;
-    let (limit, offset) = records::page(query.limit, query.offset)?;
-    let (rows, total) = s.robot.transfers(&filter, limit, offset).await?;
+    let page = records::page(query.limit, query.offset)?;
+    let (rows, total) = s.records.transfers(&filter, page).await?;
     Ok(Json(TransferList {
         transfers: rows.iter().map(TransferSummary::from).collect(),
         total,
-        limit,
-        offset,
+        limit: page.limit,
+        offset: page.offset,
     }))
-}
-
-/// A stage's rod-force summary.
-#[derive(Debug, Clone, Serialize, ToSchema)]
-#[allow(dead_code)] // Documents what `crate::records::transfer_detail` returns.
-pub struct StageSummary {
-    /// approach, lift, steady_transport or lower.
-    pub stage: String,
-    /// Robot time the stage started, s.
-    pub start_s: f64,
-    /// Robot time it ended, s.
-    pub end_s: f64,
-    /// Largest force per rod, N.
-    pub max_force_n: Vec<f64>,
-    /// Smallest force per rod, N.
-    pub min_force_n: Vec<f64>,
-    /// Body angle range, degrees.
-    pub body_angle_min_deg: f64,
-    /// Body angle range, degrees.
-    pub body_angle_max_deg: f64,
-}
-
-/// A survey stage's back-pressure summary.
-#[derive(Debug, Clone, Serialize, ToSchema)]
-#[allow(dead_code)] // Documents what `crate::records::transfer_detail` returns.
-pub struct PressureSummary {
-    /// starting, lifting, steady or lowering.
-    pub survey_stage: String,
-    /// Highest taxel, kPa.
-    pub peak_kpa: f64,
-    /// Lowest, kPa.
-    pub min_kpa: f64,
-    /// Largest variation, kPa.
-    pub max_variation_kpa: f64,
-    /// Mean rate of change, kPa/s.
-    pub mean_rate_kpa_s: f64,
-    /// Maps counted.
-    pub maps: i64,
-}
-
-/// A fault of a transfer.
-#[derive(Debug, Clone, Serialize, ToSchema)]
-#[allow(dead_code)] // Documents what `crate::records::transfer_detail` returns.
-pub struct StoredFault {
-    /// rod_stall, overload, encoder_dropout, pressure_dropout, vision_lost, obstacle,
-    /// emergency_stop or limit_violation.
-    pub code: String,
-    /// Its rod (1–4), for rod faults.
-    pub rod: Option<i64>,
-    /// Robot time of detection, s.
-    pub robot_time_s: Option<f64>,
-    /// What a nurse should know and do.
-    pub advice: Option<String>,
-    /// When (RFC 3339).
-    pub at: String,
-}
-
-/// A phase change of a transfer.
-#[derive(Debug, Clone, Serialize, ToSchema)]
-#[allow(dead_code)] // Documents what `crate::records::transfer_detail` returns.
-pub struct PhaseChange {
-    /// The phase entered.
-    pub phase: String,
-    /// Robot time, s.
-    pub robot_time_s: Option<f64>,
-    /// When (RFC 3339).
-    pub at: String,
-}
-
-/// One transfer with its stages, faults, summaries and survey.
-#[derive(Debug, Clone, Serialize, ToSchema)]
-#[allow(dead_code)] // Documents what `crate::records::transfer_detail` returns.
-pub struct TransferDetail {
-    /// The transfer.
-    #[serde(flatten)]
-    pub transfer: TransferSummary,
-    /// Rod-force summary per stage, in order.
-    pub stages: Vec<StageSummary>,
-    /// Back-pressure summary per survey stage.
-    pub pressure: Vec<PressureSummary>,
-    /// Faults.
-    pub faults: Vec<StoredFault>,
-    /// Phase changes, in order.
-    pub phases: Vec<PhaseChange>,
-    /// Its survey, once submitted.
-    pub survey: Option<Survey>,
 }
 
 /// One transfer with its stages, faults, per-stage rod-force and pressure summaries and survey.
@@ -592,14 +411,8 @@ impl TelemetryQuery {
 }
 
 pub(super) async fn telemetry_rows(s: &AppState, id: i64) -> Result<Vec<TelemetryRow>, ApiError> {
-    let db = s.robot.db();
-    db.transfer(id)
-        .await
-        .map_err(crate::robot::RobotError::from)?;
-    Ok(db
-        .telemetry(id)
-        .await
-        .map_err(crate::robot::RobotError::from)?)
+    s.records.transfer(id).await?;
+    Ok(s.records.telemetry_page(id, None, i64::MAX).await?)
 }
 
 /// A transfer's stored telemetry as JSON, a page at a time: `limit` rows (3000 by default) after
@@ -623,15 +436,9 @@ pub async fn transfer_telemetry(
 ) -> Result<Json<TelemetryRows>, ApiError> {
     let TelemetryQuery { after_tick, limit } = TelemetryQuery::from_uri(&uri)?;
     let limit = limit.unwrap_or(TELEMETRY_PAGE_DEFAULT);
-    let db = s.robot.db();
-    db.transfer(id)
-        .await
-        .map_err(crate::robot::RobotError::from)?;
+    s.records.transfer(id).await?;
     // One row more than asked says whether another page follows.
-    let mut rows = db
-        .telemetry_page(id, after_tick, limit + 1)
-        .await
-        .map_err(crate::robot::RobotError::from)?;
+    let mut rows = s.records.telemetry_page(id, after_tick, limit + 1).await?;
     let more = rows.len() as i64 > limit;
     rows.truncate(limit as usize);
     Ok(Json(TelemetryRows {
@@ -695,10 +502,8 @@ pub async fn transfer_telemetry_csv(
     Caller(_caller): Caller,
     IdPath(id): IdPath,
 ) -> Result<Response, ApiError> {
-    let db = s.robot.db().clone();
-    db.transfer(id)
-        .await
-        .map_err(crate::robot::RobotError::from)?;
+    let db = s.records.clone();
+    db.transfer(id).await?;
     // Streamed a page at a time: the server holds one page, however long the transfer.
     let (tx, rx) = tokio::sync::mpsc::channel::<Result<String, std::io::Error>>(2);
     tokio::spawn(async move {
@@ -760,87 +565,30 @@ fn csv_row(out: &mut String, r: &TelemetryRow) {
 
 // --- surveys -----------------------------------------------------------------------------------
 
-/// A transfer's comfort survey (the same shape as `crate::records::survey_json`).
-#[derive(Debug, Clone, Serialize, ToSchema)]
-pub struct Survey {
-    /// The transfer.
-    pub transfer_id: i64,
-    /// uncomfortable, acceptable, good or comfortable.
-    pub starting: String,
-    /// Level while lifting.
-    pub lifting: String,
-    /// Level in steady transport.
-    pub steady: String,
-    /// Level while lowering.
-    pub lowering: String,
-    /// The overall level.
-    pub overall: String,
-    /// Free text.
-    pub comment: String,
-    /// When (RFC 3339).
-    pub submitted_at: String,
-}
-
-impl From<SurveyRow> for Survey {
-    fn from(s: SurveyRow) -> Self {
-        Self {
-            transfer_id: s.transfer_id,
-            starting: s.starting,
-            lifting: s.lifting,
-            steady: s.steady,
-            lowering: s.lowering,
-            overall: s.overall,
-            comment: s.comment,
-            submitted_at: s.submitted_at,
-        }
-    }
-}
-
 /// A nurse's survey of a finished transfer: a level for each stage and overall, each one of
 /// uncomfortable, acceptable, good or comfortable.
-#[derive(Debug, Clone, ToSchema)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
 pub struct SurveyInput {
     /// Level while starting.
-    #[schema(example = "good")]
-    pub starting: String,
+    pub starting: ComfortLevel,
     /// Level while lifting.
-    #[schema(example = "acceptable")]
-    pub lifting: String,
+    pub lifting: ComfortLevel,
     /// Level in steady transport.
-    #[schema(example = "comfortable")]
-    pub steady: String,
+    pub steady: ComfortLevel,
     /// Level while lowering.
-    #[schema(example = "good")]
-    pub lowering: String,
+    pub lowering: ComfortLevel,
     /// The overall level.
-    #[schema(example = "good")]
-    pub overall: String,
+    pub overall: ComfortLevel,
     /// Free text, at most 2000 characters.
     pub comment: Option<String>,
-}
-
-impl SurveyInput {
-    pub(super) fn read(body: &JsonBody) -> Result<Self, ApiError> {
-        let mut known = SURVEY_FIELDS.to_vec();
-        known.push("comment");
-        let f: Fields<'_> = body.fields(&known)?;
-        let level = |field: &str| f.string(field).map(str::to_string);
-        Ok(Self {
-            starting: level("starting")?,
-            lifting: level("lifting")?,
-            steady: level("steady")?,
-            lowering: level("lowering")?,
-            overall: level("overall")?,
-            comment: f.opt_string("comment")?.map(str::to_string),
-        })
-    }
 }
 
 impl From<SurveyInput> for records::SurveyInput {
     fn from(s: SurveyInput) -> Self {
         // In `records::SURVEY_FIELDS` order.
         Self {
-            levels: [s.starting, s.lifting, s.steady, s.lowering, s.overall],
+            answers: [s.starting, s.lifting, s.steady, s.lowering, s.overall],
             comment: s.comment.unwrap_or_default(),
         }
     }
@@ -854,7 +602,7 @@ impl From<SurveyInput> for records::SurveyInput {
     params(("id" = i64, Path, description = "Transfer id")),
     request_body = SurveyInput,
     responses(
-        (status = 201, description = "Stored", body = Survey),
+        (status = 201, description = "Stored", body = SurveyRow),
         (status = 400, description = BAD_INPUT, body = ErrorBody),
         (status = 404, description = "No such transfer", body = ErrorBody),
         (status = 409, description = "The transfer already has a survey, or is not finished", body = ErrorBody),
@@ -864,14 +612,14 @@ pub async fn submit_survey(
     State(s): State<AppState>,
     Caller(user): Caller,
     IdPath(id): IdPath,
-    body: JsonBody,
-) -> Result<(StatusCode, Json<Survey>), ApiError> {
-    let input = records::SurveyInput::from(SurveyInput::read(&body)?);
+    Body(input): Body<SurveyInput>,
+) -> Result<(StatusCode, Json<SurveyRow>), ApiError> {
+    let input = records::SurveyInput::from(input);
     let robot = s.robot.clone();
     let row =
         detached(async move { Ok(records::submit_survey(&robot, user.id, id, &input).await?) })
             .await?;
-    Ok((StatusCode::CREATED, Json(row.into())))
+    Ok((StatusCode::CREATED, Json(row)))
 }
 
 /// A transfer's survey.
@@ -881,7 +629,7 @@ pub async fn submit_survey(
     tag = "surveys",
     params(("id" = i64, Path, description = "Transfer id")),
     responses(
-        (status = 200, description = "The survey", body = Survey),
+        (status = 200, description = "The survey", body = SurveyRow),
         (status = 400, description = BAD_INPUT, body = ErrorBody),
         (status = 404, description = "No such transfer, or no survey yet", body = ErrorBody),
     )
@@ -890,17 +638,10 @@ pub async fn get_survey(
     State(s): State<AppState>,
     Caller(_caller): Caller,
     IdPath(id): IdPath,
-) -> Result<Json<Survey>, ApiError> {
-    let db = s.robot.db();
-    db.transfer(id)
-        .await
-        .map_err(crate::robot::RobotError::from)?;
-    match db
-        .survey(id)
-        .await
-        .map_err(crate::robot::RobotError::from)?
-    {
-        Some(row) => Ok(Json(row.into())),
+) -> Result<Json<SurveyRow>, ApiError> {
+    s.records.transfer(id).await?;
+    match s.records.survey(id).await? {
+        Some(row) => Ok(Json(row)),
         None => Err(ApiError::not_found(format!(
             "transfer {id} has no survey yet"
         ))),
@@ -928,12 +669,7 @@ pub async fn surveys_csv(
     uri: Uri,
 ) -> Result<Response, ApiError> {
     let filter = FilterQuery::from_uri(&uri)?;
-    let rows = s
-        .robot
-        .db()
-        .surveys(&filter)
-        .await
-        .map_err(crate::robot::RobotError::from)?;
+    let rows = s.records.surveys(&filter).await?;
     let mut out = String::from(SURVEY_CSV_HEADER);
     out.push('\n');
     for r in &rows {
@@ -942,44 +678,16 @@ pub async fn surveys_csv(
             "{},{},{},{},{},{},{},{},{}",
             r.transfer_id,
             r.nurse_id.map(|n| n.to_string()).unwrap_or_default(),
-            csv_text(&r.starting),
-            csv_text(&r.lifting),
-            csv_text(&r.steady),
-            csv_text(&r.lowering),
-            csv_text(&r.overall),
+            r.starting,
+            r.lifting,
+            r.steady,
+            r.lowering,
+            r.overall,
             csv_text(&r.comment),
             csv_text(&r.submitted_at),
         );
     }
     Ok(csv_response(out, "surveys.csv"))
-}
-
-/// Counts of one survey stage (or overall) per level.
-#[derive(Debug, Clone, Serialize, ToSchema)]
-#[allow(dead_code)] // Documents what `crate::records::comfort_report` returns.
-pub struct ComfortStage {
-    /// starting, lifting, steady, lowering or overall.
-    pub stage: String,
-    /// Answers.
-    pub uncomfortable: u64,
-    /// Answers.
-    pub acceptable: u64,
-    /// Answers.
-    pub good: u64,
-    /// Answers.
-    pub comfortable: u64,
-    /// Share of good and comfortable answers, 0–1.
-    pub good_or_comfortable_share: f64,
-}
-
-/// The comfort report (the paper's Figure 16).
-#[derive(Debug, Clone, Serialize, ToSchema)]
-#[allow(dead_code)] // Documents what `crate::records::comfort_report` returns.
-pub struct ComfortReport {
-    /// Surveys counted.
-    pub surveys: u64,
-    /// Per stage, then overall.
-    pub stages: Vec<ComfortStage>,
 }
 
 /// Counts per stage and level over a filter, with the share of good + comfortable.
@@ -997,51 +705,14 @@ pub async fn comfort_report(
     State(s): State<AppState>,
     Caller(_caller): Caller,
     uri: Uri,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<ComfortReport>, ApiError> {
     let filter = FilterQuery::from_uri(&uri)?;
-    Ok(Json(records::comfort_report(&s.robot, &filter).await?))
+    Ok(Json(s.records.comfort_report(&filter).await?))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn typed_records_match_the_shared_json() {
-        let t = TransferRow {
-            id: 7,
-            patient_id: 3,
-            from_kind: "bed".into(),
-            from_seat_mm: 500.0,
-            to_kind: "wheelchair".into(),
-            to_seat_mm: 480.0,
-            distance_m: 1.2,
-            planned_duration_s: 40.5,
-            outcome: "aborted".into(),
-            started_by: Some(1),
-            started_at: "2026-12-01T08:00:00.000Z".into(),
-            ended_at: None,
-        };
-        assert_eq!(
-            serde_json::to_value(TransferSummary::from(&t)).unwrap(),
-            records::transfer_json(&t)
-        );
-        let s = SurveyRow {
-            transfer_id: 7,
-            nurse_id: Some(2),
-            starting: "good".into(),
-            lifting: "acceptable".into(),
-            steady: "comfortable".into(),
-            lowering: "good".into(),
-            overall: "good".into(),
-            comment: "fine".into(),
-            submitted_at: "2026-12-01T08:05:00.000Z".into(),
-        };
-        assert_eq!(
-            serde_json::to_value(Survey::from(s.clone())).unwrap(),
-            records::survey_json(&s)
-        );
-    }
 
     #[test]
     fn csv_cells_are_quoted_and_defused() {
