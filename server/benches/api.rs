@@ -5,14 +5,21 @@
 //! 2. gRPC `RobotControl/GetState` against a bare tonic server's `grpc.health.v1.Health/Check`;
 //! 3. telemetry ingestion through the server's recorder path (`Db::insert_telemetry`, batches of
 //!    one batch interval) against raw batched inserts of the same rows;
-//! 4. the control loop's tick lateness and deadline misses while 1 and 2 load the API.
+//! 4. the control loop's tick lateness and deadline misses while 1 and 2 load the API;
+//! 5. where 1 loses, layer by layer: `/healthz` (every middleware layer, no auth) and
+//!    `/api/v1/robot/limits` (the token and role check) against a hello-world of two bytes.
+//!
+//! Each baseline is served through the server's own transport (its guarded listener and socket
+//! settings) and every HTTP request goes through the same hyper client.
 //!
 //! `NURSEBOT_BENCH_SECONDS` sets each load phase's length (default 5); `NURSEBOT_BENCH_CONNECTIONS`
 //! the concurrent clients (default 16); `NURSEBOT_BENCH_SPIN_US` and `NURSEBOT_BENCH_PRIORITY`
 //! override the robot file's `control.spin_us` and `control.realtime_priority`.
 
+use axum::serve::ListenerExt as _;
 use nursebot_server::app::{Application, ServeConfig};
 use nursebot_server::auth::Role;
+use nursebot_server::connections::{GuardedListener, Limits, MAX_STREAMS_PER_CONNECTION, Protocol};
 use nursebot_server::db::{Db, TelemetryRow};
 use nursebot_server::proto::GetStateRequest;
 use nursebot_server::proto::robot_control_client::RobotControlClient;
@@ -22,7 +29,6 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
-use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpStream;
 
 fn seconds() -> f64 {
@@ -64,36 +70,43 @@ fn summarise(mut latencies: Vec<Duration>, errors: u64, elapsed: f64) -> Load {
     }
 }
 
-/// One keep-alive HTTP/1.1 GET; returns the status.
-async fn get(
-    stream: &mut BufReader<TcpStream>,
-    host: &str,
-    path: &str,
-    token: &str,
-) -> std::io::Result<u16> {
-    let req =
-        format!("GET {path} HTTP/1.1\r\nHost: {host}\r\nAuthorization: Bearer {token}\r\n\r\n");
-    stream.get_mut().write_all(req.as_bytes()).await?;
-    let mut line = String::new();
-    stream.read_line(&mut line).await?;
-    let status = line
-        .split_whitespace()
-        .nth(1)
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(0);
-    let mut length = 0usize;
-    loop {
-        line.clear();
-        stream.read_line(&mut line).await?;
-        if line == "\r\n" || line.is_empty() {
-            break;
-        }
-        if let Some(v) = line.to_ascii_lowercase().strip_prefix("content-length:") {
-            length = v.trim().parse().unwrap_or(0);
-        }
-    }
-    let mut body = vec![0u8; length];
-    stream.read_exact(&mut body).await?;
+/// A keep-alive HTTP/1.1 connection through hyper's connection API, the same client for the
+/// server and its baseline. (`nursebot-load` opens its connections the same way; the bench
+/// lives in the server crate, which cannot depend on the tests crate that holds that one.)
+type Http = hyper::client::conn::http1::SendRequest<http_body_util::Empty<hyper::body::Bytes>>;
+
+async fn http_connect(addr: SocketAddr) -> std::io::Result<Http> {
+    let stream = TcpStream::connect(addr).await?;
+    stream.set_nodelay(true)?;
+    let (sender, connection) =
+        hyper::client::conn::http1::handshake(hyper_util::rt::TokioIo::new(stream))
+            .await
+            .map_err(std::io::Error::other)?;
+    tokio::spawn(async move {
+        let _ = connection.await;
+    });
+    Ok(sender)
+}
+
+/// One GET on the connection, its body read to the end; returns the status.
+async fn get(http: &mut Http, host: &str, path: &str, token: &str) -> std::io::Result<u16> {
+    use http_body_util::BodyExt as _;
+    http.ready().await.map_err(std::io::Error::other)?;
+    let request = hyper::Request::get(path)
+        .header(hyper::header::HOST, host)
+        .header(hyper::header::AUTHORIZATION, format!("Bearer {token}"))
+        .body(http_body_util::Empty::new())
+        .map_err(std::io::Error::other)?;
+    let response = http
+        .send_request(request)
+        .await
+        .map_err(std::io::Error::other)?;
+    let status = response.status().as_u16();
+    response
+        .into_body()
+        .collect()
+        .await
+        .map_err(std::io::Error::other)?;
     Ok(status)
 }
 
@@ -106,10 +119,9 @@ async fn http_load(addr: SocketAddr, path: &str, token: &str) -> Load {
         tasks.push(tokio::spawn(async move {
             let mut lat = Vec::new();
             let mut errors = 0;
-            let Ok(s) = TcpStream::connect(addr).await else {
+            let Ok(mut s) = http_connect(addr).await else {
                 return (lat, 1);
             };
-            let mut s = BufReader::new(s);
             let host = addr.to_string();
             while !stop.load(Ordering::Relaxed) {
                 let t = Instant::now();
@@ -347,31 +359,58 @@ async fn main() -> anyhow::Result<()> {
 
     // Baselines: an axum hello-world returning JSON of the same size, and a bare tonic server.
     let body = summary_body(&state, transfer).await;
-    let hello = axum::Router::new().route(
-        "/hello",
-        axum::routing::get(move || {
-            std::future::ready(([("content-type", "application/json")], body.clone()))
-        }),
-    );
+    let hello = axum::Router::new()
+        .route(
+            "/hello",
+            axum::routing::get(move || {
+                std::future::ready(([("content-type", "application/json")], body.clone()))
+            }),
+        )
+        .route("/ok", axum::routing::get(|| std::future::ready("ok")));
+    // Each baseline is served through the server's own transport: the same guarded listener
+    // (connection cap, head and idle timeouts), TCP_NODELAY where the server sets it (gRPC: yes;
+    // REST: the server's `tap_io` sets nothing, so neither does the baseline) and the same
+    // stream limit, so the difference measured is the handlers' and their layers', not the
+    // sockets'. (The server's HTTP/2 keep-alive pings every 10 s, outside a 5 s phase.)
     let hello_listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let hello_addr = hello_listener.local_addr()?;
-    tokio::spawn(async move { axum::serve(hello_listener, hello).await });
+    let hello_listener =
+        GuardedListener::new(hello_listener, Protocol::Http1, Limits::default()).tap_io(|_| {});
+    tokio::spawn(async move {
+        axum::serve(
+            hello_listener,
+            hello.into_make_service_with_connect_info::<SocketAddr>(),
+        )
+        .await
+    });
     let (_reporter, health) = tonic_health::server::health_reporter();
     let bare_listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let bare_addr = bare_listener.local_addr()?;
+    let bare_incoming =
+        GuardedListener::new(bare_listener, Protocol::Http2, Limits::default()).into_stream(true);
     tokio::spawn(
         tonic::transport::Server::builder()
+            .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION))
             .add_service(health)
-            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(
-                bare_listener,
-            )),
+            .serve_with_incoming(bare_incoming),
     );
-    tokio::time::sleep(Duration::from_millis(200)).await;
 
     let before = state.robot.counters().stats();
     let ours = http_load(http, &format!("/api/v1/transfers/{transfer}"), &token).await;
     let base = http_load(hello_addr, "/hello", &token).await;
     print("REST GET /api/v1/transfers/{id}", &ours, &base);
+    // Where the difference goes, layer by layer (docs/PERFORMANCE.md): every middleware layer
+    // without auth or a handler (`/healthz`, two bytes) against a hello-world of the same two
+    // bytes; then a small authenticated route (token, role check, a few hundred bytes).
+    let layers = http_load(http, "/healthz", &token).await;
+    let small = http_load(hello_addr, "/ok", &token).await;
+    print("REST GET /healthz (every layer, no auth)", &layers, &small);
+    let authed = http_load(http, "/api/v1/robot/limits", &token).await;
+    print(
+        "REST GET /api/v1/robot/limits (auth and role check)",
+        &authed,
+        &small,
+    );
 
     let channel = tonic::transport::Channel::from_shared(format!("http://{grpc}"))?
         .connect()

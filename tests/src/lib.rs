@@ -1,10 +1,13 @@
 //! Helpers for the end-to-end tests: find (and build, if needed) the real `nursebot` binary, run
 //! its commands the way a user's script would, and start servers on free loopback ports with a
 //! fresh database; `crash` kills them at chosen moments of transfers and checks what survives;
-//! `webdriver` drives headless Chromium for the web app's browser tests.
+//! `webdriver` drives headless Chromium for the web app's browser tests; `rest` and `rpc` hold
+//! the clients and the lease holder's loops the end-to-end tests share.
 
 pub mod crash;
 pub mod drive_sim;
+pub mod rest;
+pub mod rpc;
 pub mod webdriver;
 
 use std::io::{BufRead, BufReader, Write};
@@ -13,6 +16,37 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::OnceLock;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+/// `serve` on free loopback ports for both listeners, up to its `--db` flag (the database path
+/// comes next): what a test runs to see `serve` refuse something.
+pub const SERVE_ON_FREE_PORTS: [&str; 6] = [
+    "serve",
+    "--http",
+    "127.0.0.1:0",
+    "--grpc",
+    "127.0.0.1:0",
+    "--db",
+];
+
+/// How often [`wait_for`] polls its condition.
+pub const WAIT_POLL: Duration = Duration::from_millis(20);
+
+/// Polls `f` until it returns `Some`, failing the test (naming `what`) once `timeout` has passed:
+/// the synchronisation every test uses instead of sleeping for a guessed while.
+pub fn wait_for<T>(timeout: Duration, what: &str, mut f: impl FnMut() -> Option<T>) -> T {
+    let until = Instant::now() + timeout;
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(
+            Instant::now() < until,
+            "timed out after {timeout:?} waiting for {what}"
+        );
+        std::thread::sleep(WAIT_POLL);
+    }
+}
 
 /// The `nursebot` binary of this workspace, built once per test process so the tests never run a
 /// stale one. `NURSEBOT_BIN` overrides it (e.g. to test a release build).
@@ -289,14 +323,7 @@ impl TestServer {
             command.env(k, v);
         }
         let mut child = command
-            .args([
-                "serve",
-                "--http",
-                "127.0.0.1:0",
-                "--grpc",
-                "127.0.0.1:0",
-                "--db",
-            ])
+            .args(SERVE_ON_FREE_PORTS)
             .arg(db)
             .arg("--robot")
             .arg(&robot_file)
@@ -391,6 +418,25 @@ impl TestServer {
             .expect("the token on the last line")
             .trim()
             .to_string()
+    }
+
+    /// A user's id, from `nursebot token list`.
+    pub fn user_id(&self, name: &str) -> String {
+        let db = self.db.to_str().expect("a UTF-8 path");
+        let list = run(&["token", "list", "--db", db], "");
+        String::from_utf8_lossy(&list.stdout)
+            .lines()
+            .find(|l| l.contains(name))
+            .and_then(|l| l.split('\t').next())
+            .unwrap_or_else(|| panic!("{name} in `token list`"))
+            .to_string()
+    }
+
+    /// Revokes a user's tokens with `nursebot token revoke`.
+    pub fn revoke(&self, name: &str) {
+        let db = self.db.to_str().expect("a UTF-8 path");
+        let out = run(&["token", "revoke", &self.user_id(name), "--db", db], "");
+        assert!(out.status.success(), "{out:?}");
     }
 
     /// Kills the server with SIGKILL (no cleanup at all).

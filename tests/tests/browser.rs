@@ -11,8 +11,7 @@
 //! `target/screenshots/`; `NURSEBOT_WRITE_DOCS=1 cargo test -p nursebot-tests --test browser`
 //! refreshes the README's copies in `docs/screenshots/`.
 
-use nursebot_server::proto::SetSpeedRequest;
-use nursebot_server::proto::simulation_client::SimulationClient;
+use nursebot_tests::rpc::set_speed_blocking;
 use nursebot_tests::webdriver::{Driver, Session, browser_binaries};
 use nursebot_tests::{TempDir, TestServer, repo_root};
 use serde_json::{Value, json};
@@ -48,28 +47,6 @@ fn screenshots() -> PathBuf {
         .and_then(|exe| Some(exe.parent()?.parent()?.parent()?.to_path_buf()))
         .unwrap_or_else(|| repo_root().join("target"))
         .join("screenshots")
-}
-
-/// Sets the simulated robot's speed over gRPC, as an engineer's script would.
-fn set_speed(server: &TestServer, engineer: &str, factor: f64) {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .expect("a runtime");
-    rt.block_on(async {
-        let mut sim = SimulationClient::connect(server.grpc_url())
-            .await
-            .expect("the gRPC listener");
-        let mut req = tonic::Request::new(SetSpeedRequest {
-            factor,
-            as_fast_as_possible: false,
-        });
-        req.metadata_mut().insert(
-            "authorization",
-            format!("Bearer {engineer}").parse().expect("ASCII"),
-        );
-        sim.set_speed(req).await.expect("SetSpeed");
-    });
 }
 
 /// GET a REST path as JSON.
@@ -239,11 +216,11 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
     shot(&s, "setup.png");
 
     // --- the transfer: approach, sling, lift ---------------------------------------------------
-    set_speed(&server, &engineer, FAST);
+    set_speed_blocking(&server, &engineer, FAST, false);
     s.click_when_ready("[data-testid=start-transfer]", WAIT);
     s.wait_for("[data-testid=phase]", WAIT);
     s.wait_text("[data-testid=phase]", "fit the sling", WAIT);
-    set_speed(&server, &engineer, LIFT_SPEED);
+    set_speed_blocking(&server, &engineer, LIFT_SPEED, false);
     s.click_when_ready("[data-testid=confirm-sling]", WAIT);
     s.wait_text("[data-testid=phase]", "Lifting", WAIT);
     // The live views update from the event stream at least ten times a second, and the page
@@ -344,7 +321,7 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
     // --- release, resume, complete -----------------------------------------------------------------
     s.click_when_ready("[data-testid=release-estop]", WAIT);
     s.wait_text("[data-testid=phase]", "Holding still", WAIT);
-    set_speed(&server, &engineer, FAST);
+    set_speed_blocking(&server, &engineer, FAST, false);
     s.click_when_ready("[data-testid=resume]", WAIT);
     s.wait_text("[data-testid=phase]", "Lifting", WAIT);
     s.wait_for("[data-testid=survey-link]", Duration::from_secs(60));

@@ -3,21 +3,15 @@
 //! set-points, and a drive that fails holds the robot with every drive stopped, recorded with its
 //! code; the drive comes back, is reset while the robot holds, and the transfer goes on to its end.
 
-use nursebot_server::grpc::{AuthedChannel, Bearer};
+use nursebot_server::grpc::AuthedChannel;
 use nursebot_server::proto::records_client::RecordsClient;
-use nursebot_server::proto::robot_control_client::RobotControlClient;
-use nursebot_server::proto::{
-    AcquireLeaseRequest, CreatePatientRequest, GetStateRequest, LeaseCommand, Phase, RobotState,
-    StartTransferRequest, Surface, SurfaceKind,
-};
-use nursebot_tests::TestServer;
+use nursebot_server::proto::{LeaseCommand, Phase, RobotState};
 use nursebot_tests::drive_sim::{COUNTS_PER_M, DriveSim, rods_on_a_bus};
+use nursebot_tests::rpc::{self, Control, Drive, clients, drive, state};
+use nursebot_tests::{SERVE_ON_FREE_PORTS, TestServer};
 use robot_core::config::MechanismParams;
 use robot_core::mechanism::Mechanism;
 use std::time::{Duration, Instant};
-use tonic::transport::Channel;
-
-type Control = RobotControlClient<AuthedChannel>;
 
 /// The bus cycle the tests run at, ms: generous, because the drive simulator is Python on a
 /// machine shared with other builds (a request that misses its timeout is a fault, rightly).
@@ -39,20 +33,8 @@ fn home_drives() -> Vec<(u8, i32)> {
 }
 
 async fn control(server: &TestServer, token: &str) -> (Control, RecordsClient<AuthedChannel>) {
-    let channel = Channel::from_shared(server.grpc_url())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let bearer = Bearer::new(token).unwrap();
-    (
-        RobotControlClient::with_interceptor(channel.clone(), bearer.clone()),
-        RecordsClient::with_interceptor(channel, bearer),
-    )
-}
-
-async fn state(c: &mut Control) -> RobotState {
-    c.get_state(GetStateRequest {}).await.unwrap().into_inner()
+    let c = clients(server, token).await;
+    (c.control, c.records)
 }
 
 /// Heartbeats while polling until `done` holds; confirms the sling on the way.
@@ -62,71 +44,13 @@ async fn drive_until(
     timeout: Duration,
     done: impl Fn(&RobotState) -> bool,
 ) -> RobotState {
-    let until = Instant::now() + timeout;
-    loop {
-        c.heartbeat(LeaseCommand {
-            lease_id: lease.into(),
-        })
-        .await
-        .unwrap();
-        let s = state(c).await;
-        if done(&s) {
-            return s;
-        }
-        if s.phase == Phase::AwaitingSling as i32 {
-            c.confirm_sling(LeaseCommand {
-                lease_id: lease.into(),
-            })
-            .await
-            .unwrap();
-        }
-        assert!(
-            Instant::now() < until,
-            "still {} ({}) after {timeout:?}",
-            s.phase_name,
-            s.fault_code
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    drive(c, lease, Drive::CONFIRMING, timeout, done).await
 }
 
 /// Starts a transfer (chair to bed) and returns the lease.
 async fn start_transfer(c: &mut Control, records: &mut RecordsClient<AuthedChannel>) -> String {
-    let patient = records
-        .create_patient(CreatePatientRequest {
-            ward_code: "W2-07".into(),
-            height_mm: 1700.0,
-            weight_kg: 72.0,
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    let lease = c
-        .acquire_lease(AcquireLeaseRequest {
-            holder: "Nurse A".into(),
-            take_over: false,
-            reason: String::new(),
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .lease_id;
-    c.start_transfer(StartTransferRequest {
-        lease_id: lease.clone(),
-        patient_id: patient.id,
-        from: Some(Surface {
-            kind: SurfaceKind::Chair as i32,
-            seat_height_mm: None,
-        }),
-        to: Some(Surface {
-            kind: SurfaceKind::Bed as i32,
-            seat_height_mm: None,
-        }),
-        distance_m: Some(1.5),
-    })
-    .await
-    .unwrap();
-    lease
+    let patient = rpc::create_patient(records).await;
+    rpc::start_chair_to_bed(c, patient, Some(1.5)).await.0
 }
 
 /// The rods' lengths the robot reports are the drives' positions on the wire.
@@ -271,20 +195,10 @@ fn a_bad_hardware_file_is_refused_naming_the_key() {
         rods_on_a_bus("transport = \"can\"", CYCLE_MS, TIMEOUT_MS, WATCHDOG_MS),
     )
     .unwrap();
-    let out = nursebot_tests::run(
-        &[
-            "serve",
-            "--http",
-            "127.0.0.1:0",
-            "--grpc",
-            "127.0.0.1:0",
-            "--db",
-            dir.join("db").to_str().unwrap(),
-            "--hardware",
-            file.to_str().unwrap(),
-        ],
-        "",
-    );
+    let db = dir.join("db");
+    let mut args = SERVE_ON_FREE_PORTS.to_vec();
+    args.extend([db.to_str().unwrap(), "--hardware", file.to_str().unwrap()]);
+    let out = nursebot_tests::run(&args, "");
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bus.main.transport"), "{err}");

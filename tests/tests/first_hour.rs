@@ -4,26 +4,19 @@
 //! path and, when it prints no admin token, why and the command that makes one; and the words of
 //! `--help`.
 
-use nursebot_tests::{TempDir, TestServer, run};
+use nursebot_tests::{SERVE_ON_FREE_PORTS, TempDir, TestServer, run};
 
 #[test]
 fn a_second_server_on_the_same_database_refuses_naming_the_first_and_the_path() {
     let first = TestServer::start();
     let pid = first.pid().expect("the first server runs");
-    let out = run(
-        &[
-            "serve",
-            "--http",
-            "127.0.0.1:0",
-            "--grpc",
-            "127.0.0.1:0",
-            "--db",
-            first.db.to_str().unwrap(),
-            "--robot",
-            first.robot_file.to_str().unwrap(),
-        ],
-        "",
-    );
+    let mut args = SERVE_ON_FREE_PORTS.to_vec();
+    args.extend([
+        first.db.to_str().unwrap(),
+        "--robot",
+        first.robot_file.to_str().unwrap(),
+    ]);
+    let out = run(&args, "");
     assert!(!out.status.success(), "the second server started");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains(&format!("PID {pid}")), "{stderr}");

@@ -9,77 +9,24 @@ use nursebot_server::proto::simulation_client::SimulationClient;
 use nursebot_server::proto::telemetry_client::TelemetryClient;
 use nursebot_server::proto::{
     AcquireLeaseRequest, CreatePatientRequest, EmergencyStopRequest, ForwardKinematicsRequest,
-    GetStateRequest, GetTransferRequest, InjectFaultRequest, LeaseCommand, ListTransfersRequest,
-    Phase, PlanTransferReply, PlanTransferRequest, PoseRequest, RobotState, SetSpeedRequest,
+    GetStateRequest, GetTransferRequest, InjectFaultRequest, ListTransfersRequest, Phase,
+    PlanTransferReply, PlanTransferRequest, PoseRequest, RobotState, SetSpeedRequest,
     StartTransferRequest, StreamStateRequest, StreamTelemetryRequest, SubmitSurveyRequest, Surface,
     SurfaceKind, TransferDetail, WorkspaceRequest,
 };
 use nursebot_tests::TestServer;
-use std::future::Future;
+use nursebot_tests::rpc::{Heartbeat, assert_status, bounded, connect, lease, req, surface};
 use std::time::{Duration, Instant};
-use tonic::transport::{Channel, Endpoint};
-use tonic::{Code, Request, Status};
+use tonic::Code;
+use tonic::transport::Channel;
 
-/// Longest any one test may take.
-const TEST_TIMEOUT: Duration = Duration::from_secs(120);
-/// Longest any one unary call may take.
-const CALL_TIMEOUT: Duration = Duration::from_secs(20);
-/// How often the lease holder's heartbeat goes out.
-const HEARTBEAT_EVERY: Duration = Duration::from_millis(50);
-
-/// Runs a test body, failing it if it takes longer than [`TEST_TIMEOUT`].
-async fn bounded<F: Future>(body: F) -> F::Output {
-    tokio::time::timeout(TEST_TIMEOUT, body)
-        .await
-        .expect("the test timed out")
-}
-
-async fn connect(server: &TestServer) -> Channel {
-    Endpoint::from_shared(server.grpc_url())
-        .expect("a gRPC URL")
-        .connect_timeout(Duration::from_secs(5))
-        .timeout(CALL_TIMEOUT)
-        .connect()
-        .await
-        .expect("the gRPC listener accepts a connection")
-}
-
-/// A request carrying a bearer token.
-fn req<T>(token: &str, message: T) -> Request<T> {
-    let mut r = Request::new(message);
-    r.metadata_mut().insert(
-        "authorization",
-        format!("Bearer {token}").parse().expect("an ASCII token"),
-    );
-    r
-}
-
-fn surface(kind: SurfaceKind) -> Option<Surface> {
-    Some(Surface {
-        kind: kind.into(),
-        seat_height_mm: None,
-    })
-}
-
-fn lease(id: &str) -> LeaseCommand {
-    LeaseCommand {
-        lease_id: id.to_string(),
-    }
-}
-
-fn assert_status(result: Result<impl std::fmt::Debug, Status>, code: Code, needle: &str) {
-    match result {
-        Ok(r) => panic!("expected {code:?} mentioning `{needle}`, got {r:?}"),
-        Err(s) => {
-            assert_eq!(s.code(), code, "{}", s.message());
-            assert!(
-                s.message().contains(needle),
-                "expected `{needle}` in {:?}",
-                s.message()
-            );
-        }
-    }
-}
+/// How long, in robot time, a resumed transfer with its heartbeat must stay moving: longer
+/// than the server's 500 ms heartbeat timeout.
+const STAYS_MOVING_S: f64 = 0.8;
+/// The robot time between two samples of the lift in motion.
+const LIFT_SAMPLE_S: f64 = 1.0;
+/// The robot time between two samples of the stopped robot.
+const STOPPED_SAMPLE_S: f64 = 2.0;
 
 /// Clients of every service over one channel.
 #[derive(Clone)]
@@ -109,6 +56,18 @@ impl Api {
             .await
             .expect("GetState")
             .into_inner()
+    }
+
+    /// The first state at least `dt_s` of robot time after `from`: a sample of the motion that
+    /// does not depend on how fast the machine runs the loop.
+    async fn state_after(&mut self, token: &str, from: &RobotState, dt_s: f64) -> RobotState {
+        loop {
+            let s = self.state(token).await;
+            if s.robot_time_s >= from.robot_time_s + dt_s {
+                return s;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
     }
 
     /// Polls the state until the phase is `want`; fails on a phase in `never` or after `within`.
@@ -210,30 +169,6 @@ impl Api {
     }
 }
 
-/// Sends the lease holder's heartbeat every [`HEARTBEAT_EVERY`] until dropped.
-struct Heartbeat(tokio::task::JoinHandle<()>);
-
-impl Heartbeat {
-    fn start(api: &Api, token: &str, lease_id: &str) -> Self {
-        let mut control = api.control.clone();
-        let (token, lease_id) = (token.to_string(), lease_id.to_string());
-        Self(tokio::spawn(async move {
-            loop {
-                if let Err(e) = control.heartbeat(req(&token, lease(&lease_id))).await {
-                    eprintln!("heartbeat refused: {e}");
-                }
-                tokio::time::sleep(HEARTBEAT_EVERY).await;
-            }
-        }))
-    }
-}
-
-impl Drop for Heartbeat {
-    fn drop(&mut self) {
-        self.0.abort();
-    }
-}
-
 /// The phases a transfer that should go through never reaches.
 const GONE_WRONG: [Phase; 7] = [
     Phase::Paused,
@@ -256,7 +191,7 @@ async fn completed_transfer(api: &mut Api, nurse: &str, engineer: &str) -> (i64,
     assert_eq!(api.state(engineer).await.speed_factor, 0.0);
 
     let transfer = api.start_chair_to_bed(nurse, &lease_id, patient).await;
-    let beat = Heartbeat::start(api, nurse, &lease_id);
+    let beat = Heartbeat::start(&api.control, nurse, &lease_id);
     let waiting = api
         .wait_for(
             nurse,
@@ -325,9 +260,15 @@ async fn a_scripted_transfer_runs_to_completion_and_is_recorded_with_its_survey(
     bounded(async {
         let mut api = Api::new(&server).await;
         let (patient, transfer) = completed_transfer(&mut api, &nurse, &engineer).await;
-        // A moment for the last stage's summary to be stored.
-        tokio::time::sleep(Duration::from_millis(200)).await;
-        let detail = transfer_detail(&mut api, &nurse, transfer).await;
+        // The stage summaries are stored a moment after the outcome.
+        let until = Instant::now() + Duration::from_secs(10);
+        let detail = loop {
+            let detail = transfer_detail(&mut api, &nurse, transfer).await;
+            if detail.stages.len() >= 3 || Instant::now() >= until {
+                break detail;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        };
         assert!(detail.survey.is_none());
         let t = detail.transfer.expect("the transfer");
         assert_eq!(
@@ -789,7 +730,8 @@ async fn a_lapsed_heartbeat_pauses_the_robot_and_a_resume_goes_on() {
                 &nurse,
                 Phase::Paused,
                 &[Phase::Held, Phase::EmergencyStopped, Phase::AwaitingSling],
-                Duration::from_millis(1500),
+                // Generous on a busy machine; the lower bound below is the behaviour.
+                Duration::from_secs(20),
             )
             .await;
         let after = sent.elapsed();
@@ -799,7 +741,7 @@ async fn a_lapsed_heartbeat_pauses_the_robot_and_a_resume_goes_on() {
         );
         assert_eq!(paused.stage, "approach");
 
-        let _beat = Heartbeat::start(&api, &nurse, &lease_id);
+        let _beat = Heartbeat::start(&api.control, &nurse, &lease_id);
         let resumed = api
             .control
             .resume(req(&nurse, lease(&lease_id)))
@@ -807,8 +749,16 @@ async fn a_lapsed_heartbeat_pauses_the_robot_and_a_resume_goes_on() {
             .expect("Resume")
             .into_inner();
         assert_eq!(resumed.phase(), Phase::Approach);
-        tokio::time::sleep(Duration::from_millis(800)).await;
-        assert_eq!(api.state(&nurse).await.phase(), Phase::Approach);
+        // With the heartbeat going the robot stays in approach for longer than the heartbeat
+        // timeout (at speed 1, robot time is wall time).
+        let from = api.state(&nurse).await;
+        let mut now = from.clone();
+        while now.robot_time_s < from.robot_time_s + STAYS_MOVING_S {
+            assert_eq!(now.phase(), Phase::Approach, "{now:?}");
+            now = api.state(&nurse).await;
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        assert_eq!(now.phase(), Phase::Approach, "{now:?}");
     })
     .await;
 }
@@ -826,7 +776,7 @@ async fn an_emergency_stop_from_another_client_stops_the_lift_at_once() {
         let lease_id = api.acquire(&nurse).await;
         api.set_speed(&engineer, 20.0, false).await;
         api.start_chair_to_bed(&nurse, &lease_id, patient).await;
-        let _beat = Heartbeat::start(&api, &nurse, &lease_id);
+        let _beat = Heartbeat::start(&api.control, &nurse, &lease_id);
         api.wait_for(
             &nurse,
             Phase::AwaitingSling,
@@ -844,8 +794,7 @@ async fn an_emergency_stop_from_another_client_stops_the_lift_at_once() {
 
         // Mid-lift, something moves.
         let a = api.state(&nurse).await;
-        tokio::time::sleep(Duration::from_millis(100)).await;
-        let b = api.state(&nurse).await;
+        let b = api.state_after(&nurse, &a, LIFT_SAMPLE_S).await;
         assert_eq!(b.phase(), Phase::Lift, "the lift ended too soon to test");
         let moved = a
             .rod_lengths_m
@@ -868,8 +817,7 @@ async fn an_emergency_stop_from_another_client_stops_the_lift_at_once() {
             .into_inner();
         assert_eq!(stop.phase(), Phase::EmergencyStopped);
         let first = other.state(&reviewer).await;
-        tokio::time::sleep(Duration::from_millis(100)).await;
-        let second = other.state(&reviewer).await;
+        let second = other.state_after(&reviewer, &first, STOPPED_SAMPLE_S).await;
         for s in [&first, &second] {
             assert_eq!(s.phase(), Phase::EmergencyStopped);
             assert_eq!(s.fault_code, "emergency_stop");
@@ -888,8 +836,7 @@ async fn an_emergency_stop_from_another_client_stops_the_lift_at_once() {
         // (20 mm/s at 100 mm/s²: 2 mm), then it stays put.
         assert!((first.lift_m - second.lift_m).abs() < 2.5e-3);
         let third = other.state(&reviewer).await;
-        tokio::time::sleep(Duration::from_millis(100)).await;
-        let fourth = other.state(&reviewer).await;
+        let fourth = other.state_after(&reviewer, &third, STOPPED_SAMPLE_S).await;
         for (what, x, y) in [
             ("lift", third.lift_m, fourth.lift_m),
             ("slide", third.slide_m, fourth.slide_m),

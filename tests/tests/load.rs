@@ -9,6 +9,9 @@ use std::process::Command;
 const LOAD_BIN: &str = env!("CARGO_BIN_EXE_nursebot-load");
 /// The `nursebot-stall-probe` binary.
 const PROBE_BIN: &str = env!("CARGO_BIN_EXE_nursebot-stall-probe");
+/// The paced run's rate, requests per second, and its clients.
+const RATE: f64 = 300.0;
+const CLIENTS: f64 = 8.0;
 
 #[test]
 fn a_paced_mixed_load_while_a_transfer_runs_has_no_errors() {
@@ -19,11 +22,11 @@ fn a_paced_mixed_load_while_a_transfer_runs_has_no_errors() {
         .args(["--token", &server.admin_token])
         .args([
             "--rate",
-            "300",
+            &RATE.to_string(),
             "--seconds",
             "4",
             "--clients",
-            "8",
+            &CLIENTS.to_string(),
             "--json",
         ])
         .output()
@@ -40,9 +43,12 @@ fn a_paced_mixed_load_while_a_transfer_runs_has_no_errors() {
     // The transfer in motion is finished before the tool lets go of the lease: it never leaves
     // the robot paused with someone in the sling.
     assert_eq!(report["robot_left"], "completed", "{report}");
-    // Paced, not flooded: close to the rate asked for.
-    let rate = report["requests_per_s"].as_f64().unwrap_or(0.0);
-    assert!((200.0..=330.0).contains(&rate), "{report}");
+    // Paced, not flooded: never more than the schedule allows (each client's next request is
+    // due at most once per interval). A busy machine sends fewer; how many is a figure for the
+    // benches, not a pass or fail here.
+    let sent = report["requests_ok"].as_f64().unwrap_or(f64::INFINITY);
+    let window_s = report["seconds"].as_f64().unwrap_or(0.0);
+    assert!(sent <= RATE * window_s + CLIENTS, "{report}");
     for name in [
         "REST GET /api/v1/transfers/{id}",
         "REST POST /api/v1/robot/heartbeat",

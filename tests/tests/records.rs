@@ -7,92 +7,29 @@
 //! stored in order afterwards while the robot refuses new motion.
 
 use nursebot_server::db::{Db, EventRow, FAIL_WRITES_ENV};
-use nursebot_server::grpc::{AuthedChannel, Bearer};
-use nursebot_server::proto::records_client::RecordsClient;
-use nursebot_server::proto::robot_control_client::RobotControlClient;
-use nursebot_server::proto::simulation_client::SimulationClient;
 use nursebot_server::proto::{
-    AcquireLeaseRequest, CreatePatientRequest, EmergencyStopRequest, GetStateRequest, LeaseCommand,
-    Phase, RobotState, SetSpeedRequest, StartTransferRequest, Surface, SurfaceCommand, SurfaceKind,
+    AcquireLeaseRequest, EmergencyStopRequest, LeaseCommand, Phase, RobotState, SetSpeedRequest,
+    StartTransferRequest, SurfaceCommand, SurfaceKind,
 };
 use nursebot_server::robot::{PRESSURE_STORE_HZ, TELEMETRY_STORE_HZ};
 use nursebot_tests::TestServer;
+use nursebot_tests::rpc::{self, Clients, Control, Drive, clients, surface};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
-use tonic::transport::Channel;
+use std::time::Duration;
 
 /// The highest speed factor the server accepts (SERVER.md; `set_speed` refuses more).
 const MAX_SPEED: f64 = 1000.0;
-/// How often the client heartbeats and polls, well inside the 500 ms heartbeat timeout.
-const POLL: Duration = Duration::from_millis(20);
 
-type Control = RobotControlClient<AuthedChannel>;
-
-struct Clients {
-    control: Control,
-    records: RecordsClient<AuthedChannel>,
-    sim: SimulationClient<AuthedChannel>,
-}
-
-async fn clients(server: &TestServer, token: &str) -> Clients {
-    let channel = Channel::from_shared(server.grpc_url())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let bearer = Bearer::new(token).unwrap();
-    Clients {
-        control: RobotControlClient::with_interceptor(channel.clone(), bearer.clone()),
-        records: RecordsClient::with_interceptor(channel.clone(), bearer.clone()),
-        sim: SimulationClient::with_interceptor(channel, bearer),
-    }
-}
-
-async fn state(c: &mut Control) -> RobotState {
-    c.get_state(GetStateRequest {}).await.unwrap().into_inner()
-}
-
-fn surface(kind: SurfaceKind) -> Option<Surface> {
-    Some(Surface {
-        kind: kind as i32,
-        seat_height_mm: None,
-    })
-}
-
-/// Heartbeats and polls until `done` holds, confirming the sling when asked.
+/// Heartbeats and polls until `done` holds, confirming the sling; a refused heartbeat is no
+/// failure here (the storage-fault tests make the server refuse).
 async fn drive(
     c: &mut Control,
     lease: &str,
     timeout: Duration,
-    mut done: impl FnMut(&RobotState) -> bool,
+    done: impl FnMut(&RobotState) -> bool,
 ) -> RobotState {
-    let until = Instant::now() + timeout;
-    loop {
-        let _ = c
-            .heartbeat(LeaseCommand {
-                lease_id: lease.into(),
-            })
-            .await;
-        let s = state(c).await;
-        if done(&s) {
-            return s;
-        }
-        if s.phase == Phase::AwaitingSling as i32 {
-            c.confirm_sling(LeaseCommand {
-                lease_id: lease.into(),
-            })
-            .await
-            .unwrap();
-        }
-        assert!(
-            Instant::now() < until,
-            "timed out in {} at robot time {:.1} s",
-            s.phase_name,
-            s.robot_time_s
-        );
-        tokio::time::sleep(POLL).await;
-    }
+    rpc::drive(c, lease, Drive::TOLERANT, timeout, done).await
 }
 
 /// A server with a nurse, an engineer and a patient.
@@ -109,17 +46,7 @@ impl Rig {
         let engineer = server.token("engineer", "Records engineer");
         let mut nurse = clients(&server, &nurse).await;
         let engineer = clients(&server, &engineer).await;
-        let patient = nurse
-            .records
-            .create_patient(CreatePatientRequest {
-                ward_code: "W2-07".into(),
-                height_mm: 1700.0,
-                weight_kg: 72.0,
-            })
-            .await
-            .unwrap()
-            .into_inner()
-            .id;
+        let patient = rpc::create_patient(&mut nurse.records).await;
         Self {
             server,
             nurse,

@@ -6,119 +6,12 @@
 
 use nursebot_server::auth::Role;
 use nursebot_server::rest::rest_role_matrix;
-use nursebot_tests::TestServer;
+use nursebot_tests::rest::{Client, EventStream, Heartbeat, Reply};
+use nursebot_tests::{TestServer, wait_for};
 use serde_json::{Value, json};
 use std::io::{Read, Write};
 use std::net::{IpAddr, Ipv4Addr, SocketAddr, TcpStream};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
-
-/// One answer.
-#[derive(Debug)]
-struct Reply {
-    status: u16,
-    headers: Vec<(String, String)>,
-    text: String,
-}
-
-impl Reply {
-    fn json(&self) -> Value {
-        serde_json::from_str(&self.text)
-            .unwrap_or_else(|e| panic!("not JSON ({e}): {:?} {}", self.status, self.text))
-    }
-
-    fn header(&self, name: &str) -> Option<&str> {
-        self.headers
-            .iter()
-            .find(|(k, _)| k.eq_ignore_ascii_case(name))
-            .map(|(_, v)| v.as_str())
-    }
-
-    /// The error body's field.
-    fn field(&self) -> String {
-        self.json()["error"]["field"]
-            .as_str()
-            .unwrap_or_default()
-            .to_string()
-    }
-}
-
-/// A REST client that reports every status instead of failing on 4xx/5xx.
-struct Client {
-    agent: ureq::Agent,
-    base: String,
-}
-
-impl Client {
-    fn new(server: &TestServer) -> Self {
-        let agent = ureq::Agent::config_builder()
-            .http_status_as_error(false)
-            .timeout_global(Some(Duration::from_secs(20)))
-            .build()
-            .into();
-        Self {
-            agent,
-            base: server.url(""),
-        }
-    }
-
-    fn request(&self, method: &str, path: &str, token: Option<&str>, body: Option<&str>) -> Reply {
-        self.request_with(method, path, token, body, &[])
-    }
-
-    fn request_with(
-        &self,
-        method: &str,
-        path: &str,
-        token: Option<&str>,
-        body: Option<&str>,
-        extra: &[(&str, &str)],
-    ) -> Reply {
-        let mut b = ureq::http::Request::builder()
-            .method(method)
-            .uri(format!("{}{path}", self.base));
-        if let Some(t) = token {
-            b = b.header("Authorization", format!("Bearer {t}"));
-        }
-        for (k, v) in extra {
-            b = b.header(*k, *v);
-        }
-        let response = match body {
-            Some(text) => self.agent.run(
-                b.header("Content-Type", "application/json")
-                    .body(text.to_string())
-                    .unwrap(),
-            ),
-            None => self.agent.run(b.body(()).unwrap()),
-        };
-        let mut response = response.unwrap_or_else(|e| panic!("{method} {path}: {e}"));
-        let status = response.status().as_u16();
-        let headers = response
-            .headers()
-            .iter()
-            .map(|(k, v)| (k.to_string(), v.to_str().unwrap_or("").to_string()))
-            .collect();
-        let text = response.body_mut().read_to_string().unwrap_or_default();
-        Reply {
-            status,
-            headers,
-            text,
-        }
-    }
-
-    fn get(&self, path: &str, token: &str) -> Reply {
-        self.request("GET", path, Some(token), None)
-    }
-
-    fn post(&self, path: &str, token: &str, body: &Value) -> Reply {
-        self.request("POST", path, Some(token), Some(&body.to_string()))
-    }
-
-    fn put(&self, path: &str, token: &str, body: &Value) -> Reply {
-        self.request("PUT", path, Some(token), Some(&body.to_string()))
-    }
-}
 
 /// A TCP connection to the server from a chosen loopback address (each its own client for the
 /// token-failure limit).
@@ -175,75 +68,13 @@ fn loopback(n: u8) -> IpAddr {
     IpAddr::V4(Ipv4Addr::new(127, 0, 0, n))
 }
 
-/// Polls `f` until it returns `Some` or `timeout` passes.
-fn wait_for<T>(timeout: Duration, what: &str, mut f: impl FnMut() -> Option<T>) -> T {
-    let until = Instant::now() + timeout;
-    loop {
-        if let Some(v) = f() {
-            return v;
-        }
-        assert!(Instant::now() < until, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
-fn create_patient(c: &Client, token: &str) -> i64 {
-    let r = c.post(
-        "/api/v1/patients",
-        token,
-        &json!({"ward_code": "W3-12", "height_mm": 1650, "weight_kg": 62}),
-    );
-    assert_eq!(r.status, 201, "{}", r.text);
-    r.json()["id"].as_i64().unwrap()
-}
-
-fn phase(c: &Client, token: &str) -> String {
-    let r = c.get("/api/v1/robot/state", token);
-    assert_eq!(r.status, 200, "{}", r.text);
-    r.json()["phase"].as_str().unwrap().to_string()
-}
-
-/// Heartbeats the lease every 150 ms until dropped.
-struct Heartbeat {
-    stop: Arc<AtomicBool>,
-    thread: Option<std::thread::JoinHandle<()>>,
-}
-
-impl Heartbeat {
-    fn start(server: &TestServer, token: &str, lease_id: &str) -> Self {
-        let c = Client::new(server);
-        let stop = Arc::new(AtomicBool::new(false));
-        let s = stop.clone();
-        let token = token.to_string();
-        let body = json!({ "lease_id": lease_id });
-        let thread = std::thread::spawn(move || {
-            while !s.load(Ordering::Relaxed) {
-                // A busy loop (503) is worth another try on the next beat.
-                let r = c.post("/api/v1/robot/heartbeat", &token, &body);
-                assert!(r.status == 200 || r.status == 503, "heartbeat: {}", r.text);
-                std::thread::sleep(Duration::from_millis(150));
-            }
-        });
-        Self {
-            stop,
-            thread: Some(thread),
-        }
-    }
-}
-
-impl Drop for Heartbeat {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
+/// How long, in robot time, the aborted transfer moves before each of its commands.
+const MOVING_FOR_S: f64 = 0.3;
 
 /// A transfer run at speed 1 over REST: lease, start, pause, resume, abort. Returns the
 /// transfer's and the patient's ids.
 fn run_aborted_transfer(server: &TestServer, c: &Client, nurse: &str) -> (i64, i64) {
-    let patient = create_patient(c, nurse);
+    let patient = c.create_patient(nurse);
     let r = c.post("/api/v1/robot/lease", nurse, &json!({"holder": "nurse A"}));
     assert_eq!(r.status, 200, "{}", r.text);
     let lease = r.json()["lease_id"].as_str().unwrap().to_string();
@@ -273,7 +104,7 @@ fn run_aborted_transfer(server: &TestServer, c: &Client, nurse: &str) -> (i64, i
     let heartbeat = Heartbeat::start(server, nurse, &lease);
 
     // The state may lag the command's answer by a tick.
-    let r = wait_for(Duration::from_secs(2), "approach in the state", || {
+    let r = wait_for(Duration::from_secs(15), "approach in the state", || {
         let r = c.get("/api/v1/robot/state", nurse);
         (r.json()["phase"] == "approach").then_some(r)
     });
@@ -294,19 +125,27 @@ fn run_aborted_transfer(server: &TestServer, c: &Client, nurse: &str) -> (i64, i
         assert_eq!(r.status, 200, "{name}: {}", r.text);
         r.json()
     };
-    std::thread::sleep(Duration::from_millis(300));
+    // Some motion (and its telemetry) before each command: robot time moves on in approach.
+    let moved_on = |what: &str| {
+        let robot_time = || c.get("/api/v1/robot/state", nurse).json()["robot_time_s"].as_f64();
+        let from = robot_time().expect("robot_time_s in the state");
+        wait_for(Duration::from_secs(15), what, || {
+            robot_time().filter(|t| *t >= from + MOVING_FOR_S)
+        });
+    };
+    moved_on("some approach before the pause");
     cmd("pause");
     wait_for(Duration::from_secs(5), "paused", || {
-        (phase(c, nurse) == "paused").then_some(())
+        (c.phase(nurse) == "paused").then_some(())
     });
     cmd("resume");
     wait_for(Duration::from_secs(5), "approach again", || {
-        (phase(c, nurse) == "approach").then_some(())
+        (c.phase(nurse) == "approach").then_some(())
     });
-    std::thread::sleep(Duration::from_millis(300));
+    moved_on("some approach again before the abort");
     cmd("abort");
     wait_for(Duration::from_secs(15), "aborted", || {
-        (phase(c, nurse) == "aborted").then_some(())
+        (c.phase(nurse) == "aborted").then_some(())
     });
     drop(heartbeat);
     (transfer, patient)
@@ -720,7 +559,7 @@ fn a_reviewer_stops_the_robot_without_a_lease() {
     let c = Client::new(&server);
     let reviewer = server.token("reviewer", "rev-1");
     let nurse = server.token("nurse", "nurse-1");
-    assert_eq!(phase(&c, &reviewer), "idle");
+    assert_eq!(c.phase(&reviewer), "idle");
 
     let r = c.post(
         "/api/v1/robot/emergency-stop",
@@ -765,7 +604,7 @@ fn a_reviewer_stops_the_robot_without_a_lease() {
         &json!({"lease_id": "x"}),
     );
     assert_eq!(r.status, 409, "{}", r.text);
-    assert_eq!(phase(&c, &nurse), "emergency_stopped");
+    assert_eq!(c.phase(&nurse), "emergency_stopped");
     let lease = c.post("/api/v1/robot/lease", &nurse, &json!({})).json()["lease_id"]
         .as_str()
         .unwrap()
@@ -862,47 +701,25 @@ fn health_metrics_and_the_openapi_document() {
 fn the_event_stream_sends_state_and_telemetry_and_ends_with_the_server() {
     let mut server = TestServer::start();
     let reviewer = server.token("reviewer", "rev-1");
-    let mut s = TcpStream::connect(server.http).unwrap();
-    s.set_read_timeout(Some(Duration::from_millis(200)))
-        .unwrap();
-    write!(
-        s,
-        "GET /api/v1/robot/events HTTP/1.1\r\nHost: {}\r\nAuthorization: Bearer {reviewer}\r\nAccept: text/event-stream\r\n\r\n",
-        server.http
-    )
-    .unwrap();
-    let started = Instant::now();
-    let mut seen = String::new();
-    let mut buf = [0u8; 4096];
-    while started.elapsed() < Duration::from_secs(2)
-        && !(seen.contains("event: state\n") && seen.contains("event: telemetry\n"))
-    {
-        match s.read(&mut buf) {
-            Ok(0) => break,
-            Ok(n) => seen.push_str(&String::from_utf8_lossy(&buf[..n])),
-            Err(_) => {}
-        }
-    }
+    let mut events = EventStream::open(&server, &reviewer);
+    // A generous bound on a busy machine: the stream's first events, not its pace, are tested.
+    events.read_until(Duration::from_secs(20), |e| {
+        e.seen.contains("event: state\n") && e.seen.contains("event: telemetry\n")
+    });
+    let seen = &events.seen;
     assert!(seen.starts_with("HTTP/1.1 200"), "{seen}");
     assert!(
         seen.to_ascii_lowercase()
             .contains("content-type: text/event-stream"),
         "{seen}"
     );
-    assert!(
-        seen.contains("event: state\n"),
-        "no state event within 2 s: {seen}"
-    );
+    assert!(seen.contains("event: state\n"), "no state event: {seen}");
     assert!(
         seen.contains("event: telemetry\n"),
-        "no telemetry event within 2 s: {seen}"
+        "no telemetry event: {seen}"
     );
-    let state = seen
-        .split("event: state\n")
-        .nth(1)
-        .and_then(|rest| rest.lines().next())
-        .and_then(|l| l.strip_prefix("data: "))
-        .and_then(|d| serde_json::from_str::<Value>(d).ok())
+    let state = events
+        .first("state")
         .unwrap_or_else(|| panic!("a state event's data: {seen}"));
     assert_eq!(state["phase"], "idle");
     assert!(state["robot_time_s"].as_f64().unwrap() > 0.0);
@@ -923,7 +740,7 @@ fn the_event_stream_sends_state_and_telemetry_and_ends_with_the_server() {
         .expect("the server stops within 15 s with an event stream open");
     assert!(clean, "the server exited cleanly");
     drop(stopper.join());
-    drop(s);
+    drop(events);
 }
 
 #[test]

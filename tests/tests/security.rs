@@ -14,126 +14,24 @@ use nursebot_server::proto::simulation_client::SimulationClient;
 use nursebot_server::proto::telemetry_client::TelemetryClient;
 use nursebot_server::proto::{
     AcquireLeaseRequest, CreatePatientRequest, EmergencyStopRequest, GetStateRequest,
-    InjectFaultRequest, LeaseCommand, ListTransfersRequest, Phase, SetSpeedRequest,
-    StartTransferRequest, StreamStateRequest, StreamTelemetryRequest, Surface, SurfaceKind,
+    InjectFaultRequest, ListTransfersRequest, Phase, SetSpeedRequest, StartTransferRequest,
+    StreamStateRequest, StreamTelemetryRequest, SurfaceKind,
 };
-use nursebot_tests::TestServer;
+use nursebot_tests::rest::{Client, Reply};
+use nursebot_tests::rpc::{bounded, connect, lease, req, surface};
+use nursebot_tests::{TestServer, wait_for};
 use serde_json::{Value, json};
-use std::future::Future;
 use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tonic::transport::{Channel, Endpoint};
-use tonic::{Code, Request};
+use tonic::Code;
+use tonic::transport::Channel;
 
-/// Longest any one test may take.
-const TEST_TIMEOUT: Duration = Duration::from_secs(150);
 /// A generous bound on anything that should happen "soon" (the machine is shared and busy).
 const SOON: Duration = Duration::from_secs(30);
 
 // --- REST helpers --------------------------------------------------------------------------------
-
-/// One answer.
-#[derive(Debug)]
-struct Reply {
-    status: u16,
-    headers: Vec<(String, String)>,
-    text: String,
-}
-
-impl Reply {
-    fn json(&self) -> Value {
-        serde_json::from_str(&self.text)
-            .unwrap_or_else(|e| panic!("not JSON ({e}): {:?} {}", self.status, self.text))
-    }
-
-    fn header(&self, name: &str) -> Option<&str> {
-        self.headers
-            .iter()
-            .find(|(k, _)| k.eq_ignore_ascii_case(name))
-            .map(|(_, v)| v.as_str())
-    }
-}
-
-/// A REST client that reports every status instead of failing on 4xx/5xx.
-#[derive(Clone)]
-struct Client {
-    agent: ureq::Agent,
-    base: String,
-}
-
-impl Client {
-    fn new(server: &TestServer) -> Self {
-        let agent = ureq::Agent::config_builder()
-            .http_status_as_error(false)
-            .timeout_global(Some(SOON))
-            .build()
-            .into();
-        Self {
-            agent,
-            base: server.url(""),
-        }
-    }
-
-    fn request(&self, method: &str, path: &str, token: &str, body: Option<&Value>) -> Reply {
-        let b = ureq::http::Request::builder()
-            .method(method)
-            .uri(format!("{}{path}", self.base))
-            .header("Authorization", format!("Bearer {token}"));
-        let response = match body {
-            Some(v) => self.agent.run(
-                b.header("Content-Type", "application/json")
-                    .body(v.to_string())
-                    .unwrap(),
-            ),
-            None => self.agent.run(b.body(()).unwrap()),
-        };
-        let mut response = response.unwrap_or_else(|e| panic!("{method} {path}: {e}"));
-        let status = response.status().as_u16();
-        let headers = response
-            .headers()
-            .iter()
-            .map(|(k, v)| (k.to_string(), v.to_str().unwrap_or("").to_string()))
-            .collect();
-        let text = response.body_mut().read_to_string().unwrap_or_default();
-        Reply {
-            status,
-            headers,
-            text,
-        }
-    }
-
-    fn get(&self, path: &str, token: &str) -> Reply {
-        self.request("GET", path, token, None)
-    }
-
-    fn post(&self, path: &str, token: &str, body: &Value) -> Reply {
-        self.request("POST", path, token, Some(body))
-    }
-}
-
-/// Polls `f` until it returns `Some`, failing after [`SOON`].
-fn wait_for<T>(what: &str, mut f: impl FnMut() -> Option<T>) -> T {
-    let until = Instant::now() + SOON;
-    loop {
-        if let Some(v) = f() {
-            return v;
-        }
-        assert!(Instant::now() < until, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
-fn create_patient(c: &Client, token: &str) -> i64 {
-    let r = c.post(
-        "/api/v1/patients",
-        token,
-        &json!({"ward_code": "W3-12", "height_mm": 1650, "weight_kg": 62}),
-    );
-    assert_eq!(r.status, 201, "{}", r.text);
-    r.json()["id"].as_i64().unwrap()
-}
 
 fn acquire(c: &Client, token: &str, body: &Value) -> Reply {
     c.post("/api/v1/robot/lease", token, body)
@@ -144,63 +42,7 @@ fn start_body(lease_id: &str, patient: i64) -> Value {
            "from": {"kind": "bed"}, "to": {"kind": "wheelchair", "seat_height_mm": 480}})
 }
 
-/// A user's id, from `nursebot token list`.
-fn user_id(server: &TestServer, name: &str) -> String {
-    let db = server.db.to_str().expect("a UTF-8 path");
-    let list = nursebot_tests::run(&["token", "list", "--db", db], "");
-    String::from_utf8_lossy(&list.stdout)
-        .lines()
-        .find(|l| l.contains(name))
-        .and_then(|l| l.split('\t').next())
-        .unwrap_or_else(|| panic!("{name} in `token list`"))
-        .to_string()
-}
-
-fn revoke(server: &TestServer, name: &str) {
-    let db = server.db.to_str().expect("a UTF-8 path");
-    let out = nursebot_tests::run(&["token", "revoke", &user_id(server, name), "--db", db], "");
-    assert!(out.status.success(), "{out:?}");
-}
-
 // --- gRPC helpers --------------------------------------------------------------------------------
-
-async fn bounded<F: Future>(body: F) -> F::Output {
-    tokio::time::timeout(TEST_TIMEOUT, body)
-        .await
-        .expect("the test timed out")
-}
-
-async fn channel(server: &TestServer) -> Channel {
-    Endpoint::from_shared(server.grpc_url())
-        .expect("a gRPC URL")
-        .connect_timeout(Duration::from_secs(5))
-        .timeout(SOON)
-        .connect()
-        .await
-        .expect("the gRPC listener accepts a connection")
-}
-
-fn req<T>(token: &str, message: T) -> Request<T> {
-    let mut r = Request::new(message);
-    r.metadata_mut().insert(
-        "authorization",
-        format!("Bearer {token}").parse().expect("an ASCII token"),
-    );
-    r
-}
-
-fn surface(kind: SurfaceKind) -> Option<Surface> {
-    Some(Surface {
-        kind: kind.into(),
-        seat_height_mm: None,
-    })
-}
-
-fn lease(id: &str) -> LeaseCommand {
-    LeaseCommand {
-        lease_id: id.to_string(),
-    }
-}
 
 fn start_request(lease_id: &str, patient: i64) -> StartTransferRequest {
     StartTransferRequest {
@@ -282,7 +124,7 @@ async fn over_grpc_a_locked_out_address_still_gets_its_valid_emergency_stop() {
     let server = TestServer::start();
     let nurse = server.token("nurse", "nurse-ann");
     bounded(async {
-        let mut control = RobotControlClient::new(channel(&server).await);
+        let mut control = RobotControlClient::new(connect(&server).await);
         let mut codes = Vec::new();
         for k in 0..12 {
             let r = control
@@ -314,7 +156,7 @@ fn a_lease_id_is_no_use_to_anyone_but_the_token_that_took_it() {
     let c = Client::new(&server);
     let ann = server.token("nurse", "nurse-ann");
     let bo = server.token("nurse", "nurse-bo");
-    let patient = create_patient(&c, &ann);
+    let patient = c.create_patient(&ann);
     // The holder shown is the token's user, never the free text sent.
     let r = acquire(&c, &ann, &json!({"holder": "Dr. Someone Else"}));
     assert_eq!(r.status, 200, "{}", r.text);
@@ -351,12 +193,7 @@ fn a_lease_id_is_no_use_to_anyone_but_the_token_that_took_it() {
             r.text
         );
     }
-    let r = c.request(
-        "DELETE",
-        "/api/v1/robot/lease",
-        &bo,
-        Some(&json!({ "lease_id": lease_id })),
-    );
+    let r = c.delete("/api/v1/robot/lease", &bo, &json!({ "lease_id": lease_id }));
     assert_eq!(r.status, 409, "release: {}", r.text);
     assert_eq!(beat(&ann).status, 200);
     // The same nurse taking the lease again mid-transfer is a take-over: it needs a reason.
@@ -385,7 +222,7 @@ async fn over_grpc_another_users_heartbeat_or_release_with_a_lease_id_is_refused
     let bo = server.token("nurse", "nurse-bo");
     let eng = server.token("engineer", "eng-1");
     bounded(async {
-        let mut control = RobotControlClient::new(channel(&server).await);
+        let mut control = RobotControlClient::new(connect(&server).await);
         let granted = control
             .acquire_lease(req(
                 &ann,
@@ -430,7 +267,7 @@ async fn a_start_past_its_callers_deadline_does_not_move_the_robot() {
     let server = TestServer::start();
     let nurse = server.token("nurse", "nurse-ann");
     bounded(async {
-        let ch = channel(&server).await;
+        let ch = connect(&server).await;
         let mut control = RobotControlClient::new(ch.clone());
         let patient = grpc_patient(&ch, &nurse).await;
         let id = control
@@ -477,7 +314,7 @@ fn plans_over_a_users_cap_are_refused_naming_it_and_a_start_still_goes_through()
     let c = Client::new(&server);
     let nurse = server.token("nurse", "nurse-ann");
     let reviewer = server.token("reviewer", "reviewer-1");
-    let patient = create_patient(&c, &nurse);
+    let patient = c.create_patient(&nurse);
     let r = acquire(&c, &nurse, &json!({}));
     assert_eq!(r.status, 200, "{}", r.text);
     let lease_id = r.json()["lease_id"].as_str().unwrap().to_string();
@@ -547,7 +384,7 @@ fn a_revoked_token_loses_its_event_stream() {
         "{}",
         String::from_utf8_lossy(&first[..n])
     );
-    revoke(&server, "nurse-to-revoke");
+    server.revoke("nurse-to-revoke");
     // The stream ends (the server closes it) instead of streaming on.
     let mut rest = Vec::new();
     let ended = s.read_to_end(&mut rest);
@@ -562,7 +399,7 @@ async fn a_revoked_token_loses_its_grpc_telemetry_and_state_streams() {
     let server = TestServer::start();
     let eng = server.token("engineer", "eng-to-revoke");
     bounded(async {
-        let ch = channel(&server).await;
+        let ch = connect(&server).await;
         let mut telemetry = TelemetryClient::new(ch.clone())
             .stream_telemetry(req(&eng, StreamTelemetryRequest::default()))
             .await
@@ -577,7 +414,7 @@ async fn a_revoked_token_loses_its_grpc_telemetry_and_state_streams() {
         assert!(states.message().await.expect("a state").is_some());
         tokio::task::spawn_blocking({
             let server_db = server.db.clone();
-            let id = user_id(&server, "eng-to-revoke");
+            let id = server.user_id("eng-to-revoke");
             move || {
                 let db = server_db.to_str().unwrap().to_string();
                 let out = nursebot_tests::run(&["token", "revoke", &id, "--db", &db], "");
@@ -685,7 +522,7 @@ async fn slow_and_silent_grpc_connections_are_closed_while_calls_are_served() {
             TcpStream::connect(server.grpc).unwrap(),
             b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n\x00\x00\x00\x04\x00\x00\x00\x00\x00",
         );
-        let mut control = RobotControlClient::new(channel(&server).await);
+        let mut control = RobotControlClient::new(connect(&server).await);
         control
             .get_state(req(&server.admin_token, GetStateRequest {}))
             .await
@@ -720,7 +557,7 @@ async fn an_emergency_stop_reason_never_reaches_the_log() {
     );
     assert_eq!(r.status, 200, "{}", r.text);
     bounded(async {
-        let mut control = RobotControlClient::new(channel(&server).await);
+        let mut control = RobotControlClient::new(connect(&server).await);
         control
             .emergency_stop(req(
                 &nurse,
@@ -732,7 +569,7 @@ async fn an_emergency_stop_reason_never_reaches_the_log() {
             .expect("EmergencyStop");
     })
     .await;
-    let log = wait_for("both stops in the log", || {
+    let log = wait_for(SOON, "both stops in the log", || {
         let log = server.stderr();
         (log.contains("emergency stop over REST") && log.contains("emergency stop over gRPC"))
             .then_some(log)
@@ -753,7 +590,7 @@ async fn a_heartbeat_lapse_caught_by_the_control_loop_is_audited() {
     let nurse = server.token("nurse", "nurse-ann");
     let eng = server.token("engineer", "eng-1");
     bounded(async {
-        let ch = channel(&server).await;
+        let ch = connect(&server).await;
         let mut control = RobotControlClient::new(ch.clone());
         let patient = grpc_patient(&ch, &nurse).await;
         // At twice real time the loop's robot-time check always catches the lapse before the
@@ -863,7 +700,7 @@ fn api_answers_with_patient_data_are_neither_stored_nor_sniffed() {
     let server = TestServer::start();
     let c = Client::new(&server);
     let nurse = server.token("nurse", "nurse-ann");
-    let patient = create_patient(&c, &nurse);
+    let patient = c.create_patient(&nurse);
     for path in [
         format!("/api/v1/patients/{patient}"),
         "/api/v1/patients".to_string(),
@@ -930,7 +767,7 @@ fn date_filters_are_read_as_instants_and_impossible_dates_refused() {
         assert_eq!(r.status, 400, "{field}={value}: {}", r.text);
         assert_eq!(r.json()["error"]["field"], field);
     }
-    let patient = create_patient(&c, &nurse);
+    let patient = c.create_patient(&nurse);
     let id = acquire(&c, &nurse, &json!({})).json()["lease_id"]
         .as_str()
         .unwrap()
@@ -981,7 +818,7 @@ async fn grpc_input_errors_are_bounded_and_invalid_argument() {
     let server = TestServer::start();
     let eng = server.token("engineer", "eng-1");
     bounded(async {
-        let ch = channel(&server).await;
+        let ch = connect(&server).await;
         let huge = format!("rod-stall:2@{}", "9".repeat(10_000));
         let e = SimulationClient::new(ch.clone())
             .inject_fault(req(&eng, InjectFaultRequest { spec: huge }))
@@ -1020,7 +857,7 @@ async fn reflection_answers_clients_of_v1alpha_too() {
 
     let server = TestServer::start();
     bounded(async {
-        let mut reflection = ServerReflectionClient::new(channel(&server).await);
+        let mut reflection = ServerReflectionClient::new(connect(&server).await);
         let requests = tokio_stream::iter([ServerReflectionRequest {
             host: String::new(),
             message_request: Some(MessageRequest::ListServices(String::new())),

@@ -5,93 +5,16 @@
 //! shutdown.
 
 use nursebot_server::db::Db;
-use nursebot_server::grpc::{AuthedChannel, Bearer};
-use nursebot_server::proto::records_client::RecordsClient;
-use nursebot_server::proto::robot_control_client::RobotControlClient;
-use nursebot_server::proto::simulation_client::SimulationClient;
-use nursebot_server::proto::{
-    AcquireLeaseRequest, CreatePatientRequest, GetStateRequest, LeaseCommand, Phase, RobotState,
-    SetSpeedRequest, StartTransferRequest, Surface, SurfaceKind,
-};
+use nursebot_server::proto::{Phase, RobotState, SetSpeedRequest};
 use nursebot_tests::TestServer;
 use nursebot_tests::crash::{CrashRun, TrialPlan};
+use nursebot_tests::rpc::{
+    Clients, Drive, clients, create_patient, drive, start_chair_to_bed, state,
+};
 use std::time::{Duration, Instant};
-use tonic::transport::Channel;
 
-type Control = RobotControlClient<AuthedChannel>;
-
-struct Clients {
-    control: Control,
-    records: RecordsClient<AuthedChannel>,
-    sim: SimulationClient<AuthedChannel>,
-}
-
-async fn clients(server: &TestServer, token: &str) -> Clients {
-    let channel = Channel::from_shared(server.grpc_url())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let bearer = Bearer::new(token).unwrap();
-    Clients {
-        control: RobotControlClient::with_interceptor(channel.clone(), bearer.clone()),
-        records: RecordsClient::with_interceptor(channel.clone(), bearer.clone()),
-        sim: SimulationClient::with_interceptor(channel, bearer),
-    }
-}
-
-async fn state(c: &mut Control) -> RobotState {
-    c.get_state(GetStateRequest {}).await.unwrap().into_inner()
-}
-
-/// Heartbeats while polling until the phase is `want`; confirms the sling on the way if asked.
-async fn drive_until(
-    c: &mut Control,
-    lease: &str,
-    want: Phase,
-    confirm: bool,
-    timeout: Duration,
-) -> RobotState {
-    let until = Instant::now() + timeout;
-    loop {
-        c.heartbeat(LeaseCommand {
-            lease_id: lease.into(),
-        })
-        .await
-        .unwrap();
-        let s = state(c).await;
-        if s.phase == want as i32 {
-            return s;
-        }
-        if confirm && s.phase == Phase::AwaitingSling as i32 {
-            c.confirm_sling(LeaseCommand {
-                lease_id: lease.into(),
-            })
-            .await
-            .unwrap();
-        }
-        assert!(
-            Instant::now() < until,
-            "phase {} after {timeout:?}, wanted {want:?}",
-            s.phase_name
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-}
-
-fn chair() -> Option<Surface> {
-    Some(Surface {
-        kind: SurfaceKind::Chair as i32,
-        seat_height_mm: None,
-    })
-}
-
-fn bed() -> Option<Surface> {
-    Some(Surface {
-        kind: SurfaceKind::Bed as i32,
-        seat_height_mm: None,
-    })
-}
+/// How far into the lift, in robot time, a kill lands: the person is off the seat.
+const INTO_THE_LIFT_S: f64 = 3.0;
 
 /// Starts a transfer at a speed factor and drives it into the lift; returns the lease, the
 /// transfer id and the last state seen.
@@ -107,62 +30,30 @@ async fn into_the_lift(server: &TestServer, factor: f64) -> (Clients, String, i6
         .await
         .unwrap();
     let mut c = clients(server, &nurse).await;
-    let patient = c
-        .records
-        .create_patient(CreatePatientRequest {
-            ward_code: "W2-07".into(),
-            height_mm: 1700.0,
-            weight_kg: 72.0,
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    let lease = c
-        .control
-        .acquire_lease(AcquireLeaseRequest {
-            holder: "Nurse A".into(),
-            take_over: false,
-            reason: String::new(),
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .lease_id;
-    let started = c
-        .control
-        .start_transfer(StartTransferRequest {
-            lease_id: lease.clone(),
-            patient_id: patient.id,
-            from: chair(),
-            to: bed(),
-            distance_m: Some(1.5),
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    drive_until(
+    let patient = create_patient(&mut c.records).await;
+    let (lease, transfer_id) = start_chair_to_bed(&mut c.control, patient, Some(1.5)).await;
+    let lifting = drive(
         &mut c.control,
         &lease,
-        Phase::Lift,
-        true,
+        Drive::CONFIRMING,
         Duration::from_secs(60),
+        |s| s.phase == Phase::Lift as i32,
     )
     .await;
     // Well into the lift: the person is off the seat.
-    let until = Instant::now() + Duration::from_millis(600);
-    let mut last = state(&mut c.control).await;
-    while Instant::now() < until {
-        c.control
-            .heartbeat(LeaseCommand {
-                lease_id: lease.clone(),
-            })
-            .await
-            .unwrap();
-        last = state(&mut c.control).await;
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    let last = drive(
+        &mut c.control,
+        &lease,
+        Drive::CONFIRMING,
+        Duration::from_secs(60),
+        |s| {
+            s.phase != Phase::Lift as i32
+                || s.robot_time_s >= lifting.robot_time_s + INTO_THE_LIFT_S
+        },
+    )
+    .await;
     assert_eq!(last.phase, Phase::Lift as i32, "{}", last.phase_name);
-    (c, lease, started.transfer_id, last)
+    (c, lease, transfer_id, last)
 }
 
 /// Simulated time at ten times real time: a transfer takes about ten seconds.

@@ -6,7 +6,7 @@
 
 use nursebot_server::proto::GetStateRequest;
 use nursebot_server::proto::robot_control_client::RobotControlClient;
-use nursebot_tests::{TestServer, run};
+use nursebot_tests::{SERVE_ON_FREE_PORTS, TestServer, run};
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -333,22 +333,15 @@ fn bad_certificate_files_are_refused_naming_the_flag() {
     let (_, other_key) = self_signed(&dir, "other");
     let db = dir.join("nursebot.db");
     let serve = |cert: &Path, key: &Path| {
-        let o = run(
-            &[
-                "serve",
-                "--http",
-                "127.0.0.1:0",
-                "--grpc",
-                "127.0.0.1:0",
-                "--db",
-                db.to_str().unwrap(),
-                "--tls-cert",
-                cert.to_str().unwrap(),
-                "--tls-key",
-                key.to_str().unwrap(),
-            ],
-            "",
-        );
+        let mut args = SERVE_ON_FREE_PORTS.to_vec();
+        args.extend([
+            db.to_str().unwrap(),
+            "--tls-cert",
+            cert.to_str().unwrap(),
+            "--tls-key",
+            key.to_str().unwrap(),
+        ]);
+        let o = run(&args, "");
         assert_eq!(o.status.code(), Some(2));
         String::from_utf8_lossy(&o.stderr).to_string()
     };

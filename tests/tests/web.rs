@@ -5,37 +5,15 @@
 //! accelerated simulated robot (content type, roles, filters, bad input).
 
 use nursebot_server::auth::Role;
-use nursebot_server::proto::SetSpeedRequest;
-use nursebot_server::proto::simulation_client::SimulationClient;
 use nursebot_server::rest::rest_role_matrix;
-use nursebot_tests::TestServer;
+use nursebot_tests::rest::{Client, EventStream, Heartbeat, Reply};
+use nursebot_tests::rpc::set_speed_blocking;
+use nursebot_tests::{TestServer, wait_for};
 use serde_json::{Value, json};
-use std::io::{Read, Write};
-use std::net::TcpStream;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-/// One answer.
-struct Reply {
-    status: u16,
-    headers: Vec<(String, String)>,
-    text: String,
-}
-
-impl Reply {
-    fn header(&self, name: &str) -> Option<&str> {
-        self.headers
-            .iter()
-            .find(|(k, _)| k.eq_ignore_ascii_case(name))
-            .map(|(_, v)| v.as_str())
-    }
-
-    fn json(&self) -> Value {
-        serde_json::from_str(&self.text)
-            .unwrap_or_else(|e| panic!("not JSON ({e}): {} {}", self.status, self.text))
-    }
-}
+/// How long a test waits for the accelerated robot or its records.
+const SOON: Duration = Duration::from_secs(60);
 
 fn request(
     server: &TestServer,
@@ -45,38 +23,8 @@ fn request(
     body: Option<Value>,
     extra: &[(&str, &str)],
 ) -> Reply {
-    let agent: ureq::Agent = ureq::Agent::config_builder()
-        .http_status_as_error(false)
-        .timeout_global(Some(Duration::from_secs(20)))
-        .build()
-        .into();
-    let mut b = ureq::http::Request::builder()
-        .method(method)
-        .uri(server.url(path));
-    if let Some(t) = token {
-        b = b.header("Authorization", format!("Bearer {t}"));
-    }
-    for (k, v) in extra {
-        b = b.header(*k, *v);
-    }
-    let response = match body {
-        Some(v) => agent.run(
-            b.header("Content-Type", "application/json")
-                .body(v.to_string())
-                .unwrap(),
-        ),
-        None => agent.run(b.body(()).unwrap()),
-    };
-    let mut response = response.unwrap_or_else(|e| panic!("{method} {path}: {e}"));
-    Reply {
-        status: response.status().as_u16(),
-        headers: response
-            .headers()
-            .iter()
-            .map(|(k, v)| (k.to_string(), v.to_str().unwrap_or("").to_string()))
-            .collect(),
-        text: response.body_mut().read_to_string().unwrap_or_default(),
-    }
+    let body = body.map(|b| b.to_string());
+    Client::new(server).request_with(method, path, token, body.as_deref(), extra)
 }
 
 fn get(server: &TestServer, path: &str, token: Option<&str>) -> Reply {
@@ -85,17 +33,6 @@ fn get(server: &TestServer, path: &str, token: Option<&str>) -> Reply {
 
 fn post(server: &TestServer, path: &str, token: &str, body: Value) -> Reply {
     request(server, "POST", path, Some(token), Some(body), &[])
-}
-
-fn wait_for<T>(what: &str, mut f: impl FnMut() -> Option<T>) -> T {
-    let until = Instant::now() + Duration::from_secs(60);
-    loop {
-        if let Some(v) = f() {
-            return v;
-        }
-        assert!(Instant::now() < until, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(20));
-    }
 }
 
 #[test]
@@ -257,59 +194,15 @@ fn me_and_the_limits_tell_the_page_what_it_may_do_and_show() {
 fn the_event_stream_carries_back_pressure_maps() {
     let server = TestServer::start();
     let reviewer = server.token("reviewer", "rev");
-    let mut s = TcpStream::connect(server.http).unwrap();
-    s.set_read_timeout(Some(Duration::from_millis(200)))
-        .unwrap();
-    write!(
-        s,
-        "GET /api/v1/robot/events HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {reviewer}\r\n\r\n"
-    )
-    .unwrap();
-    let started = Instant::now();
-    let mut seen = String::new();
-    let mut buf = [0u8; 8192];
-    let map = loop {
-        if let Some(data) = seen
-            .split("event: pressure\n")
-            .nth(1)
-            .and_then(|rest| rest.lines().next())
-            .and_then(|l| l.strip_prefix("data: "))
-            .and_then(|d| serde_json::from_str::<Value>(d).ok())
-        {
-            break data;
-        }
-        assert!(
-            started.elapsed() < Duration::from_secs(5),
-            "no pressure event within 5 s: {seen}"
-        );
-        if let Ok(n) = s.read(&mut buf) {
-            seen.push_str(&String::from_utf8_lossy(&buf[..n]));
-        }
-    };
+    let mut events = EventStream::open(&server, &reviewer);
+    events.read_until(SOON, |e| e.first("pressure").is_some());
+    let map = events
+        .first("pressure")
+        .unwrap_or_else(|| panic!("no pressure event: {}", events.seen));
     assert_eq!(map["rows"], 16);
     assert_eq!(map["cols"], 10);
     assert_eq!(map["kpa"].as_array().unwrap().len(), 160);
     assert!(map["robot_time_s"].as_f64().unwrap() > 0.0);
-}
-
-/// Sets the simulated robot's speed over gRPC.
-fn set_speed(server: &TestServer, engineer: &str, as_fast_as_possible: bool, factor: f64) {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
-        let mut sim = SimulationClient::connect(server.grpc_url()).await.unwrap();
-        let mut req = tonic::Request::new(SetSpeedRequest {
-            factor,
-            as_fast_as_possible,
-        });
-        req.metadata_mut().insert(
-            "authorization",
-            format!("Bearer {engineer}").parse().unwrap(),
-        );
-        sim.set_speed(req).await.expect("SetSpeed");
-    });
 }
 
 /// A whole chair-to-bed transfer as fast as the simulated robot goes, over REST; its id.
@@ -327,29 +220,8 @@ fn completed_transfer(server: &TestServer, nurse: &str, engineer: &str) -> i64 {
         .as_str()
         .unwrap()
         .to_string();
-    set_speed(server, engineer, true, 0.0);
-    let stop = Arc::new(AtomicBool::new(false));
-    let beat = {
-        let (stop, url, token, lease) = (
-            stop.clone(),
-            server.url("/api/v1/robot/heartbeat"),
-            nurse.to_string(),
-            lease.clone(),
-        );
-        std::thread::spawn(move || {
-            let agent: ureq::Agent = ureq::Agent::config_builder()
-                .http_status_as_error(false)
-                .build()
-                .into();
-            while !stop.load(Ordering::Relaxed) {
-                let _ = agent
-                    .post(&url)
-                    .header("Authorization", format!("Bearer {token}"))
-                    .send_json(json!({ "lease_id": lease }));
-                std::thread::sleep(Duration::from_millis(100));
-            }
-        })
-    };
+    set_speed_blocking(server, engineer, 0.0, true);
+    let beat = Heartbeat::start(server, nurse, &lease);
     let r = post(
         server,
         "/api/v1/robot/transfers",
@@ -359,7 +231,7 @@ fn completed_transfer(server: &TestServer, nurse: &str, engineer: &str) -> i64 {
     assert_eq!(r.status, 201, "{}", r.text);
     let id = r.json()["transfer_id"].as_i64().unwrap();
     let phase = |want: &str| {
-        wait_for(want, || {
+        wait_for(SOON, want, || {
             (get(server, "/api/v1/robot/state", Some(nurse)).json()["phase"] == want).then_some(())
         })
     };
@@ -372,9 +244,8 @@ fn completed_transfer(server: &TestServer, nurse: &str, engineer: &str) -> i64 {
     );
     assert_eq!(r.status, 200, "{}", r.text);
     phase("completed");
-    stop.store(true, Ordering::Relaxed);
-    beat.join().unwrap();
-    wait_for("the completed record", || {
+    drop(beat);
+    wait_for(SOON, "the completed record", || {
         (get(server, &format!("/api/v1/transfers/{id}"), Some(nurse)).json()["outcome"]
             == "completed")
             .then_some(())

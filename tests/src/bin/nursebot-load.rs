@@ -26,7 +26,6 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
-use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpStream;
 use tonic::transport::Channel;
 
@@ -141,23 +140,33 @@ struct Tally {
     by_op: std::collections::HashMap<&'static str, u64>,
 }
 
-/// A keep-alive HTTP/1.1 connection.
+/// A keep-alive HTTP/1.1 connection through hyper's connection API: one connection per load
+/// client, held as a tablet holds one, so the figures include no pool's choices.
 struct Http {
-    stream: BufReader<TcpStream>,
-    host: String,
+    sender: hyper::client::conn::http1::SendRequest<String>,
+    authority: String,
 }
 
 impl Http {
     async fn connect(addr: SocketAddr) -> std::io::Result<Self> {
         let stream = TcpStream::connect(addr).await?;
         stream.set_nodelay(true)?;
+        let (sender, connection) =
+            hyper::client::conn::http1::handshake(hyper_util::rt::TokioIo::new(stream))
+                .await
+                .map_err(std::io::Error::other)?;
+        // The connection's I/O runs on its own task until either side closes it.
+        tokio::spawn(async move {
+            let _ = connection.await;
+        });
         Ok(Self {
-            stream: BufReader::new(stream),
-            host: addr.to_string(),
+            sender,
+            authority: addr.to_string(),
         })
     }
 
-    /// Sends one request and reads the whole response; returns the status and body.
+    /// Sends one request and reads the whole response (any framing: length or chunked);
+    /// returns the status and body.
     async fn call(
         &mut self,
         method: &str,
@@ -165,36 +174,31 @@ impl Http {
         token: &str,
         body: Option<&str>,
     ) -> std::io::Result<(u16, Vec<u8>)> {
-        let body = body.unwrap_or("");
-        let req = format!(
-            "{method} {path} HTTP/1.1\r\nHost: {}\r\nAuthorization: Bearer {token}\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
-            self.host,
-            body.len()
-        );
-        self.stream.get_mut().write_all(req.as_bytes()).await?;
-        let mut line = String::new();
-        self.stream.read_line(&mut line).await?;
-        let status = line
-            .split_whitespace()
-            .nth(1)
-            .and_then(|s| s.parse().ok())
-            .ok_or_else(|| std::io::Error::other(format!("bad status line {line:?}")))?;
-        let mut length = 0usize;
-        loop {
-            line.clear();
-            self.stream.read_line(&mut line).await?;
-            if line == "\r\n" || line.is_empty() {
-                break;
-            }
-            if let Some((k, v)) = line.split_once(':')
-                && k.eq_ignore_ascii_case("content-length")
-            {
-                length = v.trim().parse().unwrap_or(0);
-            }
-        }
-        let mut out = vec![0; length];
-        self.stream.read_exact(&mut out).await?;
-        Ok((status, out))
+        use http_body_util::BodyExt as _;
+        use hyper::header::{AUTHORIZATION, CONTENT_TYPE, HOST};
+        self.sender.ready().await.map_err(std::io::Error::other)?;
+        let request = hyper::Request::builder()
+            .method(method)
+            .uri(path)
+            .header(HOST, &self.authority)
+            .header(AUTHORIZATION, format!("Bearer {token}"))
+            .header(CONTENT_TYPE, "application/json")
+            .body(body.unwrap_or_default().to_string())
+            .map_err(std::io::Error::other)?;
+        let response = self
+            .sender
+            .send_request(request)
+            .await
+            .map_err(std::io::Error::other)?;
+        let status = response.status().as_u16();
+        let body = response
+            .into_body()
+            .collect()
+            .await
+            .map_err(std::io::Error::other)?
+            .to_bytes()
+            .to_vec();
+        Ok((status, body))
     }
 }
 
