@@ -12,6 +12,7 @@ use nursebot_server::proto::{
     StartTransferRequest, SurfaceCommand, SurfaceKind,
 };
 use nursebot_server::robot::{PRESSURE_STORE_HZ, TELEMETRY_STORE_HZ};
+use nursebot_server::records::Records as _;
 use nursebot_tests::TestServer;
 use nursebot_tests::rpc::{self, Clients, Control, Drive, clients, surface};
 use std::sync::Arc;
