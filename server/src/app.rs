@@ -44,6 +44,20 @@ pub struct AppState {
     /// Turns true when the server starts shutting down: long-lived streams end on it, so a
     /// graceful shutdown never waits on a client that keeps one open.
     pub stopping: tokio::sync::watch::Receiver<bool>,
+    /// Peers whose `X-Forwarded-For` names the client (`with_trusted_proxies`; none by default).
+    pub proxies: Arc<crate::proxy::TrustedProxies>,
+}
+
+impl AppState {
+    /// The client's address for per-client limits and their logs: the peer's, or behind a
+    /// trusted proxy the one it forwarded (`crate::proxy`).
+    pub fn client_address<'a>(
+        &self,
+        peer: std::net::IpAddr,
+        forwarded_for: impl IntoIterator<Item = Option<&'a str>>,
+    ) -> std::net::IpAddr {
+        self.proxies.client(peer, forwarded_for)
+    }
 }
 
 impl AppState {
@@ -128,6 +142,7 @@ impl Application {
             started: Instant::now(),
             metrics: Arc::new(crate::metrics::Metrics::default()),
             stopping,
+            proxies: Arc::new(crate::proxy::TrustedProxies::default()),
         };
         Ok(Self {
             state,
@@ -146,6 +161,13 @@ impl Application {
     /// `retention::DEFAULT_RETAIN_RAW_DAYS`); the server prunes at start and periodically.
     pub fn with_retention(mut self, retention: crate::retention::Retention) -> Self {
         self.retention = retention;
+        self
+    }
+
+    /// Believes `X-Forwarded-For` from these peers (reverse proxies) for the client address of
+    /// per-client limits and their logs; none by default.
+    pub fn with_trusted_proxies(mut self, proxies: crate::proxy::TrustedProxies) -> Self {
+        self.state.proxies = Arc::new(proxies);
         self
     }
 

@@ -219,7 +219,11 @@ async fn authorize<T>(
         .metadata()
         .get("authorization")
         .and_then(|v| v.to_str().ok());
-    let peer = request.remote_addr().map(|a| a.ip());
+    // Behind a trusted proxy, the client it forwarded for (crate::proxy).
+    let forwarded = request.metadata().get_all(crate::proxy::FORWARDED_FOR);
+    let peer = request
+        .remote_addr()
+        .map(|a| state.client_address(a.ip(), forwarded.iter().map(|v| v.to_str().ok())));
     let user = state
         .auth
         .authenticate(header, peer)

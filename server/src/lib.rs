@@ -20,6 +20,7 @@ pub mod logsafe;
 pub mod metrics;
 pub mod plots;
 pub mod proto;
+pub mod proxy;
 pub mod realtime;
 pub mod records;
 pub mod rest;

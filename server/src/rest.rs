@@ -292,7 +292,11 @@ async fn authorize(State(state): State<AppState>, mut req: Request, next: Next) 
     let peer = req
         .extensions()
         .get::<axum::extract::ConnectInfo<SocketAddr>>()
-        .map(|c| c.0.ip());
+        .map(|c| {
+            // Behind a trusted proxy, the client it forwarded for (crate::proxy).
+            let forwarded = req.headers().get_all(crate::proxy::FORWARDED_FOR);
+            state.client_address(c.0.ip(), forwarded.iter().map(|v| v.to_str().ok()))
+        });
     // The scheme is case-insensitive (RFC 9110); the token is passed on as it came.
     let header = req
         .headers()

@@ -1401,18 +1401,23 @@ impl Inner {
     /// Writes one batch, trying again while the database refuses it; gives up (and says so) only
     /// once the server is stopping, so a disk that comes back loses nothing. While it waits the
     /// loop's stored queue holds what comes next (and reports a gap if that fills).
-    fn write_batch<F>(&self, what: &str, id: i64, rows: usize, mut write: F)
+    fn write_batch<F>(&self, what: &'static str, id: i64, rows: usize, mut write: F)
     where
         F: FnMut() -> Result<(), DbError>,
     {
         loop {
             match write() {
-                Ok(()) => return,
+                Ok(()) => {
+                    self.safety.recorder_stored(what);
+                    return;
+                }
                 Err(e) if self.stop.load(Ordering::Relaxed) => {
                     tracing::error!(error = %e, transfer = id, rows, "storing {what} at shutdown: lost");
                     return;
                 }
                 Err(e) => {
+                    // The records cannot be written: the storage fault shows, motion is refused.
+                    self.safety.recorder_failed(what, &e);
                     tracing::error!(error = %e, transfer = id, rows, "storing {what}; trying again");
                     std::thread::sleep(Duration::from_millis(STORE_RETRY_MS));
                 }

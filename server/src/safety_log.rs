@@ -3,7 +3,10 @@
 //! gaps) goes through [`SafetyLog::record`], the one place they are inserted. A write that fails
 //! is held in memory, in order, with the time it happened, and written again every
 //! [`RETRY_MS`] until the database takes it; while anything is held the log reports a
-//! [`StorageFault`], and the robot refuses to start new motion until it clears.
+//! [`StorageFault`], and the robot refuses to start new motion until it clears. The recorders
+//! of telemetry and pressure maps report their failed batches here too
+//! ([`SafetyLog::recorder_failed`]), so a disk that refuses the records shows as the same fault
+//! even before a safety record is refused.
 
 use crate::db::{Db, DbError, now_rfc3339};
 use robot_core::control::StageSummary;
@@ -122,6 +125,9 @@ pub struct SafetyLog {
     state: tokio::sync::Mutex<State>,
     /// The fault as the state readers (REST, gRPC, `/readyz`) see it without waiting.
     fault: Mutex<Option<StorageFault>>,
+    /// The recorders whose last batch failed (what they store, and the fault), until their next
+    /// batch is written.
+    recorders: Mutex<Vec<(&'static str, StorageFault)>>,
     held: AtomicUsize,
 }
 
@@ -135,13 +141,49 @@ impl SafetyLog {
                 fault: None,
             }),
             fault: Mutex::new(None),
+            recorders: Mutex::new(Vec::new()),
             held: AtomicUsize::new(0),
         }
     }
 
-    /// The storage fault, while there is one.
+    /// The storage fault, while there is one: safety records held, or a recorder's batch not
+    /// written.
     pub fn fault(&self) -> Option<StorageFault> {
-        self.fault.lock().unwrap_or_else(|e| e.into_inner()).clone()
+        let held = self.fault.lock().unwrap_or_else(|e| e.into_inner()).clone();
+        held.or_else(|| {
+            self.recorders
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .first()
+                .map(|(_, f)| f.clone())
+        })
+    }
+
+    /// A recorder could not write a batch of `what` (telemetry, pressure maps) and will try
+    /// again: the records cannot be written, so the fault shows and motion is refused until
+    /// [`SafetyLog::recorder_stored`].
+    pub fn recorder_failed(&self, what: &'static str, e: &DbError) {
+        let error = format!("storing {what}: {e}");
+        let mut recorders = self.recorders.lock().unwrap_or_else(|e| e.into_inner());
+        match recorders.iter_mut().find(|(w, _)| *w == what) {
+            Some((_, f)) => f.error = error,
+            None => recorders.push((
+                what,
+                StorageFault {
+                    error,
+                    since: now_rfc3339(),
+                    held: 0,
+                },
+            )),
+        }
+    }
+
+    /// A recorder wrote a batch of `what`: its part of the fault, if any, clears.
+    pub fn recorder_stored(&self, what: &'static str) {
+        self.recorders
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .retain(|(w, _)| *w != what);
     }
 
     /// Records held now.
@@ -275,5 +317,32 @@ async fn write(db: &Db, record: &SafetyRecord, at: &str) -> Result<(), DbError> 
             stage,
             stats,
         } => db.store_pressure_summary(*transfer_id, stage, stats).await,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn a_failed_recorder_batch_is_a_storage_fault_until_that_recorder_writes_again() {
+        let dir = std::env::temp_dir().join(format!("nursebot-safety-log-{}", std::process::id()));
+        let db = Db::open(&dir.join("records.db")).await.unwrap();
+        let log = SafetyLog::new(db.clone());
+        assert_eq!(log.fault(), None);
+        let full = DbError::Sqlx(sqlx::Error::Io(std::io::Error::other("disk full")));
+        log.recorder_failed("telemetry", &full);
+        log.recorder_failed("pressure maps", &full);
+        let fault = log.fault().expect("a fault while a batch is not written");
+        assert!(fault.error.contains("storing telemetry"), "{fault:?}");
+        assert_eq!(fault.held, 0);
+        // One recorder writing again does not clear the other's failure.
+        log.recorder_stored("telemetry");
+        let fault = log.fault().expect("the pressure maps still fail");
+        assert!(fault.error.contains("storing pressure maps"), "{fault:?}");
+        log.recorder_stored("pressure maps");
+        assert_eq!(log.fault(), None);
+        db.close().await;
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

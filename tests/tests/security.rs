@@ -77,10 +77,24 @@ impl Client {
     }
 
     fn request(&self, method: &str, path: &str, token: &str, body: Option<&Value>) -> Reply {
-        let b = ureq::http::Request::builder()
+        self.request_with(method, path, token, body, &[])
+    }
+
+    fn request_with(
+        &self,
+        method: &str,
+        path: &str,
+        token: &str,
+        body: Option<&Value>,
+        headers: &[(&str, &str)],
+    ) -> Reply {
+        let mut b = ureq::http::Request::builder()
             .method(method)
             .uri(format!("{}{path}", self.base))
             .header("Authorization", format!("Bearer {token}"));
+        for (k, v) in headers {
+            b = b.header(*k, *v);
+        }
         let response = match body {
             Some(v) => self.agent.run(
                 b.header("Content-Type", "application/json")
@@ -110,6 +124,17 @@ impl Client {
 
     fn post(&self, path: &str, token: &str, body: &Value) -> Reply {
         self.request("POST", path, token, Some(body))
+    }
+
+    /// A GET as a reverse proxy forwards it: with `X-Forwarded-For`.
+    fn get_forwarded(&self, path: &str, token: &str, forwarded_for: &str) -> Reply {
+        self.request_with(
+            "GET",
+            path,
+            token,
+            None,
+            &[("X-Forwarded-For", forwarded_for)],
+        )
     }
 }
 
@@ -527,6 +552,72 @@ fn plans_over_a_users_cap_are_refused_naming_it_and_a_start_still_goes_through()
     let _ = c.post("/api/v1/robot/emergency-stop", &nurse, &json!({}));
 }
 
+/// Plans queued by reviewers (each up to their cap, one planned at a time) do not hold up a
+/// nurse's start: when the start is answered and the robot has moved off idle, most of the plans
+/// that were waiting when it was sent are still waiting. Ordering, not timing: had the start
+/// queued behind them, every one would have been answered first.
+#[test]
+fn a_nurses_start_goes_before_plans_queued_by_reviewers() {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let server = TestServer::start();
+    let c = Client::new(&server);
+    let nurse = server.token("nurse", "nurse-ann");
+    let patient = create_patient(&c, &nurse);
+    let r = acquire(&c, &nurse, &json!({}));
+    assert_eq!(r.status, 200, "{}", r.text);
+    let lease_id = r.json()["lease_id"].as_str().unwrap().to_string();
+    let plan = json!({"height_mm": 1650, "weight_kg": 62, "from": {"kind": "bed"},
+                      "to": {"kind": "wheelchair", "seat_height_mm": 480}});
+    let per_user = nursebot_server::robot::PLANS_PER_USER;
+    let reviewers: Vec<String> = (0..3)
+        .map(|k| server.token("reviewer", &format!("queue-reviewer-{k}")))
+        .collect();
+    let total = reviewers.len() * per_user;
+    let answered = Arc::new(AtomicUsize::new(0));
+    let (first, first_answer) = std::sync::mpsc::channel();
+    let threads: Vec<_> = reviewers
+        .iter()
+        .flat_map(|token| std::iter::repeat_n(token.clone(), per_user))
+        .map(|token| {
+            let (c, plan, answered, first) =
+                (c.clone(), plan.clone(), answered.clone(), first.clone());
+            std::thread::spawn(move || {
+                let r = c.post("/api/v1/robot/plan", &token, &plan);
+                answered.fetch_add(1, Ordering::SeqCst);
+                let _ = first.send(());
+                r
+            })
+        })
+        .collect();
+    // Once the first plan is answered, the others (sent with it, each reviewer within their
+    // cap) are waiting their turn.
+    first_answer
+        .recv_timeout(SOON)
+        .expect("a first plan answered");
+    let waiting = total - answered.load(Ordering::SeqCst);
+    let r = c.post(
+        "/api/v1/robot/transfers",
+        &nurse,
+        &start_body(&lease_id, patient),
+    );
+    let answered_by_start = answered.load(Ordering::SeqCst);
+    assert_eq!(r.status, 201, "{}", r.text);
+    let moving = c.get("/api/v1/robot/state", &nurse).json()["phase"].clone();
+    assert_ne!(moving, "idle", "the start moved the robot");
+    let still_waiting = total - answered_by_start;
+    assert!(
+        2 * still_waiting >= waiting,
+        "the start waited behind the plans: {} of the {waiting} plans waiting when it was sent \
+         were answered before it",
+        waiting - still_waiting
+    );
+    for t in threads {
+        let r = t.join().unwrap();
+        assert_eq!(r.status, 200, "a plan within the cap: {}", r.text);
+    }
+    let _ = c.post("/api/v1/robot/emergency-stop", &nurse, &json!({}));
+}
+
 // --- 4. revoked tokens lose their streams --------------------------------------------------------
 
 #[test]
@@ -548,12 +639,23 @@ fn a_revoked_token_loses_its_event_stream() {
         String::from_utf8_lossy(&first[..n])
     );
     revoke(&server, "nurse-to-revoke");
-    // The stream ends (the server closes it) instead of streaming on.
-    let mut rest = Vec::new();
-    let ended = s.read_to_end(&mut rest);
+    // The stream ends (the server closes it) instead of streaming on. A stream that goes on
+    // sending never times out a read, so the whole wait is bounded too: the test fails with a
+    // message instead of hanging.
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut rest = Vec::new();
+        let _ = tx.send(s.read_to_end(&mut rest).map(|_| rest.len()));
+    });
+    let ended = rx.recv_timeout(SOON).unwrap_or_else(|_| {
+        panic!(
+            "the event stream was still open {SOON:?} after the revocation (it should end within {:?})",
+            nursebot_server::auth::CACHE_TTL
+        )
+    });
     assert!(
         ended.is_ok(),
-        "the stream went on after the revocation: {ended:?}"
+        "the stream failed instead of ending after the revocation: {ended:?}"
     );
 }
 
@@ -1042,6 +1144,127 @@ async fn reflection_answers_clients_of_v1alpha_too() {
             }
             other => panic!("not a listing: {other:?}"),
         }
+    })
+    .await;
+}
+
+// --- behind a reverse proxy: per-client limits by the forwarded address ---------------------------
+
+/// Wrong tokens from one forwarded client: the statuses, until one past the lockout.
+fn guess_as(c: &Client, forwarded_for: &str) -> Vec<u16> {
+    (0..=nursebot_server::auth::MAX_FAILURES)
+        .map(|i| {
+            c.get_forwarded(
+                "/api/v1/robot/state",
+                &format!("nbt_{i:064x}"),
+                forwarded_for,
+            )
+            .status
+        })
+        .collect()
+}
+
+/// The log lines that announce a lockout.
+fn lockouts(server: &TestServer) -> Vec<String> {
+    server
+        .stderr()
+        .lines()
+        .filter(|l| l.contains("locked out"))
+        .map(str::to_string)
+        .collect()
+}
+
+/// With 127.0.0.1 configured as a trusted proxy (the test plays the proxy), two clients behind
+/// it are limited separately, by the address the proxy forwarded, and a client's own forged
+/// `X-Forwarded-For` (the left part of what the proxy passes on) changes nothing.
+#[test]
+fn behind_a_trusted_proxy_each_forwarded_client_has_its_own_limit() {
+    let dir = nursebot_tests::TempDir::new("proxy");
+    let server = TestServer::start_with_args(
+        dir.path(),
+        &dir.path().join("nursebot.db"),
+        &["--trusted-proxies".into(), "127.0.0.1".into()],
+    );
+    let c = Client::new(&server);
+    let a = "192.0.2.10";
+    let statuses = guess_as(&c, a);
+    assert_eq!(statuses[0], 401, "{statuses:?}");
+    assert_eq!(*statuses.last().unwrap(), 429, "{statuses:?}");
+    // A forged hop on the left: the proxy appended the real address, which is still locked.
+    let forged = format!("198.51.100.77, {a}");
+    assert_eq!(
+        c.get_forwarded("/api/v1/robot/state", "nbt_forged", &forged)
+            .status,
+        429
+    );
+    // Another client behind the same proxy is not locked out by the first one's guesses.
+    let b = "192.0.2.20";
+    assert_eq!(
+        c.get_forwarded("/api/v1/robot/state", "nbt_other", b)
+            .status,
+        401
+    );
+    let logged = lockouts(&server);
+    assert_eq!(logged.len(), 1, "{logged:?}");
+    assert!(
+        logged[0].contains(a),
+        "the lockout names the client: {logged:?}"
+    );
+}
+
+/// Without trusted proxies (the default) the header is ignored: everyone at the peer address
+/// shares its limit, whatever they claim to forward.
+#[test]
+fn from_an_untrusted_peer_x_forwarded_for_is_ignored() {
+    let server = TestServer::start();
+    let c = Client::new(&server);
+    let statuses = guess_as(&c, "192.0.2.10");
+    assert_eq!(*statuses.last().unwrap(), 429, "{statuses:?}");
+    assert_eq!(
+        c.get_forwarded("/api/v1/robot/state", "nbt_other", "192.0.2.20")
+            .status,
+        429,
+        "another claimed address is the same peer"
+    );
+    let logged = lockouts(&server);
+    assert_eq!(logged.len(), 1, "{logged:?}");
+    assert!(
+        logged[0].contains("127.0.0.1") && !logged[0].contains("192.0.2.10"),
+        "the lockout names the peer: {logged:?}"
+    );
+}
+
+/// The same over gRPC: a trusted proxy's `x-forwarded-for` metadata names the client.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn over_grpc_behind_a_trusted_proxy_each_forwarded_client_has_its_own_limit() {
+    let dir = nursebot_tests::TempDir::new("proxy-grpc");
+    let server = TestServer::start_with_args(
+        dir.path(),
+        &dir.path().join("nursebot.db"),
+        &["--trusted-proxies".into(), "127.0.0.0/8".into()],
+    );
+    bounded(async {
+        let mut control = RobotControlClient::new(channel(&server).await);
+        let forwarded = |token: &str, client: &str| {
+            let mut r = req(token, GetStateRequest {});
+            r.metadata_mut()
+                .insert("x-forwarded-for", client.parse().expect("ASCII"));
+            r
+        };
+        let mut codes = Vec::new();
+        for k in 0..=nursebot_server::auth::MAX_FAILURES {
+            let r = control
+                .get_state(forwarded(&format!("nbt_wrong{k}"), "192.0.2.10"))
+                .await;
+            codes.push(r.map(|_| ()).unwrap_err().code());
+        }
+        assert_eq!(codes.last(), Some(&Code::ResourceExhausted), "{codes:?}");
+        let other = control
+            .get_state(forwarded("nbt_other", "192.0.2.20"))
+            .await
+            .map(|_| ())
+            .unwrap_err();
+        assert_eq!(other.code(), Code::Unauthenticated, "{other}");
     })
     .await;
 }

@@ -190,6 +190,12 @@ struct ServeArgs {
     /// something else encrypts the traffic, e.g. a reverse proxy on this machine.
     #[arg(long)]
     insecure_http: bool,
+    /// Reverse proxies whose X-Forwarded-For names the client (addresses or networks,
+    /// comma-separated: 127.0.0.1,10.0.0.0/24): per-client limits and their logs then use the
+    /// forwarded address (the rightmost hop that is not a listed proxy). None by default: the
+    /// header is ignored [default: none].
+    #[arg(long, value_name = "ADDR[/PREFIX]", value_delimiter = ',')]
+    trusted_proxies: Option<Vec<crate::proxy::ProxyNet>>,
 }
 
 impl ServeArgs {
@@ -208,6 +214,7 @@ impl ServeArgs {
             tls_key: self.tls_key.clone(),
             grpc_client_ca: self.grpc_client_ca.clone(),
             insecure_http: self.insecure_http.then_some(true),
+            trusted_proxies: self.trusted_proxies.clone(),
         }
     }
 
@@ -393,7 +400,8 @@ async fn serve(
     let retention = args.retain_raw_days;
     let app = crate::app::Application::build(config)
         .await?
-        .with_retention(retention);
+        .with_retention(retention)
+        .with_trusted_proxies(crate::proxy::TrustedProxies::new(args.trusted_proxies));
     let mut out = std::io::stdout().lock();
     writeln!(out, "database: {}", app.db_path().display())?;
     match &app.first_admin_token {

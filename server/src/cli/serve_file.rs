@@ -46,6 +46,8 @@ pub struct ServeSettings {
     pub grpc_client_ca: Option<PathBuf>,
     /// Serve plain HTTP on a non-loopback address anyway.
     pub insecure_http: Option<bool>,
+    /// Reverse proxies whose `X-Forwarded-For` names the client (`crate::proxy`).
+    pub trusted_proxies: Option<Vec<crate::proxy::ProxyNet>>,
 }
 
 /// The settings `serve` runs with, every default filled in.
@@ -71,6 +73,8 @@ pub struct Effective {
     pub tls: Option<crate::tls::TlsFiles>,
     /// Plain HTTP on a network address allowed.
     pub insecure_http: bool,
+    /// Reverse proxies whose `X-Forwarded-For` is believed; none by default.
+    pub trusted_proxies: Vec<crate::proxy::ProxyNet>,
 }
 
 /// Reads a serve configuration file; an unknown key or a bad value is refused naming it.
@@ -116,6 +120,7 @@ impl ServeSettings {
             tls_key: self.tls_key.or(file.tls_key),
             grpc_client_ca: self.grpc_client_ca.or(file.grpc_client_ca),
             insecure_http: self.insecure_http.or(file.insecure_http),
+            trusted_proxies: self.trusted_proxies.or(file.trusted_proxies),
         }
     }
 
@@ -157,6 +162,7 @@ impl ServeSettings {
             retain_raw_days: self.retain_raw_days.unwrap_or_default(),
             tls,
             insecure_http: self.insecure_http.unwrap_or(false),
+            trusted_proxies: self.trusted_proxies.unwrap_or_default(),
         })
     }
 }
@@ -220,6 +226,16 @@ impl Effective {
             }
         }
         out += &format!("insecure_http = {}\n", self.insecure_http);
+        if self.trusted_proxies.is_empty() {
+            out +=
+                "# trusted_proxies is empty: X-Forwarded-For is ignored, the peer is the client\n";
+        }
+        let nets: Vec<String> = self
+            .trusted_proxies
+            .iter()
+            .map(|n| toml_string(&n.to_string()))
+            .collect();
+        out += &format!("trusted_proxies = [{}]\n", nets.join(", "));
         out
     }
 }
@@ -240,10 +256,26 @@ mod tests {
         };
         let e = flags.over(file).effective().unwrap();
         assert_eq!(e.http.port(), 9001);
+        assert!(e.trusted_proxies.is_empty(), "none by default");
         assert_eq!(e.seed, 7);
         assert_eq!(e.grpc.port(), 50051);
         let back: ServeSettings = toml::from_str(&e.to_toml()).unwrap();
         assert_eq!(back.clone().effective().unwrap(), e);
+    }
+
+    #[test]
+    fn trusted_proxies_are_read_printed_and_a_bad_entry_named() {
+        let file: ServeSettings =
+            toml::from_str("trusted_proxies = [\"127.0.0.1\", \"10.0.0.0/24\"]\n").unwrap();
+        let e = ServeSettings::default().over(file).effective().unwrap();
+        let printed: Vec<String> = e.trusted_proxies.iter().map(|n| n.to_string()).collect();
+        assert_eq!(printed, ["127.0.0.1", "10.0.0.0/24"]);
+        let back: ServeSettings = toml::from_str(&e.to_toml()).unwrap();
+        assert_eq!(back.effective().unwrap(), e);
+        let e =
+            toml::from_str::<ServeSettings>("trusted_proxies = [\"proxy.ward\"]\n").unwrap_err();
+        assert!(e.to_string().contains("trusted_proxies"), "{e}");
+        assert!(e.to_string().contains("proxy.ward"), "{e}");
     }
 
     #[test]
