@@ -137,6 +137,17 @@ impl Client {
         self.request("PUT", path, Some(token), Some(&body.to_string()))
     }
 
+    /// `GET PATH` with a token, as a reverse proxy forwards it (`X-Forwarded-For`).
+    pub fn get_forwarded(&self, path: &str, token: &str, forwarded_for: &str) -> Reply {
+        self.request_with(
+            "GET",
+            path,
+            Some(token),
+            None,
+            &[("X-Forwarded-For", forwarded_for)],
+        )
+    }
+
     /// `DELETE PATH` with a token and a JSON body.
     pub fn delete(&self, path: &str, token: &str, body: &Value) -> Reply {
         self.request("DELETE", path, Some(token), Some(&body.to_string()))

@@ -3,8 +3,8 @@
 //! telemetry and pressure maps cover the transfer from its first tick to its last at the stored
 //! rates, nothing of another transfer or of idle time, with its per-stage summaries; a clean stop
 //! drains everything; a kill at 20× loses at most one batch; the database is private; and when
-//! the database cannot be written (the storage layer's fault hook), safety records are held and
-//! stored in order afterwards while the robot refuses new motion.
+//! the database cannot be written, safety records are held and stored in order afterwards while
+//! the robot refuses new motion (the storage layer's fault hook).
 
 use nursebot_server::db::{Db, EventRow, FAIL_WRITES_ENV};
 use nursebot_server::proto::{
@@ -206,7 +206,22 @@ async fn check_whole(db: &Db, id: i64, last_phase: Option<&str>, speed: f64) {
             w[0].1
         );
     }
-    assert!(maps.iter().all(|m| m.1 >= start_s && m.1 <= end_s));
+    // The maps lie within the transfer. Its last tick is `end_s` when a phase ended it (the loop
+    // stores that tick whatever the grid). A transfer the server stopped in ends at the loop's
+    // last tick, which the 50 Hz telemetry grid (from the first tick) may have missed by up to
+    // one telemetry period, while the maps follow their own 10 Hz grid from the first tactile
+    // frame (the 100 Hz sensor's, up to 10 ms after the start): a map may be the last thing
+    // stored, after the last telemetry row but before the next telemetry tick.
+    let maps_end_s = match last_phase {
+        Some(_) => end_s,
+        None => end_s + period_s - 1e-9,
+    };
+    assert!(
+        maps.iter().all(|m| m.1 >= start_s && m.1 <= maps_end_s),
+        "{speed}×: maps from {:.3} s to {:.3} s, the transfer from {start_s:.3} s to {end_s:.3} s",
+        maps[0].1,
+        maps.last().unwrap().1
+    );
 }
 
 /// A whole transfer at each speed, with a CPU hog on the other core, then a clean stop.
@@ -366,7 +381,7 @@ fn the_database_is_private() {
 
 /// Emergency stop, pause and release while writes fail; resume and a new start refused; the held
 /// events stored in order once writes work again, and the robot goes on.
-async fn storage_fault_trial(rig: &mut Rig, fail: impl Fn(bool)) {
+async fn storage_fault_trial(rig: &mut Rig, fail: impl AsyncFn(bool)) {
     let lease = rig.lease().await;
     rig.speed(5.0).await;
     let (id, _) = rig.start(&lease, 1.5).await;
@@ -377,7 +392,7 @@ async fn storage_fault_trial(rig: &mut Rig, fail: impl Fn(bool)) {
         |s| s.phase == Phase::Lift as i32,
     )
     .await;
-    fail(true);
+    fail(true).await;
     let c = &mut rig.nurse.control;
     let lc = || LeaseCommand {
         lease_id: lease.clone(),
@@ -424,7 +439,7 @@ async fn storage_fault_trial(rig: &mut Rig, fail: impl Fn(bool)) {
         .await
         .expect_err("a recovery lowering while writes fail");
     assert!(refused.message().contains("records cannot be written"));
-    fail(false);
+    fail(false).await;
     let s = drive(c, &lease, Duration::from_secs(30), |s| {
         s.storage_fault.is_empty()
     })
@@ -520,7 +535,7 @@ async fn safety_events_are_held_while_writes_fail_and_motion_is_refused() {
     let server = TestServer::start_env(&[(FAIL_WRITES_ENV, flag.as_os_str())]);
     let mut rig = Rig::on(server).await;
     let f = flag.clone();
-    storage_fault_trial(&mut rig, move |on| {
+    storage_fault_trial(&mut rig, async |on| {
         if on {
             std::fs::write(&f, b"").unwrap();
         } else {

@@ -73,7 +73,11 @@ where
             .get("authorization")
             .and_then(|v| v.to_str().ok())
             .map(str::to_owned);
-        let peer = peer(request.extensions());
+        // Behind a trusted proxy, the client it forwarded for (crate::proxy).
+        let peer = peer(request.extensions()).map(|ip| {
+            let forwarded = request.headers().get_all(crate::proxy::FORWARDED_FOR);
+            state.client_address(ip, forwarded.iter().map(|v| v.to_str().ok()))
+        });
         Box::pin(async move {
             match admit(&state, method, operation, header.as_deref(), peer).await {
                 Ok(user) => {
