@@ -376,6 +376,9 @@ impl Robot {
                         tracing::warn!(priority, error = %e, "the control loop runs without real-time priority: ticks may be late on a busy machine");
                     }
                     let mut clock = ScaledClock::new(spin_us, speed);
+                    if on_bus {
+                        crate::fieldbus::log_robot_epoch();
+                    }
                     runner.run(&mut clock, &stop);
                     // Brakes on, devices down: the loop is the last to touch the hardware.
                     if let Err(e) = runner.shut_down() {

@@ -21,6 +21,8 @@ Fault modes, switched per drive over a control port (one JSON object a line, ans
 Control requests:
   {"op": "fault", "unit": 2, "mode": "late", "ms": 60}   {"op": "clear", "unit": 2}
   {"op": "state"}   {"op": "load", "unit": 1, "permille": 300}   {"op": "quit"}
+A drive's state includes `fault_on_monotonic_s`: when its fault mode was last switched on, on
+CLOCK_MONOTONIC (Python's time.monotonic), which the tests set against the robot's fault record.
 
 Prints one line `READY` on stdout once it listens.
 """
@@ -71,6 +73,8 @@ STATE_BITS = {
     "FaultReactionActive": 0x001F,
     "Fault": 0x0018,
 }
+
+FAULT_MODES = ("silent", "late", "exception", "corrupt", "drive-fault", "stall", "drop")
 
 # Error codes (CiA 402 / CiA 301).
 ERROR_OVERCURRENT = 0x2310
@@ -150,6 +154,9 @@ class Drive:
         self.load_permille = 0
         self.fault_mode = None
         self.late_ms = 0
+        # When the fault mode was last switched on, CLOCK_MONOTONIC seconds (the tests compare
+        # it with the robot's own record of the fault: nursebot logs robot time 0 on that clock).
+        self.fault_on_s = None
         self.last_heard = time.monotonic()
         self.requests = 0
         self.reaction_until = None
@@ -258,6 +265,7 @@ class Drive:
             "watchdog_ms": self.regs[REG_WATCHDOG_MS],
             "requests": self.requests,
             "fault_mode": self.fault_mode,
+            "fault_on_monotonic_s": self.fault_on_s,
         }
 
 
@@ -323,8 +331,11 @@ async def control(bus, reader, writer):
                 ans = {"drives": {str(u): d.describe() for u, d in bus.drives.items()}}
             elif op == "fault":
                 d = bus.drive(int(req["unit"]))
+                if req["mode"] not in FAULT_MODES:
+                    raise ValueError(f"unknown fault mode {req['mode']}")
                 d.fault_mode = req["mode"]
                 d.late_ms = int(req.get("ms", 0))
+                d.fault_on_s = time.monotonic()
                 if d.fault_mode == "drive-fault":
                     d.fault()
                 ans = {"ok": True}

@@ -1,5 +1,6 @@
 //! `nursebot serve` with the rods on a Modbus bus (`--hardware`), against the drive simulator on
-//! the wire (tests/drive_sim/, pymodbus; over Modbus TCP on loopback): the CiA 402 drives are brought up and configured, follow the loop's
+//! the wire (tests/drive_sim/, pymodbus; over Modbus TCP on loopback, and Modbus RTU on a socat
+//! pseudo-terminal pair): the CiA 402 drives are brought up and configured, follow the loop's
 //! set-points, and a drive that fails holds the robot with every drive stopped, recorded with its
 //! code; the drive comes back, is reset while the robot holds, and the transfer goes on to its end.
 
@@ -26,6 +27,8 @@ const CYCLE_MS: f64 = 50.0;
 const TIMEOUT_MS: f64 = 45.0;
 /// The drives' communication watchdog, ms.
 const WATCHDOG_MS: u32 = 500;
+/// The RTU line's baud rate in the tests.
+const RTU_BAUD: u32 = 115_200;
 /// How long a test waits for something that takes a few bus cycles (a loaded CI machine).
 const A_WHILE: Duration = Duration::from_secs(20);
 
@@ -259,6 +262,49 @@ async fn rods_on_modbus_tcp_follow_the_loop_and_a_silent_drive_holds_the_robot()
     .unwrap();
     let server = TestServer::start_with_hardware(&dir, &dir.join("nursebot.db"), &file);
     whole_transfer_with_a_fault(&server, &mut sim).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rods_on_modbus_rtu_are_brought_up_without_a_fault_where_the_drives_are() {
+    let dir_guard = nursebot_tests::TempDir::new("fieldbus-rtu");
+    let dir = dir_guard.path().to_path_buf();
+    let mut sim = DriveSim::rtu(&home_drives(), RTU_BAUD, &dir);
+    let port = sim.rtu_robot_end.clone().expect("a pty");
+    let file = dir.join("hardware.toml");
+    std::fs::write(
+        &file,
+        rods_on_a_bus(
+            &format!(
+                "transport = \"rtu\"\nport = \"{}\"\nbaud = {RTU_BAUD}",
+                port.display()
+            ),
+            CYCLE_MS,
+            TIMEOUT_MS,
+            WATCHDOG_MS,
+        ),
+    )
+    .unwrap();
+    let server = TestServer::start_with_hardware(&dir, &dir.join("nursebot.db"), &file);
+    let nurse = server.token("nurse", "Nurse A");
+    let (mut c, _) = control(&server, &nurse).await;
+    // Configured over the line (the watchdog written), every drive answering.
+    for unit in 1..=4u8 {
+        let d = sim.wait_for(unit, A_WHILE, |d| d["requests"].as_u64() > Some(10));
+        assert_eq!(d["watchdog_ms"].as_u64(), Some(u64::from(WATCHDOG_MS)));
+    }
+    let until = Instant::now() + A_WHILE;
+    let idle = loop {
+        let s = state(&mut c).await;
+        if s.rod_lengths_m.iter().all(|l| l.is_finite()) {
+            break s;
+        }
+        assert!(Instant::now() < until, "the rods never read: {s:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    // No fault latched at bring-up (bring-up waits for a cycle in which every drive answered).
+    assert_eq!(idle.phase, Phase::Idle as i32);
+    assert_eq!(idle.fault_code, "", "a fault at bring-up");
+    assert_rods_are_the_drives(&idle, &mut sim);
 }
 
 #[test]

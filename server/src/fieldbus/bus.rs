@@ -4,7 +4,9 @@
 //! and error code read back, in one Modbus "read/write multiple registers" request (function 23)
 //! when the register map allows it; then the cycle's samples go to the exchange with their time.
 //! A request that does not answer within the timeout, a dropped connection or a protocol error
-//! marks that drive and reopens the link before the next drive; the other drives are still served.
+//! marks that drive; the other drives are still served. A dropped link is reopened before the next
+//! drive; so is a TCP connection after a timeout, while an RTU port stays open and discards what
+//! waits in its input before each request.
 
 use super::{DriveSample, DriveSpec, Link, Shared};
 use robot_core::hardware::cia402::{self, DriveMaster, MODE_PROFILE_POSITION};
@@ -93,13 +95,57 @@ async fn connect(transport: &Transport) -> std::io::Result<Context> {
                 let builder = tokio_serial::new(port, *baud);
                 let serial = tokio_serial::SerialStream::open(&builder)
                     .map_err(|e| std::io::Error::other(format!("{port}: {e}")))?;
-                Ok(tokio_modbus::client::rtu::attach(serial))
+                Ok(tokio_modbus::client::rtu::attach(RtuPort(serial)))
             }
         }
     };
     tokio::time::timeout(Duration::from_millis(CONNECT_TIMEOUT_MS), open)
         .await
         .map_err(|_| std::io::Error::other("timed out opening the bus"))?
+}
+
+/// A serial port as the RTU master uses it: whatever is waiting in the input queue when a request
+/// is written is discarded first. An RTU line has no transaction ids: bytes there before a
+/// request are a late or corrupt answer to an earlier one (or noise) and would otherwise be read
+/// as this request's answer. This is why a timeout on RTU keeps the port open (a reopen would not
+/// clear the queue, and on a pseudo-terminal it can end the link).
+struct RtuPort(tokio_serial::SerialStream);
+
+impl tokio::io::AsyncRead for RtuPort {
+    fn poll_read(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        buf: &mut tokio::io::ReadBuf<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::pin::Pin::new(&mut self.0).poll_read(cx, buf)
+    }
+}
+
+impl tokio::io::AsyncWrite for RtuPort {
+    fn poll_write(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        buf: &[u8],
+    ) -> std::task::Poll<std::io::Result<usize>> {
+        use tokio_serial::SerialPort as _;
+        // Best effort: a port that cannot flush still carries the request.
+        let _ = self.0.clear(tokio_serial::ClearBuffer::Input);
+        std::pin::Pin::new(&mut self.0).poll_write(cx, buf)
+    }
+
+    fn poll_flush(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::pin::Pin::new(&mut self.0).poll_flush(cx)
+    }
+
+    fn poll_shutdown(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::pin::Pin::new(&mut self.0).poll_shutdown(cx)
+    }
 }
 
 /// The outcome of one request.
@@ -182,6 +228,9 @@ async fn cycle_forever(shared: Arc<Shared>, drives: Vec<DriveSpec>, registers: R
     let timeout = Duration::from_secs_f64(spec.timeout_ms / 1000.0);
     let period = Duration::from_secs_f64(spec.cycle_ms / 1000.0);
     let n = drives.len();
+    // TCP: a request that timed out may still be answered on that connection, so it is closed and
+    // reopened. RTU: the port stays open and the next request clears its input (`RtuPort`).
+    let reopen_on_timeout = matches!(spec.transport, Transport::Tcp { .. });
     let mut masters = vec![DriveMaster::new(); n];
     let mut samples = vec![DriveSample::default(); n];
     let mut configured = vec![false; n];
@@ -284,7 +333,9 @@ async fn cycle_forever(shared: Arc<Shared>, drives: Vec<DriveSpec>, registers: R
                         ..samples[i]
                     },
                     Outcome::Timeout => {
-                        ctx = None;
+                        if reopen_on_timeout {
+                            ctx = None;
+                        }
                         DriveSample {
                             link: Link::Timeout,
                             ..samples[i]
@@ -304,7 +355,9 @@ async fn cycle_forever(shared: Arc<Shared>, drives: Vec<DriveSpec>, registers: R
                     Outcome::Timeout => Link::Timeout,
                     _ => Link::Disconnected,
                 };
-                if !matches!(link, Link::Exception(_)) {
+                if matches!(link, Link::Disconnected)
+                    || (matches!(link, Link::Timeout) && reopen_on_timeout)
+                {
                     ctx = None;
                 }
                 samples[i].link = link;

@@ -23,9 +23,24 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-/// How long bring-up waits for a bus's first whole cycle before the robot starts anyway (its
-/// devices then report what they see, and the fault monitor holds the robot), ms (ours).
+/// How long bring-up waits for a whole cycle in which every drive of a bus answered before the
+/// robot starts anyway (its devices then report what they see, and the fault monitor holds the
+/// robot), ms (ours).
 const FIRST_CYCLE_WAIT_MS: u64 = 2000;
+
+/// Logs where robot time 0 is on the system's monotonic clock (CLOCK_MONOTONIC), once, when the
+/// control loop's clock starts: with devices on a bus robot time is wall time, so a record of the
+/// robot's (a fault's `fault_at_s`) can be set against a device's own (a drive simulator's
+/// `time.monotonic()`), e.g. to show a fault was detected within its bound of being injected.
+pub fn log_robot_epoch() {
+    match nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC) {
+        Ok(t) => {
+            let ns = i128::from(t.tv_sec()) * 1_000_000_000 + i128::from(t.tv_nsec());
+            tracing::info!("robot time 0 is CLOCK_MONOTONIC {ns} ns");
+        }
+        Err(e) => tracing::warn!(error = %e, "CLOCK_MONOTONIC unreadable"),
+    }
+}
 
 /// What one drive answered in the last cycle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -273,12 +288,19 @@ pub fn attach(
     // The brakes going on quick-stop every drive on every bus.
     let safety = std::mem::replace(&mut hardware.safety, Box::new(device::Placeholder));
     hardware.safety = Box::new(device::BrakeTap::new(safety, fieldbus.buses.clone()));
-    // Bring-up: wait (here, never in the loop) for each bus's first whole cycle.
+    // Bring-up: wait (here, never in the loop) for a whole cycle of each bus in which every drive
+    // answered, so that a drive slow to answer its first requests (a serial line's far end still
+    // starting) is not a fault before the robot has started; past the wait the robot starts
+    // anyway and the fault monitor holds it.
     let deadline = Instant::now() + Duration::from_millis(FIRST_CYCLE_WAIT_MS);
     for b in &fieldbus.buses {
         while Instant::now() < deadline {
-            let cycles = b.exchange.lock().map(|e| e.cycles).unwrap_or(0);
-            if cycles > 0 {
+            let all_answered = b
+                .exchange
+                .lock()
+                .map(|e| e.cycles > 0 && e.samples.iter().all(|s| s.link == Link::Ok))
+                .unwrap_or(false);
+            if all_answered {
                 break;
             }
             std::thread::sleep(Duration::from_millis(5));
