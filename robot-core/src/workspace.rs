@@ -452,15 +452,52 @@ pub fn band_body_angles_rad(robot: &RobotParams) -> Vec<f64> {
     angles
 }
 
-/// Runs the whole analysis on a grid of `step_m`, on `threads` threads. `progress(done, total)`
-/// is called from the worker threads as grid points are evaluated.
-pub fn analyse_workspace(
+/// The sagittal (x, z) map at one body angle on the grid `xs` × `zs`, with its region's figures.
+fn sagittal(
     mechanism: &Mechanism,
-    robot: &RobotParams,
-    step_m: f64,
-    threads: usize,
-    progress: &(dyn Fn(u64, u64) + Sync),
-) -> Result<WorkspaceReport, WorkspaceError> {
+    heaviest: &Payload,
+    xs: Axis,
+    zs: Axis,
+    body_angle_rad: f64,
+    row_done: &dyn Fn(usize),
+) -> (Mask, SagittalRegion) {
+    let step_m = xs.step;
+    let pitch_rad = mechanism.pitch_for_body_angle_rad(body_angle_rad);
+    let mut mask = Mask::new(xs.len, zs.len);
+    let mut condition_max: f64 = 0.0;
+    let mut holding_force_max_n: f64 = 0.0;
+    for k in 0..zs.len {
+        for i in 0..xs.len {
+            let Ok(pose) = Pose::new(xs.at(i), zs.at(k), pitch_rad, 0.0) else {
+                continue;
+            };
+            if mechanism.is_reachable(&pose) {
+                mask.set(i, k, true);
+                condition_max = condition_max.max(mechanism.analyse(&pose).condition_number);
+                if let Ok(f) = mechanism.static_forces(&pose, heaviest) {
+                    holding_force_max_n = f.iter().fold(holding_force_max_n, |m, v| m.max(v.abs()));
+                }
+            }
+        }
+        row_done(xs.len);
+    }
+    let points = mask.count();
+    let bounds = mask.bounds();
+    let region = SagittalRegion {
+        pitch_rad,
+        body_angle_rad,
+        points,
+        area_m2: points as f64 * step_m * step_m,
+        x: bounds.map(|((c0, c1), _)| xs.extent(c0, c1)),
+        z: bounds.map(|(_, (r0, r1))| zs.extent(r0, r1)),
+        condition_max,
+        holding_force_max_n,
+    };
+    (mask, region)
+}
+
+/// The grid's x (also y) and z axes at `step_m`, refusing a step outside the accepted range.
+fn grid(mechanism: &Mechanism, step_m: f64) -> Result<(Axis, Axis), WorkspaceError> {
     let (min_mm, max_mm) = RobotParams::grid_step_range_mm();
     let step_mm = step_m * 1000.0;
     if !(step_mm >= min_mm - 1e-9 && step_mm <= max_mm + 1e-9) {
@@ -473,9 +510,49 @@ pub fn analyse_workspace(
     let p = mechanism.params();
     let reach_m = p.limits.rod_max_m + p.geometry.platform_radius_m;
     let half_m = reach_m - p.geometry.base_radius_m;
-    let xs = Axis::symmetric(half_m, step_m);
+    Ok((
+        Axis::symmetric(half_m, step_m),
+        Axis::positive(reach_m, step_m),
+    ))
+}
+
+/// The heaviest patient the robot file accepts, whose holding forces the regions report.
+fn heaviest(robot: &RobotParams) -> Payload {
+    Payload::new(
+        robot.patient.weight_max_kg,
+        robot.patient.height_max_mm / 1000.0,
+    )
+    .unwrap_or_else(|_| Payload::none())
+}
+
+/// The sagittal regions at these body angles on a grid of `step_m`, on the calling thread: the
+/// part of [`analyse_workspace`] that maps the comfort band, on its own (the benches time it).
+pub fn sagittal_regions(
+    mechanism: &Mechanism,
+    robot: &RobotParams,
+    body_angles_rad: &[f64],
+    step_m: f64,
+) -> Result<Vec<SagittalRegion>, WorkspaceError> {
+    let (xs, zs) = grid(mechanism, step_m)?;
+    let heaviest = heaviest(robot);
+    Ok(body_angles_rad
+        .iter()
+        .map(|&a| sagittal(mechanism, &heaviest, xs, zs, a, &|_| {}).1)
+        .collect())
+}
+
+/// Runs the whole analysis on a grid of `step_m`, on `threads` threads. `progress(done, total)`
+/// is called from the worker threads as grid points are evaluated.
+pub fn analyse_workspace(
+    mechanism: &Mechanism,
+    robot: &RobotParams,
+    step_m: f64,
+    threads: usize,
+    progress: &(dyn Fn(u64, u64) + Sync),
+) -> Result<WorkspaceReport, WorkspaceError> {
+    let (xs, zs) = grid(mechanism, step_m)?;
     let ys = xs;
-    let zs = Axis::positive(reach_m, step_m);
+    let p = mechanism.params();
 
     let angles = band_body_angles_rad(robot);
     let total = (angles.len() * xs.len * zs.len + xs.len * ys.len * zs.len) as u64;
@@ -485,46 +562,9 @@ pub fn analyse_workspace(
         progress(d, total);
     };
 
-    let heaviest = Payload::new(
-        robot.patient.weight_max_kg,
-        robot.patient.height_max_mm / 1000.0,
-    )
-    .unwrap_or_else(|_| Payload::none());
+    let heaviest = heaviest(robot);
     let sagittal_masks: Vec<(Mask, SagittalRegion)> = parallel_map(angles.len(), threads, |a| {
-        let body_angle_rad = angles[a];
-        let pitch_rad = mechanism.pitch_for_body_angle_rad(body_angle_rad);
-        let mut mask = Mask::new(xs.len, zs.len);
-        let mut condition_max: f64 = 0.0;
-        let mut holding_force_max_n: f64 = 0.0;
-        for k in 0..zs.len {
-            for i in 0..xs.len {
-                let Ok(pose) = Pose::new(xs.at(i), zs.at(k), pitch_rad, 0.0) else {
-                    continue;
-                };
-                if mechanism.is_reachable(&pose) {
-                    mask.set(i, k, true);
-                    condition_max = condition_max.max(mechanism.analyse(&pose).condition_number);
-                    if let Ok(f) = mechanism.static_forces(&pose, &heaviest) {
-                        holding_force_max_n =
-                            f.iter().fold(holding_force_max_n, |m, v| m.max(v.abs()));
-                    }
-                }
-            }
-            tick(xs.len);
-        }
-        let points = mask.count();
-        let bounds = mask.bounds();
-        let region = SagittalRegion {
-            pitch_rad,
-            body_angle_rad,
-            points,
-            area_m2: points as f64 * step_m * step_m,
-            x: bounds.map(|((c0, c1), _)| xs.extent(c0, c1)),
-            z: bounds.map(|(_, (r0, r1))| zs.extent(r0, r1)),
-            condition_max,
-            holding_force_max_n,
-        };
-        (mask, region)
+        sagittal(mechanism, &heaviest, xs, zs, angles[a], &tick)
     });
 
     let base_radius_m = p.geometry.base_radius_m;

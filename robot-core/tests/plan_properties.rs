@@ -6,7 +6,8 @@
 //! as the planner checks it, and checked here independently of the planner's own check: rod
 //! stroke, joint angles and conditioning, rod speed, acceleration and force (inverse dynamics
 //! with the person when carried), the other axes' travel, speed and acceleration, the chassis
-//! speed of the stage, and the body-angle band in steady transport.
+//! speed of the stage, and the body-angle band in steady transport. Over the whole run at least
+//! [`FEASIBLE_FLOOR`] of the valid requests must plan, so refusing everything does not pass.
 //!
 //! The default case count keeps the test quick in CI; `PROPTEST_CASES=N` overrides it.
 
@@ -31,6 +32,12 @@ const SAMPLES_PER_CHECK_STEP: f64 = 4.0;
 /// Rounding allowance on a limit, relative to it: the planner checks with an absolute 1e-9 and
 /// the limits here are recomputed, not copied, so they may differ in the last bits.
 const ROUNDING: f64 = 1e-9;
+
+/// Share of the valid requests drawn that must plan. Measured over 300 cases (2026-12-16): 103
+/// valid requests, 100 planned (97%), 3 infeasible. At half that rate, a correct planner fails
+/// with 32 cases (about 11 valid requests) with a probability of the order of 1e-6, while one that
+/// refuses everything, or a third of what it should plan, fails every time.
+const FEASIBLE_FLOOR: f64 = 0.5;
 
 /// How far outside the configured ranges the random inputs go, as a share of the range's width.
 const AROUND: f64 = 0.15;
@@ -65,7 +72,7 @@ fn kind() -> impl Strategy<Value = SurfaceKind> {
 
 /// A surface as asked for: a kind and a seat height in and around the kind's range, or none
 /// (the kind's default).
-fn surface_input(robot: &RobotParams) -> impl Strategy<Value = (SurfaceKind, Option<f64>)> {
+fn surface_input(robot: &RobotParams) -> impl Strategy<Value = (SurfaceKind, Option<f64>)> + use<> {
     let ranges: Vec<(f64, f64)> = SurfaceKind::ALL
         .iter()
         .map(|k| {
@@ -269,90 +276,145 @@ fn check_segment(p: &Planner, s: &Segment, patient: &Patient) -> Result<(), Stri
     Ok(())
 }
 
-proptest! {
-    #![proptest_config(config())]
+/// One drawn case: height mm, weight kg, the two surfaces (kind, seat mm) and the distance m.
+type Case = (
+    f64,
+    f64,
+    (SurfaceKind, Option<f64>),
+    (SurfaceKind, Option<f64>),
+    Option<f64>,
+);
 
-    #[test]
-    fn a_random_transfer_is_refused_with_a_typed_error_or_planned_within_every_limit(
-        height_mm in {
-            let p = RobotParams::shipped().patient;
-            around(p.height_min_mm, p.height_max_mm)
-        },
-        weight_kg in {
-            let p = RobotParams::shipped().patient;
-            around(p.weight_min_kg, p.weight_max_kg)
-        },
-        from in surface_input(&RobotParams::shipped()),
-        to in surface_input(&RobotParams::shipped()),
-        distance_m in proptest::option::weighted(
-            0.8,
-            around(0.0, RobotParams::shipped().planner.default_distance_m * 2.0),
-        ),
-    ) {
-        let p = planner();
-        let robot = p.robot();
-        let range = &robot.patient;
+/// What one drawn case came to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Verdict {
+    /// An input was outside its range and refused by name.
+    Refused,
+    /// A valid request the planner found infeasible, naming the limit.
+    Infeasible,
+    /// A plan, checked sample by sample.
+    Planned,
+}
 
-        let patient = Patient::new(height_mm, weight_kg, robot);
-        let valid_patient = in_range(height_mm, range.height_min_mm, range.height_max_mm)
-            && in_range(weight_kg, range.weight_min_kg, range.weight_max_kg);
-        match &patient {
-            Ok(_) => prop_assert!(valid_patient),
-            Err(PlanError::InvalidInput { field, .. }) => {
-                prop_assert!(!valid_patient);
-                prop_assert!(field == "height_mm" || field == "weight_kg", "{field}");
-            }
-            Err(e) => prop_assert!(false, "a patient refused with {e:?}"),
+/// One drawn case: the patient, both surfaces and the distance, each in and around its range.
+fn case() -> impl Strategy<Value = Case> {
+    let robot = RobotParams::shipped();
+    let p = &robot.patient;
+    (
+        around(p.height_min_mm, p.height_max_mm),
+        around(p.weight_min_kg, p.weight_max_kg),
+        surface_input(&robot),
+        surface_input(&robot),
+        proptest::option::weighted(0.8, around(0.0, robot.planner.default_distance_m * 2.0)),
+    )
+}
+
+fn check_case(
+    p: &Planner,
+    (height_mm, weight_kg, from, to, distance_m): Case,
+) -> Result<Verdict, TestCaseError> {
+    let robot = p.robot();
+    let range = &robot.patient;
+
+    let patient = Patient::new(height_mm, weight_kg, robot);
+    let valid_patient = in_range(height_mm, range.height_min_mm, range.height_max_mm)
+        && in_range(weight_kg, range.weight_min_kg, range.weight_max_kg);
+    match &patient {
+        Ok(_) => prop_assert!(valid_patient),
+        Err(PlanError::InvalidInput { field, .. }) => {
+            prop_assert!(!valid_patient);
+            prop_assert!(field == "height_mm" || field == "weight_kg", "{field}");
         }
-        let mut surfaces = Vec::new();
-        for (name, (kind, seat_mm)) in [("from", from), ("to", to)] {
-            let r = kind.seat_range(robot);
-            let valid = seat_mm.is_none_or(|mm| in_range(mm, r.min_mm, r.max_mm));
-            match Surface::new(kind, seat_mm, robot, name) {
-                Ok(s) => {
-                    prop_assert!(valid);
-                    surfaces.push(s);
-                }
-                Err(PlanError::InvalidInput { field, .. }) => {
-                    prop_assert!(!valid);
-                    prop_assert_eq!(field, name);
-                }
-                Err(e) => prop_assert!(false, "a surface refused with {e:?}"),
+        Err(e) => prop_assert!(false, "a patient refused with {e:?}"),
+    }
+    let mut surfaces = Vec::new();
+    for (name, (kind, seat_mm)) in [("from", from), ("to", to)] {
+        let r = kind.seat_range(robot);
+        let valid = seat_mm.is_none_or(|mm| in_range(mm, r.min_mm, r.max_mm));
+        match Surface::new(kind, seat_mm, robot, name) {
+            Ok(s) => {
+                prop_assert!(valid);
+                surfaces.push(s);
             }
-        }
-        let (Ok(patient), [source, destination]) = (patient, surfaces.as_slice()) else {
-            return Ok(());
-        };
-        let request = match TransferRequest::new(patient, *source, *destination, distance_m, robot) {
-            Ok(r) => r,
             Err(PlanError::InvalidInput { field, .. }) => {
-                let d = distance_m.unwrap_or(robot.planner.default_distance_m);
-                prop_assert!(!in_range(d, 0.0, robot.planner.distance_max_m));
-                prop_assert_eq!(field, "distance_m");
-                return Ok(());
+                prop_assert!(!valid);
+                prop_assert_eq!(field, name);
             }
-            Err(e) => return Err(TestCaseError::fail(format!("a distance refused with {e:?}"))),
-        };
-
-        match p.plan(&request, &p.parked()) {
-            Err(PlanError::Infeasible(why)) => {
-                prop_assert!(!why.constraint.is_empty(), "{why:?}");
-            }
-            Err(e) => prop_assert!(false, "a valid request refused with {e:?}"),
-            Ok(plan) => {
-                let segments: Vec<&Segment> =
-                    plan.approach.segments().iter().chain(plan.transfer.segments()).collect();
-                prop_assert_eq!(segments.first().map(|s| s.from), Some(p.parked()));
-                // One continuous motion: each segment starts where the one before ended.
-                for w in segments.windows(2) {
-                    prop_assert_eq!(w[0].to, w[1].from, "{} then {}", w[0].label, w[1].label);
-                }
-                for s in &segments {
-                    if let Err(broken) = check_segment(&p, s, &patient) {
-                        prop_assert!(false, "{broken}");
-                    }
-                }
-            }
+            Err(e) => prop_assert!(false, "a surface refused with {e:?}"),
         }
     }
+    let (Ok(patient), [source, destination]) = (patient, surfaces.as_slice()) else {
+        return Ok(Verdict::Refused);
+    };
+    let request = match TransferRequest::new(patient, *source, *destination, distance_m, robot) {
+        Ok(r) => r,
+        Err(PlanError::InvalidInput { field, .. }) => {
+            let d = distance_m.unwrap_or(robot.planner.default_distance_m);
+            prop_assert!(!in_range(d, 0.0, robot.planner.distance_max_m));
+            prop_assert_eq!(field, "distance_m");
+            return Ok(Verdict::Refused);
+        }
+        Err(e) => {
+            return Err(TestCaseError::fail(format!(
+                "a distance refused with {e:?}"
+            )));
+        }
+    };
+
+    match p.plan(&request, &p.parked()) {
+        Err(PlanError::Infeasible(why)) => {
+            prop_assert!(!why.constraint.is_empty(), "{why:?}");
+            Ok(Verdict::Infeasible)
+        }
+        Err(e) => Err(TestCaseError::fail(format!(
+            "a valid request refused with {e:?}"
+        ))),
+        Ok(plan) => {
+            let segments: Vec<&Segment> = plan
+                .approach
+                .segments()
+                .iter()
+                .chain(plan.transfer.segments())
+                .collect();
+            prop_assert_eq!(segments.first().map(|s| s.from), Some(p.parked()));
+            // One continuous motion: each segment starts where the one before ended.
+            for w in segments.windows(2) {
+                prop_assert_eq!(w[0].to, w[1].from, "{} then {}", w[0].label, w[1].label);
+            }
+            for s in &segments {
+                if let Err(broken) = check_segment(p, s, &patient) {
+                    prop_assert!(false, "{broken}");
+                }
+            }
+            Ok(Verdict::Planned)
+        }
+    }
+}
+
+#[test]
+fn a_random_transfer_is_refused_with_a_typed_error_or_planned_within_every_limit() {
+    let p = planner();
+    let tally = std::cell::Cell::new((0usize, 0usize, 0usize));
+    let mut runner = proptest::test_runner::TestRunner::new(config());
+    let result = runner.run(&case(), |inputs| {
+        let verdict = check_case(&p, inputs)?;
+        let (refused, infeasible, planned) = tally.get();
+        tally.set(match verdict {
+            Verdict::Refused => (refused + 1, infeasible, planned),
+            Verdict::Infeasible => (refused, infeasible + 1, planned),
+            Verdict::Planned => (refused, infeasible, planned + 1),
+        });
+        Ok(())
+    });
+    if let Err(e) = result {
+        panic!("{e}");
+    }
+    let (refused, infeasible, planned) = tally.get();
+    println!("{refused} refused by field, {infeasible} infeasible, {planned} planned");
+    let valid = infeasible + planned;
+    // A planner that refuses everything would pass every check above; it must not pass this.
+    assert!(
+        planned > 0 && planned as f64 >= FEASIBLE_FLOOR * valid as f64,
+        "only {planned} of {valid} valid requests planned, below the floor of {FEASIBLE_FLOOR}"
+    );
 }

@@ -16,8 +16,8 @@
 //! to the base (the base's axes are driven, not free), so J and every J_b are unchanged.
 
 use super::{
-    GRAVITY_M_S2, LEGS, Mechanism, MechanismError, Pose, SINGULAR_CONDITION, condition_number,
-    geometry::PoseGeometry,
+    GRAVITY_M_S2, LEGS, Mechanism, MechanismError, Pose, condition_number, geometry::PoseGeometry,
+    singularity_guard,
 };
 use nalgebra::{Matrix3, Matrix3x4, Vector3, Vector4};
 
@@ -181,16 +181,18 @@ impl Mechanism {
     ) -> Result<[f64; LEGS], MechanismError> {
         let g = self.geometry(&state.pose);
         let jacobian = g.jacobian();
-        let condition_number = condition_number(&jacobian);
-        if !(condition_number <= SINGULAR_CONDITION) {
-            return Err(MechanismError::Singular { condition_number });
-        }
+        singularity_guard(&jacobian)?;
         let load = self.generalised_load(&g, state, payload, base);
-        let forces = jacobian
-            .transpose()
-            .lu()
-            .solve(&(-load))
-            .ok_or(MechanismError::Singular { condition_number })?;
+        // The guard has shown J invertible; the LU solve is backward stable where an explicit
+        // inverse would not be.
+        let forces =
+            jacobian
+                .transpose()
+                .lu()
+                .solve(&(-load))
+                .ok_or_else(|| MechanismError::Singular {
+                    condition_number: condition_number(&jacobian),
+                })?;
         Ok([forces[0], forces[1], forces[2], forces[3]])
     }
 

@@ -604,6 +604,42 @@ fn angle_between(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
     a.cross(b).norm().atan2(a.dot(b))
 }
 
+/// Below this Frobenius condition number, as a share of [`SINGULAR_CONDITION`], the
+/// singularity guard accepts without an SVD (ours). κ_F ≥ κ₂ holds exactly; the factor 2 absorbs
+/// the rounding of the explicit inverse, whose relative error is of order κ·ε ≈ 1e-8 here.
+const FAST_ACCEPT_SHARE: f64 = 0.5;
+
+/// The singularity guard of statics and inverse dynamics: refuses exactly the poses whose
+/// 2-norm condition number κ₂ exceeds [`SINGULAR_CONDITION`], without paying for an SVD at the
+/// poses the robot actually uses.
+///
+/// Why it is sound: for any invertible n×n matrix ‖A‖₂ ≤ ‖A‖_F ≤ √n·‖A‖₂, so
+/// κ₂(J) ≤ κ_F(J) = ‖J‖_F·‖J⁻¹‖_F ≤ n·κ₂(J). A κ_F at or below half the bound therefore proves
+/// κ₂ is below it and the pose is accepted with a 4×4 inverse and two Frobenius norms (tens of
+/// nanoseconds). Anything else (κ_F above that, or J not invertible) is decided by the SVD
+/// condition number as before, which the refusal also reports. The decision is the SVD guard's
+/// in every case; only the cost differs. A J that is not finite is refused as singular (infinite
+/// condition number) without an SVD, which would not terminate on it.
+pub(crate) fn singularity_guard(j: &Matrix4<f64>) -> Result<(), MechanismError> {
+    if !j.iter().all(|v| v.is_finite()) {
+        return Err(MechanismError::Singular {
+            condition_number: f64::INFINITY,
+        });
+    }
+    if let Some(inverse) = j.try_inverse() {
+        let frobenius_condition = j.norm() * inverse.norm();
+        if frobenius_condition <= SINGULAR_CONDITION * FAST_ACCEPT_SHARE {
+            return Ok(());
+        }
+    }
+    let condition_number = condition_number(j);
+    if condition_number <= SINGULAR_CONDITION {
+        Ok(())
+    } else {
+        Err(MechanismError::Singular { condition_number })
+    }
+}
+
 /// The 2-norm condition number σmax/σmin (infinite when σmin is 0).
 pub fn condition_number(j: &Matrix4<f64>) -> f64 {
     let sv = j.singular_values();

@@ -664,3 +664,89 @@ fn holding_forces_give_back_the_carried_mass_wherever_its_centre_of_mass() {
         }
     }
 }
+
+// --- The singularity guard of statics and dynamics ----------------------------------------------
+
+/// A 4×4 matrix with these singular values, turned by two fixed orthogonal matrices so that it is
+/// full (the guard must not rely on a diagonal).
+fn with_singular_values(sv: [f64; 4]) -> Matrix4<f64> {
+    let u = Matrix4::new(
+        2.0, -1.0, 0.5, 3.0, 1.0, 4.0, -2.0, 0.0, 0.3, 1.0, 5.0, -1.0, -2.0, 0.5, 1.0, 6.0,
+    )
+    .qr()
+    .q();
+    let v = Matrix4::new(
+        1.0, 2.0, 0.0, -1.0, -3.0, 1.0, 2.0, 0.5, 0.0, -1.0, 4.0, 2.0, 1.0, 0.0, -2.0, 3.0,
+    )
+    .qr()
+    .q();
+    u * Matrix4::from_diagonal(&nalgebra::Vector4::from(sv)) * v.transpose()
+}
+
+#[test]
+fn the_singularity_guard_refuses_exactly_where_the_condition_number_is_over_its_bound() {
+    // κ₂ = 1/σmin here. The shares straddle the bound closely on both sides, and cover the band
+    // from a quarter of the bound up, where κ_F exceeds the fast path's threshold but κ₂ does not,
+    // so that the SVD has to decide.
+    let shares = [
+        1e-6, 1e-3, 0.1, 0.25, 0.4, 0.5, 0.6, 0.9, 0.999, 0.99999, 1.00001, 1.001, 1.5, 4.0, 1e3,
+    ];
+    for share in shares {
+        let kappa = SINGULAR_CONDITION * share;
+        let j = with_singular_values([1.0, 0.6, 0.2, 1.0 / kappa]);
+        let svd = condition_number(&j);
+        // The construction rounds: near 1e11 its κ₂ is off by parts in 1e5.
+        assert!((svd - kappa).abs() / kappa < 1e-3, "{svd} for {kappa}");
+        let verdict = singularity_guard(&j);
+        assert_eq!(verdict.is_ok(), svd <= SINGULAR_CONDITION, "κ₂ {svd}");
+        assert_eq!(verdict.is_ok(), share < 1.0, "κ₂ {svd}");
+        if let Err(MechanismError::Singular { condition_number }) = verdict {
+            assert_eq!(condition_number, svd, "the refusal reports the SVD figure");
+        }
+    }
+    // Exactly singular, and not a number at all: refused.
+    for j in [
+        with_singular_values([1.0, 0.5, 0.2, 0.0]),
+        Matrix4::from_element(f64::NAN),
+    ] {
+        assert!(
+            matches!(singularity_guard(&j), Err(MechanismError::Singular { condition_number }) if !(condition_number <= SINGULAR_CONDITION)),
+            "{j}"
+        );
+    }
+}
+
+#[test]
+fn statics_refuse_a_nearly_radial_layout_exactly_when_its_condition_number_is_over_the_bound() {
+    // Skew ψ → 0 turns the shipped layout into the paper's singular radial one, so the condition
+    // number at home grows without bound as ψ shrinks: statics must answer while it is within
+    // SINGULAR_CONDITION and refuse from there on.
+    let payload = Payload::new(90.0, 1.8).unwrap();
+    let (mut answered, mut refused) = (0, 0);
+    for exponent in 0..=14 {
+        let skew_deg = 10f64.powi(-exponent);
+        let m = with(|p| p.geometry.skew_deg = skew_deg);
+        let kappa = m.analyse(&m.home()).condition_number;
+        let forces = m.static_forces(&m.home(), &payload);
+        let dynamics = m.inverse_dynamics(&MotionState::at_rest(m.home()), &payload);
+        if kappa <= SINGULAR_CONDITION {
+            assert!(forces.is_ok(), "ψ {skew_deg}°, κ {kappa}: {forces:?}");
+            assert!(dynamics.is_ok(), "ψ {skew_deg}°, κ {kappa}: {dynamics:?}");
+            answered += 1;
+        } else {
+            assert!(
+                matches!(forces, Err(MechanismError::Singular { .. })),
+                "ψ {skew_deg}°, κ {kappa}: {forces:?}"
+            );
+            assert!(
+                matches!(dynamics, Err(MechanismError::Singular { .. })),
+                "ψ {skew_deg}°, κ {kappa}: {dynamics:?}"
+            );
+            refused += 1;
+        }
+    }
+    assert!(
+        answered > 0 && refused > 0,
+        "{answered} answered, {refused} refused"
+    );
+}
