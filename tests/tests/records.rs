@@ -15,6 +15,7 @@ use nursebot_server::proto::{
     AcquireLeaseRequest, CreatePatientRequest, EmergencyStopRequest, GetStateRequest, LeaseCommand,
     Phase, RobotState, SetSpeedRequest, StartTransferRequest, Surface, SurfaceCommand, SurfaceKind,
 };
+use nursebot_server::records::Records;
 use nursebot_server::robot::{PRESSURE_STORE_HZ, TELEMETRY_STORE_HZ};
 use nursebot_tests::TestServer;
 use std::sync::Arc;

@@ -4,7 +4,7 @@
 //! a server runs on the database; a server started with `--retain-raw-days 0` prunes by itself.
 
 use nursebot_server::db::{Db, PressureMapRow, TelemetryRow};
-use nursebot_server::records::{ComfortLevel, NewPatient, NewSurvey, WardCode};
+use nursebot_server::records::{ComfortLevel, NewPatient, NewSurvey, Records, WardCode};
 use nursebot_server::retention;
 use nursebot_tests::{TestServer, run};
 use robot_core::control::StageSummary;
