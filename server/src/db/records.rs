@@ -18,18 +18,16 @@ macro_rules! filter {
     };
 }
 
-/// The filter's binds, in ?1–?4 order; a robot filter is refused (one robot's store).
-fn filter_binds(
-    f: &TransferFilter,
-) -> Result<
-    (
-        Option<i64>,
-        Option<&str>,
-        Option<&str>,
-        Option<&'static str>,
-    ),
-    DbError,
-> {
+/// The filter's binds in ?1–?4 order: patient, since, until, outcome.
+type FilterBinds<'a> = (
+    Option<i64>,
+    Option<&'a str>,
+    Option<&'a str>,
+    Option<&'static str>,
+);
+
+/// The filter's binds; a robot filter is refused (one robot's store).
+fn filter_binds(f: &TransferFilter) -> Result<FilterBinds<'_>, DbError> {
     if f.robot.is_some() {
         return Err(DbError::Unsupported(
             "a robot filter: this store holds one robot's records",
