@@ -85,7 +85,6 @@ pub mod fuzzing {
 }
 
 use crate::app::AppState;
-use crate::auth::User;
 use crate::proto::{
     kinematics_server::KinematicsServer, records_server::RecordsServer,
     robot_control_server::RobotControlServer, simulation_server::SimulationServer,
@@ -93,7 +92,7 @@ use crate::proto::{
 };
 use std::time::Duration;
 use tokio::sync::{mpsc, watch};
-use tonic::{Request, Response, Status};
+use tonic::{Request, Status};
 
 /// HTTP/2 keep-alive pings, so streams to a vanished client end (ours).
 const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(10);
@@ -210,25 +209,6 @@ fn undecodable_is_invalid(
         h.insert("grpc-status", axum::http::HeaderValue::from_static("3"));
     }
     response
-}
-
-/// The caller of a gRPC records handler, let in by the gate ([`gate`] authenticates, checks the
-/// role and counts every call once); kept in this shape for `grpc/records.rs`.
-async fn authorize<T>(
-    _state: &AppState,
-    _method: &'static str,
-    request: &Request<T>,
-) -> Result<User, Status> {
-    gate::caller(request)
-}
-
-/// A records handler's reply (the gate counts it).
-fn finish<R>(
-    _state: &AppState,
-    _method: &'static str,
-    result: Result<R, Status>,
-) -> Result<Response<R>, Status> {
-    result.map(Response::new)
 }
 
 /// Resolves once the server is shutting down (or can no longer say).

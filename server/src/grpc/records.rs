@@ -1,11 +1,9 @@
 //! `nursebot.v1.Records`: patients, transfers, surveys and the comfort report, through the records
-//! logic the REST API shares (`crate::records`).
+//! logic the REST API shares (`crate::records`). The gate (`grpc/gate.rs`) has let the caller in.
 
+use super::Ctx;
 use super::convert::{self, robot_status};
-use super::roles::{
-    COMFORT_REPORT, CREATE_PATIENT, GET_TRANSFER, LIST_PATIENTS, LIST_TRANSFERS, SUBMIT_SURVEY,
-};
-use super::{Ctx, authorize, finish};
+use super::gate::caller;
 use crate::proto::records_server::Records;
 use crate::proto::{
     ComfortReportReply, ComfortReportRequest, CreatePatientRequest, GetTransferRequest,
@@ -60,7 +58,6 @@ impl Records for RecordsService {
     ) -> Result<Response<Patient>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            authorize(s, CREATE_PATIENT, &request).await?;
             let r = request.get_ref();
             let ward = records::ward_code(&r.ward_code).map_err(robot_status)?;
             let p = records::new_patient(s.robot.params(), ward, r.height_mm, r.weight_kg)
@@ -69,7 +66,7 @@ impl Records for RecordsService {
             Ok(convert::patient(row))
         }
         .await;
-        finish(s, CREATE_PATIENT, result)
+        result.map(Response::new)
     }
 
     async fn list_patients(
@@ -78,7 +75,6 @@ impl Records for RecordsService {
     ) -> Result<Response<ListPatientsReply>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            authorize(s, LIST_PATIENTS, &request).await?;
             let raw = request.get_ref().ward_code.trim();
             let ward = if raw.is_empty() {
                 None
@@ -91,7 +87,7 @@ impl Records for RecordsService {
             })
         }
         .await;
-        finish(s, LIST_PATIENTS, result)
+        result.map(Response::new)
     }
 
     async fn list_transfers(
@@ -100,7 +96,6 @@ impl Records for RecordsService {
     ) -> Result<Response<ListTransfersReply>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            authorize(s, LIST_TRANSFERS, &request).await?;
             let r = request.get_ref();
             let outcome = records::outcome(Some(&r.outcome)).map_err(robot_status)?;
             let f = filter(r.patient_id, &r.since, &r.until, outcome)?;
@@ -113,7 +108,7 @@ impl Records for RecordsService {
             })
         }
         .await;
-        finish(s, LIST_TRANSFERS, result)
+        result.map(Response::new)
     }
 
     async fn get_transfer(
@@ -122,7 +117,6 @@ impl Records for RecordsService {
     ) -> Result<Response<TransferDetail>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            authorize(s, GET_TRANSFER, &request).await?;
             let id = request.get_ref().transfer_id;
             let store = &s.records;
             let transfer = store.transfer(id).await.map_err(db_status)?;
@@ -137,7 +131,7 @@ impl Records for RecordsService {
             })
         }
         .await;
-        finish(s, GET_TRANSFER, result)
+        result.map(Response::new)
     }
 
     async fn submit_survey(
@@ -146,7 +140,7 @@ impl Records for RecordsService {
     ) -> Result<Response<Survey>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            let user = authorize(s, SUBMIT_SURVEY, &request).await?;
+            let user = caller(&request)?;
             let r = request.into_inner();
             let level = |field: &str, given: &str| {
                 ComfortLevel::parse(given.trim()).map_err(|e| convert::invalid(field, e))
@@ -168,7 +162,7 @@ impl Records for RecordsService {
             Ok(convert::survey(row))
         }
         .await;
-        finish(s, SUBMIT_SURVEY, result)
+        result.map(Response::new)
     }
 
     async fn comfort_report(
@@ -177,13 +171,12 @@ impl Records for RecordsService {
     ) -> Result<Response<ComfortReportReply>, Status> {
         let s = &self.ctx.state;
         let result = async {
-            authorize(s, COMFORT_REPORT, &request).await?;
             let r = request.get_ref();
             let f = filter(r.patient_id, &r.since, &r.until, None)?;
             let report = s.records.comfort_report(&f).await.map_err(db_status)?;
             Ok(convert::comfort_report(&report))
         }
         .await;
-        finish(s, COMFORT_REPORT, result)
+        result.map(Response::new)
     }
 }
