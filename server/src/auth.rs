@@ -174,20 +174,27 @@ pub enum AuthError {
 
 /// The SHA-256 of a token, hex.
 pub fn hash_token(token: &str) -> String {
-    Sha256::digest(token.as_bytes())
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
+    let mut out = String::with_capacity(64);
+    push_hex(&mut out, &Sha256::digest(token.as_bytes()));
+    out
+}
+
+/// Appends `bytes` as lower-case hex: every request hashes its token, so no `format!` per byte.
+fn push_hex(out: &mut String, bytes: &[u8]) {
+    const DIGITS: &[u8; 16] = b"0123456789abcdef";
+    for b in bytes {
+        out.push(char::from(DIGITS[usize::from(b >> 4)]));
+        out.push(char::from(DIGITS[usize::from(b & 0x0f)]));
+    }
 }
 
 /// A new random token.
 pub fn new_token() -> Result<String, getrandom::Error> {
     let mut bytes = [0u8; TOKEN_BYTES];
     getrandom::fill(&mut bytes)?;
-    Ok(format!(
-        "{TOKEN_PREFIX}{}",
-        bytes.iter().map(|b| format!("{b:02x}")).collect::<String>()
-    ))
+    let mut token = String::from(TOKEN_PREFIX);
+    push_hex(&mut token, &bytes);
+    Ok(token)
 }
 
 /// The token of an `Authorization` value (`Bearer <token>`), if it has one.
@@ -346,6 +353,16 @@ mod tests {
         assert_eq!(hash_token(&a), hash_token(&a));
         assert_ne!(hash_token(&a), hash_token(&b));
         assert!(!hash_token(&a).contains(&a[4..]));
+        // Stored hashes from before stay valid: the FIPS 180-2 example, lower-case hex.
+        assert_eq!(
+            hash_token("abc"),
+            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+        );
+        assert!(
+            a[TOKEN_PREFIX.len()..]
+                .bytes()
+                .all(|c| c.is_ascii_hexdigit() && !c.is_ascii_uppercase())
+        );
     }
 
     #[test]

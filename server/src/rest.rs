@@ -22,13 +22,19 @@ pub use figures::SVG_CONTENT_TYPE;
 pub use info::{Limits, limits};
 pub use robot::{LEASE_HEADER, RobotState, ServerEvent, phase_code, robot_state};
 
+/// Reads a JSON object into `T` as a request body is read (`deny_unknown_fields` types): errors
+/// name the field at fault and its limit. The CLI's JSON lines use it too.
+pub fn read_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
+    input::Body::<T>::parse(bytes).map(|b| b.0)
+}
+
 /// Entry points for the fuzz targets and their regression tests (`fuzz/`): a request body or a
 /// query string read by the same readers the handlers use, and then checked as the records check
 /// it, without the database.
 #[doc(hidden)]
 pub mod fuzzing {
     use super::error::ApiError;
-    use super::input::{Body, JsonBody};
+    use super::input::{Body, Query};
     use super::{records, robot};
     use robot_core::RobotParams;
 
@@ -42,10 +48,7 @@ pub mod fuzzing {
         if which == INPUTS - 1 {
             let text =
                 std::str::from_utf8(bytes).map_err(|_| ApiError::invalid("query", "not UTF-8"))?;
-            let uri: axum::http::Uri = format!("/api/v1/transfers?{text}")
-                .parse()
-                .map_err(|_| ApiError::invalid("query", "not a URI"))?;
-            records::FilterQuery::from_uri(&uri)?;
+            Query::<records::FilterQuery>::parse(text)?.0.filter()?;
             return Ok(());
         }
         match which {
@@ -58,10 +61,10 @@ pub mod fuzzing {
                 Body::<records::SurveyInput>::parse(bytes)?;
             }
             2 => {
-                robot::LeaseInput::read(&JsonBody::parse(bytes)?)?;
+                Body::<robot::LeaseInput>::parse(bytes)?;
             }
             _ => {
-                let input = robot::StartTransferInput::read(&JsonBody::parse(bytes)?)?;
+                let Body(input) = Body::<robot::StartTransferInput>::parse(bytes)?;
                 input.from.surface(robot, "from")?;
                 input.to.surface(robot, "to")?;
             }

@@ -3,7 +3,13 @@
 //! CSS, click, type, read text and attributes, run scripts, wait for conditions, and save PNG
 //! screenshots. Chromium and chromedriver come from Debian (`chromium`, `chromium-driver`);
 //! `CHROME_BIN` and `CHROMEDRIVER` override where they are looked for.
+//!
+//! Why by hand and not `fantoccini`: the tests need a dozen WebDriver commands, which are plain
+//! JSON over HTTP; `ureq` is already here for the REST tests. `fantoccini` would add about twenty
+//! crates (its own hyper client stack, `cookie`, `webdriver` types) to a two-core CI build for
+//! what these few hundred lines do, and the tests are synchronous, where its API is async.
 
+use base64::Engine as _;
 use serde_json::{Value, json};
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
@@ -442,8 +448,9 @@ impl Session<'_> {
     /// Saves a screenshot of the window as a PNG file.
     pub fn screenshot(&self, path: &Path) -> Result<()> {
         let v = self.call("GET", "/screenshot", None)?;
-        let png = decode_base64(v.as_str().unwrap_or_default())
-            .ok_or_else(|| WebDriverError("the screenshot is not base64".into()))?;
+        let png = base64::engine::general_purpose::STANDARD
+            .decode(v.as_str().unwrap_or_default())
+            .map_err(|e| WebDriverError(format!("the screenshot is not base64: {e}")))?;
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).map_err(|e| WebDriverError(e.to_string()))?;
         }
@@ -456,48 +463,5 @@ impl Drop for Session<'_> {
         let _ = self
             .driver
             .call("DELETE", &format!("/session/{}", self.id), None);
-    }
-}
-
-/// Decodes standard base64 (padding and line breaks allowed); `None` on a bad character.
-pub fn decode_base64(text: &str) -> Option<Vec<u8>> {
-    fn value(c: u8) -> Option<u32> {
-        match c {
-            b'A'..=b'Z' => Some(u32::from(c - b'A')),
-            b'a'..=b'z' => Some(u32::from(c - b'a') + 26),
-            b'0'..=b'9' => Some(u32::from(c - b'0') + 52),
-            b'+' => Some(62),
-            b'/' => Some(63),
-            _ => None,
-        }
-    }
-    let mut out = Vec::with_capacity(text.len() * 3 / 4);
-    let (mut acc, mut bits) = (0u32, 0u32);
-    for c in text
-        .bytes()
-        .filter(|c| !c.is_ascii_whitespace() && *c != b'=')
-    {
-        acc = (acc << 6) | value(c)?;
-        bits += 6;
-        if bits >= 8 {
-            bits -= 8;
-            out.push((acc >> bits) as u8);
-            acc &= (1 << bits) - 1;
-        }
-    }
-    Some(out)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::decode_base64;
-
-    #[test]
-    fn base64_decodes_with_and_without_padding() {
-        assert_eq!(decode_base64("aGVsbG8=").unwrap(), b"hello");
-        assert_eq!(decode_base64("aGVsbG8").unwrap(), b"hello");
-        assert_eq!(decode_base64("iVBORw0KGgo=").unwrap(), b"\x89PNG\r\n\x1a\n");
-        assert_eq!(decode_base64("").unwrap(), b"");
-        assert!(decode_base64("a*b").is_none());
     }
 }

@@ -42,6 +42,13 @@ fn start_body(lease_id: &str, patient: i64) -> Value {
            "from": {"kind": "bed"}, "to": {"kind": "wheelchair", "seat_height_mm": 480}})
 }
 
+/// Takes the lease for `token`, asserting it is granted; its id.
+fn lease(c: &Client, token: &str) -> String {
+    let r = acquire(c, token, &json!({}));
+    assert_eq!(r.status, 200, "{}", r.text);
+    r.json()["lease_id"].as_str().unwrap().to_string()
+}
+
 // --- gRPC helpers --------------------------------------------------------------------------------
 
 fn start_request(lease_id: &str, patient: i64) -> StartTransferRequest {
@@ -86,9 +93,7 @@ fn someone_elses_guesses_never_lock_a_valid_token_out_of_the_emergency_stop() {
     let server = TestServer::start();
     let c = Client::new(&server);
     let nurse = server.token("nurse", "nurse-ann");
-    let r = acquire(&c, &nurse, &json!({}));
-    assert_eq!(r.status, 200, "{}", r.text);
-    let lease_id = r.json()["lease_id"].as_str().unwrap().to_string();
+    let lease_id = lease(&c, &nurse);
     // Someone at the same address (the ward's NAT) guesses until locked out.
     let statuses: Vec<u16> = (0..15)
         .map(|i| {
@@ -315,9 +320,7 @@ fn plans_over_a_users_cap_are_refused_naming_it_and_a_start_still_goes_through()
     let nurse = server.token("nurse", "nurse-ann");
     let reviewer = server.token("reviewer", "reviewer-1");
     let patient = c.create_patient(&nurse);
-    let r = acquire(&c, &nurse, &json!({}));
-    assert_eq!(r.status, 200, "{}", r.text);
-    let lease_id = r.json()["lease_id"].as_str().unwrap().to_string();
+    let lease_id = lease(&c, &nurse);
     let plan = json!({"height_mm": 1650, "weight_kg": 62, "from": {"kind": "bed"},
                       "to": {"kind": "wheelchair", "seat_height_mm": 480}});
     let per_user = nursebot_server::robot::PLANS_PER_USER;
@@ -375,9 +378,7 @@ fn a_nurses_start_goes_before_plans_queued_by_reviewers() {
     let c = Client::new(&server);
     let nurse = server.token("nurse", "nurse-ann");
     let patient = c.create_patient(&nurse);
-    let r = acquire(&c, &nurse, &json!({}));
-    assert_eq!(r.status, 200, "{}", r.text);
-    let lease_id = r.json()["lease_id"].as_str().unwrap().to_string();
+    let lease_id = lease(&c, &nurse);
     let plan = json!({"height_mm": 1650, "weight_kg": 62, "from": {"kind": "bed"},
                       "to": {"kind": "wheelchair", "seat_height_mm": 480}});
     let per_user = nursebot_server::robot::PLANS_PER_USER;
@@ -845,10 +846,7 @@ fn date_filters_are_read_as_instants_and_impossible_dates_refused() {
         assert_eq!(r.json()["error"]["field"], field);
     }
     let patient = c.create_patient(&nurse);
-    let id = acquire(&c, &nurse, &json!({})).json()["lease_id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = lease(&c, &nurse);
     let r = c.post("/api/v1/robot/transfers", &nurse, &start_body(&id, patient));
     assert_eq!(r.status, 201, "{}", r.text);
     let _ = c.post("/api/v1/robot/emergency-stop", &nurse, &json!({}));

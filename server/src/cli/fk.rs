@@ -1,23 +1,32 @@
 //! `nursebot fk`: four rod lengths (and an optional initial guess) in, the pose out.
 
-use super::fields::Fields;
-use super::jsonl::{number, parse};
-use super::pose::{POSE_KEYS, read_pose};
+use super::jsonl::{number, read};
+use super::pose::PoseInput;
 use robot_core::Mechanism;
+use serde::Deserialize;
 use serde_json::{Value, json};
+
+/// One `fk` line.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FkInput {
+    /// Rods 1–4, m.
+    rod_lengths_m: [f64; 4],
+    /// Where to start the search (home when absent). A pose line: a pasted `pose` line's
+    /// `payload_kg` is accepted and has no effect.
+    #[serde(default)]
+    guess: Option<PoseInput>,
+}
 
 /// Answers one input line.
 pub fn answer(mechanism: &Mechanism, line: &str) -> Result<Value, String> {
-    let value = parse(line)?;
-    let f = Fields::object(&value, "", &["rod_lengths_m", "guess"])?;
-    let rods = f.four_numbers("rod_lengths_m")?;
-    // A guess is a pose object; a pasted `pose` line's payload_kg is accepted and has no effect.
-    let guess = match f.object_or_none("guess", POSE_KEYS)? {
-        Some(g) => read_pose(&g)?,
+    let input: FkInput = read(line)?;
+    let guess = match &input.guess {
+        Some(g) => g.pose()?,
         None => mechanism.home(),
     };
     let fk = mechanism
-        .forward_kinematics(&rods, &guess)
+        .forward_kinematics(&input.rod_lengths_m, &guess)
         .map_err(|e| e.to_string())?;
     Ok(json!({
         "x_m": number(fk.pose.x_m()),

@@ -61,9 +61,21 @@ pub fn answer_stream(
     Ok(failed)
 }
 
-/// Parses one line as JSON, with the parser's message when it is not.
-pub fn parse(line: &str) -> Result<Value, String> {
-    serde_json::from_str(line).map_err(|e| format!("malformed JSON: {e}"))
+/// Reads one line into `T` with the REST API's reader (`rest::input::Body`), so a line's error
+/// names its field (`guess.z_m`) exactly as a request body's does.
+pub fn read<T: serde::de::DeserializeOwned>(line: &str) -> Result<T, String> {
+    crate::rest::read_json::<T>(line.as_bytes()).map_err(|e| {
+        let message = e.message();
+        match e.field() {
+            _ if e.code() == "malformed_json" => format!(
+                "malformed JSON: {}",
+                message.trim_start_matches("the body is not valid JSON: ")
+            ),
+            Some("body") => format!("the input {message}"),
+            Some(field) => format!("field `{field}`: {message}"),
+            None => message.to_string(),
+        }
+    })
 }
 
 /// A number for JSON: infinity and NaN have no JSON form and become null; −0 prints as 0.
@@ -84,7 +96,7 @@ mod tests {
         let input = b"{\"a\":1}\nnot json\n\n{\"a\":2}\r\n" as &[u8];
         let mut out = Vec::new();
         let failed = answer_stream(input, &mut out, |line| {
-            let v = parse(line)?;
+            let v: Value = read(line)?;
             Ok(json!({"echo": v["a"]}))
         })
         .unwrap();

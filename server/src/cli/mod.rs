@@ -6,7 +6,6 @@
 //! read once, here, into validated types; without a flag the shipped defaults are used.
 
 mod deploy;
-mod fields;
 mod fk;
 mod jsonl;
 mod pose;

@@ -1,24 +1,41 @@
 //! `nursebot pose`: one pose in, its rod lengths, joint angles, condition number, limit check and
 //! quasi-static rod forces out.
 
-use super::fields::Fields;
-use super::jsonl::{number, parse};
+use super::jsonl::{number, read};
 use robot_core::mechanism::{Payload, Violation};
 use robot_core::{Mechanism, Pose};
+use serde::Deserialize;
 use serde_json::{Value, json};
 
-/// The keys a pose object may have.
-pub const POSE_KEYS: &[&str] = &["x_m", "z_m", "pitch_deg", "yaw_deg", "payload_kg"];
+/// One `pose` line, and the `guess` of an `fk` line: a pose and, for the forces, a payload.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PoseInput {
+    /// Platform centre forward of the base, m.
+    pub x_m: f64,
+    /// Platform centre height, m.
+    pub z_m: f64,
+    /// Pitch β, degrees.
+    pub pitch_deg: f64,
+    /// Yaw γ, degrees (0 when absent).
+    #[serde(default)]
+    pub yaw_deg: Option<f64>,
+    /// The carried load for the quasi-static forces, kg (0 when absent).
+    #[serde(default)]
+    pub payload_kg: Option<f64>,
+}
 
-/// Reads a pose object's fields (yaw defaults to 0).
-pub fn read_pose(f: &Fields) -> Result<Pose, String> {
-    Pose::from_degrees(
-        f.number("x_m")?,
-        f.number("z_m")?,
-        f.number("pitch_deg")?,
-        f.number_or("yaw_deg", 0.0)?,
-    )
-    .map_err(|e| e.to_string())
+impl PoseInput {
+    /// The pose, checked.
+    pub fn pose(&self) -> Result<Pose, String> {
+        Pose::from_degrees(
+            self.x_m,
+            self.z_m,
+            self.pitch_deg,
+            self.yaw_deg.unwrap_or(0.0),
+        )
+        .map_err(|e| e.to_string())
+    }
 }
 
 /// A violation as JSON: the limit's key, the leg (1–4) if any, the value, the limit, and words.
@@ -34,10 +51,9 @@ pub fn violation_json(v: &Violation) -> Value {
 
 /// Answers one input line.
 pub fn answer(mechanism: &Mechanism, line: &str) -> Result<Value, String> {
-    let value = parse(line)?;
-    let f = Fields::object(&value, "", POSE_KEYS)?;
-    let pose = read_pose(&f)?;
-    let payload_kg = f.number_or("payload_kg", 0.0)?;
+    let input: PoseInput = read(line)?;
+    let pose = input.pose()?;
+    let payload_kg = input.payload_kg.unwrap_or(0.0);
     // Quasi-static forces do not depend on the payload's inertia, so its length is not needed.
     let payload = Payload::new(payload_kg, 0.0).map_err(|e| e.to_string())?;
 

@@ -312,6 +312,13 @@ impl WardCode {
     }
 }
 
+impl std::str::FromStr for WardCode {
+    type Err = BadWardCode;
+    fn from_str(s: &str) -> Result<Self, BadWardCode> {
+        Self::parse(s)
+    }
+}
+
 impl TryFrom<String> for WardCode {
     type Error = BadWardCode;
     fn try_from(s: String) -> Result<Self, BadWardCode> {

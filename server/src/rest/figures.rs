@@ -6,12 +6,12 @@
 
 use super::BAD_INPUT;
 use super::error::{ApiError, ErrorBody};
-use super::input::{Caller, IdPath};
+use super::input::{Caller, IdPath, Query};
 use super::records::{FilterQuery, telemetry_rows};
 use crate::app::AppState;
 use crate::plots::{self, ForceSample, StageComfort, StageMark, StagePressure};
 use axum::extract::State;
-use axum::http::{HeaderValue, StatusCode, Uri, header};
+use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 
 /// The content type of every figure.
@@ -138,9 +138,9 @@ pub async fn pressure_svg(
 pub async fn comfort_svg(
     State(s): State<AppState>,
     Caller(_caller): Caller,
-    uri: Uri,
+    Query(filter): Query<FilterQuery>,
 ) -> Result<Response, ApiError> {
-    let filter = FilterQuery::from_uri(&uri)?;
+    let filter = filter.filter()?;
     let report = s.records.comfort_report(&filter).await?;
     let surveys = report.surveys;
     let stages: Vec<StageComfort> = report

@@ -1,7 +1,8 @@
 //! Reading requests with errors that name the field: a typed JSON body ([`Body`], through
-//! `serde_path_to_error`, so that a wrong type, a missing or an unknown field names its path), the
-//! robot commands' bodies still read field by field ([`JsonBody`]), the `{id}` path parameter,
-//! the query string, and the authenticated caller the role check put on the request.
+//! `serde_path_to_error`, so that a wrong type, a missing or an unknown field names its path; the
+//! CLI's JSON lines go through the same reader, [`Body::parse`]), short free text
+//! ([`ShortText`]), the `{id}` path parameter, the query string ([`Query`]), and the
+//! authenticated caller the role check put on the request.
 
 use super::error::ApiError;
 use crate::auth::User;
@@ -11,8 +12,6 @@ use axum::http::Uri;
 use axum::http::header::CONTENT_TYPE;
 use axum::http::request::Parts;
 use axum::http::{HeaderMap, StatusCode};
-use serde_json::{Map, Value};
-use std::collections::BTreeMap;
 
 /// Longest free-text field we read (reasons, holder names), characters (ours).
 pub const TEXT_MAX: usize = 500;
@@ -71,41 +70,6 @@ fn is_json(headers: &HeaderMap) -> bool {
     }
 }
 
-/// A JSON object body. An empty body reads as `{}`; a missing `Content-Type` is taken as JSON.
-#[derive(Debug, Clone, Default)]
-pub struct JsonBody(pub Value);
-
-impl JsonBody {
-    /// Parses bytes as a JSON object.
-    pub fn parse(bytes: &[u8]) -> Result<Self, ApiError> {
-        if bytes.iter().all(u8::is_ascii_whitespace) {
-            return Ok(Self(Value::Object(Map::new())));
-        }
-        let value: Value = serde_json::from_slice(bytes)
-            .map_err(|e| ApiError::malformed(format!("the body is not valid JSON: {e}")))?;
-        if !value.is_object() {
-            return Err(ApiError::invalid(
-                "body",
-                format!("must be a JSON object, got {}", kind(&value)),
-            ));
-        }
-        Ok(Self(value))
-    }
-
-    /// The body's fields, refusing any key not in `known`.
-    pub fn fields(&self, known: &[&str]) -> Result<Fields<'_>, ApiError> {
-        Fields::object(&self.0, "", known)
-    }
-}
-
-impl<S: Send + Sync> FromRequest<S> for JsonBody {
-    type Rejection = ApiError;
-
-    async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
-        Self::parse(&body_bytes(req, state).await?)
-    }
-}
-
 /// A JSON object body read into `T` (`deny_unknown_fields`): an empty body reads as `{}`; a
 /// body that is not JSON is `malformed_json`; anything else wrong is a 400 naming the field.
 #[derive(Debug, Clone)]
@@ -151,15 +115,20 @@ fn field_error(e: serde_path_to_error::Error<serde_json::Error>) -> ApiError {
         .rsplit_once(" at line ")
         .map_or(message.as_str(), |(m, _)| m)
         .to_string();
-    let named = ["missing field `", "unknown field `"]
+    field_error_at(&path, message, "body")
+}
+
+/// A 400 naming the field a serde error at `path` is about (`whole` when it is about no field).
+fn field_error_at(path: &str, message: String, whole: &str) -> ApiError {
+    let named = ["missing field `", "unknown field `", "duplicate field `"]
         .iter()
         .find_map(|p| message.strip_prefix(p))
         .and_then(|rest| rest.split_once('`'))
         .map(|(name, _)| name.to_string());
     // An unknown key is already the last step of the path; a missing one is not.
-    let field = match (path.as_str(), named) {
+    let field = match (path, named) {
         (".", Some(name)) => name,
-        (".", None) => "body".to_string(),
+        (".", None) => whole.to_string(),
         (p, Some(name)) if p != name && !p.ends_with(&format!(".{name}")) => {
             format!("{p}.{name}")
         }
@@ -175,6 +144,40 @@ impl<S: Send + Sync, T: serde::de::DeserializeOwned> FromRequest<S> for Body<T> 
         Self::parse(&body_bytes(req, state).await?)
     }
 }
+
+/// Free text of at most [`TEXT_MAX`] characters (a lease holder's name, a take-over's reason):
+/// longer is refused naming the field, so nothing unbounded reaches the audit log.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ShortText(String);
+
+impl ShortText {
+    /// The text.
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for ShortText {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        if s.chars().count() > TEXT_MAX {
+            return Err(serde::de::Error::custom(format!(
+                "must be at most {TEXT_MAX} characters"
+            )));
+        }
+        Ok(Self(s))
+    }
+}
+
+impl utoipa::PartialSchema for ShortText {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        utoipa::openapi::ObjectBuilder::new()
+            .schema_type(utoipa::openapi::schema::Type::String)
+            .max_length(Some(TEXT_MAX))
+            .into()
+    }
+}
+impl utoipa::ToSchema for ShortText {}
 
 /// A request's body bytes, refused unless JSON and within the size limit.
 async fn body_bytes<S: Send + Sync>(req: Request, state: &S) -> Result<Bytes, ApiError> {
@@ -202,205 +205,69 @@ async fn body_bytes<S: Send + Sync>(req: Request, state: &S) -> Result<Bytes, Ap
     })
 }
 
-/// What kind of JSON value this is, in words.
-pub fn kind(v: &Value) -> &'static str {
-    match v {
-        Value::Null => "null",
-        Value::Bool(_) => "a boolean",
-        Value::Number(_) => "a number",
-        Value::String(_) => "a string",
-        Value::Array(_) => "an array",
-        Value::Object(_) => "an object",
-    }
-}
+/// A query string read into `T` (`deny_unknown_fields`; every field read from text by the
+/// helpers below), refusing an unknown or repeated parameter and a bad value naming it. Not
+/// `axum::extract::Query` itself: its rejection says what serde said, without the parameter.
+#[derive(Debug, Clone)]
+pub struct Query<T>(pub T);
 
-/// The fields of one JSON object, with the path that leads to it (`""` or `"from."`).
-#[derive(Debug)]
-pub struct Fields<'a> {
-    map: &'a Map<String, Value>,
-    path: String,
-}
-
-impl<'a> Fields<'a> {
-    /// The value must be an object whose keys are all in `known`.
-    pub fn object(value: &'a Value, path: &str, known: &[&str]) -> Result<Self, ApiError> {
-        let name = if path.is_empty() {
-            "body".to_string()
-        } else {
-            path.trim_end_matches('.').to_string()
-        };
-        let Value::Object(map) = value else {
-            return Err(ApiError::invalid(
-                name,
-                format!("must be a JSON object, got {}", kind(value)),
-            ));
-        };
-        if let Some(unknown) = map.keys().find(|k| !known.contains(&k.as_str())) {
-            return Err(ApiError::invalid(
-                format!("{path}{unknown}"),
-                format!("unknown field; expected one of: {}", known.join(", ")),
-            ));
-        }
-        Ok(Self {
-            map,
-            path: path.to_string(),
-        })
+impl<T: serde::de::DeserializeOwned> Query<T> {
+    /// Parses a raw query string (without the `?`).
+    pub fn parse(query: &str) -> Result<Self, ApiError> {
+        let uri: Uri = format!("/?{query}")
+            .parse()
+            .map_err(|_| ApiError::invalid("query", "not a query string"))?;
+        Self::from_uri(&uri)
     }
 
-    /// The full name of a key (`from.kind`).
-    pub fn name(&self, key: &str) -> String {
-        format!("{}{key}", self.path)
-    }
-
-    /// A key's value; `null` counts as absent.
-    fn get(&self, key: &str) -> Option<&'a Value> {
-        self.map.get(key).filter(|v| !v.is_null())
-    }
-
-    fn missing(&self, key: &str, what: &str) -> ApiError {
-        ApiError::invalid(self.name(key), format!("is required ({what})"))
-    }
-
-    fn wrong(&self, key: &str, what: &str, v: &Value) -> ApiError {
-        ApiError::invalid(self.name(key), format!("must be {what}, got {}", kind(v)))
-    }
-
-    /// A required string.
-    pub fn string(&self, key: &str) -> Result<&'a str, ApiError> {
-        self.opt_string(key)?
-            .ok_or_else(|| self.missing(key, "a string"))
-    }
-
-    /// An optional string.
-    pub fn opt_string(&self, key: &str) -> Result<Option<&'a str>, ApiError> {
-        match self.get(key) {
-            None => Ok(None),
-            Some(Value::String(s)) => Ok(Some(s.as_str())),
-            Some(v) => Err(self.wrong(key, "a string", v)),
-        }
-    }
-
-    /// An optional free-text string of at most [`TEXT_MAX`] characters (empty when absent).
-    pub fn text(&self, key: &str) -> Result<&'a str, ApiError> {
-        let s = self.opt_string(key)?.unwrap_or("");
-        if s.chars().count() > TEXT_MAX {
-            return Err(ApiError::invalid(
-                self.name(key),
-                format!("must be at most {TEXT_MAX} characters"),
-            ));
-        }
-        Ok(s)
-    }
-
-    /// An optional number.
-    pub fn opt_number(&self, key: &str) -> Result<Option<f64>, ApiError> {
-        match self.get(key) {
-            None => Ok(None),
-            Some(v) => v
-                .as_f64()
-                .filter(|x| x.is_finite())
-                .map(Some)
-                .ok_or_else(|| self.wrong(key, "a number", v)),
-        }
-    }
-
-    /// A required integer.
-    pub fn integer(&self, key: &str) -> Result<i64, ApiError> {
-        self.opt_integer(key)?
-            .ok_or_else(|| self.missing(key, "an integer"))
-    }
-
-    /// An optional integer.
-    pub fn opt_integer(&self, key: &str) -> Result<Option<i64>, ApiError> {
-        match self.get(key) {
-            None => Ok(None),
-            Some(v) => v
-                .as_i64()
-                .map(Some)
-                .ok_or_else(|| self.wrong(key, "an integer", v)),
-        }
-    }
-
-    /// An optional boolean (false when absent).
-    pub fn flag(&self, key: &str) -> Result<bool, ApiError> {
-        match self.get(key) {
-            None => Ok(false),
-            Some(Value::Bool(b)) => Ok(*b),
-            Some(v) => Err(self.wrong(key, "true or false", v)),
-        }
-    }
-
-    /// A required nested object whose keys are all in `known`.
-    pub fn object_field(&self, key: &str, known: &[&str]) -> Result<Fields<'a>, ApiError> {
-        match self.get(key) {
-            None => Err(self.missing(key, "an object")),
-            Some(v) => Fields::object(v, &format!("{}.", self.name(key)), known),
-        }
-    }
-}
-
-/// A query string's parameters. An empty text value (`?since=`) counts as absent; an empty
-/// integer (`?patient_id=`) is no integer and is refused, as the OpenAPI document says.
-#[derive(Debug, Default)]
-pub struct QueryParams(BTreeMap<String, String>);
-
-impl QueryParams {
-    /// Parses a URI's query, refusing any parameter not in `known` and repeated ones.
-    pub fn parse(uri: &Uri, known: &[&str]) -> Result<Self, ApiError> {
+    /// Parses a URI's query string.
+    pub fn from_uri(uri: &Uri) -> Result<Self, ApiError> {
         let axum::extract::Query(pairs) =
             axum::extract::Query::<Vec<(String, String)>>::try_from_uri(uri)
                 .map_err(|e| ApiError::invalid("query", format!("bad query string: {e}")))?;
-        let mut map = BTreeMap::new();
-        for (k, v) in pairs {
-            if !known.contains(&k.as_str()) {
-                return Err(ApiError::invalid(
-                    k,
-                    format!(
-                        "unknown query parameter; expected one of: {}",
-                        known.join(", ")
-                    ),
-                ));
-            }
-            if map.insert(k.clone(), v.trim().to_string()).is_some() {
-                return Err(ApiError::invalid(k, "given more than once"));
-            }
-        }
-        Ok(Self(map))
+        let de =
+            serde::de::value::MapDeserializer::<_, serde::de::value::Error>::new(pairs.into_iter());
+        serde_path_to_error::deserialize(de).map(Self).map_err(|e| {
+            let path = e.path().to_string();
+            field_error_at(&path, e.into_inner().to_string(), "query")
+        })
     }
+}
 
-    /// A parameter's text; an empty one counts as absent.
-    pub fn string(&self, key: &str) -> Option<&str> {
-        self.0
-            .get(key)
-            .map(String::as_str)
-            .filter(|v| !v.is_empty())
-    }
+impl<S: Send + Sync, T: serde::de::DeserializeOwned> FromRequestParts<S> for Query<T> {
+    type Rejection = ApiError;
 
-    /// An integer parameter (present and empty is refused).
-    pub fn integer(&self, key: &str) -> Result<Option<i64>, ApiError> {
-        self.0
-            .get(key)
-            .map(|v| {
-                v.parse::<i64>()
-                    .map_err(|_| ApiError::invalid(key, "must be an integer"))
-            })
-            .transpose()
+    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, ApiError> {
+        Self::from_uri(&parts.uri)
     }
+}
+
+/// A query parameter's text, trimmed; an empty one counts as absent (`?since=`).
+pub fn text<'de, D, T>(d: D) -> Result<Option<T>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: std::str::FromStr,
+    T::Err: std::fmt::Display,
+{
+    let raw = <std::borrow::Cow<'de, str> as serde::Deserialize>::deserialize(d)?;
+    match raw.trim() {
+        "" => Ok(None),
+        t => t.parse().map(Some).map_err(serde::de::Error::custom),
+    }
+}
+
+/// An integer query parameter (present and empty is refused, as the OpenAPI document says).
+pub fn integer<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<i64>, D::Error> {
+    let raw = <std::borrow::Cow<'de, str> as serde::Deserialize>::deserialize(d)?;
+    raw.trim()
+        .parse()
+        .map(Some)
+        .map_err(|_| serde::de::Error::custom("must be an integer"))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use serde_json::json;
-
-    #[test]
-    fn bodies_must_be_json_objects() {
-        assert!(JsonBody::parse(b"").unwrap().0.is_object());
-        let e = JsonBody::parse(b"{\"a\": ").unwrap_err();
-        assert_eq!((e.status().as_u16(), e.code()), (400, "malformed_json"));
-        let e = JsonBody::parse(b"[1]").unwrap_err();
-        assert_eq!(e.field(), Some("body"));
-    }
 
     #[derive(Debug, serde::Deserialize)]
     #[serde(deny_unknown_fields)]
@@ -456,37 +323,55 @@ mod tests {
         );
     }
 
+    #[derive(Debug, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Lease {
+        #[serde(default)]
+        holder: Option<ShortText>,
+    }
+
     #[test]
-    fn field_errors_name_the_field() {
-        let v = json!({"height_mm": "tall", "from": {"kind": 3}, "n": 2.5, "none": null});
-        let f = Fields::object(&v, "", &["height_mm", "from", "n", "none", "w"]).unwrap();
-        let e = f.opt_number("height_mm").unwrap_err();
-        assert_eq!(e.field(), Some("height_mm"));
+    fn short_text_over_its_limit_is_refused_naming_the_field() {
+        let ok = format!(r#"{{"holder": "{}"}}"#, "é".repeat(TEXT_MAX));
+        let holder = Body::<Lease>::parse(ok.as_bytes())
+            .unwrap()
+            .0
+            .holder
+            .unwrap();
+        assert_eq!(holder.as_str().chars().count(), TEXT_MAX);
+        let long = format!(r#"{{"holder": "{}"}}"#, "x".repeat(TEXT_MAX + 1));
+        let e = Body::<Lease>::parse(long.as_bytes()).unwrap_err();
+        assert_eq!(e.field(), Some("holder"));
+        assert!(e.message().contains("at most 500 characters"), "{e}");
+        assert!(Body::<Lease>::parse(b"").unwrap().0.holder.is_none());
         assert!(
-            e.to_string().contains("must be a number, got a string"),
-            "{e}"
+            Body::<Lease>::parse(br#"{"holder": null}"#)
+                .unwrap()
+                .0
+                .holder
+                .is_none()
         );
-        assert_eq!(f.string("w").unwrap_err().field(), Some("w"));
-        assert_eq!(f.opt_number("none").unwrap(), None);
-        assert_eq!(f.integer("n").unwrap_err().field(), Some("n"));
-        let from = f.object_field("from", &["kind"]).unwrap();
-        assert_eq!(from.string("kind").unwrap_err().field(), Some("from.kind"));
-        let e = Fields::object(&v, "", &["height_mm"]).unwrap_err();
-        assert!(e.field().is_some_and(|f| f != "height_mm"), "{e}");
-        let e = f.object_field("from", &[]).unwrap_err();
-        assert_eq!(e.field(), Some("from.kind"));
+    }
+
+    #[derive(Debug, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Filters {
+        #[serde(default, deserialize_with = "integer")]
+        patient_id: Option<i64>,
+        #[serde(default, deserialize_with = "text")]
+        since: Option<String>,
     }
 
     #[test]
     fn query_parameters_are_checked() {
-        let uri = |q: &str| format!("/x?{q}").parse::<Uri>().unwrap();
-        let q = QueryParams::parse(&uri("patient_id=3&since="), &["patient_id", "since"]).unwrap();
-        assert_eq!(q.integer("patient_id").unwrap(), Some(3));
-        assert_eq!(q.string("since"), None);
-        let e = QueryParams::parse(&uri("patient=3"), &["patient_id"]).unwrap_err();
-        assert_eq!(e.field(), Some("patient"));
-        let q = QueryParams::parse(&uri("limit=ten"), &["limit"]).unwrap();
-        assert_eq!(q.integer("limit").unwrap_err().field(), Some("limit"));
-        assert!(QueryParams::parse(&uri("limit=1&limit=2"), &["limit"]).is_err());
+        let q = |s: &str| Query::<Filters>::parse(s).map(|q| q.0);
+        let f = q("patient_id=3&since=").unwrap();
+        assert_eq!((f.patient_id, f.since), (Some(3), None));
+        let field = |s: &str| q(s).unwrap_err().field().map(str::to_string);
+        assert_eq!(field("patient=3").as_deref(), Some("patient"));
+        assert_eq!(field("patient_id=ten").as_deref(), Some("patient_id"));
+        assert_eq!(field("patient_id=").as_deref(), Some("patient_id"));
+        assert_eq!(field("since=a&since=b").as_deref(), Some("since"));
+        assert!(q("").unwrap().patient_id.is_none());
     }
 }

@@ -3,17 +3,17 @@
 //! requests and shapes the answers.
 
 use super::error::{ApiError, ErrorBody};
-use super::input::{Body, Caller, IdPath, QueryParams};
+use super::input::{Body, Caller, IdPath, Query, integer, text};
 use super::{BAD_INPUT, detached};
 use crate::app::AppState;
 use crate::db::TelemetryRow;
 use crate::records::{
-    self, ComfortLevel, ComfortReport, PatientRow, SurveyRow, TransferDetail, TransferFilter,
-    TransferSummary, WardCode,
+    self, ComfortLevel, ComfortReport, Outcome, PatientRow, SurveyRow, TransferDetail,
+    TransferFilter, TransferSummary, WardCode,
 };
 use axum::Json;
 use axum::extract::State;
-use axum::http::{HeaderMap, HeaderValue, StatusCode, Uri, header};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
@@ -58,11 +58,14 @@ pub struct PatientList {
 }
 
 /// Patient filters.
-#[derive(Debug, Clone, Default, IntoParams)]
+#[derive(Debug, Clone, Default, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
 pub struct PatientQuery {
     /// Only this ward code's patients.
-    pub ward_code: Option<String>,
+    #[serde(default, deserialize_with = "text")]
+    #[param(value_type = Option<String>)]
+    pub ward_code: Option<WardCode>,
 }
 
 /// Stores a patient.
@@ -106,18 +109,9 @@ pub async fn create_patient(
 pub async fn list_patients(
     State(s): State<AppState>,
     Caller(_caller): Caller,
-    uri: Uri,
+    Query(query): Query<PatientQuery>,
 ) -> Result<Json<PatientList>, ApiError> {
-    let q = QueryParams::parse(&uri, &["ward_code"])?;
-    let query = PatientQuery {
-        ward_code: q.string("ward_code").map(str::to_string),
-    };
-    let ward = query
-        .ward_code
-        .as_deref()
-        .map(records::ward_code)
-        .transpose()?;
-    let patients = s.records.patients(ward.as_ref()).await?;
+    let patients = s.records.patients(query.ward_code.as_ref()).await?;
     Ok(Json(PatientList { patients }))
 }
 
@@ -183,60 +177,57 @@ pub struct TransferList {
 }
 
 /// Transfer filters and paging.
-#[derive(Debug, Clone, Default, IntoParams)]
+#[derive(Debug, Clone, Default, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
 pub struct TransferQuery {
     /// Only this patient's.
+    #[serde(default, deserialize_with = "integer")]
     pub patient_id: Option<i64>,
     /// Started at or after (RFC 3339 date or time, e.g. 2026-12-01).
+    #[serde(default, deserialize_with = "text")]
     pub since: Option<String>,
     /// Started before (RFC 3339).
+    #[serde(default, deserialize_with = "text")]
     pub until: Option<String>,
-    /// in_progress, completed, aborted, held, recovered, interrupted or refused.
-    pub outcome: Option<String>,
+    /// Only this outcome.
+    #[serde(default, deserialize_with = "text")]
+    pub outcome: Option<Outcome>,
     /// Page size, 1–500 (50).
+    #[serde(default, deserialize_with = "integer")]
     pub limit: Option<i64>,
     /// Transfers to skip (0).
+    #[serde(default, deserialize_with = "integer")]
     pub offset: Option<i64>,
 }
 
 /// Filters of the survey history and the comfort report.
-#[derive(Debug, Clone, Default, IntoParams)]
+#[derive(Debug, Clone, Default, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
 pub struct FilterQuery {
     /// Only this patient's transfers.
+    #[serde(default, deserialize_with = "integer")]
     pub patient_id: Option<i64>,
     /// Transfers started at or after (RFC 3339 date or time).
+    #[serde(default, deserialize_with = "text")]
     pub since: Option<String>,
     /// Transfers started before (RFC 3339).
+    #[serde(default, deserialize_with = "text")]
     pub until: Option<String>,
     /// Only transfers with this outcome.
-    pub outcome: Option<String>,
+    #[serde(default, deserialize_with = "text")]
+    pub outcome: Option<Outcome>,
 }
 
-pub(super) const FILTERS: [&str; 4] = ["patient_id", "since", "until", "outcome"];
-
 impl FilterQuery {
-    /// The transfer filter of a request that takes only the filters: unknown parameters refused.
-    pub(super) fn from_uri(uri: &Uri) -> Result<TransferFilter, ApiError> {
-        Self::read(&QueryParams::parse(uri, &FILTERS)?)?.filter()
-    }
-
-    pub(super) fn read(q: &QueryParams) -> Result<Self, ApiError> {
-        Ok(Self {
-            patient_id: q.integer("patient_id")?,
-            since: q.string("since").map(str::to_string),
-            until: q.string("until").map(str::to_string),
-            outcome: q.string("outcome").map(str::to_string),
-        })
-    }
-
-    pub(super) fn filter(&self) -> Result<TransferFilter, ApiError> {
+    /// The filter, its time bounds read as instants.
+    pub(super) fn filter(self) -> Result<TransferFilter, ApiError> {
         Ok(TransferFilter {
             patient_id: self.patient_id,
             since: records::time_bound("since", self.since.as_deref())?,
             until: records::time_bound("until", self.until.as_deref())?,
-            outcome: records::outcome(self.outcome.as_deref())?,
+            outcome: self.outcome,
             robot: None,
         })
     }
@@ -256,24 +247,13 @@ impl FilterQuery {
 pub async fn list_transfers(
     State(s): State<AppState>,
     Caller(_caller): Caller,
-    uri: Uri,
+    Query(query): Query<TransferQuery>,
 ) -> Result<Json<TransferList>, ApiError> {
-    let mut known = FILTERS.to_vec();
-    known.extend(["limit", "offset"]);
-    let q = QueryParams::parse(&uri, &known)?;
-    let query = TransferQuery {
-        patient_id: q.integer("patient_id")?,
-        since: q.string("since").map(str::to_string),
-        until: q.string("until").map(str::to_string),
-        outcome: q.string("outcome").map(str::to_string),
-        limit: q.integer("limit")?,
-        offset: q.integer("offset")?,
-    };
     let filter = FilterQuery {
         patient_id: query.patient_id,
-        since: query.since.clone(),
-        until: query.until.clone(),
-        outcome: query.outcome.clone(),
+        since: query.since,
+        until: query.until,
+        outcome: query.outcome,
     }
     .filter()?;
     let page = records::page(query.limit, query.offset)?;
@@ -384,30 +364,16 @@ pub const TELEMETRY_PAGE_MAX: i64 = 10_000;
 const CSV_PAGE: i64 = 1000;
 
 /// A telemetry page's cursor and size.
-#[derive(Debug, Clone, Default, IntoParams)]
+#[derive(Debug, Clone, Default, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
 pub struct TelemetryQuery {
     /// Only rows after this tick (the previous page's `next_after_tick`); from the first without.
+    #[serde(default, deserialize_with = "integer")]
     pub after_tick: Option<i64>,
     /// Rows, 1–10000 (3000).
+    #[serde(default, deserialize_with = "integer")]
     pub limit: Option<i64>,
-}
-
-impl TelemetryQuery {
-    fn from_uri(uri: &Uri) -> Result<Self, ApiError> {
-        let q = QueryParams::parse(uri, &["after_tick", "limit"])?;
-        let limit = q.integer("limit")?.unwrap_or(TELEMETRY_PAGE_DEFAULT);
-        if !(1..=TELEMETRY_PAGE_MAX).contains(&limit) {
-            return Err(ApiError::invalid(
-                "limit",
-                format!("must be 1–{TELEMETRY_PAGE_MAX}"),
-            ));
-        }
-        Ok(Self {
-            after_tick: q.integer("after_tick")?,
-            limit: Some(limit),
-        })
-    }
 }
 
 pub(super) async fn telemetry_rows(s: &AppState, id: i64) -> Result<Vec<TelemetryRow>, ApiError> {
@@ -432,10 +398,15 @@ pub async fn transfer_telemetry(
     State(s): State<AppState>,
     Caller(_caller): Caller,
     IdPath(id): IdPath,
-    uri: Uri,
+    Query(TelemetryQuery { after_tick, limit }): Query<TelemetryQuery>,
 ) -> Result<Json<TelemetryRows>, ApiError> {
-    let TelemetryQuery { after_tick, limit } = TelemetryQuery::from_uri(&uri)?;
     let limit = limit.unwrap_or(TELEMETRY_PAGE_DEFAULT);
+    if !(1..=TELEMETRY_PAGE_MAX).contains(&limit) {
+        return Err(ApiError::invalid(
+            "limit",
+            format!("must be 1–{TELEMETRY_PAGE_MAX}"),
+        ));
+    }
     s.records.transfer(id).await?;
     // One row more than asked says whether another page follows.
     let mut rows = s.records.telemetry_page(id, after_tick, limit + 1).await?;
@@ -666,9 +637,9 @@ pub const SURVEY_CSV_HEADER: &str =
 pub async fn surveys_csv(
     State(s): State<AppState>,
     Caller(_caller): Caller,
-    uri: Uri,
+    Query(filter): Query<FilterQuery>,
 ) -> Result<Response, ApiError> {
-    let filter = FilterQuery::from_uri(&uri)?;
+    let filter = filter.filter()?;
     let rows = s.records.surveys(&filter).await?;
     let mut out = String::from(SURVEY_CSV_HEADER);
     out.push('\n');
@@ -704,9 +675,9 @@ pub async fn surveys_csv(
 pub async fn comfort_report(
     State(s): State<AppState>,
     Caller(_caller): Caller,
-    uri: Uri,
+    Query(filter): Query<FilterQuery>,
 ) -> Result<Json<ComfortReport>, ApiError> {
-    let filter = FilterQuery::from_uri(&uri)?;
+    let filter = filter.filter()?;
     Ok(Json(s.records.comfort_report(&filter).await?))
 }
 

@@ -3,7 +3,7 @@
 //! and telemetry. The same commands as gRPC's `RobotControl`, with the same core behind them.
 
 use super::error::{ApiError, ErrorBody};
-use super::input::{Caller, Fields, JsonBody, kind};
+use super::input::{Body, Caller, ShortText};
 use super::{BAD_INPUT, detached};
 use crate::app::AppState;
 use crate::robot::{Robot, RobotError};
@@ -16,7 +16,7 @@ use axum::response::sse::{Event, KeepAlive, Sse};
 use robot_core::RobotParams;
 use robot_core::control::{Command, Phase, PressureFrame, TelemetrySample};
 use robot_core::plan::{Patient, Surface, SurfaceKind};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::convert::Infallible;
 use std::time::{Duration, Instant};
 use tokio::sync::broadcast::error::RecvError;
@@ -237,16 +237,20 @@ pub async fn state(State(s): State<AppState>, Caller(_caller): Caller) -> Json<R
 
 // --- the lease ---------------------------------------------------------------------------------
 
-/// Taking the control lease.
-#[derive(Debug, Clone, Default, ToSchema)]
+/// Taking the control lease. Every field is optional; `null` is the same as absent.
+#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
 pub struct AcquireLeaseInput {
-    /// A note for the audit log (which tablet, say). The holder shown to everyone is always the
-    /// token's user name, never this text.
-    pub holder: Option<String>,
+    /// A note for the audit log (which tablet, say), at most 500 characters. The holder shown
+    /// to everyone is always the token's user name, never this text.
+    #[serde(default)]
+    pub holder: Option<ShortText>,
     /// Take the lease from its current holder.
+    #[serde(default)]
     pub take_over: Option<bool>,
-    /// Why, required with `take_over`.
-    pub reason: Option<String>,
+    /// Why, required with `take_over`, at most 500 characters.
+    #[serde(default)]
+    pub reason: Option<ShortText>,
 }
 
 /// The lease, with its id: send the id with every motion command and heartbeat.
@@ -261,19 +265,20 @@ pub struct LeaseGranted {
 }
 
 /// A command only the lease holder may send.
-#[derive(Debug, Clone, ToSchema)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
 pub struct LeaseInput {
     /// The lease id from `POST /api/v1/robot/lease`.
     pub lease_id: String,
 }
 
-impl LeaseInput {
-    pub(super) fn read(body: &JsonBody) -> Result<Self, ApiError> {
-        let f = body.fields(&["lease_id"])?;
-        Ok(Self {
-            lease_id: f.string("lease_id")?.to_string(),
-        })
-    }
+/// Giving the lease back: the id here or in the `X-Lease-Id` header.
+#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReleaseLeaseInput {
+    /// The lease id (or send it in the header).
+    #[serde(default)]
+    pub lease_id: Option<String>,
 }
 
 /// Takes the control lease for the token's user (shown by that user's name). Refused (409
@@ -294,22 +299,16 @@ impl LeaseInput {
 pub async fn acquire_lease(
     State(s): State<AppState>,
     Caller(user): Caller,
-    body: JsonBody,
+    Body(input): Body<AcquireLeaseInput>,
 ) -> Result<Json<LeaseGranted>, ApiError> {
-    let f = body.fields(&["holder", "take_over", "reason"])?;
-    let input = AcquireLeaseInput {
-        holder: Some(f.text("holder")?.to_string()),
-        take_over: Some(f.flag("take_over")?),
-        reason: Some(f.text("reason")?.to_string()),
-    };
     let robot = s.robot.clone();
     let lease = detached(async move {
         Ok(robot
             .acquire_lease(
                 &user,
-                input.holder.as_deref().unwrap_or(""),
+                input.holder.as_ref().map_or("", ShortText::as_str),
                 input.take_over.unwrap_or(false),
-                input.reason.as_deref().unwrap_or(""),
+                input.reason.as_ref().map_or("", ShortText::as_str),
             )
             .await?)
     })
@@ -334,7 +333,7 @@ pub struct Released {
     path = "/api/v1/robot/lease",
     tag = "robot",
     params(("X-Lease-Id" = Option<String>, Header, description = "The lease id (or send it in the body)")),
-    request_body(content = Option<LeaseInput>, description = "The lease id (or send it in the header)"),
+    request_body(content = Option<ReleaseLeaseInput>, description = "The lease id (or send it in the header)"),
     responses(
         (status = 200, description = "Released", body = Released),
         (status = 400, description = BAD_INPUT, body = ErrorBody),
@@ -345,10 +344,9 @@ pub async fn release_lease(
     State(s): State<AppState>,
     Caller(user): Caller,
     headers: HeaderMap,
-    body: JsonBody,
+    Body(input): Body<ReleaseLeaseInput>,
 ) -> Result<Json<Released>, ApiError> {
-    let f = body.fields(&["lease_id"])?;
-    let from_body = f.opt_string("lease_id")?;
+    let from_body = input.lease_id.as_deref();
     let from_header = match headers.get(LEASE_HEADER) {
         None => None,
         Some(v) => Some(
@@ -401,9 +399,8 @@ pub struct HeartbeatReply {
 pub async fn heartbeat(
     State(s): State<AppState>,
     Caller(user): Caller,
-    body: JsonBody,
+    Body(input): Body<LeaseInput>,
 ) -> Result<Json<HeartbeatReply>, ApiError> {
-    let input = LeaseInput::read(&body)?;
     s.robot.heartbeat(&user, &input.lease_id).await?;
     Ok(Json(HeartbeatReply {
         heartbeat_timeout_ms: s.robot.params().control.heartbeat_timeout_ms,
@@ -413,25 +410,18 @@ pub async fn heartbeat(
 // --- transfers ---------------------------------------------------------------------------------
 
 /// A surface: its kind and seat height (the kind's default when absent).
-#[derive(Debug, Clone, ToSchema)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
 pub struct SurfaceInput {
     /// chair, wheelchair, bed, sofa or commode.
     #[schema(example = "bed")]
     pub kind: String,
     /// Seat height, mm, within the kind's range (the error names it).
+    #[serde(default)]
     pub seat_height_mm: Option<f64>,
 }
 
 impl SurfaceInput {
-    /// Reads the object `key` of `f`.
-    pub(super) fn read(f: &Fields<'_>, key: &str) -> Result<Self, ApiError> {
-        let o = f.object_field(key, &["kind", "seat_height_mm"])?;
-        Ok(Self {
-            kind: o.string("kind")?.to_string(),
-            seat_height_mm: o.opt_number("seat_height_mm")?,
-        })
-    }
-
     /// The surface, checked against the robot file; `key` names it in errors.
     pub(super) fn surface(&self, robot: &RobotParams, key: &str) -> Result<Surface, ApiError> {
         let kind = SurfaceKind::parse(self.kind.trim()).ok_or_else(|| {
@@ -455,7 +445,8 @@ impl SurfaceInput {
 }
 
 /// Starting a transfer.
-#[derive(Debug, Clone, ToSchema)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
 pub struct StartTransferInput {
     /// The lease id.
     pub lease_id: String,
@@ -466,20 +457,8 @@ pub struct StartTransferInput {
     /// Where they go.
     pub to: SurfaceInput,
     /// Distance between the surfaces, m (the robot file's default when absent).
+    #[serde(default)]
     pub distance_m: Option<f64>,
-}
-
-impl StartTransferInput {
-    pub(super) fn read(body: &JsonBody) -> Result<Self, ApiError> {
-        let f = body.fields(&["lease_id", "patient_id", "from", "to", "distance_m"])?;
-        Ok(Self {
-            lease_id: f.string("lease_id")?.to_string(),
-            patient_id: f.integer("patient_id")?,
-            from: SurfaceInput::read(&f, "from")?,
-            to: SurfaceInput::read(&f, "to")?,
-            distance_m: f.opt_number("distance_m")?,
-        })
-    }
 }
 
 /// A transfer under way.
@@ -513,9 +492,8 @@ pub struct StartedTransfer {
 pub async fn start_transfer(
     State(s): State<AppState>,
     Caller(user): Caller,
-    body: JsonBody,
+    Body(input): Body<StartTransferInput>,
 ) -> Result<(StatusCode, Json<StartedTransfer>), ApiError> {
-    let input = StartTransferInput::read(&body)?;
     let from = input.from.surface(s.robot.params(), "from")?;
     let to = input.to.surface(s.robot.params(), "to")?;
     let StartTransferInput {
@@ -545,19 +523,24 @@ pub async fn start_transfer(
 }
 
 /// What to plan: a stored patient (`patient_id`) or `height_mm` and `weight_kg` directly.
-#[derive(Debug, Clone, ToSchema)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
 pub struct PlanInput {
     /// A stored patient.
+    #[serde(default)]
     pub patient_id: Option<i64>,
     /// Height, mm (without `patient_id`).
+    #[serde(default)]
     pub height_mm: Option<f64>,
     /// Weight, kg (without `patient_id`).
+    #[serde(default)]
     pub weight_kg: Option<f64>,
     /// Where the person sits now.
     pub from: SurfaceInput,
     /// Where they go.
     pub to: SurfaceInput,
     /// Distance between the surfaces, m.
+    #[serde(default)]
     pub distance_m: Option<f64>,
 }
 
@@ -634,24 +617,8 @@ impl From<robot_core::plan::SeatAdvice> for SeatAdviceBody {
 pub async fn plan(
     State(s): State<AppState>,
     Caller(user): Caller,
-    body: JsonBody,
+    Body(input): Body<PlanInput>,
 ) -> Result<Json<PlanVerdict>, ApiError> {
-    let f = body.fields(&[
-        "patient_id",
-        "height_mm",
-        "weight_kg",
-        "from",
-        "to",
-        "distance_m",
-    ])?;
-    let input = PlanInput {
-        patient_id: f.opt_integer("patient_id")?,
-        height_mm: f.opt_number("height_mm")?,
-        weight_kg: f.opt_number("weight_kg")?,
-        from: SurfaceInput::read(&f, "from")?,
-        to: SurfaceInput::read(&f, "to")?,
-        distance_m: f.opt_number("distance_m")?,
-    };
     let from = input.from.surface(s.robot.params(), "from")?;
     let to = input.to.surface(s.robot.params(), "to")?;
     let patient = match (input.patient_id, input.height_mm, input.weight_kg) {
@@ -748,10 +715,9 @@ impl From<Phase> for CommandReply {
 async fn leased_command(
     s: AppState,
     user: crate::auth::User,
-    body: JsonBody,
+    input: LeaseInput,
     command: Command,
 ) -> Result<Json<CommandReply>, ApiError> {
-    let input = LeaseInput::read(&body)?;
     let phase = s.robot.leased(&user, &input.lease_id, command).await?;
     Ok(Json(phase.into()))
 }
@@ -772,9 +738,9 @@ async fn leased_command(
 pub async fn confirm_sling(
     State(s): State<AppState>,
     Caller(user): Caller,
-    body: JsonBody,
+    Body(input): Body<LeaseInput>,
 ) -> Result<Json<CommandReply>, ApiError> {
-    leased_command(s, user, body, Command::ConfirmSling).await
+    leased_command(s, user, input, Command::ConfirmSling).await
 }
 
 /// Stops smoothly and holds. Needs the lease.
@@ -793,9 +759,9 @@ pub async fn confirm_sling(
 pub async fn pause(
     State(s): State<AppState>,
     Caller(user): Caller,
-    body: JsonBody,
+    Body(input): Body<LeaseInput>,
 ) -> Result<Json<CommandReply>, ApiError> {
-    leased_command(s, user, body, Command::Pause).await
+    leased_command(s, user, input, Command::Pause).await
 }
 
 /// Goes on after a pause (or a released emergency stop, if still on the path). Needs the lease.
@@ -814,9 +780,9 @@ pub async fn pause(
 pub async fn resume(
     State(s): State<AppState>,
     Caller(user): Caller,
-    body: JsonBody,
+    Body(input): Body<LeaseInput>,
 ) -> Result<Json<CommandReply>, ApiError> {
-    leased_command(s, user, body, Command::Resume).await
+    leased_command(s, user, input, Command::Resume).await
 }
 
 /// Aborts: before the lift it stops, during the lift it lowers back onto the source, in
@@ -836,9 +802,9 @@ pub async fn resume(
 pub async fn abort(
     State(s): State<AppState>,
     Caller(user): Caller,
-    body: JsonBody,
+    Body(input): Body<LeaseInput>,
 ) -> Result<Json<CommandReply>, ApiError> {
-    leased_command(s, user, body, Command::Abort).await
+    leased_command(s, user, input, Command::Abort).await
 }
 
 /// Releases the emergency stop; the robot stays held and never moves by itself. Needs the lease.
@@ -857,13 +823,14 @@ pub async fn abort(
 pub async fn release_emergency_stop(
     State(s): State<AppState>,
     Caller(user): Caller,
-    body: JsonBody,
+    Body(input): Body<LeaseInput>,
 ) -> Result<Json<CommandReply>, ApiError> {
-    leased_command(s, user, body, Command::ReleaseEmergencyStop).await
+    leased_command(s, user, input, Command::ReleaseEmergencyStop).await
 }
 
 /// A lowering onto a surface within reach.
-#[derive(Debug, Clone, ToSchema)]
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
 pub struct SurfaceCommandInput {
     /// The lease id.
     pub lease_id: String,
@@ -874,14 +841,9 @@ pub struct SurfaceCommandInput {
 async fn lowering(
     s: AppState,
     user: crate::auth::User,
-    body: JsonBody,
+    input: SurfaceCommandInput,
     recovery: bool,
 ) -> Result<Json<CommandReply>, ApiError> {
-    let f = body.fields(&["lease_id", "surface"])?;
-    let input = SurfaceCommandInput {
-        lease_id: f.string("lease_id")?.to_string(),
-        surface: SurfaceInput::read(&f, "surface")?,
-    };
     let surface = input.surface.surface(s.robot.params(), "surface")?;
     let lease_id = input.lease_id;
     let phase = s
@@ -907,9 +869,9 @@ async fn lowering(
 pub async fn lower_onto(
     State(s): State<AppState>,
     Caller(user): Caller,
-    body: JsonBody,
+    Body(input): Body<SurfaceCommandInput>,
 ) -> Result<Json<CommandReply>, ApiError> {
-    lowering(s, user, body, false).await
+    lowering(s, user, input, false).await
 }
 
 /// After a hold: a slow, planned lowering onto a surface within reach. Needs the lease.
@@ -928,15 +890,17 @@ pub async fn lower_onto(
 pub async fn recover(
     State(s): State<AppState>,
     Caller(user): Caller,
-    body: JsonBody,
+    Body(input): Body<SurfaceCommandInput>,
 ) -> Result<Json<CommandReply>, ApiError> {
-    lowering(s, user, body, true).await
+    lowering(s, user, input, true).await
 }
 
 /// An emergency stop.
-#[derive(Debug, Clone, Default, ToSchema)]
+#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
 pub struct EmergencyStopInput {
     /// Why, for the record (at most 500 characters; longer is cut).
+    #[serde(default)]
     pub reason: Option<String>,
 }
 
@@ -970,26 +934,13 @@ pub async fn emergency_stop(
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Json<EmergencyStopReply>, ApiError> {
     // The body is already read; a bad one is ignored (with a warning), never a reason to refuse.
-    let (input, warning) = match body
-        .map_err(|e| e.body_text())
-        .and_then(|b| JsonBody::parse(&b).map_err(|e| e.message().to_string()))
-    {
-        Ok(b) => match b.0.get("reason") {
-            None | Some(serde_json::Value::Null) => (EmergencyStopInput::default(), None),
-            Some(serde_json::Value::String(r)) => (
-                EmergencyStopInput {
-                    reason: Some(r.clone()),
-                },
-                None,
-            ),
-            Some(v) => (
-                EmergencyStopInput::default(),
-                Some(format!(
-                    "reason must be a string, got {}; it was not recorded",
-                    kind(v)
-                )),
-            ),
-        },
+    let (input, warning) = match body.map_err(|e| e.body_text()).and_then(|b| {
+        Body::<EmergencyStopInput>::parse(&b).map_err(|e| match e.field() {
+            Some(field) => format!("{field}: {}", e.message()),
+            None => e.message().to_string(),
+        })
+    }) {
+        Ok(Body(input)) => (input, None),
         Err(e) => (
             EmergencyStopInput::default(),
             Some(format!(

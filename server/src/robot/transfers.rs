@@ -7,8 +7,8 @@ use crate::auth::User;
 use robot_core::control::{Command, CommandError, Phase};
 use robot_core::hardware::sim::Scenario;
 use robot_core::plan::{
-    AXES, Axes, CHASSIS, LIFT, PITCH, Patient, SLEW, SLIDE, Stage, Surface, TransferRequest, X,
-    YAW, Z,
+    AXES, Axes, CHASSIS, LIFT, PITCH, Patient, Planner, SLEW, SLIDE, Stage, Surface,
+    TransferRequest, X, YAW, Z,
 };
 use serde_json::json;
 use std::sync::Mutex;
@@ -91,13 +91,30 @@ impl Robot {
     ) -> Result<robot_core::plan::Plan, RobotError> {
         let request = TransferRequest::new(patient, from, to, distance_m, &self.inner.robot)?;
         let _queued = PlanTicket::take(&self.inner.plans_waiting, user.id)?;
-        let _turn = self
-            .inner
+        let _turn = self.planning_turn().await?;
+        self.plan_now(request).await
+    }
+
+    /// Waits for this caller's turn at the planner (one plan at a time, [`CONCURRENT_PLANS`]).
+    async fn planning_turn(&self) -> Result<tokio::sync::SemaphorePermit<'_>, RobotError> {
+        self.inner
             .planning
             .acquire()
             .await
-            .map_err(|e| RobotError::Internal(e.to_string()))?;
-        self.plan_now(request).await
+            .map_err(|e| RobotError::Internal(e.to_string()))
+    }
+
+    /// Runs `job` on the blocking pool with the planner and the robot's measured axes: plans
+    /// take tens of milliseconds, too long for an async worker.
+    async fn on_planner<T: Send + 'static>(
+        &self,
+        job: impl FnOnce(&Planner, &Axes) -> T + Send + 'static,
+    ) -> Result<T, RobotError> {
+        let planner = self.inner.planner.clone();
+        let start = self.measured_axes();
+        tokio::task::spawn_blocking(move || job(&planner, &start))
+            .await
+            .map_err(|e| RobotError::Internal(e.to_string()))
     }
 
     /// Plans from where the robot is now, without waiting for a turn.
@@ -105,11 +122,8 @@ impl Robot {
         &self,
         request: TransferRequest,
     ) -> Result<robot_core::plan::Plan, RobotError> {
-        let planner = self.inner.planner.clone();
-        let start = self.measured_axes();
-        tokio::task::spawn_blocking(move || planner.plan(&request, &start))
-            .await
-            .map_err(|e| RobotError::Internal(e.to_string()))?
+        self.on_planner(move |planner, start| planner.plan(&request, start))
+            .await?
             .map_err(RobotError::from)
     }
 
@@ -124,17 +138,9 @@ impl Robot {
         distance_m: Option<f64>,
     ) -> Result<Option<robot_core::plan::SeatAdvice>, RobotError> {
         let request = TransferRequest::new(patient, from, to, distance_m, &self.inner.robot)?;
-        let planner = self.inner.planner.clone();
-        let _turn = self
-            .inner
-            .planning
-            .acquire()
+        let _turn = self.planning_turn().await?;
+        self.on_planner(move |planner, start| planner.seat_advice(&request, start))
             .await
-            .map_err(|e| RobotError::Internal(e.to_string()))?;
-        let start = self.measured_axes();
-        tokio::task::spawn_blocking(move || planner.seat_advice(&request, &start))
-            .await
-            .map_err(|e| RobotError::Internal(e.to_string()))
     }
 
     /// A stored patient as the planner's patient (refused if outside the robot's range).
