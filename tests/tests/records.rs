@@ -568,3 +568,146 @@ async fn a_kill_at_the_highest_documented_speed_loses_at_most_one_batch() {
         assert!(lost <= loss_bound_s(CRASH_SPEED), "{report:?}");
     }
 }
+
+/// Size of the file system the full-disk test fills (ours): room for the database, its WAL and
+/// the trial's records, small enough to fill in a moment.
+const FULL_DISK_SIZE_MIB: u64 = 32;
+
+/// A tmpfs mounted for one test, unmounted when dropped.
+struct Tmpfs(std::path::PathBuf);
+
+impl Tmpfs {
+    /// Mounts a tmpfs of `size_mib` on `dir`, or says on the terminal why it cannot (not
+    /// allowed to mount: not root, or no CAP_SYS_ADMIN) and returns `None`. Allowed but failing
+    /// is a failure: CI runs as root and must run the real-disk trial.
+    fn mount(dir: &std::path::Path, size_mib: u64) -> Option<Self> {
+        use std::io::Write;
+        let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+        let field = |name: &str| {
+            status
+                .lines()
+                .find_map(|l| l.strip_prefix(name))
+                .map(|v| v.split_whitespace().next().unwrap_or("").to_string())
+                .unwrap_or_default()
+        };
+        // CAP_SYS_ADMIN is bit 21 of the effective capabilities.
+        let may_mount =
+            u64::from_str_radix(&field("CapEff:"), 16).is_ok_and(|c| c & (1 << 21) != 0);
+        if !may_mount {
+            // Straight to the terminal: the test harness hides a passing test's `eprintln!`.
+            let _ = writeln!(
+                std::io::stderr(),
+                "records: the real full-disk trial is SKIPPED: mounting a tmpfs needs root \
+                 (CAP_SYS_ADMIN), and this test runs as uid {}; the fault-hook trial \
+                 (safety_events_are_held_while_writes_fail_and_motion_is_refused) still runs. \
+                 CI runs as root and runs both.",
+                field("Uid:")
+            );
+            return None;
+        }
+        let out = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o"])
+            .arg(format!("size={size_mib}m,mode=0700"))
+            .arg("tmpfs")
+            .arg(dir)
+            .output()
+            .expect("running mount");
+        assert!(
+            out.status.success(),
+            "mounting a tmpfs on {} as root: {}",
+            dir.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        Some(Self(dir.to_path_buf()))
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let unmounted = std::process::Command::new("umount")
+            .arg(&self.0)
+            .status()
+            .is_ok_and(|s| s.success());
+        if !unmounted {
+            // Something still holds a file there (a connection closing): detach it now, the
+            // kernel frees it when the last one goes.
+            let _ = std::process::Command::new("umount")
+                .arg("-l")
+                .arg(&self.0)
+                .status();
+        }
+    }
+}
+
+/// Fills the file system the database is on until a write fails with ENOSPC, after moving the
+/// WAL's contents into the database and truncating it. Without the truncation SQLite would go
+/// on writing into WAL space the file already has (it rewrites its WAL from the start after each
+/// checkpoint) and fail only once the WAL had to grow; with it, the next commit needs a new page
+/// of the full file system and fails, as on a full disk in service.
+async fn fill_disk(db: &std::path::Path, filler: &std::path::Path) {
+    use sqlx::ConnectOptions;
+    use std::io::Write;
+    let mut conn = sqlx::sqlite::SqliteConnectOptions::new()
+        .filename(db)
+        .busy_timeout(Duration::from_secs(5))
+        .connect()
+        .await
+        .unwrap();
+    let mut busy = true;
+    for _ in 0..100 {
+        let (b, _, _): (i64, i64, i64) = sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
+            .fetch_one(&mut conn)
+            .await
+            .unwrap();
+        busy = b != 0;
+        if !busy {
+            break;
+        }
+    }
+    assert!(!busy, "the WAL could not be checkpointed");
+    sqlx::Connection::close(conn).await.unwrap();
+    let mut f = std::fs::File::create(filler).unwrap();
+    let chunk = vec![0u8; 1 << 20];
+    loop {
+        match f.write(&chunk) {
+            Ok(n) if n > 0 => {}
+            Ok(_) => panic!("the filler took no byte, without ENOSPC"),
+            Err(e) if e.raw_os_error() == Some(ENOSPC) => break,
+            Err(e) => panic!("filling {}: {e}", filler.display()),
+        }
+    }
+}
+
+/// "No space left on device" (Linux).
+const ENOSPC: i32 = 28;
+
+/// A real full disk, not the hook: the data directory on a small tmpfs, filled to ENOSPC
+/// mid-lift, then space freed again. Needs root to mount (CI runs as root); elsewhere it says
+/// on the terminal that it skipped, and the fault-hook trial above covers the same paths.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn safety_events_are_held_on_a_full_disk_and_stored_once_space_is_freed() {
+    let base_guard = nursebot_tests::TempDir::new("full-disk");
+    let base = base_guard.path().to_path_buf();
+    let data = base.join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    let Some(_tmpfs) = Tmpfs::mount(&data, FULL_DISK_SIZE_MIB) else {
+        return;
+    };
+    // The server's own files (its log, the robot file) stay off the full file system.
+    let db = data.join("nursebot.db");
+    let mut rig = Rig::on(TestServer::start_on(&base, &db)).await;
+    let filler = data.join("filler");
+    storage_fault_trial(&mut rig, async |on| {
+        if on {
+            fill_disk(&db, &filler).await;
+        } else {
+            std::fs::remove_file(&filler).unwrap();
+        }
+    })
+    .await;
+    let log = rig.server.stderr();
+    assert!(
+        log.contains("database or disk is full"),
+        "the writes failed on the full disk, not for another reason: {log}"
+    );
+}
