@@ -33,6 +33,39 @@ async fn drive(
     rpc::drive(c, lease, Drive::TOLERANT, timeout, done).await
 }
 
+/// [`drive`] until `done` holds, failing after `timeout` with what it waited for (`what`), the
+/// robot's state (phase, storage fault, held records) and the end of the server's log.
+async fn drive_for(
+    c: &mut Control,
+    server: &TestServer,
+    lease: &str,
+    timeout: Duration,
+    what: &str,
+    done: impl FnMut(&RobotState) -> bool,
+) -> RobotState {
+    // `drive`'s own limit is later, so this one fires first and says more.
+    let inner = drive(c, lease, timeout + Duration::from_secs(60), done);
+    match tokio::time::timeout(timeout, inner).await {
+        Ok(s) => s,
+        Err(_) => {
+            let s = rpc::state(c).await;
+            let log = server.stderr();
+            let tail: Vec<&str> = log.lines().rev().take(20).collect();
+            panic!(
+                "waited {timeout:?} for {what}; the robot is {} ({}) at robot time {:.1} s, \
+                 storage fault {:?}, {} safety records held; the server's last log lines \
+                 (newest first):\n{}",
+                s.phase_name,
+                s.fault_code,
+                s.robot_time_s,
+                s.storage_fault,
+                s.held_safety_records,
+                tail.join("\n")
+            )
+        }
+    }
+}
+
 /// A server with a nurse, an engineer and a patient.
 struct Rig {
     server: TestServer,
@@ -385,23 +418,30 @@ async fn storage_fault_trial(rig: &mut Rig, fail: impl AsyncFn(bool)) {
     let lease = rig.lease().await;
     rig.speed(5.0).await;
     let (id, _) = rig.start(&lease, 1.5).await;
-    drive(
-        &mut rig.nurse.control,
+    let (c, server) = (&mut rig.nurse.control, &rig.server);
+    drive_for(
+        c,
+        server,
         &lease,
         Duration::from_secs(120),
+        "the lift",
         |s| s.phase == Phase::Lift as i32,
     )
     .await;
     fail(true).await;
-    let c = &mut rig.nurse.control;
     let lc = || LeaseCommand {
         lease_id: lease.clone(),
     };
     // Pause works, and the robot stops.
     c.pause(lc()).await.expect("pause while writes fail");
-    let s = drive(c, &lease, Duration::from_secs(30), |s| {
-        s.phase == Phase::Paused as i32 && !s.storage_fault.is_empty()
-    })
+    let s = drive_for(
+        c,
+        server,
+        &lease,
+        Duration::from_secs(30),
+        "the robot paused and reporting the storage fault",
+        |s| s.phase == Phase::Paused as i32 && !s.storage_fault.is_empty(),
+    )
     .await;
     assert!(s.held_safety_records > 0, "{s:?}");
     let ready = ureq::get(&rig.server.url("/readyz"))
@@ -427,9 +467,14 @@ async fn storage_fault_trial(rig: &mut Rig, fail: impl AsyncFn(bool)) {
     c.release_emergency_stop(lc())
         .await
         .expect("releasing it while writes fail");
-    drive(c, &lease, Duration::from_secs(10), |s| {
-        s.phase == Phase::Held as i32
-    })
+    drive_for(
+        c,
+        server,
+        &lease,
+        Duration::from_secs(10),
+        "the robot held after the release",
+        |s| s.phase == Phase::Held as i32,
+    )
     .await;
     let refused = c
         .recover(SurfaceCommand {
@@ -440,9 +485,14 @@ async fn storage_fault_trial(rig: &mut Rig, fail: impl AsyncFn(bool)) {
         .expect_err("a recovery lowering while writes fail");
     assert!(refused.message().contains("records cannot be written"));
     fail(false).await;
-    let s = drive(c, &lease, Duration::from_secs(30), |s| {
-        s.storage_fault.is_empty()
-    })
+    let s = drive_for(
+        c,
+        server,
+        &lease,
+        Duration::from_secs(30),
+        "the storage fault to clear once writes work",
+        |s| s.storage_fault.is_empty(),
+    )
     .await;
     assert_eq!(s.held_safety_records, 0);
     // The robot goes on: a recovery lowering onto the bed.
@@ -452,9 +502,14 @@ async fn storage_fault_trial(rig: &mut Rig, fail: impl AsyncFn(bool)) {
     })
     .await
     .expect("the recovery once writes work");
-    drive(c, &lease, Duration::from_secs(120), |s| {
-        s.phase == Phase::Recovered as i32
-    })
+    drive_for(
+        c,
+        server,
+        &lease,
+        Duration::from_secs(120),
+        "the recovery lowering to end",
+        |s| s.phase == Phase::Recovered as i32,
+    )
     .await;
     assert!(rig.server.terminate());
     let db = Db::open(&rig.server.db).await.unwrap();
@@ -639,43 +694,118 @@ impl Drop for Tmpfs {
     }
 }
 
-/// Fills the file system the database is on until a write fails with ENOSPC, after moving the
-/// WAL's contents into the database and truncating it. Without the truncation SQLite would go
-/// on writing into WAL space the file already has (it rewrites its WAL from the start after each
-/// checkpoint) and fail only once the WAL had to grow; with it, the next commit needs a new page
-/// of the full file system and fails, as on a full disk in service.
+/// How many times the full-disk test fills the file system before it gives up (ours): one
+/// round is enough unless the server's SQLite had WAL space to reuse when the filling ended.
+const FILL_ROUNDS: usize = 5;
+
+/// Fills the file system the database is on until the database's own next write fails, and
+/// proves it: it moves the WAL's contents into the database and truncates it, fills the file
+/// system with a filler file to ENOSPC (to the last byte), then makes a probe write to the
+/// database (`PRAGMA user_version` set to its own value: one page, no content changed) that must
+/// fail with "database or disk is full". A file system that refuses a new file's bytes is not
+/// enough: SQLite writes into space its WAL file already has (it rewrites the WAL from the start
+/// after a checkpoint that caught up), so a server can go on committing on a "full" disk until
+/// its WAL has to grow. If the probe is taken, the filler goes and the round starts again.
 async fn fill_disk(db: &std::path::Path, filler: &std::path::Path) {
     use sqlx::ConnectOptions;
-    use std::io::Write;
-    let mut conn = sqlx::sqlite::SqliteConnectOptions::new()
+    let options = sqlx::sqlite::SqliteConnectOptions::new()
         .filename(db)
-        .busy_timeout(Duration::from_secs(5))
-        .connect()
-        .await
-        .unwrap();
-    let mut busy = true;
-    for _ in 0..100 {
-        let (b, _, _): (i64, i64, i64) = sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
+        .busy_timeout(Duration::from_secs(5));
+    let mut taken = Vec::new();
+    for _ in 0..FILL_ROUNDS {
+        let mut conn = options
+            .connect()
+            .await
+            .expect("opening the database to fill its disk");
+        checkpoint_truncate(&mut conn).await;
+        fill_to_enospc(filler);
+        let version: i64 = sqlx::query_scalar("PRAGMA user_version")
             .fetch_one(&mut conn)
             .await
-            .unwrap();
-        busy = b != 0;
-        if !busy {
-            break;
+            .expect("reading user_version");
+        // A PRAGMA takes no bind; the value is the database's own integer.
+        let probe = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "PRAGMA user_version = {version}"
+        )))
+        .execute(&mut conn)
+        .await;
+        // A connection whose write failed is not used again.
+        drop(conn);
+        match probe {
+            Err(e) if e.to_string().contains("database or disk is full") => return,
+            Err(e) => panic!("the probe write on the filled disk failed, but not as full: {e}"),
+            Ok(_) => {
+                taken.push(disk_report(db, filler));
+                std::fs::remove_file(filler).expect("removing the filler for another round");
+            }
         }
     }
-    assert!(!busy, "the WAL could not be checkpointed");
-    sqlx::Connection::close(conn).await.unwrap();
-    let mut f = std::fs::File::create(filler).unwrap();
+    panic!(
+        "after {FILL_ROUNDS} rounds of filling the file system the database still took a \
+         probe write each time: {taken:#?}"
+    );
+}
+
+/// Moves the WAL into the database and truncates it to zero bytes, waiting out the server's
+/// own transactions (`busy` means a reader or writer kept it from finishing).
+async fn checkpoint_truncate(conn: &mut sqlx::SqliteConnection) {
+    for _ in 0..100 {
+        let (busy, _, _): (i64, i64, i64) = sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
+            .fetch_one(&mut *conn)
+            .await
+            .expect("checkpointing the WAL");
+        if busy == 0 {
+            return;
+        }
+        tokio::time::sleep(rpc::POLL).await;
+    }
+    panic!("the WAL could not be checkpointed: the server kept it busy");
+}
+
+/// Writes `filler` until the file system refuses its next byte.
+fn fill_to_enospc(filler: &std::path::Path) {
+    use std::io::Write;
+    let mut f = std::fs::File::create(filler).expect("creating the filler");
     let chunk = vec![0u8; 1 << 20];
     loop {
         match f.write(&chunk) {
+            // A short write: the file system had less than a chunk; the next one finds none.
             Ok(n) if n > 0 => {}
             Ok(_) => panic!("the filler took no byte, without ENOSPC"),
-            Err(e) if e.raw_os_error() == Some(ENOSPC) => break,
+            Err(e) if e.raw_os_error() == Some(ENOSPC) => return,
             Err(e) => panic!("filling {}: {e}", filler.display()),
         }
     }
+}
+
+/// The sizes of the database's files and the filler, and what `df` says is free, for a failure
+/// message.
+fn disk_report(db: &std::path::Path, filler: &std::path::Path) -> String {
+    let size = |p: &std::path::Path| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0);
+    let with = |suffix: &str| {
+        let mut p = db.as_os_str().to_owned();
+        p.push(suffix);
+        size(std::path::Path::new(&p))
+    };
+    let df = std::process::Command::new("df")
+        .args(["-B1", "--output=avail"])
+        .arg(filler.parent().unwrap_or(filler))
+        .output()
+        .map(|o| {
+            String::from_utf8_lossy(&o.stdout)
+                .split_whitespace()
+                .last()
+                .unwrap_or("?")
+                .to_string()
+        })
+        .unwrap_or_else(|e| format!("df failed: {e}"));
+    format!(
+        "database {} B, WAL {} B, SHM {} B, filler {} B, free {df} B",
+        size(db),
+        with("-wal"),
+        with("-shm"),
+        size(filler)
+    )
 }
 
 /// "No space left on device" (Linux).
