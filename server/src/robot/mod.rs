@@ -14,7 +14,10 @@ mod transfers;
 
 pub use commands::{Door, STOP_REASON_MAX};
 pub use lease::LeaseInfo;
-pub use recorder::{BATCH_WALL_MS, PRESSURE_BATCH_S, STORE_RETRY_MS, TELEMETRY_BATCH_S};
+pub use recorder::{
+    BATCH_WALL_MS, PRESSURE_BATCH_S, STORE_RETRY_MS, TELEMETRY_BATCH_S, store_pressure_once,
+    store_telemetry_once,
+};
 pub use transfers::PLANS_PER_USER;
 
 use crate::db::{Db, DbError};

@@ -172,55 +172,105 @@ impl Inner {
     }
 
     /// A stored stream ([`Stored`]): tagged items at the stored rate, written in batches of one
-    /// transfer each, at most [`Stored::BATCH_S`] of robot time or [`BATCH_WALL_MS`] of wall time
-    /// long. Ends when the loop is gone and everything it queued is written.
+    /// transfer each (see [`batch_stream`]), each batch tried again until it is written. Ends
+    /// when the loop is gone and everything it queued is written.
     pub(super) fn store<S: Stored>(self: Arc<Self>, rx: Receiver<S>) {
-        let mut batch: Vec<S::Row> = Vec::with_capacity(64);
-        let mut batch_id: i64 = 0;
-        let mut batch_start_s = 0.0;
-        let mut deadline = Instant::now();
-        let flush = |this: &Self, id: i64, batch: &mut Vec<S::Row>| {
-            if !batch.is_empty() {
-                this.write_batch(S::WHAT, id, batch.len(), || {
-                    this.rt.block_on(S::write(&this.db, id, batch))
-                });
-                batch.clear();
-            }
+        batch_stream(rx, |id, batch: &[S::Row]| {
+            self.write_batch(S::WHAT, id, batch.len(), || {
+                self.rt.block_on(S::write(&self.db, id, batch))
+            });
+        });
+    }
+}
+
+/// Cuts a stored stream into batches of one transfer each, at most [`Stored::BATCH_S`] of robot
+/// time or [`BATCH_WALL_MS`] of wall time long, and hands each to `flush`, which returns once it
+/// is written. Items filed under no transfer are not stored. Returns when the sender is gone,
+/// after the last batch.
+fn batch_stream<S: Stored>(rx: Receiver<S>, mut flush: impl FnMut(i64, &[S::Row])) {
+    let mut batch: Vec<S::Row> = Vec::with_capacity(64);
+    let mut batch_id: i64 = 0;
+    let mut batch_start_s = 0.0;
+    let mut deadline = Instant::now();
+    let mut flush = |id: i64, batch: &mut Vec<S::Row>| {
+        if !batch.is_empty() {
+            flush(id, batch);
+            batch.clear();
+        }
+    };
+    loop {
+        let next = if batch.is_empty() {
+            rx.recv().map_err(|_| RecvTimeoutError::Disconnected)
+        } else {
+            rx.recv_timeout(deadline.saturating_duration_since(Instant::now()))
         };
-        loop {
-            let next = if batch.is_empty() {
-                rx.recv().map_err(|_| RecvTimeoutError::Disconnected)
-            } else {
-                rx.recv_timeout(deadline.saturating_duration_since(Instant::now()))
-            };
-            let item = match next {
-                Ok(item) => item,
-                Err(RecvTimeoutError::Timeout) => {
-                    flush(&self, batch_id, &mut batch);
-                    continue;
-                }
-                Err(RecvTimeoutError::Disconnected) => break,
-            };
-            let Some(record) = item.record() else {
+        let item = match next {
+            Ok(item) => item,
+            Err(RecvTimeoutError::Timeout) => {
+                flush(batch_id, &mut batch);
                 continue;
-            };
-            let id = record as i64;
-            if id != batch_id {
-                flush(&self, batch_id, &mut batch);
-                batch_id = id;
             }
-            let t_s = item.t_s();
-            if batch.is_empty() {
-                batch_start_s = t_s;
-                deadline = Instant::now() + Duration::from_millis(BATCH_WALL_MS);
-            }
-            batch.push(item.row());
-            if t_s - batch_start_s + 1e-9 >= S::BATCH_S {
-                flush(&self, batch_id, &mut batch);
+            Err(RecvTimeoutError::Disconnected) => break,
+        };
+        let Some(record) = item.record() else {
+            continue;
+        };
+        let id = record as i64;
+        if id != batch_id {
+            flush(batch_id, &mut batch);
+            batch_id = id;
+        }
+        let t_s = item.t_s();
+        if batch.is_empty() {
+            batch_start_s = t_s;
+            deadline = Instant::now() + Duration::from_millis(BATCH_WALL_MS);
+        }
+        batch.push(item.row());
+        if t_s - batch_start_s + 1e-9 >= S::BATCH_S {
+            flush(batch_id, &mut batch);
+        }
+    }
+    flush(batch_id, &mut batch);
+}
+
+/// The stored path of telemetry without a robot, for the recorder bench
+/// (server/benches/recorder.rs): the samples of `rx`, as the loop queues them, cut into the
+/// recorder's batches and turned into its rows, each batch written once into `db` on `rt`.
+/// Returns the rows written when `rx`'s sender is gone, or the first error (the server's
+/// recorder retries instead).
+pub fn store_telemetry_once(
+    db: &Db,
+    rt: &tokio::runtime::Handle,
+    rx: Receiver<TelemetrySample>,
+) -> Result<u64, DbError> {
+    store_once(db, rt, rx)
+}
+
+/// [`store_telemetry_once`] for the pressure maps.
+pub fn store_pressure_once(
+    db: &Db,
+    rt: &tokio::runtime::Handle,
+    rx: Receiver<PressureFrame>,
+) -> Result<u64, DbError> {
+    store_once(db, rt, rx)
+}
+
+fn store_once<S: Stored>(
+    db: &Db,
+    rt: &tokio::runtime::Handle,
+    rx: Receiver<S>,
+) -> Result<u64, DbError> {
+    let mut stored = 0u64;
+    let mut failed = None;
+    batch_stream(rx, |id, batch: &[S::Row]| {
+        if failed.is_none() {
+            match rt.block_on(S::write(db, id, batch)) {
+                Ok(()) => stored += batch.len() as u64,
+                Err(e) => failed = Some(e),
             }
         }
-        flush(&self, batch_id, &mut batch);
-    }
+    });
+    failed.map_or(Ok(stored), Err)
 }
 
 /// What the loop queues for storage: which transfer an item belongs to, its robot time, the row it
