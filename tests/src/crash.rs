@@ -235,18 +235,36 @@ impl CrashRun {
             .map_err(status("SetSpeed"))?;
         let mut c = clients(&self.server, &self.nurse).await?;
         let lease_id = lease(&mut c.control, "Crash-trial nurse").await?;
-        let started = c
-            .control
-            .start_transfer(StartTransferRequest {
-                lease_id: lease_id.clone(),
-                patient_id: self.patient_id,
-                from: surface(SurfaceKind::Chair),
-                to: surface(SurfaceKind::Bed),
-                distance_m: Some(1.5),
-            })
-            .await
-            .map_err(status("StartTransfer"))?
-            .into_inner();
+        // Back-to-back transfers use up the rods' duty budget (robot-core's duty.rs), and a
+        // start that would overfill it is refused until the rods have rested, in robot time: a
+        // nurse waits, and so does the trial, at most one whole rest at this speed.
+        let rest = Duration::from_secs_f64(
+            robot_core::RobotParams::shipped().duty.off_time_s / plan.speed_factor,
+        );
+        let rested_by = Instant::now() + rest + GIVE_UP_SLACK;
+        let started = loop {
+            let start = c
+                .control
+                .start_transfer(StartTransferRequest {
+                    lease_id: lease_id.clone(),
+                    patient_id: self.patient_id,
+                    from: surface(SurfaceKind::Chair),
+                    to: surface(SurfaceKind::Bed),
+                    distance_m: Some(1.5),
+                })
+                .await;
+            match start {
+                Err(e)
+                    if e.code() == tonic::Code::FailedPrecondition
+                        && e.message().contains("duty budget")
+                        && Instant::now() < rested_by =>
+                {
+                    heartbeat(&mut c.control, &lease_id).await?;
+                    tokio::time::sleep(POLL).await;
+                }
+                other => break other.map_err(status("StartTransfer"))?.into_inner(),
+            }
+        };
         let id = started.transfer_id;
         self.ledger.transfers.push(id);
         self.ledger.commands.push((id, "command", "start"));
@@ -422,9 +440,15 @@ impl CrashRun {
             let lost = (at_kill - stored_until).max(0.0);
             let bound = loss_bound_s(plan.speed_factor);
             check(lost <= bound, || {
+                // The last state seen and the real time since tell a record that lagged
+                // behind the robot (stored until before the last state seen) from an estimate
+                // of the kill's robot time that ran ahead of a loop slower than the factor.
                 format!(
                     "telemetry of transfer {id}: stored until {stored_until:.3} s, killed at \
-                     about {at_kill:.3} s: {lost:.3} s lost, more than {bound:.3} s"
+                     about {at_kill:.3} s: {lost:.3} s lost, more than {bound:.3} s (the last \
+                     state seen was at {:.3} s, {:.0} ms of real time before the kill)",
+                    last.robot_time_s,
+                    killed_at.duration_since(seen_at).as_secs_f64() * 1e3
                 )
             })?;
             Some(lost)
