@@ -276,7 +276,10 @@ impl CrashRun {
             .fault
             .as_ref()
             .map(|(spec, f)| (spec.clone(), robot_s(*f)));
-        let must_complete = plan.kill_at_fraction > 1.0;
+        // A kill past the planned end waits for the completion and the survey, unless a fault
+        // was injected first: a fault that holds the robot (an overload, the emergency stop)
+        // means the transfer never completes, so that kill falls in the hold at its robot time.
+        let must_complete = plan.kill_at_fraction > 1.0 && plan.fault.is_none();
         // However slow the machine, a trial ends: the whole transfer at a tenth of its speed.
         let give_up_at = seen_at
             + Duration::from_secs_f64(
