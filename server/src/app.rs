@@ -44,6 +44,8 @@ pub struct AppState {
     /// Turns true when the server starts shutting down: long-lived streams end on it, so a
     /// graceful shutdown never waits on a client that keeps one open.
     pub stopping: tokio::sync::watch::Receiver<bool>,
+    /// The fleet sync task's status (disabled without a fleet).
+    pub fleet_sync: Arc<crate::fleet::sync::SyncStatus>,
 }
 
 impl AppState {
@@ -70,6 +72,8 @@ pub struct Application {
     _db_lock: DbLock,
     /// How long raw telemetry and pressure maps are kept (`with_retention`).
     retention: crate::retention::Retention,
+    /// The fleet to sync to (`with_fleet_sync`).
+    fleet: Option<crate::fleet::sync::SyncConfig>,
 }
 
 impl Application {
@@ -128,6 +132,7 @@ impl Application {
             started: Instant::now(),
             metrics: Arc::new(crate::metrics::Metrics::default()),
             stopping,
+            fleet_sync: Arc::default(),
         };
         Ok(Self {
             state,
@@ -139,6 +144,7 @@ impl Application {
             db_path,
             _db_lock: db_lock,
             retention: crate::retention::Retention::default(),
+            fleet: None,
         })
     }
 
@@ -146,6 +152,12 @@ impl Application {
     /// `retention::DEFAULT_RETAIN_RAW_DAYS`); the server prunes at start and periodically.
     pub fn with_retention(mut self, retention: crate::retention::Retention) -> Self {
         self.retention = retention;
+        self
+    }
+
+    /// Syncs the records to a fleet server while serving (none: records stay on the robot).
+    pub fn with_fleet_sync(mut self, fleet: Option<crate::fleet::sync::SyncConfig>) -> Self {
+        self.fleet = fleet;
         self
     }
 
@@ -234,6 +246,28 @@ impl Application {
             self.retention,
             async move { retention_state.stopped().await },
         ));
+        let sync = match self.fleet {
+            None => None,
+            Some(config) => {
+                crate::fleet::sync::enable(self.state.robot.db())
+                    .await
+                    .context("enabling the fleet sync")?;
+                let sync_state = self.state.clone();
+                let robot = self.state.robot.clone();
+                Some(tokio::spawn(crate::fleet::sync::run(
+                    self.state.robot.db().clone(),
+                    config,
+                    self.state.fleet_sync.clone(),
+                    move || {
+                        serde_json::json!({
+                            "phase_code": robot.snapshot().phase,
+                            "transfer": robot.current_transfer(),
+                        })
+                    },
+                    async move { sync_state.stopped().await },
+                )))
+            }
+        };
         let stop = self.stop;
         let trigger = tokio::spawn(async move {
             shutdown.await;
@@ -244,6 +278,9 @@ impl Application {
         });
         trigger.abort();
         let _ = retention.await;
+        if let Some(sync) = sync {
+            let _ = sync.await;
+        }
         tracing::info!("stopping: bringing the robot to a braked hold");
         self.state.robot.shut_down().await;
         self.state.robot.db().close().await;

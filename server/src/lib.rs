@@ -13,6 +13,7 @@ pub mod db_lock;
 #[cfg(test)]
 mod docs_tables;
 pub mod fieldbus;
+pub mod fleet;
 #[doc(hidden)]
 pub mod fuzzing;
 pub mod grpc;

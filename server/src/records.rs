@@ -406,7 +406,11 @@ pub async fn submit_survey(
 /// Counts per stage and level over the filter (the paper's Figure 16), with the share of good and
 /// comfortable answers.
 pub async fn comfort_report(robot: &Robot, filter: &TransferFilter) -> Result<Value, RobotError> {
-    let surveys = robot.db().surveys(filter).await?;
+    Ok(comfort_counts(&robot.db().surveys(filter).await?))
+}
+
+/// The comfort report of these surveys (the robot's and the fleet's: one computation).
+pub fn comfort_counts(surveys: &[SurveyRow]) -> Value {
     let stages: Vec<Value> = SURVEY_FIELDS
         .iter()
         .map(|field| {
@@ -432,7 +436,7 @@ pub async fn comfort_report(robot: &Robot, filter: &TransferFilter) -> Result<Va
             })
         })
         .collect();
-    Ok(json!({"surveys": surveys.len(), "stages": stages}))
+    json!({"surveys": surveys.len(), "stages": stages})
 }
 
 #[cfg(test)]

@@ -20,6 +20,7 @@ mod robot;
 pub use error::{ApiError, ErrorBody, ErrorDetail};
 pub use figures::SVG_CONTENT_TYPE;
 pub use info::{Limits, limits};
+pub use records::{SURVEY_CSV_HEADER, csv_text};
 pub use robot::{LEASE_HEADER, RobotState, ServerEvent, phase_code, robot_state};
 
 /// Entry points for the fuzz targets and their regression tests (`fuzz/`): a request body or a
@@ -232,6 +233,7 @@ pub fn router(state: AppState) -> Router {
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
+        .route("/api/v1/fleet-sync", get(fleet_sync))
         .route("/api/v1/openapi.json", get(openapi))
         .route(crate::web::ROUTES[0], get(crate::web::index))
         .route(crate::web::ROUTES[1], get(crate::web::file))
@@ -464,6 +466,14 @@ async fn readyz(State(state): State<AppState>) -> Response {
     }
 }
 
+/// The fleet sync's backlog and last success (issue 16), for any signed-in role.
+async fn fleet_sync(
+    State(state): State<AppState>,
+    input::Caller(_caller): input::Caller,
+) -> axum::Json<crate::fleet::sync::SyncSnapshot> {
+    axum::Json(state.fleet_sync.snapshot())
+}
+
 /// Prometheus metrics: tick lateness, deadline misses, telemetry drops, requests.
 #[utoipa::path(
     get,
@@ -472,10 +482,11 @@ async fn readyz(State(state): State<AppState>) -> Response {
     responses((status = 200, description = "Prometheus text format", body = String, content_type = "text/plain"))
 )]
 async fn metrics(State(state): State<AppState>) -> Response {
-    let body = state.metrics.render(
+    let mut body = state.metrics.render(
         &state.robot.counters().stats(),
         state.started.elapsed().as_secs_f64(),
     );
+    body.push_str(&state.fleet_sync.metrics());
     (
         [(
             header::CONTENT_TYPE,

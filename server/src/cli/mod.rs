@@ -125,6 +125,9 @@ enum Command {
     /// server prunes by itself (`serve --retain-raw-days`), so this is refused while one runs on
     /// the database.
     Prune(PruneArgs),
+    /// The fleet store (PostgreSQL): `fleet serve`, the server robots sync to and staff review
+    /// across robots; `fleet token` for its tokens. See docs/FLEET.md.
+    Fleet(crate::fleet::FleetArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -190,6 +193,17 @@ struct ServeArgs {
     /// something else encrypts the traffic, e.g. a reverse proxy on this machine.
     #[arg(long)]
     insecure_http: bool,
+    /// The fleet server to sync this robot's records to (`nursebot fleet serve`), e.g.
+    /// http://fleet.ward:8090; needs --fleet-token-file and --fleet-robot-id. The robot never
+    /// waits on it.
+    #[arg(long, value_name = "URL")]
+    fleet_url: Option<String>,
+    /// File holding this robot's fleet token (`nursebot fleet token create --role robot`).
+    #[arg(long, value_name = "FILE")]
+    fleet_token_file: Option<PathBuf>,
+    /// This robot's id on the fleet (the token's robot).
+    #[arg(long, value_name = "ID")]
+    fleet_robot_id: Option<String>,
 }
 
 impl ServeArgs {
@@ -208,6 +222,9 @@ impl ServeArgs {
             tls_key: self.tls_key.clone(),
             grpc_client_ca: self.grpc_client_ca.clone(),
             insecure_http: self.insecure_http.then_some(true),
+            fleet_url: self.fleet_url.clone(),
+            fleet_token_file: self.fleet_token_file.clone(),
+            fleet_robot_id: self.fleet_robot_id.clone(),
         }
     }
 
@@ -318,6 +335,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Token(args) => runtime()?.block_on(token(args)),
         Command::Prune(args) => runtime()?.block_on(prune(args)),
+        Command::Fleet(args) => crate::fleet::run(args),
         Command::Cert(args) => deploy::cert(args),
         Command::Audit(args) => runtime()?.block_on(deploy::audit(args)),
         Command::Backup(args) => runtime()?.block_on(deploy::backup(args)),
@@ -391,9 +409,18 @@ async fn serve(
         insecure_http: args.insecure_http,
     };
     let retention = args.retain_raw_days;
+    let fleet = match &args.fleet {
+        None => None,
+        Some((url, token_file, robot_id)) => Some(crate::fleet::sync::SyncConfig {
+            url: url.clone(),
+            token: read(token_file, "fleet token")?.trim().to_string(),
+            robot_id: robot_id.clone(),
+        }),
+    };
     let app = crate::app::Application::build(config)
         .await?
-        .with_retention(retention);
+        .with_retention(retention)
+        .with_fleet_sync(fleet);
     let mut out = std::io::stdout().lock();
     writeln!(out, "database: {}", app.db_path().display())?;
     match &app.first_admin_token {

@@ -46,6 +46,12 @@ pub struct ServeSettings {
     pub grpc_client_ca: Option<PathBuf>,
     /// Serve plain HTTP on a non-loopback address anyway.
     pub insecure_http: Option<bool>,
+    /// The fleet server the sync task pushes to (issue 16).
+    pub fleet_url: Option<String>,
+    /// File holding this robot's fleet token.
+    pub fleet_token_file: Option<PathBuf>,
+    /// This robot's id on the fleet.
+    pub fleet_robot_id: Option<String>,
 }
 
 /// The settings `serve` runs with, every default filled in.
@@ -71,6 +77,8 @@ pub struct Effective {
     pub tls: Option<crate::tls::TlsFiles>,
     /// Plain HTTP on a network address allowed.
     pub insecure_http: bool,
+    /// The fleet sync: URL, token file and robot id, when a fleet is configured.
+    pub fleet: Option<(String, PathBuf, String)>,
 }
 
 /// Reads a serve configuration file; an unknown key or a bad value is refused naming it.
@@ -89,6 +97,7 @@ pub fn read(path: &Path) -> anyhow::Result<ServeSettings> {
         &mut settings.tls_cert,
         &mut settings.tls_key,
         &mut settings.grpc_client_ca,
+        &mut settings.fleet_token_file,
     ]
     .into_iter()
     .flatten()
@@ -116,6 +125,9 @@ impl ServeSettings {
             tls_key: self.tls_key.or(file.tls_key),
             grpc_client_ca: self.grpc_client_ca.or(file.grpc_client_ca),
             insecure_http: self.insecure_http.or(file.insecure_http),
+            fleet_url: self.fleet_url.or(file.fleet_url),
+            fleet_token_file: self.fleet_token_file.or(file.fleet_token_file),
+            fleet_robot_id: self.fleet_robot_id.or(file.fleet_robot_id),
         }
     }
 
@@ -146,7 +158,29 @@ impl ServeSettings {
                 None
             }
         };
+        let fleet = match (self.fleet_url, self.fleet_token_file, self.fleet_robot_id) {
+            (None, None, None) => None,
+            (Some(url), Some(token), Some(id)) => {
+                if !(url.starts_with("http://") || url.starts_with("https://")) {
+                    anyhow::bail!(
+                        "fleet_url (--fleet-url) `{url}` must start with http:// or https://"
+                    );
+                }
+                if !crate::fleet::wire::valid_robot_id(&id) {
+                    anyhow::bail!(
+                        "fleet_robot_id (--fleet-robot-id) must be 1–{} characters of A–Z a–z 0–9 . _ -",
+                        crate::fleet::wire::MAX_ROBOT_ID_LEN
+                    );
+                }
+                Some((url.trim_end_matches('/').to_string(), token, id))
+            }
+            _ => anyhow::bail!(
+                "fleet_url (--fleet-url), fleet_token_file (--fleet-token-file) and \
+                 fleet_robot_id (--fleet-robot-id) go together: give all three or none"
+            ),
+        };
         Ok(Effective {
+            fleet,
             robot: self.robot,
             mechanism: self.mechanism,
             http: self.http.unwrap_or(DEFAULT_HTTP),
@@ -220,6 +254,14 @@ impl Effective {
             }
         }
         out += &format!("insecure_http = {}\n", self.insecure_http);
+        match &self.fleet {
+            Some((url, token, id)) => {
+                out += &format!("fleet_url = {}\n", toml_string(url));
+                out += &format!("fleet_token_file = {}\n", toml_path(token));
+                out += &format!("fleet_robot_id = {}\n", toml_string(id));
+            }
+            None => out += &unset("fleet_url", "no fleet sync (records stay on this robot)"),
+        }
         out
     }
 }

@@ -1,0 +1,189 @@
+//! The fleet (issue 16): every robot's records in one PostgreSQL, reviewed across robots and
+//! wards, with robots that keep working offline.
+//!
+//! - [`wire`]: the push protocol (batches, positions) shared by both sides.
+//! - [`store`]: the PostgreSQL store (migrations-fleet/), its tokens, the idempotent in-order
+//!   ingest and the review queries.
+//! - [`server`]: `nursebot fleet serve`, the stateless HTTP API over the store.
+//! - [`sync`]: the robot's sync task (`nursebot serve --fleet-url …`).
+//!
+//! On the robot nothing changes for safety: SQLite stays the source of truth, and the control
+//! loop, the safety log and every command path are independent of the sync task and the network.
+
+pub mod server;
+pub mod store;
+pub mod sync;
+pub mod wire;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use std::net::SocketAddr;
+use std::process::ExitCode;
+
+/// `nursebot fleet …`.
+#[derive(Debug, Args)]
+pub struct FleetArgs {
+    #[command(subcommand)]
+    command: FleetCommand,
+}
+
+#[derive(Debug, Subcommand)]
+enum FleetCommand {
+    /// The fleet server: robots push their records to it, staff review them across robots.
+    ///
+    /// Migrates the database on start (several servers may share one database and start at
+    /// once), prints `nursebot fleet listening: http=ADDR` when bound, and stops on SIGTERM or
+    /// Ctrl-C. It keeps no state of its own, so several can run behind a load balancer.
+    Serve(ServeFleetArgs),
+    /// Fleet tokens: `create --role robot --robot ID`, `create --role reviewer`, `list`, `revoke`.
+    Token(FleetTokenArgs),
+}
+
+#[derive(Debug, Args)]
+struct DatabaseArg {
+    /// The fleet's PostgreSQL, e.g. postgres://fleet@db.hospital/fleet.
+    #[arg(long, value_name = "URL")]
+    database_url: String,
+}
+
+#[derive(Debug, Args)]
+struct ServeFleetArgs {
+    #[command(flatten)]
+    database: DatabaseArg,
+    /// Address of the HTTP API [default: 127.0.0.1:8090].
+    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:8090")]
+    http: SocketAddr,
+    /// Serve plain HTTP on a non-loopback address (refused without it): only behind something
+    /// that encrypts the traffic, e.g. the load balancer terminating TLS.
+    #[arg(long)]
+    insecure_http: bool,
+}
+
+#[derive(Debug, Args)]
+struct FleetTokenArgs {
+    #[command(flatten)]
+    database: DatabaseArg,
+    #[command(subcommand)]
+    action: FleetTokenAction,
+}
+
+#[derive(Debug, Subcommand)]
+enum FleetTokenAction {
+    /// Creates a token and prints it on the last line (the only time it is shown).
+    Create {
+        /// robot, reviewer or admin.
+        #[arg(long)]
+        role: String,
+        /// Who (or which robot) holds it.
+        #[arg(long)]
+        name: String,
+        /// The robot a robot token pushes for (registered on the fleet by this).
+        #[arg(long, value_name = "ID")]
+        robot: Option<String>,
+    },
+    /// Lists tokens (never the tokens themselves).
+    List,
+    /// Revokes a token by id (from `list`): its robot's pushes are refused from then on.
+    Revoke {
+        /// The id.
+        id: i64,
+    },
+}
+
+/// Runs `nursebot fleet …`.
+pub fn run(args: FleetArgs) -> anyhow::Result<ExitCode> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    match args.command {
+        FleetCommand::Serve(a) => runtime.block_on(serve(a)),
+        FleetCommand::Token(a) => runtime.block_on(token(a)),
+    }
+}
+
+async fn connect(url: &str) -> anyhow::Result<store::FleetStore> {
+    store::FleetStore::connect(url)
+        .await
+        .context("connecting to the fleet database (--database-url)")
+}
+
+async fn serve(args: ServeFleetArgs) -> anyhow::Result<ExitCode> {
+    use std::io::Write;
+    if !args.http.ip().is_loopback() && !args.insecure_http {
+        anyhow::bail!(
+            "--http {}: plain HTTP on a network address is refused; put a TLS-terminating load \
+             balancer in front and pass --insecure-http, or listen on 127.0.0.1",
+            args.http
+        );
+    }
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .try_init();
+    let store = connect(&args.database.database_url).await?;
+    let listener = tokio::net::TcpListener::bind(args.http)
+        .await
+        .with_context(|| format!("binding --http {}", args.http))?;
+    let addr = listener.local_addr().context("the bound address")?;
+    {
+        let mut out = std::io::stdout().lock();
+        writeln!(out, "nursebot fleet listening: http={addr}")?;
+        out.flush()?;
+    }
+    let app = server::router(server::FleetState {
+        store: store.clone(),
+    });
+    axum::serve(listener, app)
+        .with_graceful_shutdown(crate::app::shutdown_signal())
+        .await
+        .context("the fleet HTTP server")?;
+    store.close().await;
+    Ok(ExitCode::SUCCESS)
+}
+
+async fn token(args: FleetTokenArgs) -> anyhow::Result<ExitCode> {
+    let store = connect(&args.database.database_url).await?;
+    match args.action {
+        FleetTokenAction::Create { role, name, robot } => {
+            let parsed = store::FleetRole::parse(&role).ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--role `{role}` is not a fleet role; expected robot, reviewer or admin"
+                )
+            })?;
+            if name.trim().is_empty() {
+                anyhow::bail!("--name must not be empty");
+            }
+            let token = store
+                .create_token(name.trim(), parsed, robot.as_deref())
+                .await?;
+            println!(
+                "created a fleet {} token for {}; it is shown only now:",
+                parsed.name(),
+                name.trim()
+            );
+            println!("{token}");
+        }
+        FleetTokenAction::List => {
+            for t in store.list_tokens().await? {
+                println!(
+                    "{}\t{}\t{}\t{}{}",
+                    t.id,
+                    t.role,
+                    t.name,
+                    t.robot_id.unwrap_or_default(),
+                    if t.revoked { "\trevoked" } else { "" }
+                );
+            }
+        }
+        FleetTokenAction::Revoke { id } => {
+            store.revoke_token(id).await?;
+            println!("revoked fleet token {id}");
+        }
+    }
+    store.close().await;
+    Ok(ExitCode::SUCCESS)
+}

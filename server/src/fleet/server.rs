@@ -1,0 +1,290 @@
+//! `nursebot fleet serve`: the fleet's HTTP API over PostgreSQL. Robots push batches
+//! ([`super::wire`]) with a robot token; staff read the review API (the robot's routes and filters
+//! plus `robot`) with a reviewer or admin token. The server keeps nothing of its own between
+//! requests (tokens, positions and records are all in PostgreSQL), so several can run behind a
+//! load balancer on one database.
+
+use super::store::{FleetCaller, FleetRole, FleetStore, StoreError};
+use super::wire::{self, Ack, Batch};
+use crate::records;
+use crate::rest::ApiError;
+use axum::Json;
+use axum::extract::{DefaultBodyLimit, Query, State};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use serde_json::{Value, json};
+use std::collections::HashMap;
+use std::fmt::Write as _;
+
+/// What the handlers share: the store only.
+#[derive(Clone)]
+pub struct FleetState {
+    /// The store.
+    pub store: FleetStore,
+}
+
+/// The fleet's routes.
+pub fn router(state: FleetState) -> axum::Router {
+    axum::Router::new()
+        .route(wire::PUSH_PATH, post(push))
+        .route(wire::POSITION_PATH, get(position))
+        .route("/api/v1/transfers", get(list_transfers))
+        .route("/api/v1/surveys.csv", get(surveys_csv))
+        .route("/api/v1/reports/comfort", get(comfort_report))
+        .route("/api/v1/fleet/robots", get(robots))
+        .route("/healthz", get(|| async { "ok" }))
+        .layer(DefaultBodyLimit::max(wire::MAX_BATCH_BYTES))
+        .with_state(state)
+}
+
+fn store_error(e: StoreError) -> ApiError {
+    match e {
+        StoreError::Refused(m) => ApiError::invalid("body", m),
+        StoreError::OutOfOrder { reason, .. } => {
+            ApiError::new(StatusCode::CONFLICT, "conflict", reason)
+        }
+        StoreError::NoToken(id) => ApiError::not_found(format!("no active fleet token {id}")),
+        e => ApiError::internal(e.to_string()),
+    }
+}
+
+/// The caller of a request, or 401; and 403 unless its role is one of `roles`.
+async fn caller(
+    state: &FleetState,
+    headers: &HeaderMap,
+    roles: &[FleetRole],
+) -> Result<FleetCaller, ApiError> {
+    let unauthenticated = || {
+        ApiError::new(
+            StatusCode::UNAUTHORIZED,
+            "unauthenticated",
+            "a valid fleet token is needed: Authorization: Bearer <token>",
+        )
+    };
+    let token = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .ok_or_else(unauthenticated)?;
+    let Some(c) = state
+        .store
+        .caller(token.trim())
+        .await
+        .map_err(store_error)?
+    else {
+        tracing::warn!("fleet: refused a request with an unknown or revoked token");
+        return Err(unauthenticated());
+    };
+    if !roles.contains(&c.role) {
+        tracing::warn!(token = c.id, role = c.role.name(), "fleet: role refused");
+        return Err(ApiError::new(
+            StatusCode::FORBIDDEN,
+            "forbidden",
+            format!("a {} token may not do this", c.role.name()),
+        ));
+    }
+    Ok(c)
+}
+
+async fn push(
+    State(s): State<FleetState>,
+    headers: HeaderMap,
+    body: axum::body::Bytes,
+) -> Response {
+    match push_inner(&s, &headers, &body).await {
+        Ok(ack) => Json(ack).into_response(),
+        Err(r) => r,
+    }
+}
+
+async fn push_inner(s: &FleetState, headers: &HeaderMap, body: &[u8]) -> Result<Ack, Response> {
+    let c = caller(s, headers, &[FleetRole::Robot])
+        .await
+        .map_err(IntoResponse::into_response)?;
+    let own = c.robot_id.clone().unwrap_or_default();
+    let batch: Batch = serde_json::from_slice(body).map_err(|e| {
+        tracing::warn!(robot = %own, error = %e, "fleet: refused a malformed batch");
+        ApiError::malformed(format!("the batch is not valid: {e}")).into_response()
+    })?;
+    if batch.robot_id != own {
+        tracing::warn!(robot = %own, claimed = %crate::logsafe::escaped(&batch.robot_id), "fleet: refused a batch for another robot");
+        return Err(ApiError::new(
+            StatusCode::FORBIDDEN,
+            "forbidden",
+            format!("robot_id: this token pushes only for robot `{own}`"),
+        )
+        .into_response());
+    }
+    match s.store.ingest(&batch).await {
+        Ok(ack) => Ok(ack),
+        Err(StoreError::OutOfOrder { reason, positions }) => {
+            tracing::warn!(robot = %own, %reason, "fleet: refused an out-of-order batch");
+            Err((
+                StatusCode::CONFLICT,
+                Json(Ack {
+                    positions,
+                    error: Some(reason),
+                }),
+            )
+                .into_response())
+        }
+        Err(e) => {
+            tracing::warn!(robot = %own, error = %e, "fleet: refused a batch");
+            Err(store_error(e).into_response())
+        }
+    }
+}
+
+async fn position(State(s): State<FleetState>, headers: HeaderMap) -> Result<Json<Ack>, ApiError> {
+    let c = caller(&s, &headers, &[FleetRole::Robot]).await?;
+    let positions = s
+        .store
+        .positions(&c.robot_id.unwrap_or_default())
+        .await
+        .map_err(store_error)?;
+    Ok(Json(Ack {
+        positions,
+        error: None,
+    }))
+}
+
+const REVIEW_ROLES: [FleetRole; 2] = [FleetRole::Reviewer, FleetRole::Admin];
+/// The robot's filters plus `robot`.
+const FILTERS: [&str; 5] = ["patient_id", "since", "until", "outcome", "robot"];
+
+/// The robot's filter (validated by the robot's own rules) and the robot, from a query string;
+/// unknown parameters are refused naming them, as on the robot.
+fn filter(
+    q: &HashMap<String, String>,
+    extra: &[&str],
+) -> Result<(crate::db::TransferFilter, Option<String>), ApiError> {
+    if let Some(k) = q
+        .keys()
+        .find(|k| !FILTERS.contains(&k.as_str()) && !extra.contains(&k.as_str()))
+    {
+        return Err(ApiError::invalid(
+            k.clone(),
+            format!("unknown query parameter `{k}`; expected one of {FILTERS:?} {extra:?}"),
+        ));
+    }
+    let patient_id = q
+        .get("patient_id")
+        .map(|v| {
+            v.parse::<i64>()
+                .map_err(|_| ApiError::invalid("patient_id", "patient_id must be an integer"))
+        })
+        .transpose()?;
+    let robot = q.get("robot").cloned();
+    if let Some(r) = &robot
+        && !wire::valid_robot_id(r)
+    {
+        return Err(ApiError::invalid(
+            "robot",
+            format!(
+                "robot must be 1–{} characters of A–Z a–z 0–9 . _ -",
+                wire::MAX_ROBOT_ID_LEN
+            ),
+        ));
+    }
+    Ok((
+        crate::db::TransferFilter {
+            patient_id,
+            since: records::time_bound("since", q.get("since").map(String::as_str))?,
+            until: records::time_bound("until", q.get("until").map(String::as_str))?,
+            outcome: records::outcome(q.get("outcome").map(String::as_str))?,
+        },
+        robot,
+    ))
+}
+
+fn integer(q: &HashMap<String, String>, name: &str) -> Result<Option<i64>, ApiError> {
+    q.get(name)
+        .map(|v| {
+            v.parse()
+                .map_err(|_| ApiError::invalid(name, format!("{name} must be an integer")))
+        })
+        .transpose()
+}
+
+async fn list_transfers(
+    State(s): State<FleetState>,
+    headers: HeaderMap,
+    Query(q): Query<HashMap<String, String>>,
+) -> Result<Json<Value>, ApiError> {
+    caller(&s, &headers, &REVIEW_ROLES).await?;
+    let (f, robot) = filter(&q, &["limit", "offset"])?;
+    let (limit, offset) = records::page(integer(&q, "limit")?, integer(&q, "offset")?)?;
+    let (rows, total) = s
+        .store
+        .list_transfers(&f, robot.as_deref(), limit, offset)
+        .await
+        .map_err(store_error)?;
+    let transfers: Vec<Value> = rows
+        .iter()
+        .map(|t| {
+            let mut v = records::transfer_json(&t.row);
+            v["robot"] = json!(t.robot_id);
+            v
+        })
+        .collect();
+    Ok(Json(json!({
+        "transfers": transfers, "total": total, "limit": limit, "offset": offset
+    })))
+}
+
+async fn surveys_csv(
+    State(s): State<FleetState>,
+    headers: HeaderMap,
+    Query(q): Query<HashMap<String, String>>,
+) -> Result<Response, ApiError> {
+    caller(&s, &headers, &REVIEW_ROLES).await?;
+    let (f, robot) = filter(&q, &[])?;
+    let rows = s
+        .store
+        .surveys(&f, robot.as_deref())
+        .await
+        .map_err(store_error)?;
+    // The robot's columns, after the robot's id.
+    let mut out = format!("robot,{}\n", crate::rest::SURVEY_CSV_HEADER);
+    for s in &rows {
+        let r = &s.row;
+        let _ = writeln!(
+            out,
+            "{},{},{},{},{},{},{},{},{},{}",
+            crate::rest::csv_text(&s.robot_id),
+            r.transfer_id,
+            r.nurse_id.map(|n| n.to_string()).unwrap_or_default(),
+            crate::rest::csv_text(&r.starting),
+            crate::rest::csv_text(&r.lifting),
+            crate::rest::csv_text(&r.steady),
+            crate::rest::csv_text(&r.lowering),
+            crate::rest::csv_text(&r.overall),
+            crate::rest::csv_text(&r.comment),
+            crate::rest::csv_text(&r.submitted_at),
+        );
+    }
+    Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], out).into_response())
+}
+
+async fn comfort_report(
+    State(s): State<FleetState>,
+    headers: HeaderMap,
+    Query(q): Query<HashMap<String, String>>,
+) -> Result<Json<Value>, ApiError> {
+    caller(&s, &headers, &REVIEW_ROLES).await?;
+    let (f, robot) = filter(&q, &[])?;
+    let rows = s
+        .store
+        .surveys(&f, robot.as_deref())
+        .await
+        .map_err(store_error)?;
+    let surveys: Vec<crate::db::SurveyRow> = rows.into_iter().map(|s| s.row).collect();
+    Ok(Json(records::comfort_counts(&surveys)))
+}
+
+async fn robots(State(s): State<FleetState>, headers: HeaderMap) -> Result<Json<Value>, ApiError> {
+    caller(&s, &headers, &REVIEW_ROLES).await?;
+    let robots = s.store.robots().await.map_err(store_error)?;
+    Ok(Json(json!({ "robots": robots })))
+}

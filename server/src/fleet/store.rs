@@ -1,0 +1,797 @@
+//! The fleet store on PostgreSQL: migrations (migrations-fleet/), fleet tokens, the idempotent,
+//! in-order ingest of a robot's batch in one transaction, and the review queries across robots.
+//!
+//! The review queries take the robot's own filter type ([`TransferFilter`]) plus a robot, so the
+//! same validated filters serve both stores; they are written as the method set a store-neutral
+//! records trait needs (list transfers with a total, surveys over a filter), with the robot id as
+//! part of each row's key.
+
+use super::wire::{self, Ack, Batch, Positions, RECORD_TABLES, TELEMETRY_VALUE_COLUMNS};
+use crate::db::{SurveyRow, TransferFilter, TransferRow};
+use sqlx::postgres::{PgPool, PgPoolOptions};
+use sqlx::{Postgres, Row, Transaction};
+
+/// Connections each fleet server keeps to PostgreSQL (several servers share one database).
+pub const POOL_CONNECTIONS: u32 = 16;
+/// How long a request waits for a free connection before it fails (and the robot retries).
+pub const ACQUIRE_TIMEOUT_MS: u64 = 5_000;
+
+/// A fleet store failure.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum StoreError {
+    /// PostgreSQL failed or could not be reached.
+    #[error("fleet database: {0}")]
+    Db(#[from] sqlx::Error),
+    /// The fleet schema could not be brought up to date.
+    #[error("fleet migrations: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    /// A batch was refused; nothing was stored. The text names the field and the rule.
+    #[error("{0}")]
+    Refused(String),
+    /// A batch did not continue from the stored positions (a replay, or a gap); nothing was
+    /// stored, and the robot resumes from the positions given.
+    #[error("{reason}")]
+    OutOfOrder {
+        /// Why.
+        reason: String,
+        /// What the fleet has accepted.
+        positions: Positions,
+    },
+    /// No such token.
+    #[error("no active fleet token with id {0}")]
+    NoToken(i64),
+}
+
+/// A fleet token's role.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum FleetRole {
+    /// Pushes one robot's records.
+    Robot,
+    /// Reads the review API.
+    Reviewer,
+    /// Reads the review API (and, later, manages tokens over the API).
+    Admin,
+}
+
+impl FleetRole {
+    /// Its name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Robot => "robot",
+            Self::Reviewer => "reviewer",
+            Self::Admin => "admin",
+        }
+    }
+
+    /// Parses a name.
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "robot" => Some(Self::Robot),
+            "reviewer" => Some(Self::Reviewer),
+            "admin" => Some(Self::Admin),
+            _ => None,
+        }
+    }
+}
+
+/// Who a token belongs to.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FleetCaller {
+    /// Token id.
+    pub id: i64,
+    /// Holder.
+    pub name: String,
+    /// Role.
+    pub role: FleetRole,
+    /// The robot, for a robot token.
+    pub robot_id: Option<String>,
+}
+
+/// A listed token (never the token itself).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TokenInfo {
+    /// Id.
+    pub id: i64,
+    /// Holder.
+    pub name: String,
+    /// Role name.
+    pub role: String,
+    /// The robot of a robot token.
+    pub robot_id: Option<String>,
+    /// Whether revoked.
+    pub revoked: bool,
+}
+
+/// A robot as the fleet knows it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct RobotInfo {
+    /// Robot id.
+    pub robot_id: String,
+    /// Last push, RFC 3339 (None: never).
+    pub last_contact_at: Option<String>,
+    /// What has been accepted.
+    pub positions: Positions,
+    /// The robot's status at its last push.
+    pub status: serde_json::Value,
+    /// Transfers stored.
+    pub transfers: i64,
+}
+
+/// A transfer of some robot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FleetTransfer {
+    /// The robot.
+    pub robot_id: String,
+    /// The transfer, with the robot's own ids.
+    pub row: TransferRow,
+}
+
+/// A survey of some robot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FleetSurvey {
+    /// The robot.
+    pub robot_id: String,
+    /// The survey, with the robot's own ids.
+    pub row: SurveyRow,
+}
+
+/// The fleet store.
+#[derive(Debug, Clone)]
+pub struct FleetStore {
+    pool: PgPool,
+}
+
+/// Columns of each record table as the robot sends them (besides robot_id); the mutable tables
+/// (patients, transfers: a transfer's outcome and end change) take the newest version.
+fn record_columns(table: &str) -> Option<(&'static str, &'static str, bool)> {
+    // (columns, conflict key, mutable)
+    Some(match table {
+        "patients" => (
+            "local_id, ward_code, height_mm, weight_kg, created_at, updated_at",
+            "robot_id, local_id",
+            true,
+        ),
+        "transfers" => (
+            "local_id, patient_id, from_kind, from_seat_mm, to_kind, to_seat_mm, distance_m, \
+             planned_duration_s, outcome, started_by, started_at, ended_at",
+            "robot_id, local_id",
+            true,
+        ),
+        "events" => (
+            "local_id, transfer_id, kind, name, detail, user_id, robot_time_s, created_at",
+            "robot_id, local_id",
+            false,
+        ),
+        "stage_summaries" => (
+            "transfer_id, stage, start_s, end_s, max_force_n, min_force_n, body_angle_min_deg, \
+             body_angle_max_deg",
+            "robot_id, transfer_id, stage",
+            false,
+        ),
+        "pressure_summaries" => (
+            "transfer_id, survey_stage, peak_kpa, min_kpa, max_variation_kpa, mean_rate_kpa_s, maps",
+            "robot_id, transfer_id, survey_stage",
+            true,
+        ),
+        "surveys" => (
+            "transfer_id, nurse_id, starting, lifting, steady, lowering, overall, comment, \
+             submitted_at",
+            "robot_id, transfer_id",
+            false,
+        ),
+        "audit_chain" => (
+            "seq, record_table, record_id, record_hash, prev_hash, hash",
+            "robot_id, seq",
+            false,
+        ),
+        _ => return None,
+    })
+}
+
+/// The key columns of a record row (besides robot_id), to keep one version per key in a batch.
+fn record_key(table: &str, row: &serde_json::Value) -> String {
+    let (_, key, _) = record_columns(table).unwrap_or(("", "", false));
+    key.split(", ")
+        .skip(1)
+        .map(|k| row.get(k).map(ToString::to_string).unwrap_or_default())
+        .collect::<Vec<_>>()
+        .join("\u{1f}")
+}
+
+fn transfer_row(r: &sqlx::postgres::PgRow) -> Result<FleetTransfer, sqlx::Error> {
+    Ok(FleetTransfer {
+        robot_id: r.try_get("robot_id")?,
+        row: TransferRow {
+            id: r.try_get("local_id")?,
+            patient_id: r.try_get("patient_id")?,
+            from_kind: r.try_get("from_kind")?,
+            from_seat_mm: r.try_get("from_seat_mm")?,
+            to_kind: r.try_get("to_kind")?,
+            to_seat_mm: r.try_get("to_seat_mm")?,
+            distance_m: r.try_get("distance_m")?,
+            planned_duration_s: r.try_get("planned_duration_s")?,
+            outcome: r.try_get("outcome")?,
+            started_by: r.try_get("started_by")?,
+            started_at: r.try_get("started_at")?,
+            ended_at: r.try_get("ended_at")?,
+        },
+    })
+}
+
+fn survey_row(r: &sqlx::postgres::PgRow) -> Result<FleetSurvey, sqlx::Error> {
+    Ok(FleetSurvey {
+        robot_id: r.try_get("robot_id")?,
+        row: SurveyRow {
+            transfer_id: r.try_get("transfer_id")?,
+            nurse_id: r.try_get("nurse_id")?,
+            starting: r.try_get("starting")?,
+            lifting: r.try_get("lifting")?,
+            steady: r.try_get("steady")?,
+            lowering: r.try_get("lowering")?,
+            overall: r.try_get("overall")?,
+            comment: r.try_get("comment")?,
+            submitted_at: r.try_get("submitted_at")?,
+        },
+    })
+}
+
+/// `WHERE` text over a transfer filter and a robot, with `$n` placeholders from `first`; the
+/// values, in order, as text (PostgreSQL casts each where the column needs it).
+fn filter_sql(
+    f: &TransferFilter,
+    robot: Option<&str>,
+    prefix: &str,
+    first: usize,
+) -> (String, Vec<String>) {
+    let mut clauses = Vec::new();
+    let mut binds = Vec::new();
+    let mut n = first;
+    let mut push = |clause: String, value: String| {
+        clauses.push(clause);
+        binds.push(value);
+    };
+    if let Some(r) = robot {
+        push(format!("{prefix}robot_id = ${n}"), r.to_string());
+        n += 1;
+    }
+    if let Some(p) = f.patient_id {
+        push(format!("{prefix}patient_id = ${n}::bigint"), p.to_string());
+        n += 1;
+    }
+    if let Some(s) = &f.since {
+        push(format!("{prefix}started_at >= ${n}"), s.clone());
+        n += 1;
+    }
+    if let Some(u) = &f.until {
+        push(format!("{prefix}started_at < ${n}"), u.clone());
+        n += 1;
+    }
+    if let Some(o) = &f.outcome {
+        push(format!("{prefix}outcome = ${n}"), o.clone());
+    }
+    let sql = if clauses.is_empty() {
+        String::new()
+    } else {
+        format!(" WHERE {}", clauses.join(" AND "))
+    };
+    (sql, binds)
+}
+
+impl FleetStore {
+    /// Connects and brings the schema up to date (migrations take PostgreSQL's advisory lock, so
+    /// several fleet servers starting at once migrate once).
+    pub async fn connect(url: &str) -> Result<Self, StoreError> {
+        let pool = PgPoolOptions::new()
+            .max_connections(POOL_CONNECTIONS)
+            .acquire_timeout(std::time::Duration::from_millis(ACQUIRE_TIMEOUT_MS))
+            .connect(url)
+            .await?;
+        sqlx::migrate!("../migrations-fleet").run(&pool).await?;
+        Ok(Self { pool })
+    }
+
+    /// The pool (benchmarks load data through it).
+    pub fn pool(&self) -> &PgPool {
+        &self.pool
+    }
+
+    /// Closes the pool.
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+
+    // --- tokens --------------------------------------------------------------------------------
+
+    /// Creates a token and returns it (shown once; only its hash is stored). A robot token
+    /// registers its robot.
+    pub async fn create_token(
+        &self,
+        name: &str,
+        role: FleetRole,
+        robot_id: Option<&str>,
+    ) -> Result<String, StoreError> {
+        match (role, robot_id) {
+            (FleetRole::Robot, None) => {
+                return Err(StoreError::Refused(
+                    "a robot token needs the robot's id (--robot)".into(),
+                ));
+            }
+            (FleetRole::Robot, Some(id)) if !wire::valid_robot_id(id) => {
+                return Err(StoreError::Refused(format!(
+                    "robot id `{id}` must be 1–{} characters of A–Z a–z 0–9 . _ -",
+                    wire::MAX_ROBOT_ID_LEN
+                )));
+            }
+            (FleetRole::Reviewer | FleetRole::Admin, Some(_)) => {
+                return Err(StoreError::Refused(
+                    "only a robot token names a robot (--robot)".into(),
+                ));
+            }
+            _ => {}
+        }
+        let token = crate::auth::new_token()
+            .map_err(|e| StoreError::Refused(format!("no random token: {e}")))?;
+        let mut tx = self.pool.begin().await?;
+        if let Some(id) = robot_id {
+            sqlx::query("INSERT INTO robots (robot_id) VALUES ($1) ON CONFLICT DO NOTHING")
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+        }
+        sqlx::query(
+            "INSERT INTO tokens (name, role, robot_id, token_hash) VALUES ($1, $2, $3, $4)",
+        )
+        .bind(name)
+        .bind(role.name())
+        .bind(robot_id)
+        .bind(crate::auth::hash_token(&token))
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(token)
+    }
+
+    /// Revokes a token by id.
+    pub async fn revoke_token(&self, id: i64) -> Result<(), StoreError> {
+        let done = sqlx::query(
+            "UPDATE tokens SET revoked_at = now() WHERE id = $1 AND revoked_at IS NULL",
+        )
+        .bind(id)
+        .execute(&self.pool)
+        .await?;
+        if done.rows_affected() == 0 {
+            return Err(StoreError::NoToken(id));
+        }
+        Ok(())
+    }
+
+    /// Every token (never the tokens themselves).
+    pub async fn list_tokens(&self) -> Result<Vec<TokenInfo>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT id, name, role, robot_id, revoked_at IS NOT NULL AS revoked FROM tokens ORDER BY id",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(TokenInfo {
+                    id: r.try_get("id")?,
+                    name: r.try_get("name")?,
+                    role: r.try_get("role")?,
+                    robot_id: r.try_get("robot_id")?,
+                    revoked: r.try_get("revoked")?,
+                })
+            })
+            .collect::<Result<_, sqlx::Error>>()
+            .map_err(StoreError::from)
+    }
+
+    /// The active token with this text, if any.
+    pub async fn caller(&self, token: &str) -> Result<Option<FleetCaller>, StoreError> {
+        let row = sqlx::query(
+            "SELECT id, name, role, robot_id FROM tokens WHERE token_hash = $1 AND revoked_at IS NULL",
+        )
+        .bind(crate::auth::hash_token(token))
+        .fetch_optional(&self.pool)
+        .await?;
+        let Some(r) = row else { return Ok(None) };
+        let role: String = r.try_get("role")?;
+        Ok(FleetRole::parse(&role).map(|role| FleetCaller {
+            id: r.try_get("id").unwrap_or_default(),
+            name: r.try_get("name").unwrap_or_default(),
+            role,
+            robot_id: r.try_get("robot_id").unwrap_or_default(),
+        }))
+    }
+
+    // --- ingest --------------------------------------------------------------------------------
+
+    /// The positions accepted for a robot.
+    pub async fn positions(&self, robot_id: &str) -> Result<Positions, StoreError> {
+        let row = sqlx::query(
+            "SELECT records_position, telemetry_transfer, telemetry_tick, maps_transfer, maps_tick \
+             FROM robots WHERE robot_id = $1",
+        )
+        .bind(robot_id)
+        .fetch_optional(&self.pool)
+        .await?;
+        match row {
+            Some(r) => Ok(positions_of(&r)?),
+            None => Err(StoreError::Refused(format!(
+                "robot `{robot_id}` is not registered"
+            ))),
+        }
+    }
+
+    /// Stores a batch in one transaction, or nothing: the robot's row is locked (several fleet
+    /// servers may take pushes of one robot), the batch must continue from the stored positions,
+    /// rows already stored are kept as they are (immutable tables) or replaced by the newer
+    /// version (patients, transfers, pressure summaries), and the new positions are stored with
+    /// them. Returns the new positions.
+    pub async fn ingest(&self, batch: &Batch) -> Result<Ack, StoreError> {
+        check_shape(batch)?;
+        let mut tx = self.pool.begin().await?;
+        let row = sqlx::query(
+            "SELECT records_position, telemetry_transfer, telemetry_tick, maps_transfer, maps_tick \
+             FROM robots WHERE robot_id = $1 FOR UPDATE",
+        )
+        .bind(&batch.robot_id)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let Some(row) = row else {
+            return Err(StoreError::Refused(format!(
+                "robot `{}` is not registered",
+                batch.robot_id
+            )));
+        };
+        let stored = positions_of(&row)?;
+        if batch.after != stored {
+            let reason = if batch.after.records < stored.records
+                || batch.after.telemetry < stored.telemetry
+                || batch.after.maps < stored.maps
+            {
+                "replayed: the batch starts before what is already stored"
+            } else {
+                "gap: the batch starts after what is stored"
+            };
+            return Err(StoreError::OutOfOrder {
+                reason: format!("{reason} (after {:?}, stored {stored:?})", batch.after),
+                positions: stored,
+            });
+        }
+        let mut next = stored;
+        if let Some(last) = batch.records.last() {
+            insert_records(&mut tx, batch).await?;
+            next.records = last.seq;
+        }
+        if !batch.telemetry.is_empty() {
+            insert_telemetry(&mut tx, &batch.robot_id, &batch.telemetry).await?;
+            let n = batch.telemetry.len() - 1;
+            next.telemetry = (batch.telemetry.transfer_id[n], batch.telemetry.tick[n]);
+        }
+        if let Some(last) = batch.maps.last() {
+            insert_maps(&mut tx, &batch.robot_id, &batch.maps).await?;
+            next.maps = (last.transfer_id, last.tick);
+        }
+        sqlx::query(
+            "UPDATE robots SET records_position = $2, telemetry_transfer = $3, telemetry_tick = $4, \
+             maps_transfer = $5, maps_tick = $6, last_contact_at = now(), status = $7 \
+             WHERE robot_id = $1",
+        )
+        .bind(&batch.robot_id)
+        .bind(next.records)
+        .bind(next.telemetry.0)
+        .bind(next.telemetry.1)
+        .bind(next.maps.0)
+        .bind(next.maps.1)
+        .bind(&batch.status)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(Ack {
+            positions: next,
+            error: None,
+        })
+    }
+
+    // --- review --------------------------------------------------------------------------------
+
+    /// Transfers matching a filter (and a robot), newest first (by start, then robot and id),
+    /// with the total count.
+    pub async fn list_transfers(
+        &self,
+        f: &TransferFilter,
+        robot: Option<&str>,
+        limit: i64,
+        offset: i64,
+    ) -> Result<(Vec<FleetTransfer>, i64), StoreError> {
+        let (clause, binds) = filter_sql(f, robot, "", 1);
+        let n = binds.len();
+        let sql = format!(
+            "SELECT * FROM transfers{clause} ORDER BY started_at DESC, robot_id, local_id DESC \
+             LIMIT ${} OFFSET ${}",
+            n + 1,
+            n + 2
+        );
+        // Only fixed clause text is formatted in; every value is bound.
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for b in &binds {
+            q = q.bind(b);
+        }
+        let rows = q.bind(limit).bind(offset).fetch_all(&self.pool).await?;
+        let mut c = sqlx::query_scalar::<_, i64>(sqlx::AssertSqlSafe(format!(
+            "SELECT COUNT(*) FROM transfers{clause}"
+        )));
+        for b in &binds {
+            c = c.bind(b);
+        }
+        let total = c.fetch_one(&self.pool).await?;
+        Ok((
+            rows.iter().map(transfer_row).collect::<Result<_, _>>()?,
+            total,
+        ))
+    }
+
+    /// Surveys of the transfers matching a filter (and a robot), by robot and transfer.
+    pub async fn surveys(
+        &self,
+        f: &TransferFilter,
+        robot: Option<&str>,
+    ) -> Result<Vec<FleetSurvey>, StoreError> {
+        let (clause, binds) = filter_sql(f, robot, "t.", 1);
+        let sql = format!(
+            "SELECT s.* FROM surveys s JOIN transfers t ON t.robot_id = s.robot_id AND \
+             t.local_id = s.transfer_id{clause} ORDER BY s.robot_id, s.transfer_id"
+        );
+        // Only fixed clause text is formatted in; every value is bound.
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for b in &binds {
+            q = q.bind(b);
+        }
+        let rows = q.fetch_all(&self.pool).await?;
+        rows.iter()
+            .map(survey_row)
+            .collect::<Result<_, _>>()
+            .map_err(StoreError::from)
+    }
+
+    /// Every robot with its last contact, positions and status.
+    pub async fn robots(&self) -> Result<Vec<RobotInfo>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT r.*, to_char(r.last_contact_at AT TIME ZONE 'UTC', \
+             'YYYY-MM-DD\"T\"HH24:MI:SS.MS\"Z\"') AS contact, \
+             (SELECT COUNT(*) FROM transfers t WHERE t.robot_id = r.robot_id) AS transfers \
+             FROM robots r ORDER BY r.robot_id",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(RobotInfo {
+                    robot_id: r.try_get("robot_id")?,
+                    last_contact_at: r.try_get("contact")?,
+                    positions: positions_of(r)?,
+                    status: r.try_get("status")?,
+                    transfers: r.try_get("transfers")?,
+                })
+            })
+            .collect::<Result<_, sqlx::Error>>()
+            .map_err(StoreError::from)
+    }
+}
+
+fn positions_of(r: &sqlx::postgres::PgRow) -> Result<Positions, sqlx::Error> {
+    Ok(Positions {
+        records: r.try_get("records_position")?,
+        telemetry: (
+            r.try_get("telemetry_transfer")?,
+            r.try_get("telemetry_tick")?,
+        ),
+        maps: (r.try_get("maps_transfer")?, r.try_get("maps_tick")?),
+    })
+}
+
+/// Refuses a batch that is malformed in itself, naming the field and the limit.
+fn check_shape(b: &Batch) -> Result<(), StoreError> {
+    let refuse = |m: String| Err(StoreError::Refused(m));
+    if !wire::valid_robot_id(&b.robot_id) {
+        return refuse(format!(
+            "robot_id must be 1–{} characters of A–Z a–z 0–9 . _ -",
+            wire::MAX_ROBOT_ID_LEN
+        ));
+    }
+    if b.records.len() > wire::MAX_BATCH_RECORDS {
+        return refuse(format!(
+            "records: at most {} per batch",
+            wire::MAX_BATCH_RECORDS
+        ));
+    }
+    if b.telemetry.len() > wire::MAX_BATCH_TELEMETRY {
+        return refuse(format!(
+            "telemetry: at most {} rows per batch",
+            wire::MAX_BATCH_TELEMETRY
+        ));
+    }
+    if b.maps.len() > wire::MAX_BATCH_MAPS {
+        return refuse(format!("maps: at most {} per batch", wire::MAX_BATCH_MAPS));
+    }
+    let mut prev = b.after.records;
+    for r in &b.records {
+        if r.seq <= prev {
+            return refuse(format!("records: seq {} does not follow {prev}", r.seq));
+        }
+        prev = r.seq;
+        if !RECORD_TABLES.contains(&r.table.as_str()) {
+            return refuse(format!(
+                "records: table `{}` is not one of {RECORD_TABLES:?}",
+                r.table
+            ));
+        }
+        if !r.row.is_object() {
+            return refuse(format!("records: seq {}: row must be a JSON object", r.seq));
+        }
+    }
+    let t = &b.telemetry;
+    let n = t.len();
+    if t.transfer_id.len() != n
+        || t.robot_time_s.len() != n
+        || t.phase.len() != n
+        || t.stage.len() != n
+        || t.values.len() != TELEMETRY_VALUE_COLUMNS.len() && n > 0
+        || t.values.iter().any(|v| v.len() != n)
+    {
+        return refuse(format!(
+            "telemetry: every column needs one value per row, and values {} columns",
+            TELEMETRY_VALUE_COLUMNS.len()
+        ));
+    }
+    let mut prev = b.after.telemetry;
+    for i in 0..n {
+        let key = (t.transfer_id[i], t.tick[i]);
+        if key <= prev {
+            return refuse(format!("telemetry: key {key:?} does not follow {prev:?}"));
+        }
+        prev = key;
+    }
+    let mut prev = b.after.maps;
+    for m in &b.maps {
+        let key = (m.transfer_id, m.tick);
+        if key <= prev {
+            return refuse(format!("maps: key {key:?} does not follow {prev:?}"));
+        }
+        prev = key;
+        let bytes = i64::from(m.rows) * i64::from(m.cols) * 2;
+        if m.rows < 0 || m.cols < 0 || m.centi_kpa_hex.len() as i64 != bytes * 2 {
+            return refuse(format!(
+                "maps: key {key:?}: centi_kpa_hex must hold rows × cols × 2 bytes"
+            ));
+        }
+    }
+    Ok(())
+}
+
+async fn insert_records(
+    tx: &mut Transaction<'_, Postgres>,
+    batch: &Batch,
+) -> Result<(), StoreError> {
+    for table in RECORD_TABLES {
+        let Some((columns, key, mutable)) = record_columns(table) else {
+            continue;
+        };
+        // One version per key: the newest (a transfer updated twice in one batch).
+        let mut rows: Vec<&serde_json::Value> = Vec::new();
+        let mut seen = std::collections::HashMap::new();
+        for r in batch.records.iter().filter(|r| r.table == table) {
+            match seen.entry(record_key(table, &r.row)) {
+                std::collections::hash_map::Entry::Occupied(e) => rows[*e.get()] = &r.row,
+                std::collections::hash_map::Entry::Vacant(e) => {
+                    e.insert(rows.len());
+                    rows.push(&r.row);
+                }
+            }
+        }
+        if rows.is_empty() {
+            continue;
+        }
+        let on_conflict = if mutable {
+            let set: Vec<String> = columns
+                .split(", ")
+                .map(|c| format!("{c} = EXCLUDED.{c}"))
+                .collect();
+            format!("DO UPDATE SET {}, received_at = now()", set.join(", "))
+        } else {
+            "DO NOTHING".to_string()
+        };
+        // Only fixed table and column names are formatted in; the rows are one bound JSON array.
+        let sql = format!(
+            "INSERT INTO {table} (robot_id, {columns}) SELECT $1, {columns} FROM \
+             jsonb_populate_recordset(NULL::{table}, $2) ON CONFLICT ({key}) {on_conflict}"
+        );
+        sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(&batch.robot_id)
+            .bind(serde_json::Value::Array(
+                rows.into_iter().cloned().collect(),
+            ))
+            .execute(&mut **tx)
+            .await
+            .map_err(|e| match e {
+                // A row whose fields do not fit the table is the robot's input, not our fault.
+                sqlx::Error::Database(d) => StoreError::Refused(format!(
+                    "records: a `{table}` row does not fit the table: {}",
+                    d.message()
+                )),
+                e => StoreError::Db(e),
+            })?;
+    }
+    Ok(())
+}
+
+/// Loads telemetry with one multi-row `INSERT … SELECT FROM UNNEST` of column arrays.
+async fn insert_telemetry(
+    tx: &mut Transaction<'_, Postgres>,
+    robot_id: &str,
+    t: &wire::TelemetryColumns,
+) -> Result<(), StoreError> {
+    let values: Vec<String> = (0..TELEMETRY_VALUE_COLUMNS.len())
+        .map(|i| format!("${}::float8[]", i + 7))
+        .collect();
+    // Only fixed column names and placeholders are formatted in.
+    let sql = format!(
+        "INSERT INTO telemetry (robot_id, transfer_id, tick, robot_time_s, phase, stage, {}) \
+         SELECT $1, * FROM UNNEST($2::int8[], $3::int8[], $4::float8[], $5::text[], $6::text[], {}) \
+         ON CONFLICT (robot_id, transfer_id, tick) DO NOTHING",
+        TELEMETRY_VALUE_COLUMNS.join(", "),
+        values.join(", ")
+    );
+    let mut q = sqlx::query(sqlx::AssertSqlSafe(sql))
+        .bind(robot_id)
+        .bind(&t.transfer_id)
+        .bind(&t.tick)
+        .bind(&t.robot_time_s)
+        .bind(&t.phase)
+        .bind(&t.stage);
+    for column in &t.values {
+        q = q.bind(column);
+    }
+    q.execute(&mut **tx).await?;
+    Ok(())
+}
+
+async fn insert_maps(
+    tx: &mut Transaction<'_, Postgres>,
+    robot_id: &str,
+    maps: &[wire::MapRow],
+) -> Result<(), StoreError> {
+    let mut bytes = Vec::with_capacity(maps.len());
+    for m in maps {
+        bytes.push(wire::from_hex(&m.centi_kpa_hex).ok_or_else(|| {
+            StoreError::Refused(format!(
+                "maps: key ({}, {}): centi_kpa_hex is not hex",
+                m.transfer_id, m.tick
+            ))
+        })?);
+    }
+    sqlx::query(
+        "INSERT INTO pressure_maps (robot_id, transfer_id, tick, robot_time_s, survey_stage, rows, \
+         cols, centi_kpa) SELECT $1, * FROM UNNEST($2::int8[], $3::int8[], $4::float8[], \
+         $5::text[], $6::int4[], $7::int4[], $8::bytea[]) \
+         ON CONFLICT (robot_id, transfer_id, tick) DO NOTHING",
+    )
+    .bind(robot_id)
+    .bind(maps.iter().map(|m| m.transfer_id).collect::<Vec<_>>())
+    .bind(maps.iter().map(|m| m.tick).collect::<Vec<_>>())
+    .bind(maps.iter().map(|m| m.robot_time_s).collect::<Vec<_>>())
+    .bind(
+        maps.iter()
+            .map(|m| m.survey_stage.clone())
+            .collect::<Vec<_>>(),
+    )
+    .bind(maps.iter().map(|m| m.rows).collect::<Vec<_>>())
+    .bind(maps.iter().map(|m| m.cols).collect::<Vec<_>>())
+    .bind(bytes)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
