@@ -1,10 +1,12 @@
 //! Helpers for the end-to-end tests: find (and build, if needed) the real `nursebot` binary, run
 //! its commands the way a user's script would, and start servers on free loopback ports with a
 //! fresh database; `crash` kills them at chosen moments of transfers and checks what survives;
-//! `webdriver` drives headless Chromium for the web app's browser tests.
+//! `webdriver` drives headless Chromium for the web app's browser tests; `postgres` starts a
+//! throw-away PostgreSQL for the fleet tests.
 
 pub mod crash;
 pub mod drive_sim;
+pub mod postgres;
 pub mod webdriver;
 
 use std::io::{BufRead, BufReader, Write};
