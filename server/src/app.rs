@@ -35,6 +35,8 @@ pub struct ServeConfig {
 pub struct AppState {
     /// The robot.
     pub robot: Robot,
+    /// The records the review routes read and write (the robot's own store).
+    pub records: Arc<dyn crate::records::Records>,
     /// Token checks.
     pub auth: Arc<Auth>,
     /// When the server started.
@@ -46,6 +48,20 @@ pub struct AppState {
     pub stopping: tokio::sync::watch::Receiver<bool>,
     /// The fleet sync task's status (disabled without a fleet).
     pub fleet_sync: Arc<crate::fleet::sync::SyncStatus>,
+    /// Peers whose `X-Forwarded-For` names the client (`with_trusted_proxies`; none by default).
+    pub proxies: Arc<crate::proxy::TrustedProxies>,
+}
+
+impl AppState {
+    /// The client's address for per-client limits and their logs: the peer's, or behind a
+    /// trusted proxy the one it forwarded (`crate::proxy`).
+    pub fn client_address<'a>(
+        &self,
+        peer: std::net::IpAddr,
+        forwarded_for: impl IntoIterator<Item = Option<&'a str>>,
+    ) -> std::net::IpAddr {
+        self.proxies.client(peer, forwarded_for)
+    }
 }
 
 impl AppState {
@@ -127,12 +143,14 @@ impl Application {
             .with_context(|| format!("binding gRPC to {}", config.grpc))?;
         let (stop, stopping) = tokio::sync::watch::channel(false);
         let state = AppState {
+            records: Arc::new(robot.db().clone()),
             robot,
             auth,
             started: Instant::now(),
             metrics: Arc::new(crate::metrics::Metrics::default()),
             stopping,
             fleet_sync: Arc::default(),
+            proxies: Arc::new(crate::proxy::TrustedProxies::default()),
         };
         Ok(Self {
             state,
@@ -158,6 +176,13 @@ impl Application {
     /// Syncs the records to a fleet server while serving (none: records stay on the robot).
     pub fn with_fleet_sync(mut self, fleet: Option<crate::fleet::sync::SyncConfig>) -> Self {
         self.fleet = fleet;
+        self
+    }
+
+    /// Believes `X-Forwarded-For` from these peers (reverse proxies) for the client address of
+    /// per-client limits and their logs; none by default.
+    pub fn with_trusted_proxies(mut self, proxies: crate::proxy::TrustedProxies) -> Self {
+        self.state.proxies = Arc::new(proxies);
         self
     }
 

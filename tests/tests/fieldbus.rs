@@ -1,23 +1,18 @@
 //! `nursebot serve` with the rods on a Modbus bus (`--hardware`), against the drive simulator on
-//! the wire (tests/drive_sim/, pymodbus; over Modbus TCP on loopback): the CiA 402 drives are brought up and configured, follow the loop's
+//! the wire (tests/drive_sim/, pymodbus; over Modbus TCP on loopback, and Modbus RTU on a socat
+//! pseudo-terminal pair): the CiA 402 drives are brought up and configured, follow the loop's
 //! set-points, and a drive that fails holds the robot with every drive stopped, recorded with its
 //! code; the drive comes back, is reset while the robot holds, and the transfer goes on to its end.
 
-use nursebot_server::grpc::{AuthedChannel, Bearer};
+use nursebot_server::grpc::AuthedChannel;
 use nursebot_server::proto::records_client::RecordsClient;
-use nursebot_server::proto::robot_control_client::RobotControlClient;
-use nursebot_server::proto::{
-    AcquireLeaseRequest, CreatePatientRequest, GetStateRequest, LeaseCommand, Phase, RobotState,
-    StartTransferRequest, Surface, SurfaceKind,
-};
-use nursebot_tests::TestServer;
+use nursebot_server::proto::{LeaseCommand, Phase, RobotState};
 use nursebot_tests::drive_sim::{COUNTS_PER_M, DriveSim, rods_on_a_bus};
+use nursebot_tests::rpc::{self, Control, Drive, clients, drive, state};
+use nursebot_tests::{SERVE_ON_FREE_PORTS, TestServer};
 use robot_core::config::MechanismParams;
 use robot_core::mechanism::Mechanism;
 use std::time::{Duration, Instant};
-use tonic::transport::Channel;
-
-type Control = RobotControlClient<AuthedChannel>;
 
 /// The bus cycle the tests run at, ms: generous, because the drive simulator is Python on a
 /// machine shared with other builds (a request that misses its timeout is a fault, rightly).
@@ -26,6 +21,8 @@ const CYCLE_MS: f64 = 50.0;
 const TIMEOUT_MS: f64 = 45.0;
 /// The drives' communication watchdog, ms.
 const WATCHDOG_MS: u32 = 500;
+/// The RTU line's baud rate in the tests.
+const RTU_BAUD: u32 = 115_200;
 /// How long a test waits for something that takes a few bus cycles (a loaded CI machine).
 const A_WHILE: Duration = Duration::from_secs(20);
 
@@ -39,20 +36,8 @@ fn home_drives() -> Vec<(u8, i32)> {
 }
 
 async fn control(server: &TestServer, token: &str) -> (Control, RecordsClient<AuthedChannel>) {
-    let channel = Channel::from_shared(server.grpc_url())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let bearer = Bearer::new(token).unwrap();
-    (
-        RobotControlClient::with_interceptor(channel.clone(), bearer.clone()),
-        RecordsClient::with_interceptor(channel, bearer),
-    )
-}
-
-async fn state(c: &mut Control) -> RobotState {
-    c.get_state(GetStateRequest {}).await.unwrap().into_inner()
+    let c = clients(server, token).await;
+    (c.control, c.records)
 }
 
 /// Heartbeats while polling until `done` holds; confirms the sling on the way.
@@ -62,71 +47,13 @@ async fn drive_until(
     timeout: Duration,
     done: impl Fn(&RobotState) -> bool,
 ) -> RobotState {
-    let until = Instant::now() + timeout;
-    loop {
-        c.heartbeat(LeaseCommand {
-            lease_id: lease.into(),
-        })
-        .await
-        .unwrap();
-        let s = state(c).await;
-        if done(&s) {
-            return s;
-        }
-        if s.phase == Phase::AwaitingSling as i32 {
-            c.confirm_sling(LeaseCommand {
-                lease_id: lease.into(),
-            })
-            .await
-            .unwrap();
-        }
-        assert!(
-            Instant::now() < until,
-            "still {} ({}) after {timeout:?}",
-            s.phase_name,
-            s.fault_code
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    drive(c, lease, Drive::CONFIRMING, timeout, done).await
 }
 
 /// Starts a transfer (chair to bed) and returns the lease.
 async fn start_transfer(c: &mut Control, records: &mut RecordsClient<AuthedChannel>) -> String {
-    let patient = records
-        .create_patient(CreatePatientRequest {
-            ward_code: "W2-07".into(),
-            height_mm: 1700.0,
-            weight_kg: 72.0,
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    let lease = c
-        .acquire_lease(AcquireLeaseRequest {
-            holder: "Nurse A".into(),
-            take_over: false,
-            reason: String::new(),
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .lease_id;
-    c.start_transfer(StartTransferRequest {
-        lease_id: lease.clone(),
-        patient_id: patient.id,
-        from: Some(Surface {
-            kind: SurfaceKind::Chair as i32,
-            seat_height_mm: None,
-        }),
-        to: Some(Surface {
-            kind: SurfaceKind::Bed as i32,
-            seat_height_mm: None,
-        }),
-        distance_m: Some(1.5),
-    })
-    .await
-    .unwrap();
-    lease
+    let patient = rpc::create_patient(records).await;
+    rpc::start_chair_to_bed(c, patient, Some(1.5)).await.0
 }
 
 /// The rods' lengths the robot reports are the drives' positions on the wire.
@@ -261,6 +188,49 @@ async fn rods_on_modbus_tcp_follow_the_loop_and_a_silent_drive_holds_the_robot()
     whole_transfer_with_a_fault(&server, &mut sim).await;
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rods_on_modbus_rtu_are_brought_up_without_a_fault_where_the_drives_are() {
+    let dir_guard = nursebot_tests::TempDir::new("fieldbus-rtu");
+    let dir = dir_guard.path().to_path_buf();
+    let mut sim = DriveSim::rtu(&home_drives(), RTU_BAUD, &dir);
+    let port = sim.rtu_robot_end.clone().expect("a pty");
+    let file = dir.join("hardware.toml");
+    std::fs::write(
+        &file,
+        rods_on_a_bus(
+            &format!(
+                "transport = \"rtu\"\nport = \"{}\"\nbaud = {RTU_BAUD}",
+                port.display()
+            ),
+            CYCLE_MS,
+            TIMEOUT_MS,
+            WATCHDOG_MS,
+        ),
+    )
+    .unwrap();
+    let server = TestServer::start_with_hardware(&dir, &dir.join("nursebot.db"), &file);
+    let nurse = server.token("nurse", "Nurse A");
+    let (mut c, _) = control(&server, &nurse).await;
+    // Configured over the line (the watchdog written), every drive answering.
+    for unit in 1..=4u8 {
+        let d = sim.wait_for(unit, A_WHILE, |d| d["requests"].as_u64() > Some(10));
+        assert_eq!(d["watchdog_ms"].as_u64(), Some(u64::from(WATCHDOG_MS)));
+    }
+    let until = Instant::now() + A_WHILE;
+    let idle = loop {
+        let s = state(&mut c).await;
+        if s.rod_lengths_m.iter().all(|l| l.is_finite()) {
+            break s;
+        }
+        assert!(Instant::now() < until, "the rods never read: {s:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    // No fault latched at bring-up (bring-up waits for a cycle in which every drive answered).
+    assert_eq!(idle.phase, Phase::Idle as i32);
+    assert_eq!(idle.fault_code, "", "a fault at bring-up");
+    assert_rods_are_the_drives(&idle, &mut sim);
+}
+
 #[test]
 fn a_bad_hardware_file_is_refused_naming_the_key() {
     let dir_guard = nursebot_tests::TempDir::new("fieldbus-bad");
@@ -271,20 +241,10 @@ fn a_bad_hardware_file_is_refused_naming_the_key() {
         rods_on_a_bus("transport = \"can\"", CYCLE_MS, TIMEOUT_MS, WATCHDOG_MS),
     )
     .unwrap();
-    let out = nursebot_tests::run(
-        &[
-            "serve",
-            "--http",
-            "127.0.0.1:0",
-            "--grpc",
-            "127.0.0.1:0",
-            "--db",
-            dir.join("db").to_str().unwrap(),
-            "--hardware",
-            file.to_str().unwrap(),
-        ],
-        "",
-    );
+    let db = dir.join("db");
+    let mut args = SERVE_ON_FREE_PORTS.to_vec();
+    args.extend([db.to_str().unwrap(), "--hardware", file.to_str().unwrap()]);
+    let out = nursebot_tests::run(&args, "");
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bus.main.transport"), "{err}");

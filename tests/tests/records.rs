@@ -3,96 +3,34 @@
 //! telemetry and pressure maps cover the transfer from its first tick to its last at the stored
 //! rates, nothing of another transfer or of idle time, with its per-stage summaries; a clean stop
 //! drains everything; a kill at 20× loses at most one batch; the database is private; and when
-//! the database cannot be written (the storage layer's fault hook), safety records are held and
-//! stored in order afterwards while the robot refuses new motion.
+//! the database cannot be written, safety records are held and stored in order afterwards while
+//! the robot refuses new motion (the storage layer's fault hook).
 
 use nursebot_server::db::{Db, EventRow, FAIL_WRITES_ENV};
-use nursebot_server::grpc::{AuthedChannel, Bearer};
-use nursebot_server::proto::records_client::RecordsClient;
-use nursebot_server::proto::robot_control_client::RobotControlClient;
-use nursebot_server::proto::simulation_client::SimulationClient;
 use nursebot_server::proto::{
-    AcquireLeaseRequest, CreatePatientRequest, EmergencyStopRequest, GetStateRequest, LeaseCommand,
-    Phase, RobotState, SetSpeedRequest, StartTransferRequest, Surface, SurfaceCommand, SurfaceKind,
+    AcquireLeaseRequest, EmergencyStopRequest, LeaseCommand, Phase, RobotState, SetSpeedRequest,
+    StartTransferRequest, SurfaceCommand, SurfaceKind,
 };
+use nursebot_server::records::Records;
 use nursebot_server::robot::{PRESSURE_STORE_HZ, TELEMETRY_STORE_HZ};
 use nursebot_tests::TestServer;
+use nursebot_tests::rpc::{self, Clients, Control, Drive, clients, surface};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
-use tonic::transport::Channel;
+use std::time::Duration;
 
 /// The highest speed factor the server accepts (SERVER.md; `set_speed` refuses more).
 const MAX_SPEED: f64 = 1000.0;
-/// How often the client heartbeats and polls, well inside the 500 ms heartbeat timeout.
-const POLL: Duration = Duration::from_millis(20);
 
-type Control = RobotControlClient<AuthedChannel>;
-
-struct Clients {
-    control: Control,
-    records: RecordsClient<AuthedChannel>,
-    sim: SimulationClient<AuthedChannel>,
-}
-
-async fn clients(server: &TestServer, token: &str) -> Clients {
-    let channel = Channel::from_shared(server.grpc_url())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let bearer = Bearer::new(token).unwrap();
-    Clients {
-        control: RobotControlClient::with_interceptor(channel.clone(), bearer.clone()),
-        records: RecordsClient::with_interceptor(channel.clone(), bearer.clone()),
-        sim: SimulationClient::with_interceptor(channel, bearer),
-    }
-}
-
-async fn state(c: &mut Control) -> RobotState {
-    c.get_state(GetStateRequest {}).await.unwrap().into_inner()
-}
-
-fn surface(kind: SurfaceKind) -> Option<Surface> {
-    Some(Surface {
-        kind: kind as i32,
-        seat_height_mm: None,
-    })
-}
-
-/// Heartbeats and polls until `done` holds, confirming the sling when asked.
+/// Heartbeats and polls until `done` holds, confirming the sling; a refused heartbeat is no
+/// failure here (the storage-fault tests make the server refuse).
 async fn drive(
     c: &mut Control,
     lease: &str,
     timeout: Duration,
-    mut done: impl FnMut(&RobotState) -> bool,
+    done: impl FnMut(&RobotState) -> bool,
 ) -> RobotState {
-    let until = Instant::now() + timeout;
-    loop {
-        let _ = c
-            .heartbeat(LeaseCommand {
-                lease_id: lease.into(),
-            })
-            .await;
-        let s = state(c).await;
-        if done(&s) {
-            return s;
-        }
-        if s.phase == Phase::AwaitingSling as i32 {
-            c.confirm_sling(LeaseCommand {
-                lease_id: lease.into(),
-            })
-            .await
-            .unwrap();
-        }
-        assert!(
-            Instant::now() < until,
-            "timed out in {} at robot time {:.1} s",
-            s.phase_name,
-            s.robot_time_s
-        );
-        tokio::time::sleep(POLL).await;
-    }
+    rpc::drive(c, lease, Drive::TOLERANT, timeout, done).await
 }
 
 /// A server with a nurse, an engineer and a patient.
@@ -109,17 +47,7 @@ impl Rig {
         let engineer = server.token("engineer", "Records engineer");
         let mut nurse = clients(&server, &nurse).await;
         let engineer = clients(&server, &engineer).await;
-        let patient = nurse
-            .records
-            .create_patient(CreatePatientRequest {
-                ward_code: "W2-07".into(),
-                height_mm: 1700.0,
-                weight_kg: 72.0,
-            })
-            .await
-            .unwrap()
-            .into_inner()
-            .id;
+        let patient = rpc::create_patient(&mut nurse.records).await;
         Self {
             server,
             nurse,
@@ -278,7 +206,22 @@ async fn check_whole(db: &Db, id: i64, last_phase: Option<&str>, speed: f64) {
             w[0].1
         );
     }
-    assert!(maps.iter().all(|m| m.1 >= start_s && m.1 <= end_s));
+    // The maps lie within the transfer. Its last tick is `end_s` when a phase ended it (the loop
+    // stores that tick whatever the grid). A transfer the server stopped in ends at the loop's
+    // last tick, which the 50 Hz telemetry grid (from the first tick) may have missed by up to
+    // one telemetry period, while the maps follow their own 10 Hz grid from the first tactile
+    // frame (the 100 Hz sensor's, up to 10 ms after the start): a map may be the last thing
+    // stored, after the last telemetry row but before the next telemetry tick.
+    let maps_end_s = match last_phase {
+        Some(_) => end_s,
+        None => end_s + period_s - 1e-9,
+    };
+    assert!(
+        maps.iter().all(|m| m.1 >= start_s && m.1 <= maps_end_s),
+        "{speed}×: maps from {:.3} s to {:.3} s, the transfer from {start_s:.3} s to {end_s:.3} s",
+        maps[0].1,
+        maps.last().unwrap().1
+    );
 }
 
 /// A whole transfer at each speed, with a CPU hog on the other core, then a clean stop.
@@ -357,7 +300,7 @@ async fn a_transfer_is_stored_whole_at_every_speed_on_a_busy_machine() {
         assert_eq!(t.outcome, "completed");
         // Per-stage summaries: every stage, the lowering's ending where the transfer did.
         let stages = db.stage_summaries(*id).await.unwrap();
-        let names: Vec<&str> = stages.iter().filter_map(|s| s["stage"].as_str()).collect();
+        let names: Vec<&str> = stages.iter().map(|s| s.stage.name()).collect();
         for want in ["approach", "lift", "steady_transport", "lower"] {
             assert!(
                 names.contains(&want),
@@ -367,7 +310,7 @@ async fn a_transfer_is_stored_whole_at_every_speed_on_a_busy_machine() {
         let pressure = db.pressure_summaries(*id).await.unwrap();
         let lowering = pressure
             .iter()
-            .find(|p| p["survey_stage"] == "lowering")
+            .find(|p| p.survey_stage == "lowering")
             .unwrap_or_else(|| panic!("{speed}×: no lowering summary in {pressure:?}"));
         let lowering_maps = db
             .pressure_map_times(*id)
@@ -377,9 +320,9 @@ async fn a_transfer_is_stored_whole_at_every_speed_on_a_busy_machine() {
             .filter(|m| m.2.as_deref() == Some("lowering"))
             .count() as i64;
         assert!(
-            lowering["maps"].as_i64().unwrap() + 2 >= lowering_maps,
+            lowering.maps + 2 >= lowering_maps,
             "{speed}×: the lowering's summary is from {} maps, {lowering_maps} were stored",
-            lowering["maps"]
+            lowering.maps
         );
     }
 }
@@ -438,7 +381,7 @@ fn the_database_is_private() {
 
 /// Emergency stop, pause and release while writes fail; resume and a new start refused; the held
 /// events stored in order once writes work again, and the robot goes on.
-async fn storage_fault_trial(rig: &mut Rig, fail: impl Fn(bool)) {
+async fn storage_fault_trial(rig: &mut Rig, fail: impl AsyncFn(bool)) {
     let lease = rig.lease().await;
     rig.speed(5.0).await;
     let (id, _) = rig.start(&lease, 1.5).await;
@@ -449,7 +392,7 @@ async fn storage_fault_trial(rig: &mut Rig, fail: impl Fn(bool)) {
         |s| s.phase == Phase::Lift as i32,
     )
     .await;
-    fail(true);
+    fail(true).await;
     let c = &mut rig.nurse.control;
     let lc = || LeaseCommand {
         lease_id: lease.clone(),
@@ -496,7 +439,7 @@ async fn storage_fault_trial(rig: &mut Rig, fail: impl Fn(bool)) {
         .await
         .expect_err("a recovery lowering while writes fail");
     assert!(refused.message().contains("records cannot be written"));
-    fail(false);
+    fail(false).await;
     let s = drive(c, &lease, Duration::from_secs(30), |s| {
         s.storage_fault.is_empty()
     })
@@ -592,7 +535,7 @@ async fn safety_events_are_held_while_writes_fail_and_motion_is_refused() {
     let server = TestServer::start_env(&[(FAIL_WRITES_ENV, flag.as_os_str())]);
     let mut rig = Rig::on(server).await;
     let f = flag.clone();
-    storage_fault_trial(&mut rig, move |on| {
+    storage_fault_trial(&mut rig, async |on| {
         if on {
             std::fs::write(&f, b"").unwrap();
         } else {

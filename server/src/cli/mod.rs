@@ -204,6 +204,12 @@ struct ServeArgs {
     /// This robot's id on the fleet (the token's robot).
     #[arg(long, value_name = "ID")]
     fleet_robot_id: Option<String>,
+    /// Reverse proxies whose X-Forwarded-For names the client (addresses or networks,
+    /// comma-separated: 127.0.0.1,10.0.0.0/24): per-client limits and their logs then use the
+    /// forwarded address (the rightmost hop that is not a listed proxy). None by default: the
+    /// header is ignored [default: none].
+    #[arg(long, value_name = "ADDR[/PREFIX]", value_delimiter = ',')]
+    trusted_proxies: Option<Vec<crate::proxy::ProxyNet>>,
 }
 
 impl ServeArgs {
@@ -225,6 +231,7 @@ impl ServeArgs {
             fleet_url: self.fleet_url.clone(),
             fleet_token_file: self.fleet_token_file.clone(),
             fleet_robot_id: self.fleet_robot_id.clone(),
+            trusted_proxies: self.trusted_proxies.clone(),
         }
     }
 
@@ -420,7 +427,8 @@ async fn serve(
     let app = crate::app::Application::build(config)
         .await?
         .with_retention(retention)
-        .with_fleet_sync(fleet);
+        .with_fleet_sync(fleet)
+        .with_trusted_proxies(crate::proxy::TrustedProxies::new(args.trusted_proxies));
     let mut out = std::io::stdout().lock();
     writeln!(out, "database: {}", app.db_path().display())?;
     match &app.first_admin_token {

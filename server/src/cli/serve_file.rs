@@ -52,6 +52,8 @@ pub struct ServeSettings {
     pub fleet_token_file: Option<PathBuf>,
     /// This robot's id on the fleet.
     pub fleet_robot_id: Option<String>,
+    /// Reverse proxies whose `X-Forwarded-For` names the client (`crate::proxy`).
+    pub trusted_proxies: Option<Vec<crate::proxy::ProxyNet>>,
 }
 
 /// The settings `serve` runs with, every default filled in.
@@ -79,6 +81,8 @@ pub struct Effective {
     pub insecure_http: bool,
     /// The fleet sync: URL, token file and robot id, when a fleet is configured.
     pub fleet: Option<(String, PathBuf, String)>,
+    /// Reverse proxies whose `X-Forwarded-For` is believed; none by default.
+    pub trusted_proxies: Vec<crate::proxy::ProxyNet>,
 }
 
 /// Reads a serve configuration file; an unknown key or a bad value is refused naming it.
@@ -128,6 +132,7 @@ impl ServeSettings {
             fleet_url: self.fleet_url.or(file.fleet_url),
             fleet_token_file: self.fleet_token_file.or(file.fleet_token_file),
             fleet_robot_id: self.fleet_robot_id.or(file.fleet_robot_id),
+            trusted_proxies: self.trusted_proxies.or(file.trusted_proxies),
         }
     }
 
@@ -191,6 +196,7 @@ impl ServeSettings {
             retain_raw_days: self.retain_raw_days.unwrap_or_default(),
             tls,
             insecure_http: self.insecure_http.unwrap_or(false),
+            trusted_proxies: self.trusted_proxies.unwrap_or_default(),
         })
     }
 }
@@ -262,6 +268,16 @@ impl Effective {
             }
             None => out += &unset("fleet_url", "no fleet sync (records stay on this robot)"),
         }
+        if self.trusted_proxies.is_empty() {
+            out +=
+                "# trusted_proxies is empty: X-Forwarded-For is ignored, the peer is the client\n";
+        }
+        let nets: Vec<String> = self
+            .trusted_proxies
+            .iter()
+            .map(|n| toml_string(&n.to_string()))
+            .collect();
+        out += &format!("trusted_proxies = [{}]\n", nets.join(", "));
         out
     }
 }
@@ -282,10 +298,26 @@ mod tests {
         };
         let e = flags.over(file).effective().unwrap();
         assert_eq!(e.http.port(), 9001);
+        assert!(e.trusted_proxies.is_empty(), "none by default");
         assert_eq!(e.seed, 7);
         assert_eq!(e.grpc.port(), 50051);
         let back: ServeSettings = toml::from_str(&e.to_toml()).unwrap();
         assert_eq!(back.clone().effective().unwrap(), e);
+    }
+
+    #[test]
+    fn trusted_proxies_are_read_printed_and_a_bad_entry_named() {
+        let file: ServeSettings =
+            toml::from_str("trusted_proxies = [\"127.0.0.1\", \"10.0.0.0/24\"]\n").unwrap();
+        let e = ServeSettings::default().over(file).effective().unwrap();
+        let printed: Vec<String> = e.trusted_proxies.iter().map(|n| n.to_string()).collect();
+        assert_eq!(printed, ["127.0.0.1", "10.0.0.0/24"]);
+        let back: ServeSettings = toml::from_str(&e.to_toml()).unwrap();
+        assert_eq!(back.effective().unwrap(), e);
+        let e =
+            toml::from_str::<ServeSettings>("trusted_proxies = [\"proxy.ward\"]\n").unwrap_err();
+        assert!(e.to_string().contains("trusted_proxies"), "{e}");
+        assert!(e.to_string().contains("proxy.ward"), "{e}");
     }
 
     #[test]

@@ -193,6 +193,8 @@ fn filter(
             since: records::time_bound("since", q.get("since").map(String::as_str))?,
             until: records::time_bound("until", q.get("until").map(String::as_str))?,
             outcome: records::outcome(q.get("outcome").map(String::as_str))?,
+            // The store takes the robot apart (checked above).
+            robot: None,
         },
         robot,
     ))
@@ -214,7 +216,8 @@ async fn list_transfers(
 ) -> Result<Json<Value>, ApiError> {
     caller(&s, &headers, &REVIEW_ROLES).await?;
     let (f, robot) = filter(&q, &["limit", "offset"])?;
-    let (limit, offset) = records::page(integer(&q, "limit")?, integer(&q, "offset")?)?;
+    let page = records::page(integer(&q, "limit")?, integer(&q, "offset")?)?;
+    let (limit, offset) = (page.limit, page.offset);
     let (rows, total) = s
         .store
         .list_transfers(&f, robot.as_deref(), limit, offset)
@@ -223,7 +226,7 @@ async fn list_transfers(
     let transfers: Vec<Value> = rows
         .iter()
         .map(|t| {
-            let mut v = records::transfer_json(&t.row);
+            let mut v = json!(crate::records::TransferSummary::from(&t.row));
             v["robot"] = json!(t.robot_id);
             v
         })
@@ -255,11 +258,11 @@ async fn surveys_csv(
             crate::rest::csv_text(&s.robot_id),
             r.transfer_id,
             r.nurse_id.map(|n| n.to_string()).unwrap_or_default(),
-            crate::rest::csv_text(&r.starting),
-            crate::rest::csv_text(&r.lifting),
-            crate::rest::csv_text(&r.steady),
-            crate::rest::csv_text(&r.lowering),
-            crate::rest::csv_text(&r.overall),
+            r.starting,
+            r.lifting,
+            r.steady,
+            r.lowering,
+            r.overall,
             crate::rest::csv_text(&r.comment),
             crate::rest::csv_text(&r.submitted_at),
         );
@@ -280,7 +283,7 @@ async fn comfort_report(
         .await
         .map_err(store_error)?;
     let surveys: Vec<crate::db::SurveyRow> = rows.into_iter().map(|s| s.row).collect();
-    Ok(Json(records::comfort_counts(&surveys)))
+    Ok(Json(json!(crate::records::ComfortReport::of(&surveys))))
 }
 
 async fn robots(State(s): State<FleetState>, headers: HeaderMap) -> Result<Json<Value>, ApiError> {

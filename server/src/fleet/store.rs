@@ -269,7 +269,7 @@ fn filter_sql(
         n += 1;
     }
     if let Some(o) = &f.outcome {
-        push(format!("{prefix}outcome = ${n}"), o.clone());
+        push(format!("{prefix}outcome = ${n}"), o.name().to_string());
     }
     let sql = if clauses.is_empty() {
         String::new()
