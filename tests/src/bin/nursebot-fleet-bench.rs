@@ -237,7 +237,8 @@ async fn main() -> anyhow::Result<()> {
                 1 + (day / 31 + 1) % 12,
                 1 + day % 28
             )),
-            outcome: Some("completed".into()),
+            outcome: Some(nursebot_server::records::Outcome::Completed),
+            robot: None,
         };
         let robot = (i % 2 == 0).then(|| format!("robot-{}", i % ROBOTS as usize));
         let started = Instant::now();
@@ -266,7 +267,7 @@ async fn main() -> anyhow::Result<()> {
             .into_iter()
             .map(|s| s.row)
             .collect();
-        let _ = nursebot_server::records::comfort_counts(&surveys);
+        let _ = nursebot_server::records::ComfortReport::of(&surveys);
         report_ms.push(started.elapsed().as_secs_f64() * 1e3);
     }
     report_ms.sort_by(f64::total_cmp);
