@@ -225,7 +225,6 @@ pub fn router(state: AppState) -> Router {
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
-        .route("/api/v1/fleet-sync", get(fleet_sync))
         .route("/api/v1/openapi.json", get(openapi))
         .route(crate::web::ROUTES[0], get(crate::web::index))
         .route(crate::web::ROUTES[1], get(crate::web::file))
@@ -460,14 +459,6 @@ async fn readyz(State(state): State<AppState>) -> Response {
         }
         Err(_) => not_ready("the database does not answer"),
     }
-}
-
-/// The fleet sync's backlog and last success (issue 16), for any signed-in role.
-async fn fleet_sync(
-    State(state): State<AppState>,
-    input::Caller(_caller): input::Caller,
-) -> axum::Json<crate::fleet::sync::SyncSnapshot> {
-    axum::Json(state.fleet_sync.snapshot())
 }
 
 /// Prometheus metrics: tick lateness, deadline misses, telemetry drops, requests.

@@ -381,6 +381,8 @@ export function liveScreen(app, main) {
   // Each rod's duty-cycle budget left (a transfer that would overrun one is refused) and the
   // weight the rods measured in the sling.
   const dutyEl = h('p', { class: 'muted', 'data-testid': 'rod-duty' });
+  // The fleet sync (docs/FLEET.md): what the fleet has not yet received, and when it last did.
+  const fleetEl = h('p', { class: 'muted', 'data-testid': 'fleet-sync' });
 
   main.replaceChildren(
     h('h1', { tabindex: -1, class: 'live-title' }, 'Live transfer'),
@@ -396,7 +398,7 @@ export function liveScreen(app, main) {
       h('div', { class: 'live-col' },
         h('section', { class: 'panel', 'aria-labelledby': 'gauge-h' }, h('h2', { id: 'gauge-h' }, 'Body angle'), gauge.el),
         h('section', { class: 'panel', 'aria-labelledby': 'track-h' }, h('h2', { id: 'track-h' }, 'Position'), track.el)),
-      h('section', { class: 'panel', 'aria-labelledby': 'forces-h' }, h('h2', { id: 'forces-h' }, 'Rod forces'), chart.el, dutyEl),
+      h('section', { class: 'panel', 'aria-labelledby': 'forces-h' }, h('h2', { id: 'forces-h' }, 'Rod forces'), chart.el, dutyEl, fleetEl),
       h('section', { class: 'panel', 'aria-labelledby': 'heat-h' }, h('h2', { id: 'heat-h' }, 'Back pressure'), heat.el)));
 
   async function command(route, button, extra) {
@@ -465,6 +467,10 @@ export function liveScreen(app, main) {
     const duty = (st.rod_duty || []).map((d) => `Rod ${d.rod} ${Math.round(d.left_s)} s`).join(' · ');
     const load = typeof st.measured_load_kg === 'number' ? ` · Weighed in the sling: ${st.measured_load_kg.toFixed(1)} kg` : '';
     dutyEl.textContent = duty ? `Duty budget left: ${duty} (of ${Math.round(st.rod_duty[0].budget_s)} s)${load}` : '';
+    const fleet = st.fleet_sync;
+    fleetEl.textContent = fleet
+      ? `Fleet records: ${fleet.backlog_records + fleet.backlog_telemetry + fleet.backlog_maps} waiting to be sent; last sent ${fleet.last_success_at || 'not yet'}${fleet.last_error ? ' (the fleet cannot be reached now; the robot keeps its records and goes on)' : ''}`
+      : '';
     const mine = !!session.lease;
     const set = (key, enabled, visible = true) => {
       const b = buttons[key];

@@ -198,7 +198,10 @@ struct Robot {
     server: TestServer,
     nurse: String,
     reviewer: String,
+    engineer: String,
     patient: i64,
+    /// The `serve` flags that point it at the fleet (kept for a restart).
+    fleet_args: Vec<String>,
     _dir: TempDir,
 }
 
@@ -208,17 +211,18 @@ impl Robot {
         let token_file = dir.path().join("fleet.token");
         std::fs::write(&token_file, token).expect("the token file");
         let db = dir.path().join("nursebot.db");
+        let fleet_args: Vec<String> = vec![
+            "--fleet-url".into(),
+            fleet_url.into(),
+            "--fleet-token-file".into(),
+            token_file.to_str().expect("a UTF-8 path").into(),
+            "--fleet-robot-id".into(),
+            id.into(),
+        ];
         let server = TestServer::start_with_args(
             dir.path(),
             &db,
-            &[
-                "--fleet-url".into(),
-                fleet_url.into(),
-                "--fleet-token-file".into(),
-                token_file.into_os_string(),
-                "--fleet-robot-id".into(),
-                id.into(),
-            ],
+            &fleet_args.iter().map(Into::into).collect::<Vec<_>>(),
         );
         let nurse = server.token("nurse", "nurse");
         let reviewer = server.token("reviewer", "reviewer");
@@ -236,12 +240,29 @@ impl Robot {
             server,
             nurse,
             reviewer,
+            engineer,
+            fleet_args,
             _dir: dir,
         }
     }
 
-    /// One whole chair-to-bed transfer (and its survey) as fast as the simulated robot goes.
+    /// Starts the robot's server again (after `server.kill9()`) on its database with the same
+    /// fleet settings.
+    fn restart(&mut self) {
+        let args: Vec<&str> = self.fleet_args.iter().map(String::as_str).collect();
+        self.server = self.server.restart_with(&args);
+        set_fastest(&self.server, &self.engineer);
+    }
+
+    /// One whole chair-to-bed transfer and its survey, as fast as the simulated robot goes.
     fn transfer(&self, comment: &str) -> i64 {
+        let id = self.transfer_only();
+        self.survey(id, comment);
+        id
+    }
+
+    /// One whole chair-to-bed transfer, without its survey.
+    fn transfer_only(&self) -> i64 {
         let url = |p: &str| self.server.url(p);
         let (_, lease) = post_json(&url("/api/v1/robot/lease"), &self.nurse, json!({}));
         let lease = lease["lease_id"].as_str().expect("a lease").to_string();
@@ -288,17 +309,24 @@ impl Robot {
                 == "completed")
                 .then_some(())
         });
+        id
+    }
+
+    /// The nurse's survey of a finished transfer.
+    fn survey(&self, id: i64, comment: &str) {
         let (status, r) = post_json(
-            &url(&format!("/api/v1/transfers/{id}/survey")),
+            &self.server.url(&format!("/api/v1/transfers/{id}/survey")),
             &self.nurse,
             json!({"starting": "good", "lifting": "acceptable", "steady": "comfortable", "lowering": "good", "overall": "good", "comment": comment}),
         );
         assert_eq!(status, 201, "{r}");
-        id
     }
 
+    /// The sync's status in the robot's state (the nurse's tablet reads the same).
     fn sync(&self) -> Value {
-        get_json(&self.server.url("/api/v1/fleet-sync"), &self.nurse)
+        let state = get_json(&self.server.url("/api/v1/robot/state"), &self.nurse);
+        assert!(state["fleet_sync"].is_object(), "{state}");
+        state["fleet_sync"].clone()
     }
 
     /// Waits until the fleet has acknowledged everything this robot holds.
@@ -374,34 +402,55 @@ fn set_fastest(server: &TestServer, engineer: &str) {
     });
 }
 
-/// Per-robot row counts of every synced table in the fleet store.
-async fn fleet_counts(pool: &sqlx::PgPool, robot: &str) -> Vec<(String, i64)> {
-    let mut out = Vec::new();
-    for table in [
-        "patients",
-        "transfers",
-        "events",
+/// Every synced table with its key on the robot and on the fleet (besides the robot's id).
+const SYNCED_KEYS: [(&str, &str, &str); 9] = [
+    ("patients", "id", "local_id"),
+    ("transfers", "id", "local_id"),
+    ("events", "id", "local_id"),
+    (
         "stage_summaries",
+        "transfer_id || ':' || stage",
+        "transfer_id || ':' || stage",
+    ),
+    (
         "pressure_summaries",
-        "surveys",
-        "audit_chain",
+        "transfer_id || ':' || survey_stage",
+        "transfer_id || ':' || survey_stage",
+    ),
+    ("surveys", "transfer_id", "transfer_id"),
+    ("audit_chain", "seq", "seq"),
+    (
         "telemetry",
+        "transfer_id || ':' || tick",
+        "transfer_id || ':' || tick",
+    ),
+    (
         "pressure_maps",
-    ] {
-        let n: i64 = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
-            "SELECT COUNT(*) FROM {table} WHERE robot_id = $1"
+        "transfer_id || ':' || tick",
+        "transfer_id || ':' || tick",
+    ),
+];
+
+/// Per table, the sorted keys of one robot's rows in the fleet store (a key stored twice would
+/// show twice).
+async fn fleet_keys(pool: &sqlx::PgPool, robot: &str) -> Vec<(String, Vec<String>)> {
+    let mut out = Vec::new();
+    for (table, _, key) in SYNCED_KEYS {
+        let mut keys: Vec<String> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+            "SELECT ({key})::text FROM {table} WHERE robot_id = $1"
         )))
         .bind(robot)
-        .fetch_one(pool)
+        .fetch_all(pool)
         .await
-        .expect("a count");
-        out.push((table.to_string(), n));
+        .expect("the fleet's keys");
+        keys.sort();
+        out.push((table.to_string(), keys));
     }
     out
 }
 
-/// The same counts in a robot's own SQLite (read while it runs: WAL readers do not block it).
-async fn robot_counts(db: &Path) -> Vec<(String, i64)> {
+/// The same in a robot's own SQLite (read while it runs: WAL readers do not block it).
+async fn robot_keys(db: &Path) -> Vec<(String, Vec<String>)> {
     let opts = sqlx::sqlite::SqliteConnectOptions::new()
         .filename(db)
         .read_only(true);
@@ -409,26 +458,266 @@ async fn robot_counts(db: &Path) -> Vec<(String, i64)> {
         .await
         .expect("the robot's database");
     let mut out = Vec::new();
-    for table in [
-        "patients",
-        "transfers",
-        "events",
-        "stage_summaries",
-        "pressure_summaries",
-        "surveys",
-        "audit_chain",
-        "telemetry",
-        "pressure_maps",
-    ] {
-        let n: i64 =
-            sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT COUNT(*) FROM {table}")))
-                .fetch_one(&pool)
-                .await
-                .expect("a count");
-        out.push((table.to_string(), n));
+    for (table, key, _) in SYNCED_KEYS {
+        let mut keys: Vec<String> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+            "SELECT CAST({key} AS TEXT) FROM {table}"
+        )))
+        .fetch_all(&pool)
+        .await
+        .expect("the robot's keys");
+        keys.sort();
+        out.push((table.to_string(), keys));
     }
     pool.close().await;
     out
+}
+
+/// Waits until the fleet store holds exactly the robots' rows, table by table (nothing missing,
+/// nothing twice), and until each robot's sync says it is up to date; fails with the difference.
+fn wait_fleet_holds_exactly(rt: &tokio::runtime::Runtime, database_url: &str, robots: &[&Robot]) {
+    rt.block_on(async {
+        let pool = sqlx::PgPool::connect(database_url)
+            .await
+            .expect("the fleet database");
+        for r in robots {
+            let until = Instant::now() + WAIT_LIMIT;
+            loop {
+                let fleet_has = fleet_keys(&pool, &r.id).await;
+                let robot_has = robot_keys(&r.server.db).await;
+                if fleet_has == robot_has {
+                    let telemetry = robot_has.iter().find(|(t, _)| t == "telemetry");
+                    assert!(
+                        telemetry.is_some_and(|(_, k)| !k.is_empty()),
+                        "telemetry was recorded and synced"
+                    );
+                    break;
+                }
+                if Instant::now() >= until {
+                    for ((table, fleet), (_, robot)) in fleet_has.iter().zip(&robot_has) {
+                        let missing: Vec<_> = robot.iter().filter(|k| !fleet.contains(k)).collect();
+                        let mut once = fleet.clone();
+                        once.dedup();
+                        assert!(
+                            missing.is_empty()
+                                && once.len() == fleet.len()
+                                && fleet.len() == robot.len(),
+                            "robot {}: table {table}: {} on the robot, {} on the fleet; missing {:?}",
+                            r.id,
+                            robot.len(),
+                            fleet.len(),
+                            missing.iter().take(20).collect::<Vec<_>>()
+                        );
+                    }
+                    panic!("robot {}: the fleet's keys differ", r.id);
+                }
+                tokio::time::sleep(POLL).await;
+            }
+        }
+        pool.close().await;
+    });
+    for r in robots {
+        r.wait_synced();
+    }
+}
+
+/// The fleet's review API against the robots' own, row for row: the history (all, and each
+/// robot's with `robot=`), every transfer's detail, the surveys CSV and the comfort report.
+fn assert_fleet_review_is_the_union(fleet: &FleetServer, reviewer: &str, robots: &[&Robot]) {
+    let mut union = Vec::new();
+    for r in robots {
+        union.extend(r.history());
+    }
+    let listed = get_json(&fleet.url("/api/v1/transfers?limit=500"), reviewer);
+    assert_eq!(listed["total"], json!(union.len()), "{listed}");
+    let fleet_rows = listed["transfers"].as_array().expect("transfers").clone();
+    assert_eq!(sorted_by_key(fleet_rows), sorted_by_key(union));
+    for r in robots {
+        let one = get_json(
+            &fleet.url(&format!("/api/v1/transfers?robot={}&limit=500", r.id)),
+            reviewer,
+        );
+        let own = r.history();
+        assert_eq!(
+            sorted_by_key(one["transfers"].as_array().expect("transfers").clone()),
+            sorted_by_key(own.clone())
+        );
+        // Each transfer's detail (summaries, faults, phases, gaps, survey) as the robot has it.
+        for t in &own {
+            let id = t["id"].as_i64().expect("an id");
+            let mut want = get_json(
+                &r.server.url(&format!("/api/v1/transfers/{id}")),
+                &r.reviewer,
+            );
+            want["robot"] = json!(r.id);
+            let got = get_json(
+                &fleet.url(&format!("/api/v1/transfers/{id}?robot={}", r.id)),
+                reviewer,
+            );
+            assert_eq!(got, want, "transfer {id} of {}", r.id);
+        }
+    }
+
+    // Surveys CSV: the robots' rows, each after its robot id.
+    let (status, csv) = call(
+        "GET",
+        &fleet.url("/api/v1/surveys.csv"),
+        Some(reviewer),
+        None,
+    );
+    assert_eq!(status, 200, "{csv}");
+    let mut fleet_surveys: Vec<String> = csv.lines().skip(1).map(str::to_string).collect();
+    let mut robot_surveys: Vec<String> = robots.iter().flat_map(|r| r.survey_rows()).collect();
+    fleet_surveys.sort();
+    robot_surveys.sort();
+    assert_eq!(fleet_surveys, robot_surveys);
+
+    // The comfort report: per stage, the robots' counts added up, and the share from them.
+    let fleet_comfort = get_json(&fleet.url("/api/v1/reports/comfort"), reviewer);
+    let reports: Vec<Value> = robots.iter().map(|r| r.comfort()).collect();
+    let surveys: u64 = reports.iter().filter_map(|r| r["surveys"].as_u64()).sum();
+    assert_eq!(fleet_comfort["surveys"].as_u64(), Some(surveys));
+    let stages = fleet_comfort["stages"].as_array().expect("stages");
+    assert_eq!(stages.len(), 5, "{fleet_comfort}");
+    for (i, stage) in stages.iter().enumerate() {
+        let mut want = json!({ "stage": reports[0]["stages"][i]["stage"] });
+        for level in ["uncomfortable", "acceptable", "good", "comfortable"] {
+            let sum: u64 = reports
+                .iter()
+                .filter_map(|r| r["stages"][i][level].as_u64())
+                .sum();
+            want[level] = json!(sum);
+        }
+        let good = want["good"].as_u64().unwrap_or(0) + want["comfortable"].as_u64().unwrap_or(0);
+        want["good_or_comfortable_share"] = json!(if surveys == 0 {
+            0.0
+        } else {
+            good as f64 / surveys as f64
+        });
+        assert_eq!(stage, &want, "stage {i}");
+    }
+}
+
+/// A transaction of the test's own that has inserted (and not committed) the fleet's survey
+/// row of one robot's transfer: PostgreSQL makes any other insert of that key wait until this
+/// one commits or rolls back, so the robot's push carrying that survey stops inside the fleet's
+/// ingest transaction, after the rows before it in the batch: a batch held mid-way on purpose.
+struct HeldBatch {
+    conn: Option<sqlx::PgConnection>,
+}
+
+impl HeldBatch {
+    async fn hold(database_url: &str, robot: &str, transfer_id: i64) -> Self {
+        use sqlx::Connection;
+        let mut conn = sqlx::PgConnection::connect(database_url)
+            .await
+            .expect("the fleet database");
+        sqlx::query("BEGIN")
+            .execute(&mut conn)
+            .await
+            .expect("BEGIN");
+        sqlx::query(
+            "INSERT INTO surveys (robot_id, transfer_id, starting, lifting, steady, lowering, \
+             overall, comment, submitted_at) VALUES ($1, $2, 'good', 'good', 'good', 'good', \
+             'good', 'the test holds this key', '2026-01-01T00:00:00.000Z')",
+        )
+        .bind(robot)
+        .bind(transfer_id)
+        .execute(&mut conn)
+        .await
+        .expect("the held survey row");
+        Self { conn: Some(conn) }
+    }
+
+    /// Waits until some other session (the fleet's ingest) waits on the held key.
+    async fn wait_for_a_waiting_batch(database_url: &str) {
+        let pool = sqlx::PgPool::connect(database_url)
+            .await
+            .expect("the fleet database");
+        let until = Instant::now() + WAIT_LIMIT;
+        loop {
+            let waiting: i64 = sqlx::query_scalar(
+                "SELECT COUNT(*) FROM pg_stat_activity WHERE datname = current_database() \
+                 AND wait_event_type = 'Lock'",
+            )
+            .fetch_one(&pool)
+            .await
+            .expect("pg_stat_activity");
+            if waiting > 0 {
+                break;
+            }
+            assert!(Instant::now() < until, "timed out waiting for a held batch");
+            tokio::time::sleep(POLL).await;
+        }
+        pool.close().await;
+    }
+
+    /// Rolls the held row back: the waiting batch goes on (or fails, if its session is gone).
+    async fn release(mut self) {
+        if let Some(mut conn) = self.conn.take() {
+            // After a PostgreSQL restart the session is gone, and its row with it.
+            let _ = sqlx::query("ROLLBACK").execute(&mut conn).await;
+        }
+    }
+}
+
+/// A TCP relay between a robot and the fleet server that the test can cut (every open
+/// connection closed, new ones closed as soon as accepted: the fleet unreachable) and restore.
+struct Relay {
+    addr: SocketAddr,
+    cut: Arc<AtomicBool>,
+    open: Arc<std::sync::Mutex<Vec<std::net::TcpStream>>>,
+}
+
+impl Relay {
+    fn start(upstream: SocketAddr) -> Self {
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("a relay port");
+        let addr = listener.local_addr().expect("the relay's address");
+        let cut = Arc::new(AtomicBool::new(false));
+        let open = Arc::new(std::sync::Mutex::new(Vec::new()));
+        let (cut2, open2) = (cut.clone(), open.clone());
+        std::thread::spawn(move || {
+            for client in listener.incoming() {
+                let Ok(client) = client else { continue };
+                if cut2.load(Ordering::SeqCst) {
+                    let _ = client.shutdown(std::net::Shutdown::Both);
+                    continue;
+                }
+                let Ok(server) = std::net::TcpStream::connect(upstream) else {
+                    let _ = client.shutdown(std::net::Shutdown::Both);
+                    continue;
+                };
+                let pipe = |mut from: std::net::TcpStream, mut to: std::net::TcpStream| {
+                    std::thread::spawn(move || {
+                        let _ = std::io::copy(&mut from, &mut to);
+                        let _ = to.shutdown(std::net::Shutdown::Both);
+                    });
+                };
+                if let (Ok(c2), Ok(s2)) = (client.try_clone(), server.try_clone()) {
+                    if let Ok(mut o) = open2.lock() {
+                        o.extend(client.try_clone().ok());
+                        o.extend(server.try_clone().ok());
+                    }
+                    pipe(client, s2);
+                    pipe(server, c2);
+                }
+            }
+        });
+        Self { addr, cut, open }
+    }
+
+    /// The robot's network to the fleet is gone: open connections are closed, new ones refused.
+    fn cut(&self) {
+        self.cut.store(true, Ordering::SeqCst);
+        if let Ok(mut o) = self.open.lock() {
+            for c in o.drain(..) {
+                let _ = c.shutdown(std::net::Shutdown::Both);
+            }
+        }
+    }
+
+    fn restore(&self) {
+        self.cut.store(false, Ordering::SeqCst);
+    }
 }
 
 fn sorted_by_key(mut v: Vec<Value>) -> Vec<Value> {
@@ -493,85 +782,16 @@ fn three_robots_sync_through_outages_and_the_fleet_holds_their_union_row_for_row
     // PostgreSQL restarts while the robots push their backlog.
     pg.restart();
     robots[2].transfer("after the restarts");
-    for r in &robots {
-        r.wait_synced();
-    }
 
-    // History: the union of the robots' own, row for row.
-    let mut union = Vec::new();
-    for r in &robots {
-        union.extend(r.history());
-    }
-    let listed = get_json(&fleet.url("/api/v1/transfers?limit=500"), &reviewer);
-    assert_eq!(listed["total"], json!(union.len()), "{listed}");
-    let fleet_rows = listed["transfers"].as_array().expect("transfers").clone();
-    assert_eq!(sorted_by_key(fleet_rows), sorted_by_key(union));
-    // The robot filter gives one robot's own.
-    let one = get_json(
-        &fleet.url("/api/v1/transfers?robot=ward3-a&limit=500"),
-        &reviewer,
-    );
-    assert_eq!(
-        sorted_by_key(one["transfers"].as_array().expect("transfers").clone()),
-        sorted_by_key(robots[0].history())
-    );
-
-    // Surveys CSV: the robots' rows, each after its robot id.
-    let (status, csv) = call(
-        "GET",
-        &fleet.url("/api/v1/surveys.csv"),
-        Some(&reviewer),
-        None,
-    );
-    assert_eq!(status, 200, "{csv}");
-    let mut fleet_surveys: Vec<String> = csv.lines().skip(1).map(str::to_string).collect();
-    let mut robot_surveys: Vec<String> = robots.iter().flat_map(Robot::survey_rows).collect();
-    fleet_surveys.sort();
-    robot_surveys.sort();
-    assert_eq!(fleet_surveys.len(), 6);
-    assert_eq!(fleet_surveys, robot_surveys);
-
-    // The comfort report: the robots' counts added up.
-    let fleet_comfort = get_json(&fleet.url("/api/v1/reports/comfort"), &reviewer);
-    let reports: Vec<Value> = robots.iter().map(Robot::comfort).collect();
-    assert_eq!(
-        fleet_comfort["surveys"].as_u64(),
-        Some(reports.iter().filter_map(|r| r["surveys"].as_u64()).sum())
-    );
-    for (i, stage) in fleet_comfort["stages"]
-        .as_array()
-        .expect("stages")
-        .iter()
-        .enumerate()
-    {
-        for level in ["uncomfortable", "acceptable", "good", "comfortable"] {
-            let sum: u64 = reports
-                .iter()
-                .filter_map(|r| r["stages"][i][level].as_u64())
-                .sum();
-            assert_eq!(stage[level].as_u64(), Some(sum), "{stage} {level}");
-        }
-    }
-
-    // Every table, robot by robot: nothing missing, nothing twice (the fleet's keys are the
-    // robot's, so equal counts mean the same rows).
     let rt = tokio::runtime::Runtime::new().expect("a runtime");
-    rt.block_on(async {
-        let pool = sqlx::PgPool::connect(&database_url)
-            .await
-            .expect("the fleet database");
-        for r in &robots {
-            let fleet_has = fleet_counts(&pool, &r.id).await;
-            let robot_has = robot_counts(&r.server.db).await;
-            assert_eq!(fleet_has, robot_has, "robot {}", r.id);
-            let telemetry = robot_has
-                .iter()
-                .find(|(t, _)| t == "telemetry")
-                .map(|c| c.1);
-            assert!(telemetry > Some(0), "telemetry was synced: {robot_has:?}");
-        }
-        pool.close().await;
-    });
+    let all: Vec<&Robot> = robots.iter().collect();
+    wait_fleet_holds_exactly(&rt, &database_url, &all);
+    assert_fleet_review_is_the_union(&fleet, &reviewer, &all);
+    assert_eq!(
+        robots.iter().map(|r| r.survey_rows().len()).sum::<usize>(),
+        6,
+        "every survey on the robots"
+    );
     // The fleet page: each robot with its last contact.
     let page = get_json(&fleet.url("/api/v1/fleet/robots"), &reviewer);
     let listed: Vec<&str> = page["robots"]
@@ -587,6 +807,129 @@ fn three_robots_sync_through_outages_and_the_fleet_holds_their_union_row_for_row
         "{page} {}",
         fleet.log()
     );
+}
+
+/// A fleet server on a fresh test PostgreSQL, a reviewer's token, and one robot syncing to it
+/// (through a relay the test can cut, when asked).
+struct OneRobotFleet {
+    robot: Robot,
+    relay: Option<Relay>,
+    reviewer: String,
+    fleet: FleetServer,
+    logs: TempDir,
+    database_url: String,
+    rt: tokio::runtime::Runtime,
+    pg: PgServer,
+}
+
+impl OneRobotFleet {
+    fn start(through_a_relay: bool) -> Self {
+        let pg = PgServer::start();
+        let database_url = pg.create_database("fleet");
+        let logs = TempDir::new("fleet-logs");
+        let fleet = FleetServer::start(&database_url, "127.0.0.1:0", logs.path());
+        let reviewer = fleet_token(&database_url, "reviewer", "ward review", None);
+        let token = fleet_token(&database_url, "robot", "ward3-a", Some("ward3-a"));
+        let relay = through_a_relay.then(|| Relay::start(fleet.addr));
+        let addr = relay.as_ref().map_or(fleet.addr, |r| r.addr);
+        let robot = Robot::start("ward3-a", &format!("http://{addr}"), &token);
+        Self {
+            robot,
+            relay,
+            reviewer,
+            fleet,
+            logs,
+            database_url,
+            rt: tokio::runtime::Runtime::new().expect("a runtime"),
+            pg,
+        }
+    }
+
+    /// A transfer with its survey, then a transfer whose survey's push the fleet holds mid-batch
+    /// (see [`HeldBatch`]); returns when that push waits inside the fleet's transaction.
+    fn sync_held_mid_batch(&self) -> HeldBatch {
+        self.robot.transfer("before the fault");
+        let id = self.robot.transfer_only();
+        wait_fleet_holds_exactly(&self.rt, &self.database_url, &[&self.robot]);
+        let held = self
+            .rt
+            .block_on(HeldBatch::hold(&self.database_url, &self.robot.id, id));
+        self.robot.survey(id, "its push is held mid-batch");
+        self.rt
+            .block_on(HeldBatch::wait_for_a_waiting_batch(&self.database_url));
+        held
+    }
+
+    /// Waits for the fleet to catch up and checks it against the robot, row for row.
+    fn assert_fleet_holds_the_robots_records(&self) {
+        wait_fleet_holds_exactly(&self.rt, &self.database_url, &[&self.robot]);
+        assert_fleet_review_is_the_union(&self.fleet, &self.reviewer, &[&self.robot]);
+    }
+
+    /// Waits until the robot's sync shows that the fleet cannot be reached, with a backlog.
+    fn wait_outage_shows(&self) {
+        wait_for("the outage in the robot's sync status", || {
+            let s = self.robot.sync();
+            (s["last_error"].is_string() && s["backlog_records"].as_i64() > Some(0)).then_some(())
+        });
+    }
+}
+
+#[test]
+fn a_robot_sigkilled_mid_sync_resumes_and_the_fleet_holds_each_record_once() {
+    let mut f = OneRobotFleet::start(false);
+    let held = f.sync_held_mid_batch();
+    // The robot dies while its push is inside the fleet's transaction; the push then completes
+    // or not, and the robot never hears which.
+    f.robot.server.kill9();
+    f.rt.block_on(held.release());
+    f.robot.restart();
+    f.robot.transfer("after the robot's restart");
+    f.assert_fleet_holds_the_robots_records();
+}
+
+#[test]
+fn the_fleet_server_sigkilled_mid_batch_loses_nothing_and_stores_nothing_twice() {
+    let mut f = OneRobotFleet::start(false);
+    let held = f.sync_held_mid_batch();
+    // The fleet server dies with the batch half written in its transaction.
+    f.fleet.kill9();
+    f.rt.block_on(held.release());
+    // The robot goes on moving people while the fleet is gone.
+    f.robot.transfer("while the fleet server was down");
+    f.wait_outage_shows();
+    f.fleet.restart(f.logs.path());
+    f.robot.transfer("after the fleet's restart");
+    f.assert_fleet_holds_the_robots_records();
+}
+
+#[test]
+fn postgres_restarted_mid_sync_loses_nothing_and_stores_nothing_twice() {
+    let f = OneRobotFleet::start(false);
+    let held = f.sync_held_mid_batch();
+    // PostgreSQL stops (its sessions cut, the held one and the batch's with them) and starts
+    // again while the robot keeps pushing.
+    f.pg.restart();
+    f.rt.block_on(held.release());
+    f.robot.transfer("after PostgreSQL's restart");
+    f.assert_fleet_holds_the_robots_records();
+}
+
+#[test]
+fn a_robots_network_cut_mid_push_then_restored_loses_nothing_and_stores_nothing_twice() {
+    let f = OneRobotFleet::start(true);
+    let relay = f.relay.as_ref().expect("the relay");
+    let held = f.sync_held_mid_batch();
+    // The network goes while the push is in the fleet: the fleet may store the batch, but its
+    // answer never reaches the robot.
+    relay.cut();
+    f.rt.block_on(held.release());
+    // The robot goes on with its work, offline.
+    f.robot.transfer("while the network was cut");
+    f.robot.transfer("while the network was cut, again");
+    f.wait_outage_shows();
+    relay.restore();
+    f.assert_fleet_holds_the_robots_records();
 }
 
 /// A one-patient batch of robot `robot` after `after` records.

@@ -9,7 +9,7 @@ use super::wire::{self, Ack, Batch};
 use crate::records;
 use crate::rest::ApiError;
 use axum::Json;
-use axum::extract::{DefaultBodyLimit, Query, State};
+use axum::extract::{DefaultBodyLimit, Path, Query, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -30,6 +30,7 @@ pub fn router(state: FleetState) -> axum::Router {
         .route(wire::PUSH_PATH, post(push))
         .route(wire::POSITION_PATH, get(position))
         .route("/api/v1/transfers", get(list_transfers))
+        .route("/api/v1/transfers/{id}", get(transfer_detail))
         .route("/api/v1/surveys.csv", get(surveys_csv))
         .route("/api/v1/reports/comfort", get(comfort_report))
         .route("/api/v1/fleet/robots", get(robots))
@@ -153,6 +154,20 @@ const REVIEW_ROLES: [FleetRole; 2] = [FleetRole::Reviewer, FleetRole::Admin];
 /// The robot's filters plus `robot`.
 const FILTERS: [&str; 5] = ["patient_id", "since", "until", "outcome", "robot"];
 
+/// Refuses a `robot` parameter that is no robot id, naming the rule.
+fn check_robot(r: &str) -> Result<(), ApiError> {
+    if wire::valid_robot_id(r) {
+        return Ok(());
+    }
+    Err(ApiError::invalid(
+        "robot",
+        format!(
+            "robot must be 1–{} characters of A–Z a–z 0–9 . _ -",
+            wire::MAX_ROBOT_ID_LEN
+        ),
+    ))
+}
+
 /// The robot's filter (validated by the robot's own rules) and the robot, from a query string;
 /// unknown parameters are refused naming them, as on the robot.
 fn filter(
@@ -176,16 +191,8 @@ fn filter(
         })
         .transpose()?;
     let robot = q.get("robot").cloned();
-    if let Some(r) = &robot
-        && !wire::valid_robot_id(r)
-    {
-        return Err(ApiError::invalid(
-            "robot",
-            format!(
-                "robot must be 1–{} characters of A–Z a–z 0–9 . _ -",
-                wire::MAX_ROBOT_ID_LEN
-            ),
-        ));
+    if let Some(r) = &robot {
+        check_robot(r)?;
     }
     Ok((
         crate::db::TransferFilter {
@@ -236,6 +243,42 @@ async fn list_transfers(
     })))
 }
 
+/// One robot's transfer as the robot details it, plus `robot`. Transfer ids are the robot's
+/// own, so the robot is required (`?robot=ID`).
+async fn transfer_detail(
+    State(s): State<FleetState>,
+    headers: HeaderMap,
+    Path(raw_id): Path<String>,
+    Query(q): Query<HashMap<String, String>>,
+) -> Result<Json<Value>, ApiError> {
+    caller(&s, &headers, &REVIEW_ROLES).await?;
+    let id: i64 = raw_id
+        .parse()
+        .map_err(|_| ApiError::invalid("id", "must be an integer id"))?;
+    if let Some(k) = q.keys().find(|k| k.as_str() != "robot") {
+        return Err(ApiError::invalid(
+            k.clone(),
+            format!("unknown query parameter `{k}`; expected robot"),
+        ));
+    }
+    let robot = q.get("robot").ok_or_else(|| {
+        ApiError::invalid(
+            "robot",
+            "robot is required: transfer ids are each robot's own (?robot=ID)",
+        )
+    })?;
+    check_robot(robot)?;
+    let detail = s
+        .store
+        .transfer_detail(robot, id)
+        .await
+        .map_err(store_error)?
+        .ok_or_else(|| ApiError::not_found(format!("robot `{robot}` has no transfer {id}")))?;
+    let mut v = json!(detail);
+    v["robot"] = json!(robot);
+    Ok(Json(v))
+}
+
 async fn surveys_csv(
     State(s): State<FleetState>,
     headers: HeaderMap,
@@ -277,13 +320,12 @@ async fn comfort_report(
 ) -> Result<Json<Value>, ApiError> {
     caller(&s, &headers, &REVIEW_ROLES).await?;
     let (f, robot) = filter(&q, &[])?;
-    let rows = s
+    let report = s
         .store
-        .surveys(&f, robot.as_deref())
+        .comfort_report(&f, robot.as_deref())
         .await
         .map_err(store_error)?;
-    let surveys: Vec<crate::db::SurveyRow> = rows.into_iter().map(|s| s.row).collect();
-    Ok(Json(json!(crate::records::ComfortReport::of(&surveys))))
+    Ok(Json(json!(report)))
 }
 
 async fn robots(State(s): State<FleetState>, headers: HeaderMap) -> Result<Json<Value>, ApiError> {

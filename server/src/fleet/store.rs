@@ -8,6 +8,11 @@
 
 use super::wire::{self, Ack, Batch, Positions, RECORD_TABLES, TELEMETRY_VALUE_COLUMNS};
 use crate::db::{SurveyRow, TransferFilter, TransferRow};
+use crate::records::{
+    ComfortLevel, ComfortReport, EventKind, FaultRow, GapRow, PhaseRow, PressureSummaryRow,
+    SURVEY_FIELDS, StageSummaryRow, TransferDetail,
+};
+use sqlx::FromRow;
 use sqlx::postgres::{PgPool, PgPoolOptions};
 use sqlx::{Postgres, Row, Transaction};
 
@@ -555,6 +560,144 @@ impl FleetStore {
             .map(survey_row)
             .collect::<Result<_, _>>()
             .map_err(StoreError::from)
+    }
+
+    /// The comfort report over a filter (and a robot), counted in PostgreSQL: one pass over the
+    /// surveys with a count per question and level, so the fleet never ships every survey to
+    /// the server to count them.
+    pub async fn comfort_report(
+        &self,
+        f: &TransferFilter,
+        robot: Option<&str>,
+    ) -> Result<ComfortReport, StoreError> {
+        let (clause, binds) = filter_sql(f, robot, "t.", 1);
+        let counts: Vec<String> = SURVEY_FIELDS
+            .iter()
+            .flat_map(|q| {
+                ComfortLevel::ALL
+                    .iter()
+                    .map(move |l| format!("COUNT(*) FILTER (WHERE s.{q} = '{}')", l.name()))
+            })
+            .collect();
+        // Only fixed question and level names and the clause text are formatted in; every
+        // value is bound.
+        let sql = format!(
+            "SELECT COUNT(*), {} FROM surveys s JOIN transfers t ON t.robot_id = s.robot_id AND \
+             t.local_id = s.transfer_id{clause}",
+            counts.join(", ")
+        );
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for b in &binds {
+            q = q.bind(b);
+        }
+        let row = q.fetch_one(&self.pool).await?;
+        let count = |i: usize| -> Result<u64, sqlx::Error> {
+            Ok(u64::try_from(row.try_get::<i64, _>(i)?).unwrap_or(0))
+        };
+        let mut per = [[0u64; 4]; 5];
+        for (qi, levels) in per.iter_mut().enumerate() {
+            for (li, n) in levels.iter_mut().enumerate() {
+                *n = count(1 + qi * ComfortLevel::ALL.len() + li)?;
+            }
+        }
+        Ok(ComfortReport::from_counts(count(0)?, &per))
+    }
+
+    /// One robot's transfer with its summaries, faults, phases, recorder gaps and survey: the
+    /// robot's own detail ([`TransferDetail`]) read from the fleet's copy of its records, with
+    /// the robot's queries translated (`json_extract` → `->>`, the event order by local id);
+    /// `None` when the fleet has no such transfer of that robot.
+    pub async fn transfer_detail(
+        &self,
+        robot: &str,
+        id: i64,
+    ) -> Result<Option<TransferDetail>, StoreError> {
+        let Some(row) =
+            sqlx::query("SELECT * FROM transfers WHERE robot_id = $1 AND local_id = $2")
+                .bind(robot)
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?
+        else {
+            return Ok(None);
+        };
+        let t = transfer_row(&row)?;
+        let events = |sql: &'static str, kind: EventKind| {
+            sqlx::query(sql).bind(robot).bind(id).bind(kind.name())
+        };
+        let phases = events(
+            "SELECT name AS phase, robot_time_s, created_at AS at FROM events \
+             WHERE robot_id = $1 AND transfer_id = $2 AND kind = $3 ORDER BY local_id",
+            EventKind::Phase,
+        )
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(PhaseRow::from_row)
+        .collect::<Result<_, _>>()?;
+        let faults = events(
+            "SELECT name AS code, (detail->>'rod')::bigint AS rod, robot_time_s, \
+             detail->>'advice' AS advice, created_at AS at FROM events \
+             WHERE robot_id = $1 AND transfer_id = $2 AND kind = $3 ORDER BY local_id",
+            EventKind::Fault,
+        )
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(FaultRow::from_row)
+        .collect::<Result<_, _>>()?;
+        let gaps = events(
+            "SELECT name AS stream, (detail->>'dropped')::bigint AS dropped, \
+             (detail->>'from_s')::float8 AS from_s, (detail->>'to_s')::float8 AS to_s FROM events \
+             WHERE robot_id = $1 AND transfer_id = $2 AND kind = $3 ORDER BY local_id",
+            EventKind::RecordGap,
+        )
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(GapRow::from_row)
+        .collect::<Result<_, _>>()?;
+        let stages = sqlx::query(
+            "SELECT * FROM stage_summaries WHERE robot_id = $1 AND transfer_id = $2 ORDER BY start_s",
+        )
+        .bind(robot)
+        .bind(id)
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(StageSummaryRow::from_row)
+        .collect::<Result<_, _>>()?;
+        // The robot reads these through its (transfer_id, survey_stage) key, so in stage-name
+        // order; the same order here.
+        let pressure = sqlx::query(
+            "SELECT * FROM pressure_summaries WHERE robot_id = $1 AND transfer_id = $2 \
+             ORDER BY survey_stage",
+        )
+        .bind(robot)
+        .bind(id)
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(PressureSummaryRow::from_row)
+        .collect::<Result<_, _>>()?;
+        let survey = sqlx::query("SELECT * FROM surveys WHERE robot_id = $1 AND transfer_id = $2")
+            .bind(robot)
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .as_ref()
+            .map(survey_row)
+            .transpose()?
+            .map(|s| s.row);
+        Ok(Some(TransferDetail {
+            transfer: (&t.row).into(),
+            gaps,
+            stages,
+            pressure,
+            faults,
+            phases,
+            survey,
+        }))
     }
 
     /// Every robot with its last contact, positions and status.

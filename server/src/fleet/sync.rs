@@ -6,7 +6,7 @@
 //! It never blocks the robot: it runs on its own task, only reads the robot's tables (plus its
 //! own two, migration 0012), and the control loop and the safety log never wait on it or on the
 //! network. What is not yet sent stays in SQLite, the robot's source of truth; the backlog and the
-//! last success are in [`SyncStatus`] (REST `/api/v1/fleet-sync`, `/metrics`).
+//! last success are in [`SyncStatus`] (the REST robot state's `fleet_sync`, `/metrics`).
 
 use super::wire::{self, Ack, Batch, MapRow, Positions, Record, TelemetryColumns};
 use crate::db::Db;
@@ -38,7 +38,7 @@ pub struct SyncConfig {
 }
 
 /// What the sync task has done, for the robot's state, `/metrics` and the web app.
-#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct SyncSnapshot {
     /// Whether a fleet is configured.
     pub enabled: bool,
@@ -79,6 +79,12 @@ impl SyncStatus {
         if let Ok(mut s) = self.inner.lock() {
             f(&mut s);
         }
+    }
+
+    /// The status for the robot's state: `None` when no fleet is configured.
+    pub fn for_state(&self) -> Option<SyncSnapshot> {
+        let s = self.snapshot();
+        s.enabled.then_some(s)
     }
 
     /// The status as Prometheus text lines.

@@ -188,7 +188,7 @@ pub fn to_hex(bytes: &[u8]) -> String {
 
 /// Bytes of hex text; `None` when it is not hex of whole bytes.
 pub fn from_hex(text: &str) -> Option<Vec<u8>> {
-    if text.len() % 2 != 0 {
+    if !text.len().is_multiple_of(2) {
         return None;
     }
     let digit = |c: u8| match c {

@@ -153,6 +153,9 @@ pub struct RobotState {
     /// While the records cannot be written: safety records are held in memory and the robot
     /// refuses to start new motion (the emergency stop and pause still work).
     pub storage_fault: Option<StorageFaultState>,
+    /// The fleet sync (docs/FLEET.md): what is not yet acknowledged by the fleet, the last
+    /// success and the last error; null when no fleet is configured.
+    pub fleet_sync: Option<crate::fleet::sync::SyncSnapshot>,
 }
 
 /// The records cannot be written.
@@ -221,6 +224,8 @@ pub fn robot_state(robot: &Robot) -> RobotState {
                 .collect()
         },
         measured_load_kg: s.measured_load_kg.is_finite().then_some(s.measured_load_kg),
+        // The robot does not hold the sync's status; the handlers that have it fill it in.
+        fleet_sync: None,
     }
 }
 
@@ -232,7 +237,9 @@ pub fn robot_state(robot: &Robot) -> RobotState {
     responses((status = 200, description = "The state", body = RobotState))
 )]
 pub async fn state(State(s): State<AppState>, Caller(_caller): Caller) -> Json<RobotState> {
-    Json(robot_state(&s.robot))
+    let mut state = robot_state(&s.robot);
+    state.fleet_sync = s.fleet_sync.for_state();
+    Json(state)
 }
 
 // --- the lease ---------------------------------------------------------------------------------
@@ -1186,6 +1193,7 @@ async fn stream_events(
     revoked: impl Future<Output = ()>,
 ) {
     let robot = state.robot.clone();
+    let fleet_sync = state.fleet_sync.clone();
     let mut telemetry = robot.subscribe_telemetry();
     let mut pressure = robot.subscribe_pressure();
     let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / STATE_EVENTS_HZ));
@@ -1197,7 +1205,11 @@ async fn stream_events(
     tokio::pin!(revoked);
     loop {
         let event = tokio::select! {
-            _ = tick.tick() => Event::default().event("state").json_data(robot_state(&robot)).ok(),
+            _ = tick.tick() => {
+                let mut state = robot_state(&robot);
+                state.fleet_sync = fleet_sync.for_state();
+                Event::default().event("state").json_data(state).ok()
+            }
             r = telemetry.recv() => match r {
                 Ok(sample) if telemetry_gate.pass(sample.t_s) => Event::default()
                     .event("telemetry")

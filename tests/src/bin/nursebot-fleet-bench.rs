@@ -113,7 +113,6 @@ async fn main() -> anyhow::Result<()> {
         .map(serde_json::to_vec)
         .collect::<Result<_, _>>()?;
     let push_url = format!("http://{addr}{}", wire::PUSH_PATH);
-    let started = Instant::now();
     let http_s = tokio::task::spawn_blocking(move || -> anyhow::Result<f64> {
         let agent = ureq::Agent::new_with_defaults();
         let started = Instant::now();
@@ -127,7 +126,6 @@ async fn main() -> anyhow::Result<()> {
         Ok(started.elapsed().as_secs_f64())
     })
     .await??;
-    let _ = started;
     let _ = child.kill();
     let _ = child.wait();
 
@@ -223,7 +221,8 @@ async fn main() -> anyhow::Result<()> {
     );
     let mut page_ms = Vec::with_capacity(PAGES);
     for i in 0..PAGES {
-        // A week's window somewhere in the year, completed transfers, page 1 or 3.
+        // A month's window somewhere in the year, completed transfers, the first page or the
+        // third, half of them of one robot.
         let day = 1 + (i * 7) % 330;
         let f = TransferFilter {
             patient_id: None,
@@ -253,7 +252,10 @@ async fn main() -> anyhow::Result<()> {
         percentile(&page_ms, 0.5),
         percentile(&page_ms, 0.99)
     );
+    // The comfort report as the fleet serves it (counted in PostgreSQL): over one month of
+    // the fleet, and over the whole fleet.
     let mut report_ms = Vec::with_capacity(REPORTS);
+    let mut whole_ms = Vec::with_capacity(REPORTS);
     for i in 0..REPORTS {
         let f = TransferFilter {
             since: Some(format!("2026-{:02}-01T00:00:00.000Z", 1 + i % 11)),
@@ -261,20 +263,26 @@ async fn main() -> anyhow::Result<()> {
             ..TransferFilter::default()
         };
         let started = Instant::now();
-        let surveys: Vec<_> = store
-            .surveys(&f, None)
-            .await?
-            .into_iter()
-            .map(|s| s.row)
-            .collect();
-        let _ = nursebot_server::records::ComfortReport::of(&surveys);
+        store.comfort_report(&f, None).await?;
         report_ms.push(started.elapsed().as_secs_f64() * 1e3);
+        let started = Instant::now();
+        let all = store
+            .comfort_report(&TransferFilter::default(), None)
+            .await?;
+        whole_ms.push(started.elapsed().as_secs_f64() * 1e3);
+        assert!(all.surveys > 0, "the generated fleet has surveys");
     }
     report_ms.sort_by(f64::total_cmp);
+    whole_ms.sort_by(f64::total_cmp);
     println!(
         "comfort report (one month of the fleet): p50 {:.1} ms, max {:.1} ms",
         percentile(&report_ms, 0.5),
         report_ms[report_ms.len() - 1]
+    );
+    println!(
+        "comfort report (the whole fleet): p50 {:.1} ms, max {:.1} ms",
+        percentile(&whole_ms, 0.5),
+        whole_ms[whole_ms.len() - 1]
     );
     store.close().await;
     Ok(())
