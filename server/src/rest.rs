@@ -20,6 +20,7 @@ mod robot;
 pub use error::{ApiError, ErrorBody, ErrorDetail};
 pub use figures::SVG_CONTENT_TYPE;
 pub use info::{Limits, limits};
+pub use records::{SURVEY_CSV_HEADER, csv_text};
 pub use robot::{LEASE_HEADER, RobotState, ServerEvent, phase_code, robot_state};
 
 /// Reads a JSON object into `T` as a request body is read (`deny_unknown_fields` types): errors
@@ -471,10 +472,11 @@ async fn readyz(State(state): State<AppState>) -> Response {
     responses((status = 200, description = "Prometheus text format", body = String, content_type = "text/plain"))
 )]
 async fn metrics(State(state): State<AppState>) -> Response {
-    let body = state.metrics.render(
+    let mut body = state.metrics.render(
         &state.robot.counters().stats(),
         state.started.elapsed().as_secs_f64(),
     );
+    body.push_str(&state.fleet_sync.metrics());
     (
         [(
             header::CONTENT_TYPE,

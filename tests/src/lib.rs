@@ -2,10 +2,12 @@
 //! its commands the way a user's script would, and start servers on free loopback ports with a
 //! fresh database; `crash` kills them at chosen moments of transfers and checks what survives;
 //! `webdriver` drives headless Chromium for the web app's browser tests; `rest` and `rpc` hold
-//! the clients and the lease holder's loops the end-to-end tests share.
+//! the clients and the lease holder's loops the end-to-end tests share; `postgres` starts a
+//! throw-away PostgreSQL for the fleet tests.
 
 pub mod crash;
 pub mod drive_sim;
+pub mod postgres;
 pub mod rest;
 pub mod rpc;
 pub mod webdriver;
