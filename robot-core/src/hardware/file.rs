@@ -26,6 +26,12 @@ mod bounds {
     pub const DRIVES_MAX: usize = 32;
     /// Largest scaling, counts per m or rad.
     pub const COUNTS_PER_UNIT_MAX: f64 = 1.0e9;
+    /// Longest a drive may go without a valid answer before it is a fault, ms: issue 14's bound on
+    /// detecting a fault on the bus ("within 3 bus cycles and at most 150 ms"). The budget
+    /// (`stale_after_cycles` × `cycle_ms`) must fit in it.
+    pub const DETECTION_MAX_MS: f64 = 150.0;
+    /// Most cycles in the budget (issue 14: "within 3 bus cycles").
+    pub const STALE_AFTER_CYCLES_MAX: u32 = 3;
     /// RTU baud rates accepted.
     pub const BAUDS: [u32; 8] = [9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600];
 }
@@ -477,8 +483,15 @@ fn parse_bus(name: &str, b: &RawBus) -> Result<BusSpec, ConfigError> {
     range(
         key("stale_after_cycles"),
         f64::from(b.stale_after_cycles),
-        (1..=10).contains(&b.stale_after_cycles),
-        "1 to 10 cycles",
+        (1..=bounds::STALE_AFTER_CYCLES_MAX).contains(&b.stale_after_cycles)
+            && f64::from(b.stale_after_cycles) * b.cycle_ms <= bounds::DETECTION_MAX_MS,
+        &format!(
+            "1 to {} cycles, and at most {} ms in all ({} ms a cycle): a fault on the bus is \
+             detected within that",
+            bounds::STALE_AFTER_CYCLES_MAX,
+            bounds::DETECTION_MAX_MS,
+            b.cycle_ms
+        ),
     )?;
     range(
         key("watchdog_ms"),
@@ -677,6 +690,16 @@ counts_per_unit = 100000
             ),
             (
                 TCP.replace("stale_after_cycles = 3", "stale_after_cycles = 0"),
+                "bus.main.stale_after_cycles",
+            ),
+            (
+                TCP.replace("stale_after_cycles = 3", "stale_after_cycles = 4"),
+                "bus.main.stale_after_cycles",
+            ),
+            (
+                // 3 cycles of 60 ms: 180 ms, beyond the 150 ms detection bound.
+                TCP.replace("cycle_ms = 10", "cycle_ms = 60")
+                    .replace("watchdog_ms = 100", "watchdog_ms = 200"),
                 "bus.main.stale_after_cycles",
             ),
             (

@@ -69,6 +69,7 @@ impl Blocks {
             position: ((u32::from(hi) << 16) | u32::from(lo)) as i32,
             current: at(self.current)? as i16,
             error_code: at(self.error_code)?,
+            answered_ns: 0,
         })
     }
 }
@@ -237,6 +238,10 @@ async fn cycle_forever(shared: Arc<Shared>, drives: Vec<DriveSpec>, registers: R
     let mut last_target: Vec<Option<i32>> = vec![None; n];
     let mut targets: Vec<Option<i32>> = vec![None; n];
     let mut ctx: Option<Context> = None;
+    // The drives are configured again after the link was down (a drive may have been
+    // power-cycled), not after a TCP connection closed only because one answer was late: that
+    // drive was answering, and six writes per drive would make the next cycles late too.
+    let mut link_was_down = true;
     let mut resets_seen = 0u64;
     let mut next = tokio::time::Instant::now();
     let mut last_cycle = false;
@@ -265,9 +270,13 @@ async fn cycle_forever(shared: Arc<Shared>, drives: Vec<DriveSpec>, registers: R
                 match connect(&spec.transport).await {
                     Ok(c) => {
                         ctx = Some(c);
-                        configured.iter_mut().for_each(|c| *c = false);
+                        if link_was_down {
+                            configured.iter_mut().for_each(|c| *c = false);
+                            link_was_down = false;
+                        }
                     }
                     Err(e) => {
+                        link_was_down = true;
                         tracing::debug!(bus = %spec.name, error = %e, "bus link down");
                         for s in samples.iter_mut().skip(i) {
                             s.link = Link::Disconnected;
@@ -322,7 +331,10 @@ async fn cycle_forever(shared: Arc<Shared>, drives: Vec<DriveSpec>, registers: R
                 };
                 samples[i] = match answer {
                     Outcome::Answered(regs) => match blocks.parse(&regs) {
-                        Some(s) => s,
+                        Some(s) => DriveSample {
+                            answered_ns: shared.now_ns().max(1),
+                            ..s
+                        },
                         None => DriveSample {
                             link: Link::Timeout,
                             ..samples[i]
@@ -343,6 +355,7 @@ async fn cycle_forever(shared: Arc<Shared>, drives: Vec<DriveSpec>, registers: R
                     }
                     Outcome::Down => {
                         ctx = None;
+                        link_was_down = true;
                         DriveSample {
                             link: Link::Disconnected,
                             ..samples[i]
@@ -355,9 +368,10 @@ async fn cycle_forever(shared: Arc<Shared>, drives: Vec<DriveSpec>, registers: R
                     Outcome::Timeout => Link::Timeout,
                     _ => Link::Disconnected,
                 };
-                if matches!(link, Link::Disconnected)
-                    || (matches!(link, Link::Timeout) && reopen_on_timeout)
-                {
+                if matches!(link, Link::Disconnected) {
+                    ctx = None;
+                    link_was_down = true;
+                } else if matches!(link, Link::Timeout) && reopen_on_timeout {
                     ctx = None;
                 }
                 samples[i].link = link;

@@ -1,8 +1,9 @@
 //! The loop's side of a bus: devices that implement robot-core's device traits over the newest
 //! sample a bus thread left in its [`Exchange`](super::Exchange), and leave their set-points
 //! there. Non-blocking and allocation-free: a `try_lock` over a few words, or the copy already
-//! held. A sample older than the bus's stale budget is a [`DeviceError::Stale`]; a drive that did
-//! not answer, answered with an exception, is in fault or is unreachable gives its error, and the
+//! held. A sample older than the bus's stale budget is a [`DeviceError::Stale`]; a drive that has
+//! not answered for longer than that budget, answered with an exception, is in fault or is
+//! unreachable gives its error ([`DriveSample::error`](super::DriveSample::error)), and the
 //! device's reading is then empty.
 
 use super::{DriveSample, Shared};
@@ -57,7 +58,8 @@ impl DriveLink {
         if self.taken_ns == 0 {
             return Err(DeviceError::Disconnected { drive: 1 });
         }
-        let age_ns = self.shared.now_ns().saturating_sub(self.taken_ns);
+        let now_ns = self.shared.now_ns();
+        let age_ns = now_ns.saturating_sub(self.taken_ns);
         let budget_ns = (spec.stale_after_ms() * 1.0e6) as u64;
         if age_ns > budget_ns {
             return Err(DeviceError::Stale {
@@ -66,7 +68,7 @@ impl DriveLink {
             });
         }
         for (i, s) in self.samples[..self.count].iter().enumerate() {
-            if let Some(e) = s.error(i as u8 + 1, timeout_ms) {
+            if let Some(e) = s.error(i as u8 + 1, now_ns, budget_ns, timeout_ms) {
                 return Err(e);
             }
         }

@@ -71,22 +71,43 @@ pub struct DriveSample {
     pub current: i16,
     /// Error code (0x603F).
     pub error_code: u16,
+    /// When the drive last gave a valid answer, ns since the bus's epoch (0 = never). A request
+    /// that goes unanswered leaves the fields above as that answer left them.
+    pub answered_ns: u64,
 }
 
 impl DriveSample {
-    /// The sample as a device error, if it is one (`drive` is the drive's number in its device).
-    pub fn error(&self, drive: u8, timeout_ms: u32) -> Option<DeviceError> {
+    /// The sample as a device error, if it is one (`drive` is the drive's number in its device),
+    /// at `now_ns` with the bus's budget `budget_ns` (`stale_after_cycles` × `cycle_ms`).
+    ///
+    /// One late or lost answer is not a fault: a drive is `Timeout` only once it has gone
+    /// without a valid answer for longer than the budget (at most 3 cycles and 150 ms, which the
+    /// hardware file enforces); until then its last answer stands, aged, as every sample is a
+    /// cycle old anyway. What a drive does answer counts at once: its fault (0x603F) or a Modbus
+    /// exception is `Fault`, a link that is down is `Disconnected`.
+    pub fn error(
+        &self,
+        drive: u8,
+        now_ns: u64,
+        budget_ns: u64,
+        timeout_ms: u32,
+    ) -> Option<DeviceError> {
+        let fault = || match cia402::State::from_statusword(self.statusword) {
+            cia402::State::Fault | cia402::State::FaultReactionActive => Some(DeviceError::Fault {
+                drive,
+                code: self.error_code,
+            }),
+            _ => None,
+        };
         match self.link {
-            Link::Ok => match cia402::State::from_statusword(self.statusword) {
-                cia402::State::Fault | cia402::State::FaultReactionActive => {
-                    Some(DeviceError::Fault {
-                        drive,
-                        code: self.error_code,
-                    })
+            Link::Ok => fault(),
+            Link::Timeout => {
+                if self.answered_ns == 0 || now_ns.saturating_sub(self.answered_ns) > budget_ns {
+                    Some(DeviceError::Timeout { drive, timeout_ms })
+                } else {
+                    fault()
                 }
-                _ => None,
-            },
-            Link::Timeout => Some(DeviceError::Timeout { drive, timeout_ms }),
+            }
             // A Modbus exception is the drive answering that it could not: a device fault, its
             // code the exception's (codes below 0x100 are Modbus exceptions, docs/HARDWARE.md).
             Link::Exception(code) => Some(DeviceError::Fault {
@@ -318,4 +339,112 @@ pub fn attach(
         tracing::info!(bus = %b.spec.name, cycles, answered, "fieldbus up");
     }
     Ok(Some(fieldbus))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 50 ms cycle with a budget of 3 cycles, as the end-to-end tests run.
+    const CYCLE_NS: u64 = 50_000_000;
+    const BUDGET_NS: u64 = 3 * CYCLE_NS;
+    const TIMEOUT_MS: u32 = 45;
+    /// Operation enabled.
+    const ENABLED: u16 = 0x0027;
+    /// Fault.
+    const FAULT: u16 = 0x0008;
+
+    fn answered(at_ns: u64, statusword: u16) -> DriveSample {
+        DriveSample {
+            link: Link::Ok,
+            statusword,
+            position: 1234,
+            answered_ns: at_ns,
+            ..DriveSample::default()
+        }
+    }
+
+    fn judged(s: &DriveSample, now_ns: u64) -> Option<DeviceError> {
+        s.error(2, now_ns, BUDGET_NS, TIMEOUT_MS)
+    }
+
+    #[test]
+    fn one_late_answer_is_absorbed_and_a_silence_beyond_the_budget_is_a_timeout() {
+        let good = answered(CYCLE_NS, ENABLED);
+        assert_eq!(judged(&good, 2 * CYCLE_NS), None);
+        // The next request went unanswered: the last answer stands, it is one cycle old.
+        let late = DriveSample {
+            link: Link::Timeout,
+            ..good
+        };
+        assert_eq!(judged(&late, 2 * CYCLE_NS), None);
+        // Up to the budget it still stands (two more misses)...
+        assert_eq!(judged(&late, CYCLE_NS + BUDGET_NS), None);
+        // ...and past it the drive is not answering.
+        assert_eq!(
+            judged(&late, CYCLE_NS + BUDGET_NS + 1),
+            Some(DeviceError::Timeout {
+                drive: 2,
+                timeout_ms: TIMEOUT_MS
+            })
+        );
+        // An answer again (the drive was only late) clears it.
+        assert_eq!(judged(&answered(5 * CYCLE_NS, ENABLED), 5 * CYCLE_NS), None);
+    }
+
+    #[test]
+    fn a_drive_that_never_answered_is_a_timeout_at_once() {
+        let never = DriveSample {
+            link: Link::Timeout,
+            ..DriveSample::default()
+        };
+        assert!(matches!(
+            judged(&never, 1),
+            Some(DeviceError::Timeout { drive: 2, .. })
+        ));
+    }
+
+    #[test]
+    fn what_a_drive_answers_counts_at_once() {
+        let now = CYCLE_NS;
+        // A drive fault: its 0x603F code, on the first cycle that shows it.
+        let faulted = DriveSample {
+            error_code: 0x2310,
+            ..answered(now, FAULT)
+        };
+        assert_eq!(
+            judged(&faulted, now),
+            Some(DeviceError::Fault {
+                drive: 2,
+                code: 0x2310
+            })
+        );
+        // A Modbus exception (server device failure, 4), however recent the last answer.
+        let exception = DriveSample {
+            link: Link::Exception(4),
+            ..answered(now, ENABLED)
+        };
+        assert_eq!(
+            judged(&exception, now),
+            Some(DeviceError::Fault { drive: 2, code: 4 })
+        );
+        // The link down.
+        let down = DriveSample {
+            link: Link::Disconnected,
+            ..answered(now, ENABLED)
+        };
+        assert_eq!(
+            judged(&down, now),
+            Some(DeviceError::Disconnected { drive: 2 })
+        );
+        // A drive that faulted and then went silent is still in fault while its answer stands.
+        let silent_in_fault = DriveSample {
+            link: Link::Timeout,
+            ..faulted
+        };
+        assert!(matches!(
+            judged(&silent_in_fault, now + CYCLE_NS),
+            Some(DeviceError::Fault { .. })
+        ));
+    }
 }
