@@ -20,6 +20,7 @@ mod robot;
 pub use error::{ApiError, ErrorBody, ErrorDetail};
 pub use figures::SVG_CONTENT_TYPE;
 pub use info::{Limits, limits};
+pub use input::{Query, integer as query_integer, text as query_text};
 pub use records::{SURVEY_CSV_HEADER, csv_text};
 pub use robot::{LEASE_HEADER, RobotState, ServerEvent, phase_code, robot_state};
 

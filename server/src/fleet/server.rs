@@ -7,14 +7,15 @@
 use super::store::{FleetCaller, FleetRole, FleetStore, StoreError};
 use super::wire::{self, Ack, Batch};
 use crate::records;
-use crate::rest::ApiError;
+use crate::records::Outcome;
+use crate::rest::{ApiError, Query, query_integer, query_text};
 use axum::Json;
-use axum::extract::{DefaultBodyLimit, Path, Query, State};
+use axum::extract::{DefaultBodyLimit, Path, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
+use serde::Deserialize;
 use serde_json::{Value, json};
-use std::collections::HashMap;
 use std::fmt::Write as _;
 
 /// What the handlers share: the store only.
@@ -151,8 +152,6 @@ async fn position(State(s): State<FleetState>, headers: HeaderMap) -> Result<Jso
 }
 
 const REVIEW_ROLES: [FleetRole; 2] = [FleetRole::Reviewer, FleetRole::Admin];
-/// The robot's filters plus `robot`.
-const FILTERS: [&str; 5] = ["patient_id", "since", "until", "outcome", "robot"];
 
 /// Refuses a `robot` parameter that is no robot id, naming the rule.
 fn check_robot(r: &str) -> Result<(), ApiError> {
@@ -168,62 +167,78 @@ fn check_robot(r: &str) -> Result<(), ApiError> {
     ))
 }
 
-/// The robot's filter (validated by the robot's own rules) and the robot, from a query string;
-/// unknown parameters are refused naming them, as on the robot.
-fn filter(
-    q: &HashMap<String, String>,
-    extra: &[&str],
-) -> Result<(crate::db::TransferFilter, Option<String>), ApiError> {
-    if let Some(k) = q
-        .keys()
-        .find(|k| !FILTERS.contains(&k.as_str()) && !extra.contains(&k.as_str()))
-    {
-        return Err(ApiError::invalid(
-            k.clone(),
-            format!("unknown query parameter `{k}`; expected one of {FILTERS:?} {extra:?}"),
-        ));
-    }
-    let patient_id = q
-        .get("patient_id")
-        .map(|v| {
-            v.parse::<i64>()
-                .map_err(|_| ApiError::invalid("patient_id", "patient_id must be an integer"))
-        })
-        .transpose()?;
-    let robot = q.get("robot").cloned();
-    if let Some(r) = &robot {
-        check_robot(r)?;
-    }
-    Ok((
-        crate::db::TransferFilter {
-            patient_id,
-            since: records::time_bound("since", q.get("since").map(String::as_str))?,
-            until: records::time_bound("until", q.get("until").map(String::as_str))?,
-            outcome: records::outcome(q.get("outcome").map(String::as_str))?,
-            // The store takes the robot apart (checked above).
-            robot: None,
-        },
-        robot,
-    ))
+/// The fleet's review query: the robot's filters and paging plus `robot`, read as the robot
+/// reads its own (`rest::Query`: an unknown or repeated parameter, or a bad value, is refused
+/// naming it).
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FleetQuery {
+    #[serde(default, deserialize_with = "query_text")]
+    robot: Option<String>,
+    #[serde(default, deserialize_with = "query_integer")]
+    patient_id: Option<i64>,
+    #[serde(default, deserialize_with = "query_text")]
+    since: Option<String>,
+    #[serde(default, deserialize_with = "query_text")]
+    until: Option<String>,
+    #[serde(default, deserialize_with = "query_text")]
+    outcome: Option<Outcome>,
+    #[serde(default, deserialize_with = "query_integer")]
+    limit: Option<i64>,
+    #[serde(default, deserialize_with = "query_integer")]
+    offset: Option<i64>,
 }
 
-fn integer(q: &HashMap<String, String>, name: &str) -> Result<Option<i64>, ApiError> {
-    q.get(name)
-        .map(|v| {
-            v.parse()
-                .map_err(|_| ApiError::invalid(name, format!("{name} must be an integer")))
-        })
-        .transpose()
+impl FleetQuery {
+    /// The robot's filter (its time bounds read by the robot's own rules) and the robot.
+    fn filter(&self) -> Result<(crate::db::TransferFilter, Option<String>), ApiError> {
+        if let Some(r) = &self.robot {
+            check_robot(r)?;
+        }
+        Ok((
+            crate::db::TransferFilter {
+                patient_id: self.patient_id,
+                since: records::time_bound("since", self.since.as_deref())?,
+                until: records::time_bound("until", self.until.as_deref())?,
+                outcome: self.outcome,
+                // The store takes the robot apart (checked above).
+                robot: None,
+            },
+            self.robot.clone(),
+        ))
+    }
+
+    /// The filter of a route that does not page: `limit` and `offset` are refused there, as on
+    /// the robot.
+    fn unpaged_filter(&self) -> Result<(crate::db::TransferFilter, Option<String>), ApiError> {
+        for (name, given) in [("limit", self.limit), ("offset", self.offset)] {
+            if given.is_some() {
+                return Err(ApiError::invalid(
+                    name,
+                    "this route does not page; expected robot, patient_id, since, until or outcome",
+                ));
+            }
+        }
+        self.filter()
+    }
+}
+
+/// A transfer's robot: transfer ids are each robot's own.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RobotQuery {
+    #[serde(default, deserialize_with = "query_text")]
+    robot: Option<String>,
 }
 
 async fn list_transfers(
     State(s): State<FleetState>,
     headers: HeaderMap,
-    Query(q): Query<HashMap<String, String>>,
+    Query(q): Query<FleetQuery>,
 ) -> Result<Json<Value>, ApiError> {
     caller(&s, &headers, &REVIEW_ROLES).await?;
-    let (f, robot) = filter(&q, &["limit", "offset"])?;
-    let page = records::page(integer(&q, "limit")?, integer(&q, "offset")?)?;
+    let (f, robot) = q.filter()?;
+    let page = records::page(q.limit, q.offset)?;
     let (limit, offset) = (page.limit, page.offset);
     let (rows, total) = s
         .store
@@ -249,19 +264,13 @@ async fn transfer_detail(
     State(s): State<FleetState>,
     headers: HeaderMap,
     Path(raw_id): Path<String>,
-    Query(q): Query<HashMap<String, String>>,
+    Query(q): Query<RobotQuery>,
 ) -> Result<Json<Value>, ApiError> {
     caller(&s, &headers, &REVIEW_ROLES).await?;
     let id: i64 = raw_id
         .parse()
         .map_err(|_| ApiError::invalid("id", "must be an integer id"))?;
-    if let Some(k) = q.keys().find(|k| k.as_str() != "robot") {
-        return Err(ApiError::invalid(
-            k.clone(),
-            format!("unknown query parameter `{k}`; expected robot"),
-        ));
-    }
-    let robot = q.get("robot").ok_or_else(|| {
+    let robot = q.robot.as_deref().ok_or_else(|| {
         ApiError::invalid(
             "robot",
             "robot is required: transfer ids are each robot's own (?robot=ID)",
@@ -282,10 +291,10 @@ async fn transfer_detail(
 async fn surveys_csv(
     State(s): State<FleetState>,
     headers: HeaderMap,
-    Query(q): Query<HashMap<String, String>>,
+    Query(q): Query<FleetQuery>,
 ) -> Result<Response, ApiError> {
     caller(&s, &headers, &REVIEW_ROLES).await?;
-    let (f, robot) = filter(&q, &[])?;
+    let (f, robot) = q.unpaged_filter()?;
     let rows = s
         .store
         .surveys(&f, robot.as_deref())
@@ -316,10 +325,10 @@ async fn surveys_csv(
 async fn comfort_report(
     State(s): State<FleetState>,
     headers: HeaderMap,
-    Query(q): Query<HashMap<String, String>>,
+    Query(q): Query<FleetQuery>,
 ) -> Result<Json<Value>, ApiError> {
     caller(&s, &headers, &REVIEW_ROLES).await?;
-    let (f, robot) = filter(&q, &[])?;
+    let (f, robot) = q.unpaged_filter()?;
     let report = s
         .store
         .comfort_report(&f, robot.as_deref())
