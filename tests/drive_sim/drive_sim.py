@@ -32,6 +32,7 @@ import asyncio
 import json
 import logging
 import math
+import os
 import sys
 import time
 
@@ -287,10 +288,13 @@ class DriveBus:
 
     async def comm_fault(self, d):
         """Applies the drive's communication fault mode to one request."""
-        d.heard()
         mode = d.fault_mode
         if mode == "silent":
+            # Its communication is dead both ways (a failed transceiver, a cut cable): the
+            # request is not heard either, so its watchdog runs out and it stops by itself.
+            d.requests += 1
             raise NoSuchIdException(f"drive {d.unit} is silent")
+        d.heard()
         if mode == "late":
             await asyncio.sleep(d.late_ms / 1000.0)
         if mode == "drop":
@@ -371,9 +375,24 @@ async def main():
         metavar="UNIT:POSITION",
         help="a drive and its starting position, counts (repeat)",
     )
+    p.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=0,
+        help="run under SCHED_FIFO at this priority (0: normal scheduling)",
+    )
     p.add_argument("--speed-limit", type=float, default=1.0e6, help="counts/s")
     p.add_argument("--accel-limit", type=float, default=1.0e7, help="counts/s^2")
     a = p.parse_args()
+    if a.realtime_priority:
+        # A real drive answers from its own processor, whatever else the robot's computer is
+        # doing; a simulator sharing a busy machine with compilers is descheduled for tens of ms,
+        # which the robot rightly takes for a drive that stopped answering. Under SCHED_FIFO it
+        # answers as promptly as a drive (it sleeps between requests, so it takes little).
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(a.realtime_priority))
+        except (PermissionError, OSError) as e:
+            print(f"drive_sim: normal scheduling ({e}); answers may be late on a busy machine", file=sys.stderr)
     # pymodbus logs every unanswered request; the tests cause those on purpose.
     logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
     drives = {}

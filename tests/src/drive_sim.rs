@@ -46,6 +46,16 @@ pub fn python() -> PathBuf {
     python
 }
 
+/// The simulator's SCHED_FIFO priority (ours): it stands in for drives that answer from their own
+/// processors, so it must not wait behind the compilers on a shared machine. Without the
+/// permission (root or `CAP_SYS_NICE`) it runs normally and says so on stderr.
+pub const REALTIME_PRIORITY: u8 = 40;
+
+/// The test servers' bus threads' SCHED_FIFO priority (the hardware file's
+/// `bus.NAME.realtime_priority`): as on a robot, the bus cycle is not descheduled by the other
+/// work on the computer (here: other builds), so a drive that is late is one that did not answer.
+pub const BUS_REALTIME_PRIORITY: u8 = 45;
+
 /// A free loopback port (bound, then released for the simulator to take).
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
@@ -68,10 +78,21 @@ pub struct DriveSim {
 impl DriveSim {
     /// Drives `(unit, starting position in counts)` over Modbus TCP.
     pub fn tcp(drives: &[(u8, i32)]) -> Self {
+        Self::tcp_at(drives, REALTIME_PRIORITY)
+    }
+
+    /// As [`tcp`](Self::tcp), the simulator under SCHED_FIFO at `priority` (0: normal
+    /// scheduling; the bench compares the two).
+    pub fn tcp_at(drives: &[(u8, i32)], priority: u8) -> Self {
         let port = free_port();
         Self::start(
             drives,
-            &["--tcp-port".into(), port.to_string()],
+            &[
+                "--tcp-port".into(),
+                port.to_string(),
+                "--realtime-priority".into(),
+                priority.to_string(),
+            ],
             None,
             Some(port),
             None,
@@ -101,6 +122,8 @@ impl DriveSim {
             drive_end.display().to_string(),
             "--baud".to_string(),
             baud.to_string(),
+            "--realtime-priority".to_string(),
+            REALTIME_PRIORITY.to_string(),
         ];
         Self::start(drives, &args, Some(socat), None, Some(robot_end))
     }
@@ -213,6 +236,7 @@ cycle_ms = {cycle_ms}
 timeout_ms = {timeout_ms}
 stale_after_cycles = 3
 watchdog_ms = {watchdog_ms}
+realtime_priority = {BUS_REALTIME_PRIORITY}
 
 [rods]
 backend = "bus"
@@ -225,3 +249,29 @@ counts_per_unit = {COUNTS_PER_M}
 
 /// The rods' scaling in the tests' hardware files, counts per m (10 µm a count).
 pub const COUNTS_PER_M: f64 = 100_000.0;
+
+/// The slewing drive's scaling in the tests' hardware files, counts per rad (10 µrad a count).
+pub const COUNTS_PER_RAD: f64 = 100_000.0;
+
+/// The unit ids of the slide, lift and slewing drives in [`axes_on_a_bus`] (the rods are 1–4).
+pub const SLIDE_UNIT: u8 = 5;
+/// The lift's unit id.
+pub const LIFT_UNIT: u8 = 6;
+/// The slewing drive's unit id.
+pub const SLEWING_UNIT: u8 = 7;
+
+/// A hardware file with the rods (units 1–4) and the slide, lift and slewing
+/// ([`SLIDE_UNIT`], [`LIFT_UNIT`], [`SLEWING_UNIT`]) on one bus.
+pub fn axes_on_a_bus(transport: &str, cycle_ms: f64, timeout_ms: f64, watchdog_ms: u32) -> String {
+    let mut file = rods_on_a_bus(transport, cycle_ms, timeout_ms, watchdog_ms);
+    for (axis, unit, counts) in [
+        ("slide", SLIDE_UNIT, COUNTS_PER_M),
+        ("lift", LIFT_UNIT, COUNTS_PER_M),
+        ("slewing", SLEWING_UNIT, COUNTS_PER_RAD),
+    ] {
+        file.push_str(&format!(
+            "\n[{axis}]\nbackend = \"bus\"\nbus = \"main\"\nunits = [{unit}]\ncounts_per_unit = {counts}\n"
+        ));
+    }
+    file
+}

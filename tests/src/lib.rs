@@ -202,9 +202,9 @@ pub struct TestServer {
     guard: Option<std::sync::Arc<TempDir>>,
 }
 
-/// The shipped robot file with the loop's busy-wait and real-time priority off, so many test
-/// servers share two cores.
-fn test_robot_file(dir: &Path) -> PathBuf {
+/// The shipped robot file with the loop's busy-wait off, and its real-time priority off unless
+/// `realtime` (so many test servers share two cores).
+fn test_robot_file(dir: &Path, realtime: bool) -> PathBuf {
     let text =
         std::fs::read_to_string(repo_root().join("config/robot.toml")).expect("config/robot.toml");
     let text = text
@@ -212,7 +212,7 @@ fn test_robot_file(dir: &Path) -> PathBuf {
         .map(|l| {
             if l.starts_with("spin_us") {
                 "spin_us = 0.0".to_string()
-            } else if l.starts_with("realtime_priority") {
+            } else if l.starts_with("realtime_priority") && !realtime {
                 "realtime_priority = 0".to_string()
             } else {
                 l.to_string()
@@ -306,7 +306,11 @@ impl TestServer {
         extra: &[&str],
         vars: &[(&str, &std::ffi::OsStr)],
     ) -> Self {
-        let robot_file = test_robot_file(dir);
+        // With devices on a bus the robot runs at wall time against drives that do not wait: its
+        // loop keeps its real-time priority, as on a robot (it sleeps between ticks, the
+        // busy-wait stays off), so a fault's detection time is the bus's, not the scheduler's.
+        let on_a_bus = extra.contains(&"--hardware");
+        let robot_file = test_robot_file(dir, on_a_bus);
         let stderr_path = dir.join(format!(
             "stderr-{}.log",
             std::time::SystemTime::now()

@@ -1,240 +1,635 @@
-//! `nursebot serve` with the rods on a Modbus bus (`--hardware`), against the drive simulator on
-//! the wire (tests/drive_sim/, pymodbus; over Modbus TCP on loopback, and Modbus RTU on a socat
-//! pseudo-terminal pair): the CiA 402 drives are brought up and configured, follow the loop's
-//! set-points, and a drive that fails holds the robot with every drive stopped, recorded with its
-//! code; the drive comes back, is reset while the robot holds, and the transfer goes on to its end.
+//! `nursebot serve` with drives on a Modbus bus (`--hardware`), against the drive simulator on
+//! the wire (tests/drive_sim/, pymodbus), over Modbus TCP on loopback and Modbus RTU on a socat
+//! pseudo-terminal pair: the CiA 402 drives are brought up and configured; a whole transfer runs
+//! to its end with the rods, slide, lift and slewing on the bus (with pause, resume, the
+//! emergency stop and its release, and an abort), stored with its stages; each of the
+//! simulator's fault modes injected while the robot moves holds it within the issue's bound
+//! with every drive stopped and the fault recorded with its code, the drive comes back, is reset
+//! and the transfer is recovered; and a server killed mid-lift leaves the drives stopped by their
+//! own watchdog, where the restart finds them.
+//!
+//! Robust on a loaded machine by construction, not by luck: every wait is for a condition, and
+//! what the bound on detection depends on runs as it does on a robot, above the other work on the
+//! computer (the loop and the bus thread under SCHED_FIFO, the simulator, which stands in for
+//! drives with their own processors, too; `drive_sim::REALTIME_PRIORITY`). Detection times are
+//! taken from the records, not the test's clock: the simulator stamps when a fault mode was
+//! switched on (CLOCK_MONOTONIC), the server logs where robot time 0 is on that clock, and the
+//! fault's `fault_at_s` is robot time.
 
 use nursebot_server::grpc::AuthedChannel;
 use nursebot_server::proto::records_client::RecordsClient;
-use nursebot_server::proto::{LeaseCommand, Phase, RobotState};
-use nursebot_tests::drive_sim::{COUNTS_PER_M, DriveSim, rods_on_a_bus};
-use nursebot_tests::rpc::{self, Control, Drive, clients, drive, state};
+use nursebot_server::proto::robot_control_client::RobotControlClient;
+use nursebot_server::proto::{
+    EmergencyStopRequest, GetTransferRequest, Phase, RobotState, StartTransferRequest,
+    SurfaceCommand, SurfaceKind,
+};
+use nursebot_tests::drive_sim::{
+    COUNTS_PER_M, COUNTS_PER_RAD, DriveSim, LIFT_UNIT, SLEWING_UNIT, SLIDE_UNIT, axes_on_a_bus,
+    rods_on_a_bus,
+};
+use nursebot_tests::rpc::{self, Control, Drive, Heartbeat, clients, drive, lease as lease_cmd};
 use nursebot_tests::{SERVE_ON_FREE_PORTS, TestServer};
-use robot_core::config::MechanismParams;
+use robot_core::config::{MechanismParams, RobotParams};
 use robot_core::mechanism::Mechanism;
+use robot_core::plan::{LIFT, Planner, SLEW, SLIDE};
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-/// The bus cycle the tests run at, ms: generous, because the drive simulator is Python on a
-/// machine shared with other builds (a request that misses its timeout is a fault, rightly).
-const CYCLE_MS: f64 = 50.0;
+type Records = RecordsClient<AuthedChannel>;
+
+/// The bus cycle the tests run at, ms: generous for a drive simulator in Python. Three cycles
+/// (the budget, 135 ms) leave 15 ms of the issue's 150 ms bound for the answer's way to the bus
+/// thread and the loop's tick.
+const CYCLE_MS: f64 = 45.0;
 /// The request timeout, ms.
-const TIMEOUT_MS: f64 = 45.0;
+const TIMEOUT_MS: f64 = 40.0;
 /// The drives' communication watchdog, ms.
 const WATCHDOG_MS: u32 = 500;
-/// The RTU line's baud rate in the tests.
+/// The issue's bound on detecting a fault on the bus, ms ("within 3 bus cycles and at most
+/// 150 ms"; the tests' budget is 3 cycles).
+const DETECT_MAX_MS: f64 = 150.0;
+/// The RTU line's baud rate in the tests (the bench measures 19 200 too).
 const RTU_BAUD: u32 = 115_200;
 /// How long a test waits for something that takes a few bus cycles (a loaded CI machine).
 const A_WHILE: Duration = Duration::from_secs(20);
+/// How long a whole transfer may take in real time on a loaded machine (about 90 s at 0.5 m).
+const A_TRANSFER: Duration = Duration::from_secs(300);
+/// The transfers' travel, m: short, so that real time stays short.
+const DISTANCE_M: f64 = 0.5;
+/// CiA 301 error code of a drive whose communication watchdog ran out (the simulator's).
+const ERROR_COMMUNICATION: u64 = 0x8130;
+/// The drive the faults are injected into (rod 2: neither the first nor the last on the bus).
+const FAULTY: u8 = 2;
+/// A late answer in the fault table: two cycles, well beyond the timeout.
+const LATE_MS: u32 = 2 * CYCLE_MS as u32;
 
-/// The drives at the rods' home lengths, in counts.
-fn home_drives() -> Vec<(u8, i32)> {
+/// The drives where the simulated robot starts: the rods at their home lengths, the slide, lift
+/// and slewing parked (in counts).
+fn start_drives(axes: bool) -> Vec<(u8, i32)> {
     let m = Mechanism::new(MechanismParams::shipped());
     let rods = m.inverse_kinematics(&m.home()).rod_lengths_m;
-    (0..4)
+    let mut drives: Vec<(u8, i32)> = (0..4)
         .map(|i| (i as u8 + 1, (rods[i] * COUNTS_PER_M).round() as i32))
-        .collect()
+        .collect();
+    if axes {
+        let parked = Planner::new(MechanismParams::shipped(), RobotParams::shipped()).parked();
+        drives.push((SLIDE_UNIT, (parked[SLIDE] * COUNTS_PER_M).round() as i32));
+        drives.push((LIFT_UNIT, (parked[LIFT] * COUNTS_PER_M).round() as i32));
+        drives.push((SLEWING_UNIT, (parked[SLEW] * COUNTS_PER_RAD).round() as i32));
+    }
+    drives
 }
 
-async fn control(server: &TestServer, token: &str) -> (Control, RecordsClient<AuthedChannel>) {
-    let c = clients(server, token).await;
-    (c.control, c.records)
+/// The transports the tests run on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Wire {
+    Tcp,
+    Rtu,
 }
 
-/// Heartbeats while polling until `done` holds; confirms the sling on the way.
+/// A drive simulator, a hardware file for it and a server on it.
+struct Rig {
+    sim: DriveSim,
+    server: TestServer,
+    file: PathBuf,
+    /// Every drive's unit id.
+    units: Vec<u8>,
+    _dir: nursebot_tests::TempDir,
+}
+
+impl Rig {
+    /// The rods (and, with `axes`, the slide, lift and slewing) on one bus over `wire`.
+    fn start(wire: Wire, label: &str, axes: bool) -> Self {
+        let dir = nursebot_tests::TempDir::new(label);
+        let path = dir.path().to_path_buf();
+        let drives = start_drives(axes);
+        let (sim, transport) = match wire {
+            Wire::Tcp => {
+                let sim = DriveSim::tcp(&drives);
+                let port = sim.tcp_port.expect("a TCP port");
+                (
+                    sim,
+                    format!("transport = \"tcp\"\naddress = \"127.0.0.1:{port}\""),
+                )
+            }
+            Wire::Rtu => {
+                let sim = DriveSim::rtu(&drives, RTU_BAUD, &path);
+                let port = sim.rtu_robot_end.clone().expect("a pty");
+                (
+                    sim,
+                    format!(
+                        "transport = \"rtu\"\nport = \"{}\"\nbaud = {RTU_BAUD}",
+                        port.display()
+                    ),
+                )
+            }
+        };
+        let text = if axes {
+            axes_on_a_bus(&transport, CYCLE_MS, TIMEOUT_MS, WATCHDOG_MS)
+        } else {
+            rods_on_a_bus(&transport, CYCLE_MS, TIMEOUT_MS, WATCHDOG_MS)
+        };
+        let file = path.join("hardware.toml");
+        std::fs::write(&file, text).unwrap();
+        let server = TestServer::start_with_hardware(&path, &path.join("nursebot.db"), &file);
+        Self {
+            sim,
+            server,
+            file,
+            units: drives.iter().map(|(u, _)| *u).collect(),
+            _dir: dir,
+        }
+    }
+
+    /// Where robot time 0 is on CLOCK_MONOTONIC, s (the server logs it when its loop starts).
+    fn robot_epoch_s(&self) -> f64 {
+        robot_epoch_s(&self.server.stderr()).expect("the server logs robot time 0")
+    }
+
+    /// A lease holder's clients, and the lease's heartbeat running beside them: a test that
+    /// waits on the simulator (or is descheduled) does not let the lease lapse.
+    async fn nurse(&self) -> (Control, Records, String, Heartbeat) {
+        let token = self.server.token("nurse", "Nurse A");
+        let c = clients(&self.server, &token).await;
+        let (mut control, records) = (c.control, c.records);
+        let lease = control
+            .acquire_lease(nursebot_server::proto::AcquireLeaseRequest::default())
+            .await
+            .expect("AcquireLease")
+            .into_inner()
+            .lease_id;
+        let plain = RobotControlClient::new(rpc::connect(&self.server).await);
+        let beat = Heartbeat::start(&plain, &token, &lease);
+        (control, records, lease, beat)
+    }
+
+    /// Every drive at rest.
+    fn drives_at_rest(&mut self) {
+        for unit in self.units.clone() {
+            self.sim
+                .wait_for(unit, A_WHILE, |d| d["velocity"].as_f64() == Some(0.0));
+        }
+    }
+}
+
+/// The last `robot time 0 is CLOCK_MONOTONIC N ns` in a server's log, s.
+fn robot_epoch_s(log: &str) -> Option<f64> {
+    const MARK: &str = "robot time 0 is CLOCK_MONOTONIC ";
+    let at = log.rfind(MARK)? + MARK.len();
+    let digits: String = log[at..].chars().take_while(char::is_ascii_digit).collect();
+    digits.parse::<u64>().ok().map(|ns| ns as f64 / 1e9)
+}
+
+/// Heartbeats and polls until `done`, confirming the sling on the way and checking every state
+/// seen against the rods' stroke (a rod reads empty, NaN, only while its drive is failed).
 async fn drive_until(
     c: &mut Control,
     lease: &str,
     timeout: Duration,
     done: impl Fn(&RobotState) -> bool,
 ) -> RobotState {
-    drive(c, lease, Drive::CONFIRMING, timeout, done).await
+    let limits = MechanismParams::shipped().limits;
+    drive(c, lease, Drive::CONFIRMING, timeout, |s| {
+        for (i, l) in s.rod_lengths_m.iter().enumerate() {
+            assert!(
+                !l.is_finite() || (limits.rod_min_m - 1e-4..=limits.rod_max_m + 1e-4).contains(l),
+                "rod {} at {l} m in {}",
+                i + 1,
+                s.phase_name
+            );
+        }
+        done(s)
+    })
+    .await
 }
 
-/// Starts a transfer (chair to bed) and returns the lease.
-async fn start_transfer(c: &mut Control, records: &mut RecordsClient<AuthedChannel>) -> String {
+/// Starts a chair-to-bed transfer of a new patient under `lease`; returns its id.
+async fn start_transfer(c: &mut Control, records: &mut Records, lease: &str) -> i64 {
     let patient = rpc::create_patient(records).await;
-    rpc::start_chair_to_bed(c, patient, Some(1.5)).await.0
+    c.start_transfer(StartTransferRequest {
+        lease_id: lease.into(),
+        patient_id: patient,
+        from: rpc::surface(SurfaceKind::Chair),
+        to: rpc::surface(SurfaceKind::Bed),
+        distance_m: Some(DISTANCE_M),
+    })
+    .await
+    .expect("StartTransfer")
+    .into_inner()
+    .transfer_id
 }
 
-/// The rods' lengths the robot reports are the drives' positions on the wire.
-fn assert_rods_are_the_drives(s: &RobotState, sim: &mut DriveSim) {
-    for unit in 1..=4u8 {
-        let d = sim.drive(unit);
-        let drive_m = d["position"].as_f64().unwrap() / COUNTS_PER_M;
-        let robot_m = s.rod_lengths_m[usize::from(unit - 1)];
-        // The two reads are a few cycles apart while the rods move (at most 7 mm/s).
+/// What the robot reports for each axis on the bus is what the drive on the wire says.
+fn assert_axes_are_the_drives(s: &RobotState, rig: &mut Rig) {
+    for unit in rig.units.clone() {
+        let counts = rig.sim.drive(unit)["position"].as_f64().unwrap();
+        let (what, robot, drive, tolerance) = match unit {
+            1..=4 => (
+                format!("rod {unit}"),
+                s.rod_lengths_m[usize::from(unit - 1)],
+                counts / COUNTS_PER_M,
+                // The two reads are a few cycles apart while the rods move (at most 7 mm/s).
+                0.002,
+            ),
+            SLIDE_UNIT => ("slide".into(), s.slide_m, counts / COUNTS_PER_M, 0.002),
+            LIFT_UNIT => ("lift".into(), s.lift_m, counts / COUNTS_PER_M, 0.002),
+            _ => (
+                "slewing".into(),
+                s.slewing_deg,
+                (counts / COUNTS_PER_RAD).to_degrees(),
+                0.1,
+            ),
+        };
         assert!(
-            (drive_m - robot_m).abs() < 0.002,
-            "rod {unit}: robot {robot_m} m, drive {drive_m} m"
+            (robot - drive).abs() < tolerance,
+            "{what}: the robot says {robot}, the drive {drive}"
         );
     }
 }
 
-/// Each drive fault mode, injected into one rod's drive while the rods move, holds the robot
-/// with `code` recorded; then the drive comes back, is reset, and the transfer goes on.
-async fn fault_holds_and_recovers(
-    c: &mut Control,
-    lease: &str,
-    sim: &mut DriveSim,
-    unit: u8,
-    mode: &str,
-    ms: u32,
-    code: &str,
-) {
-    // Moving: the drives are enabled.
-    drive_until(c, lease, A_WHILE, |s| {
-        s.phase == Phase::Approach as i32 || s.phase == Phase::Lift as i32
-    })
-    .await;
-    sim.wait_for(unit, A_WHILE, |d| d["state"] == "OperationEnabled");
-    let before = state(c).await;
-    sim.fault(unit, mode, ms);
-    let held = drive_until(c, lease, A_WHILE, |s| s.phase == Phase::Held as i32).await;
-    assert_eq!(held.fault_code, code, "{mode}");
-    assert_eq!(held.fault_rod, i32::from(unit), "{mode}");
-    eprintln!(
-        "{mode}: {code} recorded {:.0} ms of robot time after the last state read before it was switched on",
-        (held.fault_at_s - before.robot_time_s) * 1000.0
-    );
-    // Every other drive was told to stop: quick stop (or the drive's own watchdog).
-    for other in (1..=4u8).filter(|u| *u != unit) {
-        sim.wait_for(other, A_WHILE, |d| {
-            d["state"] == "QuickStopActive" || d["state"] == "Fault"
-        });
-        sim.wait_for(other, A_WHILE, |d| d["velocity"].as_f64() == Some(0.0));
-    }
-    sim.clear(unit);
-    // Reset while held: the fault clears from the robot's state once every drive answers well.
-    let mut seen_clear = false;
-    let until = Instant::now() + A_WHILE;
-    while Instant::now() < until {
-        c.heartbeat(LeaseCommand {
-            lease_id: lease.into(),
-        })
-        .await
-        .unwrap();
-        let d = sim.drive(unit);
-        if d["state"] != "Fault" && d["state"] != "FaultReactionActive" {
-            seen_clear = true;
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    assert!(
-        seen_clear,
-        "drive {unit} was not reset: {}",
-        sim.drive(unit)
-    );
-}
-
-async fn whole_transfer_with_a_fault(server: &TestServer, sim: &mut DriveSim) {
-    let nurse = server.token("nurse", "Nurse A");
-    let (mut c, mut records) = control(server, &nurse).await;
-    // Brought up: configured (the watchdog written), every drive answering, nothing failed.
-    for unit in 1..=4u8 {
-        let d = sim.wait_for(unit, A_WHILE, |d| d["requests"].as_u64() > Some(10));
-        assert_eq!(d["watchdog_ms"].as_u64(), Some(u64::from(WATCHDOG_MS)));
-    }
-    let idle = state(&mut c).await;
-    assert_eq!(idle.phase, Phase::Idle as i32);
-    assert_eq!(idle.fault_code, "", "a fault at bring-up");
-    assert_rods_are_the_drives(&idle, sim);
-
-    let lease = start_transfer(&mut c, &mut records).await;
-    fault_holds_and_recovers(&mut c, &lease, sim, 2, "silent", 0, "device_timeout").await;
-    // The robot holds until a person decides; in the approach nobody is in the sling: abort.
-    let r = c
-        .abort(LeaseCommand {
-            lease_id: lease.clone(),
-        })
-        .await;
-    assert!(r.is_ok(), "{r:?}");
-    drive_until(&mut c, &lease, A_WHILE, |s| {
-        s.phase == Phase::Aborted as i32
-    })
-    .await;
-    // The silent drive's own watchdog may have faulted it meanwhile: reset while the robot is at
-    // rest, the rods read again, where the drives are.
-    let back = drive_until(&mut c, &lease, A_WHILE, |s| {
-        s.rod_lengths_m.iter().all(|l| l.is_finite())
-    })
-    .await;
-    assert_eq!(back.phase, Phase::Aborted as i32);
-    assert_rods_are_the_drives(&back, sim);
-    for unit in 1..=4u8 {
-        let d = sim.drive(unit);
-        assert!(d["state"] != "Fault", "drive {unit} left in fault: {d}");
-    }
-}
-
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn rods_on_modbus_tcp_follow_the_loop_and_a_silent_drive_holds_the_robot() {
-    let mut sim = DriveSim::tcp(&home_drives());
-    let dir_guard = nursebot_tests::TempDir::new("fieldbus-tcp");
-    let dir = dir_guard.path().to_path_buf();
-    let port = sim.tcp_port.expect("a TCP port");
-    let file = dir.join("hardware.toml");
-    std::fs::write(
-        &file,
-        rods_on_a_bus(
-            &format!("transport = \"tcp\"\naddress = \"127.0.0.1:{port}\""),
-            CYCLE_MS,
-            TIMEOUT_MS,
-            WATCHDOG_MS,
-        ),
-    )
-    .unwrap();
-    let server = TestServer::start_with_hardware(&dir, &dir.join("nursebot.db"), &file);
-    whole_transfer_with_a_fault(&server, &mut sim).await;
-}
-
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn rods_on_modbus_rtu_are_brought_up_without_a_fault_where_the_drives_are() {
-    let dir_guard = nursebot_tests::TempDir::new("fieldbus-rtu");
-    let dir = dir_guard.path().to_path_buf();
-    let mut sim = DriveSim::rtu(&home_drives(), RTU_BAUD, &dir);
-    let port = sim.rtu_robot_end.clone().expect("a pty");
-    let file = dir.join("hardware.toml");
-    std::fs::write(
-        &file,
-        rods_on_a_bus(
-            &format!(
-                "transport = \"rtu\"\nport = \"{}\"\nbaud = {RTU_BAUD}",
-                port.display()
-            ),
-            CYCLE_MS,
-            TIMEOUT_MS,
-            WATCHDOG_MS,
-        ),
-    )
-    .unwrap();
-    let server = TestServer::start_with_hardware(&dir, &dir.join("nursebot.db"), &file);
-    let nurse = server.token("nurse", "Nurse A");
-    let (mut c, _) = control(&server, &nurse).await;
-    // Configured over the line (the watchdog written), every drive answering.
-    for unit in 1..=4u8 {
-        let d = sim.wait_for(unit, A_WHILE, |d| d["requests"].as_u64() > Some(10));
+/// Bring-up: configured (the watchdog written), every drive answering, the robot idle with no
+/// fault, every axis read where its drive is.
+async fn brought_up(rig: &mut Rig, c: &mut Control) {
+    for unit in rig.units.clone() {
+        let d = rig
+            .sim
+            .wait_for(unit, A_WHILE, |d| d["requests"].as_u64() > Some(10));
         assert_eq!(d["watchdog_ms"].as_u64(), Some(u64::from(WATCHDOG_MS)));
     }
     let until = Instant::now() + A_WHILE;
     let idle = loop {
-        let s = state(&mut c).await;
-        if s.rod_lengths_m.iter().all(|l| l.is_finite()) {
+        let s = rpc::state(c).await;
+        if s.phase == Phase::Idle as i32 && s.rod_lengths_m.iter().all(|l| l.is_finite()) {
             break s;
         }
-        assert!(Instant::now() < until, "the rods never read: {s:?}");
-        tokio::time::sleep(Duration::from_millis(20)).await;
+        assert!(Instant::now() < until, "not idle: {s:?}");
+        tokio::time::sleep(rpc::POLL).await;
     };
-    // No fault latched at bring-up (bring-up waits for a cycle in which every drive answered).
-    assert_eq!(idle.phase, Phase::Idle as i32);
     assert_eq!(idle.fault_code, "", "a fault at bring-up");
-    assert_rods_are_the_drives(&idle, &mut sim);
+    assert_axes_are_the_drives(&idle, rig);
+}
+
+/// The transfer ended completed, through every stage, with no fault recorded but those in
+/// `expected` (an emergency stop is recorded as one) and every rod force within its rating.
+async fn assert_completed_within_limits(
+    records: &mut Records,
+    transfer_id: i64,
+    expected: &[&str],
+) {
+    let detail = records
+        .get_transfer(GetTransferRequest { transfer_id })
+        .await
+        .unwrap()
+        .into_inner();
+    let t = detail.transfer.expect("the transfer");
+    assert_eq!(t.outcome, "completed");
+    assert!(
+        detail
+            .faults
+            .iter()
+            .all(|f| expected.contains(&f.code.as_str())),
+        "{:?}",
+        detail.faults
+    );
+    let rating = MechanismParams::shipped().limits.rod_force_max_n;
+    for stage in &detail.stages {
+        for f in stage.max_force_n.iter().chain(&stage.min_force_n) {
+            assert!(f.abs() <= rating, "{}: {f} N", stage.stage);
+        }
+    }
+    for stage in ["approach", "lift", "steady_transport", "lower"] {
+        assert!(
+            detail.stages.iter().any(|s| s.stage == stage),
+            "no {stage} stage: {:?}",
+            detail.stages
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_whole_transfer_over_modbus_tcp_pauses_resumes_stops_on_the_emergency_stop_and_aborts() {
+    let mut rig = Rig::start(Wire::Tcp, "fieldbus-tcp-whole", true);
+    let (mut c, mut records, lease, _beat) = rig.nurse().await;
+    brought_up(&mut rig, &mut c).await;
+    let id = start_transfer(&mut c, &mut records, &lease).await;
+
+    // Pause in the lift: every drive comes to rest and stays there.
+    drive_until(&mut c, &lease, A_TRANSFER, |s| {
+        s.phase == Phase::Lift as i32
+    })
+    .await;
+    c.pause(lease_cmd(&lease)).await.unwrap();
+    let paused = drive_until(&mut c, &lease, A_WHILE, |s| s.phase == Phase::Paused as i32).await;
+    rig.drives_at_rest();
+    let at_rest: Vec<Option<f64>> = rig
+        .units
+        .clone()
+        .into_iter()
+        .map(|u| rig.sim.drive(u)["position"].as_f64())
+        .collect();
+    // Still there five cycles of robot time on.
+    drive_until(&mut c, &lease, A_WHILE, |s| {
+        s.robot_time_s > paused.robot_time_s + 5.0 * CYCLE_MS / 1000.0
+    })
+    .await;
+    for (unit, was) in rig.units.clone().into_iter().zip(&at_rest) {
+        assert_eq!(
+            rig.sim.drive(unit)["position"].as_f64(),
+            *was,
+            "drive {unit} moved while paused"
+        );
+    }
+    c.resume(lease_cmd(&lease)).await.unwrap();
+    drive_until(&mut c, &lease, A_WHILE, |s| s.phase != Phase::Paused as i32).await;
+    for unit in rig.units.clone() {
+        rig.sim
+            .wait_for(unit, A_WHILE, |d| d["state"] == "OperationEnabled");
+    }
+
+    // The emergency stop in the steady transport: every drive quick-stopped; released, the
+    // robot holds, and goes on at a person's command.
+    drive_until(&mut c, &lease, A_TRANSFER, |s| {
+        s.phase == Phase::SteadyTransport as i32
+    })
+    .await;
+    c.emergency_stop(EmergencyStopRequest {
+        reason: "test".into(),
+    })
+    .await
+    .unwrap();
+    drive_until(&mut c, &lease, A_WHILE, |s| {
+        s.phase == Phase::EmergencyStopped as i32
+    })
+    .await;
+    for unit in rig.units.clone() {
+        rig.sim.wait_for(unit, A_WHILE, |d| {
+            d["state"] == "QuickStopActive" && d["velocity"].as_f64() == Some(0.0)
+        });
+    }
+    c.release_emergency_stop(lease_cmd(&lease)).await.unwrap();
+    drive_until(&mut c, &lease, A_WHILE, |s| s.phase == Phase::Held as i32).await;
+    c.resume(lease_cmd(&lease)).await.unwrap();
+    let end = drive_until(&mut c, &lease, A_TRANSFER, |s| {
+        s.phase == Phase::Completed as i32 || s.phase == Phase::Held as i32
+    })
+    .await;
+    assert_eq!(end.phase, Phase::Completed as i32, "{}", end.fault_code);
+    assert_completed_within_limits(&mut records, id, &["emergency_stop"]).await;
+
+    // A second transfer aborted in its approach stops where it is, every axis read where its
+    // drive is.
+    start_transfer(&mut c, &mut records, &lease).await;
+    drive_until(&mut c, &lease, A_WHILE, |s| {
+        s.phase == Phase::Approach as i32
+    })
+    .await;
+    c.abort(lease_cmd(&lease)).await.unwrap();
+    drive_until(&mut c, &lease, A_WHILE, |s| {
+        s.phase == Phase::Aborted as i32
+    })
+    .await;
+    rig.drives_at_rest();
+    let rest = drive_until(&mut c, &lease, A_WHILE, |s| {
+        s.rod_lengths_m.iter().all(|l| l.is_finite())
+    })
+    .await;
+    assert_axes_are_the_drives(&rest, &mut rig);
+}
+
+/// One row of the fault table.
+#[derive(Debug, Clone, Copy)]
+struct Case {
+    /// The simulator's fault mode.
+    mode: &'static str,
+    /// Its `ms` (late answers).
+    ms: u32,
+    /// The stage it is injected in.
+    stage: Phase,
+    /// The fault code the robot records.
+    code: &'static str,
+    /// Whether the bus's detection bound applies (a stall is seen from the signals, over the
+    /// monitor's stall window, not by the bus).
+    on_the_bus: bool,
+}
+
+/// Injects `case` once the transfer under `lease` is in its stage; asserts the hold, its code,
+/// rod and detection time and that every drive stopped; clears the fault, waits for the reset,
+/// and recovers (an abort before the lift, a recovery lowering onto the chair from the lift on).
+async fn fault_case(
+    rig: &mut Rig,
+    c: &mut Control,
+    records: &mut Records,
+    lease: &str,
+    epoch_s: f64,
+    case: Case,
+) {
+    let what = format!("{} in {:?}", case.mode, case.stage);
+    let id = start_transfer(c, records, lease).await;
+    drive_until(c, lease, A_TRANSFER, |s| s.phase == case.stage as i32).await;
+    // Under way: the drives are enabled, and in the lift the faulty one moves.
+    rig.sim
+        .wait_for(FAULTY, A_WHILE, |d| d["state"] == "OperationEnabled");
+    if case.stage == Phase::Lift {
+        rig.sim.wait_for(FAULTY, A_WHILE, |d| {
+            d["velocity"].as_f64().is_some_and(|v| v.abs() > 0.0)
+        });
+    }
+    rig.sim.fault(FAULTY, case.mode, case.ms);
+    let on_s = rig.sim.drive(FAULTY)["fault_on_monotonic_s"]
+        .as_f64()
+        .expect("the simulator's stamp");
+    let held = drive_until(c, lease, A_WHILE, |s| s.phase == Phase::Held as i32).await;
+    assert_eq!(held.fault_code, case.code, "{what}");
+    assert_eq!(held.fault_rod, i32::from(FAULTY), "{what}");
+    let detect_ms = (held.fault_at_s - (on_s - epoch_s)) * 1000.0;
+    eprintln!(
+        "{what}: {} detected {detect_ms:.1} ms after it was switched on",
+        case.code
+    );
+    // The logged epoch is read just after the loop's clock starts, so a figure can come out a
+    // few ms early (a fault answered at once reads slightly negative); the bound is the check.
+    if case.on_the_bus {
+        assert!(
+            detect_ms <= DETECT_MAX_MS,
+            "{what}: detected {detect_ms:.1} ms after it began (bound {DETECT_MAX_MS} ms)"
+        );
+    }
+    // Every drive stopped: quick stop, its own fault reaction, or its watchdog.
+    for unit in 1..=4u8 {
+        rig.sim.wait_for(unit, A_WHILE, |d| {
+            d["velocity"].as_f64() == Some(0.0)
+                && (d["state"] == "QuickStopActive"
+                    || d["state"] == "Fault"
+                    || (unit == FAULTY && case.mode == "stall"))
+        });
+    }
+    // Recorded with its code on the transfer.
+    let detail = records
+        .get_transfer(GetTransferRequest { transfer_id: id })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(
+        detail
+            .faults
+            .iter()
+            .any(|f| f.code == case.code && f.rod == i32::from(FAULTY)),
+        "{what}: {:?}",
+        detail.faults
+    );
+    // The drive returns; the robot resets it while held; every rod reads again.
+    rig.sim.clear(FAULTY);
+    rig.sim.wait_for(FAULTY, A_WHILE, |d| {
+        d["state"] != "Fault" && d["state"] != "FaultReactionActive"
+    });
+    drive_until(c, lease, A_WHILE, |s| {
+        s.rod_lengths_m.iter().all(|l| l.is_finite())
+    })
+    .await;
+    // Recovered: refused while the fault is still present, so asked again until taken.
+    let until = Instant::now() + A_WHILE;
+    loop {
+        let r = if case.stage == Phase::Approach {
+            c.abort(lease_cmd(lease)).await
+        } else {
+            c.recover(SurfaceCommand {
+                lease_id: lease.into(),
+                surface: rpc::surface(SurfaceKind::Chair),
+            })
+            .await
+        };
+        if r.is_ok() {
+            break;
+        }
+        assert!(Instant::now() < until, "{what}: not recovered: {r:?}");
+        tokio::time::sleep(rpc::POLL).await;
+    }
+    let wanted = if case.stage == Phase::Approach {
+        Phase::Aborted
+    } else {
+        Phase::Recovered
+    };
+    let end = drive_until(c, lease, A_TRANSFER, |s| {
+        s.phase == wanted as i32 || s.phase == Phase::Held as i32
+    })
+    .await;
+    assert_eq!(end.phase, wanted as i32, "{what}: {}", end.fault_code);
+    for unit in 1..=4u8 {
+        let d = rig.sim.drive(unit);
+        assert!(
+            d["state"] != "Fault",
+            "{what}: drive {unit} left in fault: {d}"
+        );
+    }
+}
+
+/// Runs `cases` one after another on one server and simulator.
+async fn fault_table(wire: Wire, label: &str, cases: &[Case]) {
+    let mut rig = Rig::start(wire, label, false);
+    let (mut c, mut records, lease, _beat) = rig.nurse().await;
+    brought_up(&mut rig, &mut c).await;
+    let epoch_s = rig.robot_epoch_s();
+    for case in cases {
+        fault_case(&mut rig, &mut c, &mut records, &lease, epoch_s, *case).await;
+    }
+}
+
+fn case(mode: &'static str, ms: u32, stage: Phase, code: &'static str) -> Case {
+    Case {
+        mode,
+        ms,
+        stage,
+        code,
+        on_the_bus: mode != "stall",
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_silent_or_late_drive_on_modbus_tcp_holds_the_robot_with_its_code_and_recovers() {
+    use Phase::Approach;
+    fault_table(
+        Wire::Tcp,
+        "fieldbus-faults-tcp",
+        &[
+            case("silent", 0, Approach, "device_timeout"),
+            case("late", LATE_MS, Approach, "device_timeout"),
+        ],
+    )
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_corrupt_frame_on_modbus_rtu_holds_the_robot_and_recovers() {
+    use Phase::Approach;
+    fault_table(
+        Wire::Rtu,
+        "fieldbus-faults-rtu",
+        &[case("corrupt", 0, Approach, "device_timeout")],
+    )
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_killed_mid_lift_leaves_the_drives_stopped_by_their_watchdog() {
+    let mut rig = Rig::start(Wire::Tcp, "fieldbus-kill9", false);
+    let (mut c, mut records, lease, beat) = rig.nurse().await;
+    brought_up(&mut rig, &mut c).await;
+    start_transfer(&mut c, &mut records, &lease).await;
+    drive_until(&mut c, &lease, A_TRANSFER, |s| {
+        s.phase == Phase::Lift as i32
+    })
+    .await;
+    for unit in 1..=4u8 {
+        rig.sim.wait_for(unit, A_WHILE, |d| {
+            d["state"] == "OperationEnabled" && d["velocity"].as_f64().is_some_and(|v| v != 0.0)
+        });
+    }
+    drop(beat);
+    rig.server.kill9();
+    // Nobody talks to the drives: each stops by its own watchdog, in fault 0x8130.
+    let mut stopped = Vec::new();
+    for unit in 1..=4u8 {
+        let d = rig.sim.wait_for(unit, A_WHILE, |d| {
+            d["state"] == "Fault" && d["velocity"].as_f64() == Some(0.0)
+        });
+        assert_eq!(d["error_code"].as_u64(), Some(ERROR_COMMUNICATION), "{d}");
+        stopped.push(d["position"].as_f64().unwrap());
+    }
+    // The restart finds them where they are: the rods read the drives' positions (the fault
+    // reset while the robot holds), the person is in the sling, and the robot waits for a
+    // person's recovery command.
+    let file = rig.file.to_str().unwrap().to_string();
+    let again = rig.server.restart_with(&["--hardware", &file]);
+    let token = again.token("nurse", "Nurse A");
+    let mut c = clients(&again, &token).await.control;
+    let until = Instant::now() + A_WHILE;
+    let s = loop {
+        let s = rpc::state(&mut c).await;
+        if s.phase == Phase::RecoveryRequired as i32
+            && s.rod_lengths_m.iter().all(|l| l.is_finite())
+        {
+            break s;
+        }
+        assert!(Instant::now() < until, "after the restart: {s:?}");
+        tokio::time::sleep(rpc::POLL).await;
+    };
+    assert!(s.person_in_sling);
+    for unit in 1..=4u8 {
+        let robot_m = s.rod_lengths_m[usize::from(unit - 1)];
+        let drive_m = stopped[usize::from(unit - 1)] / COUNTS_PER_M;
+        assert!(
+            (robot_m - drive_m).abs() <= 2.0 / COUNTS_PER_M,
+            "rod {unit}: robot {robot_m} m, the stopped drive {drive_m} m"
+        );
+        let d = rig.sim.drive(unit);
+        assert_eq!(d["position"].as_f64(), Some(stopped[usize::from(unit - 1)]));
+    }
 }
 
 #[test]
 fn a_bad_hardware_file_is_refused_naming_the_key() {
     let dir_guard = nursebot_tests::TempDir::new("fieldbus-bad");
-    let dir = dir_guard.path().to_path_buf();
+    let dir: &Path = dir_guard.path();
     let file = dir.join("hardware.toml");
     std::fs::write(
         &file,

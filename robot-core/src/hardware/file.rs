@@ -32,6 +32,8 @@ mod bounds {
     pub const DETECTION_MAX_MS: f64 = 150.0;
     /// Most cycles in the budget (issue 14: "within 3 bus cycles").
     pub const STALE_AFTER_CYCLES_MAX: u32 = 3;
+    /// Highest SCHED_FIFO priority Linux allows (a bus thread's `realtime_priority`).
+    pub const REALTIME_PRIORITY_MAX: u8 = 99;
     /// RTU baud rates accepted.
     pub const BAUDS: [u32; 8] = [9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600];
 }
@@ -69,6 +71,10 @@ pub struct BusSpec {
     /// The drives' own communication watchdog, ms: a drive that hears nothing for this long
     /// quick-stops and faults by itself (0 = not set; the drive's own default stands).
     pub watchdog_ms: u32,
+    /// The bus thread's SCHED_FIFO priority (1–99), or 0 for normal scheduling: a bus thread
+    /// descheduled for longer than the budget by other work on the computer makes its drives
+    /// `device_timeout` though they answered. The server keeps it below the control loop's.
+    pub realtime_priority: u8,
 }
 
 impl BusSpec {
@@ -238,6 +244,8 @@ struct RawBus {
     stale_after_cycles: u32,
     #[serde(default)]
     watchdog_ms: u32,
+    #[serde(default)]
+    realtime_priority: u32,
 }
 
 #[derive(Deserialize)]
@@ -501,6 +509,15 @@ fn parse_bus(name: &str, b: &RawBus) -> Result<BusSpec, ConfigError> {
                 && b.watchdog_ms <= u32::from(u16::MAX)),
         "0 (not set), or two cycles to 65535 ms",
     )?;
+    range(
+        key("realtime_priority"),
+        f64::from(b.realtime_priority),
+        b.realtime_priority <= u32::from(bounds::REALTIME_PRIORITY_MAX),
+        &format!(
+            "0 (normal scheduling) to {} (SCHED_FIFO)",
+            bounds::REALTIME_PRIORITY_MAX
+        ),
+    )?;
     Ok(BusSpec {
         name: name.to_string(),
         transport,
@@ -508,6 +525,7 @@ fn parse_bus(name: &str, b: &RawBus) -> Result<BusSpec, ConfigError> {
         timeout_ms: b.timeout_ms,
         stale_after_cycles: b.stale_after_cycles,
         watchdog_ms: b.watchdog_ms,
+        realtime_priority: b.realtime_priority as u8,
     })
 }
 
@@ -705,6 +723,13 @@ counts_per_unit = 100000
             (
                 TCP.replace("watchdog_ms = 100", "watchdog_ms = 5"),
                 "bus.main.watchdog_ms",
+            ),
+            (
+                TCP.replace(
+                    "watchdog_ms = 100",
+                    "watchdog_ms = 100\nrealtime_priority = 100",
+                ),
+                "bus.main.realtime_priority",
             ),
             (TCP.replace("bus = \"main\"", "bus = \"other\""), "rods.bus"),
             (TCP.replace("[1, 2, 3, 4]", "[1, 2, 3]"), "rods.units"),

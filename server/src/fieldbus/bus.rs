@@ -5,8 +5,9 @@
 //! when the register map allows it; then the cycle's samples go to the exchange with their time.
 //! A request that does not answer within the timeout, a dropped connection or a protocol error
 //! marks that drive; the other drives are still served. A dropped link is reopened before the next
-//! drive; so is a TCP connection after a timeout, while an RTU port stays open and discards what
-//! waits in its input before each request.
+//! drive; so is a TCP connection after a timeout, while an RTU port stays open (a new client on
+//! it, whose decoder holds none of the late or corrupt bytes) and discards what waits in its
+//! input before each request.
 
 use super::{DriveSample, DriveSpec, Link, Shared};
 use robot_core::hardware::cia402::{self, DriveMaster, MODE_PROFILE_POSITION};
@@ -80,7 +81,15 @@ fn words(v: i32) -> [u16; 2] {
     [(v >> 16) as u16, v as u16]
 }
 
-async fn connect(transport: &Transport) -> std::io::Result<Context> {
+/// An open serial port, kept across the clients made on it (see [`RtuPort`]).
+type SharedSerial = Arc<std::sync::Mutex<tokio_serial::SerialStream>>;
+
+/// Opens the link: a TCP connection, or a client on the RTU port (`serial`, opened here when it
+/// is not open yet).
+async fn connect(
+    transport: &Transport,
+    serial: &mut Option<SharedSerial>,
+) -> std::io::Result<Context> {
     let open = async {
         match transport {
             Transport::Tcp { address } => {
@@ -93,10 +102,18 @@ async fn connect(transport: &Transport) -> std::io::Result<Context> {
                 Ok(tokio_modbus::client::tcp::attach(stream))
             }
             Transport::Rtu { port, baud } => {
-                let builder = tokio_serial::new(port, *baud);
-                let serial = tokio_serial::SerialStream::open(&builder)
-                    .map_err(|e| std::io::Error::other(format!("{port}: {e}")))?;
-                Ok(tokio_modbus::client::rtu::attach(RtuPort(serial)))
+                let shared = match serial {
+                    Some(s) => s.clone(),
+                    None => {
+                        let builder = tokio_serial::new(port, *baud);
+                        let opened = tokio_serial::SerialStream::open(&builder)
+                            .map_err(|e| std::io::Error::other(format!("{port}: {e}")))?;
+                        serial
+                            .insert(Arc::new(std::sync::Mutex::new(opened)))
+                            .clone()
+                    }
+                };
+                Ok(tokio_modbus::client::rtu::attach(RtuPort(shared)))
             }
         }
     };
@@ -109,43 +126,54 @@ async fn connect(transport: &Transport) -> std::io::Result<Context> {
 /// is written is discarded first. An RTU line has no transaction ids: bytes there before a
 /// request are a late or corrupt answer to an earlier one (or noise) and would otherwise be read
 /// as this request's answer. This is why a timeout on RTU keeps the port open (a reopen would not
-/// clear the queue, and on a pseudo-terminal it can end the link).
-struct RtuPort(tokio_serial::SerialStream);
+/// clear the queue, and on a pseudo-terminal it can end the link). After a timeout the client
+/// on it is made anew on the same open port: the old client's decoder may hold the start of a
+/// corrupt or late answer, which it would otherwise join to the next answer (and go on timing
+/// out every drive after it, the whole cycle). One client at a time uses the port, so the lock
+/// is never contended.
+struct RtuPort(SharedSerial);
+
+impl RtuPort {
+    fn port(&self) -> std::sync::MutexGuard<'_, tokio_serial::SerialStream> {
+        self.0.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
 
 impl tokio::io::AsyncRead for RtuPort {
     fn poll_read(
-        mut self: std::pin::Pin<&mut Self>,
+        self: std::pin::Pin<&mut Self>,
         cx: &mut std::task::Context<'_>,
         buf: &mut tokio::io::ReadBuf<'_>,
     ) -> std::task::Poll<std::io::Result<()>> {
-        std::pin::Pin::new(&mut self.0).poll_read(cx, buf)
+        std::pin::Pin::new(&mut *self.port()).poll_read(cx, buf)
     }
 }
 
 impl tokio::io::AsyncWrite for RtuPort {
     fn poll_write(
-        mut self: std::pin::Pin<&mut Self>,
+        self: std::pin::Pin<&mut Self>,
         cx: &mut std::task::Context<'_>,
         buf: &[u8],
     ) -> std::task::Poll<std::io::Result<usize>> {
         use tokio_serial::SerialPort as _;
+        let mut port = self.port();
         // Best effort: a port that cannot flush still carries the request.
-        let _ = self.0.clear(tokio_serial::ClearBuffer::Input);
-        std::pin::Pin::new(&mut self.0).poll_write(cx, buf)
+        let _ = port.clear(tokio_serial::ClearBuffer::Input);
+        std::pin::Pin::new(&mut *port).poll_write(cx, buf)
     }
 
     fn poll_flush(
-        mut self: std::pin::Pin<&mut Self>,
+        self: std::pin::Pin<&mut Self>,
         cx: &mut std::task::Context<'_>,
     ) -> std::task::Poll<std::io::Result<()>> {
-        std::pin::Pin::new(&mut self.0).poll_flush(cx)
+        std::pin::Pin::new(&mut *self.port()).poll_flush(cx)
     }
 
     fn poll_shutdown(
-        mut self: std::pin::Pin<&mut Self>,
+        self: std::pin::Pin<&mut Self>,
         cx: &mut std::task::Context<'_>,
     ) -> std::task::Poll<std::io::Result<()>> {
-        std::pin::Pin::new(&mut self.0).poll_shutdown(cx)
+        std::pin::Pin::new(&mut *self.port()).poll_shutdown(cx)
     }
 }
 
@@ -229,9 +257,10 @@ async fn cycle_forever(shared: Arc<Shared>, drives: Vec<DriveSpec>, registers: R
     let timeout = Duration::from_secs_f64(spec.timeout_ms / 1000.0);
     let period = Duration::from_secs_f64(spec.cycle_ms / 1000.0);
     let n = drives.len();
-    // TCP: a request that timed out may still be answered on that connection, so it is closed and
-    // reopened. RTU: the port stays open and the next request clears its input (`RtuPort`).
-    let reopen_on_timeout = matches!(spec.transport, Transport::Tcp { .. });
+    // A request that timed out: TCP closes and reopens the connection (it may still be answered
+    // there); RTU makes a new client on the port, which stays open, and the next request clears
+    // its input (`RtuPort`).
+    let mut serial: Option<SharedSerial> = None;
     let mut masters = vec![DriveMaster::new(); n];
     let mut samples = vec![DriveSample::default(); n];
     let mut configured = vec![false; n];
@@ -267,7 +296,7 @@ async fn cycle_forever(shared: Arc<Shared>, drives: Vec<DriveSpec>, registers: R
                 m.request_fault_reset();
             }
             if ctx.is_none() {
-                match connect(&spec.transport).await {
+                match connect(&spec.transport, &mut serial).await {
                     Ok(c) => {
                         ctx = Some(c);
                         if link_was_down {
@@ -345,9 +374,7 @@ async fn cycle_forever(shared: Arc<Shared>, drives: Vec<DriveSpec>, registers: R
                         ..samples[i]
                     },
                     Outcome::Timeout => {
-                        if reopen_on_timeout {
-                            ctx = None;
-                        }
+                        ctx = None;
                         DriveSample {
                             link: Link::Timeout,
                             ..samples[i]
@@ -355,6 +382,7 @@ async fn cycle_forever(shared: Arc<Shared>, drives: Vec<DriveSpec>, registers: R
                     }
                     Outcome::Down => {
                         ctx = None;
+                        serial = None;
                         link_was_down = true;
                         DriveSample {
                             link: Link::Disconnected,
@@ -370,8 +398,9 @@ async fn cycle_forever(shared: Arc<Shared>, drives: Vec<DriveSpec>, registers: R
                 };
                 if matches!(link, Link::Disconnected) {
                     ctx = None;
+                    serial = None;
                     link_was_down = true;
-                } else if matches!(link, Link::Timeout) && reopen_on_timeout {
+                } else if matches!(link, Link::Timeout) {
                     ctx = None;
                 }
                 samples[i].link = link;

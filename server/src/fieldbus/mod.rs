@@ -28,6 +28,10 @@ use std::time::{Duration, Instant};
 /// robot), ms (ours).
 const FIRST_CYCLE_WAIT_MS: u64 = 2000;
 
+/// How far below the control loop's SCHED_FIFO priority (`control.realtime_priority`) a bus's
+/// thread runs at most (ours): the loop never waits for a bus, so a bus never preempts it.
+const BUS_PRIORITY_BELOW_LOOP: u8 = 1;
+
 /// Logs where robot time 0 is on the system's monotonic clock (CLOCK_MONOTONIC), once, when the
 /// control loop's clock starts: with devices on a bus robot time is wall time, so a record of the
 /// robot's (a fault's `fault_at_s`) can be set against a device's own (a drive simulator's
@@ -224,6 +228,16 @@ impl Drop for Fieldbus {
     }
 }
 
+/// A bus thread's SCHED_FIFO priority: the hardware file's `wanted`, kept below the loop's
+/// `loop_priority` when the loop has one (0 is normal scheduling).
+fn bus_priority(wanted: u8, loop_priority: u8) -> u8 {
+    if loop_priority == 0 {
+        wanted
+    } else {
+        wanted.min(loop_priority.saturating_sub(BUS_PRIORITY_BELOW_LOOP))
+    }
+}
+
 /// Puts the devices the hardware file names on their buses, starting each bus's thread; `None`
 /// when every device is simulated. The robot must run at real time (robot time is the buses').
 pub fn attach(
@@ -300,9 +314,17 @@ pub fn attach(
         }
         let thread_shared = shared.clone();
         let registers: RegisterMap = file.registers;
+        // Above every ordinary thread (the API's workers, the recorders, a compiler on a shared
+        // machine), so that a cycle is not descheduled for longer than the drives' budget.
+        let priority = bus_priority(spec.realtime_priority, robot.control.realtime_priority);
         let thread = std::thread::Builder::new()
             .name(format!("bus-{}", spec.name))
-            .spawn(move || bus::run(thread_shared, drives, registers))?;
+            .spawn(move || {
+                if let Err(e) = crate::realtime::make_current_thread_realtime(priority) {
+                    tracing::warn!(bus = %thread_shared.spec.name, priority, error = %e, "the bus thread runs without real-time priority: on a busy machine a cycle may be late enough to be a fault");
+                }
+                bus::run(thread_shared, drives, registers)
+            })?;
         fieldbus.threads.push(thread);
         fieldbus.buses.push(shared);
     }
@@ -390,6 +412,16 @@ mod tests {
         );
         // An answer again (the drive was only late) clears it.
         assert_eq!(judged(&answered(5 * CYCLE_NS, ENABLED), 5 * CYCLE_NS), None);
+    }
+
+    #[test]
+    fn a_bus_thread_never_preempts_the_control_loop() {
+        assert_eq!(bus_priority(49, 50), 49);
+        assert_eq!(bus_priority(60, 50), 49);
+        assert_eq!(bus_priority(10, 1), 0);
+        assert_eq!(bus_priority(0, 50), 0);
+        // A loop at normal scheduling: the bus thread runs as the file says.
+        assert_eq!(bus_priority(45, 0), 45);
     }
 
     #[test]
