@@ -409,7 +409,7 @@ fn the_database_is_private() {
         let p = std::path::PathBuf::from(format!("{}{suffix}", db.display()));
         assert_eq!(mode(&p), 0o600, "{}", p.display());
     }
-    assert!(server.terminate());
+    assert!(server.terminate(), "a clean stop: {}", server.stderr());
 }
 
 /// Emergency stop, pause and release while writes fail; resume and a new start refused; the held

@@ -138,6 +138,21 @@ async fn sigterm_brings_the_robot_to_a_braked_hold_and_closes_cleanly() {
     assert!(server.stderr().contains("braked hold"));
 }
 
+/// A SIGTERM the moment the server says it is listening (a service manager stopping it during
+/// its start) is a clean stop, not the signal's default kill: the handlers are installed before
+/// the line is written.
+#[test]
+fn a_sigterm_right_after_the_server_says_it_listens_is_a_clean_stop() {
+    for attempt in 1..=5 {
+        let mut server = TestServer::start();
+        assert!(
+            server.terminate(),
+            "attempt {attempt}: the server exits cleanly on an early SIGTERM: {}",
+            server.stderr()
+        );
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_rods_duty_budget_survives_a_restart() {
     let mut server = TestServer::start();

@@ -428,6 +428,8 @@ async fn serve(
         .with_retention(retention)
         .with_fleet_sync(fleet)
         .with_trusted_proxies(crate::proxy::TrustedProxies::new(args.trusted_proxies));
+    // Before the server says it is up: a SIGTERM from then on is a clean stop.
+    let stopped = crate::app::shutdown_signal();
     let mut out = std::io::stdout().lock();
     writeln!(out, "database: {}", app.db_path().display())?;
     match &app.first_admin_token {
@@ -457,7 +459,7 @@ async fn serve(
     )?;
     out.flush()?;
     drop(out);
-    app.run_until_stopped().await?;
+    app.run_until(stopped).await?;
     Ok(ExitCode::SUCCESS)
 }
 

@@ -129,6 +129,8 @@ async fn serve(args: ServeFleetArgs) -> anyhow::Result<ExitCode> {
         .await
         .with_context(|| format!("binding --http {}", args.http))?;
     let addr = listener.local_addr().context("the bound address")?;
+    // Before saying it is up: a SIGTERM from then on is a clean stop.
+    let stopped = crate::app::shutdown_signal();
     {
         let mut out = std::io::stdout().lock();
         writeln!(out, "nursebot fleet listening: http={addr}")?;
@@ -138,7 +140,7 @@ async fn serve(args: ServeFleetArgs) -> anyhow::Result<ExitCode> {
         store: store.clone(),
     });
     axum::serve(listener, app)
-        .with_graceful_shutdown(crate::app::shutdown_signal())
+        .with_graceful_shutdown(stopped)
         .await
         .context("the fleet HTTP server")?;
     store.close().await;
