@@ -21,7 +21,7 @@ pub use error::{ApiError, ErrorBody, ErrorDetail};
 pub use figures::SVG_CONTENT_TYPE;
 pub use info::{Limits, limits};
 pub use input::{Query, integer as query_integer, text as query_text};
-pub use records::{SURVEY_CSV_HEADER, csv_text};
+pub use records::{SURVEY_CSV_HEADER, csv_text, survey_csv_row};
 pub use robot::{LEASE_HEADER, RobotState, ServerEvent, phase_code, robot_state};
 
 /// Reads a JSON object into `T` as a request body is read (`deny_unknown_fields` types): errors

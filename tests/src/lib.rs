@@ -125,6 +125,45 @@ pub fn run(args: &[&str], stdin: &str) -> Output {
     child.wait_with_output().expect("nursebot finishes")
 }
 
+/// Runs a `… create` command that prints a new token on its last line (`token create`,
+/// `fleet token create`), failing the test with its stderr if it fails; the token.
+pub fn created_token(args: &[&str]) -> String {
+    let out = run(args, "");
+    assert!(
+        out.status.success(),
+        "nursebot {}: {}",
+        args.join(" "),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .last()
+        .expect("the token on the last line")
+        .trim()
+        .to_string()
+}
+
+/// Makes a certificate and key with `nursebot cert self-signed` in `dir/name` for `localhost`
+/// and `127.0.0.1`; returns (cert.pem, key.pem).
+pub fn self_signed(dir: &Path, name: &str) -> (PathBuf, PathBuf) {
+    let out = dir.join(name);
+    let o = run(
+        &[
+            "cert",
+            "self-signed",
+            "--out",
+            out.to_str().expect("a UTF-8 path"),
+            "--host",
+            "localhost",
+            "--host",
+            "127.0.0.1",
+        ],
+        "",
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    (out.join("cert.pem"), out.join("key.pem"))
+}
+
 /// The JSON lines a run printed on stdout.
 pub fn json_lines(out: &Output) -> Vec<serde_json::Value> {
     String::from_utf8_lossy(&out.stdout)
@@ -400,30 +439,16 @@ impl TestServer {
 
     /// Creates a token of a role with `nursebot token create`.
     pub fn token(&self, role: &str, name: &str) -> String {
-        let out = run(
-            &[
-                "token",
-                "create",
-                "--role",
-                role,
-                "--name",
-                name,
-                "--db",
-                self.db.to_str().expect("a UTF-8 path"),
-            ],
-            "",
-        );
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8_lossy(&out.stdout)
-            .lines()
-            .last()
-            .expect("the token on the last line")
-            .trim()
-            .to_string()
+        created_token(&[
+            "token",
+            "create",
+            "--role",
+            role,
+            "--name",
+            name,
+            "--db",
+            self.db.to_str().expect("a UTF-8 path"),
+        ])
     }
 
     /// A user's id, from `nursebot token list`.

@@ -2,12 +2,13 @@
 //! (tests/src/postgres.rs), `nursebot fleet serve` over it, and robots (`nursebot serve` on the
 //! simulated robot) that sync their records to it. What the fleet serves must be the union of
 //! what the robots hold, row for row, through the faults a ward sees: the fleet server killed,
-//! the robot's network gone for a while, PostgreSQL restarted.
+//! the robot's network gone for a while, PostgreSQL restarted. Robots push over HTTPS to a
+//! fleet whose certificate they trust, and to no other.
 
 use nursebot_server::proto::SetSpeedRequest;
 use nursebot_server::proto::simulation_client::SimulationClient;
 use nursebot_tests::postgres::PgServer;
-use nursebot_tests::{TempDir, TestServer, nursebot_bin, run};
+use nursebot_tests::{TempDir, TestServer, created_token, nursebot_bin, run, self_signed};
 use serde_json::{Value, json};
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
@@ -93,10 +94,17 @@ struct FleetServer {
     addr: SocketAddr,
     database_url: String,
     log: std::path::PathBuf,
+    /// Its flags after the address (TLS), kept for a restart.
+    extra: Vec<String>,
 }
 
 impl FleetServer {
     fn start(database_url: &str, http: &str, log_dir: &Path) -> Self {
+        Self::start_with(database_url, http, log_dir, &[])
+    }
+
+    /// Started with `extra` flags too (`--tls-cert …`).
+    fn start_with(database_url: &str, http: &str, log_dir: &Path, extra: &[String]) -> Self {
         static STARTS: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
         let log = log_dir.join(format!(
             "fleet-{}.log",
@@ -116,6 +124,7 @@ impl FleetServer {
                 "--http",
                 http,
             ])
+            .args(extra)
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(stderr)
@@ -141,11 +150,17 @@ impl FleetServer {
             addr,
             database_url: database_url.to_string(),
             log,
+            extra: extra.to_vec(),
         }
     }
 
     fn url(&self, path: &str) -> String {
-        format!("http://{}{path}", self.addr)
+        let scheme = if self.extra.iter().any(|a| a == "--tls-cert") {
+            "https"
+        } else {
+            "http"
+        };
+        format!("{scheme}://{}{path}", self.addr)
     }
 
     fn kill9(&mut self) {
@@ -158,7 +173,12 @@ impl FleetServer {
     /// Starts it again on the same address (robots keep their URL).
     fn restart(&mut self, log_dir: &Path) {
         self.kill9();
-        let mut again = Self::start(&self.database_url, &self.addr.to_string(), log_dir);
+        let mut again = Self::start_with(
+            &self.database_url,
+            &self.addr.to_string(),
+            log_dir,
+            &self.extra,
+        );
         self.child = again.child.take();
         self.log = again.log.clone();
     }
@@ -190,18 +210,7 @@ fn fleet_token(database_url: &str, role: &str, name: &str, robot: Option<&str>) 
     if let Some(r) = robot {
         args.extend(["--robot", r]);
     }
-    let out = run(&args, "");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout)
-        .lines()
-        .last()
-        .expect("the token")
-        .trim()
-        .to_string()
+    created_token(&args)
 }
 
 /// A robot with a fleet sync, and the tokens its scripted nurse uses.
@@ -219,11 +228,16 @@ struct Robot {
 
 impl Robot {
     fn start(id: &str, fleet_url: &str, token: &str) -> Self {
+        Self::start_trusting(id, fleet_url, token, None)
+    }
+
+    /// A robot whose `--fleet-ca` is `fleet_ca` (for an https:// fleet).
+    fn start_trusting(id: &str, fleet_url: &str, token: &str, fleet_ca: Option<&Path>) -> Self {
         let dir = TempDir::new("fleet-robot");
         let token_file = dir.path().join("fleet.token");
         std::fs::write(&token_file, token).expect("the token file");
         let db = dir.path().join("nursebot.db");
-        let fleet_args: Vec<String> = vec![
+        let mut fleet_args: Vec<String> = vec![
             "--fleet-url".into(),
             fleet_url.into(),
             "--fleet-token-file".into(),
@@ -231,6 +245,10 @@ impl Robot {
             "--fleet-robot-id".into(),
             id.into(),
         ];
+        if let Some(ca) = fleet_ca {
+            fleet_args.push("--fleet-ca".into());
+            fleet_args.push(ca.to_str().expect("a UTF-8 path").into());
+        }
         let server = TestServer::start_with_args(
             dir.path(),
             &db,
@@ -1087,4 +1105,175 @@ fn bad_pushes_are_refused_and_logged_and_change_nothing_stored() {
     ] {
         assert!(log.contains(refusal), "the log says `{refusal}`: {log}");
     }
+}
+
+/// A client that trusts exactly the certificate in `ca` (the fleet's self-signed one).
+fn trusting_agent(ca: &Path) -> ureq::Agent {
+    use ureq::tls::{Certificate, RootCerts, TlsConfig, TlsProvider};
+    let pem = std::fs::read(ca).expect("the certificate file");
+    let tls = TlsConfig::builder()
+        .provider(TlsProvider::Rustls)
+        .unversioned_rustls_crypto_provider(nursebot_server::tls::ring_provider())
+        .root_certs(RootCerts::new_with_certs(&[
+            Certificate::from_pem(&pem).expect("a PEM certificate")
+        ]))
+        .build();
+    ureq::Agent::config_builder()
+        .tls_config(tls)
+        .http_status_as_error(false)
+        .timeout_global(Some(Duration::from_secs(30)))
+        .build()
+        .into()
+}
+
+/// The robot's state over gRPC (the nurse's token), as a tablet or the fleet page's robot reads it.
+fn grpc_state(rt: &tokio::runtime::Runtime, robot: &Robot) -> nursebot_server::proto::RobotState {
+    rt.block_on(async {
+        let mut c = nursebot_tests::rpc::clients(&robot.server, &robot.nurse).await;
+        nursebot_tests::rpc::state(&mut c.control).await
+    })
+}
+
+#[test]
+fn robots_push_over_https_only_to_a_fleet_whose_certificate_they_trust() {
+    let pg = PgServer::start();
+    let database_url = pg.create_database("fleet");
+    let logs = TempDir::new("fleet-logs");
+    let certs = TempDir::new("fleet-certs");
+    let (cert, key) = self_signed(certs.path(), "fleet");
+    let (other_cert, _) = self_signed(certs.path(), "other");
+
+    // Plain HTTP on a network address is refused, and so is half a TLS pair, naming the flags.
+    let refused = run(
+        &[
+            "fleet",
+            "serve",
+            "--database-url",
+            &database_url,
+            "--http",
+            "0.0.0.0:0",
+        ],
+        "",
+    );
+    let said = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success(), "{said}");
+    assert!(
+        said.contains("--tls-cert") && said.contains("--insecure-http"),
+        "{said}"
+    );
+    let half = run(
+        &[
+            "fleet",
+            "serve",
+            "--database-url",
+            &database_url,
+            "--tls-cert",
+            cert.to_str().expect("a UTF-8 path"),
+        ],
+        "",
+    );
+    let said = String::from_utf8_lossy(&half.stderr);
+    assert!(!half.status.success() && said.contains("--tls-key"), "{said}");
+
+    let tls_args: Vec<String> = vec![
+        "--tls-cert".into(),
+        cert.to_str().expect("a UTF-8 path").into(),
+        "--tls-key".into(),
+        key.to_str().expect("a UTF-8 path").into(),
+    ];
+    let fleet = FleetServer::start_with(&database_url, "127.0.0.1:0", logs.path(), &tls_args);
+    let fleet_url = fleet.url("");
+    assert!(fleet_url.starts_with("https://127.0.0.1:"), "{fleet_url}");
+    // Plain HTTP to the TLS port gets no answer.
+    let (status, _) = call(
+        "GET",
+        &format!("http://{}/healthz", fleet.addr),
+        None,
+        None,
+    );
+    assert_eq!(status, 0, "plain HTTP is not served");
+    let reviewer = fleet_token(&database_url, "reviewer", "ward review", None);
+    let trusting = Robot::start_trusting(
+        "ward3-a",
+        &fleet_url,
+        &fleet_token(&database_url, "robot", "ward3-a", Some("ward3-a")),
+        Some(&cert),
+    );
+    let distrusting = Robot::start_trusting(
+        "ward3-b",
+        &fleet_url,
+        &fleet_token(&database_url, "robot", "ward3-b", Some("ward3-b")),
+        Some(&other_cert),
+    );
+    trusting.transfer("synced over HTTPS");
+    distrusting.transfer("its fleet's certificate is not the one it trusts");
+
+    // The trusting robot's records reach the fleet whole, and read back over HTTPS.
+    let rt = tokio::runtime::Runtime::new().expect("a runtime");
+    wait_fleet_holds_exactly(&rt, &database_url, &[&trusting]);
+    let https = trusting_agent(&cert);
+    let mut r = https
+        .get(fleet.url("/api/v1/transfers?robot=ward3-a"))
+        .header("Authorization", format!("Bearer {reviewer}"))
+        .call()
+        .expect("the history over HTTPS");
+    assert_eq!(r.status().as_u16(), 200);
+    let listed: Value = r.body_mut().read_json().expect("JSON");
+    assert_eq!(listed["total"], json!(1), "{listed}");
+
+    // The robot that does not trust the fleet's certificate sends nothing and says why; its
+    // records wait in its own database.
+    let status = wait_for("the distrust in ward3-b's sync status", || {
+        let s = distrusting.sync();
+        s["last_error"]
+            .as_str()
+            .is_some_and(|e| e.contains("not trusted"))
+            .then_some(s)
+    });
+    assert!(status["backlog_records"].as_i64() > Some(0), "{status}");
+    assert!(status["last_success_at"].is_null(), "{status}");
+    rt.block_on(async {
+        let pool = sqlx::PgPool::connect(&database_url)
+            .await
+            .expect("the fleet database");
+        for (table, keys) in fleet_keys(&pool, "ward3-b").await {
+            assert!(keys.is_empty(), "ward3-b sent nothing, yet {table} has {keys:?}");
+        }
+        let (contact, records): (Option<String>, i64) = sqlx::query_as(
+            "SELECT last_contact_at::text, records_position FROM robots WHERE robot_id = 'ward3-b'",
+        )
+        .fetch_one(&pool)
+        .await
+        .expect("ward3-b is registered");
+        assert_eq!((contact, records), (None, 0), "no contact from ward3-b");
+        pool.close().await;
+    });
+
+    // The same status in the gRPC RobotState.
+    let synced = grpc_state(&rt, &trusting)
+        .fleet_sync
+        .expect("a fleet is configured");
+    assert_eq!(synced.robot_id, "ward3-a");
+    assert_eq!(synced.fleet_url, fleet_url);
+    assert_eq!(
+        (
+            synced.backlog_records,
+            synced.backlog_telemetry,
+            synced.backlog_maps
+        ),
+        (0, 0, 0),
+        "{synced:?}"
+    );
+    assert!(!synced.last_success_at.is_empty(), "{synced:?}");
+    assert!(synced.last_error.is_empty(), "{synced:?}");
+    assert!(synced.batches_sent > 0, "{synced:?}");
+    let refused = grpc_state(&rt, &distrusting)
+        .fleet_sync
+        .expect("a fleet is configured");
+    assert!(
+        refused.last_error.contains("not trusted"),
+        "{refused:?}"
+    );
+    assert!(refused.backlog_records > 0, "{refused:?}");
+    assert!(refused.last_success_at.is_empty(), "{refused:?}");
 }

@@ -1161,6 +1161,8 @@ async fn state_and_telemetry_stream_at_the_rate_asked_for() {
                 .await
                 .expect("a state")
                 .expect("the stream goes on");
+            // No fleet configured: no sync status (tests/tests/fleet.rs has one).
+            assert_eq!(s.fleet_sync, None);
             times.push(s.robot_time_s);
         }
         let took = started.elapsed();

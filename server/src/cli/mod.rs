@@ -203,6 +203,11 @@ struct ServeArgs {
     /// This robot's id on the fleet (the token's robot).
     #[arg(long, value_name = "ID")]
     fleet_robot_id: Option<String>,
+    /// PEM certificate(s) this robot trusts for an https:// --fleet-url: the fleet's own
+    /// (`nursebot cert self-signed`) or the authority that signed it; a fleet presenting any
+    /// other certificate is refused and nothing is sent. Required with https://.
+    #[arg(long, value_name = "FILE")]
+    fleet_ca: Option<PathBuf>,
     /// Reverse proxies whose X-Forwarded-For names the client (addresses or networks,
     /// comma-separated: 127.0.0.1,10.0.0.0/24): per-client limits and their logs then use the
     /// forwarded address (the rightmost hop that is not a listed proxy). None by default: the
@@ -230,6 +235,7 @@ impl ServeArgs {
             fleet_url: self.fleet_url.clone(),
             fleet_token_file: self.fleet_token_file.clone(),
             fleet_robot_id: self.fleet_robot_id.clone(),
+            fleet_ca: self.fleet_ca.clone(),
             trusted_proxies: self.trusted_proxies.clone(),
         }
     }
@@ -417,10 +423,17 @@ async fn serve(
     let retention = args.retain_raw_days;
     let fleet = match &args.fleet {
         None => None,
-        Some((url, token_file, robot_id)) => Some(crate::fleet::sync::SyncConfig {
-            url: url.clone(),
-            token: read(token_file, "fleet token")?.trim().to_string(),
-            robot_id: robot_id.clone(),
+        Some(f) => Some(crate::fleet::sync::SyncConfig {
+            url: f.url.clone(),
+            token: read(&f.token_file, "fleet token")?.trim().to_string(),
+            robot_id: f.robot_id.clone(),
+            trusted_der: match &f.ca {
+                Some(ca) => crate::tls::certificates("fleet_ca (--fleet-ca)", ca)?
+                    .into_iter()
+                    .map(|c| c.to_vec())
+                    .collect(),
+                None => Vec::new(),
+            },
         }),
     };
     let app = crate::app::Application::build(config)

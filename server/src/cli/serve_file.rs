@@ -52,6 +52,9 @@ pub struct ServeSettings {
     pub fleet_token_file: Option<PathBuf>,
     /// This robot's id on the fleet.
     pub fleet_robot_id: Option<String>,
+    /// PEM certificate(s) the robot trusts for an `https://` fleet (its own CA, or the fleet's
+    /// self-signed certificate).
+    pub fleet_ca: Option<PathBuf>,
     /// Reverse proxies whose `X-Forwarded-For` names the client (`crate::proxy`).
     pub trusted_proxies: Option<Vec<crate::proxy::ProxyNet>>,
 }
@@ -79,10 +82,24 @@ pub struct Effective {
     pub tls: Option<crate::tls::TlsFiles>,
     /// Plain HTTP on a network address allowed.
     pub insecure_http: bool,
-    /// The fleet sync: URL, token file and robot id, when a fleet is configured.
-    pub fleet: Option<(String, PathBuf, String)>,
+    /// The fleet sync, when a fleet is configured.
+    pub fleet: Option<FleetSettings>,
     /// Reverse proxies whose `X-Forwarded-For` is believed; none by default.
     pub trusted_proxies: Vec<crate::proxy::ProxyNet>,
+}
+
+/// Where and as whom the robot syncs to a fleet (all of `fleet_url`, `fleet_token_file` and
+/// `fleet_robot_id`; `fleet_ca` exactly when the URL is `https://`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FleetSettings {
+    /// The fleet server's URL, without a trailing slash.
+    pub url: String,
+    /// File holding this robot's fleet token.
+    pub token_file: PathBuf,
+    /// This robot's id on the fleet.
+    pub robot_id: String,
+    /// The certificates trusted for an `https://` fleet.
+    pub ca: Option<PathBuf>,
 }
 
 /// Reads a serve configuration file; an unknown key or a bad value is refused naming it.
@@ -102,6 +119,7 @@ pub fn read(path: &Path) -> anyhow::Result<ServeSettings> {
         &mut settings.tls_key,
         &mut settings.grpc_client_ca,
         &mut settings.fleet_token_file,
+        &mut settings.fleet_ca,
     ]
     .into_iter()
     .flatten()
@@ -132,6 +150,7 @@ impl ServeSettings {
             fleet_url: self.fleet_url.or(file.fleet_url),
             fleet_token_file: self.fleet_token_file.or(file.fleet_token_file),
             fleet_robot_id: self.fleet_robot_id.or(file.fleet_robot_id),
+            fleet_ca: self.fleet_ca.or(file.fleet_ca),
             trusted_proxies: self.trusted_proxies.or(file.trusted_proxies),
         }
     }
@@ -164,20 +183,42 @@ impl ServeSettings {
             }
         };
         let fleet = match (self.fleet_url, self.fleet_token_file, self.fleet_robot_id) {
+            (None, None, None) if self.fleet_ca.is_some() => anyhow::bail!(
+                "fleet_ca (--fleet-ca) is set but no fleet is: set fleet_url, fleet_token_file \
+                 and fleet_robot_id too"
+            ),
             (None, None, None) => None,
-            (Some(url), Some(token), Some(id)) => {
-                if !(url.starts_with("http://") || url.starts_with("https://")) {
+            (Some(url), Some(token_file), Some(robot_id)) => {
+                let https = url.starts_with("https://");
+                if !(https || url.starts_with("http://")) {
                     anyhow::bail!(
                         "fleet_url (--fleet-url) `{url}` must start with http:// or https://"
                     );
                 }
-                if !crate::fleet::wire::valid_robot_id(&id) {
+                match (https, &self.fleet_ca) {
+                    (true, None) => anyhow::bail!(
+                        "fleet_url (--fleet-url) `{url}` is https:// but fleet_ca (--fleet-ca) is \
+                         not set: name the PEM certificate(s) the robot trusts for the fleet (the \
+                         fleet's own, or the authority that signed it)"
+                    ),
+                    (false, Some(_)) => anyhow::bail!(
+                        "fleet_ca (--fleet-ca) is set but fleet_url (--fleet-url) `{url}` is plain \
+                         http://: use https:// or drop fleet_ca"
+                    ),
+                    _ => {}
+                }
+                if !crate::fleet::wire::valid_robot_id(&robot_id) {
                     anyhow::bail!(
                         "fleet_robot_id (--fleet-robot-id) must be 1–{} characters of A–Z a–z 0–9 . _ -",
                         crate::fleet::wire::MAX_ROBOT_ID_LEN
                     );
                 }
-                Some((url.trim_end_matches('/').to_string(), token, id))
+                Some(FleetSettings {
+                    url: url.trim_end_matches('/').to_string(),
+                    token_file,
+                    robot_id,
+                    ca: self.fleet_ca,
+                })
             }
             _ => anyhow::bail!(
                 "fleet_url (--fleet-url), fleet_token_file (--fleet-token-file) and \
@@ -261,10 +302,14 @@ impl Effective {
         }
         out += &format!("insecure_http = {}\n", self.insecure_http);
         match &self.fleet {
-            Some((url, token, id)) => {
-                out += &format!("fleet_url = {}\n", toml_string(url));
-                out += &format!("fleet_token_file = {}\n", toml_path(token));
-                out += &format!("fleet_robot_id = {}\n", toml_string(id));
+            Some(f) => {
+                out += &format!("fleet_url = {}\n", toml_string(&f.url));
+                out += &format!("fleet_token_file = {}\n", toml_path(&f.token_file));
+                out += &format!("fleet_robot_id = {}\n", toml_string(&f.robot_id));
+                match &f.ca {
+                    Some(ca) => out += &format!("fleet_ca = {}\n", toml_path(ca)),
+                    None => out += &unset("fleet_ca", "a plain http:// fleet"),
+                }
             }
             None => out += &unset("fleet_url", "no fleet sync (records stay on this robot)"),
         }

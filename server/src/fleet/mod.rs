@@ -32,8 +32,9 @@ enum FleetCommand {
     /// The fleet server: robots push their records to it, staff review them across robots.
     ///
     /// Migrates the database on start (several servers may share one database and start at
-    /// once), prints `nursebot fleet listening: http=ADDR` when bound, and stops on SIGTERM or
-    /// Ctrl-C. It keeps no state of its own, so several can run behind a load balancer.
+    /// once), serves HTTPS with --tls-cert/--tls-key (plain HTTP only on loopback unless
+    /// --insecure-http), prints `nursebot fleet listening: http=ADDR` when bound, and stops on
+    /// SIGTERM or Ctrl-C. It keeps no state of its own, so several can run behind a load balancer.
     Serve(ServeFleetArgs),
     /// Fleet tokens: `create --role robot --robot ID`, `create --role reviewer`, `list`, `revoke`.
     Token(FleetTokenArgs),
@@ -53,6 +54,13 @@ struct ServeFleetArgs {
     /// Address of the HTTP API [default: 127.0.0.1:8090].
     #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:8090")]
     http: SocketAddr,
+    /// PEM certificate (chain) to serve HTTPS with (`nursebot cert self-signed` makes a pair);
+    /// needs --tls-key. Robots trust it with `--fleet-ca`.
+    #[arg(long, value_name = "FILE")]
+    tls_cert: Option<std::path::PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, value_name = "FILE")]
+    tls_key: Option<std::path::PathBuf>,
     /// Serve plain HTTP on a non-loopback address (refused without it): only behind something
     /// that encrypts the traffic, e.g. the load balancer terminating TLS.
     #[arg(long)]
@@ -108,15 +116,37 @@ async fn connect(url: &str) -> anyhow::Result<store::FleetStore> {
         .context("connecting to the fleet database (--database-url)")
 }
 
-async fn serve(args: ServeFleetArgs) -> anyhow::Result<ExitCode> {
-    use std::io::Write;
-    if !args.http.ip().is_loopback() && !args.insecure_http {
+/// The TLS the fleet serves with, from `--tls-cert` and `--tls-key` (both or neither), and the
+/// robot server's rule: plain HTTP only on loopback unless `--insecure-http`.
+fn serve_tls(args: &ServeFleetArgs) -> anyhow::Result<Option<crate::tls::ServerTls>> {
+    let tls = match (&args.tls_cert, &args.tls_key) {
+        (Some(cert), Some(key)) => Some(
+            crate::tls::ServerTls::load(&crate::tls::TlsFiles {
+                cert: cert.clone(),
+                key: key.clone(),
+                grpc_client_ca: None,
+            })
+            .context("the fleet's TLS (--tls-cert, --tls-key)")?,
+        ),
+        (Some(_), None) => anyhow::bail!("--tls-cert is given but --tls-key is not: give both"),
+        (None, Some(_)) => anyhow::bail!("--tls-key is given but --tls-cert is not: give both"),
+        (None, None) => None,
+    };
+    if tls.is_none() && !args.http.ip().is_loopback() && !args.insecure_http {
         anyhow::bail!(
-            "--http {}: plain HTTP on a network address is refused; put a TLS-terminating load \
-             balancer in front and pass --insecure-http, or listen on 127.0.0.1",
+            "--http {}: plain HTTP on a network address is refused, since robot tokens and patient \
+             records would cross the network in clear. Give --tls-cert and --tls-key (a first \
+             install can make a pair with `nursebot cert self-signed`), or pass --insecure-http \
+             if a TLS-terminating load balancer is in front, or listen on 127.0.0.1",
             args.http
         );
     }
+    Ok(tls)
+}
+
+async fn serve(args: ServeFleetArgs) -> anyhow::Result<ExitCode> {
+    use std::io::Write;
+    let tls = serve_tls(&args)?;
     let _ = tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -133,16 +163,29 @@ async fn serve(args: ServeFleetArgs) -> anyhow::Result<ExitCode> {
     let stopped = crate::app::shutdown_signal();
     {
         let mut out = std::io::stdout().lock();
+        match tls {
+            Some(_) => writeln!(out, "TLS on: HTTPS only")?,
+            None => writeln!(out, "TLS off: plain HTTP")?,
+        }
         writeln!(out, "nursebot fleet listening: http={addr}")?;
         out.flush()?;
     }
     let app = server::router(server::FleetState {
         store: store.clone(),
     });
-    axum::serve(listener, app)
+    match tls {
+        Some(tls) => axum::serve(
+            crate::tls::TlsListener::new(listener, tls.rest).context("the TLS listener")?,
+            app,
+        )
         .with_graceful_shutdown(stopped)
         .await
-        .context("the fleet HTTP server")?;
+        .context("the fleet HTTPS server")?,
+        None => axum::serve(listener, app)
+            .with_graceful_shutdown(stopped)
+            .await
+            .context("the fleet HTTP server")?,
+    }
     store.close().await;
     Ok(ExitCode::SUCCESS)
 }

@@ -16,7 +16,6 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use serde::Deserialize;
 use serde_json::{Value, json};
-use std::fmt::Write as _;
 
 /// What the handlers share: the store only.
 #[derive(Clone)]
@@ -303,21 +302,9 @@ async fn surveys_csv(
     // The robot's columns, after the robot's id.
     let mut out = format!("robot,{}\n", crate::rest::SURVEY_CSV_HEADER);
     for s in &rows {
-        let r = &s.row;
-        let _ = writeln!(
-            out,
-            "{},{},{},{},{},{},{},{},{},{}",
-            crate::rest::csv_text(&s.robot_id),
-            r.transfer_id,
-            r.nurse_id.map(|n| n.to_string()).unwrap_or_default(),
-            r.starting,
-            r.lifting,
-            r.steady,
-            r.lowering,
-            r.overall,
-            crate::rest::csv_text(&r.comment),
-            crate::rest::csv_text(&r.submitted_at),
-        );
+        out.push_str(&crate::rest::csv_text(&s.robot_id));
+        out.push(',');
+        crate::rest::survey_csv_row(&mut out, &s.row);
     }
     Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], out).into_response())
 }

@@ -570,7 +570,22 @@ impl FleetStore {
         f: &TransferFilter,
         robot: Option<&str>,
     ) -> Result<ComfortReport, StoreError> {
-        let (clause, binds) = filter_sql(f, robot, "t.", 1);
+        // With no condition on the transfer (only a robot, or nothing), the surveys are counted
+        // alone: every survey's transfer is in the store, since a robot's outbox sends a
+        // transfer before its survey and a batch is stored whole. This spares the whole-fleet
+        // report a join with every transfer.
+        let transfer_free = f.patient_id.is_none()
+            && f.since.is_none()
+            && f.until.is_none()
+            && f.outcome.is_none();
+        let (from, (clause, binds)) = if transfer_free {
+            ("surveys s", filter_sql(f, robot, "s.", 1))
+        } else {
+            (
+                "surveys s JOIN transfers t ON t.robot_id = s.robot_id AND t.local_id = s.transfer_id",
+                filter_sql(f, robot, "t.", 1),
+            )
+        };
         let counts: Vec<String> = SURVEY_FIELDS
             .iter()
             .flat_map(|q| {
@@ -581,11 +596,7 @@ impl FleetStore {
             .collect();
         // Only fixed question and level names and the clause text are formatted in; every
         // value is bound.
-        let sql = format!(
-            "SELECT COUNT(*), {} FROM surveys s JOIN transfers t ON t.robot_id = s.robot_id AND \
-             t.local_id = s.transfer_id{clause}",
-            counts.join(", ")
-        );
+        let sql = format!("SELECT COUNT(*), {} FROM {from}{clause}", counts.join(", "));
         let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
         for b in &binds {
             q = q.bind(b);
@@ -871,8 +882,113 @@ async fn insert_records(
     Ok(())
 }
 
-/// Loads telemetry with one multi-row `INSERT … SELECT FROM UNNEST` of column arrays.
+/// Loads a batch's telemetry inside the ingest transaction with `COPY … FROM STDIN`.
+///
+/// No row of it can be stored already: its keys all follow the robot's stored telemetry
+/// position (checked under the robot's row lock), and a telemetry row is only ever stored in the
+/// transaction that moves that position to or past its key. So COPY, which has no conflict
+/// clause, keeps the dedup. Should a row be there anyway (a store edited by hand), the unique
+/// key refuses the COPY, which is rolled back to a savepoint, and the rows go in through
+/// [`insert_telemetry_unnest`]'s `ON CONFLICT DO NOTHING` instead.
 async fn insert_telemetry(
+    tx: &mut Transaction<'_, Postgres>,
+    robot_id: &str,
+    t: &wire::TelemetryColumns,
+) -> Result<(), StoreError> {
+    sqlx::query("SAVEPOINT telemetry_copy")
+        .execute(&mut **tx)
+        .await?;
+    match copy_telemetry(tx, robot_id, t).await {
+        Ok(()) => {
+            sqlx::query("RELEASE SAVEPOINT telemetry_copy")
+                .execute(&mut **tx)
+                .await?;
+            Ok(())
+        }
+        Err(sqlx::Error::Database(d)) if d.code().as_deref() == Some(UNIQUE_VIOLATION) => {
+            tracing::warn!(
+                robot = %robot_id,
+                "fleet: telemetry already stored past the robot's position; inserting around it"
+            );
+            sqlx::query("ROLLBACK TO SAVEPOINT telemetry_copy")
+                .execute(&mut **tx)
+                .await?;
+            insert_telemetry_unnest(tx, robot_id, t).await
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// PostgreSQL's SQLSTATE for a duplicate key.
+const UNIQUE_VIOLATION: &str = "23505";
+
+/// Appends `s` as a field of COPY's text format (backslash, tab, newline and carriage return
+/// escaped).
+fn copy_field(out: &mut String, s: &str) {
+    for c in s.chars() {
+        match c {
+            '\\' => out.push_str("\\\\"),
+            '\t' => out.push_str("\\t"),
+            '\n' => out.push_str("\\n"),
+            '\r' => out.push_str("\\r"),
+            c => out.push(c),
+        }
+    }
+}
+
+/// COPY's text for a batch's telemetry, one line per row in the table's column order. Numbers
+/// are Rust's shortest round-trip form, so PostgreSQL reads back the very same doubles.
+fn telemetry_copy_text(robot_id: &str, t: &wire::TelemetryColumns) -> String {
+    use std::fmt::Write as _;
+    const NULL: &str = "\\N";
+    let mut out = String::with_capacity(t.len() * (64 + 20 * TELEMETRY_VALUE_COLUMNS.len()));
+    for i in 0..t.len() {
+        copy_field(&mut out, robot_id);
+        let _ = write!(
+            out,
+            "\t{}\t{}\t{}\t",
+            t.transfer_id[i], t.tick[i], t.robot_time_s[i]
+        );
+        copy_field(&mut out, &t.phase[i]);
+        out.push('\t');
+        match &t.stage[i] {
+            Some(stage) => copy_field(&mut out, stage),
+            None => out.push_str(NULL),
+        }
+        for column in &t.values {
+            out.push('\t');
+            match column[i] {
+                Some(v) => {
+                    let _ = write!(out, "{v}");
+                }
+                None => out.push_str(NULL),
+            }
+        }
+        out.push('\n');
+    }
+    out
+}
+
+async fn copy_telemetry(
+    tx: &mut Transaction<'_, Postgres>,
+    robot_id: &str,
+    t: &wire::TelemetryColumns,
+) -> Result<(), sqlx::Error> {
+    let text = telemetry_copy_text(robot_id, t);
+    let mut copy = (**tx)
+        .copy_in_raw(&format!(
+            "COPY telemetry (robot_id, transfer_id, tick, robot_time_s, phase, stage, {}) FROM STDIN",
+            TELEMETRY_VALUE_COLUMNS.join(", ")
+        ))
+        .await?;
+    copy.send(text.as_bytes()).await?;
+    copy.finish().await?;
+    Ok(())
+}
+
+/// Loads telemetry with one multi-row `INSERT … SELECT FROM UNNEST` of column arrays, skipping
+/// rows already stored.
+async fn insert_telemetry_unnest(
     tx: &mut Transaction<'_, Postgres>,
     robot_id: &str,
     t: &wire::TelemetryColumns,
@@ -937,4 +1053,35 @@ async fn insert_maps(
     .execute(&mut **tx)
     .await?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn copy_text_escapes_fields_and_keeps_nulls_and_exact_numbers() {
+        let t = wire::TelemetryColumns {
+            transfer_id: vec![7, 7],
+            tick: vec![20, 40],
+            robot_time_s: vec![0.02, 0.1 + 0.2],
+            phase: vec!["lift".into(), "odd\tname\\with\nbreaks".into()],
+            stage: vec![Some("lift".into()), None],
+            values: (0..TELEMETRY_VALUE_COLUMNS.len())
+                .map(|c| vec![Some(c as f64 * 1e-7), None])
+                .collect(),
+        };
+        let text = telemetry_copy_text("ward3-a", &t);
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), 2, "{text}");
+        let first: Vec<&str> = lines[0].split('\t').collect();
+        assert_eq!(first.len(), 6 + TELEMETRY_VALUE_COLUMNS.len());
+        assert_eq!(&first[..6], ["ward3-a", "7", "20", "0.02", "lift", "lift"]);
+        assert_eq!(first[7].parse::<f64>().ok(), Some(1e-7));
+        let second: Vec<&str> = lines[1].split('\t').collect();
+        assert_eq!(second.len(), 6 + TELEMETRY_VALUE_COLUMNS.len(), "{text}");
+        assert_eq!(second[3].parse::<f64>().ok(), Some(0.1 + 0.2));
+        assert_eq!(second[4], "odd\\tname\\\\with\\nbreaks");
+        assert!(second[5..].iter().all(|v| *v == "\\N"), "{text}");
+    }
 }

@@ -27,14 +27,76 @@ pub const MAX_BACKOFF_MS: u64 = 10_000;
 pub const PUSH_TIMEOUT_MS: u64 = 30_000;
 
 /// Where and as whom to sync.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Clone, PartialEq, Eq)]
 pub struct SyncConfig {
-    /// The fleet server, e.g. `http://fleet.ward:8090`.
+    /// The fleet server, e.g. `https://fleet.ward:8090`.
     pub url: String,
     /// The robot token (read from the token file).
     pub token: String,
     /// This robot's id on the fleet (the token's robot).
     pub robot_id: String,
+    /// The certificates (DER) trusted for an `https://` fleet, from `fleet_ca`: the fleet's
+    /// certificate must be one of them or be signed by one. Needed for `https://`; unused for
+    /// `http://`.
+    pub trusted_der: Vec<Vec<u8>>,
+}
+
+impl std::fmt::Debug for SyncConfig {
+    // The token is a secret: never in a log line.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SyncConfig")
+            .field("url", &self.url)
+            .field("robot_id", &self.robot_id)
+            .field("trusted_certificates", &self.trusted_der.len())
+            .finish_non_exhaustive()
+    }
+}
+
+/// The sync task's HTTP client: `http_status_as_error` off (the fleet's answers are read),
+/// [`PUSH_TIMEOUT_MS`] per exchange, and for an `https://` fleet rustls (the `ring` provider)
+/// trusting exactly the configured certificates, never the system's or anyone else's.
+fn agent(config: &SyncConfig) -> Result<ureq::Agent, SyncError> {
+    use ureq::tls::{Certificate, RootCerts, TlsConfig, TlsProvider};
+    let builder = ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .timeout_global(Some(Duration::from_millis(PUSH_TIMEOUT_MS)));
+    if !config.url.starts_with("https://") {
+        return Ok(builder.build().into());
+    }
+    if config.trusted_der.is_empty() {
+        return Err(SyncError::Config(
+            "an https:// fleet needs fleet_ca (--fleet-ca): the certificate(s) trusted for it"
+                .into(),
+        ));
+    }
+    let roots: Vec<Certificate<'static>> = config
+        .trusted_der
+        .iter()
+        .map(|der| Certificate::from_der(der).to_owned())
+        .collect();
+    let tls = TlsConfig::builder()
+        .provider(TlsProvider::Rustls)
+        .unversioned_rustls_crypto_provider(crate::tls::ring_provider())
+        .root_certs(RootCerts::new_with_certs(&roots))
+        .build();
+    Ok(builder.tls_config(tls).build().into())
+}
+
+/// A failed exchange as the status shows it; a fleet whose certificate is not trusted says so
+/// (and nothing was sent: the handshake fails before the request).
+fn exchange_error(e: ureq::Error) -> SyncError {
+    let rustls_error = match &e {
+        ureq::Error::Rustls(r) => Some(r),
+        ureq::Error::Io(io) => io
+            .get_ref()
+            .and_then(|inner| inner.downcast_ref::<rustls::Error>()),
+        _ => None,
+    };
+    match rustls_error {
+        Some(r @ rustls::Error::InvalidCertificate(_)) => SyncError::UntrustedFleet(r.to_string()),
+        Some(r) => SyncError::Fleet(format!("TLS with the fleet failed: {r}")),
+        None => SyncError::Fleet(e.to_string()),
+    }
 }
 
 /// What the sync task has done, for the robot's state, `/metrics` and the web app.
@@ -121,6 +183,16 @@ pub enum SyncError {
     /// The fleet could not be reached or answered with an error.
     #[error("fleet: {0}")]
     Fleet(String),
+    /// The fleet presented a certificate the robot does not trust; the handshake was refused
+    /// before anything (the token included) was sent.
+    #[error(
+        "fleet: its TLS certificate is not trusted ({0}); nothing was sent. fleet_ca \
+         (--fleet-ca) must hold the fleet's certificate or the authority that signed it"
+    )]
+    UntrustedFleet(String),
+    /// The sync cannot run as configured.
+    #[error("fleet sync configuration: {0}")]
+    Config(String),
 }
 
 /// Turns the outbox on (filling it with the records already stored, on a first enable), so
@@ -358,6 +430,20 @@ async fn local_positions(pool: &SqlitePool) -> Result<(Positions, Option<String>
     ))
 }
 
+/// Whether an `http://` URL names this machine (127.0.0.0/8, ::1 or localhost).
+fn url_is_loopback(url: &str) -> bool {
+    let rest = url.split_once("://").map_or(url, |(_, r)| r);
+    let authority = rest.split('/').next().unwrap_or("");
+    let host = match authority.strip_prefix('[') {
+        Some(v6) => v6.split(']').next().unwrap_or(""),
+        None => authority.rsplit_once(':').map_or(authority, |(h, _)| h),
+    };
+    host.eq_ignore_ascii_case("localhost")
+        || host
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback())
+}
+
 /// One HTTP exchange with the fleet, on a blocking thread (the robot's runtime never waits on
 /// the network). Returns the status and the fleet's answer.
 async fn exchange(
@@ -378,7 +464,7 @@ async fn exchange(
                 .header("Authorization", &auth)
                 .call(),
         };
-        let mut response = response.map_err(|e| SyncError::Fleet(e.to_string()))?;
+        let mut response = response.map_err(exchange_error)?;
         let status = response.status().as_u16();
         let text = response
             .body_mut()
@@ -413,11 +499,24 @@ pub async fn run(
         s.fleet_url = Some(config.url.clone());
         s.robot_id = Some(config.robot_id.clone());
     });
-    let agent: ureq::Agent = ureq::Agent::config_builder()
-        .http_status_as_error(false)
-        .timeout_global(Some(Duration::from_millis(PUSH_TIMEOUT_MS)))
-        .build()
-        .into();
+    let agent = match agent(&config) {
+        Ok(a) => a,
+        Err(e) => {
+            // Configuration is checked at start (`serve`); a library caller that skipped it
+            // sees why here, and the robot goes on without a sync.
+            tracing::error!(error = %e, "fleet sync: not started");
+            status.update(|s| s.last_error = Some(e.to_string()));
+            stopped.await;
+            return;
+        }
+    };
+    if config.url.starts_with("http://") && !url_is_loopback(&config.url) {
+        tracing::warn!(
+            url = %config.url,
+            "fleet sync over plain HTTP to a network address: the robot token and records cross \
+             the network in clear unless something else encrypts them; prefer https:// with fleet_ca"
+        );
+    }
     let pool = db.pool().clone();
     tokio::pin!(stopped);
     // None: ask the fleet where it stands first (at start, and after any refusal or failure).
@@ -459,6 +558,16 @@ async fn sync_step(
     let from = match *at {
         Some(p) => p,
         None => {
+            // Until the fleet answers, the backlog is counted from the positions the robot
+            // last stored, so a fleet that cannot be reached (or is not trusted) shows what waits.
+            let (local, last_success) = local_positions(pool).await?;
+            let (records, telemetry, maps) = backlog(pool, local).await?;
+            status.update(|s| {
+                s.backlog_records = records;
+                s.backlog_telemetry = telemetry;
+                s.backlog_maps = maps;
+                s.last_success_at = last_success;
+            });
             let (status_code, ack) = exchange(agent.clone(), config.clone(), None).await?;
             if status_code != 200 {
                 return Err(SyncError::Fleet(format!(
@@ -522,5 +631,47 @@ async fn sync_step(
             "HTTP {code}: {}",
             ack.error.unwrap_or_default()
         ))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn loopback_urls_are_told_from_network_ones() {
+        for url in [
+            "http://127.0.0.1:8090",
+            "http://localhost:8090/",
+            "http://[::1]:8090",
+            "http://127.0.0.5",
+        ] {
+            assert!(url_is_loopback(url), "{url}");
+        }
+        for url in [
+            "http://10.0.0.7:8090",
+            "http://fleet.ward:8090",
+            "http://[2001:db8::1]:8090",
+        ] {
+            assert!(!url_is_loopback(url), "{url}");
+        }
+    }
+
+    #[test]
+    fn an_https_fleet_without_trusted_certificates_is_refused() {
+        let config = SyncConfig {
+            url: "https://fleet.ward:8090".into(),
+            token: "secret".into(),
+            robot_id: "ward3-a".into(),
+            trusted_der: Vec::new(),
+        };
+        let e = agent(&config).err().expect("refused");
+        assert!(e.to_string().contains("fleet_ca"), "{e}");
+        assert!(!format!("{config:?}").contains("secret"), "the token stays out of logs");
+        let plain = SyncConfig {
+            url: "http://127.0.0.1:8090".into(),
+            ..config
+        };
+        assert!(agent(&plain).is_ok());
     }
 }

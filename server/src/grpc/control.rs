@@ -267,7 +267,7 @@ impl RobotControl for RobotControlService {
         let s = &self.ctx.state;
         let result = async {
             let user = caller(&request)?;
-            Ok(convert::robot_state(&s.robot, &user))
+            Ok(convert::robot_state(&s.robot, &user, &s.fleet_sync))
         }
         .await;
         result.map(Response::new)
@@ -290,6 +290,7 @@ impl RobotControl for RobotControlService {
             )?;
             let (tx, rx) = mpsc::channel(4);
             let robot = s.robot.clone();
+            let sync = s.fleet_sync.clone();
             let mut stop = self.ctx.stop.clone();
             let revoked = super::until_revoked(s, &request);
             tokio::spawn(async move {
@@ -309,7 +310,7 @@ impl RobotControl for RobotControlService {
                             return;
                         }
                     }
-                    if !deliver(&tx, convert::robot_state(&robot, &user), &mut stop).await {
+                    if !deliver(&tx, convert::robot_state(&robot, &user, &sync), &mut stop).await {
                         return;
                     }
                 }

@@ -181,8 +181,26 @@ pub(super) fn lease(info: Option<LeaseInfo>, viewer: Option<&User>) -> pb::Lease
     }
 }
 
-/// The robot's state now, as `viewer` may see it.
-pub(super) fn robot_state(robot: &Robot, viewer: &User) -> pb::RobotState {
+/// The fleet sync's status as the API shows it (`None`: no fleet configured).
+pub(super) fn fleet_sync(s: Option<crate::fleet::sync::SyncSnapshot>) -> Option<pb::FleetSyncStatus> {
+    s.map(|s| pb::FleetSyncStatus {
+        fleet_url: s.fleet_url.unwrap_or_default(),
+        robot_id: s.robot_id.unwrap_or_default(),
+        backlog_records: s.backlog_records,
+        backlog_telemetry: s.backlog_telemetry,
+        backlog_maps: s.backlog_maps,
+        last_success_at: s.last_success_at.unwrap_or_default(),
+        last_error: s.last_error.unwrap_or_default(),
+        batches_sent: s.batches_sent,
+    })
+}
+
+/// The robot's state now, as `viewer` may see it, with the fleet sync's status.
+pub(super) fn robot_state(
+    robot: &Robot,
+    viewer: &User,
+    sync: &crate::fleet::sync::SyncStatus,
+) -> pb::RobotState {
     let s = robot.snapshot();
     let p = s.phase();
     let fault = s.fault();
@@ -228,6 +246,7 @@ pub(super) fn robot_state(robot: &Robot, viewer: &User) -> pb::RobotState {
         } else {
             0.0
         },
+        fleet_sync: fleet_sync(sync.for_state()),
     }
 }
 

@@ -644,21 +644,27 @@ pub async fn surveys_csv(
     let mut out = String::from(SURVEY_CSV_HEADER);
     out.push('\n');
     for r in &rows {
-        let _ = writeln!(
-            out,
-            "{},{},{},{},{},{},{},{},{}",
-            r.transfer_id,
-            r.nurse_id.map(|n| n.to_string()).unwrap_or_default(),
-            r.starting,
-            r.lifting,
-            r.steady,
-            r.lowering,
-            r.overall,
-            csv_text(&r.comment),
-            csv_text(&r.submitted_at),
-        );
+        survey_csv_row(&mut out, r);
     }
     Ok(csv_response(out, "surveys.csv"))
+}
+
+/// One survey as a line of the surveys CSV (the columns of [`SURVEY_CSV_HEADER`], text escaped
+/// by [`csv_text`]), appended to `out`; the fleet writes its `robot,` cell first.
+pub fn survey_csv_row(out: &mut String, r: &crate::db::SurveyRow) {
+    let _ = writeln!(
+        out,
+        "{},{},{},{},{},{},{},{},{}",
+        r.transfer_id,
+        r.nurse_id.map(|n| n.to_string()).unwrap_or_default(),
+        r.starting,
+        r.lifting,
+        r.steady,
+        r.lowering,
+        r.overall,
+        csv_text(&r.comment),
+        csv_text(&r.submitted_at),
+    );
 }
 
 /// Counts per stage and level over a filter, with the share of good + comfortable.

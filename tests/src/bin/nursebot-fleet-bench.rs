@@ -129,7 +129,8 @@ async fn main() -> anyhow::Result<()> {
     let _ = child.kill();
     let _ = child.wait();
 
-    // 1b. The same batches through the store (no HTTP, no JSON).
+    // 1b. The same batches through the store (no HTTP, no JSON): `COPY` inside the ingest
+    // transaction.
     store
         .create_token("bench-store", FleetRole::Robot, Some("bench-store"))
         .await?;
@@ -184,7 +185,7 @@ async fn main() -> anyhow::Result<()> {
         copy_s / http_s
     );
     println!(
-        "store ingest (UNNEST insert): {:.0} rows/s ({:.2} of COPY)",
+        "store ingest (COPY in the ingest transaction): {:.0} rows/s ({:.2} of COPY)",
         rate(store_s),
         copy_s / store_s
     );
@@ -214,12 +215,16 @@ async fn main() -> anyhow::Result<()> {
     )
     .execute(&pool)
     .await?;
-    sqlx::query("ANALYZE").execute(&pool).await?;
+    // A fleet in service is vacuumed by autovacuum (so index-only scans can skip the heap);
+    // freshly loaded data is not yet.
+    sqlx::query("VACUUM ANALYZE").execute(&pool).await?;
     println!(
         "generated {transfers} transfers of {ROBOTS} robots in {:.1} s",
         started.elapsed().as_secs_f64()
     );
     let mut page_ms = Vec::with_capacity(PAGES);
+    let mut fleet_page_ms = Vec::with_capacity(PAGES / 2);
+    let mut robot_page_ms = Vec::with_capacity(PAGES / 2);
     for i in 0..PAGES {
         // A month's window somewhere in the year, completed transfers, the first page or the
         // third, half of them of one robot.
@@ -244,14 +249,25 @@ async fn main() -> anyhow::Result<()> {
         store
             .list_transfers(&f, robot.as_deref(), 50, if i % 3 == 0 { 100 } else { 0 })
             .await?;
-        page_ms.push(started.elapsed().as_secs_f64() * 1e3);
+        let ms = started.elapsed().as_secs_f64() * 1e3;
+        page_ms.push(ms);
+        match robot {
+            Some(_) => robot_page_ms.push(ms),
+            None => fleet_page_ms.push(ms),
+        }
     }
-    page_ms.sort_by(f64::total_cmp);
-    println!(
-        "history page (filtered, 50 rows, with total): p50 {:.1} ms, p99 {:.1} ms",
-        percentile(&page_ms, 0.5),
-        percentile(&page_ms, 0.99)
-    );
+    for (what, ms) in [
+        ("all", &mut page_ms),
+        ("the whole fleet's", &mut fleet_page_ms),
+        ("one robot's", &mut robot_page_ms),
+    ] {
+        ms.sort_by(f64::total_cmp);
+        println!(
+            "history page (filtered, 50 rows, with total; {what}): p50 {:.1} ms, p99 {:.1} ms",
+            percentile(ms, 0.5),
+            percentile(ms, 0.99)
+        );
+    }
     // The comfort report as the fleet serves it (counted in PostgreSQL): over one month of
     // the fleet, and over the whole fleet.
     let mut report_ms = Vec::with_capacity(REPORTS);
