@@ -125,7 +125,10 @@ fn read_file(what: &'static str, path: &Path) -> Result<Vec<u8>, TlsError> {
 }
 
 /// The certificates in a PEM file (at least one); errors name the file as `what`.
-pub fn certificates(what: &'static str, path: &Path) -> Result<Vec<CertificateDer<'static>>, TlsError> {
+pub fn certificates(
+    what: &'static str,
+    path: &Path,
+) -> Result<Vec<CertificateDer<'static>>, TlsError> {
     let pem = read_file(what, path)?;
     let certs = CertificateDer::pem_slice_iter(&pem)
         .collect::<Result<Vec<_>, _>>()

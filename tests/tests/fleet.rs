@@ -1173,7 +1173,10 @@ fn robots_push_over_https_only_to_a_fleet_whose_certificate_they_trust() {
         "",
     );
     let said = String::from_utf8_lossy(&half.stderr);
-    assert!(!half.status.success() && said.contains("--tls-key"), "{said}");
+    assert!(
+        !half.status.success() && said.contains("--tls-key"),
+        "{said}"
+    );
 
     let tls_args: Vec<String> = vec![
         "--tls-cert".into(),
@@ -1185,12 +1188,7 @@ fn robots_push_over_https_only_to_a_fleet_whose_certificate_they_trust() {
     let fleet_url = fleet.url("");
     assert!(fleet_url.starts_with("https://127.0.0.1:"), "{fleet_url}");
     // Plain HTTP to the TLS port gets no answer.
-    let (status, _) = call(
-        "GET",
-        &format!("http://{}/healthz", fleet.addr),
-        None,
-        None,
-    );
+    let (status, _) = call("GET", &format!("http://{}/healthz", fleet.addr), None, None);
     assert_eq!(status, 0, "plain HTTP is not served");
     let reviewer = fleet_token(&database_url, "reviewer", "ward review", None);
     let trusting = Robot::start_trusting(
@@ -1237,7 +1235,10 @@ fn robots_push_over_https_only_to_a_fleet_whose_certificate_they_trust() {
             .await
             .expect("the fleet database");
         for (table, keys) in fleet_keys(&pool, "ward3-b").await {
-            assert!(keys.is_empty(), "ward3-b sent nothing, yet {table} has {keys:?}");
+            assert!(
+                keys.is_empty(),
+                "ward3-b sent nothing, yet {table} has {keys:?}"
+            );
         }
         let (contact, records): (Option<String>, i64) = sqlx::query_as(
             "SELECT last_contact_at::text, records_position FROM robots WHERE robot_id = 'ward3-b'",
@@ -1270,10 +1271,7 @@ fn robots_push_over_https_only_to_a_fleet_whose_certificate_they_trust() {
     let refused = grpc_state(&rt, &distrusting)
         .fleet_sync
         .expect("a fleet is configured");
-    assert!(
-        refused.last_error.contains("not trusted"),
-        "{refused:?}"
-    );
+    assert!(refused.last_error.contains("not trusted"), "{refused:?}");
     assert!(refused.backlog_records > 0, "{refused:?}");
     assert!(refused.last_success_at.is_empty(), "{refused:?}");
 }

@@ -378,4 +378,38 @@ mod tests {
         let e = half.effective().unwrap_err();
         assert!(e.to_string().contains("tls_key"), "{e}");
     }
+
+    #[test]
+    fn an_https_fleet_needs_fleet_ca_and_a_plain_one_refuses_it() {
+        let fleet = |url: &str, ca: Option<&str>| ServeSettings {
+            fleet_url: Some(url.into()),
+            fleet_token_file: Some("fleet.token".into()),
+            fleet_robot_id: Some("ward3-a".into()),
+            fleet_ca: ca.map(PathBuf::from),
+            ..Default::default()
+        };
+        let e = fleet("https://fleet.ward:8090", None)
+            .effective()
+            .unwrap_err();
+        assert!(e.to_string().contains("fleet_ca (--fleet-ca)"), "{e}");
+        let e = fleet("http://fleet.ward:8090", Some("ca.pem"))
+            .effective()
+            .unwrap_err();
+        assert!(e.to_string().contains("plain"), "{e}");
+        let e = ServeSettings {
+            fleet_ca: Some("ca.pem".into()),
+            ..Default::default()
+        }
+        .effective()
+        .unwrap_err();
+        assert!(e.to_string().contains("no fleet"), "{e}");
+        let ok = fleet("https://fleet.ward:8090/", Some("ca.pem"))
+            .effective()
+            .unwrap();
+        let f = ok.fleet.clone().expect("a fleet");
+        assert_eq!(f.url, "https://fleet.ward:8090");
+        assert_eq!(f.ca, Some(PathBuf::from("ca.pem")));
+        let back: ServeSettings = toml::from_str(&ok.to_toml()).unwrap();
+        assert_eq!(back.effective().unwrap(), ok);
+    }
 }

@@ -574,10 +574,8 @@ impl FleetStore {
         // alone: every survey's transfer is in the store, since a robot's outbox sends a
         // transfer before its survey and a batch is stored whole. This spares the whole-fleet
         // report a join with every transfer.
-        let transfer_free = f.patient_id.is_none()
-            && f.since.is_none()
-            && f.until.is_none()
-            && f.outcome.is_none();
+        let transfer_free =
+            f.patient_id.is_none() && f.since.is_none() && f.until.is_none() && f.outcome.is_none();
         let (from, (clause, binds)) = if transfer_free {
             ("surveys s", filter_sql(f, robot, "s.", 1))
         } else {

@@ -665,9 +665,14 @@ mod tests {
             robot_id: "ward3-a".into(),
             trusted_der: Vec::new(),
         };
-        let e = agent(&config).err().expect("refused");
+        let Err(e) = agent(&config) else {
+            panic!("an https:// fleet without trusted certificates is refused");
+        };
         assert!(e.to_string().contains("fleet_ca"), "{e}");
-        assert!(!format!("{config:?}").contains("secret"), "the token stays out of logs");
+        assert!(
+            !format!("{config:?}").contains("secret"),
+            "the token stays out of logs"
+        );
         let plain = SyncConfig {
             url: "http://127.0.0.1:8090".into(),
             ..config

@@ -182,7 +182,9 @@ pub(super) fn lease(info: Option<LeaseInfo>, viewer: Option<&User>) -> pb::Lease
 }
 
 /// The fleet sync's status as the API shows it (`None`: no fleet configured).
-pub(super) fn fleet_sync(s: Option<crate::fleet::sync::SyncSnapshot>) -> Option<pb::FleetSyncStatus> {
+pub(super) fn fleet_sync(
+    s: Option<crate::fleet::sync::SyncSnapshot>,
+) -> Option<pb::FleetSyncStatus> {
     s.map(|s| pb::FleetSyncStatus {
         fleet_url: s.fleet_url.unwrap_or_default(),
         robot_id: s.robot_id.unwrap_or_default(),
