@@ -163,6 +163,29 @@ impl PgServer {
         );
     }
 
+    /// Stops the server (fast shutdown), leaving its data and port for [`Self::start_again`].
+    pub fn stop(&self) {
+        let out = self.pg_ctl("stop");
+        assert!(
+            out.status.success(),
+            "pg_ctl stop: {} log: {}",
+            describe(&out),
+            self.log()
+        );
+    }
+
+    /// Starts a stopped server again on the same port and data; returns when it accepts
+    /// connections.
+    pub fn start_again(&self) {
+        let out = self.pg_ctl("start");
+        assert!(
+            out.status.success(),
+            "pg_ctl start: {} log: {}",
+            describe(&out),
+            self.log()
+        );
+    }
+
     /// Creates a database and returns its URL
     /// (`postgres://postgres@127.0.0.1:PORT/NAME`).
     pub fn create_database(&self, name: &str) -> String {

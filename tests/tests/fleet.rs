@@ -65,19 +65,7 @@ fn call(method: &str, url: &str, token: Option<&str>, body: Option<&[u8]>) -> (u
 }
 
 fn get_json(url: &str, token: &str) -> Value {
-    let mut answer = call("GET", url, Some(token), None);
-    // Known defect (issue 16, open): once in four runs, a review read just after PostgreSQL's
-    // restart answered 500; the cause is not found yet. A reviewer would retry; so does this,
-    // a few times, saying so, and the records compared afterwards must still be whole.
-    for _ in 0..5 {
-        if answer.0 != 500 {
-            break;
-        }
-        eprintln!("GET {url} answered 500 ({}); retrying", answer.1);
-        std::thread::sleep(std::time::Duration::from_millis(200));
-        answer = call("GET", url, Some(token), None);
-    }
-    let (status, text) = answer;
+    let (status, text) = call("GET", url, Some(token), None);
     assert_eq!(status, 200, "GET {url}: {text}");
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("GET {url}: not JSON ({e}): {text}"))
 }
@@ -146,6 +134,20 @@ impl FleetServer {
 
     fn url(&self, path: &str) -> String {
         format!("http://{}{path}", self.addr)
+    }
+
+    /// A review read that must answer 200 (the first time: a restart of PostgreSQL must not
+    /// show to a reviewer); otherwise fails with what the fleet server logged.
+    fn get(&self, path: &str, token: &str) -> Value {
+        let url = self.url(path);
+        let (status, text) = call("GET", &url, Some(token), None);
+        assert_eq!(
+            status,
+            200,
+            "GET {url}: {text}\nthe fleet server logged:\n{}",
+            self.log()
+        );
+        serde_json::from_str(&text).unwrap_or_else(|e| panic!("GET {url}: not JSON ({e}): {text}"))
     }
 
     fn kill9(&mut self) {
@@ -539,13 +541,13 @@ fn assert_fleet_review_is_the_union(fleet: &FleetServer, reviewer: &str, robots:
     for r in robots {
         union.extend(r.history());
     }
-    let listed = get_json(&fleet.url("/api/v1/transfers?limit=500"), reviewer);
+    let listed = fleet.get("/api/v1/transfers?limit=500", reviewer);
     assert_eq!(listed["total"], json!(union.len()), "{listed}");
     let fleet_rows = listed["transfers"].as_array().expect("transfers").clone();
     assert_eq!(sorted_by_key(fleet_rows), sorted_by_key(union));
     for r in robots {
-        let one = get_json(
-            &fleet.url(&format!("/api/v1/transfers?robot={}&limit=500", r.id)),
+        let one = fleet.get(
+            &format!("/api/v1/transfers?robot={}&limit=500", r.id),
             reviewer,
         );
         let own = r.history();
@@ -561,10 +563,7 @@ fn assert_fleet_review_is_the_union(fleet: &FleetServer, reviewer: &str, robots:
                 &r.reviewer,
             );
             want["robot"] = json!(r.id);
-            let got = get_json(
-                &fleet.url(&format!("/api/v1/transfers/{id}?robot={}", r.id)),
-                reviewer,
-            );
+            let got = fleet.get(&format!("/api/v1/transfers/{id}?robot={}", r.id), reviewer);
             assert_eq!(got, want, "transfer {id} of {}", r.id);
         }
     }
@@ -576,7 +575,12 @@ fn assert_fleet_review_is_the_union(fleet: &FleetServer, reviewer: &str, robots:
         Some(reviewer),
         None,
     );
-    assert_eq!(status, 200, "{csv}");
+    assert_eq!(
+        status,
+        200,
+        "{csv}\nthe fleet server logged:\n{}",
+        fleet.log()
+    );
     let mut fleet_surveys: Vec<String> = csv.lines().skip(1).map(str::to_string).collect();
     let mut robot_surveys: Vec<String> = robots.iter().flat_map(|r| r.survey_rows()).collect();
     fleet_surveys.sort();
@@ -584,7 +588,7 @@ fn assert_fleet_review_is_the_union(fleet: &FleetServer, reviewer: &str, robots:
     assert_eq!(fleet_surveys, robot_surveys);
 
     // The comfort report: per stage, the robots' counts added up, and the share from them.
-    let fleet_comfort = get_json(&fleet.url("/api/v1/reports/comfort"), reviewer);
+    let fleet_comfort = fleet.get("/api/v1/reports/comfort", reviewer);
     let reports: Vec<Value> = robots.iter().map(|r| r.comfort()).collect();
     let surveys: u64 = reports.iter().filter_map(|r| r["surveys"].as_u64()).sum();
     assert_eq!(fleet_comfort["surveys"].as_u64(), Some(surveys));
@@ -763,6 +767,72 @@ fn the_test_postgres_starts_restarts_and_serves_a_database() {
 }
 
 #[test]
+fn a_fleet_server_started_before_its_database_waits_for_it() {
+    let pg = PgServer::start();
+    let database_url = pg.create_database("fleet");
+    pg.stop();
+    // The binary first (the harness may build it), so that the wait below is the server's own.
+    nursebot_bin();
+    let logs = TempDir::new("fleet-logs");
+    // The database comes up a while after the server: as a service manager may start them.
+    let starter = {
+        let dir = logs.path().to_path_buf();
+        std::thread::spawn(move || {
+            wait_for("the fleet server's first failed try", || {
+                let logged = std::fs::read_dir(&dir).ok()?.flatten().any(|f| {
+                    std::fs::read_to_string(f.path()).is_ok_and(|t| t.contains("not reachable yet"))
+                });
+                logged.then_some(())
+            });
+            pg
+        })
+    };
+    let (tx, rx) = std::sync::mpsc::channel();
+    let url = database_url.clone();
+    let dir = logs.path().to_path_buf();
+    std::thread::spawn(move || {
+        let _ = tx.send(FleetServer::start(&url, "127.0.0.1:0", &dir));
+    });
+    let pg = starter.join().expect("the starter thread");
+    pg.start_again();
+    let fleet = rx
+        .recv_timeout(WAIT_LIMIT)
+        .expect("the fleet server listens once its database is up");
+    let reviewer = fleet_token(&database_url, "reviewer", "ward review", None);
+    let page = fleet.get("/api/v1/transfers", &reviewer);
+    assert_eq!(page["total"], json!(0), "{page}");
+    drop(pg);
+}
+
+#[test]
+fn review_reads_right_after_postgres_restarts_answer_and_never_fail() {
+    let pg = PgServer::start();
+    let database_url = pg.create_database("fleet");
+    let logs = TempDir::new("fleet-logs");
+    let fleet = FleetServer::start(&database_url, "127.0.0.1:0", logs.path());
+    let reviewer = fleet_token(&database_url, "reviewer", "ward review", None);
+    let routes = [
+        "/api/v1/transfers",
+        "/api/v1/transfers?robot=ward3-a",
+        "/api/v1/reports/comfort",
+        "/api/v1/fleet/robots",
+    ];
+    // Several times, so that the pool holds sessions the restart will cut.
+    for _ in 0..3 {
+        for r in routes {
+            fleet.get(r, &reviewer);
+        }
+    }
+    for round in 0..3 {
+        pg.restart();
+        for r in routes {
+            let answer = fleet.get(r, &reviewer);
+            assert!(answer.is_object(), "round {round}, {r}: {answer}");
+        }
+    }
+}
+
+#[test]
 fn three_robots_sync_through_outages_and_the_fleet_holds_their_union_row_for_row() {
     let pg = PgServer::start();
     let database_url = pg.create_database("fleet");
@@ -805,7 +875,7 @@ fn three_robots_sync_through_outages_and_the_fleet_holds_their_union_row_for_row
         "every survey on the robots"
     );
     // The fleet page: each robot with its last contact.
-    let page = get_json(&fleet.url("/api/v1/fleet/robots"), &reviewer);
+    let page = fleet.get("/api/v1/fleet/robots", &reviewer);
     let listed: Vec<&str> = page["robots"]
         .as_array()
         .expect("robots")

@@ -102,8 +102,9 @@ pub fn run(args: FleetArgs) -> anyhow::Result<ExitCode> {
     }
 }
 
-async fn connect(url: &str) -> anyhow::Result<store::FleetStore> {
-    store::FleetStore::connect(url)
+/// The store, waiting up to `wait` for a PostgreSQL that cannot be reached yet.
+async fn connect(url: &str, wait: std::time::Duration) -> anyhow::Result<store::FleetStore> {
+    store::FleetStore::connect_within(url, wait)
         .await
         .context("connecting to the fleet database (--database-url)")
 }
@@ -124,7 +125,12 @@ async fn serve(args: ServeFleetArgs) -> anyhow::Result<ExitCode> {
         )
         .with_writer(std::io::stderr)
         .try_init();
-    let store = connect(&args.database.database_url).await?;
+    // A server started together with its database waits for it (logging each try).
+    let store = connect(
+        &args.database.database_url,
+        std::time::Duration::from_secs(store::CONNECT_WAIT_S),
+    )
+    .await?;
     let listener = tokio::net::TcpListener::bind(args.http)
         .await
         .with_context(|| format!("binding --http {}", args.http))?;
@@ -148,7 +154,8 @@ async fn serve(args: ServeFleetArgs) -> anyhow::Result<ExitCode> {
 }
 
 async fn token(args: FleetTokenArgs) -> anyhow::Result<ExitCode> {
-    let store = connect(&args.database.database_url).await?;
+    // Someone at a terminal: one try, and the error at once.
+    let store = connect(&args.database.database_url, std::time::Duration::ZERO).await?;
     match args.action {
         FleetTokenAction::Create { role, name, robot } => {
             let parsed = store::FleetRole::parse(&role).ok_or_else(|| {

@@ -47,7 +47,32 @@ fn store_error(e: StoreError) -> ApiError {
             ApiError::new(StatusCode::CONFLICT, "conflict", reason)
         }
         StoreError::NoToken(id) => ApiError::not_found(format!("no active fleet token {id}")),
+        e if e.is_unavailable() => {
+            tracing::warn!(error = %e, "fleet: the database is unreachable");
+            ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "unavailable",
+                "the fleet database cannot be reached just now; try again",
+            )
+        }
         e => ApiError::internal(e.to_string()),
+    }
+}
+
+/// Runs a read, and once more if PostgreSQL cut its session ([`StoreError::is_unavailable`]):
+/// a restart or failover closes every pooled connection at once, and the pool opens new ones,
+/// so a reviewer's page (or a token check) should not fail for it. Only reads are run twice; a
+/// push that fails is the robot's to send again.
+async fn read<T, Fut>(what: &str, run: impl Fn() -> Fut) -> Result<T, ApiError>
+where
+    Fut: std::future::Future<Output = Result<T, StoreError>>,
+{
+    match run().await {
+        Err(e) if e.is_unavailable() => {
+            tracing::info!(error = %e, "fleet: {what} lost its database session; trying once more");
+            run().await.map_err(store_error)
+        }
+        done => done.map_err(store_error),
     }
 }
 
@@ -69,12 +94,7 @@ async fn caller(
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.strip_prefix("Bearer "))
         .ok_or_else(unauthenticated)?;
-    let Some(c) = state
-        .store
-        .caller(token.trim())
-        .await
-        .map_err(store_error)?
-    else {
+    let Some(c) = read("a token check", || state.store.caller(token.trim())).await? else {
         tracing::warn!("fleet: refused a request with an unknown or revoked token");
         return Err(unauthenticated());
     };
@@ -240,11 +260,10 @@ async fn list_transfers(
     let (f, robot) = q.filter()?;
     let page = records::page(q.limit, q.offset)?;
     let (limit, offset) = (page.limit, page.offset);
-    let (rows, total) = s
-        .store
-        .list_transfers(&f, robot.as_deref(), limit, offset)
-        .await
-        .map_err(store_error)?;
+    let (rows, total) = read("the history", || {
+        s.store.list_transfers(&f, robot.as_deref(), limit, offset)
+    })
+    .await?;
     let transfers: Vec<Value> = rows
         .iter()
         .map(|t| {
@@ -277,11 +296,8 @@ async fn transfer_detail(
         )
     })?;
     check_robot(robot)?;
-    let detail = s
-        .store
-        .transfer_detail(robot, id)
-        .await
-        .map_err(store_error)?
+    let detail = read("a transfer", || s.store.transfer_detail(robot, id))
+        .await?
         .ok_or_else(|| ApiError::not_found(format!("robot `{robot}` has no transfer {id}")))?;
     let mut v = json!(detail);
     v["robot"] = json!(robot);
@@ -295,11 +311,7 @@ async fn surveys_csv(
 ) -> Result<Response, ApiError> {
     caller(&s, &headers, &REVIEW_ROLES).await?;
     let (f, robot) = q.unpaged_filter()?;
-    let rows = s
-        .store
-        .surveys(&f, robot.as_deref())
-        .await
-        .map_err(store_error)?;
+    let rows = read("the surveys", || s.store.surveys(&f, robot.as_deref())).await?;
     // The robot's columns, after the robot's id.
     let mut out = format!("robot,{}\n", crate::rest::SURVEY_CSV_HEADER);
     for s in &rows {
@@ -329,16 +341,15 @@ async fn comfort_report(
 ) -> Result<Json<Value>, ApiError> {
     caller(&s, &headers, &REVIEW_ROLES).await?;
     let (f, robot) = q.unpaged_filter()?;
-    let report = s
-        .store
-        .comfort_report(&f, robot.as_deref())
-        .await
-        .map_err(store_error)?;
+    let report = read("the comfort report", || {
+        s.store.comfort_report(&f, robot.as_deref())
+    })
+    .await?;
     Ok(Json(json!(report)))
 }
 
 async fn robots(State(s): State<FleetState>, headers: HeaderMap) -> Result<Json<Value>, ApiError> {
     caller(&s, &headers, &REVIEW_ROLES).await?;
-    let robots = s.store.robots().await.map_err(store_error)?;
+    let robots = read("the fleet page", || s.store.robots()).await?;
     Ok(Json(json!({ "robots": robots })))
 }

@@ -20,6 +20,12 @@ use sqlx::{Postgres, Row, Transaction};
 pub const POOL_CONNECTIONS: u32 = 16;
 /// How long a request waits for a free connection before it fails (and the robot retries).
 pub const ACQUIRE_TIMEOUT_MS: u64 = 5_000;
+/// How long `fleet serve` keeps trying, at start, to reach a PostgreSQL that refuses or times
+/// out (still starting, restarting, or slow under load) before it gives up. A server started
+/// with its database (a service manager, a container) should wait for it, not exit.
+pub const CONNECT_WAIT_S: u64 = 60;
+/// The pause between two of those tries.
+pub const CONNECT_RETRY_MS: u64 = 500;
 
 /// A fleet store failure.
 #[derive(Debug, thiserror::Error)]
@@ -46,6 +52,36 @@ pub enum StoreError {
     /// No such token.
     #[error("no active fleet token with id {0}")]
     NoToken(i64),
+}
+
+impl StoreError {
+    /// Whether PostgreSQL could not be reached or cut the session (a restart or failover closes
+    /// every session; a backend killed mid-query; no free connection in time): nothing was
+    /// decided, and the same request on a fresh connection may well succeed. Such a failure is
+    /// a 503 to the caller, not a 500.
+    pub fn is_unavailable(&self) -> bool {
+        match self {
+            Self::Db(e) | Self::Migrate(sqlx::migrate::MigrateError::Execute(e)) => unavailable(e),
+            _ => false,
+        }
+    }
+}
+
+/// See [`StoreError::is_unavailable`]. SQLSTATE classes 08 (connection exception) and 57P
+/// (operator intervention: admin or crash shutdown, cannot connect now), and 53300 (too many
+/// connections: a killed client's sessions not yet gone).
+fn unavailable(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::Io(_)
+        | sqlx::Error::Tls(_)
+        | sqlx::Error::Protocol(_)
+        | sqlx::Error::PoolTimedOut
+        | sqlx::Error::PoolClosed => true,
+        sqlx::Error::Database(d) => d
+            .code()
+            .is_some_and(|c| c.starts_with("08") || c.starts_with("57P") || c == "53300"),
+        _ => false,
+    }
 }
 
 /// A fleet token's role.
@@ -286,14 +322,41 @@ fn filter_sql(
 
 impl FleetStore {
     /// Connects and brings the schema up to date (migrations take PostgreSQL's advisory lock, so
-    /// several fleet servers starting at once migrate once).
+    /// several fleet servers starting at once migrate once), waiting up to [`CONNECT_WAIT_S`]
+    /// for a PostgreSQL that is unreachable; see [`Self::connect_within`].
     pub async fn connect(url: &str) -> Result<Self, StoreError> {
+        Self::connect_within(url, std::time::Duration::from_secs(CONNECT_WAIT_S)).await
+    }
+
+    /// [`Self::connect`], waiting at most `wait`: while PostgreSQL is unreachable
+    /// ([`StoreError::is_unavailable`]) it tries again every [`CONNECT_RETRY_MS`], logging each
+    /// failed try; any other failure (a bad URL, a refused password, a migration that fails)
+    /// ends it at once. A zero `wait` tries once.
+    pub async fn connect_within(url: &str, wait: std::time::Duration) -> Result<Self, StoreError> {
+        let give_up = tokio::time::Instant::now() + wait;
+        let mut attempt = 1u32;
+        loop {
+            match Self::connect_once(url).await {
+                Err(e) if e.is_unavailable() && tokio::time::Instant::now() < give_up => {
+                    tracing::warn!(attempt, error = %e, "the fleet database is not reachable yet; trying again");
+                    tokio::time::sleep(std::time::Duration::from_millis(CONNECT_RETRY_MS)).await;
+                    attempt += 1;
+                }
+                done => return done,
+            }
+        }
+    }
+
+    async fn connect_once(url: &str) -> Result<Self, StoreError> {
         let pool = PgPoolOptions::new()
             .max_connections(POOL_CONNECTIONS)
             .acquire_timeout(std::time::Duration::from_millis(ACQUIRE_TIMEOUT_MS))
             .connect(url)
             .await?;
-        sqlx::migrate!("../migrations-fleet").run(&pool).await?;
+        if let Err(e) = sqlx::migrate!("../migrations-fleet").run(&pool).await {
+            pool.close().await;
+            return Err(e.into());
+        }
         Ok(Self { pool })
     }
 
@@ -937,4 +1000,32 @@ async fn insert_maps(
     .execute(&mut **tx)
     .await?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_cut_or_unreachable_database_is_unavailable_and_a_refusal_is_not() {
+        let cut = std::io::Error::new(std::io::ErrorKind::ConnectionReset, "reset by peer");
+        for e in [
+            StoreError::Db(sqlx::Error::Io(cut)),
+            StoreError::Db(sqlx::Error::PoolTimedOut),
+            StoreError::Db(sqlx::Error::Protocol("unexpected end of message".into())),
+            StoreError::Migrate(sqlx::migrate::MigrateError::Execute(
+                sqlx::Error::PoolTimedOut,
+            )),
+        ] {
+            assert!(e.is_unavailable(), "{e}");
+        }
+        for e in [
+            StoreError::Db(sqlx::Error::RowNotFound),
+            StoreError::Db(sqlx::Error::ColumnNotFound("outcome".into())),
+            StoreError::Refused("robot_id: not yours".into()),
+            StoreError::NoToken(7),
+        ] {
+            assert!(!e.is_unavailable(), "{e}");
+        }
+    }
 }
