@@ -4,6 +4,10 @@
 //! hash of the bytes, answered with 304 when the browser already has it) and `Cache-Control:
 //! no-cache` (revalidate every time: the URLs carry no version, and on the robot's own network a
 //! 304 costs nothing). The routes need no token; the page's API calls carry it.
+//!
+//! The fleet (`nursebot fleet serve`, [`crate::fleet::web`]) serves the same files through the
+//! same code; only its page is marked `<html data-site="fleet">` ([`fleet_index`]), from which the
+//! app shows the staff's screens across robots and no nurse's screen.
 
 use axum::extract::Path;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
@@ -75,6 +79,11 @@ pub const ASSETS: &[Asset] = &[
         body: include_str!("../web/nurse.js"),
     },
     Asset {
+        name: "fleet.js",
+        content_type: JS,
+        body: include_str!("../web/fleet.js"),
+    },
+    Asset {
         name: "staff.js",
         content_type: JS,
         body: include_str!("../web/staff.js"),
@@ -118,9 +127,38 @@ pub fn matches(if_none_match: &str, etag: &str) -> bool {
         .any(|t| t == "*" || t.strip_prefix("W/").unwrap_or(t) == etag)
 }
 
+/// The `<html>` tag of the page as embedded.
+const PAGE_HTML_TAG: &str = "<html lang=\"en\">";
+/// The same tag on the fleet's page: the app reads `data-site` before it asks the API anything.
+pub const FLEET_HTML_TAG: &str = "<html lang=\"en\" data-site=\"fleet\">";
+
+/// The fleet's page (the robot's, its `<html>` tag marked with [`FLEET_HTML_TAG`]) and its ETag,
+/// built once; `None` when the page has no tag to mark.
+fn fleet_page() -> Option<&'static (String, String)> {
+    static PAGE: OnceLock<Option<(String, String)>> = OnceLock::new();
+    PAGE.get_or_init(|| {
+        let page = asset("index.html")?.body;
+        page.contains(PAGE_HTML_TAG).then(|| {
+            let body = page.replacen(PAGE_HTML_TAG, FLEET_HTML_TAG, 1);
+            let tag = etag_of(body.as_bytes());
+            (body, tag)
+        })
+    })
+    .as_ref()
+}
+
 /// The answer for an asset: the bytes, or 304 when the browser's copy is current.
 fn serve(asset: &Asset, headers: &HeaderMap) -> Response {
-    let tag = etag(asset);
+    respond(asset.content_type, asset.body, etag(asset), headers)
+}
+
+/// The answer for some bytes with their type and ETag, with the app's cache and security headers.
+fn respond(
+    content_type: &'static str,
+    body: &'static str,
+    tag: &str,
+    headers: &HeaderMap,
+) -> Response {
     let fresh = headers
         .get(header::IF_NONE_MATCH)
         .and_then(|v| v.to_str().ok())
@@ -128,13 +166,10 @@ fn serve(asset: &Asset, headers: &HeaderMap) -> Response {
     let mut response = if fresh {
         StatusCode::NOT_MODIFIED.into_response()
     } else {
-        (StatusCode::OK, asset.body).into_response()
+        (StatusCode::OK, body).into_response()
     };
     let h = response.headers_mut();
-    h.insert(
-        header::CONTENT_TYPE,
-        HeaderValue::from_static(asset.content_type),
-    );
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
     h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
     if let Ok(v) = HeaderValue::from_str(tag) {
         h.insert(header::ETAG, v);
@@ -147,7 +182,7 @@ fn serve(asset: &Asset, headers: &HeaderMap) -> Response {
         header::REFERRER_POLICY,
         HeaderValue::from_static("no-referrer"),
     );
-    if asset.content_type == HTML {
+    if content_type == HTML {
         h.insert(
             header::CONTENT_SECURITY_POLICY,
             HeaderValue::from_static(CONTENT_SECURITY_POLICY),
@@ -162,6 +197,14 @@ pub async fn index(headers: HeaderMap) -> Response {
     match asset("index.html") {
         Some(a) => serve(a, &headers),
         None => ApiError::internal("the page is not embedded").into_response(),
+    }
+}
+
+/// `GET /` on the fleet: the app's page, marked as the fleet's.
+pub async fn fleet_index(headers: HeaderMap) -> Response {
+    match fleet_page() {
+        Some((body, tag)) => respond(HTML, body, tag, &headers),
+        None => ApiError::internal("the fleet page has no <html> tag to mark").into_response(),
     }
 }
 
@@ -207,6 +250,17 @@ mod tests {
         assert!(matches(&format!("\"x\", W/{tag}"), tag));
         assert!(matches("*", tag));
         assert!(!matches("\"other\"", tag));
+    }
+
+    #[test]
+    fn the_fleets_page_is_the_robots_marked_as_the_fleets() {
+        let robot = asset("index.html").unwrap().body;
+        let (fleet, tag) = fleet_page().expect("the fleet's page");
+        assert_eq!(fleet.matches(FLEET_HTML_TAG).count(), 1);
+        assert!(!robot.contains(FLEET_HTML_TAG));
+        assert_eq!(fleet.replacen(FLEET_HTML_TAG, PAGE_HTML_TAG, 1), robot);
+        assert_eq!(*tag, etag_of(fleet.as_bytes()));
+        assert_ne!(tag, etag(asset("index.html").unwrap()));
     }
 
     #[test]

@@ -63,7 +63,9 @@ export async function request(method, path, body, { timeoutMs = 15000, accept } 
   try {
     res = await fetch(path, init);
   } catch (err) {
-    throw new ApiError(0, 'network', 'The robot\'s server cannot be reached. Check the tablet\'s network connection.');
+    throw new ApiError(0, 'network', document.documentElement.dataset.site === 'fleet'
+      ? 'The fleet server cannot be reached. Check this device\'s network connection.'
+      : 'The robot\'s server cannot be reached. Check the tablet\'s network connection.');
   }
   if (!res.ok) throw await failure(res);
   return res;

@@ -1,6 +1,8 @@
 // The app's shell: sign-in, the caller's role and what it may call (from /api/v1/me), the
 // navigation and the hash router, the event stream and the heartbeat shared by every screen, the
-// alerts that tell a nurse at once when something is wrong, and the emergency-stop button.
+// alerts that tell a nurse at once when something is wrong, and the emergency-stop button. On the
+// fleet (`nursebot fleet serve`, its page marked <html data-site="fleet">) the same shell shows the
+// staff's screens across robots and the fleet page; the fleet's /api/v1/me lists only those routes.
 
 import { api, ApiError, session, setUnauthorizedHandler } from './api.js';
 import {
@@ -10,6 +12,10 @@ import {
 import { EventStream, Heartbeat } from './live.js';
 import { setupScreen, liveScreen, surveyScreen } from './nurse.js';
 import { historyScreen, transferScreen, reportScreen } from './staff.js';
+import { fleetScreen } from './fleet.js';
+
+/** Whether this page is the fleet's: staff screens across robots, no robot to command. */
+const FLEET = document.documentElement.dataset.site === 'fleet';
 
 /** Phases in which a fault is still holding the robot. */
 const FAULT_HOLDS = ['held', 'emergency_stopped', 'recovery_required', 'abort_hold'];
@@ -38,6 +44,7 @@ const listeners = { state: new Set(), telemetry: new Set(), pressure: new Set(),
 function emit(kind, value) { for (const f of listeners[kind]) f(value); }
 
 const app = {
+  fleet: FLEET,
   me: null,
   limits: null,
   state: null,
@@ -214,7 +221,9 @@ function renderEstop() {
 function signInScreen(message) {
   const form = h('form', { class: 'signin panel', novalidate: true, 'data-testid': 'signin-form' },
     h('h1', { tabindex: -1 }, 'Sign in'),
-    h('p', {}, 'Sign in with your access token. Your administrator creates it with “nursebot token create”.'),
+    h('p', {}, FLEET
+      ? 'Sign in with your fleet reviewer token. Your administrator creates it with “nursebot fleet token create --role reviewer”.'
+      : 'Sign in with your access token. Your administrator creates it with “nursebot token create”.'),
     field({ id: 'token', field: 'token', label: 'Access token', type: 'password', autocomplete: 'off', spellcheck: 'false', required: true }),
     h('p', { class: 'form-error', 'aria-live': 'polite' }),
     h('button', { type: 'submit', class: 'btn btn-primary btn-big', 'data-testid': 'signin' }, 'Sign in'));
@@ -256,8 +265,9 @@ const SCREENS = [
   { path: 'live', label: 'Live', may: () => app.can('POST', '/api/v1/robot/lease'), render: () => liveScreen(app, main) },
   { path: 'history', label: 'History', may: () => app.can('GET', '/api/v1/transfers'), render: (p) => historyScreen(app, main, p) },
   { path: 'report', label: 'Comfort report', may: () => app.can('GET', '/api/v1/reports/comfort'), render: (p) => reportScreen(app, main, p) },
+  { path: 'robots', label: 'Robots', may: () => app.can('GET', '/api/v1/fleet/overview'), render: () => fleetScreen(app, main) },
   { path: 'survey', label: null, may: () => app.can('POST', '/api/v1/transfers/{id}/survey'), render: (p, id) => surveyScreen(app, main, id) },
-  { path: 'transfer', label: null, may: () => app.can('GET', '/api/v1/transfers/{id}'), render: (p, id) => transferScreen(app, main, id) },
+  { path: 'transfer', label: null, may: () => app.can('GET', '/api/v1/transfers/{id}'), render: (p, id) => transferScreen(app, main, id, p) },
 ];
 
 function renderChrome() {
@@ -294,8 +304,11 @@ async function boot() {
   const me = await api('GET', '/api/v1/me');
   app.me = me;
   app.allowed = new Set(me.allowed);
-  app.limits = await api('GET', '/api/v1/robot/limits');
-  try { app.state = await api('GET', '/api/v1/robot/state'); } catch { /* the stream brings it */ }
+  // The fleet has no robot of its own: no limits, no state, no event stream.
+  if (app.can('GET', '/api/v1/robot/limits')) app.limits = await api('GET', '/api/v1/robot/limits');
+  if (app.can('GET', '/api/v1/robot/state')) {
+    try { app.state = await api('GET', '/api/v1/robot/state'); } catch { /* the stream brings it */ }
+  }
   renderChrome();
   if (app.can('POST', '/api/v1/robot/lease')) startLive();
 }
@@ -316,6 +329,11 @@ function signOut(message) {
   signInScreen(message);
 }
 
+if (FLEET) {
+  document.title = 'nursebot fleet';
+  document.querySelector('.brand').textContent = 'nursebot fleet';
+}
+
 setUnauthorizedHandler(() => { if (app.me) signOut('Your sign-in is no longer valid: sign in again.'); });
 signOutBtn.addEventListener('click', () => signOut());
 window.addEventListener('hashchange', route);
@@ -323,7 +341,11 @@ window.addEventListener('hashchange', route);
 (async () => {
   if (session.token) {
     try { await boot(); } catch (err) {
-      if (err.status !== 401) showAlert('connection', { level: 'danger', title: 'The robot’s server cannot be reached', text: err.message, next: 'Check the tablet’s network connection, then reload the page.' });
+      if (err.status !== 401) {
+        showAlert('connection', FLEET
+          ? { level: 'danger', title: 'The fleet server cannot be reached', text: err.message, next: 'Check this device’s network connection, then reload the page.' }
+          : { level: 'danger', title: 'The robot’s server cannot be reached', text: err.message, next: 'Check the tablet’s network connection, then reload the page.' });
+      }
       session.token = '';
     }
   }

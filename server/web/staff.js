@@ -1,6 +1,9 @@
 // The staff's screens, for every role that reads the records: the transfer history with filters
 // and paging, one transfer's page (stages, faults, survey, the rod-force and pressure figures the
-// server renders), the comfort report, and the CSV exports. Nothing here commands the robot.
+// server renders), the comfort report, and the CSV exports. Nothing here commands the robot. On
+// the fleet the same screens read every robot's records: the history has a robot column and a
+// robot filter, a transfer is opened with its robot (`#/transfer/ID?robot=R`), and the figures the
+// fleet does not render are left out.
 
 import { api, download, query } from './api.js';
 import {
@@ -32,10 +35,13 @@ function apiFilter(p) {
     // The day after, so "to" includes the whole day.
     until: p.get('until') ? localDayStart(p.get('until'), 1) : '',
     outcome: p.get('outcome') || '',
+    robot: p.get('robot') || '',
   };
 }
 
-async function patientsById() {
+/** The robot's patients by id; none on the fleet (each robot's patient ids are its own). */
+async function patientsById(app) {
+  if (!app.can('GET', '/api/v1/patients')) return new Map();
   try {
     const { patients } = await api('GET', '/api/v1/patients');
     return new Map(patients.map((p) => [p.id, p]));
@@ -44,13 +50,37 @@ async function patientsById() {
   }
 }
 
-/** The filter form (patient, date range, outcome); `apply(params)` runs on submit. */
-function filterForm(params, patients, apply, { outcome = true } = {}) {
-  const patientSelect = h('select', { id: 'f-patient', name: 'patient_id' },
-    h('option', { value: '' }, 'All patients'),
-    [...patients.values()].map((p) => h('option', { value: p.id, selected: String(p.id) === params.get('patient_id') }, `${p.ward_code} (${p.id})`)));
+/** The fleet's robot ids, for the robot filter; null on a robot. */
+async function robotIds(app) {
+  if (!app.can('GET', '/api/v1/fleet/robots')) return null;
+  try {
+    const { robots } = await api('GET', '/api/v1/fleet/robots');
+    return robots.map((r) => r.robot_id);
+  } catch {
+    return [];
+  }
+}
+
+/**
+ * The filter form (robot on the fleet, patient, date range, outcome); `apply(params)` runs on
+ * submit. `robots` (the fleet's robot ids) adds the robot filter, and the patient becomes the id
+ * on its robot.
+ */
+function filterForm(params, patients, apply, { outcome = true, robots = null } = {}) {
+  const robotField = robots ? h('div', { class: 'field', 'data-field': 'robot' }, h('label', { for: 'f-robot' }, 'Robot'),
+    h('select', { id: 'f-robot', name: 'robot' }, h('option', { value: '' }, 'All robots'),
+      [...new Set([...robots, params.get('robot')].filter(Boolean))].map((r) => h('option', { value: r, selected: r === params.get('robot') }, r))),
+    h('p', { class: 'error' })) : null;
+  const patientField = robots
+    ? field({ id: 'f-patient', field: 'patient_id', label: 'Patient (id on its robot)', type: 'number', min: 1, step: 1, inputmode: 'numeric', value: params.get('patient_id') || '' })
+    : h('div', { class: 'field', 'data-field': 'patient_id' }, h('label', { for: 'f-patient' }, 'Patient'),
+      h('select', { id: 'f-patient', name: 'patient_id' },
+        h('option', { value: '' }, 'All patients'),
+        [...patients.values()].map((p) => h('option', { value: p.id, selected: String(p.id) === params.get('patient_id') }, `${p.ward_code} (${p.id})`))),
+      h('p', { class: 'error' }));
   const form = h('form', { class: 'filters', novalidate: true, 'aria-label': 'Filters' },
-    h('div', { class: 'field', 'data-field': 'patient_id' }, h('label', { for: 'f-patient' }, 'Patient'), patientSelect, h('p', { class: 'error' })),
+    robotField,
+    patientField,
     field({ id: 'f-since', field: 'since', label: `From (date, ${ZONE})`, type: 'date', value: params.get('since') || '' }),
     field({ id: 'f-until', field: 'until', label: `To (date, ${ZONE}, inclusive)`, type: 'date', value: params.get('until') || '' }),
     outcome ? h('div', { class: 'field', 'data-field': 'outcome' }, h('label', { for: 'f-outcome' }, 'Outcome'),
@@ -64,7 +94,7 @@ function filterForm(params, patients, apply, { outcome = true } = {}) {
   form.addEventListener('submit', (e) => {
     e.preventDefault();
     const next = new URLSearchParams();
-    for (const [k, sel] of [['patient_id', '#f-patient'], ['since', '#f-since'], ['until', '#f-until'], ['outcome', '#f-outcome']]) {
+    for (const [k, sel] of [['robot', '#f-robot'], ['patient_id', '#f-patient'], ['since', '#f-since'], ['until', '#f-until'], ['outcome', '#f-outcome']]) {
       const el = form.querySelector(sel);
       if (el && el.value) next.set(k, el.value);
     }
@@ -94,8 +124,8 @@ export function historyScreen(app, main, params) {
     h('div', { class: 'btn-row' }, exportBtn), exportError);
 
   (async () => {
-    const patients = await patientsById();
-    const form = filterForm(params, patients, go);
+    const [patients, robots] = await Promise.all([patientsById(app), robotIds(app)]);
+    const form = filterForm(params, patients, go, { robots });
     filtersSlot.replaceChildren(form);
     let page;
     try {
@@ -107,13 +137,18 @@ export function historyScreen(app, main, params) {
     if (!page.transfers.length) {
       table.replaceChildren(h('p', { class: 'muted', 'data-testid': 'history-empty' }, 'No transfers match these filters.'));
     } else {
+      // On the fleet a transfer is its robot's id and the robot's own transfer id.
+      const onFleet = robots !== null;
       table.replaceChildren(h('table', { class: 'data', 'data-testid': 'history-table' },
         h('caption', { class: 'sr-only' }, 'Transfers, newest first'),
-        h('thead', {}, h('tr', {}, ['Transfer', 'Started', 'Patient', 'From → to', 'Outcome'].map((c) => h('th', { scope: 'col' }, c)))),
+        h('thead', {}, h('tr', {}, ['Transfer', onFleet ? 'Robot' : null, 'Started', 'Patient', 'From → to', 'Outcome'].filter(Boolean).map((c) => h('th', { scope: 'col' }, c)))),
         h('tbody', {}, page.transfers.map((t) => {
           const pt = patients.get(t.patient_id);
-          return h('tr', { 'data-testid': `transfer-row-${t.id}` },
-            h('th', { scope: 'row' }, h('a', { href: `#/transfer/${t.id}`, 'data-testid': `open-transfer-${t.id}` }, `Transfer ${t.id}`)),
+          const key = onFleet ? `${t.robot}-${t.id}` : String(t.id);
+          const href = onFleet ? `#/transfer/${t.id}?robot=${encodeURIComponent(t.robot)}` : `#/transfer/${t.id}`;
+          return h('tr', { 'data-testid': `transfer-row-${key}` },
+            h('th', { scope: 'row' }, h('a', { href, 'data-testid': `open-transfer-${key}` }, `Transfer ${t.id}`)),
+            onFleet ? h('td', { 'data-testid': 'transfer-robot' }, t.robot) : null,
             h('td', {}, when(t.started_at)),
             h('td', {}, pt ? pt.ward_code : `#${t.patient_id}`),
             h('td', {}, `${capital(t.from.kind)} ${fmt(t.from.seat_mm)} mm → ${t.to.kind} ${fmt(t.to.seat_mm)} mm`),
@@ -137,18 +172,20 @@ export function historyScreen(app, main, params) {
 
 // --- one transfer -----------------------------------------------------------------------------
 
-export function transferScreen(app, main, id) {
+export function transferScreen(app, main, id, params) {
+  // On the fleet, transfer ids are each robot's own: the robot comes with the id.
+  const robot = (params && params.get('robot')) || '';
   const body = h('div', {}, h('p', { class: 'muted' }, 'Loading…'));
-  main.replaceChildren(h('h1', { tabindex: -1 }, `Transfer ${id}`), body);
+  main.replaceChildren(h('h1', { tabindex: -1 }, robot ? `Transfer ${id} on ${robot}` : `Transfer ${id}`), body);
   (async () => {
     let t;
     try {
-      t = await api('GET', `/api/v1/transfers/${id}`);
+      t = await api('GET', `/api/v1/transfers/${id}` + query({ robot }));
     } catch (err) {
       body.replaceChildren(h('p', { class: 'error' }, err.message), h('a', { href: '#/history' }, 'Back to the history'));
       return;
     }
-    const patients = await patientsById();
+    const patients = await patientsById(app);
     const pt = patients.get(t.patient_id);
     const csvError = h('p', { class: 'form-error', role: 'alert' });
     const forces = h('div', { class: 'figure', 'data-testid': 'forces-plot' });
@@ -173,6 +210,7 @@ export function transferScreen(app, main, id) {
     body.replaceChildren(
       h('section', { class: 'panel' },
         h('dl', { class: 'facts' },
+          t.robot ? [h('dt', {}, 'Robot'), h('dd', { 'data-testid': 'transfer-robot' }, t.robot)] : null,
           h('dt', {}, 'Outcome'), h('dd', { 'data-testid': 'transfer-outcome' }, h('span', { class: `outcome outcome-${t.outcome}` }, words(OUTCOME_WORDS, t.outcome))),
           h('dt', {}, 'Patient'), h('dd', {}, pt ? `${pt.ward_code} · ${fmt(pt.height_mm)} mm · ${fmt(pt.weight_kg, 1)} kg` : `#${t.patient_id}`),
           h('dt', {}, 'From'), h('dd', {}, `${capital(t.from.kind)}, seat ${fmt(t.from.seat_mm)} mm`),
@@ -196,7 +234,8 @@ export function transferScreen(app, main, id) {
             f.advice ? h('span', { class: 'muted', 'data-testid': 'fault-advice' }, `The operator was told then: “${capital(f.advice)}”`) : null))) : h('p', { class: 'muted' }, 'None.'),
           h('details', {}, h('summary', {}, `Phases (${phases.length})`),
             h('ol', { class: 'phases' }, phases.map((p) => h('li', {}, `${words(PHASE_WORDS, p.phase)}: ${fmt(since(p.robot_time_s), 1)} s`)))))),
-      h('section', { class: 'panel', 'aria-labelledby': 'forces-h' }, h('h2', { id: 'forces-h' }, 'Rod forces over time'), forces),
+      app.can('GET', '/api/v1/transfers/{id}/forces.svg')
+        ? h('section', { class: 'panel', 'aria-labelledby': 'forces-h' }, h('h2', { id: 'forces-h' }, 'Rod forces over time'), forces) : null,
       h('section', { class: 'panel', 'aria-labelledby': 'stages-h' }, h('h2', { id: 'stages-h' }, 'Stages'),
         t.stages.length ? h('table', { class: 'data', 'data-testid': 'stages' },
           h('thead', {}, h('tr', {}, ['Stage', 'Starts (s after the start)', 'Duration (s)', 'Largest rod force (N), rods 1–4', 'Body angle (°)'].map((c) => h('th', { scope: 'col' }, c)))),
@@ -206,7 +245,8 @@ export function transferScreen(app, main, id) {
             h('td', {}, fmt(st.end_s - st.start_s, 1)),
             h('td', {}, (st.max_force_n || []).map((f) => fmt(f)).join(' / ')),
             h('td', {}, `${fmt(st.body_angle_min_deg, 1)}–${fmt(st.body_angle_max_deg, 1)}`))))) : h('p', { class: 'muted' }, 'No stage summaries.')),
-      h('section', { class: 'panel', 'aria-labelledby': 'pressure-h' }, h('h2', { id: 'pressure-h' }, 'Back pressure by stage'), pressure,
+      h('section', { class: 'panel', 'aria-labelledby': 'pressure-h' }, h('h2', { id: 'pressure-h' }, 'Back pressure by stage'),
+        app.can('GET', '/api/v1/transfers/{id}/pressure.svg') ? pressure : null,
         t.pressure.length ? h('table', { class: 'data' },
           h('thead', {}, h('tr', {}, ['Stage', 'Peak (kPa)', 'Minimum (kPa)', 'Largest variation (kPa)', 'Mean rate (kPa/s)'].map((c) => h('th', { scope: 'col' }, c)))),
           h('tbody', {}, t.pressure.map((p) => h('tr', {},
@@ -222,7 +262,8 @@ export function transferScreen(app, main, id) {
 // --- the comfort report -----------------------------------------------------------------------
 
 export function reportScreen(app, main, params) {
-  const figure = h('div', { class: 'figure', 'data-testid': 'comfort-plot' });
+  // The fleet renders no figures: its report is the table.
+  const figure = app.can('GET', '/api/v1/reports/comfort.svg') ? h('div', { class: 'figure', 'data-testid': 'comfort-plot' }) : null;
   const table = h('div', { class: 'table-box' });
   const filtersSlot = h('div', {});
   const exportError = h('p', { class: 'form-error', role: 'alert' });
@@ -236,20 +277,20 @@ export function reportScreen(app, main, params) {
         try { await download('/api/v1/surveys.csv' + query(filter), 'surveys.csv'); } catch (err) { exportError.textContent = err.message; }
       } }, 'Survey history (CSV)')) : null, exportError));
   (async () => {
-    const patients = await patientsById();
-    const form = filterForm(params, patients, (p) => app.go('#/report' + (p.toString() ? '?' + p.toString() : '')));
+    const [patients, robots] = await Promise.all([patientsById(app), robotIds(app)]);
+    const form = filterForm(params, patients, (p) => app.go('#/report' + (p.toString() ? '?' + p.toString() : '')), { robots });
     filtersSlot.replaceChildren(form);
     clearErrors(form);
     try {
       const report = await api('GET', '/api/v1/reports/comfort' + query(filter));
-      table.replaceChildren(h('table', { class: 'data' },
+      table.replaceChildren(h('table', { class: 'data', 'data-testid': 'comfort-table' },
         h('caption', {}, `${report.surveys} survey${report.surveys === 1 ? '' : 's'}`),
         h('thead', {}, h('tr', {}, ['Stage', ...LEVELS.map(capital), 'Good or comfortable'].map((c) => h('th', { scope: 'col' }, c)))),
         h('tbody', {}, report.stages.map((st) => h('tr', {},
           h('th', { scope: 'row' }, capital(st.stage)),
           LEVELS.map((l) => h('td', {}, String(st[l]))),
           h('td', {}, `${Math.round(st.good_or_comfortable_share * 100)} %`))))));
-      inlineSvg(figure, '/api/v1/reports/comfort.svg' + query(filter));
+      if (figure) inlineSvg(figure, '/api/v1/reports/comfort.svg' + query(filter));
     } catch (err) {
       table.replaceChildren(h('p', { class: 'error' }, showError(form, err)));
     }

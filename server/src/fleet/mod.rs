@@ -5,6 +5,8 @@
 //! - [`store`]: the PostgreSQL store (migrations-fleet/), its tokens, the idempotent in-order
 //!   ingest and the review queries.
 //! - [`server`]: `nursebot fleet serve`, the stateless HTTP API over the store.
+//! - [`web`]: the web app's staff screens on the fleet (the page, `GET /api/v1/me`, the fleet
+//!   page's overview).
 //! - [`sync`]: the robot's sync task (`nursebot serve --fleet-url …`).
 //!
 //! On the robot nothing changes for safety: SQLite stays the source of truth, and the control
@@ -13,6 +15,7 @@
 pub mod server;
 pub mod store;
 pub mod sync;
+pub mod web;
 pub mod wire;
 
 use anyhow::Context;

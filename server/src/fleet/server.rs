@@ -36,11 +36,12 @@ pub fn router(state: FleetState) -> axum::Router {
         .route("/api/v1/reports/comfort", get(comfort_report))
         .route("/api/v1/fleet/robots", get(robots))
         .route("/healthz", get(|| async { "ok" }))
+        .merge(super::web::routes())
         .layer(DefaultBodyLimit::max(wire::MAX_BATCH_BYTES))
         .with_state(state)
 }
 
-fn store_error(e: StoreError) -> ApiError {
+pub(super) fn store_error(e: StoreError) -> ApiError {
     match e {
         StoreError::Refused(m) => ApiError::invalid("body", m),
         StoreError::OutOfOrder { reason, .. } => {
@@ -52,7 +53,7 @@ fn store_error(e: StoreError) -> ApiError {
 }
 
 /// The caller of a request, or 401; and 403 unless its role is one of `roles`.
-async fn caller(
+pub(super) async fn caller(
     state: &FleetState,
     headers: &HeaderMap,
     roles: &[FleetRole],
@@ -151,7 +152,7 @@ async fn position(State(s): State<FleetState>, headers: HeaderMap) -> Result<Jso
     }))
 }
 
-const REVIEW_ROLES: [FleetRole; 2] = [FleetRole::Reviewer, FleetRole::Admin];
+pub(super) const REVIEW_ROLES: [FleetRole; 2] = [FleetRole::Reviewer, FleetRole::Admin];
 
 /// Refuses a `robot` parameter that is no robot id, naming the rule.
 fn check_robot(r: &str) -> Result<(), ApiError> {
