@@ -32,7 +32,7 @@ function robotRow(r) {
   const onRobot = `robot=${encodeURIComponent(id)}`;
   const latest = r.latest_transfer;
   return h('tr', { 'data-testid': `robot-row-${id}` },
-    h('th', { scope: 'row' }, h('a', { href: `#/history?${onRobot}`, 'data-testid': `robot-history-${id}`, title: `${id}'s transfers` }, id)),
+    h('th', { scope: 'row' }, h('a', { href: `#/history?${onRobot}`, class: 'robot-id', 'data-testid': `robot-history-${id}`, title: `${id}'s transfers` }, id)),
     h('td', { 'data-testid': `robot-contact-${id}` }, r.last_contact_at
       ? [when(r.last_contact_at), h('br'), h('span', { class: 'muted' }, ago(r.since_contact_s))]
       : 'Never'),
@@ -53,7 +53,7 @@ export function fleetScreen(app, main) {
   const stamp = h('p', { class: 'muted', 'data-testid': 'robots-read-at' });
   main.replaceChildren(
     h('h1', { tabindex: -1 }, 'Robots'),
-    h('p', { class: 'hint' }, 'Last contact is the last push of records the fleet accepted. A robot sends when it has records waiting, so one that is caught up and not in use stays quiet. What it had waiting is counted at that push, before it was sent.'),
+    h('p', { class: 'hint' }, 'Last contact is the last push of records the fleet accepted. A robot sends when it has records waiting, so one that is caught up and not in use stays quiet. What it had waiting is counted before that push was sent, so it includes what that push carried.'),
     table, stamp);
   let stopped = false;
   const load = async () => {
@@ -71,7 +71,7 @@ export function fleetScreen(app, main) {
     } else {
       table.replaceChildren(h('table', { class: 'data', 'data-testid': 'robots-table' },
         h('caption', { class: 'sr-only' }, 'Robots, by id'),
-        h('thead', {}, h('tr', {}, ['Robot', 'Last contact', 'Phase then', 'Waiting to send then', 'Transfers', 'Latest transfer'].map((c) => h('th', { scope: 'col' }, c)))),
+        h('thead', {}, h('tr', {}, ['Robot', 'Last contact', 'Phase then', 'Waiting before that push', 'Transfers', 'Latest transfer'].map((c) => h('th', { scope: 'col' }, c)))),
         h('tbody', {}, page.robots.map(robotRow))));
     }
     stamp.textContent = `Read ${when(new Date().toISOString())}; read again every ${REFRESH_MS / 1000} s.`;

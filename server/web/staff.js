@@ -148,7 +148,7 @@ export function historyScreen(app, main, params) {
           const href = onFleet ? `#/transfer/${t.id}?robot=${encodeURIComponent(t.robot)}` : `#/transfer/${t.id}`;
           return h('tr', { 'data-testid': `transfer-row-${key}` },
             h('th', { scope: 'row' }, h('a', { href, 'data-testid': `open-transfer-${key}` }, `Transfer ${t.id}`)),
-            onFleet ? h('td', { 'data-testid': 'transfer-robot' }, t.robot) : null,
+            onFleet ? h('td', { class: 'robot-id', 'data-testid': 'transfer-robot' }, t.robot) : null,
             h('td', {}, when(t.started_at)),
             h('td', {}, pt ? pt.ward_code : `#${t.patient_id}`),
             h('td', {}, `${capital(t.from.kind)} ${fmt(t.from.seat_mm)} mm → ${t.to.kind} ${fmt(t.to.seat_mm)} mm`),
