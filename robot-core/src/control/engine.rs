@@ -3,6 +3,7 @@
 
 use super::executor::{Executor, MotionKind};
 use super::monitor::{Detection, Monitor, MonitorContext};
+use super::state::{AbortStop, Active, Moving, Released, Rest, State};
 use super::{
     Command, CommandEnvelope, CommandError, Event, FaultCode, FaultRecord, HoldCause, PauseCause,
     Phase, Reply, Snapshot, TelemetrySample,
@@ -60,15 +61,8 @@ pub struct Engine {
     dt_s: f64,
     tick: u64,
     t_s: f64,
-    phase: Phase,
-    /// The motion phase to go back to after a pause or a released emergency stop.
-    resume_phase: Option<Phase>,
-    pause_cause: Option<PauseCause>,
-    hold_cause: Option<HoldCause>,
-    /// The phase an emergency stop interrupted.
-    estop_from: Option<Phase>,
-    executor: Option<Executor>,
-    pending_abort: bool,
+    /// The state machine's state: the phase, the motion under way and what a stop interrupted.
+    state: State,
     plan: Option<Plan>,
     fault: Option<FaultRecord>,
     fault_present: Option<Detection>,
@@ -136,13 +130,7 @@ impl Engine {
             dt_s: 1.0 / config.rate_hz,
             tick: 0,
             t_s: 0.0,
-            phase: Phase::Idle,
-            resume_phase: None,
-            pause_cause: None,
-            hold_cause: None,
-            estop_from: None,
-            executor: None,
-            pending_abort: false,
+            state: State::Rest(Rest::Idle),
             plan: None,
             fault: None,
             fault_present: None,
@@ -185,7 +173,7 @@ impl Engine {
 
     /// The phase.
     pub fn phase(&self) -> Phase {
-        self.phase
+        self.state.phase()
     }
     /// The latest fault.
     pub fn fault(&self) -> Option<FaultRecord> {
@@ -193,11 +181,17 @@ impl Engine {
     }
     /// Why the robot is held, if it is.
     pub fn hold_cause(&self) -> Option<HoldCause> {
-        self.hold_cause
+        match self.state {
+            State::Held { cause, .. } => Some(cause),
+            _ => None,
+        }
     }
     /// Why it is paused, if it is.
     pub fn pause_cause(&self) -> Option<PauseCause> {
-        self.pause_cause
+        match self.state {
+            State::Paused { cause, .. } => Some(cause),
+            _ => None,
+        }
     }
     /// Whether a person is (or may be) in the sling.
     pub fn person_in_sling(&self) -> bool {
@@ -242,7 +236,7 @@ impl Engine {
     }
     /// Share of the current motion done.
     pub fn progress(&self) -> f64 {
-        self.executor.as_ref().map_or(0.0, Executor::progress)
+        self.state.executor().map_or(0.0, Executor::progress)
     }
 
     /// Measured chassis, slewing, slide and lift positions.
@@ -268,7 +262,7 @@ impl Engine {
         Snapshot {
             tick: self.tick,
             t_s: self.t_s,
-            phase: self.phase.code(),
+            phase: self.phase().code(),
             stage: self.stage.map_or(0, |s| {
                 Stage::ALL
                     .iter()
@@ -331,7 +325,7 @@ impl Engine {
         }
 
         if self.heartbeat_required
-            && self.executor.as_ref().is_some_and(Executor::running)
+            && self.state.executor().is_some_and(Executor::running)
             && self.is_motion_phase()
             && self.t_s - self.last_heartbeat_s > self.heartbeat_timeout_s
         {
@@ -343,7 +337,7 @@ impl Engine {
             self.load_check_due = false;
             self.check_load(frame, events);
         }
-        match (self.phase, setpoint) {
+        match (self.phase(), setpoint) {
             (Phase::Held | Phase::EmergencyStopped, _) | (_, None) => *out = self.hold,
             (_, Some((sp, braked))) => self.command_setpoint(&sp, braked, out),
         }
@@ -372,7 +366,7 @@ impl Engine {
         let sample = self.sample(frame, out);
         // The tick that ends a transfer is its last: the next ones are of nobody's transfer.
         if matches!(
-            self.phase,
+            self.phase(),
             Phase::Completed | Phase::Aborted | Phase::Recovered
         ) {
             self.record = None;
@@ -389,7 +383,7 @@ impl Engine {
         TelemetrySample {
             tick: self.tick,
             t_s: self.t_s,
-            phase: self.phase,
+            phase: self.phase(),
             stage: self.stage.map(|s| s.stage),
             survey: self.survey,
             rod_lengths_m: frame.rods.map(|r| r.length_m.unwrap_or(f64::NAN)),
@@ -431,22 +425,22 @@ impl Engine {
     }
 
     fn is_motion_phase(&self) -> bool {
-        self.phase.is_motion()
+        self.phase().is_motion()
     }
 
     fn moving(&self) -> bool {
         self.is_motion_phase()
             && self
-                .executor
-                .as_ref()
+                .state
+                .executor()
                 .is_some_and(|e| !e.stopped() && !e.done())
     }
 
     fn vision_needed(&self) -> bool {
         self.moving()
             && self
-                .executor
-                .as_ref()
+                .state
+                .executor()
                 .and_then(Executor::segment)
                 .is_some_and(|s| s.stage != Stage::Lift)
     }
@@ -514,8 +508,8 @@ impl Engine {
         };
         out.brakes = braked;
         let stage = self
-            .executor
-            .as_ref()
+            .state
+            .executor()
             .and_then(Executor::segment)
             .map(|s| s.stage);
         out.vision = if matches!(stage, Some(Stage::SteadyTransport | Stage::Lower)) {
@@ -525,14 +519,22 @@ impl Engine {
         };
     }
 
-    fn set_phase(&mut self, to: Phase, events: &mut dyn FnMut(Event)) {
-        if to != self.phase {
+    /// Moves to `next`, recording a phase change.
+    fn set_state(&mut self, next: State, events: &mut dyn FnMut(Event)) {
+        let from = self.phase();
+        self.set_state_from(from, next, events);
+    }
+
+    /// Moves to `next` from a state already taken apart, whose phase was `from`.
+    fn set_state_from(&mut self, from: Phase, next: State, events: &mut dyn FnMut(Event)) {
+        self.state = next;
+        let to = self.phase();
+        if to != from {
             events(Event::PhaseChanged {
-                from: self.phase,
+                from,
                 to,
                 t_s: self.t_s,
             });
-            self.phase = to;
         }
     }
 
@@ -540,7 +542,7 @@ impl Engine {
         let latched = self
             .fault
             .is_some_and(|f| f.code == d.code && f.rod == d.rod);
-        let holding = matches!(self.phase, Phase::Held | Phase::EmergencyStopped);
+        let holding = matches!(self.phase(), Phase::Held | Phase::EmergencyStopped);
         if !latched || !holding {
             let record = FaultRecord {
                 code: d.code,
@@ -556,65 +558,64 @@ impl Engine {
         if d.code == FaultCode::EmergencyStop {
             self.emergency_stop(events);
         } else if self.is_motion_phase()
-            || matches!(self.phase, Phase::AwaitingSling | Phase::AbortHold)
+            || matches!(self.phase(), Phase::AwaitingSling | Phase::AbortHold)
         {
             self.enter_hold(HoldCause::Fault(d.code), events);
         }
     }
 
-    fn underlying_phase(&self) -> Phase {
-        match self.phase {
-            Phase::Paused | Phase::Held | Phase::EmergencyStopped => {
-                self.resume_phase.unwrap_or(self.phase)
-            }
-            p => p,
-        }
-    }
-
+    /// Holds over what is under way (its motion frozen). Nothing to hold at rest.
     fn enter_hold(&mut self, cause: HoldCause, events: &mut dyn FnMut(Event)) {
-        if self.phase != Phase::Held {
-            self.resume_phase = Some(self.underlying_phase());
+        let from = self.phase();
+        match std::mem::take(&mut self.state).interrupt() {
+            Ok(interrupted) => {
+                self.hold = self.hold_frame();
+                self.set_state_from(from, State::Held { cause, interrupted }, events);
+            }
+            Err(unchanged) => self.state = unchanged,
         }
-        if let Some(e) = self.executor.as_mut() {
-            e.freeze();
-        }
-        self.pending_abort = false;
-        self.hold = self.hold_frame();
-        self.hold_cause = Some(cause);
-        self.pause_cause = None;
-        self.set_phase(Phase::Held, events);
     }
 
     fn emergency_stop(&mut self, events: &mut dyn FnMut(Event)) {
-        if self.phase == Phase::EmergencyStopped {
+        if matches!(self.state, State::EmergencyStopped { .. }) {
             return;
         }
-        self.estop_from = Some(self.phase);
-        if self.phase != Phase::Held {
-            self.resume_phase = Some(self.underlying_phase());
-        }
-        if let Some(e) = self.executor.as_mut() {
-            e.freeze();
-        }
-        self.pending_abort = false;
+        let from = self.phase();
+        let released = match std::mem::take(&mut self.state).interrupt() {
+            Ok(interrupted) => Released::Hold(interrupted),
+            Err(State::Rest(rest)) => Released::Rest(rest),
+            // Only an emergency stop is not interrupted, and it was returned from above.
+            Err(unchanged) => {
+                self.state = unchanged;
+                return;
+            }
+        };
         self.hold = self.hold_frame();
-        self.pause_cause = None;
-        self.set_phase(Phase::EmergencyStopped, events);
+        self.set_state_from(from, State::EmergencyStopped { released }, events);
     }
 
+    /// Ramps the motion under way down to a pause. Only a running motion pauses.
     fn pause(&mut self, cause: PauseCause, events: &mut dyn FnMut(Event)) {
-        if let Some(e) = self.executor.as_mut() {
-            e.pause();
+        let from = self.phase();
+        match std::mem::take(&mut self.state) {
+            State::Active(Active::Motion {
+                phase,
+                mut executor,
+            }) => {
+                executor.pause();
+                let paused = State::Paused {
+                    cause,
+                    resume_to: phase,
+                    executor,
+                };
+                self.set_state_from(from, paused, events);
+                events(Event::Paused {
+                    cause,
+                    t_s: self.t_s,
+                });
+            }
+            other => self.state = other,
         }
-        if self.phase != Phase::Paused {
-            self.resume_phase = Some(self.phase);
-        }
-        self.pause_cause = Some(cause);
-        self.set_phase(Phase::Paused, events);
-        events(Event::Paused {
-            cause,
-            t_s: self.t_s,
-        });
     }
 
     fn refuse(
@@ -624,7 +625,7 @@ impl Engine {
     ) -> Result<Phase, CommandError> {
         Err(CommandError {
             command,
-            phase: self.phase.name(),
+            phase: self.phase().name(),
             reason: reason.into(),
         })
     }
@@ -657,13 +658,11 @@ impl Engine {
         Ok(())
     }
 
-    fn start_motion(&mut self, motion: Motion, kind: MotionKind) {
-        self.executor = Some(Executor::new(motion, kind, self.robot.planner.pause_ramp_s));
+    /// A new motion from here, with the monitor's motion checks and the heartbeat restarted.
+    fn start_motion(&mut self, motion: Motion, kind: MotionKind) -> Executor {
         self.monitor.reset_motion();
-        self.pending_abort = false;
-        self.hold_cause = None;
-        self.pause_cause = None;
         self.last_heartbeat_s = self.t_s;
+        Executor::new(motion, kind, self.robot.planner.pause_ramp_s)
     }
 
     fn apply(
@@ -676,12 +675,12 @@ impl Engine {
         match command {
             Command::Heartbeat => {
                 self.last_heartbeat_s = self.t_s;
-                Ok(self.phase)
+                Ok(self.phase())
             }
             Command::RequireHeartbeat(on) => {
                 self.heartbeat_required = on;
                 self.last_heartbeat_s = self.t_s;
-                Ok(self.phase)
+                Ok(self.phase())
             }
             Command::EmergencyStop => {
                 let record = FaultRecord {
@@ -690,15 +689,15 @@ impl Engine {
                     tick: self.tick,
                     t_s: self.t_s,
                 };
-                if self.phase != Phase::EmergencyStopped {
+                if self.phase() != Phase::EmergencyStopped {
                     events(Event::Fault(record));
                     self.fault = Some(record);
                 }
                 self.emergency_stop(events);
-                Ok(self.phase)
+                Ok(self.phase())
             }
             Command::ReleaseEmergencyStop => {
-                if self.phase != Phase::EmergencyStopped {
+                if !matches!(self.state, State::EmergencyStopped { .. }) {
                     return self.refuse(name, "the emergency stop is not on");
                 }
                 if frame.safety.estop_pressed {
@@ -707,24 +706,24 @@ impl Engine {
                         "the emergency-stop button is still pressed: twist it to release it first",
                     );
                 }
-                let from = self.estop_from.take().unwrap_or(Phase::Idle);
-                if matches!(
-                    from,
-                    Phase::Idle
-                        | Phase::Completed
-                        | Phase::Aborted
-                        | Phase::Recovered
-                        | Phase::RecoveryRequired
-                ) {
-                    self.set_phase(from, events);
-                } else {
-                    self.hold_cause = Some(HoldCause::EmergencyStopReleased);
-                    self.set_phase(Phase::Held, events);
-                }
-                Ok(self.phase)
+                let from = self.phase();
+                let next = match std::mem::take(&mut self.state) {
+                    State::EmergencyStopped {
+                        released: Released::Rest(rest),
+                    } => State::Rest(rest),
+                    State::EmergencyStopped {
+                        released: Released::Hold(interrupted),
+                    } => State::Held {
+                        cause: HoldCause::EmergencyStopReleased,
+                        interrupted,
+                    },
+                    other => other,
+                };
+                self.set_state_from(from, next, events);
+                Ok(self.phase())
             }
             Command::Start(plan) => {
-                if !self.phase.can_start() {
+                if !self.phase().can_start() {
                     return self
                         .refuse(name, "a transfer is already under way or the robot is held");
                 }
@@ -753,17 +752,19 @@ impl Engine {
                 self.record = self.pending_record.take();
                 let approach = plan.approach.clone();
                 self.plan = Some(*plan);
-                if approach.segments().is_empty() {
-                    self.executor = None;
-                    self.set_phase(Phase::AwaitingSling, events);
+                let next = if approach.segments().is_empty() {
+                    Active::AwaitingSling
                 } else {
-                    self.start_motion(approach, MotionKind::Approach);
-                    self.set_phase(Phase::Approach, events);
-                }
-                Ok(self.phase)
+                    Active::Motion {
+                        phase: Moving::Approach,
+                        executor: self.start_motion(approach, MotionKind::Approach),
+                    }
+                };
+                self.set_state(State::Active(next), events);
+                Ok(self.phase())
             }
             Command::ConfirmSling => {
-                if self.phase != Phase::AwaitingSling {
+                if !matches!(self.state, State::Active(Active::AwaitingSling)) {
                     return self.refuse(name, "the robot is not waiting for the sling");
                 }
                 if let Some(d) = self.fault_present {
@@ -778,41 +779,45 @@ impl Engine {
                 self.person_in_sling = true;
                 self.load_checked = false;
                 self.measured_load_kg = None;
-                self.start_motion(transfer, MotionKind::Transfer);
-                self.set_phase(Phase::Lift, events);
-                Ok(self.phase)
+                let executor = self.start_motion(transfer, MotionKind::Transfer);
+                self.set_state(
+                    State::Active(Active::Motion {
+                        phase: Moving::Lift,
+                        executor,
+                    }),
+                    events,
+                );
+                Ok(self.phase())
             }
             Command::Pause => {
-                if self.pending_abort {
+                if matches!(self.state, State::StoppingForAbort { .. }) {
                     return self.refuse(name, "the robot is already stopping for an abort");
                 }
-                if !matches!(
-                    self.phase,
-                    Phase::Approach
-                        | Phase::Lift
-                        | Phase::SteadyTransport
-                        | Phase::Lower
-                        | Phase::Aborting
-                        | Phase::Recovering
-                ) {
+                if !matches!(self.state, State::Active(Active::Motion { .. })) {
                     return self.refuse(name, "nothing is moving");
                 }
                 self.pause(PauseCause::Requested, events);
-                Ok(self.phase)
+                Ok(self.phase())
             }
-            Command::Resume => self.resume(frame, events),
+            Command::Resume => self.resume(events),
             Command::Abort => self.abort(events),
             Command::LowerOnto(motion) => {
-                if self.phase != Phase::AbortHold {
+                if self.phase() != Phase::AbortHold {
                     return self.refuse(
                         name,
                         "lowering onto a surface follows an abort in transport",
                     );
                 }
-                self.start_checked(name, *motion, MotionKind::Lowering, Phase::Aborting, events)
+                self.start_checked(
+                    name,
+                    *motion,
+                    MotionKind::Lowering,
+                    Moving::Aborting,
+                    events,
+                )
             }
             Command::Recover(motion) => {
-                if !matches!(self.phase, Phase::Held | Phase::RecoveryRequired) {
+                if !matches!(self.phase(), Phase::Held | Phase::RecoveryRequired) {
                     return self.refuse(name, "recovery follows a hold");
                 }
                 if !self.person_in_sling {
@@ -832,24 +837,24 @@ impl Engine {
                     name,
                     *motion,
                     MotionKind::Recovery,
-                    Phase::Recovering,
+                    Moving::Recovering,
                     events,
                 )
             }
             Command::MarkRecoveryRequired => {
-                if !matches!(self.phase, Phase::Idle | Phase::RecoveryRequired) {
+                if !matches!(self.phase(), Phase::Idle | Phase::RecoveryRequired) {
                     return self.refuse(name, "only at start-up");
                 }
                 self.person_in_sling = true;
                 if let Some(record) = self.pending_record.take() {
                     self.record = Some(record);
                 }
-                self.set_phase(Phase::RecoveryRequired, events);
-                Ok(self.phase)
+                self.set_state(State::Rest(Rest::RecoveryRequired), events);
+                Ok(self.phase())
             }
             Command::FileUnder(record) => {
                 self.pending_record = Some(record);
-                Ok(self.phase)
+                Ok(self.phase())
             }
         }
     }
@@ -859,23 +864,19 @@ impl Engine {
         name: &'static str,
         motion: Motion,
         kind: MotionKind,
-        phase: Phase,
+        phase: Moving,
         events: &mut dyn FnMut(Event),
     ) -> Result<Phase, CommandError> {
         if let Err(why) = self.at_start_of(&motion) {
             return self.refuse(name, why);
         }
-        self.start_motion(motion, kind);
+        let executor = self.start_motion(motion, kind);
         self.fault = None;
-        self.set_phase(phase, events);
-        Ok(self.phase)
+        self.set_state(State::Active(Active::Motion { phase, executor }), events);
+        Ok(self.phase())
     }
 
-    fn resume(
-        &mut self,
-        frame: &SensorFrame,
-        events: &mut dyn FnMut(Event),
-    ) -> Result<Phase, CommandError> {
+    fn resume(&mut self, events: &mut dyn FnMut(Event)) -> Result<Phase, CommandError> {
         let name = "resume";
         if let Some(d) = self.fault_present {
             return self.refuse(
@@ -883,171 +884,191 @@ impl Engine {
                 format!("fault {} is present: {}", d.code.code(), d.code.advice()),
             );
         }
-        let Some(target) = self.resume_phase else {
-            return self.refuse(name, "there is nothing to resume");
-        };
-        match (self.phase, self.hold_cause) {
-            (Phase::Paused, _) => {}
-            (Phase::Held, Some(HoldCause::EmergencyStopReleased)) => {
-                let Some(e) = self.executor.as_ref() else {
-                    self.hold_cause = None;
-                    self.set_phase(target, events);
-                    return Ok(self.phase);
-                };
-                let at = e.hold_point().pos;
-                let off = (0..AXES)
-                    .filter(|i| !matches!(*i, SLEW | PITCH | YAW))
-                    .map(|i| (at[i] - self.measured[i]).abs())
-                    .fold(0.0, f64::max);
-                if off > RESUME_TOLERANCE_M {
-                    return self.refuse(name, format!("the robot stopped {:.0} mm from its path; abort or use a recovery lowering", off * 1000.0));
+        match &self.state {
+            State::Paused { .. } => {}
+            State::Held {
+                cause: HoldCause::EmergencyStopReleased,
+                interrupted,
+            } => {
+                if let Some(e) = interrupted.executor() {
+                    let at = e.hold_point().pos;
+                    let off = (0..AXES)
+                        .filter(|i| !matches!(*i, SLEW | PITCH | YAW))
+                        .map(|i| (at[i] - self.measured[i]).abs())
+                        .fold(0.0, f64::max);
+                    if off > RESUME_TOLERANCE_M {
+                        return self.refuse(name, format!("the robot stopped {:.0} mm from its path; abort or use a recovery lowering", off * 1000.0));
+                    }
+                    self.monitor.reset_motion();
                 }
-                self.monitor.reset_motion();
             }
-            (Phase::Held, _) => {
+            State::Held { .. } => {
                 return self.refuse(name, "after a fault the way on is a recovery lowering");
             }
             _ => return self.refuse(name, "nothing is paused"),
         }
-        let _ = frame;
-        if let Some(e) = self.executor.as_mut() {
-            e.resume();
-        }
-        self.last_heartbeat_s = self.t_s;
-        self.pause_cause = None;
-        self.hold_cause = None;
-        self.set_phase(target, events);
-        Ok(self.phase)
+        let from = self.phase();
+        let next = match std::mem::take(&mut self.state) {
+            State::Paused {
+                resume_to,
+                mut executor,
+                ..
+            } => {
+                executor.resume();
+                self.last_heartbeat_s = self.t_s;
+                State::Active(Active::Motion {
+                    phase: resume_to,
+                    executor,
+                })
+            }
+            State::Held {
+                mut interrupted, ..
+            } => {
+                if let Some(e) = interrupted.executor_mut() {
+                    e.resume();
+                    self.last_heartbeat_s = self.t_s;
+                }
+                State::Active(interrupted)
+            }
+            other => other,
+        };
+        self.set_state_from(from, next, events);
+        Ok(self.phase())
     }
 
     fn abort(&mut self, events: &mut dyn FnMut(Event)) -> Result<Phase, CommandError> {
         let name = "abort";
-        if self.pending_abort {
+        if matches!(self.state, State::StoppingForAbort { .. }) {
             return self.refuse(name, "already aborting");
         }
-        let under = self.underlying_phase();
-        match (self.phase, self.hold_cause) {
-            (Phase::Held, Some(HoldCause::Fault(code))) => {
-                if self.person_in_sling {
-                    return self.refuse(
-                        name,
-                        format!(
-                            "a person is in the sling after fault {}: use a recovery lowering",
-                            code.code()
-                        ),
-                    );
-                }
-                self.executor = None;
-                self.set_phase(Phase::Aborted, events);
-                return Ok(self.phase);
+        if let State::Held {
+            cause: HoldCause::Fault(code),
+            ..
+        } = self.state
+        {
+            if self.person_in_sling {
+                return self.refuse(
+                    name,
+                    format!(
+                        "a person is in the sling after fault {}: use a recovery lowering",
+                        code.code()
+                    ),
+                );
             }
-            (Phase::Held | Phase::Paused, _)
-            | (
-                Phase::Approach
-                | Phase::AwaitingSling
-                | Phase::Lift
-                | Phase::SteadyTransport
-                | Phase::Lower,
-                _,
-            ) => {}
+            self.set_state(State::Rest(Rest::Aborted), events);
+            return Ok(self.phase());
+        }
+        // The transfer phase the abort interrupts, directly or under a pause or a hold.
+        let under = match &self.state {
+            State::Active(a) | State::Held { interrupted: a, .. } => a.phase(),
+            State::Paused { resume_to, .. } => resume_to.phase(),
             _ => return self.refuse(name, "there is no transfer to abort"),
-        }
-        if !matches!(
-            under,
-            Phase::Approach
-                | Phase::AwaitingSling
-                | Phase::Lift
-                | Phase::SteadyTransport
-                | Phase::Lower
-        ) {
-            return self.refuse(name, "there is no transfer to abort");
-        }
-        if under == Phase::AwaitingSling || self.executor.is_none() {
-            self.executor = None;
-            self.set_phase(Phase::Aborted, events);
-            return Ok(self.phase);
-        }
-        if let Some(e) = self.executor.as_mut() {
-            e.pause();
-        }
-        self.resume_phase = Some(under);
-        self.pending_abort = true;
-        self.hold_cause = None;
-        self.pause_cause = None;
-        self.set_phase(Phase::Aborting, events);
-        Ok(self.phase)
+        };
+        let to = match under {
+            Phase::AwaitingSling => None,
+            Phase::Approach => Some(AbortStop::Aborted),
+            Phase::Lift => Some(AbortStop::ReturnToSource),
+            Phase::SteadyTransport | Phase::Lower => Some(AbortStop::AbortHold),
+            _ => return self.refuse(name, "there is no transfer to abort"),
+        };
+        let from = self.phase();
+        let executor = match std::mem::take(&mut self.state) {
+            State::Active(Active::Motion { executor, .. })
+            | State::Held {
+                interrupted: Active::Motion { executor, .. },
+                ..
+            }
+            | State::Paused { executor, .. } => Some(executor),
+            _ => None,
+        };
+        let next = match (to, executor) {
+            (Some(to), Some(mut executor)) => {
+                executor.pause();
+                State::StoppingForAbort { to, executor }
+            }
+            // Nothing moves: waiting for the sling, nobody lifted.
+            _ => State::Rest(Rest::Aborted),
+        };
+        self.set_state_from(from, next, events);
+        Ok(self.phase())
     }
 
     /// Moves the executor on and handles what its progress means for the phase. Returns the
     /// setpoint to command, with whether to brake (the motion's clock is stopped).
     fn advance(&mut self, events: &mut dyn FnMut(Event)) -> Option<(Setpoint, bool)> {
-        if matches!(self.phase, Phase::Held | Phase::EmergencyStopped) {
+        if matches!(
+            self.state,
+            State::Held { .. } | State::EmergencyStopped { .. }
+        ) {
             return None;
         }
-        let executor = self.executor.as_mut()?;
+        let executor = self.state.executor_mut()?;
         let sp = executor.step(self.dt_s);
         let moved_on = executor.advance_cursor();
         let kind = executor.kind();
+        let stage = executor.segment().map(|s| s.stage);
+        let stopped = executor.stopped();
+        let done = executor.done();
         if moved_on && kind == MotionKind::Transfer && !self.load_checked {
             // The first segment ("leave the seat") ends at rest with the person planned fully on
             // the sling: the moment to weigh them.
             self.load_checked = true;
             self.load_check_due = true;
         }
-        let stage = executor.segment().map(|s| s.stage);
-        let stopped = executor.stopped();
+        // A transfer's phase follows its stages, except while paused or aborting.
         if moved_on
             && kind == MotionKind::Transfer
-            && !matches!(self.phase, Phase::Paused | Phase::Aborting)
             && let Some(stage) = stage
         {
-            let phase = match stage {
-                Stage::Approach => Phase::Approach,
-                Stage::Lift => Phase::Lift,
-                Stage::SteadyTransport => Phase::SteadyTransport,
-                Stage::Lower => Phase::Lower,
+            let from = self.phase();
+            let next = match std::mem::take(&mut self.state) {
+                State::Active(Active::Motion { phase, executor }) if phase != Moving::Aborting => {
+                    State::Active(Active::Motion {
+                        phase: Moving::of_stage(stage),
+                        executor,
+                    })
+                }
+                State::Active(Active::AbortHold { executor }) => State::Active(Active::Motion {
+                    phase: Moving::of_stage(stage),
+                    executor,
+                }),
+                other => other,
             };
-            self.set_phase(phase, events);
+            self.set_state_from(from, next, events);
         }
-        if self.pending_abort && stopped {
-            self.pending_abort = false;
-            let under = self.resume_phase.unwrap_or(Phase::Approach);
-            match under {
-                Phase::Lift => {
-                    let back = self.executor.as_ref().and_then(Executor::reversed);
-                    match back {
-                        Some(m) => self.start_motion(m, MotionKind::ReturnToSource),
+        if stopped && matches!(self.state, State::StoppingForAbort { .. }) {
+            let from = self.phase();
+            let next = match std::mem::take(&mut self.state) {
+                State::StoppingForAbort { to, executor } => match to {
+                    AbortStop::ReturnToSource => match executor.reversed() {
+                        Some(back) => State::Active(Active::Motion {
+                            phase: Moving::Aborting,
+                            executor: self.start_motion(back, MotionKind::ReturnToSource),
+                        }),
                         None => {
-                            self.executor = None;
                             self.person_in_sling = false;
-                            self.set_phase(Phase::Aborted, events);
+                            State::Rest(Rest::Aborted)
                         }
-                    }
-                }
-                Phase::SteadyTransport | Phase::Lower => {
-                    self.set_phase(Phase::AbortHold, events);
-                }
-                _ => {
-                    self.executor = None;
-                    self.set_phase(Phase::Aborted, events);
-                }
-            }
+                    },
+                    AbortStop::AbortHold => State::Active(Active::AbortHold { executor }),
+                    AbortStop::Aborted => State::Rest(Rest::Aborted),
+                },
+                other => other,
+            };
+            self.set_state_from(from, next, events);
             return Some((sp, true));
         }
-        let executor = self.executor.as_ref()?;
-        if executor.done() {
-            let kind = executor.kind();
-            self.executor = None;
+        if done {
             let next = match kind {
-                MotionKind::Approach => Phase::AwaitingSling,
-                MotionKind::Transfer => Phase::Completed,
-                MotionKind::ReturnToSource | MotionKind::Lowering => Phase::Aborted,
-                MotionKind::Recovery => Phase::Recovered,
+                MotionKind::Approach => State::Active(Active::AwaitingSling),
+                MotionKind::Transfer => State::Rest(Rest::Completed),
+                MotionKind::ReturnToSource | MotionKind::Lowering => State::Rest(Rest::Aborted),
+                MotionKind::Recovery => State::Rest(Rest::Recovered),
             };
             if kind != MotionKind::Approach {
                 self.person_in_sling = false;
             }
-            self.set_phase(next, events);
+            self.set_state(next, events);
             return Some((Setpoint::at_rest(sp.pos), true));
         }
         Some((sp, stopped))
@@ -1082,18 +1103,19 @@ impl Engine {
 
     /// Keeps the current stage's summary and emits it when the stage changes or motion ends.
     fn track_stage(&mut self, frame: &SensorFrame, events: &mut dyn FnMut(Event)) {
-        let segment = self.executor.as_ref().and_then(Executor::segment);
-        let now_stage = match self.phase {
+        let segment = self.state.executor().and_then(Executor::segment);
+        let phase = self.phase();
+        let now_stage = match phase {
             Phase::Held | Phase::EmergencyStopped | Phase::Paused | Phase::AbortHold => {
                 self.stage.map(|s| s.stage)
             }
             _ => segment.map(|s| s.stage),
         };
-        self.survey = match self.phase {
+        self.survey = match phase {
             Phase::Held | Phase::EmergencyStopped => None,
             _ => segment
                 .and_then(|s| s.survey)
-                .or(if self.phase == Phase::Paused {
+                .or(if phase == Phase::Paused {
                     self.survey
                 } else {
                     None

@@ -13,6 +13,7 @@ mod executor;
 mod monitor;
 mod runner;
 mod snapshot;
+mod state;
 
 pub use engine::{Engine, EngineConfig, StageSummary};
 pub use monitor::FaultCode;
