@@ -424,7 +424,8 @@ impl Simulation {
                         }
                         FaultKind::Obstacle => {
                             matches!(before_out.chassis, ChassisCommand::Track { speed_m_s, .. } if speed_m_s.abs() > CHASSIS_MOVING_M_S)
-                                || self.sim.truth().axis_speeds[0].abs() > CHASSIS_MOVING_M_S
+                                || self.sim.truth().axis_speeds.chassis_m_s.abs()
+                                    > CHASSIS_MOVING_M_S
                         }
                         _ => true,
                     };
@@ -474,14 +475,11 @@ impl Simulation {
             let held = matches!(phase, Phase::Held | Phase::EmergencyStopped);
             if held {
                 let still = truth.rod_speeds_m_s.iter().all(|v| v.abs() < rest_speed)
-                    && [
-                        truth.axis_speeds[0],
-                        truth.axis_speeds[2],
-                        truth.axis_speeds[3],
-                    ]
-                    .iter()
-                    .all(|v| v.abs() < rest_speed)
-                    && truth.axis_speeds[1].abs() < rest_speed;
+                    && truth
+                        .axis_speeds
+                        .to_array()
+                        .iter()
+                        .all(|v| v.abs() < rest_speed);
                 if still && at_rest_since.is_none() {
                     at_rest_since = Some(t);
                     if let Some(f) = fault.as_mut() {
@@ -493,10 +491,15 @@ impl Simulation {
                         travel +=
                             (truth.rod_lengths_m[i] - last_truth.rod_lengths_m[i]).abs() * 1000.0;
                     }
-                    for k in [0, 2, 3] {
-                        travel += (truth.axes[k] - last_truth.axes[k]).abs() * 1000.0;
+                    let (now, was) = (truth.axes, last_truth.axes);
+                    for (a, b) in [
+                        (now.chassis_m, was.chassis_m),
+                        (now.slide_m, was.slide_m),
+                        (now.lift_m, was.lift_m),
+                    ] {
+                        travel += (a - b).abs() * 1000.0;
                     }
-                    travel += (truth.axes[1] - last_truth.axes[1]).abs() * SLEW_MM_PER_RAD;
+                    travel += (now.slew_rad - was.slew_rad).abs() * SLEW_MM_PER_RAD;
                     motion_after_rest_mm += travel;
                 }
             }

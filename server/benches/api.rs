@@ -20,7 +20,7 @@ use axum::serve::ListenerExt as _;
 use nursebot_server::app::{Application, ServeConfig};
 use nursebot_server::auth::Role;
 use nursebot_server::connections::{GuardedListener, Limits, MAX_STREAMS_PER_CONNECTION, Protocol};
-use nursebot_server::db::{Db, TelemetryRow};
+use nursebot_server::db::{Db, StoredAxes, TelemetryRow};
 use nursebot_server::proto::GetStateRequest;
 use nursebot_server::proto::robot_control_client::RobotControlClient;
 use nursebot_server::robot::RobotConfig;
@@ -208,7 +208,12 @@ fn telemetry_rows(n: usize) -> Vec<TelemetryRow> {
             stage: Some("steady_transport".into()),
             rod_lengths_m: [0.48, 0.52, 0.48, 0.52],
             rod_forces_n: [600.0, -90.0, 500.0, -90.0],
-            axes: [1.0, 0.0, 0.08, 0.2],
+            axes: StoredAxes {
+                chassis_m: 1.0,
+                slewing_deg: 0.0,
+                slide_m: 0.08,
+                lift_m: 0.2,
+            },
             body_angle_deg: 17.5,
             pressure_peak_kpa: 22.0,
             pressure_mean_kpa: 10.0,
@@ -281,10 +286,10 @@ async fn telemetry_ingestion(dir: &std::path::Path) {
             .bind(r.rod_forces_n[1])
             .bind(r.rod_forces_n[2])
             .bind(r.rod_forces_n[3])
-            .bind(r.axes[0])
-            .bind(r.axes[1])
-            .bind(r.axes[2])
-            .bind(r.axes[3])
+            .bind(r.axes.chassis_m)
+            .bind(r.axes.slewing_deg)
+            .bind(r.axes.slide_m)
+            .bind(r.axes.lift_m)
             .bind(r.body_angle_deg)
             .bind(r.pressure_peak_kpa)
             .bind(r.pressure_mean_kpa)

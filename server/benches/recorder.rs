@@ -27,7 +27,7 @@ use nursebot_server::robot::{
 };
 use robot_core::config::RobotParams;
 use robot_core::control::{Phase, PressureFrame, TelemetrySample};
-use robot_core::plan::Stage;
+use robot_core::plan::{RobotAxes, Stage};
 use robot_core::tactile::{PressureMap, SurveyStage};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::time::{Duration, Instant};
@@ -47,7 +47,7 @@ fn sample(n: u64, record: u64, rate_hz: f64) -> TelemetrySample {
         rod_lengths_m: [0.41 + x, 0.42, 0.43, 0.44],
         rod_forces_n: [210.5 + x, 198.25, 205.75, 201.0],
         rod_commands_m: [0.41, 0.42, 0.43, 0.44],
-        axes: [0.5 + x, 0.2, 0.1, 0.3],
+        axes: RobotAxes::from_array([0.5 + x, 0.2, 0.1, 0.3]),
         body_angle_deg: 31.2,
         pressure_peak_kpa: 4.2,
         pressure_mean_kpa: 1.7,

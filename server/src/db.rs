@@ -122,14 +122,48 @@ pub struct TelemetryRow {
     pub rod_lengths_m: [f64; 4],
     /// Rod forces, N.
     pub rod_forces_n: [f64; 4],
-    /// Chassis, slewing (degrees), slide, lift.
-    pub axes: [f64; 4],
+    /// Chassis, slewing, slide and lift, in the table's units.
+    pub axes: StoredAxes,
     /// Body angle, degrees.
     pub body_angle_deg: f64,
     /// Pressure peak, kPa.
     pub pressure_peak_kpa: f64,
     /// Pressure mean, kPa.
     pub pressure_mean_kpa: f64,
+}
+
+/// The four positioned axes as the telemetry table stores them, named after its columns: the
+/// slewing in degrees (the records on disk keep their schema), the rest in metres. Read and
+/// written by hand, not by `sqlx::FromRow`, because a missing reading is stored as NULL and read
+/// back as NaN.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StoredAxes {
+    /// Chassis position along the transfer line, m.
+    pub chassis_m: f64,
+    /// Slewing angle, degrees.
+    pub slewing_deg: f64,
+    /// Linear slide extension, m.
+    pub slide_m: f64,
+    /// Lifting device height, m.
+    pub lift_m: f64,
+}
+
+impl StoredAxes {
+    /// In the table's (and the CSV's) column order: chassis, slewing, slide, lift.
+    pub fn columns(&self) -> [f64; 4] {
+        [self.chassis_m, self.slewing_deg, self.slide_m, self.lift_m]
+    }
+}
+
+impl From<robot_core::plan::RobotAxes> for StoredAxes {
+    fn from(a: robot_core::plan::RobotAxes) -> Self {
+        Self {
+            chassis_m: a.chassis_m,
+            slewing_deg: a.slew_rad.to_degrees(),
+            slide_m: a.slide_m,
+            lift_m: a.lift_m,
+        }
+    }
 }
 
 /// One stored pressure map: rows × cols little-endian u16 in units of 0.01 kPa.
@@ -248,12 +282,12 @@ fn telemetry_row(r: &SqliteRow) -> Result<TelemetryRow, sqlx::Error> {
             f("force3_n")?,
             f("force4_n")?,
         ],
-        axes: [
-            f("chassis_m")?,
-            f("slewing_deg")?,
-            f("slide_m")?,
-            f("lift_m")?,
-        ],
+        axes: StoredAxes {
+            chassis_m: f("chassis_m")?,
+            slewing_deg: f("slewing_deg")?,
+            slide_m: f("slide_m")?,
+            lift_m: f("lift_m")?,
+        },
         body_angle_deg: f("body_angle_deg")?,
         pressure_peak_kpa: f("pressure_peak_kpa")?,
         pressure_mean_kpa: f("pressure_mean_kpa")?,
@@ -714,10 +748,10 @@ impl Db {
                 .bind(r.rod_forces_n[1])
                 .bind(r.rod_forces_n[2])
                 .bind(r.rod_forces_n[3])
-                .bind(r.axes[0])
-                .bind(r.axes[1])
-                .bind(r.axes[2])
-                .bind(r.axes[3])
+                .bind(r.axes.chassis_m)
+                .bind(r.axes.slewing_deg)
+                .bind(r.axes.slide_m)
+                .bind(r.axes.lift_m)
                 .bind(r.body_angle_deg)
                 .bind(r.pressure_peak_kpa)
                 .bind(r.pressure_mean_kpa)

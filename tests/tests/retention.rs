@@ -3,7 +3,7 @@
 //! the event log, leaves a transfer under way alone, gives the space back, and is refused while
 //! a server runs on the database; a server started with `--retain-raw-days 0` prunes by itself.
 
-use nursebot_server::db::{Db, PressureMapRow, TelemetryRow};
+use nursebot_server::db::{Db, PressureMapRow, StoredAxes, TelemetryRow};
 use nursebot_server::records::{ComfortLevel, NewPatient, NewSurvey, Records, WardCode};
 use nursebot_server::retention;
 use nursebot_tests::{TestServer, run};
@@ -41,7 +41,7 @@ async fn stored_transfer(db: &Db, finished: bool) -> i64 {
             stage: Some("lift".into()),
             rod_lengths_m: [0.5; 4],
             rod_forces_n: [300.0; 4],
-            axes: [0.0; 4],
+            axes: StoredAxes::default(),
             body_angle_deg: 20.0,
             pressure_peak_kpa: 5.0,
             pressure_mean_kpa: 2.0,

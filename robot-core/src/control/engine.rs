@@ -15,7 +15,8 @@ use crate::hardware::{
 };
 use crate::mechanism::{LEGS, Mechanism, Pose};
 use crate::plan::{
-    AXES, Axes, CHASSIS, LIFT, Motion, PITCH, Plan, SLEW, SLIDE, Setpoint, Stage, X, YAW, Z,
+    AXES, Axes, CHASSIS, LIFT, Motion, PITCH, Plan, RobotAxes, SLEW, SLIDE, Setpoint, Stage, X,
+    YAW, Z,
 };
 use crate::tactile::{ComfortAccumulator, StageStats, SurveyStage};
 
@@ -240,13 +241,8 @@ impl Engine {
     }
 
     /// Measured chassis, slewing, slide and lift positions.
-    fn measured_robot_axes(&self) -> [f64; 4] {
-        [
-            self.measured[CHASSIS],
-            self.measured[SLEW],
-            self.measured[SLIDE],
-            self.measured[LIFT],
-        ]
+    fn measured_robot_axes(&self) -> RobotAxes {
+        RobotAxes::of(&self.measured)
     }
 
     /// The body angle of the measured pose, degrees.

@@ -25,7 +25,7 @@ pub use runner::{
 pub use snapshot::{Snapshot, SnapshotCell};
 
 use crate::mechanism::LEGS;
-use crate::plan::{Motion, Plan, Stage};
+use crate::plan::{Motion, Plan, RobotAxes, Stage};
 use crate::tactile::{PressureMap, StageStats, SurveyStage};
 use std::sync::mpsc::SyncSender;
 
@@ -393,8 +393,8 @@ pub struct TelemetrySample {
     pub rod_forces_n: [f64; LEGS],
     /// Commanded rod lengths, m.
     pub rod_commands_m: [f64; LEGS],
-    /// Measured chassis, slewing, slide and lift positions (m, rad, m, m).
-    pub axes: [f64; 4],
+    /// Measured chassis, slewing, slide and lift positions.
+    pub axes: RobotAxes,
     /// Body angle from the measured pose, degrees.
     pub body_angle_deg: f64,
     /// Highest taxel of the latest tactile frame, kPa.

@@ -4,7 +4,7 @@
 
 use super::{FaultCode, Phase};
 use crate::mechanism::LEGS;
-use crate::plan::Stage;
+use crate::plan::{RobotAxes, Stage};
 use std::sync::atomic::{AtomicU64, Ordering, fence};
 
 /// The state any reader can take.
@@ -24,8 +24,8 @@ pub struct Snapshot {
     pub rod_lengths_m: [f64; LEGS],
     /// Measured rod forces, N.
     pub rod_forces_n: [f64; LEGS],
-    /// Chassis, slewing, slide, lift (m, rad, m, m).
-    pub axes: [f64; 4],
+    /// Measured chassis, slewing, slide and lift positions.
+    pub axes: RobotAxes,
     /// Body angle, degrees.
     pub body_angle_deg: f64,
     /// Latest fault (see [`FaultCode::from_number`]; 0 = none).
@@ -78,10 +78,11 @@ impl Snapshot {
             | u64::from(self.heartbeat_required) << 33
             | u64::from(self.estop_input) << 34;
         w[3] = self.progress.to_bits();
+        let axes = self.axes.to_array();
         for i in 0..LEGS {
             w[4 + i] = self.rod_lengths_m[i].to_bits();
             w[8 + i] = self.rod_forces_n[i].to_bits();
-            w[12 + i] = self.axes[i].to_bits();
+            w[12 + i] = axes[i].to_bits();
         }
         w[16] = self.body_angle_deg.to_bits();
         w[17] = self.fault_t_s.to_bits();
@@ -109,7 +110,7 @@ impl Snapshot {
             progress: f(w[3]),
             rod_lengths_m: std::array::from_fn(|i| f(w[4 + i])),
             rod_forces_n: std::array::from_fn(|i| f(w[8 + i])),
-            axes: std::array::from_fn(|i| f(w[12 + i])),
+            axes: RobotAxes::from_array(std::array::from_fn(|i| f(w[12 + i]))),
             body_angle_deg: f(w[16]),
             fault_t_s: f(w[17]),
             pressure_peak_kpa: f(w[18]),
@@ -174,7 +175,7 @@ mod tests {
             progress: 0.5,
             rod_lengths_m: [0.4, 0.5, 0.45, 0.5],
             rod_forces_n: [100.0, -20.0, 300.0, -20.0],
-            axes: [1.0, 0.0, 0.38, 0.1],
+            axes: RobotAxes::from_array([1.0, 0.0, 0.38, 0.1]),
             body_angle_deg: 12.5,
             fault: FaultCode::Overload.number(),
             fault_rod: 3,
@@ -207,7 +208,7 @@ mod tests {
                         tick: k,
                         t_s: v,
                         rod_lengths_m: [v; LEGS],
-                        axes: [v; 4],
+                        axes: RobotAxes::from_array([v; 4]),
                         ..Default::default()
                     });
                 }
@@ -220,7 +221,12 @@ mod tests {
             last = s.tick;
             let v = s.tick as f64;
             assert_eq!(s.t_s, v);
-            assert!(s.rod_lengths_m.iter().chain(&s.axes).all(|&x| x == v));
+            assert!(
+                s.rod_lengths_m
+                    .iter()
+                    .chain(&s.axes.to_array())
+                    .all(|&x| x == v)
+            );
         }
         writer.join().unwrap();
     }

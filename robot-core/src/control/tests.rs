@@ -279,7 +279,14 @@ fn abort_before_the_lift_stops_where_it_is() {
     assert_eq!(rig.send(Command::Abort), Ok(Phase::Aborting));
     rig.run_until(Phase::Aborted, 5.0);
     rig.run_for(0.5);
-    assert!(rig.sim.truth().axis_speeds.iter().all(|v| v.abs() < 1e-6));
+    assert!(
+        rig.sim
+            .truth()
+            .axis_speeds
+            .to_array()
+            .iter()
+            .all(|v| v.abs() < 1e-6)
+    );
     assert_eq!(rig.sim.truth().person, Some(PersonPlace::Seated(0)));
 
     let mut rig = Rig::new();
@@ -311,7 +318,14 @@ fn abort_in_transport_holds_until_a_surface_is_given_then_lowers_onto_it() {
     assert_eq!(rig.send(Command::Abort), Ok(Phase::Aborting));
     rig.run_until(Phase::AbortHold, 5.0);
     rig.run_for(1.0);
-    assert!(rig.sim.truth().axis_speeds.iter().all(|v| v.abs() < 1e-6));
+    assert!(
+        rig.sim
+            .truth()
+            .axis_speeds
+            .to_array()
+            .iter()
+            .all(|v| v.abs() < 1e-6)
+    );
     assert_eq!(rig.sim.truth().person, Some(PersonPlace::InSling));
     let err = refused(rig.send(Command::Resume));
     assert!(!err.reason.is_empty());
@@ -489,7 +503,14 @@ fn a_lapsed_heartbeat_pauses_and_a_fresh_one_resumes() {
         }
     )));
     rig.run_for(1.0);
-    assert!(rig.sim.truth().axis_speeds.iter().all(|v| v.abs() < 1e-6));
+    assert!(
+        rig.sim
+            .truth()
+            .axis_speeds
+            .to_array()
+            .iter()
+            .all(|v| v.abs() < 1e-6)
+    );
     assert_eq!(rig.send(Command::Resume), Ok(Phase::Approach));
     assert_eq!(
         rig.send(Command::RequireHeartbeat(false)),

@@ -20,7 +20,7 @@ use super::{
 };
 use crate::config::{MechanismParams, RobotParams};
 use crate::mechanism::{BaseMotion, GRAVITY_M_S2, LEGS, Mechanism, MotionState, Payload, Pose};
-use crate::plan::{Patient, Plan, Planner, Surface};
+use crate::plan::{Patient, Plan, Planner, RobotAxes, RobotAxisSpeeds, Surface};
 use crate::rng::Rng;
 use crate::tactile::{Contact, PressureMap, TactileModel};
 use nalgebra::Vector4;
@@ -331,10 +331,10 @@ pub struct Truth {
     pub rod_forces_n: [f64; LEGS],
     /// The spreader's pose.
     pub pose: Pose,
-    /// Chassis, slewing, slide and lift positions (m, rad, m, m).
-    pub axes: [f64; 4],
+    /// Chassis, slewing, slide and lift positions.
+    pub axes: RobotAxes,
     /// Their speeds.
-    pub axis_speeds: [f64; 4],
+    pub axis_speeds: RobotAxisSpeeds,
     /// Share of the person's weight on the sling.
     pub load_fraction: f64,
     /// Mass the sling carries (the real person's, times the load share), kg.
@@ -679,8 +679,8 @@ impl SimWorld {
             rod_speeds_m_s: self.rods.map(|r| r.vel),
             rod_forces_n: self.forces_n,
             pose: self.pose,
-            axes: self.axes.map(|a| a.pos),
-            axis_speeds: self.axes.map(|a| a.vel),
+            axes: RobotAxes::from_array(self.axes.map(|a| a.pos)),
+            axis_speeds: RobotAxisSpeeds::from_array(self.axes.map(|a| a.vel)),
             load_fraction: self.load_fraction,
             carried_kg: self.payload().mass_kg(),
             base: self.base,

@@ -51,6 +51,91 @@ pub const AXIS_NAMES: [&str; AXES] = [
 /// Positions of every axis (metres and radians).
 pub type Axes = [f64; AXES];
 
+/// The robot's four positioned axes, driven by their own motors (the spreader's four are the
+/// rods' pose): the chassis along the transfer line, the slewing device, the linear slide and
+/// the lifting device.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RobotAxes {
+    /// Chassis position along the transfer line, m.
+    pub chassis_m: f64,
+    /// Slewing angle, rad.
+    pub slew_rad: f64,
+    /// Linear slide extension, m.
+    pub slide_m: f64,
+    /// Lifting device height, m.
+    pub lift_m: f64,
+}
+
+impl RobotAxes {
+    /// The positioned axes of a full set.
+    pub fn of(axes: &Axes) -> Self {
+        Self {
+            chassis_m: axes[CHASSIS],
+            slew_rad: axes[SLEW],
+            slide_m: axes[SLIDE],
+            lift_m: axes[LIFT],
+        }
+    }
+
+    /// Writes them into a full set, leaving the spreader's axes as they are.
+    pub fn set_in(&self, axes: &mut Axes) {
+        axes[CHASSIS] = self.chassis_m;
+        axes[SLEW] = self.slew_rad;
+        axes[SLIDE] = self.slide_m;
+        axes[LIFT] = self.lift_m;
+    }
+
+    /// In the order chassis, slewing, slide, lift (the planner's axis order).
+    pub fn to_array(self) -> [f64; 4] {
+        [self.chassis_m, self.slew_rad, self.slide_m, self.lift_m]
+    }
+
+    /// From chassis, slewing, slide, lift (the planner's axis order).
+    pub const fn from_array([chassis_m, slew_rad, slide_m, lift_m]: [f64; 4]) -> Self {
+        Self {
+            chassis_m,
+            slew_rad,
+            slide_m,
+            lift_m,
+        }
+    }
+}
+
+/// The speeds of the four positioned axes ([`RobotAxes`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RobotAxisSpeeds {
+    /// Chassis speed along the transfer line, m/s.
+    pub chassis_m_s: f64,
+    /// Slewing rate, rad/s.
+    pub slew_rad_s: f64,
+    /// Linear slide speed, m/s.
+    pub slide_m_s: f64,
+    /// Lifting device speed, m/s.
+    pub lift_m_s: f64,
+}
+
+impl RobotAxisSpeeds {
+    /// From chassis, slewing, slide, lift (the planner's axis order).
+    pub const fn from_array([chassis_m_s, slew_rad_s, slide_m_s, lift_m_s]: [f64; 4]) -> Self {
+        Self {
+            chassis_m_s,
+            slew_rad_s,
+            slide_m_s,
+            lift_m_s,
+        }
+    }
+
+    /// In the order chassis, slewing, slide, lift.
+    pub fn to_array(self) -> [f64; 4] {
+        [
+            self.chassis_m_s,
+            self.slew_rad_s,
+            self.slide_m_s,
+            self.lift_m_s,
+        ]
+    }
+}
+
 /// The paper's ten test subjects (its Table 3): height, mm, and weight, kg.
 pub const PAPER_SUBJECTS: [(f64, f64); 10] = [
     (1550.0, 60.0),

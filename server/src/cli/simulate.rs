@@ -212,10 +212,10 @@ pub fn csv_row(s: &TelemetrySample, out: &mut impl Write) -> std::io::Result<()>
     writeln!(
         out,
         ",{:.6},{:.4},{:.6},{:.6},{:.4},{:.3},{:.3}",
-        s.axes[0],
-        s.axes[1].to_degrees(),
-        s.axes[2],
-        s.axes[3],
+        s.axes.chassis_m,
+        s.axes.slew_rad.to_degrees(),
+        s.axes.slide_m,
+        s.axes.lift_m,
         s.body_angle_deg,
         s.pressure_peak_kpa,
         s.pressure_mean_kpa

@@ -334,10 +334,10 @@ impl From<&TelemetryRow> for TelemetryPoint {
             stage: r.stage.clone(),
             rod_lengths_m: r.rod_lengths_m.iter().copied().map(finite).collect(),
             rod_forces_n: r.rod_forces_n.iter().copied().map(finite).collect(),
-            chassis_m: finite(r.axes[0]),
-            slewing_deg: finite(r.axes[1]),
-            slide_m: finite(r.axes[2]),
-            lift_m: finite(r.axes[3]),
+            chassis_m: finite(r.axes.chassis_m),
+            slewing_deg: finite(r.axes.slewing_deg),
+            slide_m: finite(r.axes.slide_m),
+            lift_m: finite(r.axes.lift_m),
             body_angle_deg: finite(r.body_angle_deg),
             pressure_peak_kpa: finite(r.pressure_peak_kpa),
             pressure_mean_kpa: finite(r.pressure_mean_kpa),
@@ -522,7 +522,7 @@ fn csv_row(out: &mut String, r: &TelemetryRow) {
         .rod_lengths_m
         .iter()
         .chain(&r.rod_forces_n)
-        .chain(&r.axes)
+        .chain(&r.axes.columns())
         .chain([
             &r.body_angle_deg,
             &r.pressure_peak_kpa,

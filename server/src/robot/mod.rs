@@ -421,6 +421,8 @@ impl Robot {
         tokio::time::sleep(Duration::from_millis(20)).await;
         let b = self.snapshot();
         (0..LEGS).all(|i| (a.rod_lengths_m[i] - b.rod_lengths_m[i]).abs() < 1e-5)
-            && (0..4).all(|i| (a.axes[i] - b.axes[i]).abs() < 1e-4)
+            && (a.axes.to_array().iter())
+                .zip(b.axes.to_array().iter())
+                .all(|(a, b)| (a - b).abs() < 1e-4)
     }
 }

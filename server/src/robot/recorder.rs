@@ -2,7 +2,7 @@
 //! the stored telemetry and pressure maps to the database in batches.
 
 use super::{Inner, lock};
-use crate::db::{Db, DbError, PressureMapRow, TelemetryRow};
+use crate::db::{Db, DbError, PressureMapRow, StoredAxes, TelemetryRow};
 use crate::safety_log::SafetyRecord;
 use robot_core::control::{Event, PauseCause, Phase, PressureFrame, TelemetrySample};
 use serde_json::json;
@@ -310,12 +310,7 @@ impl Stored for TelemetrySample {
             stage: self.stage.map(|x| x.name().to_string()),
             rod_lengths_m: self.rod_lengths_m,
             rod_forces_n: self.rod_forces_n,
-            axes: [
-                self.axes[0],
-                self.axes[1].to_degrees(),
-                self.axes[2],
-                self.axes[3],
-            ],
+            axes: StoredAxes::from(self.axes),
             body_angle_deg: self.body_angle_deg,
             pressure_peak_kpa: self.pressure_peak_kpa,
             pressure_mean_kpa: self.pressure_mean_kpa,

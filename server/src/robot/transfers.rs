@@ -7,8 +7,7 @@ use crate::auth::User;
 use robot_core::control::{Command, CommandError, Phase};
 use robot_core::hardware::sim::Scenario;
 use robot_core::plan::{
-    AXES, Axes, CHASSIS, LIFT, PITCH, Patient, Planner, SLEW, SLIDE, Stage, Surface,
-    TransferRequest, X, YAW, Z,
+    AXES, Axes, PITCH, Patient, Planner, Stage, Surface, TransferRequest, X, YAW, Z,
 };
 use serde_json::json;
 use std::sync::Mutex;
@@ -60,10 +59,7 @@ impl Robot {
     fn measured_axes(&self) -> Axes {
         let s = self.snapshot();
         let mut a: Axes = [0.0; AXES];
-        a[CHASSIS] = s.axes[0];
-        a[SLEW] = s.axes[1];
-        a[SLIDE] = s.axes[2];
-        a[LIFT] = s.axes[3];
+        s.axes.set_in(&mut a);
         let home = self.inner.mechanism.home();
         let pose = self
             .inner
