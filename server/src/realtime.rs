@@ -4,7 +4,7 @@
 //! binary's.
 
 use robot_core::control::Clock;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Puts the calling thread under SCHED_FIFO at `priority` (1–99), so the control loop preempts
 /// every ordinary thread (the API's workers, the recorders, a compiler): without it a busy machine
@@ -29,23 +29,41 @@ pub fn make_current_thread_realtime(priority: u8) -> Result<(), String> {
 /// The monotonic clock with a final busy-wait.
 #[derive(Debug, Clone)]
 pub struct MonotonicClock {
-    origin: Instant,
+    /// CLOCK_MONOTONIC at the clock's 0, ns.
+    origin_ns: u64,
+    /// The last reading, ns since the origin (what a failed read gives: never backwards).
+    last_ns: u64,
     spin: Duration,
+}
+
+/// CLOCK_MONOTONIC, ns (what `Instant` reads on Linux), or `None` if it cannot be read.
+fn monotonic_ns() -> Option<u64> {
+    let t = nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC).ok()?;
+    Some(t.tv_sec() as u64 * 1_000_000_000 + t.tv_nsec() as u64)
 }
 
 impl MonotonicClock {
     /// A clock from now, busy-waiting the last `spin_us` microseconds before each deadline.
     pub fn new(spin_us: f64) -> Self {
         Self {
-            origin: Instant::now(),
+            origin_ns: monotonic_ns().unwrap_or(0),
+            last_ns: 0,
             spin: Duration::from_nanos((spin_us * 1000.0).max(0.0) as u64),
         }
+    }
+
+    /// Where `at_ns` of this clock is on CLOCK_MONOTONIC, ns: the same clock, from its origin.
+    pub fn monotonic_ns_at(&self, at_ns: u64) -> u64 {
+        self.origin_ns + at_ns
     }
 }
 
 impl Clock for MonotonicClock {
     fn now_ns(&mut self) -> u64 {
-        self.origin.elapsed().as_nanos() as u64
+        if let Some(now) = monotonic_ns() {
+            self.last_ns = self.last_ns.max(now.saturating_sub(self.origin_ns));
+        }
+        self.last_ns
     }
 
     fn sleep_until_ns(&mut self, deadline_ns: u64) {
@@ -127,6 +145,23 @@ impl ScaledClock {
             anchor_robot_ns: 0,
             robot_now_ns: 0,
         }
+    }
+
+    /// Where robot time `robot_ns` is (or was) on CLOCK_MONOTONIC, ns, at the factor since the
+    /// last change of it; `None` when robot time does not follow real time (as fast as
+    /// possible). The loop's robot time 0 is logged with it when devices are on a bus.
+    pub fn monotonic_ns_at(&self, robot_ns: u64) -> Option<u64> {
+        if self.factor <= 0.0 {
+            return None;
+        }
+        if self.factor == 1.0 && robot_ns >= self.anchor_robot_ns {
+            // Real time: exact, in whole nanoseconds.
+            let real_ns = self.anchor_real_ns + (robot_ns - self.anchor_robot_ns);
+            return Some(self.real.monotonic_ns_at(real_ns));
+        }
+        let since = robot_ns as f64 - self.anchor_robot_ns as f64;
+        let real_ns = self.anchor_real_ns as f64 + since / self.factor;
+        (real_ns >= 0.0).then(|| self.real.monotonic_ns_at(real_ns.round() as u64))
     }
 
     fn robot_at(&self, real_ns: u64) -> u64 {

@@ -175,6 +175,19 @@ impl Engine {
         engine
     }
 
+    /// Tells the fault monitor how late the rods' commands and readings are (devices on a bus,
+    /// `HardwareFile::latency`; none for the simulated robot): its stall check then holds each
+    /// rod's motion against what it was told that much earlier. Call before the loop starts
+    /// (the monitor's buffers are made here, never in a tick).
+    pub fn set_bus_latency(&mut self, latency: crate::hardware::file::Latency) {
+        self.monitor = Monitor::with_latency(
+            self.mechanism.params(),
+            &self.robot,
+            1.0 / self.dt_s,
+            latency,
+        );
+    }
+
     /// Sends the results of the last tick's commands. Call after publishing the tick's snapshot.
     pub fn send_replies(&mut self) {
         for (reply, result) in self.replies.0.drain(..) {

@@ -3,6 +3,7 @@
 //! told that a fault was injected. Fixed-size buffers, allocated once: the loop never allocates.
 
 use crate::config::{MechanismParams, RobotParams};
+use crate::hardware::file::Latency;
 use crate::hardware::{ActuatorFrame, ChassisCommand, DeviceError, DeviceId, SensorFrame};
 use crate::mechanism::LEGS;
 
@@ -164,7 +165,12 @@ pub struct Monitor {
     force_max_n: f64,
     rod_min_m: f64,
     rod_max_m: f64,
-    /// Ring of (commanded, measured) rod lengths over the stall window.
+    /// Ticks in the stall window.
+    stall_window: usize,
+    /// Ticks from a command to the rods' readings showing it (the bus's round trip; 0 when
+    /// simulated): the window's measured motion is held against the command this much earlier.
+    stall_lag: usize,
+    /// Ring of (commanded, measured) rod lengths over the stall window and its lag.
     ring: Vec<[[f64; 2]; LEGS]>,
     ring_len: usize,
     ring_head: usize,
@@ -197,10 +203,26 @@ pub struct MonitorContext {
 impl Monitor {
     /// A monitor for these parameters at a loop rate.
     pub fn new(mechanism: &MechanismParams, robot: &RobotParams, rate_hz: f64) -> Self {
+        Self::with_latency(mechanism, robot, rate_hz, Latency::NONE)
+    }
+
+    /// A monitor for rods whose commands and readings are `latency` late (on a bus): a rod is
+    /// judged on whether it follows what it was told a round trip (`latency.round_trip_s()`)
+    /// earlier, so a rod that follows late is not a stall, and a stall is seen that much later.
+    pub fn with_latency(
+        mechanism: &MechanismParams,
+        robot: &RobotParams,
+        rate_hz: f64,
+        latency: Latency,
+    ) -> Self {
         let f = &robot.faults;
         let ticks = |ms: f64| ((ms / 1000.0) * rate_hz).round().max(1.0);
         let stall_window = ticks(f.stall_window_ms) as usize;
+        // Whole ticks, rounded up (less a hair, so that 135 ms at 1 kHz is 135 ticks, not 136).
+        let stall_lag = (latency.round_trip_s() * rate_hz - 1e-6).ceil().max(0.0) as usize;
         Self {
+            stall_window,
+            stall_lag,
             stall_min_move_m: f.stall_min_speed_mm_s / 1000.0 * stall_window as f64 / rate_hz,
             follow_ratio: f.stall_follow_ratio,
             overload_ticks: ticks(f.overload_debounce_ms) as u32,
@@ -211,7 +233,7 @@ impl Monitor {
             force_max_n: mechanism.limits.rod_force_max_n,
             rod_min_m: mechanism.limits.rod_min_m,
             rod_max_m: mechanism.limits.rod_max_m,
-            ring: vec![[[0.0; 2]; LEGS]; stall_window + 1],
+            ring: vec![[[0.0; 2]; LEGS]; stall_window + stall_lag + 1],
             ring_len: 0,
             ring_head: 0,
             last_measured: [f64::NAN; LEGS],
@@ -357,22 +379,27 @@ impl Monitor {
     }
 
     /// Pushes this tick's commanded and measured lengths; a rod whose command moved more than the
-    /// minimum over the window while it moved less than the follow ratio of that has stalled.
+    /// minimum over the window (the window ending the lag ago) while it moved less than the
+    /// follow ratio of that over the window ending now has stalled.
     fn stall(&mut self, commanded: &ActuatorFrame) -> Option<usize> {
         let entry: [[f64; 2]; LEGS] =
             std::array::from_fn(|i| [commanded.rods[i].length_m, self.last_measured[i]]);
         let cap = self.ring.len();
-        self.ring[self.ring_head] = entry;
+        let newest = self.ring_head;
+        self.ring[newest] = entry;
         self.ring_head = (self.ring_head + 1) % cap;
         self.ring_len = (self.ring_len + 1).min(cap);
         if self.ring_len < cap {
             return None;
         }
-        // The oldest entry is the one the head now points at.
-        let oldest = self.ring[self.ring_head];
+        // The entry `ago` ticks before the newest (cap - 1 ago is the oldest).
+        let at = |ago: usize| self.ring[(newest + cap - ago) % cap];
+        let (lag, window) = (self.stall_lag, self.stall_window);
+        let (told_then, told_before) = (at(lag), at(lag + window));
+        let measured_before = at(window);
         for i in 0..LEGS {
-            let commanded_move = (entry[i][0] - oldest[i][0]).abs();
-            let measured_move = (entry[i][1] - oldest[i][1]).abs();
+            let commanded_move = (told_then[i][0] - told_before[i][0]).abs();
+            let measured_move = (entry[i][1] - measured_before[i][1]).abs();
             if commanded_move >= self.stall_min_move_m
                 && measured_move < self.follow_ratio * commanded_move
             {
@@ -434,5 +461,95 @@ mod device_tests {
             m.check(&frame, &out, ctx).map(|d| d.code),
             Some(FaultCode::EmergencyStop)
         );
+    }
+}
+
+#[cfg(test)]
+mod latency_tests {
+    //! The stall check with the rods on a bus: their readings show a command a round trip late.
+
+    use super::*;
+
+    /// The loop's rate in the shipped robot file, Hz.
+    const RATE_HZ: f64 = 1000.0;
+    /// The end-to-end tests' bus cycle, ms: a round trip of 3 cycles, 135 ms.
+    const CYCLE_MS: f64 = 45.0;
+    /// How fast the rod is told to move, m/s (below its rated 7 mm/s).
+    const SPEED_M_S: f64 = 0.005;
+
+    /// Runs `ticks` ticks of rod 1 commanded from mid-stroke at [`SPEED_M_S`], its reading
+    /// `measured(commanded at that tick, tick)`; the tick of the first fault, and the fault.
+    fn run(
+        monitor: &mut Monitor,
+        ticks: usize,
+        measured: impl Fn(&dyn Fn(usize) -> f64, usize) -> f64,
+    ) -> Option<(usize, Detection)> {
+        let limits = MechanismParams::shipped().limits;
+        let mid = (limits.rod_min_m + limits.rod_max_m) / 2.0;
+        let told = |k: usize| mid + SPEED_M_S * k as f64 / RATE_HZ;
+        let mut frame = SensorFrame::new(16, 10);
+        frame.slide.position = Some(0.0);
+        frame.lift.position = Some(0.0);
+        frame.slewing.position = Some(0.0);
+        frame.chassis.position_m = Some(0.0);
+        frame.chassis.obstacle_distance_m = 10.0;
+        let mut out = ActuatorFrame::default();
+        let ctx = MonitorContext {
+            moving: true,
+            vision_needed: false,
+        };
+        for k in 0..ticks {
+            for i in 0..LEGS {
+                frame.rods[i].length_m = Some(if i == 0 { measured(&told, k) } else { mid });
+                out.rods[i].length_m = if i == 0 { told(k) } else { mid };
+            }
+            if let Some(d) = monitor.check(&frame, &out, ctx) {
+                return Some((k, d));
+            }
+        }
+        None
+    }
+
+    fn monitor(latency: Latency) -> Monitor {
+        Monitor::with_latency(
+            &MechanismParams::shipped(),
+            &RobotParams::shipped(),
+            RATE_HZ,
+            latency,
+        )
+    }
+
+    #[test]
+    fn a_rod_that_follows_a_round_trip_late_is_no_stall_once_the_latency_is_known() {
+        let latency = Latency::of_cycle_ms(CYCLE_MS);
+        let lag = (latency.round_trip_s() * RATE_HZ).round() as usize;
+        assert_eq!(lag, 135);
+        // The drive follows its command exactly, 135 ms late (as it reads over the bus).
+        let follows_late = |told: &dyn Fn(usize) -> f64, k: usize| told(k.saturating_sub(lag));
+        // Judged as if it acted on the tick it was told, it would hold the robot...
+        let held = run(&mut monitor(Latency::NONE), 2000, follows_late);
+        assert_eq!(
+            held.map(|(_, d)| d),
+            Some(Detection {
+                code: FaultCode::RodStall,
+                rod: Some(1)
+            })
+        );
+        // ...with the bus's latency it is following.
+        assert_eq!(run(&mut monitor(latency), 2000, follows_late), None);
+    }
+
+    #[test]
+    fn a_stalled_rod_on_a_bus_is_still_seen_a_round_trip_later() {
+        let window = (RobotParams::shipped().faults.stall_window_ms / 1000.0 * RATE_HZ) as usize;
+        let stuck = |told: &dyn Fn(usize) -> f64, _k: usize| told(0);
+        let (at_once, _) = run(&mut monitor(Latency::NONE), 2000, stuck).expect("a stall");
+        let latency = Latency::of_cycle_ms(CYCLE_MS);
+        let lag = (latency.round_trip_s() * RATE_HZ).round() as usize;
+        let (late, d) = run(&mut monitor(latency), 2000, stuck).expect("a stall on the bus");
+        assert_eq!(d.code, FaultCode::RodStall);
+        assert_eq!(d.rod, Some(1));
+        assert_eq!(at_once, window);
+        assert_eq!(late, window + lag);
     }
 }

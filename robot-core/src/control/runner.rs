@@ -479,6 +479,14 @@ impl Runner {
     /// Runs ticks at absolute deadlines until `stop` is set, measuring lateness and misses.
     pub fn run(&mut self, clock: &mut dyn Clock, stop: &AtomicBool) {
         let start = clock.now_ns();
+        self.run_from(clock, start, stop);
+    }
+
+    /// As [`run`](Self::run), with robot time 0 at `start_ns` on `clock` (a reading of it the
+    /// caller took, e.g. to say where robot time 0 is on another clock): tick k's time is
+    /// k periods after it, and runs at that deadline or later.
+    pub fn run_from(&mut self, clock: &mut dyn Clock, start_ns: u64, stop: &AtomicBool) {
+        let start = start_ns;
         let mut k: u64 = 0;
         while !stop.load(Ordering::Relaxed) {
             k += 1;

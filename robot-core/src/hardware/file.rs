@@ -84,6 +84,49 @@ impl BusSpec {
     }
 }
 
+/// Bus cycles from the loop's command to the drive acting on it (docs/HARDWARE.md, "The bus
+/// cycle"): the bus thread takes a set-point at the start of its next cycle, up to one cycle after
+/// the loop left it, and the CiA 402 set-point handshake (new set-point raised, acknowledged,
+/// lowered) lets a new target through every second cycle.
+pub const COMMAND_LATENCY_CYCLES: f64 = 2.0;
+
+/// Bus cycles a reading is old when the loop takes it: answered during one cycle, handed over at
+/// its end, replaced at the end of the next.
+pub const READING_AGE_CYCLES: f64 = 1.0;
+
+/// How late the robot's commands reach its drives and how old its readings are, s: what the
+/// planner adds to each axis's stop distance and the monitor to its stall window
+/// ([`HardwareFile::latency`]). [`Latency::NONE`] for the simulated robot, whose devices act on
+/// the tick they are commanded and are read on the tick they are sampled.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Latency {
+    /// From the loop's command to the drive acting on it, s.
+    pub command_s: f64,
+    /// Age of a reading when the loop takes it, s.
+    pub reading_s: f64,
+}
+
+impl Latency {
+    /// No latency: every device simulated.
+    pub const NONE: Latency = Latency {
+        command_s: 0.0,
+        reading_s: 0.0,
+    };
+
+    /// A bus at `cycle_ms`: [`COMMAND_LATENCY_CYCLES`] and [`READING_AGE_CYCLES`] of it.
+    pub fn of_cycle_ms(cycle_ms: f64) -> Self {
+        Self {
+            command_s: COMMAND_LATENCY_CYCLES * cycle_ms / 1000.0,
+            reading_s: READING_AGE_CYCLES * cycle_ms / 1000.0,
+        }
+    }
+
+    /// From a command to the loop seeing the drive act on it, s.
+    pub fn round_trip_s(&self) -> f64 {
+        self.command_s + self.reading_s
+    }
+}
+
 /// The registers one drive's objects sit at (holding registers, 0-based addresses). A 32-bit object
 /// takes two registers, high word first.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -320,6 +363,23 @@ impl HardwareFile {
         [&self.rods, &self.slide, &self.lift, &self.slewing]
             .iter()
             .any(|d| matches!(d, DeviceBackend::Bus(_)))
+    }
+
+    /// The latency the planner and the monitor allow for: that of the slowest bus a device is on
+    /// (so, conservatively, for every device), or none when every device is simulated.
+    pub fn latency(&self) -> Latency {
+        let cycle_ms = [&self.rods, &self.slide, &self.lift, &self.slewing]
+            .iter()
+            .filter_map(|d| match d {
+                DeviceBackend::Bus(b) => self.bus(&b.bus).map(|s| s.cycle_ms),
+                DeviceBackend::Simulated => None,
+            })
+            .fold(0.0f64, f64::max);
+        if cycle_ms > 0.0 {
+            Latency::of_cycle_ms(cycle_ms)
+        } else {
+            Latency::NONE
+        }
     }
 
     /// Parses and validates a hardware file.
@@ -650,6 +710,24 @@ counts_per_unit = 100000
 
     fn refused(text: &str) -> String {
         HardwareFile::from_toml(text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn the_latency_is_the_slowest_bus_a_device_is_on_and_none_when_simulated() {
+        assert_eq!(HardwareFile::all_simulated().latency(), Latency::NONE);
+        let f = HardwareFile::from_toml(TCP).unwrap();
+        let l = f.latency();
+        // A 10 ms cycle: two cycles for a command (the next cycle, the handshake), one for a
+        // reading.
+        assert!((l.command_s - 0.020).abs() < 1e-12, "{l:?}");
+        assert!((l.reading_s - 0.010).abs() < 1e-12, "{l:?}");
+        assert!((l.round_trip_s() - 0.030).abs() < 1e-12);
+        // A slower second bus with the lift on it sets the latency.
+        let two = format!(
+            "{TCP}\n[bus.slow]\ntransport = \"tcp\"\naddress = \"127.0.0.1:1503\"\ncycle_ms = 30\ntimeout_ms = 20\nstale_after_cycles = 3\n\n[lift]\nbackend = \"bus\"\nbus = \"slow\"\nunits = [6]\ncounts_per_unit = 100000\n"
+        );
+        let f = HardwareFile::from_toml(&two).unwrap();
+        assert!((f.latency().command_s - 0.060).abs() < 1e-12);
     }
 
     #[test]

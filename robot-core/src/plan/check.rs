@@ -169,6 +169,44 @@ impl Planner {
         Ok(forces)
     }
 
+    /// With a command latency: every rod on its way, stopped from this sample (on at its speed
+    /// for the latency, then braking at its rated acceleration), stays within its stroke. The
+    /// stop's end is the value reported. Only the rods: a plan never aims at a rod's stroke end,
+    /// while the lift and slide are planned to the ends of their travel on purpose (the lift
+    /// parks at 0), so there the margin is the axis's own (docs/HARDWARE.md, "Latency").
+    fn check_stops(
+        &self,
+        at: &Breach<'_>,
+        rod_lengths_m: &[f64; LEGS],
+        rod_speeds_m_s: &[f64; LEGS],
+    ) -> Result<(), PlanError> {
+        let r = &self.robot;
+        let lim = &self.mechanism.params().limits;
+        let latency_ms = self.latency.command_s * 1000.0;
+        let stop = |p: f64, v: f64, a: f64| p + v.signum() * self.stop_distance_m(v, a);
+        for i in 0..LEGS {
+            let end = stop(rod_lengths_m[i], rod_speeds_m_s[i], r.rods.accel_max_m_s2);
+            let (key, limit) = if end > lim.rod_max_m + SLACK {
+                ("rod_max_m", lim.rod_max_m)
+            } else if end < lim.rod_min_m - SLACK {
+                ("rod_min_m", lim.rod_min_m)
+            } else {
+                continue;
+            };
+            return Err(at.err(
+                key,
+                format!(
+                    "rod {} stopping ({latency_ms:.0} ms command latency)",
+                    i + 1
+                ),
+                end,
+                limit,
+                "m",
+            ));
+        }
+        Ok(())
+    }
+
     /// Checks every sample of a segment against every limit.
     pub(super) fn check(&self, s: &Segment, patient: &Patient) -> Result<(), PlanError> {
         let r = &self.robot;
@@ -236,6 +274,9 @@ impl Planner {
                 }
             }
             last_speeds = Some(speeds);
+            if self.latency.command_s > 0.0 {
+                self.check_stops(&at, &analysis.legs.rod_lengths_m, &speeds)?;
+            }
             match self.planned_rod_forces_n(&pose, &sp, &payload) {
                 Ok(forces) => {
                     if let Some(v) = mech.force_violations(&forces).first() {
@@ -408,4 +449,113 @@ pub(super) fn predicted_pressure_rate(
         std::mem::swap(&mut prev, &mut cur);
     }
     worst
+}
+
+#[cfg(test)]
+mod latency_tests {
+    //! The command latency of devices on a bus in the plan's check: a stop ahead of every rod.
+
+    use super::super::motion::pose;
+    use super::super::{Patient, Plan, Planner, Surface, SurfaceKind, TransferRequest};
+    use super::*;
+    use crate::config::{MechanismParams, RobotParams};
+    use crate::hardware::file::Latency;
+
+    /// The end-to-end tests' bus (tests/tests/fieldbus.rs): a 45 ms cycle.
+    const TESTS_CYCLE_MS: f64 = 45.0;
+    /// The example hardware file's (config/hardware.example.toml).
+    const EXAMPLE_CYCLE_MS: f64 = 10.0;
+
+    fn chair_to_bed(p: &Planner, height_mm: f64, weight_kg: f64) -> Result<Plan, PlanError> {
+        let robot = p.robot();
+        let request = TransferRequest::new(
+            Patient::new(height_mm, weight_kg, robot).unwrap(),
+            Surface::new(SurfaceKind::Chair, None, robot, "from").unwrap(),
+            Surface::new(SurfaceKind::Bed, None, robot, "to").unwrap(),
+            None,
+            robot,
+        )
+        .unwrap();
+        p.plan(&request, &p.parked())
+    }
+
+    /// The shortest and the longest any rod gets at the check's samples of a plan, m.
+    fn rod_extremes_m(p: &Planner, plan: &Plan) -> (f64, f64) {
+        let step = p.robot().planner.check_step_ms / 1000.0;
+        let (mut shortest, mut longest) = (f64::INFINITY, f64::NEG_INFINITY);
+        for s in plan
+            .approach
+            .segments()
+            .iter()
+            .chain(plan.transfer.segments())
+        {
+            let n = (s.duration_s / step).ceil().max(1.0) as usize;
+            let dt = s.duration_s / n as f64;
+            for k in 0..=n {
+                let sp = s.sample((k as f64 * dt).min(s.duration_s));
+                let pose = pose(&sp.pos).expect("a planned pose");
+                let rods = p.mechanism().inverse_kinematics(&pose).rod_lengths_m;
+                longest = rods.iter().copied().fold(longest, f64::max);
+                shortest = rods.iter().copied().fold(shortest, f64::min);
+            }
+        }
+        (shortest, longest)
+    }
+
+    #[test]
+    fn the_stop_distance_adds_the_latency_at_speed_to_the_braking() {
+        let p = Planner::new(MechanismParams::shipped(), RobotParams::shipped());
+        let a = p.robot().rods.accel_max_m_s2;
+        let v = MechanismParams::shipped().limits.rod_speed_max_m_s;
+        let braking = v * v / (2.0 * a);
+        assert!((p.stop_distance_m(v, a) - braking).abs() < 1e-15);
+        let bus = p.with_latency(Latency::of_cycle_ms(TESTS_CYCLE_MS));
+        // Two cycles (90 ms) at full speed before the brake, then the same braking.
+        assert!((bus.stop_distance_m(-v, a) - (v * 0.090 + braking)).abs() < 1e-12);
+        assert_eq!(bus.stop_distance_m(0.0, a), 0.0);
+    }
+
+    #[test]
+    fn a_plan_that_just_fits_the_stroke_is_refused_once_its_commands_are_late() {
+        // A rod stroke that ends where the plan's shortest and longest rods are: it fits with
+        // the simulated robot's commands, on the tick they are given...
+        let shipped = Planner::new(MechanismParams::shipped(), RobotParams::shipped());
+        let plan = chair_to_bed(&shipped, 1700.0, 72.0).expect("the shipped plan");
+        let (shortest, longest) = rod_extremes_m(&shipped, &plan);
+        let mut mechanism = MechanismParams::shipped();
+        mechanism.limits.rod_min_m = shortest - 1e-7;
+        mechanism.limits.rod_max_m = longest + 1e-7;
+        let tight = Planner::new(mechanism, RobotParams::shipped());
+        assert!(tight.latency() == Latency::NONE);
+        chair_to_bed(&tight, 1700.0, 72.0).expect("fits with no latency");
+        // ...but a rod still moving toward that end goes past it when its stop arrives two bus
+        // cycles late: refused, naming the stroke, the rod and the latency.
+        let late = tight.with_latency(Latency::of_cycle_ms(TESTS_CYCLE_MS));
+        match chair_to_bed(&late, 1700.0, 72.0) {
+            Err(PlanError::Infeasible(i)) => {
+                assert!(
+                    (i.constraint == "rod_max_m" && i.value > i.limit)
+                        || (i.constraint == "rod_min_m" && i.value < i.limit),
+                    "{i}"
+                );
+                assert!(
+                    i.subject.contains("stopping (90 ms command latency)"),
+                    "{i}"
+                );
+            }
+            other => panic!("not refused: {:?}", other.map(|_| ())),
+        }
+    }
+
+    #[test]
+    fn the_shipped_transfers_leave_room_to_stop_on_the_tests_bus_and_the_examples() {
+        for cycle_ms in [EXAMPLE_CYCLE_MS, TESTS_CYCLE_MS] {
+            let p = Planner::new(MechanismParams::shipped(), RobotParams::shipped())
+                .with_latency(Latency::of_cycle_ms(cycle_ms));
+            for (h, w) in super::super::PAPER_SUBJECTS {
+                chair_to_bed(&p, h, w)
+                    .unwrap_or_else(|e| panic!("{h} mm {w} kg at a {cycle_ms} ms cycle: {e}"));
+            }
+        }
+    }
 }

@@ -22,6 +22,7 @@ pub(crate) use motion::pose_velocity;
 pub use motion::{Motion, Segment, Setpoint};
 
 use crate::config::{MechanismParams, RobotParams, SeatRange};
+use crate::hardware::file::Latency;
 use crate::mechanism::{Mechanism, Payload};
 use crate::tactile::{SurveyStage, TactileModel};
 
@@ -331,6 +332,8 @@ pub struct Planner {
     mechanism: Mechanism,
     robot: RobotParams,
     tactile: TactileModel,
+    /// How late commands reach the drives (devices on a bus): added to every stop distance.
+    latency: Latency,
 }
 
 /// Largest number of duration stretches for one segment before giving up (ours).
@@ -347,7 +350,37 @@ impl Planner {
             mechanism: Mechanism::new(mechanism),
             robot,
             tactile,
+            latency: Latency::NONE,
         }
+    }
+
+    /// This planner for a robot whose commands reach its drives `latency` late (devices on a bus,
+    /// `HardwareFile::latency`): every planned sample must leave each axis room to stop within its
+    /// stroke or travel, [`Planner::stop_distance_m`] ahead of it. [`Latency::NONE`] (the
+    /// simulated robot) checks nothing more: a plan within its acceleration limits can always
+    /// stop where it would have.
+    pub fn with_latency(mut self, latency: Latency) -> Self {
+        self.latency = latency;
+        self
+    }
+
+    /// The command latency this planner allows for.
+    pub fn latency(&self) -> Latency {
+        self.latency
+    }
+
+    /// How far an axis moving at `speed` goes after the robot decides to stop it: on at that
+    /// speed until the command reaches its drive (`latency.command_s`), then braking at
+    /// `decel_max` (its rated acceleration, the drives' quick-stop deceleration). In the axis's
+    /// unit (m, or rad for the slewing device), always ≥ 0.
+    pub fn stop_distance_m(&self, speed: f64, decel_max: f64) -> f64 {
+        let v = speed.abs();
+        let braking = if decel_max > 0.0 {
+            v * v / (2.0 * decel_max)
+        } else {
+            0.0
+        };
+        v * self.latency.command_s + braking
     }
 
     /// The mechanism model.

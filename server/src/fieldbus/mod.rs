@@ -32,17 +32,17 @@ const FIRST_CYCLE_WAIT_MS: u64 = 2000;
 /// thread runs at most (ours): the loop never waits for a bus, so a bus never preempts it.
 const BUS_PRIORITY_BELOW_LOOP: u8 = 1;
 
-/// Logs where robot time 0 is on the system's monotonic clock (CLOCK_MONOTONIC), once, when the
-/// control loop's clock starts: with devices on a bus robot time is wall time, so a record of the
-/// robot's (a fault's `fault_at_s`) can be set against a device's own (a drive simulator's
-/// `time.monotonic()`), e.g. to show a fault was detected within its bound of being injected.
-pub fn log_robot_epoch() {
-    match nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC) {
-        Ok(t) => {
-            let ns = i128::from(t.tv_sec()) * 1_000_000_000 + i128::from(t.tv_nsec());
-            tracing::info!("robot time 0 is CLOCK_MONOTONIC {ns} ns");
-        }
-        Err(e) => tracing::warn!(error = %e, "CLOCK_MONOTONIC unreadable"),
+/// Logs where robot time 0 is on the system's monotonic clock (CLOCK_MONOTONIC), `epoch_ns`, once,
+/// just before the control loop's first tick: with devices on a bus robot time is wall time, so a
+/// record of the robot's (a fault's `fault_at_s`) can be set against a device's own (a drive
+/// simulator's `time.monotonic()`), e.g. to show a fault was detected within its bound of being
+/// injected. `epoch_ns` is the very reading the loop's schedule starts from
+/// (`Runner::run_from`), so the figure is exact; a tick's time is its deadline, at or just before
+/// the tick runs.
+pub fn log_robot_epoch(epoch_ns: Option<u64>) {
+    match epoch_ns {
+        Some(ns) => tracing::info!("robot time 0 is CLOCK_MONOTONIC {ns} ns"),
+        None => tracing::warn!("robot time does not follow CLOCK_MONOTONIC"),
     }
 }
 

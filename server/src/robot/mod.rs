@@ -199,7 +199,10 @@ impl Robot {
     /// when a person may still be in the sling.
     pub async fn start(config: RobotConfig, db: Db) -> anyhow::Result<Self> {
         let robot = config.robot.clone();
-        let planner = Planner::new(config.mechanism.clone(), robot.clone());
+        // Devices on a bus act on a command a few bus cycles late: the planner leaves room to stop
+        // for it and the monitor's stall check waits for it (none when simulated).
+        let latency = config.hardware.latency();
+        let planner = Planner::new(config.mechanism.clone(), robot.clone()).with_latency(latency);
         let mechanism = Mechanism::new(config.mechanism.clone());
         let rate = robot.control.rate_hz;
         let start = planner.parked();
@@ -217,6 +220,7 @@ impl Robot {
             },
             start,
         );
+        engine.set_bus_latency(latency);
         // The rods' duty budget carries over a restart (issue 15; docs/SAFETY.md).
         engine.set_duty_used(db.restored_rod_duty(&robot.duty).await?);
         let (ends, handle) = loop_channels(&robot.control);
@@ -274,10 +278,12 @@ impl Robot {
                         tracing::warn!(priority, error = %e, "the control loop runs without real-time priority: ticks may be late on a busy machine");
                     }
                     let mut clock = ScaledClock::new(spin_us, speed);
+                    // Robot time 0 is this reading: tick k runs k periods after it.
+                    let start = robot_core::control::Clock::now_ns(&mut clock);
                     if on_bus {
-                        crate::fieldbus::log_robot_epoch();
+                        crate::fieldbus::log_robot_epoch(clock.monotonic_ns_at(start));
                     }
-                    runner.run(&mut clock, &stop);
+                    runner.run_from(&mut clock, start, &stop);
                     // Brakes on, devices down: the loop is the last to touch the hardware.
                     if let Err(e) = runner.shut_down() {
                         tracing::error!(error = %e, "hardware shutdown");
