@@ -101,8 +101,14 @@ impl DriveSim {
 
     /// Drives over Modbus RTU at `baud`, on a socat pseudo-terminal pair in `dir`.
     pub fn rtu(drives: &[(u8, i32)], baud: u32, dir: &Path) -> Self {
-        let drive_end = dir.join("drive-end");
-        let robot_end = dir.join("robot-end");
+        Self::rtu_line(drives, baud, dir, "rtu")
+    }
+
+    /// As [`rtu`](Self::rtu), the pair's ends named after `line` (several lines in one `dir`,
+    /// each with its own simulator process: drives on separate lines answer independently).
+    pub fn rtu_line(drives: &[(u8, i32)], baud: u32, dir: &Path, line: &str) -> Self {
+        let drive_end = dir.join(format!("{line}-drive-end"));
+        let robot_end = dir.join(format!("{line}-robot-end"));
         let socat = Command::new("socat")
             .arg("-d")
             .arg(format!("pty,raw,echo=0,link={}", drive_end.display()))

@@ -87,14 +87,24 @@ enum Wire {
     Rtu,
 }
 
-/// A drive simulator, a hardware file for it and a server on it.
+/// Drive simulators, a hardware file for them and a server on it.
 struct Rig {
-    sim: DriveSim,
+    /// The simulators, each with the units it serves.
+    sims: Vec<(Vec<u8>, DriveSim)>,
     server: TestServer,
     file: PathBuf,
     /// Every drive's unit id.
     units: Vec<u8>,
     _dir: nursebot_tests::TempDir,
+}
+
+/// The `transport = ...` lines of a hardware file's bus on an RTU pty.
+fn rtu_transport(sim: &DriveSim) -> String {
+    let port = sim.rtu_robot_end.clone().expect("a pty");
+    format!(
+        "transport = \"rtu\"\nport = \"{}\"\nbaud = {RTU_BAUD}",
+        port.display()
+    )
 }
 
 impl Rig {
@@ -103,42 +113,47 @@ impl Rig {
         let dir = nursebot_tests::TempDir::new(label);
         let path = dir.path().to_path_buf();
         let drives = start_drives(axes);
-        let (sim, transport) = match wire {
+        let (sims, text) = match wire {
             Wire::Tcp => {
                 let sim = DriveSim::tcp(&drives);
                 let port = sim.tcp_port.expect("a TCP port");
-                (
-                    sim,
-                    format!("transport = \"tcp\"\naddress = \"127.0.0.1:{port}\""),
-                )
+                let transport = format!("transport = \"tcp\"\naddress = \"127.0.0.1:{port}\"");
+                (vec![(drives.clone(), sim)], transport)
             }
             Wire::Rtu => {
                 let sim = DriveSim::rtu(&drives, RTU_BAUD, &path);
-                let port = sim.rtu_robot_end.clone().expect("a pty");
-                (
-                    sim,
-                    format!(
-                        "transport = \"rtu\"\nport = \"{}\"\nbaud = {RTU_BAUD}",
-                        port.display()
-                    ),
-                )
+                let transport = rtu_transport(&sim);
+                (vec![(drives.clone(), sim)], transport)
             }
         };
         let text = if axes {
-            axes_on_a_bus(&transport, CYCLE_MS, TIMEOUT_MS, WATCHDOG_MS)
+            axes_on_a_bus(&text, CYCLE_MS, TIMEOUT_MS, WATCHDOG_MS)
         } else {
-            rods_on_a_bus(&transport, CYCLE_MS, TIMEOUT_MS, WATCHDOG_MS)
+            rods_on_a_bus(&text, CYCLE_MS, TIMEOUT_MS, WATCHDOG_MS)
         };
         let file = path.join("hardware.toml");
         std::fs::write(&file, text).unwrap();
         let server = TestServer::start_with_hardware(&path, &path.join("nursebot.db"), &file);
         Self {
-            sim,
+            sims: sims
+                .into_iter()
+                .map(|(d, sim)| (d.iter().map(|(u, _)| *u).collect(), sim))
+                .collect(),
             server,
             file,
             units: drives.iter().map(|(u, _)| *u).collect(),
             _dir: dir,
         }
+    }
+
+    /// The simulator serving drive `unit`.
+    fn sim(&mut self, unit: u8) -> &mut DriveSim {
+        let (_, sim) = self
+            .sims
+            .iter_mut()
+            .find(|(units, _)| units.contains(&unit))
+            .expect("a simulator serves every unit");
+        sim
     }
 
     /// Where robot time 0 is on CLOCK_MONOTONIC, s (the server logs it when its loop starts).
@@ -166,7 +181,7 @@ impl Rig {
     /// Every drive at rest.
     fn drives_at_rest(&mut self) {
         for unit in self.units.clone() {
-            self.sim
+            self.sim(unit)
                 .wait_for(unit, A_WHILE, |d| d["velocity"].as_f64() == Some(0.0));
         }
     }
@@ -222,7 +237,7 @@ async fn start_transfer(c: &mut Control, records: &mut Records, lease: &str) -> 
 /// What the robot reports for each axis on the bus is what the drive on the wire says.
 fn assert_axes_are_the_drives(s: &RobotState, rig: &mut Rig) {
     for unit in rig.units.clone() {
-        let counts = rig.sim.drive(unit)["position"].as_f64().unwrap();
+        let counts = rig.sim(unit).drive(unit)["position"].as_f64().unwrap();
         let (what, robot, drive, tolerance) = match unit {
             1..=4 => (
                 format!("rod {unit}"),
@@ -252,7 +267,7 @@ fn assert_axes_are_the_drives(s: &RobotState, rig: &mut Rig) {
 async fn brought_up(rig: &mut Rig, c: &mut Control) {
     for unit in rig.units.clone() {
         let d = rig
-            .sim
+            .sim(unit)
             .wait_for(unit, A_WHILE, |d| d["requests"].as_u64() > Some(10));
         assert_eq!(d["watchdog_ms"].as_u64(), Some(u64::from(WATCHDOG_MS)));
     }
@@ -325,7 +340,7 @@ async fn a_whole_transfer_over_modbus_tcp_pauses_resumes_stops_on_the_emergency_
         .units
         .clone()
         .into_iter()
-        .map(|u| rig.sim.drive(u)["position"].as_f64())
+        .map(|u| rig.sim(u).drive(u)["position"].as_f64())
         .collect();
     // Still there five cycles of robot time on.
     drive_until(&mut c, &lease, A_WHILE, |s| {
@@ -334,7 +349,7 @@ async fn a_whole_transfer_over_modbus_tcp_pauses_resumes_stops_on_the_emergency_
     .await;
     for (unit, was) in rig.units.clone().into_iter().zip(&at_rest) {
         assert_eq!(
-            rig.sim.drive(unit)["position"].as_f64(),
+            rig.sim(unit).drive(unit)["position"].as_f64(),
             *was,
             "drive {unit} moved while paused"
         );
@@ -342,7 +357,7 @@ async fn a_whole_transfer_over_modbus_tcp_pauses_resumes_stops_on_the_emergency_
     c.resume(lease_cmd(&lease)).await.unwrap();
     drive_until(&mut c, &lease, A_WHILE, |s| s.phase != Phase::Paused as i32).await;
     for unit in rig.units.clone() {
-        rig.sim
+        rig.sim(unit)
             .wait_for(unit, A_WHILE, |d| d["state"] == "OperationEnabled");
     }
 
@@ -362,7 +377,7 @@ async fn a_whole_transfer_over_modbus_tcp_pauses_resumes_stops_on_the_emergency_
     })
     .await;
     for unit in rig.units.clone() {
-        rig.sim.wait_for(unit, A_WHILE, |d| {
+        rig.sim(unit).wait_for(unit, A_WHILE, |d| {
             d["state"] == "QuickStopActive" && d["velocity"].as_f64() == Some(0.0)
         });
     }
@@ -403,134 +418,33 @@ struct Case {
     mode: &'static str,
     /// Its `ms` (late answers).
     ms: u32,
-    /// The stage it is injected in.
+    /// The motion it is injected in: a stage of the transfer, or `Recovering` (the recovery
+    /// lowering after the fault before it).
     stage: Phase,
     /// The fault code the robot records.
     code: &'static str,
+}
+
+impl Case {
     /// Whether the bus's detection bound applies (a stall is seen from the signals, over the
-    /// monitor's stall window, not by the bus).
-    on_the_bus: bool,
-}
+    /// monitor's stall window and the bus's round trip, not by the bus).
+    fn on_the_bus(&self) -> bool {
+        self.mode != "stall"
+    }
 
-/// Injects `case` once the transfer under `lease` is in its stage; asserts the hold, its code,
-/// rod and detection time and that every drive stopped; clears the fault, waits for the reset,
-/// and recovers (an abort before the lift, a recovery lowering onto the chair from the lift on).
-async fn fault_case(
-    rig: &mut Rig,
-    c: &mut Control,
-    records: &mut Records,
-    lease: &str,
-    epoch_s: f64,
-    case: Case,
-) {
-    let what = format!("{} in {:?}", case.mode, case.stage);
-    let id = start_transfer(c, records, lease).await;
-    drive_until(c, lease, A_TRANSFER, |s| s.phase == case.stage as i32).await;
-    // Under way: the drives are enabled, and in the lift the faulty one moves.
-    rig.sim
-        .wait_for(FAULTY, A_WHILE, |d| d["state"] == "OperationEnabled");
-    if case.stage == Phase::Lift {
-        rig.sim.wait_for(FAULTY, A_WHILE, |d| {
-            d["velocity"].as_f64().is_some_and(|v| v.abs() > 0.0)
-        });
-    }
-    rig.sim.fault(FAULTY, case.mode, case.ms);
-    let on_s = rig.sim.drive(FAULTY)["fault_on_monotonic_s"]
-        .as_f64()
-        .expect("the simulator's stamp");
-    let held = drive_until(c, lease, A_WHILE, |s| s.phase == Phase::Held as i32).await;
-    assert_eq!(held.fault_code, case.code, "{what}");
-    assert_eq!(held.fault_rod, i32::from(FAULTY), "{what}");
-    let detect_ms = (held.fault_at_s - (on_s - epoch_s)) * 1000.0;
-    eprintln!(
-        "{what}: {} detected {detect_ms:.1} ms after it was switched on",
-        case.code
-    );
-    // The logged epoch is read just after the loop's clock starts, so a figure can come out a
-    // few ms early (a fault answered at once reads slightly negative); the bound is the check.
-    if case.on_the_bus {
-        assert!(
-            detect_ms <= DETECT_MAX_MS,
-            "{what}: detected {detect_ms:.1} ms after it began (bound {DETECT_MAX_MS} ms)"
-        );
-    }
-    // Every drive stopped: quick stop, its own fault reaction, or its watchdog.
-    for unit in 1..=4u8 {
-        rig.sim.wait_for(unit, A_WHILE, |d| {
-            d["velocity"].as_f64() == Some(0.0)
-                && (d["state"] == "QuickStopActive"
-                    || d["state"] == "Fault"
-                    || (unit == FAULTY && case.mode == "stall"))
-        });
-    }
-    // Recorded with its code on the transfer.
-    let detail = records
-        .get_transfer(GetTransferRequest { transfer_id: id })
-        .await
-        .unwrap()
-        .into_inner();
-    assert!(
-        detail
-            .faults
-            .iter()
-            .any(|f| f.code == case.code && f.rod == i32::from(FAULTY)),
-        "{what}: {:?}",
-        detail.faults
-    );
-    // The drive returns; the robot resets it while held; every rod reads again.
-    rig.sim.clear(FAULTY);
-    rig.sim.wait_for(FAULTY, A_WHILE, |d| {
-        d["state"] != "Fault" && d["state"] != "FaultReactionActive"
-    });
-    drive_until(c, lease, A_WHILE, |s| {
-        s.rod_lengths_m.iter().all(|l| l.is_finite())
-    })
-    .await;
-    // Recovered: refused while the fault is still present, so asked again until taken.
-    let until = Instant::now() + A_WHILE;
-    loop {
-        let r = if case.stage == Phase::Approach {
-            c.abort(lease_cmd(lease)).await
-        } else {
-            c.recover(SurfaceCommand {
-                lease_id: lease.into(),
-                surface: rpc::surface(SurfaceKind::Chair),
-            })
-            .await
-        };
-        if r.is_ok() {
-            break;
+    /// The states the faulted drive may be stopped in. A drive that answers only exceptions, or
+    /// whose every request drops the connection, cannot be commanded (it refuses or never gets
+    /// the quick stop) and still hears requests, so its watchdog does not run out: it stays
+    /// *operation enabled*, at rest at the last target it took. A silent drive stops by its
+    /// watchdog, a faulted one by its fault reaction; the others take the quick stop (a late
+    /// or corrupt answer is an answer to a request the drive carried out).
+    fn faulted_states(&self) -> &'static [&'static str] {
+        match self.mode {
+            "exception" | "drop" => &["OperationEnabled"],
+            "silent" | "drive-fault" => &["Fault"],
+            "stall" => &["QuickStopActive"],
+            _ => &["QuickStopActive", "Fault"],
         }
-        assert!(Instant::now() < until, "{what}: not recovered: {r:?}");
-        tokio::time::sleep(rpc::POLL).await;
-    }
-    let wanted = if case.stage == Phase::Approach {
-        Phase::Aborted
-    } else {
-        Phase::Recovered
-    };
-    let end = drive_until(c, lease, A_TRANSFER, |s| {
-        s.phase == wanted as i32 || s.phase == Phase::Held as i32
-    })
-    .await;
-    assert_eq!(end.phase, wanted as i32, "{what}: {}", end.fault_code);
-    for unit in 1..=4u8 {
-        let d = rig.sim.drive(unit);
-        assert!(
-            d["state"] != "Fault",
-            "{what}: drive {unit} left in fault: {d}"
-        );
-    }
-}
-
-/// Runs `cases` one after another on one server and simulator.
-async fn fault_table(wire: Wire, label: &str, cases: &[Case]) {
-    let mut rig = Rig::start(wire, label, false);
-    let (mut c, mut records, lease, _beat) = rig.nurse().await;
-    brought_up(&mut rig, &mut c).await;
-    let epoch_s = rig.robot_epoch_s();
-    for case in cases {
-        fault_case(&mut rig, &mut c, &mut records, &lease, epoch_s, *case).await;
     }
 }
 
@@ -540,20 +454,232 @@ fn case(mode: &'static str, ms: u32, stage: Phase, code: &'static str) -> Case {
         ms,
         stage,
         code,
-        on_the_bus: mode != "stall",
+    }
+}
+
+/// A drive's speed, counts/s, above which a stall is seen from the signals: the monitor's
+/// `stall_min_speed_mm_s` (1 mm/s) with room (a count is 10 µm).
+const MOVING_COUNTS_S: f64 = 150.0;
+
+/// One transfer under `lease` with `cases` injected one after another into its drive
+/// [`FAULTY`]: the first in its stage of the transfer, each next one (`Recovering`) in the
+/// recovery lowering after the one before. Each is asserted held with its code, rod and
+/// detection time (from the records), every drive stopped, the fault recorded on the transfer;
+/// then cleared, reset while the robot holds, and recovered: an abort in the approach (nobody
+/// in the sling), otherwise a recovery lowering onto `onto`, which the next case interrupts or
+/// which runs to its end.
+async fn fault_chain(
+    rig: &mut Rig,
+    c: &mut Control,
+    records: &mut Records,
+    lease: &str,
+    epoch_s: f64,
+    onto: SurfaceKind,
+    cases: &[Case],
+) {
+    let id = start_transfer(c, records, lease).await;
+    for (k, case) in cases.iter().enumerate() {
+        let what = format!("{} in {:?}", case.mode, case.stage);
+        drive_until(c, lease, A_TRANSFER, |s| s.phase == case.stage as i32).await;
+        // Under way: the drives are enabled, and for a stall the faulty one moves fast enough
+        // for one to show.
+        rig.sim(FAULTY)
+            .wait_for(FAULTY, A_WHILE, |d| d["state"] == "OperationEnabled");
+        if case.mode == "stall" {
+            rig.sim(FAULTY).wait_for(FAULTY, A_TRANSFER, |d| {
+                d["velocity"]
+                    .as_f64()
+                    .is_some_and(|v| v.abs() > MOVING_COUNTS_S)
+            });
+        }
+        rig.sim(FAULTY).fault(FAULTY, case.mode, case.ms);
+        let on_s = rig.sim(FAULTY).drive(FAULTY)["fault_on_monotonic_s"]
+            .as_f64()
+            .expect("the simulator's stamp");
+        let held = drive_until(c, lease, A_WHILE, |s| s.phase == Phase::Held as i32).await;
+        assert_eq!(held.fault_code, case.code, "{what}");
+        assert_eq!(held.fault_rod, i32::from(FAULTY), "{what}");
+        // Robot time 0 is exactly the logged epoch, and a tick's time is its deadline, at or
+        // just before it ran.
+        let detect_ms = (held.fault_at_s - (on_s - epoch_s)) * 1000.0;
+        eprintln!(
+            "{what}: {} detected {detect_ms:.1} ms after it was switched on",
+            case.code
+        );
+        if case.on_the_bus() {
+            assert!(
+                detect_ms <= DETECT_MAX_MS,
+                "{what}: detected {detect_ms:.1} ms after it began (bound {DETECT_MAX_MS} ms)"
+            );
+        }
+        // Every drive stopped: the others quick-stopped, the faulted one as its mode allows.
+        for unit in 1..=4u8 {
+            let states: &[&str] = if unit == FAULTY {
+                case.faulted_states()
+            } else {
+                &["QuickStopActive"]
+            };
+            rig.sim(unit).wait_for(unit, A_WHILE, |d| {
+                d["velocity"].as_f64() == Some(0.0) && states.iter().any(|s| d["state"] == *s)
+            });
+        }
+        // Recorded with its code on the transfer.
+        let detail = records
+            .get_transfer(GetTransferRequest { transfer_id: id })
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(
+            detail
+                .faults
+                .iter()
+                .any(|f| f.code == case.code && f.rod == i32::from(FAULTY)),
+            "{what}: {:?}",
+            detail.faults
+        );
+        // The drive returns; the robot resets it while held; every rod reads again.
+        rig.sim(FAULTY).clear(FAULTY);
+        rig.sim(FAULTY).wait_for(FAULTY, A_WHILE, |d| {
+            d["state"] != "Fault" && d["state"] != "FaultReactionActive"
+        });
+        drive_until(c, lease, A_WHILE, |s| {
+            s.rod_lengths_m.iter().all(|l| l.is_finite())
+        })
+        .await;
+        // Recovered: refused while the fault is still present, so asked again until taken.
+        let approach = case.stage == Phase::Approach;
+        let until = Instant::now() + A_WHILE;
+        loop {
+            let r = if approach {
+                c.abort(lease_cmd(lease)).await
+            } else {
+                c.recover(SurfaceCommand {
+                    lease_id: lease.into(),
+                    surface: rpc::surface(onto),
+                })
+                .await
+            };
+            if r.is_ok() {
+                break;
+            }
+            assert!(Instant::now() < until, "{what}: not recovered: {r:?}");
+            tokio::time::sleep(rpc::POLL).await;
+        }
+        if cases
+            .get(k + 1)
+            .is_some_and(|n| n.stage == Phase::Recovering)
+        {
+            continue;
+        }
+        let wanted = if approach {
+            Phase::Aborted
+        } else {
+            Phase::Recovered
+        };
+        let end = drive_until(c, lease, A_TRANSFER, |s| {
+            s.phase == wanted as i32 || s.phase == Phase::Held as i32
+        })
+        .await;
+        assert_eq!(end.phase, wanted as i32, "{what}: {}", end.fault_code);
+        for unit in 1..=4u8 {
+            let d = rig.sim(unit).drive(unit);
+            assert!(
+                d["state"] != "Fault",
+                "{what}: drive {unit} left in fault: {d}"
+            );
+        }
+    }
+}
+
+/// Runs each chain of `chains` (a transfer each, recovered onto its surface) on one server and
+/// simulator with the rods on one bus.
+async fn fault_table(wire: Wire, label: &str, chains: &[(SurfaceKind, &[Case])]) {
+    let mut rig = Rig::start(wire, label, false);
+    let (mut c, mut records, lease, _beat) = rig.nurse().await;
+    brought_up(&mut rig, &mut c).await;
+    let epoch_s = rig.robot_epoch_s();
+    for (onto, cases) in chains {
+        fault_chain(
+            &mut rig,
+            &mut c,
+            &mut records,
+            &lease,
+            epoch_s,
+            *onto,
+            cases,
+        )
+        .await;
     }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_silent_or_late_drive_on_modbus_tcp_holds_the_robot_with_its_code_and_recovers() {
+async fn every_fault_in_the_approach_on_modbus_tcp_holds_the_robot_with_its_code_and_recovers() {
     use Phase::Approach;
+    use SurfaceKind::Chair;
     fault_table(
         Wire::Tcp,
-        "fieldbus-faults-tcp",
+        "fieldbus-faults-approach",
         &[
-            case("silent", 0, Approach, "device_timeout"),
-            case("late", LATE_MS, Approach, "device_timeout"),
+            (Chair, &[case("silent", 0, Approach, "device_timeout")]),
+            (Chair, &[case("late", LATE_MS, Approach, "device_timeout")]),
+            (Chair, &[case("exception", 0, Approach, "device_fault")]),
+            (Chair, &[case("drive-fault", 0, Approach, "device_fault")]),
+            (Chair, &[case("drop", 0, Approach, "device_disconnected")]),
         ],
+    )
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stall_in_the_lift_then_faults_in_its_recovery_lowering_on_modbus_tcp() {
+    use Phase::{Lift, Recovering};
+    fault_table(
+        Wire::Tcp,
+        "fieldbus-faults-lift",
+        &[(
+            SurfaceKind::Chair,
+            &[
+                case("stall", 0, Lift, "rod_stall"),
+                case("exception", 0, Recovering, "device_fault"),
+                case("drop", 0, Recovering, "device_disconnected"),
+            ],
+        )],
+    )
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_drive_fault_in_the_steady_transport_then_faults_in_its_recovery_on_modbus_tcp() {
+    use Phase::{Recovering, SteadyTransport};
+    fault_table(
+        Wire::Tcp,
+        "fieldbus-faults-transport",
+        &[(
+            SurfaceKind::Bed,
+            &[
+                case("drive-fault", 0, SteadyTransport, "device_fault"),
+                case("drop", 0, Recovering, "device_disconnected"),
+                case("exception", 0, Recovering, "device_fault"),
+            ],
+        )],
+    )
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stall_in_the_lower_stage_then_faults_in_its_recovery_on_modbus_tcp() {
+    use Phase::{Lower, Recovering};
+    fault_table(
+        Wire::Tcp,
+        "fieldbus-faults-lower",
+        &[(
+            SurfaceKind::Bed,
+            &[
+                case("stall", 0, Lower, "rod_stall"),
+                case("exception", 0, Recovering, "device_fault"),
+                case("drive-fault", 0, Recovering, "device_fault"),
+            ],
+        )],
     )
     .await;
 }
@@ -564,7 +690,10 @@ async fn a_corrupt_frame_on_modbus_rtu_holds_the_robot_and_recovers() {
     fault_table(
         Wire::Rtu,
         "fieldbus-faults-rtu",
-        &[case("corrupt", 0, Approach, "device_timeout")],
+        &[(
+            SurfaceKind::Chair,
+            &[case("corrupt", 0, Approach, "device_timeout")],
+        )],
     )
     .await;
 }
@@ -580,7 +709,7 @@ async fn a_server_killed_mid_lift_leaves_the_drives_stopped_by_their_watchdog() 
     })
     .await;
     for unit in 1..=4u8 {
-        rig.sim.wait_for(unit, A_WHILE, |d| {
+        rig.sim(unit).wait_for(unit, A_WHILE, |d| {
             d["state"] == "OperationEnabled" && d["velocity"].as_f64().is_some_and(|v| v != 0.0)
         });
     }
@@ -589,7 +718,7 @@ async fn a_server_killed_mid_lift_leaves_the_drives_stopped_by_their_watchdog() 
     // Nobody talks to the drives: each stops by its own watchdog, in fault 0x8130.
     let mut stopped = Vec::new();
     for unit in 1..=4u8 {
-        let d = rig.sim.wait_for(unit, A_WHILE, |d| {
+        let d = rig.sim(unit).wait_for(unit, A_WHILE, |d| {
             d["state"] == "Fault" && d["velocity"].as_f64() == Some(0.0)
         });
         assert_eq!(d["error_code"].as_u64(), Some(ERROR_COMMUNICATION), "{d}");
@@ -621,7 +750,7 @@ async fn a_server_killed_mid_lift_leaves_the_drives_stopped_by_their_watchdog() 
             (robot_m - drive_m).abs() <= 2.0 / COUNTS_PER_M,
             "rod {unit}: robot {robot_m} m, the stopped drive {drive_m} m"
         );
-        let d = rig.sim.drive(unit);
+        let d = rig.sim(unit).drive(unit);
         assert_eq!(d["position"].as_f64(), Some(stopped[usize::from(unit - 1)]));
     }
 }
