@@ -5,6 +5,8 @@
 //! - [`store`]: the PostgreSQL store (migrations-fleet/), its tokens, the idempotent in-order
 //!   ingest and the review queries.
 //! - [`server`]: `nursebot fleet serve`, the stateless HTTP API over the store.
+//! - [`web`]: the web app's staff screens on the fleet (the page, `GET /api/v1/me`, the fleet
+//!   page's overview).
 //! - [`sync`]: the robot's sync task (`nursebot serve --fleet-url …`).
 //!
 //! On the robot nothing changes for safety: SQLite stays the source of truth, and the control
@@ -13,6 +15,7 @@
 pub mod server;
 pub mod store;
 pub mod sync;
+pub mod web;
 pub mod wire;
 
 use anyhow::Context;
@@ -110,8 +113,9 @@ pub fn run(args: FleetArgs) -> anyhow::Result<ExitCode> {
     }
 }
 
-async fn connect(url: &str) -> anyhow::Result<store::FleetStore> {
-    store::FleetStore::connect(url)
+/// The store, waiting up to `wait` for a PostgreSQL that cannot be reached yet.
+async fn connect(url: &str, wait: std::time::Duration) -> anyhow::Result<store::FleetStore> {
+    store::FleetStore::connect_within(url, wait)
         .await
         .context("connecting to the fleet database (--database-url)")
 }
@@ -154,7 +158,12 @@ async fn serve(args: ServeFleetArgs) -> anyhow::Result<ExitCode> {
         )
         .with_writer(std::io::stderr)
         .try_init();
-    let store = connect(&args.database.database_url).await?;
+    // A server started together with its database waits for it (logging each try).
+    let store = connect(
+        &args.database.database_url,
+        std::time::Duration::from_secs(store::CONNECT_WAIT_S),
+    )
+    .await?;
     let listener = tokio::net::TcpListener::bind(args.http)
         .await
         .with_context(|| format!("binding --http {}", args.http))?;
@@ -191,7 +200,8 @@ async fn serve(args: ServeFleetArgs) -> anyhow::Result<ExitCode> {
 }
 
 async fn token(args: FleetTokenArgs) -> anyhow::Result<ExitCode> {
-    let store = connect(&args.database.database_url).await?;
+    // Someone at a terminal: one try, and the error at once.
+    let store = connect(&args.database.database_url, std::time::Duration::ZERO).await?;
     match args.action {
         FleetTokenAction::Create { role, name, robot } => {
             let parsed = store::FleetRole::parse(&role).ok_or_else(|| {
