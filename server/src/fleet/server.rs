@@ -63,7 +63,7 @@ pub(super) fn store_error(e: StoreError) -> ApiError {
 /// a restart or failover closes every pooled connection at once, and the pool opens new ones,
 /// so a reviewer's page (or a token check) should not fail for it. Only reads are run twice; a
 /// push that fails is the robot's to send again.
-async fn read<T, Fut>(what: &str, run: impl Fn() -> Fut) -> Result<T, ApiError>
+pub(super) async fn read<T, Fut>(what: &str, run: impl Fn() -> Fut) -> Result<T, ApiError>
 where
     Fut: std::future::Future<Output = Result<T, StoreError>>,
 {

@@ -5,7 +5,7 @@
 //! is the fleet page's one read: each robot's last contact, its status at its last push and its
 //! latest transfer. A reviewer or admin fleet token reads both; a robot token is refused.
 
-use super::server::{FleetState, REVIEW_ROLES, caller, store_error};
+use super::server::{FleetState, REVIEW_ROLES, caller, read, store_error};
 use super::store::StoreError;
 use crate::rest::ApiError;
 use axum::Json;
@@ -122,7 +122,8 @@ async fn overview(
 ) -> Result<Json<Value>, ApiError> {
     caller(&s, &headers, &REVIEW_ROLES).await?;
     // The latest transfer by the robot's own ids (they only grow on a robot), on the primary key.
-    let rows = sqlx::query(
+    let rows = read("the fleet overview", || async {
+        sqlx::query(
         "SELECT r.robot_id, r.status, \
          to_char(r.last_contact_at AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS.MS\"Z\"') AS contact, \
          EXTRACT(EPOCH FROM (now() - r.last_contact_at))::float8 AS since_contact_s, \
@@ -131,10 +132,12 @@ async fn overview(
          FROM robots r LEFT JOIN LATERAL (SELECT local_id, started_at, outcome FROM transfers t \
          WHERE t.robot_id = r.robot_id ORDER BY local_id DESC LIMIT 1) l ON true \
          ORDER BY r.robot_id",
-    )
-    .fetch_all(s.store.pool())
-    .await
-    .map_err(|e| store_error(StoreError::from(e)))?;
+        )
+        .fetch_all(s.store.pool())
+        .await
+        .map_err(StoreError::from)
+    })
+    .await?;
     let robots = rows
         .iter()
         .map(|r| {
