@@ -28,6 +28,17 @@ const START_TOLERANCE_RAD: f64 = 0.02;
 /// How far the robot may be from its frozen path to resume after an emergency stop, m (ours).
 const RESUME_TOLERANCE_M: f64 = 0.02;
 
+/// Where an abort of a transfer leads from the stage it stopped in: nobody lifted yet in the
+/// approach (aborted), played back to the source in the lift, held for a surface to lower onto
+/// in transport and lowering. With no stage (the motion at its end) it holds: the safe side.
+fn abort_stop_of(stage: Option<Stage>) -> AbortStop {
+    match stage {
+        Some(Stage::Approach) => AbortStop::Aborted,
+        Some(Stage::Lift) => AbortStop::ReturnToSource,
+        Some(Stage::SteadyTransport | Stage::Lower) | None => AbortStop::AbortHold,
+    }
+}
+
 /// Settings of one engine.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EngineConfig {
@@ -932,13 +943,28 @@ impl Engine {
             }
             State::Held {
                 mut interrupted, ..
-            } => {
-                if let Some(e) = interrupted.executor_mut() {
-                    e.resume();
-                    self.last_heartbeat_s = self.t_s;
+            } => match interrupted {
+                // Holding after an abort: nothing was moving, so nothing moves again; back to
+                // that hold, its transfer still stopped (the abort stands).
+                Active::AbortHold { .. } => State::Active(interrupted),
+                // An abort was ramping the transfer down when the stop came: the stop finished
+                // the ramp, and the abort goes on to where it leads. Resuming the transfer
+                // itself would carry on the motion the nurse aborted.
+                Active::Motion {
+                    phase: Moving::Aborting,
+                    executor,
+                } if executor.kind() == MotionKind::Transfer => State::StoppingForAbort {
+                    to: abort_stop_of(executor.segment().map(|s| s.stage)),
+                    executor,
+                },
+                _ => {
+                    if let Some(e) = interrupted.executor_mut() {
+                        e.resume();
+                        self.last_heartbeat_s = self.t_s;
+                    }
+                    State::Active(interrupted)
                 }
-                State::Active(interrupted)
-            }
+            },
             other => other,
         };
         self.set_state_from(from, next, events);

@@ -383,6 +383,82 @@ fn an_emergency_stop_acts_on_the_next_tick_and_release_never_moves() {
 }
 
 #[test]
+fn an_emergency_stop_in_the_abort_hold_then_a_resume_keeps_the_transfer_aborted() {
+    let mut rig = Rig::new();
+    rig.start_and_lift();
+    // In the lowering the chassis stands, so the robot stays on its path through a stop and
+    // a resume is allowed (in transport the braked chassis leaves it and a resume is refused).
+    rig.run_until(Phase::Lower, 200.0);
+    rig.run_for(2.0);
+    assert_eq!(rig.send(Command::Abort), Ok(Phase::Aborting));
+    rig.run_until(Phase::AbortHold, 5.0);
+    let held = rig.sim.truth();
+    assert_eq!(
+        rig.send(Command::EmergencyStop),
+        Ok(Phase::EmergencyStopped)
+    );
+    rig.run_for(0.5);
+    assert_eq!(rig.send(Command::ReleaseEmergencyStop), Ok(Phase::Held));
+    // The resume goes back to the abort's hold, and nothing moves: the abort stands.
+    assert_eq!(rig.send(Command::Resume), Ok(Phase::AbortHold));
+    rig.run_for(10.0);
+    assert_eq!(rig.phase(), Phase::AbortHold);
+    let after = rig.sim.truth();
+    for i in 0..4 {
+        assert!(
+            (after.rod_lengths_m[i] - held.rod_lengths_m[i]).abs() < 1e-6,
+            "rod {i} moved after the resume"
+        );
+    }
+    assert!((after.axes.chassis_m - held.axes.chassis_m).abs() < 1e-6);
+    // The way on is still a lowering onto a surface.
+    let lowering = rig.lowering_from_here(
+        SurfaceKind::Wheelchair,
+        rig.planner.robot().planner.speed_fraction,
+    );
+    assert_eq!(rig.send(Command::LowerOnto(lowering)), Ok(Phase::Aborting));
+    rig.run_until(Phase::Aborted, 120.0);
+}
+
+#[test]
+fn an_emergency_stop_while_an_abort_slows_the_lowering_then_a_resume_finishes_the_abort() {
+    let mut rig = Rig::new();
+    rig.start_and_lift();
+    // In the lowering the chassis stands, so the robot stays on its path through a stop and
+    // a resume is allowed (in transport the braked chassis leaves it and a resume is refused).
+    rig.run_until(Phase::Lower, 200.0);
+    rig.run_for(2.0);
+    assert_eq!(rig.send(Command::Abort), Ok(Phase::Aborting));
+    // The stop lands while the abort still ramps the transfer down.
+    rig.step();
+    assert_eq!(rig.phase(), Phase::Aborting);
+    assert_eq!(
+        rig.send(Command::EmergencyStop),
+        Ok(Phase::EmergencyStopped)
+    );
+    rig.run_for(0.5);
+    assert_eq!(rig.send(Command::ReleaseEmergencyStop), Ok(Phase::Held));
+    let stopped = rig.sim.truth();
+    rig.send(Command::Resume)
+        .expect("a resume after the release");
+    // The abort goes on to its hold; the transfer does not carry on to completion.
+    rig.run_until(Phase::AbortHold, 5.0);
+    rig.run_for(10.0);
+    assert_eq!(rig.phase(), Phase::AbortHold);
+    let after = rig.sim.truth();
+    for i in 0..4 {
+        // The abort's ramp from a stop moves nothing; the lowering carrying on would.
+        assert!(
+            (after.rod_lengths_m[i] - stopped.rod_lengths_m[i]).abs() < 0.002,
+            "rod {i} moved on after the resume: {} m to {} m",
+            stopped.rod_lengths_m[i],
+            after.rod_lengths_m[i]
+        );
+    }
+    assert!((after.axes.lift_m - stopped.axes.lift_m).abs() < 0.002);
+}
+
+#[test]
 fn the_emergency_stop_button_must_be_released_by_hand_first() {
     let mut rig = Rig::new();
     rig.start();
