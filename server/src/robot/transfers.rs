@@ -256,6 +256,10 @@ impl Robot {
             json!({"patient_id": patient_id, "planned_duration_s": duration}),
         )
         .await;
+        // The caller is still there (checked above, after planning): that is a heartbeat. The
+        // one taken before planning may be older than the watchdog's timeout by now (a long
+        // plan on a busy computer), which would pause the robot as it starts to move.
+        self.note_heartbeat();
         match self
             .command_audited(user, Command::Start(Box::new(plan)))
             .await
