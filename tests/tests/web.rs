@@ -268,10 +268,19 @@ fn a_transfers_figures_are_svg_with_the_roles_of_their_records() {
     );
     assert_eq!(r.status, 201, "{}", r.text);
 
-    let forces = get(
-        &server,
-        &format!("/api/v1/transfers/{id}/forces.svg"),
-        Some(&reviewer),
+    // The recorder stores telemetry in batches, so the last samples of a transfer that has
+    // just completed may land a batch later: wait until the plot runs to the last stage.
+    let forces = wait_for(
+        Duration::from_secs(30),
+        "the force plot to reach the lowering",
+        || {
+            let r = get(
+                &server,
+                &format!("/api/v1/transfers/{id}/forces.svg"),
+                Some(&reviewer),
+            );
+            (r.status != 200 || r.text.contains(">lower</text>")).then_some(r)
+        },
     );
     assert_eq!(forces.status, 200, "{}", forces.text);
     assert_eq!(forces.header("content-type"), Some("image/svg+xml"));
