@@ -6,34 +6,14 @@
 
 use nursebot_server::proto::GetStateRequest;
 use nursebot_server::proto::robot_control_client::RobotControlClient;
-use nursebot_tests::{SERVE_ON_FREE_PORTS, TestServer, run};
+use nursebot_tests::{SERVE_ON_FREE_PORTS, TestServer, run, self_signed};
 use std::ffi::OsString;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 use tonic::transport::{Certificate, ClientTlsConfig, Endpoint, Identity};
 
 /// Longest a call may take.
 const CALL_TIMEOUT: Duration = Duration::from_secs(20);
-
-/// Makes a pair with `nursebot cert self-signed` in `dir/NAME`; returns (cert, key).
-fn self_signed(dir: &Path, name: &str) -> (PathBuf, PathBuf) {
-    let out = dir.join(name);
-    let o = run(
-        &[
-            "cert",
-            "self-signed",
-            "--out",
-            out.to_str().expect("a UTF-8 path"),
-            "--host",
-            "localhost",
-            "--host",
-            "127.0.0.1",
-        ],
-        "",
-    );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    (out.join("cert.pem"), out.join("key.pem"))
-}
 
 fn tls_args(cert: &Path, key: &Path, client_ca: Option<&Path>) -> Vec<OsString> {
     let mut a: Vec<OsString> = vec![

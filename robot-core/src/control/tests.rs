@@ -382,15 +382,21 @@ fn an_emergency_stop_acts_on_the_next_tick_and_release_never_moves() {
     rig.run_until(Phase::Completed, 200.0);
 }
 
-#[test]
-fn an_emergency_stop_in_the_abort_hold_then_a_resume_keeps_the_transfer_aborted() {
+/// A transfer aborted two seconds into its lowering, the abort just given. In the lowering the
+/// chassis stands, so the robot stays on its path through a stop and a resume is allowed (in
+/// transport the braked chassis leaves it and a resume is refused).
+fn aborted_in_the_lowering() -> Rig {
     let mut rig = Rig::new();
     rig.start_and_lift();
-    // In the lowering the chassis stands, so the robot stays on its path through a stop and
-    // a resume is allowed (in transport the braked chassis leaves it and a resume is refused).
     rig.run_until(Phase::Lower, 200.0);
     rig.run_for(2.0);
     assert_eq!(rig.send(Command::Abort), Ok(Phase::Aborting));
+    rig
+}
+
+#[test]
+fn an_emergency_stop_in_the_abort_hold_then_a_resume_keeps_the_transfer_aborted() {
+    let mut rig = aborted_in_the_lowering();
     rig.run_until(Phase::AbortHold, 5.0);
     let held = rig.sim.truth();
     assert_eq!(
@@ -422,13 +428,7 @@ fn an_emergency_stop_in_the_abort_hold_then_a_resume_keeps_the_transfer_aborted(
 
 #[test]
 fn an_emergency_stop_while_an_abort_slows_the_lowering_then_a_resume_finishes_the_abort() {
-    let mut rig = Rig::new();
-    rig.start_and_lift();
-    // In the lowering the chassis stands, so the robot stays on its path through a stop and
-    // a resume is allowed (in transport the braked chassis leaves it and a resume is refused).
-    rig.run_until(Phase::Lower, 200.0);
-    rig.run_for(2.0);
-    assert_eq!(rig.send(Command::Abort), Ok(Phase::Aborting));
+    let mut rig = aborted_in_the_lowering();
     // The stop lands while the abort still ramps the transfer down.
     rig.step();
     assert_eq!(rig.phase(), Phase::Aborting);
