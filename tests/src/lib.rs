@@ -7,6 +7,7 @@
 
 pub mod crash;
 pub mod drive_sim;
+pub mod fleet;
 pub mod postgres;
 pub mod rest;
 pub mod rpc;

@@ -8,18 +8,16 @@
 //! saved to `target/screenshots/`; `NURSEBOT_WRITE_DOCS=1 cargo test -p nursebot-tests --test
 //! browser_fleet` refreshes docs/screenshots/fleet-*.png.
 
+use nursebot_tests::fleet::{FleetServer, fleet_token, start_syncing_robot, wait_synced};
 use nursebot_tests::postgres::PgServer;
 use nursebot_tests::rest::{Client, Heartbeat};
 use nursebot_tests::rpc::set_speed_blocking;
 use nursebot_tests::webdriver::{Driver, Session, browser_binaries};
-use nursebot_tests::{TempDir, TestServer, nursebot_bin, repo_root, run, wait_for};
+use nursebot_tests::{TempDir, TestServer, repo_root, wait_for};
 use robot_core::control::Phase;
 use serde_json::{Value, json};
 use std::collections::HashMap;
-use std::io::{BufRead, BufReader};
-use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::PathBuf;
 use std::time::Duration;
 
 /// Longest wait for anything the page shows.
@@ -41,74 +39,6 @@ fn screenshots() -> PathBuf {
         .and_then(|exe| Some(exe.parent()?.parent()?.parent()?.to_path_buf()))
         .unwrap_or_else(|| repo_root().join("target"))
         .join("screenshots")
-}
-
-/// A running `nursebot fleet serve` on a free loopback port.
-struct FleetServer {
-    child: Child,
-    addr: SocketAddr,
-}
-
-impl FleetServer {
-    fn start(database_url: &str, log: &Path) -> Self {
-        let stderr = std::fs::File::create(log).expect("a log file");
-        let mut child = Command::new(nursebot_bin())
-            .args(["fleet", "serve", "--database-url", database_url])
-            .args(["--http", "127.0.0.1:0"])
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(stderr)
-            .spawn()
-            .expect("nursebot fleet serve starts");
-        let mut lines = BufReader::new(child.stdout.take().expect("stdout")).lines();
-        let addr = loop {
-            match lines.next() {
-                Some(Ok(l)) => {
-                    if let Some(a) = l.strip_prefix("nursebot fleet listening: http=") {
-                        break a.trim().parse().expect("an address");
-                    }
-                }
-                _ => panic!(
-                    "the fleet server exited before listening: {}",
-                    std::fs::read_to_string(log).unwrap_or_default()
-                ),
-            }
-        };
-        std::thread::spawn(move || for _ in lines {});
-        Self { child, addr }
-    }
-
-    fn url(&self, path: &str) -> String {
-        format!("http://{}{path}", self.addr)
-    }
-}
-
-impl Drop for FleetServer {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-/// `nursebot fleet token create`; the token.
-fn fleet_token(database_url: &str, role: &str, name: &str, robot: Option<&str>) -> String {
-    let mut args = vec!["fleet", "token", "--database-url", database_url, "create"];
-    args.extend(["--role", role, "--name", name]);
-    if let Some(r) = robot {
-        args.extend(["--robot", r]);
-    }
-    let out = run(&args, "");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout)
-        .lines()
-        .last()
-        .expect("the token")
-        .trim()
-        .to_string()
 }
 
 /// An answer: status, headers (lower-case names), body.
@@ -189,7 +119,7 @@ fn the_fleet_serves_the_web_app_with_etags_and_its_csp_and_tells_a_reviewer_what
     let pg = PgServer::start();
     let database_url = pg.create_database("fleet");
     let logs = TempDir::new("fleet-web-logs");
-    let fleet = FleetServer::start(&database_url, &logs.path().join("fleet.log"));
+    let fleet = FleetServer::start(&database_url, "127.0.0.1:0", logs.path());
 
     // The page: the robot's, marked as the fleet's, with the app's headers.
     let page = get(&fleet.url("/"), None);
@@ -373,6 +303,7 @@ fn the_fleet_serves_the_web_app_with_etags_and_its_csp_and_tells_a_reviewer_what
 
 /// A robot that syncs to the fleet, with the tokens its scripted nurse uses.
 struct Robot {
+    id: String,
     server: TestServer,
     nurse: String,
     _dir: TempDir,
@@ -381,22 +312,12 @@ struct Robot {
 impl Robot {
     fn start(id: &str, fleet_url: &str, token: &str) -> Self {
         let dir = TempDir::new("fleet-web-robot");
-        let token_file = dir.path().join("fleet.token");
-        std::fs::write(&token_file, token).expect("the token file");
-        let db = dir.path().join("nursebot.db");
-        let args: Vec<std::ffi::OsString> = vec![
-            "--fleet-url".into(),
-            fleet_url.into(),
-            "--fleet-token-file".into(),
-            token_file.into_os_string(),
-            "--fleet-robot-id".into(),
-            id.into(),
-        ];
-        let server = TestServer::start_with_args(dir.path(), &db, &args);
+        let (server, _) = start_syncing_robot(&dir, id, fleet_url, token, None);
         let nurse = server.token("nurse", "Ward 3 tablet");
         let engineer = server.token("engineer", "sim-speed");
         set_speed_blocking(&server, &engineer, 0.0, true);
         Self {
+            id: id.to_string(),
             server,
             nurse,
             _dir: dir,
@@ -450,16 +371,7 @@ impl Robot {
 
     /// Waits until the fleet has acknowledged everything the robot holds.
     fn wait_synced(&self) {
-        let c = Client::new(&self.server);
-        wait_for(SLOW, "the robot to be in sync", || {
-            let s = &c.get("/api/v1/robot/state", &self.nurse).json()["fleet_sync"];
-            (s["backlog_records"] == 0
-                && s["backlog_telemetry"] == 0
-                && s["backlog_maps"] == 0
-                && s["last_error"].is_null()
-                && s["last_success_at"].is_string())
-            .then_some(())
-        });
+        wait_synced(&self.server, &self.nurse, &self.id, SLOW);
     }
 }
 
@@ -501,7 +413,7 @@ fn a_reviewer_signs_in_on_the_fleet_and_reads_a_synced_transfer_the_report_and_t
     let pg = PgServer::start();
     let database_url = pg.create_database("fleet");
     let logs = TempDir::new("fleet-web-logs");
-    let fleet = FleetServer::start(&database_url, &logs.path().join("fleet.log"));
+    let fleet = FleetServer::start(&database_url, "127.0.0.1:0", logs.path());
     let robot_token = fleet_token(&database_url, "robot", "ward 3 robot", Some("ward3-a"));
     // A second robot, registered, that has never sent anything.
     let _quiet = fleet_token(&database_url, "robot", "ward 5 robot", Some("ward5-b"));

@@ -5,15 +5,15 @@
 //! the robot's network gone for a while, PostgreSQL restarted. Robots push over HTTPS to a
 //! fleet whose certificate they trust, and to no other.
 
-use nursebot_server::proto::SetSpeedRequest;
-use nursebot_server::proto::simulation_client::SimulationClient;
+use nursebot_tests::fleet::{
+    FleetServer, fleet_token, start_syncing_robot, sync_status, wait_synced,
+};
 use nursebot_tests::postgres::PgServer;
-use nursebot_tests::{TempDir, TestServer, created_token, nursebot_bin, run, self_signed};
+use nursebot_tests::rpc::set_speed_blocking;
+use nursebot_tests::{TempDir, TestServer, nursebot_bin, run, self_signed};
 use serde_json::{Value, json};
-use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -23,15 +23,8 @@ const WAIT_LIMIT: Duration = Duration::from_secs(180);
 /// Between looks at a condition.
 const POLL: Duration = Duration::from_millis(50);
 
-fn wait_for<T>(what: &str, mut f: impl FnMut() -> Option<T>) -> T {
-    let until = Instant::now() + WAIT_LIMIT;
-    loop {
-        if let Some(v) = f() {
-            return v;
-        }
-        assert!(Instant::now() < until, "timed out waiting for {what}");
-        std::thread::sleep(POLL);
-    }
+fn wait_for<T>(what: &str, f: impl FnMut() -> Option<T>) -> T {
+    nursebot_tests::wait_for(WAIT_LIMIT, what, f)
 }
 
 fn agent() -> ureq::Agent {
@@ -76,145 +69,6 @@ fn post_json(url: &str, token: &str, body: Value) -> (u16, Value) {
     (status, serde_json::from_str(&text).unwrap_or(Value::Null))
 }
 
-/// A running `nursebot fleet serve`.
-struct FleetServer {
-    child: Option<Child>,
-    addr: SocketAddr,
-    database_url: String,
-    log: std::path::PathBuf,
-    /// Its flags after the address (TLS), kept for a restart.
-    extra: Vec<String>,
-}
-
-impl FleetServer {
-    fn start(database_url: &str, http: &str, log_dir: &Path) -> Self {
-        Self::start_with(database_url, http, log_dir, &[])
-    }
-
-    /// Started with `extra` flags too (`--tls-cert …`).
-    fn start_with(database_url: &str, http: &str, log_dir: &Path, extra: &[String]) -> Self {
-        static STARTS: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
-        let log = log_dir.join(format!(
-            "fleet-{}.log",
-            STARTS.fetch_add(1, Ordering::Relaxed)
-        ));
-        let stderr = std::fs::File::options()
-            .create(true)
-            .append(true)
-            .open(&log)
-            .expect("a log file");
-        let mut child = Command::new(nursebot_bin())
-            .args([
-                "fleet",
-                "serve",
-                "--database-url",
-                database_url,
-                "--http",
-                http,
-            ])
-            .args(extra)
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(stderr)
-            .spawn()
-            .expect("nursebot fleet serve starts");
-        let mut lines = BufReader::new(child.stdout.take().expect("stdout")).lines();
-        let addr = loop {
-            match lines.next() {
-                Some(Ok(l)) => {
-                    if let Some(a) = l.strip_prefix("nursebot fleet listening: http=") {
-                        break a.trim().parse().expect("an address");
-                    }
-                }
-                _ => panic!(
-                    "the fleet server exited before listening: {}",
-                    std::fs::read_to_string(&log).unwrap_or_default()
-                ),
-            }
-        };
-        std::thread::spawn(move || for _ in lines {});
-        Self {
-            child: Some(child),
-            addr,
-            database_url: database_url.to_string(),
-            log,
-            extra: extra.to_vec(),
-        }
-    }
-
-    fn url(&self, path: &str) -> String {
-        let scheme = if self.extra.iter().any(|a| a == "--tls-cert") {
-            "https"
-        } else {
-            "http"
-        };
-        format!("{scheme}://{}{path}", self.addr)
-    }
-
-    /// A review read that must answer 200 (the first time: a restart of PostgreSQL must not
-    /// show to a reviewer); otherwise fails with what the fleet server logged.
-    fn get(&self, path: &str, token: &str) -> Value {
-        let url = self.url(path);
-        let (status, text) = call("GET", &url, Some(token), None);
-        assert_eq!(
-            status,
-            200,
-            "GET {url}: {text}\nthe fleet server logged:\n{}",
-            self.log()
-        );
-        serde_json::from_str(&text).unwrap_or_else(|e| panic!("GET {url}: not JSON ({e}): {text}"))
-    }
-
-    fn kill9(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-
-    /// Starts it again on the same address (robots keep their URL).
-    fn restart(&mut self, log_dir: &Path) {
-        self.kill9();
-        let mut again = Self::start_with(
-            &self.database_url,
-            &self.addr.to_string(),
-            log_dir,
-            &self.extra,
-        );
-        self.child = again.child.take();
-        self.log = again.log.clone();
-    }
-
-    fn log(&self) -> String {
-        std::fs::read_to_string(&self.log).unwrap_or_default()
-    }
-}
-
-impl Drop for FleetServer {
-    fn drop(&mut self) {
-        self.kill9();
-    }
-}
-
-/// `nursebot fleet token create`; the token.
-fn fleet_token(database_url: &str, role: &str, name: &str, robot: Option<&str>) -> String {
-    let mut args = vec![
-        "fleet",
-        "token",
-        "--database-url",
-        database_url,
-        "create",
-        "--role",
-        role,
-        "--name",
-        name,
-    ];
-    if let Some(r) = robot {
-        args.extend(["--robot", r]);
-    }
-    created_token(&args)
-}
-
 /// A robot with a fleet sync, and the tokens its scripted nurse uses.
 struct Robot {
     id: String,
@@ -236,30 +90,11 @@ impl Robot {
     /// A robot whose `--fleet-ca` is `fleet_ca` (for an https:// fleet).
     fn start_trusting(id: &str, fleet_url: &str, token: &str, fleet_ca: Option<&Path>) -> Self {
         let dir = TempDir::new("fleet-robot");
-        let token_file = dir.path().join("fleet.token");
-        std::fs::write(&token_file, token).expect("the token file");
-        let db = dir.path().join("nursebot.db");
-        let mut fleet_args: Vec<String> = vec![
-            "--fleet-url".into(),
-            fleet_url.into(),
-            "--fleet-token-file".into(),
-            token_file.to_str().expect("a UTF-8 path").into(),
-            "--fleet-robot-id".into(),
-            id.into(),
-        ];
-        if let Some(ca) = fleet_ca {
-            fleet_args.push("--fleet-ca".into());
-            fleet_args.push(ca.to_str().expect("a UTF-8 path").into());
-        }
-        let server = TestServer::start_with_args(
-            dir.path(),
-            &db,
-            &fleet_args.iter().map(Into::into).collect::<Vec<_>>(),
-        );
+        let (server, fleet_args) = start_syncing_robot(&dir, id, fleet_url, token, fleet_ca);
         let nurse = server.token("nurse", "nurse");
         let reviewer = server.token("reviewer", "reviewer");
         let engineer = server.token("engineer", "engineer");
-        set_fastest(&server, &engineer);
+        set_speed_blocking(&server, &engineer, 0.0, true);
         let (status, patient) = post_json(
             &server.url("/api/v1/patients"),
             &nurse,
@@ -283,7 +118,7 @@ impl Robot {
     fn restart(&mut self) {
         let args: Vec<&str> = self.fleet_args.iter().map(String::as_str).collect();
         self.server = self.server.restart_with(&args);
-        set_fastest(&self.server, &self.engineer);
+        set_speed_blocking(&self.server, &self.engineer, 0.0, true);
     }
 
     /// One whole chair-to-bed transfer and its survey, as fast as the simulated robot goes.
@@ -356,22 +191,12 @@ impl Robot {
 
     /// The sync's status in the robot's state (the nurse's tablet reads the same).
     fn sync(&self) -> Value {
-        let state = get_json(&self.server.url("/api/v1/robot/state"), &self.nurse);
-        assert!(state["fleet_sync"].is_object(), "{state}");
-        state["fleet_sync"].clone()
+        sync_status(&self.server, &self.nurse)
     }
 
     /// Waits until the fleet has acknowledged everything this robot holds.
     fn wait_synced(&self) {
-        wait_for(&format!("{} to be in sync", self.id), || {
-            let s = self.sync();
-            (s["backlog_records"] == 0
-                && s["backlog_telemetry"] == 0
-                && s["backlog_maps"] == 0
-                && s["last_error"].is_null()
-                && s["last_success_at"].is_string())
-            .then_some(())
-        });
+        wait_synced(&self.server, &self.nurse, &self.id, WAIT_LIMIT);
     }
 
     /// The robot's own transfer history, each with its robot id, as the fleet lists it.
@@ -410,28 +235,6 @@ impl Robot {
     fn comfort(&self) -> Value {
         get_json(&self.server.url("/api/v1/reports/comfort"), &self.reviewer)
     }
-}
-
-/// Sets the simulated robot to run as fast as it can.
-fn set_fastest(server: &TestServer, engineer: &str) {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .expect("a runtime");
-    rt.block_on(async {
-        let mut sim = SimulationClient::connect(server.grpc_url())
-            .await
-            .expect("gRPC connects");
-        let mut req = tonic::Request::new(SetSpeedRequest {
-            factor: 0.0,
-            as_fast_as_possible: true,
-        });
-        req.metadata_mut().insert(
-            "authorization",
-            format!("Bearer {engineer}").parse().expect("metadata"),
-        );
-        sim.set_speed(req).await.expect("SetSpeed");
-    });
 }
 
 /// Every synced table with its key on the robot and on the fleet (besides the robot's id).
@@ -856,7 +659,7 @@ fn three_robots_sync_through_outages_and_the_fleet_holds_their_union_row_for_row
     let database_url = pg.create_database("fleet");
     let logs = TempDir::new("fleet-logs");
     let mut fleet = FleetServer::start(&database_url, "127.0.0.1:0", logs.path());
-    let fleet_url = format!("http://{}", fleet.addr);
+    let fleet_url = format!("http://{}", fleet.addr());
     let reviewer = fleet_token(&database_url, "reviewer", "ward review", None);
     let robots: Vec<Robot> = ["ward3-a", "ward3-b", "ward5-a"]
         .iter()
@@ -930,8 +733,8 @@ impl OneRobotFleet {
         let fleet = FleetServer::start(&database_url, "127.0.0.1:0", logs.path());
         let reviewer = fleet_token(&database_url, "reviewer", "ward review", None);
         let token = fleet_token(&database_url, "robot", "ward3-a", Some("ward3-a"));
-        let relay = through_a_relay.then(|| Relay::start(fleet.addr));
-        let addr = relay.as_ref().map_or(fleet.addr, |r| r.addr);
+        let relay = through_a_relay.then(|| Relay::start(fleet.addr()));
+        let addr = relay.as_ref().map_or(fleet.addr(), |r| r.addr);
         let robot = Robot::start("ward3-a", &format!("http://{addr}"), &token);
         Self {
             robot,
@@ -1258,7 +1061,12 @@ fn robots_push_over_https_only_to_a_fleet_whose_certificate_they_trust() {
     let fleet_url = fleet.url("");
     assert!(fleet_url.starts_with("https://127.0.0.1:"), "{fleet_url}");
     // Plain HTTP to the TLS port gets no answer.
-    let (status, _) = call("GET", &format!("http://{}/healthz", fleet.addr), None, None);
+    let (status, _) = call(
+        "GET",
+        &format!("http://{}/healthz", fleet.addr()),
+        None,
+        None,
+    );
     assert_eq!(status, 0, "plain HTTP is not served");
     let reviewer = fleet_token(&database_url, "reviewer", "ward review", None);
     let trusting = Robot::start_trusting(
