@@ -456,6 +456,45 @@ impl Session<'_> {
         }
         std::fs::write(path, png).map_err(|e| WebDriverError(format!("{}: {e}", path.display())))
     }
+
+    /// Saves the window, once its last frame has painted (the charts redraw on animation
+    /// frames), as `name` in [`screenshots_dir`].
+    pub fn shot(&self, name: &str) {
+        self.execute(
+            "return new Promise(r => requestAnimationFrame(() => requestAnimationFrame(() => r(true))))",
+            vec![],
+        )
+        .ok();
+        self.screenshot(&screenshots_dir().join(name))
+            .unwrap_or_else(|e| panic!("screenshot {name}: {e}"));
+    }
+
+    /// Replaces the text of the field matching `css` (waiting up to `timeout` for it).
+    pub fn type_into(&self, css: &str, text: &str, timeout: Duration) {
+        let e = self.wait_for(css, timeout);
+        self.clear(&e).expect("clear");
+        self.send_keys(&e, text).expect("type");
+    }
+
+    /// Signs in on the web app's sign-in screen with `token`.
+    pub fn sign_in(&self, token: &str, timeout: Duration) {
+        self.type_into("#token", token, timeout);
+        self.click_when_ready("[data-testid=signin]", timeout);
+    }
+}
+
+/// Where the browser tests' screenshots go: `target/screenshots/`, or the docs'
+/// `docs/screenshots/` with `NURSEBOT_WRITE_DOCS` set (tests never rewrite tracked files unasked).
+pub fn screenshots_dir() -> PathBuf {
+    if std::env::var_os("NURSEBOT_WRITE_DOCS").is_some() {
+        return crate::repo_root().join("docs").join("screenshots");
+    }
+    // The test executable lives in <target>/<profile>/deps/.
+    std::env::current_exe()
+        .ok()
+        .and_then(|exe| Some(exe.parent()?.parent()?.parent()?.to_path_buf()))
+        .unwrap_or_else(|| crate::repo_root().join("target"))
+        .join("screenshots")
 }
 
 impl Drop for Session<'_> {

@@ -13,9 +13,8 @@
 
 use nursebot_tests::rpc::set_speed_blocking;
 use nursebot_tests::webdriver::{Driver, Session, browser_binaries};
-use nursebot_tests::{TempDir, TestServer, repo_root};
+use nursebot_tests::{TempDir, TestServer};
 use serde_json::{Value, json};
-use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 /// Longest wait for anything the page shows.
@@ -35,20 +34,6 @@ const TIME_ZONE: &str = "Pacific/Auckland";
 /// Smallest text on the live screen's gauge and track, px (the arm's-length floor).
 const LABEL_MIN_PX: f64 = 14.0;
 
-/// Where the screenshots go: `target/screenshots/`, or the README's `docs/screenshots/` with
-/// `NURSEBOT_WRITE_DOCS` set (tests never rewrite tracked files unasked).
-fn screenshots() -> PathBuf {
-    if std::env::var_os("NURSEBOT_WRITE_DOCS").is_some() {
-        return repo_root().join("docs").join("screenshots");
-    }
-    // The test executable lives in <target>/<profile>/deps/.
-    std::env::current_exe()
-        .ok()
-        .and_then(|exe| Some(exe.parent()?.parent()?.parent()?.to_path_buf()))
-        .unwrap_or_else(|| repo_root().join("target"))
-        .join("screenshots")
-}
-
 /// GET a REST path as JSON.
 fn get(server: &TestServer, token: &str, path: &str) -> Value {
     let agent: ureq::Agent = ureq::Agent::config_builder()
@@ -63,17 +48,6 @@ fn get(server: &TestServer, token: &str, path: &str) -> Value {
         .body_mut()
         .read_json()
         .unwrap_or_else(|e| panic!("GET {path}: {e}"))
-}
-
-fn type_into(s: &Session<'_>, css: &str, text: &str) {
-    let e = s.wait_for(css, WAIT);
-    s.clear(&e).expect("clear");
-    s.send_keys(&e, text).expect("type");
-}
-
-fn sign_in(s: &Session<'_>, token: &str) {
-    type_into(s, "#token", token);
-    s.click_when_ready("[data-testid=signin]", WAIT);
 }
 
 fn sign_out(s: &Session<'_>) {
@@ -144,17 +118,6 @@ fn smallest_font_px(s: &Session<'_>, css: &str) -> f64 {
     .unwrap_or(0.0)
 }
 
-fn shot(s: &Session<'_>, name: &str) {
-    // Let the last frame paint (the charts redraw on animation frames).
-    s.execute(
-        "return new Promise(r => requestAnimationFrame(() => requestAnimationFrame(() => r(true))))",
-        vec![],
-    )
-    .ok();
-    s.screenshot(&screenshots().join(name))
-        .unwrap_or_else(|e| panic!("screenshot {name}: {e}"));
-}
-
 #[test]
 fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back() {
     let (chrome, chromedriver) = browser_binaries();
@@ -179,22 +142,22 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
     eprintln!("the sign-in screen took {:?}", asked.elapsed());
     // Nothing but the sign-in form before signing in: no control, no stop without a token.
     assert_eq!(control_count(&s), 0);
-    shot(&s, "signin.png");
+    s.shot("signin.png");
     // A wrong token is refused next to the field.
-    sign_in(&s, "nbt_not_a_token");
+    s.sign_in("nbt_not_a_token", WAIT);
     s.wait_text("#token-error", "not valid", WAIT);
-    sign_in(&s, &nurse);
+    s.sign_in(&nurse, WAIT);
 
     // --- a patient, the surfaces and the planner's verdict -------------------------------------
     s.wait_for("[data-testid=add-patient]", WAIT);
     s.wait_text("#height-hint", "1500", WAIT);
-    type_into(&s, "#ward-code", "W3-12");
-    type_into(&s, "#height", "1400");
-    type_into(&s, "#weight", "62");
+    s.type_into("#ward-code", "W3-12", WAIT);
+    s.type_into("#height", "1400", WAIT);
+    s.type_into("#weight", "62", WAIT);
     s.click_when_ready("[data-testid=add-patient]", WAIT);
     let refused = s.wait_text("#height-error", "height_mm", WAIT);
     assert!(refused.contains("1500"), "the limit is named: {refused}");
-    type_into(&s, "#height", "1650");
+    s.type_into("#height", "1650", WAIT);
     s.click_when_ready("[data-testid=add-patient]", WAIT);
     s.wait_present("input[name=patient]:checked", WAIT);
     s.wait_text("[data-testid=plan-verdict]", "can do this transfer", WAIT);
@@ -213,7 +176,7 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
         Ok((page_width(s) <= u64::from(SMALL_TABLET.0)).then_some(()))
     });
     s.set_viewport(TABLET.0, TABLET.1).expect("a viewport");
-    shot(&s, "setup.png");
+    s.shot("setup.png");
 
     // --- the transfer: approach, sling, lift ---------------------------------------------------
     set_speed_blocking(&server, &engineer, FAST, false);
@@ -288,7 +251,7 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
         let px = smallest_font_px(&s, css);
         assert!(px >= LABEL_MIN_PX, "`{css}` text is {px:.1} px");
     }
-    shot(&s, "live.png");
+    s.shot("live.png");
 
     // --- the emergency stop in the middle of the lift: the robot is held --------------------------
     let mid = get(&server, &nurse, "/api/v1/robot/state");
@@ -316,7 +279,7 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
             rod + 1
         );
     }
-    shot(&s, "estop.png");
+    s.shot("estop.png");
 
     // --- release, resume, complete -----------------------------------------------------------------
     s.click_when_ready("[data-testid=release-estop]", WAIT);
@@ -353,7 +316,7 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
     for (stage, level) in answers {
         s.click_when_ready(&format!("label[for={stage}-{level}]"), WAIT);
     }
-    type_into(&s, "#comment", "Smooth lift; a little cold.");
+    s.type_into("#comment", "Smooth lift; a little cold.", WAIT);
     let submit = s.wait_for("[data-testid=submit-survey]", WAIT);
     let bottom = s
         .execute(
@@ -367,7 +330,7 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
         bottom[0],
         bottom[1]
     );
-    shot(&s, "survey.png");
+    s.shot("survey.png");
     s.click(&submit).expect("submit");
     s.wait_text("[data-testid=survey-saved]", "saved", WAIT);
     let stored = get(
@@ -380,7 +343,7 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
     sign_out(&s);
 
     // --- a reviewer reads it back, and sees no control anywhere -----------------------------------
-    sign_in(&s, &reviewer);
+    s.sign_in(&reviewer, WAIT);
     s.wait_for("[data-testid=history-table]", WAIT);
     assert_eq!(control_count(&s), 0, "controls on the reviewer's history");
     let nav = s.wait_text("#nav", "History", WAIT);
@@ -434,7 +397,7 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
     s.goto(&server.url("/#/history?outcome=completed"))
         .expect("navigate");
     s.wait_for(&format!("[data-testid=transfer-row-{transfer_id}]"), WAIT);
-    shot(&s, "history.png");
+    s.shot("history.png");
     s.click_when_ready(&format!("[data-testid=open-transfer-{transfer_id}]"), WAIT);
     s.wait_text("[data-testid=transfer-outcome]", "Completed", WAIT);
     let survey = s.wait_text("[data-testid=survey-answers]", "Acceptable", WAIT);
@@ -462,17 +425,17 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
         0,
         "controls on the reviewer's transfer page"
     );
-    shot(&s, "transfer.png");
+    s.shot("transfer.png");
     s.execute(
         "document.querySelector('[data-testid=forces-plot]').scrollIntoView({block: 'start'})",
         vec![],
     )
     .expect("scroll");
-    shot(&s, "transfer-figures.png");
+    s.shot("transfer-figures.png");
     s.goto(&server.url("/#/report")).expect("navigate");
     s.wait_for("[data-testid=comfort-plot] svg", WAIT);
     s.wait_text("[data-testid=comfort-plot]", "1 survey", WAIT);
-    shot(&s, "report.png");
+    s.shot("report.png");
     // A reviewer who asks for the live screen lands on the history, still without controls.
     s.goto(&server.url("/#/live")).expect("navigate");
     s.wait_for("[data-testid=history-table]", WAIT);

@@ -17,7 +17,6 @@ use nursebot_tests::{TempDir, TestServer, repo_root, wait_for};
 use robot_core::control::Phase;
 use serde_json::{Value, json};
 use std::collections::HashMap;
-use std::path::PathBuf;
 use std::time::Duration;
 
 /// Longest wait for anything the page shows.
@@ -26,20 +25,6 @@ const WAIT: Duration = Duration::from_secs(30);
 const SLOW: Duration = Duration::from_secs(180);
 /// A staff desktop's screen, CSS px.
 const DESKTOP: (u32, u32) = (1280, 800);
-
-/// Where the screenshots go: `target/screenshots/`, or `docs/screenshots/` with
-/// `NURSEBOT_WRITE_DOCS` set (tests never rewrite tracked files unasked).
-fn screenshots() -> PathBuf {
-    if std::env::var_os("NURSEBOT_WRITE_DOCS").is_some() {
-        return repo_root().join("docs").join("screenshots");
-    }
-    // The test executable lives in <target>/<profile>/deps/.
-    std::env::current_exe()
-        .ok()
-        .and_then(|exe| Some(exe.parent()?.parent()?.parent()?.to_path_buf()))
-        .unwrap_or_else(|| repo_root().join("target"))
-        .join("screenshots")
-}
 
 /// An answer: status, headers (lower-case names), body.
 struct Answer {
@@ -375,17 +360,6 @@ impl Robot {
     }
 }
 
-fn type_into(s: &Session<'_>, css: &str, text: &str) {
-    let e = s.wait_for(css, WAIT);
-    s.clear(&e).expect("clear");
-    s.send_keys(&e, text).expect("type");
-}
-
-fn sign_in(s: &Session<'_>, token: &str) {
-    type_into(s, "#token", token);
-    s.click_when_ready("[data-testid=signin]", WAIT);
-}
-
 /// How many controls that command a robot the page holds (rendered, shown or not).
 fn control_count(s: &Session<'_>) -> u64 {
     s.execute(
@@ -395,16 +369,6 @@ fn control_count(s: &Session<'_>) -> u64 {
     .expect("a script")
     .as_u64()
     .unwrap_or(u64::MAX)
-}
-
-fn shot(s: &Session<'_>, name: &str) {
-    s.execute(
-        "return new Promise(r => requestAnimationFrame(() => requestAnimationFrame(() => r(true))))",
-        vec![],
-    )
-    .ok();
-    s.screenshot(&screenshots().join(name))
-        .unwrap_or_else(|e| panic!("screenshot {name}: {e}"));
 }
 
 #[test]
@@ -433,9 +397,9 @@ fn a_reviewer_signs_in_on_the_fleet_and_reads_a_synced_transfer_the_report_and_t
     s.wait_text(".signin", "nursebot fleet token create", WAIT);
     s.wait_text(".brand", "nursebot fleet", WAIT);
     assert_eq!(control_count(&s), 0);
-    sign_in(&s, &robot_token);
+    s.sign_in(&robot_token, WAIT);
     s.wait_text("#token-error", "robot token", WAIT);
-    sign_in(&s, &reviewer);
+    s.sign_in(&reviewer, WAIT);
 
     // --- the history: the synced transfer with its robot, and the robot filter ------------------
     let text = s.wait_text(&row, "Completed", WAIT);
@@ -460,7 +424,7 @@ fn a_reviewer_signs_in_on_the_fleet_and_reads_a_synced_transfer_the_report_and_t
     s.click_when_ready("#f-robot option[value=ward3-a]", WAIT);
     s.click_when_ready("[data-testid=apply-filters]", WAIT);
     s.wait_text(&row, "ward3-a", WAIT);
-    shot(&s, "fleet-history.png");
+    s.shot("fleet-history.png");
 
     // --- the transfer, opened with its robot ---------------------------------------------------
     s.click_when_ready(&format!("[data-testid=open-transfer-ward3-a-{id}]"), WAIT);
@@ -486,7 +450,7 @@ fn a_reviewer_signs_in_on_the_fleet_and_reads_a_synced_transfer_the_report_and_t
     s.goto(&fleet.url("/#/report")).expect("navigate");
     s.wait_text("[data-testid=comfort-table]", "1 survey", WAIT);
     s.wait_for("#f-robot", WAIT);
-    shot(&s, "fleet-report.png");
+    s.shot("fleet-report.png");
     s.goto(&fleet.url("/#/report?robot=ward5-b"))
         .expect("navigate");
     s.wait_text("[data-testid=comfort-table]", "0 surveys", WAIT);
@@ -523,7 +487,7 @@ fn a_reviewer_signs_in_on_the_fleet_and_reads_a_synced_transfer_the_report_and_t
     assert!(latest.contains(&format!("Transfer {id}")), "{latest}");
     s.wait_text("[data-testid=robot-contact-ward5-b]", "Never", WAIT);
     assert_eq!(control_count(&s), 0, "controls on the robots page");
-    shot(&s, "fleet-robots.png");
+    s.shot("fleet-robots.png");
     // A robot's id opens its history.
     s.click_when_ready("[data-testid=robot-history-ward3-a]", WAIT);
     s.wait_text(&row, "Completed", WAIT);
