@@ -284,8 +284,12 @@ impl Application {
                     config,
                     self.state.fleet_sync.clone(),
                     move || {
+                        // By name: a fleet server of another version may number phases
+                        // differently (`phase_code` kept for fleets that read only it).
+                        let code = robot.snapshot().phase;
                         serde_json::json!({
-                            "phase_code": robot.snapshot().phase,
+                            "phase": robot_core::control::Phase::from_code(code).name(),
+                            "phase_code": code,
                             "transfer": robot.current_transfer(),
                         })
                     },

@@ -1153,3 +1153,45 @@ fn robots_push_over_https_only_to_a_fleet_whose_certificate_they_trust() {
     assert!(refused.backlog_records > 0, "{refused:?}");
     assert!(refused.last_success_at.is_empty(), "{refused:?}");
 }
+
+#[test]
+fn a_robot_with_nothing_new_to_send_still_tells_the_fleet_it_is_there_and_its_phase() {
+    let pg = PgServer::start();
+    let database_url = pg.create_database("fleet");
+    let logs = TempDir::new("fleet-logs");
+    let fleet = FleetServer::start(&database_url, "127.0.0.1:0", logs.path());
+    let reviewer = fleet_token(&database_url, "reviewer", "ward review", None);
+    let token = fleet_token(&database_url, "robot", "ward3-a", Some("ward3-a"));
+    let robot = Robot::start("ward3-a", &format!("http://{}", fleet.addr()), &token);
+    robot.wait_synced();
+    let row = |fleet: &FleetServer| -> Value {
+        fleet.get("/api/v1/fleet/overview", &reviewer)["robots"]
+            .as_array()
+            .expect("robots")
+            .iter()
+            .find(|r| r["robot_id"] == "ward3-a")
+            .cloned()
+            .expect("the robot's row")
+    };
+    // Nothing new happens on the robot; its contact on the fleet page still moves on, so a
+    // reviewer never reads a robot that is there as silent.
+    let next_contact = |after: &Value| {
+        wait_for("a status-only contact", || {
+            let now = row(&fleet);
+            (now["last_contact_at"] != after["last_contact_at"]).then_some(now)
+        })
+    };
+    let first = next_contact(&row(&fleet));
+    assert_eq!(first["phase"], "idle", "{first}");
+    let batches = robot.sync()["batches_sent"].clone();
+    let later = next_contact(&first);
+    assert_eq!(later["phase"], "idle", "{later}");
+    assert!(
+        later["since_contact_s"].as_f64().expect("seconds") * 1000.0
+            < (nursebot_server::fleet::sync::STATUS_INTERVAL_MS * 2) as f64,
+        "{later}"
+    );
+    let s = robot.sync();
+    assert_eq!(s["batches_sent"], batches, "a status push is no batch: {s}");
+    assert_eq!(s["backlog_records"], 0, "{s}");
+}

@@ -25,6 +25,29 @@ pub const FIRST_BACKOFF_MS: u64 = 500;
 pub const MAX_BACKOFF_MS: u64 = 10_000;
 /// How long one push may take before it counts as failed (and is sent again).
 pub const PUSH_TIMEOUT_MS: u64 = 30_000;
+/// How often a robot with nothing to send still tells the fleet its status (an empty push), so
+/// the fleet page's last contact and phase stay current; a change of status is sent at once.
+pub const STATUS_INTERVAL_MS: u64 = 10_000;
+
+/// What the fleet was last told of the robot's status, and when.
+#[derive(Default)]
+struct LastContact {
+    at: Option<std::time::Instant>,
+    status: Value,
+}
+
+impl LastContact {
+    /// Whether an up-to-date robot owes the fleet its status: never told, changed, or not told
+    /// for [`STATUS_INTERVAL_MS`].
+    fn due(&self, status: &Value) -> bool {
+        match self.at {
+            None => true,
+            Some(at) => {
+                *status != self.status || at.elapsed() >= Duration::from_millis(STATUS_INTERVAL_MS)
+            }
+        }
+    }
+}
 
 /// Where and as whom to sync.
 #[derive(Clone, PartialEq, Eq)]
@@ -118,7 +141,7 @@ pub struct SyncSnapshot {
     pub last_success_at: Option<String>,
     /// The last failure, if the last attempt failed.
     pub last_error: Option<String>,
-    /// Batches acknowledged since the server started.
+    /// Batches of records acknowledged since the server started (status-only pushes not counted).
     pub batches_sent: u64,
     /// When a push was last acknowledged since the server started, Unix seconds.
     #[serde(skip)]
@@ -522,8 +545,18 @@ pub async fn run(
     // None: ask the fleet where it stands first (at start, and after any refusal or failure).
     let mut at: Option<Positions> = None;
     let mut backoff_ms = FIRST_BACKOFF_MS;
+    let mut contact = LastContact::default();
     loop {
-        let step = sync_step(&pool, &agent, &config, &status, &mut at, &robot_status).await;
+        let step = sync_step(
+            &pool,
+            &agent,
+            &config,
+            &status,
+            &mut at,
+            &mut contact,
+            &robot_status,
+        )
+        .await;
         let wait_ms = match step {
             Ok(true) => 0,
             Ok(false) => {
@@ -546,13 +579,15 @@ pub async fn run(
     }
 }
 
-/// One push (or position request); `Ok(true)` when more is waiting.
+/// One push (or position request); `Ok(true)` when more is waiting. Up to date, it pushes an
+/// empty batch with the robot's status when [`LastContact::due`].
 async fn sync_step(
     pool: &SqlitePool,
     agent: &ureq::Agent,
     config: &Arc<SyncConfig>,
     status: &SyncStatus,
     at: &mut Option<Positions>,
+    contact: &mut LastContact,
     robot_status: &impl Fn() -> Value,
 ) -> Result<bool, SyncError> {
     let from = match *at {
@@ -588,25 +623,41 @@ async fn sync_step(
         s.backlog_maps = maps;
         s.last_success_at = last_success;
     });
-    if records + telemetry + maps == 0 {
-        return Ok(false);
-    }
-    let mut batch = next_batch(pool, &config.robot_id, from).await?;
-    batch.status = json!({
+    let now_status = json!({
         "robot": robot_status(),
         "backlog": {"records": records, "telemetry": telemetry, "maps": maps},
     });
+    let mut batch = if records + telemetry + maps == 0 {
+        if !contact.due(&now_status) {
+            return Ok(false);
+        }
+        Batch {
+            robot_id: config.robot_id.clone(),
+            after: from,
+            records: Vec::new(),
+            telemetry: TelemetryColumns::default(),
+            maps: Vec::new(),
+            status: Value::Null,
+        }
+    } else {
+        next_batch(pool, &config.robot_id, from).await?
+    };
+    batch.status = now_status.clone();
     let body = serde_json::to_vec(&batch).map_err(|e| SyncError::Fleet(e.to_string()))?;
     let (code, ack) = exchange(agent.clone(), config.clone(), Some(body)).await?;
     match code {
         200 => {
             acknowledged(pool, ack.positions, true).await?;
             *at = Some(ack.positions);
+            contact.at = Some(std::time::Instant::now());
+            contact.status = now_status;
             let sent = batch.records.len() as i64;
             let rows = batch.telemetry.len() as i64;
             let nmaps = batch.maps.len() as i64;
             status.update(|s| {
-                s.batches_sent += 1;
+                if sent + rows + nmaps > 0 {
+                    s.batches_sent += 1;
+                }
                 s.last_error = None;
                 s.last_success_at = Some(crate::db::now_rfc3339());
                 s.last_success_unix_s = std::time::SystemTime::now()

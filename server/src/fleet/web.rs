@@ -98,8 +98,12 @@ pub struct RobotOverview {
     pub latest_transfer: Option<LatestTransfer>,
 }
 
-/// The phase name of a robot status's `phase_code` (`Phase::code`), if it is one.
+/// The phase a robot status names (`phase`), or the name of its `phase_code` (`Phase::code`)
+/// from a robot that sends only the number; none if it is neither.
 fn phase_of(status: &Value) -> Option<&'static str> {
+    if let Some(name) = status.pointer("/robot/phase").and_then(Value::as_str) {
+        return Phase::ALL.iter().map(|p| p.name()).find(|n| *n == name);
+    }
     let code = status.pointer("/robot/phase_code")?.as_u64()?;
     let code = usize::try_from(code).ok()?;
     Phase::ALL.get(code).map(|p| p.name())
@@ -190,6 +194,12 @@ mod tests {
         // "idle" by default).
         assert_eq!(phase_of(&json!({})), None);
         assert_eq!(phase_of(&json!({"robot": {"phase_code": 200}})), None);
+        // The name wins over the number, and a name this server does not know is no phase.
+        assert_eq!(
+            phase_of(&json!({"robot": {"phase": "lower", "phase_code": Phase::Lift.code()}})),
+            Some("lower")
+        );
+        assert_eq!(phase_of(&json!({"robot": {"phase": "dancing"}})), None);
         assert_eq!(backlog_of(&json!({"backlog": {"records": 1}})), None);
     }
 
