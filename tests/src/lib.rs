@@ -78,15 +78,11 @@ pub fn nursebot_bin() -> PathBuf {
             .expect("the test executable is in <target>/<profile>/deps");
         let target_dir = profile_dir.parent().expect("a target directory");
         let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+        // With the whole workspace's features, as `cargo test --workspace` builds it: built
+        // with `--package nursebot-server` alone, shared crates (rustls, tonic) resolve to other
+        // features, so this build and the test command's rebuild them after each other.
         let status = Command::new(cargo)
-            .args([
-                "build",
-                "--quiet",
-                "--package",
-                "nursebot-server",
-                "--bin",
-                "nursebot",
-            ])
+            .args(["build", "--quiet", "--workspace", "--bin", "nursebot"])
             .arg("--target-dir")
             .arg(target_dir)
             .current_dir(env!("CARGO_MANIFEST_DIR"))
