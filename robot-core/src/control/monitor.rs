@@ -165,7 +165,7 @@ pub struct Monitor {
     force_max_n: f64,
     rod_min_m: f64,
     rod_max_m: f64,
-    /// Ticks in the stall window.
+    /// Ticks in the stall window (`stall_window_ms`, and on a bus the stale budget).
     stall_window: usize,
     /// Ticks from a command to the rods' readings showing it (the bus's round trip; 0 when
     /// simulated): the window's measured motion is held against the command this much earlier.
@@ -209,6 +209,9 @@ impl Monitor {
     /// A monitor for rods whose commands and readings are `latency` late (on a bus): a rod is
     /// judged on whether it follows what it was told a round trip (`latency.round_trip_s()`)
     /// earlier, so a rod that follows late is not a stall, and a stall is seen that much later.
+    /// The stall window is lengthened by how long a reading may stay frozen
+    /// (`latency.frozen_s`, the bus's stale budget), so that a window never falls wholly inside
+    /// a run of late answers: a rod that moves then still shows `stall_window_ms` of its move.
     pub fn with_latency(
         mechanism: &MechanismParams,
         robot: &RobotParams,
@@ -217,7 +220,8 @@ impl Monitor {
     ) -> Self {
         let f = &robot.faults;
         let ticks = |ms: f64| ((ms / 1000.0) * rate_hz).round().max(1.0);
-        let stall_window = ticks(f.stall_window_ms) as usize;
+        let frozen_ticks = (latency.frozen_s * rate_hz).round().max(0.0) as usize;
+        let stall_window = ticks(f.stall_window_ms) as usize + frozen_ticks;
         // Whole ticks, rounded up (less a hair, so that 135 ms at 1 kHz is 135 ticks, not 136).
         let stall_lag = (latency.round_trip_s() * rate_hz - 1e-6).ceil().max(0.0) as usize;
         Self {
@@ -521,7 +525,7 @@ mod latency_tests {
 
     #[test]
     fn a_rod_that_follows_a_round_trip_late_is_no_stall_once_the_latency_is_known() {
-        let latency = Latency::of_cycle_ms(CYCLE_MS);
+        let latency = tests_bus();
         let lag = (latency.round_trip_s() * RATE_HZ).round() as usize;
         assert_eq!(lag, 135);
         // The drive follows its command exactly, 135 ms late (as it reads over the bus).
@@ -539,17 +543,90 @@ mod latency_tests {
         assert_eq!(run(&mut monitor(latency), 2000, follows_late), None);
     }
 
+    /// The bus of the end-to-end tests as the hardware file gives it: a 45 ms cycle and a
+    /// 3-cycle (135 ms) stale budget.
+    fn tests_bus() -> Latency {
+        Latency::of_bus(CYCLE_MS, 3)
+    }
+
+    /// Ticks of `ms` at [`RATE_HZ`].
+    fn ticks(ms: f64) -> usize {
+        (ms / 1000.0 * RATE_HZ).round() as usize
+    }
+
+    #[test]
+    fn the_stall_window_on_a_bus_is_lengthened_by_the_stale_budget_and_unchanged_when_simulated() {
+        let window_ms = RobotParams::shipped().faults.stall_window_ms;
+        assert_eq!(monitor(Latency::NONE).stall_window, ticks(window_ms));
+        assert_eq!(monitor(Latency::NONE).stall_lag, 0);
+        let bus = monitor(tests_bus());
+        assert_eq!(bus.stall_window, ticks(window_ms + 135.0));
+        assert_eq!(bus.stall_lag, 135);
+        // Nothing grows in a tick: the ring is sized for the window and its lag up front.
+        assert_eq!(bus.ring.len(), bus.stall_window + bus.stall_lag + 1);
+    }
+
+    #[test]
+    fn a_reading_frozen_for_the_stale_budget_then_moving_on_is_no_stall() {
+        let lag = ticks(135.0);
+        let frozen = ticks(135.0);
+        // Well into the motion (the ring full), the drive's answers are late for the whole
+        // budget: the loop keeps its last valid reading, then a fresh one shows where the rod
+        // got to meanwhile (it followed its command all along, a round trip late).
+        let from = 1000;
+        let late_answers = move |told: &dyn Fn(usize) -> f64, k: usize| {
+            if (from..from + frozen).contains(&k) {
+                told(from - lag)
+            } else {
+                told(k - lag.min(k))
+            }
+        };
+        // A window of only `stall_window_ms` falls wholly inside the frozen run and sees no
+        // motion...
+        let short = run(
+            &mut monitor(Latency::of_cycle_ms(CYCLE_MS)),
+            2000,
+            late_answers,
+        );
+        let (at, d) = short.expect("a window inside the frozen run reads as a stall");
+        assert_eq!(d.code, FaultCode::RodStall);
+        assert!((from..from + frozen).contains(&at), "{at}");
+        // ...the bus's window always keeps `stall_window_ms` of the move in view.
+        assert_eq!(run(&mut monitor(tests_bus()), 2000, late_answers), None);
+    }
+
     #[test]
     fn a_stalled_rod_on_a_bus_is_still_seen_a_round_trip_later() {
-        let window = (RobotParams::shipped().faults.stall_window_ms / 1000.0 * RATE_HZ) as usize;
+        let faults = RobotParams::shipped().faults;
+        let window = ticks(faults.stall_window_ms);
+        let bus_window = ticks(faults.stall_window_ms + 135.0);
+        let lag = ticks(135.0);
+        // Stuck from the start of the motion: seen once the ring is full, the window and the
+        // round trip after the motion began.
         let stuck = |told: &dyn Fn(usize) -> f64, _k: usize| told(0);
         let (at_once, _) = run(&mut monitor(Latency::NONE), 2000, stuck).expect("a stall");
-        let latency = Latency::of_cycle_ms(CYCLE_MS);
-        let lag = (latency.round_trip_s() * RATE_HZ).round() as usize;
-        let (late, d) = run(&mut monitor(latency), 2000, stuck).expect("a stall on the bus");
+        let (late, d) = run(&mut monitor(tests_bus()), 2000, stuck).expect("a stall on the bus");
         assert_eq!(d.code, FaultCode::RodStall);
         assert_eq!(d.rod, Some(1));
         assert_eq!(at_once, window);
-        assert_eq!(late, window + lag);
+        assert_eq!(late, bus_window + lag);
+        // Stuck in mid-motion (its reading stays where the rod stopped): seen once the part of
+        // the window before the stall is less than the follow ratio of it, within the window
+        // (100 ms simulated, 235 ms on the bus) of the stall.
+        let stop = 1000;
+        let stops = move |told: &dyn Fn(usize) -> f64, k: usize| told(k.min(stop) - lag.min(k));
+        let (at, d) = run(&mut monitor(tests_bus()), 3000, stops).expect("a stall mid-motion");
+        assert_eq!(d.rod, Some(1));
+        let after = at - stop;
+        let expected = ((1.0 - faults.stall_follow_ratio) * bus_window as f64).round() as usize;
+        assert!(
+            after.abs_diff(expected) <= 1,
+            "{after} ticks, {expected} expected"
+        );
+        assert!(after <= bus_window, "{after} ticks");
+        let simulated = |told: &dyn Fn(usize) -> f64, k: usize| told(k.min(stop));
+        let (at, _) = run(&mut monitor(Latency::NONE), 3000, simulated).expect("a stall");
+        let expected = ((1.0 - faults.stall_follow_ratio) * window as f64).round() as usize;
+        assert!((at - stop).abs_diff(expected) <= 1, "{} ticks", at - stop);
     }
 }

@@ -104,6 +104,11 @@ pub struct Latency {
     pub command_s: f64,
     /// Age of a reading when the loop takes it, s.
     pub reading_s: f64,
+    /// How long a reading may stay frozen before it is refused, s: the stale budget
+    /// (`stale_after_cycles` × `cycle_ms`). While a drive's answers are late the loop goes on
+    /// using its last valid one, unchanged, for up to this long (docs/HARDWARE.md, *One late
+    /// answer*); the monitor's stall window is lengthened by it.
+    pub frozen_s: f64,
 }
 
 impl Latency {
@@ -111,13 +116,30 @@ impl Latency {
     pub const NONE: Latency = Latency {
         command_s: 0.0,
         reading_s: 0.0,
+        frozen_s: 0.0,
     };
 
-    /// A bus at `cycle_ms`: [`COMMAND_LATENCY_CYCLES`] and [`READING_AGE_CYCLES`] of it.
+    /// A bus at `cycle_ms`: [`COMMAND_LATENCY_CYCLES`] and [`READING_AGE_CYCLES`] of it, no
+    /// reading held frozen (add the stale budget with [`with_stale_budget_ms`](Self::with_stale_budget_ms)).
     pub fn of_cycle_ms(cycle_ms: f64) -> Self {
         Self {
             command_s: COMMAND_LATENCY_CYCLES * cycle_ms / 1000.0,
             reading_s: READING_AGE_CYCLES * cycle_ms / 1000.0,
+            frozen_s: 0.0,
+        }
+    }
+
+    /// A bus at `cycle_ms` whose readings may stay frozen for `stale_after_cycles` cycles: the
+    /// latency of [`BusSpec`] as the hardware file gives it.
+    pub fn of_bus(cycle_ms: f64, stale_after_cycles: u32) -> Self {
+        Self::of_cycle_ms(cycle_ms).with_stale_budget_ms(cycle_ms * f64::from(stale_after_cycles))
+    }
+
+    /// This latency with readings that may stay frozen for `budget_ms`.
+    pub fn with_stale_budget_ms(self, budget_ms: f64) -> Self {
+        Self {
+            frozen_s: budget_ms / 1000.0,
+            ..self
         }
     }
 
@@ -366,17 +388,20 @@ impl HardwareFile {
     }
 
     /// The latency the planner and the monitor allow for: that of the slowest bus a device is on
-    /// (so, conservatively, for every device), or none when every device is simulated.
+    /// (so, conservatively, for every device), with the longest stale budget of those buses, or
+    /// none when every device is simulated.
     pub fn latency(&self) -> Latency {
-        let cycle_ms = [&self.rods, &self.slide, &self.lift, &self.slewing]
+        let (cycle_ms, budget_ms) = [&self.rods, &self.slide, &self.lift, &self.slewing]
             .iter()
             .filter_map(|d| match d {
-                DeviceBackend::Bus(b) => self.bus(&b.bus).map(|s| s.cycle_ms),
+                DeviceBackend::Bus(b) => self.bus(&b.bus),
                 DeviceBackend::Simulated => None,
             })
-            .fold(0.0f64, f64::max);
+            .fold((0.0f64, 0.0f64), |(c, s), b| {
+                (c.max(b.cycle_ms), s.max(b.stale_after_ms()))
+            });
         if cycle_ms > 0.0 {
-            Latency::of_cycle_ms(cycle_ms)
+            Latency::of_cycle_ms(cycle_ms).with_stale_budget_ms(budget_ms)
         } else {
             Latency::NONE
         }
@@ -722,12 +747,16 @@ counts_per_unit = 100000
         assert!((l.command_s - 0.020).abs() < 1e-12, "{l:?}");
         assert!((l.reading_s - 0.010).abs() < 1e-12, "{l:?}");
         assert!((l.round_trip_s() - 0.030).abs() < 1e-12);
+        // A reading may stay frozen for the stale budget, 3 cycles.
+        assert!((l.frozen_s - 0.030).abs() < 1e-12, "{l:?}");
         // A slower second bus with the lift on it sets the latency.
         let two = format!(
             "{TCP}\n[bus.slow]\ntransport = \"tcp\"\naddress = \"127.0.0.1:1503\"\ncycle_ms = 30\ntimeout_ms = 20\nstale_after_cycles = 3\n\n[lift]\nbackend = \"bus\"\nbus = \"slow\"\nunits = [6]\ncounts_per_unit = 100000\n"
         );
         let f = HardwareFile::from_toml(&two).unwrap();
         assert!((f.latency().command_s - 0.060).abs() < 1e-12);
+        assert!((f.latency().frozen_s - 0.090).abs() < 1e-12);
+        assert_eq!(f.latency(), Latency::of_bus(30.0, 3));
     }
 
     #[test]
