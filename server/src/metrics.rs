@@ -59,6 +59,11 @@ impl Metrics {
                 loop_stats.deadline_misses,
             ),
             (
+                "nursebot_ticks_skipped",
+                "Ticks the control loop skipped when it woke more than ten periods behind (a stalled machine)",
+                loop_stats.ticks_skipped,
+            ),
+            (
                 "nursebot_telemetry_dropped",
                 "Live telemetry samples the streams' queue could not take (the stored path has its own)",
                 loop_stats.telemetry_dropped,
@@ -150,6 +155,7 @@ mod tests {
         LoopStats {
             ticks: 7,
             deadline_misses: 0,
+            ticks_skipped: 0,
             telemetry_dropped: 0,
             pressure_dropped: 0,
             stored_telemetry_dropped: 0,

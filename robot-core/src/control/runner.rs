@@ -11,7 +11,10 @@
 //!
 //! [`Runner::step`] runs one tick at the tick's nominal time, as fast as the caller likes (a
 //! simulated clock). [`Runner::run`] keeps absolute deadlines against a [`Clock`] and measures how
-//! late each tick woke. The loop allocates nothing per tick.
+//! late each tick woke; more than [`SKIP_AFTER_PERIODS`] behind (a stalled machine) it skips the
+//! ticks it missed instead of running them in a burst, and with devices on a bus
+//! ([`Runner::keep_robot_time_on_the_clock`]) robot time jumps over them, so that tick k's time
+//! stays k periods after robot time 0 on the clock. The loop allocates nothing per tick.
 
 use super::{
     CommandEnvelope, Engine, Event, Phase, PressureFrame, RecordGap, Snapshot, SnapshotCell,
@@ -55,6 +58,11 @@ pub const PRESSURE_STORE_HZ: f64 = 10.0;
 /// a recorder that stalls for a whole transfer at any speed factor loses nothing.
 pub const STORED_QUEUE_S: f64 = 600.0;
 
+/// How far behind its schedule the loop may fall, in periods, before it skips the ticks it
+/// missed rather than running them back to back (ours): a few milliseconds of catch-up at the
+/// shipped 1 kHz keep every tick; beyond that the burst would only run stale ticks.
+pub const SKIP_AFTER_PERIODS: u64 = 10;
+
 /// Width of a lateness histogram bucket, µs.
 pub const LATENESS_BUCKET_US: u64 = 5;
 /// Lateness buckets (the last one holds everything beyond).
@@ -67,6 +75,8 @@ pub struct LoopCounters {
     pub ticks: AtomicU64,
     /// Ticks that finished after the next tick's deadline.
     pub deadline_misses: AtomicU64,
+    /// Ticks skipped because the loop was more than [`SKIP_AFTER_PERIODS`] behind.
+    pub ticks_skipped: AtomicU64,
     /// Telemetry samples dropped because the queue was full.
     pub telemetry_dropped: AtomicU64,
     /// Pressure frames dropped because the queue was full.
@@ -88,6 +98,7 @@ impl Default for LoopCounters {
         Self {
             ticks: AtomicU64::new(0),
             deadline_misses: AtomicU64::new(0),
+            ticks_skipped: AtomicU64::new(0),
             telemetry_dropped: AtomicU64::new(0),
             pressure_dropped: AtomicU64::new(0),
             stored_telemetry_dropped: AtomicU64::new(0),
@@ -106,6 +117,8 @@ pub struct LoopStats {
     pub ticks: u64,
     /// Deadline misses.
     pub deadline_misses: u64,
+    /// Ticks skipped after a stall.
+    pub ticks_skipped: u64,
     /// Telemetry dropped.
     pub telemetry_dropped: u64,
     /// Pressure frames dropped.
@@ -152,6 +165,7 @@ impl LoopCounters {
         LoopStats {
             ticks: self.ticks.load(Ordering::Relaxed),
             deadline_misses: self.deadline_misses.load(Ordering::Relaxed),
+            ticks_skipped: self.ticks_skipped.load(Ordering::Relaxed),
             telemetry_dropped: self.telemetry_dropped.load(Ordering::Relaxed),
             pressure_dropped: self.pressure_dropped.load(Ordering::Relaxed),
             stored_telemetry_dropped: self.stored_telemetry_dropped.load(Ordering::Relaxed),
@@ -252,6 +266,8 @@ pub struct Runner {
     counters: Arc<LoopCounters>,
     period_ns: u64,
     tick: u64,
+    /// Whether a skip advances the tick count (robot time stays on the clock).
+    time_on_clock: bool,
     frame: SensorFrame,
     out: ActuatorFrame,
     last: Option<TelemetrySample>,
@@ -317,6 +333,7 @@ impl Runner {
             counters: handle.counters.clone(),
             period_ns: (1.0e9 / rate_hz).round() as u64,
             tick: 0,
+            time_on_clock: false,
             frame: SensorFrame::new(pressure_size.0, pressure_size.1),
             last: None,
             stored: StoredPath {
@@ -324,6 +341,17 @@ impl Runner {
                 ..StoredPath::default()
             },
         })
+    }
+
+    /// Whether robot time stays on the clock through a skip ([`run_from`](Self::run_from)):
+    /// on, the ticks skipped after a stall advance the tick count too, so tick k's time is
+    /// always k periods after robot time 0 (devices on a bus, which move in real time, and
+    /// whose fault times are compared with other clocks); off (the default), robot time is the
+    /// ticks run and falls behind the clock by each skip (the simulated robot, whose world runs
+    /// in robot time, at any speed factor). A motion does not jump either way: the executor
+    /// advances it one period per tick run.
+    pub fn keep_robot_time_on_the_clock(&mut self, on: bool) {
+        self.time_on_clock = on;
     }
 
     /// The engine.
@@ -485,25 +513,50 @@ impl Runner {
     /// As [`run`](Self::run), with robot time 0 at `start_ns` on `clock` (a reading of it the
     /// caller took, e.g. to say where robot time 0 is on another clock): tick k's time is
     /// k periods after it, and runs at that deadline or later.
+    ///
+    /// A tick that wakes more than [`SKIP_AFTER_PERIODS`] after its deadline skips the schedule
+    /// ahead to the last deadline at or before the moment it woke, and runs there (counted in
+    /// `ticks_skipped`; the late tick is one deadline miss). With
+    /// [`keep_robot_time_on_the_clock`](Self::keep_robot_time_on_the_clock) the tick count
+    /// skips too, so the tick's time is that deadline; without, robot time lags the clock by
+    /// the ticks skipped.
     pub fn run_from(&mut self, clock: &mut dyn Clock, start_ns: u64, stop: &AtomicBool) {
         let start = start_ns;
         let mut k: u64 = 0;
+        // Whether the tick before ended after the next deadline (so a lateness it caused is
+        // already counted as its miss).
+        let mut missed = false;
         while !stop.load(Ordering::Relaxed) {
             k += 1;
-            let deadline = start + k * self.period_ns;
+            let mut deadline = start + k * self.period_ns;
             clock.sleep_until_ns(deadline);
             let woke = clock.now_ns();
-            self.counters.record_lateness(woke.saturating_sub(deadline));
+            let late_ns = woke.saturating_sub(deadline);
+            self.counters.record_lateness(late_ns);
+            let behind = late_ns / self.period_ns;
+            if behind > SKIP_AFTER_PERIODS {
+                // Far behind (a stalled machine): start the schedule again rather than run a
+                // burst of stale ticks.
+                k += behind;
+                deadline += behind * self.period_ns;
+                if self.time_on_clock {
+                    self.tick += behind;
+                }
+                self.counters
+                    .ticks_skipped
+                    .fetch_add(behind, Ordering::Relaxed);
+                if !missed {
+                    self.counters
+                        .deadline_misses
+                        .fetch_add(1, Ordering::Relaxed);
+                }
+            }
             self.step();
-            if clock.now_ns() > deadline + self.period_ns {
+            missed = clock.now_ns() > deadline + self.period_ns;
+            if missed {
                 self.counters
                     .deadline_misses
                     .fetch_add(1, Ordering::Relaxed);
-                // Far behind (a stalled machine): start the schedule again rather than run a burst.
-                let behind = clock.now_ns().saturating_sub(deadline) / self.period_ns;
-                if behind > 10 {
-                    k += behind;
-                }
             }
         }
     }
@@ -516,5 +569,199 @@ impl Runner {
     /// The snapshot last published.
     pub fn snapshot(&self) -> Snapshot {
         self.snapshot.read()
+    }
+}
+
+#[cfg(test)]
+mod skip_tests {
+    //! A stall of the machine under the loop: the ticks it missed are skipped, robot time stays
+    //! on the clock when asked, and the motion under way does not jump either way.
+
+    use super::*;
+    use crate::config::{MechanismParams, RobotParams};
+    use crate::control::{Command, EngineConfig};
+    use crate::hardware::sim::{Scenario, simulated_backend};
+    use crate::plan::{Patient, Planner, Surface, SurfaceKind, TransferRequest};
+
+    /// When the machine stops running the loop, s of robot time (the approach: rods moving).
+    const STALL_AT_S: f64 = 0.5;
+    /// For how long, s: fifty periods at the shipped 1 kHz, well beyond [`SKIP_AFTER_PERIODS`].
+    const STALL_S: f64 = 0.05;
+    /// How long the loop runs in all, s.
+    const RUN_S: f64 = 1.0;
+
+    /// A clock that jumps to every deadline (as [`SimulatedClock`]), except once: the first
+    /// deadline at or after `stall_at_ns` is reached `stall_ns` late, as on a machine that did
+    /// not run the loop meanwhile. It sets `stop` once it passes `stop_at_ns`.
+    struct StallingClock {
+        now_ns: u64,
+        stall_at_ns: u64,
+        stall_ns: u64,
+        stalled: bool,
+        stop_at_ns: u64,
+        stop: Arc<AtomicBool>,
+    }
+
+    impl Clock for StallingClock {
+        fn now_ns(&mut self) -> u64 {
+            self.now_ns
+        }
+        fn sleep_until_ns(&mut self, deadline_ns: u64) {
+            self.now_ns = self.now_ns.max(deadline_ns);
+            if !self.stalled && self.now_ns >= self.stall_at_ns {
+                self.stalled = true;
+                self.now_ns += self.stall_ns;
+            }
+            if self.now_ns >= self.stop_at_ns {
+                self.stop.store(true, Ordering::Relaxed);
+            }
+        }
+    }
+
+    /// Runs the loop on the simulated robot through the start of a transfer's approach, the
+    /// machine stalling once; every tick's telemetry sample and the loop's counters.
+    fn stalled_run(time_on_clock: bool) -> (Vec<TelemetrySample>, LoopStats, u64) {
+        let mechanism = MechanismParams::shipped();
+        let robot = RobotParams::shipped();
+        let planner = Planner::new(mechanism.clone(), robot.clone());
+        let request = TransferRequest::new(
+            Patient::new(1700.0, 72.0, &robot).unwrap(),
+            Surface::new(SurfaceKind::Chair, None, &robot, "from").unwrap(),
+            Surface::new(SurfaceKind::Bed, None, &robot, "to").unwrap(),
+            Some(1.5),
+            &robot,
+        )
+        .unwrap();
+        let start = planner.parked();
+        let plan = planner.plan(&request, &start).unwrap();
+        let (hardware, sim) = simulated_backend(mechanism.clone(), robot.clone(), 3);
+        sim.set_scenario(Scenario::from_plan(&planner, &plan));
+        let rate_hz = robot.control.rate_hz;
+        let engine = Engine::new(
+            mechanism,
+            robot.clone(),
+            EngineConfig {
+                rate_hz,
+                heartbeat_required: false,
+            },
+            start,
+        );
+        let (ends, handle) = loop_channels(&robot.control);
+        let mut runner = Runner::new(
+            engine,
+            hardware,
+            ends,
+            &handle,
+            rate_hz,
+            (robot.tactile.rows, robot.tactile.cols),
+        )
+        .unwrap();
+        runner.keep_robot_time_on_the_clock(time_on_clock);
+        let (tx, _rx) = std::sync::mpsc::sync_channel(1);
+        handle
+            .commands
+            .try_send(CommandEnvelope::to_channel(
+                Command::Start(Box::new(plan)),
+                tx,
+            ))
+            .unwrap();
+        let stop = Arc::new(AtomicBool::new(false));
+        // Robot time 0 anywhere on the clock.
+        let epoch_ns = 7_000_000_000;
+        let mut clock = StallingClock {
+            now_ns: epoch_ns,
+            stall_at_ns: epoch_ns + (STALL_AT_S * 1e9) as u64,
+            stall_ns: (STALL_S * 1e9) as u64,
+            stalled: false,
+            stop_at_ns: epoch_ns + (RUN_S * 1e9) as u64,
+            stop: stop.clone(),
+        };
+        runner.run_from(&mut clock, epoch_ns, &stop);
+        let samples: Vec<TelemetrySample> = handle.telemetry.try_iter().collect();
+        assert_eq!(runner.engine().phase(), Phase::Approach);
+        (samples, handle.counters.stats(), runner.period_ns)
+    }
+
+    /// The tick after the stall: the first whose robot time is more than a period after the
+    /// one before, or, robot time lagging, the one at the stall's place in the tick count.
+    fn jumps(samples: &[TelemetrySample], period_s: f64) -> Vec<(usize, f64)> {
+        samples
+            .windows(2)
+            .enumerate()
+            .filter(|(_, w)| w[1].t_s - w[0].t_s > 1.5 * period_s)
+            .map(|(i, w)| (i + 1, w[1].t_s - w[0].t_s))
+            .collect()
+    }
+
+    #[test]
+    fn after_a_stall_robot_time_stays_on_the_clock_and_the_motion_does_not_jump() {
+        let (on, stats, period_ns) = stalled_run(true);
+        let period_s = period_ns as f64 * 1e-9;
+        let stall_ticks = (STALL_S / period_s).round() as u64;
+        // The ticks the machine did not run are skipped, counted, one deadline missed.
+        assert_eq!(stats.ticks_skipped, stall_ticks);
+        assert_eq!(stats.deadline_misses, 1);
+        // Robot time jumps over them once: the tick after the stall is at the deadline where
+        // the clock was when it ran, and every tick's time is its deadline on the clock (the
+        // run ends on it).
+        let jumped = jumps(&on, period_s);
+        assert_eq!(jumped.len(), 1, "{jumped:?}");
+        let (after, by_s) = jumped[0];
+        assert!(
+            (by_s - (stall_ticks + 1) as f64 * period_s).abs() < 1e-9,
+            "{by_s}"
+        );
+        assert!(
+            (on[after].t_s - (STALL_AT_S + STALL_S)).abs() < 1e-9,
+            "{}",
+            on[after].t_s
+        );
+        let last = on.last().unwrap();
+        assert!((last.t_s - RUN_S).abs() < 1e-9, "{}", last.t_s);
+        assert_eq!(last.tick, on.len() as u64);
+        assert_eq!(
+            on.len() as u64 + stall_ticks,
+            (RUN_S / period_s).round() as u64
+        );
+        // The motion does not jump: the executor moves it one period per tick run, so no
+        // rod's command changes across the skip by more than its rated speed allows in one
+        // period (it picks up where it was).
+        let speed = MechanismParams::shipped().limits.rod_speed_max_m_s;
+        let moved = |a: &TelemetrySample, b: &TelemetrySample| {
+            (0..4)
+                .map(|i| (b.rod_commands_m[i] - a.rod_commands_m[i]).abs())
+                .fold(0.0, f64::max)
+        };
+        assert!(
+            on.windows(2)
+                .all(|w| moved(&w[0], &w[1]) <= speed * period_s + 1e-12)
+        );
+        assert!(
+            moved(&on[after - 100], &on[after - 1]) > 0.0,
+            "the rods move"
+        );
+
+        // Without it, robot time is the ticks run (it lags the clock by the skip), and the
+        // motion is the same tick for tick.
+        let (off, stats, _) = stalled_run(false);
+        assert_eq!(stats.ticks_skipped, stall_ticks);
+        assert_eq!(stats.deadline_misses, 1);
+        assert!(jumps(&off, period_s).is_empty());
+        assert_eq!(off.len(), on.len());
+        let lag_s = off.last().unwrap().t_s - RUN_S;
+        assert!((lag_s + STALL_S).abs() < 1e-9, "{lag_s}");
+        for (a, b) in on.iter().zip(&off) {
+            assert_eq!(a.tick, b.tick);
+            for i in 0..4 {
+                assert!(
+                    (a.rod_commands_m[i] - b.rod_commands_m[i]).abs() < 1e-9,
+                    "tick {}: rod {} told {} with robot time on the clock, {} without",
+                    a.tick,
+                    i + 1,
+                    a.rod_commands_m[i],
+                    b.rod_commands_m[i]
+                );
+            }
+        }
     }
 }

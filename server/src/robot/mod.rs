@@ -233,6 +233,9 @@ impl Robot {
             (robot.tactile.rows, robot.tactile.cols),
         )
         .map_err(|e| anyhow::anyhow!("hardware did not come up: {e}"))?;
+        // Drives on a bus move in real time: after a stall robot time jumps over the ticks
+        // skipped, so a fault's time in the records stays comparable with the drives' clocks.
+        runner.keep_robot_time_on_the_clock(on_bus);
         let (telemetry, _) = broadcast::channel(BROADCAST_CAPACITY);
         let (pressure, _) = broadcast::channel(BROADCAST_CAPACITY);
         let speed = Arc::new(SpeedSetting::new(1.0));
