@@ -2,11 +2,11 @@
 //! the wire (tests/drive_sim/, pymodbus), over Modbus TCP on loopback and Modbus RTU on a socat
 //! pseudo-terminal pair: the CiA 402 drives are brought up and configured; a whole transfer runs
 //! to its end with the rods, slide, lift and slewing on the bus (with pause, resume, the
-//! emergency stop and its release, and an abort), stored with its stages; each of the
-//! simulator's fault modes injected while the robot moves holds it within the bound
-//! with every drive stopped and the fault recorded with its code, the drive comes back, is reset
-//! and the transfer is recovered; and a server killed mid-lift leaves the drives stopped by their
-//! own watchdog, where the restart finds them.
+//! emergency stop and its release, and an abort), stored with its stages, over TCP and over RTU
+//! on two lines (a simulator on each); each of the simulator's fault modes injected while the
+//! robot moves holds it within the bound with every drive stopped and the fault recorded
+//! with its code, the drive comes back, is reset and the transfer is recovered; and a server
+//! killed mid-lift leaves the drives stopped by their own watchdog, where the restart finds them.
 //!
 //! Robust on a loaded machine by construction, not by luck: every wait is for a condition, and
 //! what the bound on detection depends on runs as it does on a robot, above the other work on the
@@ -107,29 +107,66 @@ fn rtu_transport(sim: &DriveSim) -> String {
     )
 }
 
+/// A hardware file with the rods on one RTU line (`rods`, bus `rods`) and the slide, lift and
+/// slewing on another (`axes`, bus `axes`), each with its own bus thread, at the tests' timing.
+fn two_rtu_lines(rods: &DriveSim, axes: &DriveSim) -> String {
+    let line = |name: &str, sim: &DriveSim| {
+        rods_on_a_bus(&rtu_transport(sim), CYCLE_MS, TIMEOUT_MS, WATCHDOG_MS)
+            .split_once("\n\n[rods]")
+            .expect("a bus, then the rods")
+            .0
+            .replace("[bus.main]", &format!("[bus.{name}]"))
+    };
+    let mut file = format!("{}\n\n{}\n", line("rods", rods), line("axes", axes));
+    file.push_str(&format!(
+        "\n[rods]\nbackend = \"bus\"\nbus = \"rods\"\nunits = [1, 2, 3, 4]\ncounts_per_unit = {COUNTS_PER_M}\n"
+    ));
+    for (axis, unit, counts) in [
+        ("slide", SLIDE_UNIT, COUNTS_PER_M),
+        ("lift", LIFT_UNIT, COUNTS_PER_M),
+        ("slewing", SLEWING_UNIT, COUNTS_PER_RAD),
+    ] {
+        file.push_str(&format!(
+            "\n[{axis}]\nbackend = \"bus\"\nbus = \"axes\"\nunits = [{unit}]\ncounts_per_unit = {counts}\n"
+        ));
+    }
+    file
+}
+
 impl Rig {
-    /// The rods (and, with `axes`, the slide, lift and slewing) on one bus over `wire`.
+    /// The rods (and, with `axes`, the slide, lift and slewing) on one bus over `wire`; over
+    /// RTU with the axes, on two lines, the rods on one and the slide, lift and slewing on the
+    /// other, a simulator on each (seven drives do not fit one line's cycle: docs/HARDWARE.md,
+    /// *Two RTU lines*).
     fn start(wire: Wire, label: &str, axes: bool) -> Self {
         let dir = nursebot_tests::TempDir::new(label);
         let path = dir.path().to_path_buf();
         let drives = start_drives(axes);
-        let (sims, text) = match wire {
-            Wire::Tcp => {
+        let (sims, text) = match (wire, axes) {
+            (Wire::Tcp, _) => {
                 let sim = DriveSim::tcp(&drives);
                 let port = sim.tcp_port.expect("a TCP port");
                 let transport = format!("transport = \"tcp\"\naddress = \"127.0.0.1:{port}\"");
-                (vec![(drives.clone(), sim)], transport)
+                let text = if axes {
+                    axes_on_a_bus(&transport, CYCLE_MS, TIMEOUT_MS, WATCHDOG_MS)
+                } else {
+                    rods_on_a_bus(&transport, CYCLE_MS, TIMEOUT_MS, WATCHDOG_MS)
+                };
+                (vec![(drives.clone(), sim)], text)
             }
-            Wire::Rtu => {
+            (Wire::Rtu, false) => {
                 let sim = DriveSim::rtu(&drives, RTU_BAUD, &path);
-                let transport = rtu_transport(&sim);
-                (vec![(drives.clone(), sim)], transport)
+                let text = rods_on_a_bus(&rtu_transport(&sim), CYCLE_MS, TIMEOUT_MS, WATCHDOG_MS);
+                (vec![(drives.clone(), sim)], text)
             }
-        };
-        let text = if axes {
-            axes_on_a_bus(&text, CYCLE_MS, TIMEOUT_MS, WATCHDOG_MS)
-        } else {
-            rods_on_a_bus(&text, CYCLE_MS, TIMEOUT_MS, WATCHDOG_MS)
+            (Wire::Rtu, true) => {
+                let (rods, others): (Vec<(u8, i32)>, Vec<(u8, i32)>) =
+                    drives.iter().partition(|(unit, _)| *unit <= 4);
+                let rods_sim = DriveSim::rtu_line(&rods, RTU_BAUD, &path, "rods");
+                let axes_sim = DriveSim::rtu_line(&others, RTU_BAUD, &path, "axes");
+                let text = two_rtu_lines(&rods_sim, &axes_sim);
+                (vec![(rods, rods_sim), (others, axes_sim)], text)
+            }
         };
         let file = path.join("hardware.toml");
         std::fs::write(&file, text).unwrap();
@@ -286,16 +323,31 @@ async fn brought_up(rig: &mut Rig, c: &mut Control) {
 
 /// The transfer ended completed, through every stage, with no fault recorded but those in
 /// `expected` (an emergency stop is recorded as one) and every rod force within its rating.
+/// The records follow the robot: its outcome and its last stage's summary are stored a little
+/// after the robot reports the transfer completed (on a loaded machine, seconds), so this waits
+/// for them.
 async fn assert_completed_within_limits(
     records: &mut Records,
     transfer_id: i64,
     expected: &[&str],
 ) {
-    let detail = records
-        .get_transfer(GetTransferRequest { transfer_id })
-        .await
-        .unwrap()
-        .into_inner();
+    let until = Instant::now() + A_WHILE;
+    let detail = loop {
+        let detail = records
+            .get_transfer(GetTransferRequest { transfer_id })
+            .await
+            .unwrap()
+            .into_inner();
+        let stored = detail
+            .transfer
+            .as_ref()
+            .is_some_and(|t| t.outcome != "in_progress")
+            && detail.stages.iter().any(|s| s.stage == "lower");
+        if stored || Instant::now() >= until {
+            break detail;
+        }
+        tokio::time::sleep(rpc::POLL).await;
+    };
     let t = detail.transfer.expect("the transfer");
     assert_eq!(t.outcome, "completed");
     assert!(
@@ -321,9 +373,11 @@ async fn assert_completed_within_limits(
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_whole_transfer_over_modbus_tcp_pauses_resumes_stops_on_the_emergency_stop_and_aborts() {
-    let mut rig = Rig::start(Wire::Tcp, "fieldbus-tcp-whole", true);
+/// A whole transfer with the rods, slide, lift and slewing on the bus: paused in the lift (every
+/// drive at rest and staying there), resumed; the emergency stop in the steady transport (every
+/// drive quick-stopped), released, resumed; completed within every limit with its stages
+/// stored; then a second transfer aborted in its approach, every axis read where its drive is.
+async fn a_whole_transfer(mut rig: Rig) {
     let (mut c, mut records, lease, _beat) = rig.nurse().await;
     brought_up(&mut rig, &mut c).await;
     let id = start_transfer(&mut c, &mut records, &lease).await;
@@ -409,6 +463,19 @@ async fn a_whole_transfer_over_modbus_tcp_pauses_resumes_stops_on_the_emergency_
     })
     .await;
     assert_axes_are_the_drives(&rest, &mut rig);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_whole_transfer_over_modbus_tcp_pauses_resumes_stops_on_the_emergency_stop_and_aborts() {
+    a_whole_transfer(Rig::start(Wire::Tcp, "fieldbus-tcp-whole", true)).await;
+}
+
+/// Over RTU on two lines (the rods on one, the slide, lift and slewing on the other), as a robot
+/// with seven drives is wired.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_whole_transfer_over_two_modbus_rtu_lines_pauses_resumes_stops_on_the_emergency_stop_and_aborts()
+ {
+    a_whole_transfer(Rig::start(Wire::Rtu, "fieldbus-rtu-whole", true)).await;
 }
 
 /// One row of the fault table.
