@@ -160,8 +160,8 @@ impl Rig {
                 (vec![(drives.clone(), sim)], text)
             }
             (Wire::Rtu, true) => {
-                let (rods, others): (Vec<(u8, i32)>, Vec<(u8, i32)>) =
-                    drives.iter().partition(|(unit, _)| *unit <= 4);
+                let (rods, others): (Vec<_>, Vec<_>) =
+                    drives.iter().copied().partition(|(unit, _)| *unit <= 4);
                 let rods_sim = DriveSim::rtu_line(&rods, RTU_BAUD, &path, "rods");
                 let axes_sim = DriveSim::rtu_line(&others, RTU_BAUD, &path, "axes");
                 let text = two_rtu_lines(&rods_sim, &axes_sim);
