@@ -14,7 +14,7 @@ use std::str::FromStr;
 pub mod duty;
 mod records;
 
-pub use crate::records::{PatientRow, SurveyRow, TransferFilter, TransferRow};
+pub use crate::records::{EventKind, PatientRow, SurveyRow, TransferFilter, TransferRow};
 
 /// Why a database operation failed.
 #[derive(Debug, thiserror::Error)]
@@ -93,8 +93,9 @@ pub struct EventRow {
     pub id: i64,
     /// The transfer, if one was under way.
     pub transfer_id: Option<i64>,
-    /// phase, fault, command, lease, stage.
-    pub kind: String,
+    /// What it records (a phase change, a fault, a command, …); a stored kind outside
+    /// [`EventKind`] is refused when read, as a decoding error.
+    pub kind: EventKind,
     /// The event's name (a phase, a fault code, a command).
     pub name: String,
     /// Details, JSON.
@@ -568,7 +569,7 @@ impl Db {
     pub async fn log_event(
         &self,
         transfer_id: Option<i64>,
-        kind: &str,
+        kind: EventKind,
         name: &str,
         detail: &Value,
         user_id: Option<i64>,
@@ -592,7 +593,7 @@ impl Db {
     pub async fn log_event_at(
         &self,
         transfer_id: Option<i64>,
-        kind: &str,
+        kind: EventKind,
         name: &str,
         detail: &Value,
         user_id: Option<i64>,
@@ -631,8 +632,9 @@ impl Db {
         self.writable()?;
         // IMMEDIATE takes the write lock first, so no other writer extends the chain meanwhile.
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
-        let r = sqlx::query("INSERT INTO events (transfer_id, kind, name, detail, user_id, robot_time_s, created_at) VALUES (?, 'phase', ?, ?, NULL, ?, ?)")
+        let r = sqlx::query("INSERT INTO events (transfer_id, kind, name, detail, user_id, robot_time_s, created_at) VALUES (?, ?, ?, ?, NULL, ?, ?)")
             .bind(transfer_id)
+            .bind(EventKind::Phase)
             .bind(to)
             .bind(serde_json::json!({"from": from}).to_string())
             .bind(robot_time_s)
@@ -849,5 +851,63 @@ mod tests {
         assert_eq!(rfc3339(0, 0), "1970-01-01T00:00:00.000Z");
         assert_eq!(rfc3339(951_782_400, 5), "2000-02-29T00:00:00.005Z");
         assert_eq!(rfc3339(1_797_076_800, 250), "2026-12-12T12:00:00.250Z");
+    }
+
+    #[tokio::test]
+    async fn event_kinds_read_back_typed_and_an_unknown_stored_kind_is_an_error() {
+        let dir = std::env::temp_dir().join(format!("nursebot-db-kinds-{}", std::process::id()));
+        let db = Db::open(&dir.join("records.db")).await.unwrap();
+        let patient = db
+            .insert_patient(&crate::records::NewPatient {
+                ward_code: crate::records::WardCode::parse("K1").unwrap(),
+                height_mm: 1700.0,
+                weight_kg: 70.0,
+            })
+            .await
+            .unwrap();
+        let t = db
+            .create_transfer(
+                patient.id,
+                ("chair", 450.0),
+                ("bed", 550.0),
+                2.0,
+                60.0,
+                None,
+            )
+            .await
+            .unwrap();
+        db.log_event(
+            Some(t),
+            EventKind::Heartbeat,
+            "lapse",
+            &Value::Null,
+            None,
+            Some(1.0),
+        )
+        .await
+        .unwrap();
+        db.log_phase(Some(t), "lift", "approach", 2.0, None, &now_rfc3339())
+            .await
+            .unwrap();
+        // The stored text is the kind's name, as before the kinds were typed.
+        let stored: Vec<String> =
+            sqlx::query_scalar("SELECT kind FROM events WHERE transfer_id = ? ORDER BY id")
+                .bind(t)
+                .fetch_all(&db.pool)
+                .await
+                .unwrap();
+        assert_eq!(stored, ["heartbeat", "phase"]);
+        let kinds: Vec<EventKind> = db.events(t).await.unwrap().iter().map(|e| e.kind).collect();
+        assert_eq!(kinds, [EventKind::Heartbeat, EventKind::Phase]);
+        sqlx::query("INSERT INTO events (transfer_id, kind, name, detail, created_at) VALUES (?, 'melt', 'x', '{}', ?)")
+            .bind(t)
+            .bind(now_rfc3339())
+            .execute(&db.pool)
+            .await
+            .unwrap();
+        let e = db.events(t).await.unwrap_err().to_string();
+        assert!(e.contains("`melt` is not an event kind"), "{e}");
+        db.close().await;
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -274,7 +274,7 @@ pub async fn submit_survey(
         .map_err(|e| RobotError::Internal(format!("survey as JSON: {e}")))?;
     db.log_event(
         Some(transfer_id),
-        EventKind::Survey.name(),
+        EventKind::Survey,
         "submitted",
         &detail,
         Some(nurse_id),

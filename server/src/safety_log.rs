@@ -9,6 +9,7 @@
 //! even before a safety record is refused.
 
 use crate::db::{Db, DbError, now_rfc3339};
+use crate::records::EventKind;
 use robot_core::control::StageSummary;
 use robot_core::tactile::StageStats;
 use serde_json::Value;
@@ -33,7 +34,7 @@ pub enum SafetyRecord {
         /// The transfer it belongs to.
         transfer_id: Option<i64>,
         /// Its kind (phase, fault, command, lease, …).
-        kind: String,
+        kind: EventKind,
         /// Its name.
         name: String,
         /// Details.
@@ -289,7 +290,7 @@ async fn write(db: &Db, record: &SafetyRecord, at: &str) -> Result<(), DbError> 
         } => {
             db.log_event_at(
                 *transfer_id,
-                kind,
+                *kind,
                 name,
                 detail,
                 *user_id,

@@ -517,7 +517,7 @@ async fn storage_fault_trial(rig: &mut Rig, fail: impl AsyncFn(bool)) {
     let seq: Vec<(String, String)> = events
         .iter()
         .filter(|e| e.kind == "phase" || e.kind == "command")
-        .map(|e| (e.kind.clone(), e.name.clone()))
+        .map(|e| (e.kind.to_string(), e.name.clone()))
         .collect();
     // Nothing held is lost, and each stream keeps its order: the commands as they were given
     // (the refused recovery, then the accepted one), the phases as the loop went through them.

@@ -4,7 +4,7 @@
 //! a server runs on the database; a server started with `--retain-raw-days 0` prunes by itself.
 
 use nursebot_server::db::{Db, PressureMapRow, StoredAxes, TelemetryRow};
-use nursebot_server::records::{ComfortLevel, NewPatient, NewSurvey, Records, WardCode};
+use nursebot_server::records::{ComfortLevel, EventKind, NewPatient, NewSurvey, Records, WardCode};
 use nursebot_server::retention;
 use nursebot_tests::{TestServer, run};
 use robot_core::control::StageSummary;
@@ -74,7 +74,7 @@ async fn stored_transfer(db: &Db, finished: bool) -> i64 {
     .unwrap();
     db.log_event(
         Some(id),
-        "phase",
+        EventKind::Phase,
         "lift",
         &serde_json::json!({}),
         None,

@@ -219,7 +219,7 @@ impl Records for Db {
     async fn phases(&self, transfer_id: i64) -> Result<Vec<PhaseRow>, DbError> {
         Ok(sqlx::query_as("SELECT name AS phase, robot_time_s, created_at AS at FROM events WHERE transfer_id = ? AND kind = ? ORDER BY id")
             .bind(transfer_id)
-            .bind(EventKind::Phase.name())
+            .bind(EventKind::Phase)
             .fetch_all(&self.pool)
             .await?)
     }
@@ -227,7 +227,7 @@ impl Records for Db {
     async fn faults(&self, transfer_id: i64) -> Result<Vec<FaultRow>, DbError> {
         Ok(sqlx::query_as("SELECT name AS code, json_extract(detail, '$.rod') AS rod, robot_time_s, json_extract(detail, '$.advice') AS advice, created_at AS at FROM events WHERE transfer_id = ? AND kind = ? ORDER BY id")
             .bind(transfer_id)
-            .bind(EventKind::Fault.name())
+            .bind(EventKind::Fault)
             .fetch_all(&self.pool)
             .await?)
     }
@@ -235,7 +235,7 @@ impl Records for Db {
     async fn gaps(&self, transfer_id: i64) -> Result<Vec<GapRow>, DbError> {
         Ok(sqlx::query_as("SELECT name AS stream, json_extract(detail, '$.dropped') AS dropped, json_extract(detail, '$.from_s') AS from_s, json_extract(detail, '$.to_s') AS to_s FROM events WHERE transfer_id = ? AND kind = ? ORDER BY id")
             .bind(transfer_id)
-            .bind(EventKind::RecordGap.name())
+            .bind(EventKind::RecordGap)
             .fetch_all(&self.pool)
             .await?)
     }

@@ -22,7 +22,8 @@ pub struct UnknownName {
 }
 
 /// Reads and writes a vocabulary type as its name: `parse`, `FromStr`, `Display`, serde, an
-/// OpenAPI string enum and sqlx decoding from text. The type has `ALL` and `name(self)`.
+/// OpenAPI string enum and sqlx encoding to and decoding from text (a stored name outside the
+/// vocabulary reads back as a decoding error). The type has `ALL` and `name(self)`.
 macro_rules! named {
     ($ty:ident, $what:literal) => {
         impl $ty {
@@ -96,6 +97,17 @@ macro_rules! named {
                 Ok(Self::parse(<&'r str as sqlx::Decode<'r, DB>>::decode(
                     value,
                 )?)?)
+            }
+        }
+        impl<'q, DB: sqlx::Database> sqlx::Encode<'q, DB> for $ty
+        where
+            &'static str: sqlx::Encode<'q, DB>,
+        {
+            fn encode_by_ref(
+                &self,
+                buf: &mut <DB as sqlx::Database>::ArgumentBuffer,
+            ) -> Result<sqlx::encode::IsNull, sqlx::error::BoxDynError> {
+                <&'static str as sqlx::Encode<'q, DB>>::encode(self.name(), buf)
             }
         }
     };
@@ -201,11 +213,15 @@ pub enum EventKind {
     Survey,
     /// Stored samples the recorder could not take (its `name` is the stream).
     RecordGap,
+    /// A lapsed heartbeat that paused the robot (its `name` is `lapse`).
+    Heartbeat,
+    /// A simulation control: the speed factor, an injected fault, clearing them.
+    Simulation,
 }
 
 impl EventKind {
     /// Every kind.
-    pub const ALL: [Self; 7] = [
+    pub const ALL: [Self; 9] = [
         Self::Phase,
         Self::Fault,
         Self::Command,
@@ -213,6 +229,8 @@ impl EventKind {
         Self::Transfer,
         Self::Survey,
         Self::RecordGap,
+        Self::Heartbeat,
+        Self::Simulation,
     ];
 
     /// The stored name.
@@ -225,6 +243,8 @@ impl EventKind {
             Self::Transfer => "transfer",
             Self::Survey => "survey",
             Self::RecordGap => "record_gap",
+            Self::Heartbeat => "heartbeat",
+            Self::Simulation => "simulation",
         }
     }
 }

@@ -3,6 +3,7 @@
 
 use super::Robot;
 use crate::auth::User;
+use crate::records::EventKind;
 use crate::safety_log::{Recorded, SafetyRecord, StorageFault};
 
 impl Robot {
@@ -11,7 +12,7 @@ impl Robot {
     pub(super) async fn audit(
         &self,
         user: Option<&User>,
-        kind: &str,
+        kind: EventKind,
         name: &str,
         detail: serde_json::Value,
     ) -> Recorded {
@@ -24,7 +25,7 @@ impl Robot {
         &self,
         transfer: Option<i64>,
         user: Option<&User>,
-        kind: &str,
+        kind: EventKind,
         name: &str,
         detail: serde_json::Value,
     ) -> Recorded {
@@ -32,7 +33,7 @@ impl Robot {
             .safety
             .record(SafetyRecord::Event {
                 transfer_id: transfer,
-                kind: kind.to_string(),
+                kind,
                 name: name.to_string(),
                 detail,
                 user_id: user.map(|u| u.id),

@@ -3,6 +3,7 @@
 
 use super::{Robot, RobotError};
 use crate::auth::User;
+use crate::records::EventKind;
 use robot_core::control::{Command, CommandEnvelope, CommandError, Phase};
 use serde_json::json;
 use std::time::Duration;
@@ -111,7 +112,8 @@ impl Robot {
             Ok(p) => json!({"accepted": true, "phase": p.name()}),
             Err(e) => json!({"accepted": false, "reason": e.to_string()}),
         };
-        self.audit(Some(user), "command", name, detail).await;
+        self.audit(Some(user), EventKind::Command, name, detail)
+            .await;
         result
     }
 
@@ -133,7 +135,7 @@ impl Robot {
             let stopped = this.command_audited(&user, Command::EmergencyStop).await;
             tracing::warn!(user = %crate::logsafe::escaped(&user.name), role = user.role.name(), reason_chars = reason.chars().count(), accepted = stopped.is_ok(), "emergency stop over {}", door.label());
             let detail = json!({"reason": reason, "accepted": stopped.is_ok(), "via": door.name()});
-            this.audit(Some(&user), "command", "emergency_stop_reason", detail)
+            this.audit(Some(&user), EventKind::Command, "emergency_stop_reason", detail)
                 .await;
             stopped
         })

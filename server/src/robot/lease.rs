@@ -3,6 +3,7 @@
 
 use super::{Robot, RobotError, lock};
 use crate::auth::{Operation, User};
+use crate::records::EventKind;
 use robot_core::control::{Command, CommandEnvelope, Phase};
 use serde_json::json;
 use std::sync::atomic::Ordering;
@@ -60,7 +61,8 @@ impl Robot {
                 {
                     let detail =
                         json!({"phase": p.name(), "lease_holder": self.lease().map(|l| l.holder)});
-                    self.audit(None, "heartbeat", "lapse", detail).await;
+                    self.audit(None, EventKind::Heartbeat, "lapse", detail)
+                        .await;
                 }
             }
         }
@@ -129,7 +131,8 @@ impl Robot {
             .as_ref()
             .is_some_and(|p| p.user_id != user.id || under_way);
         let detail = json!({"holder": holder, "note": note, "take_over": took_over, "from": previous.map(|p| p.holder), "reason": reason});
-        self.audit(Some(user), "lease", "acquire", detail).await;
+        self.audit(Some(user), EventKind::Lease, "acquire", detail)
+            .await;
         // The new holder's heartbeat starts now.
         self.note_heartbeat();
         let _ = self.send(Command::Heartbeat).await;
@@ -163,7 +166,8 @@ impl Robot {
     pub async fn release_lease(&self, user: &User, lease_id: &str) -> Result<(), RobotError> {
         self.check_lease(user, lease_id)?;
         lock(&self.inner.lease).take();
-        self.audit(Some(user), "lease", "release", json!({})).await;
+        self.audit(Some(user), EventKind::Lease, "release", json!({}))
+            .await;
         Ok(())
     }
 

@@ -3,6 +3,7 @@
 
 use super::{Inner, lock};
 use crate::db::{Db, DbError, PressureMapRow, StoredAxes, TelemetryRow};
+use crate::records::EventKind;
 use crate::safety_log::SafetyRecord;
 use robot_core::control::{Event, PauseCause, Phase, PressureFrame, TelemetrySample};
 use serde_json::json;
@@ -63,7 +64,7 @@ impl Inner {
                 }
                 Event::Fault(f) => Some(SafetyRecord::Event {
                     transfer_id: transfer,
-                    kind: "fault".into(),
+                    kind: EventKind::Fault,
                     name: f.code.code().into(),
                     detail: json!({"rod": f.rod, "tick": f.tick, "advice": f.code.advice()}),
                     user_id: None,
@@ -95,7 +96,7 @@ impl Inner {
                     );
                     Some(SafetyRecord::Event {
                         transfer_id: Some(g.record as i64),
-                        kind: "record_gap".into(),
+                        kind: EventKind::RecordGap,
                         name: g.stream.name().into(),
                         detail: json!({"dropped": g.dropped, "from_tick": g.from_tick, "to_tick": g.to_tick, "from_s": g.from_s, "to_s": g.to_s}),
                         user_id: None,
@@ -110,7 +111,7 @@ impl Inner {
                     t_s,
                 } => Some(SafetyRecord::Event {
                     transfer_id: transfer,
-                    kind: "heartbeat".into(),
+                    kind: EventKind::Heartbeat,
                     name: "lapse".into(),
                     detail: json!({"phase": Phase::Paused.name(), "caught_by": "control_loop"}),
                     user_id: None,

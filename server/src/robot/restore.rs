@@ -3,6 +3,7 @@
 
 use super::Inner;
 use crate::db::DbError;
+use crate::records::EventKind;
 use robot_core::control::Phase;
 use serde_json::json;
 
@@ -43,7 +44,7 @@ impl Inner {
             let events = self.db.events(t.id).await?;
             let phases: Vec<Phase> = events
                 .iter()
-                .filter(|e| e.kind == "phase")
+                .filter(|e| e.kind == EventKind::Phase)
                 .filter_map(|e| Phase::ALL.into_iter().find(|p| p.name() == e.name))
                 .collect();
             let last_phase = phases.last().copied();
@@ -51,7 +52,7 @@ impl Inner {
             self.db.set_outcome(t.id, "interrupted").await?;
             self.invalidate_detail(t.id);
             self.db
-                .log_event(Some(t.id), "transfer", "interrupted", &json!({"last_phase": last_phase.map(|p| p.name()), "person_may_be_in_sling": carrying}), None, None)
+                .log_event(Some(t.id), EventKind::Transfer, "interrupted", &json!({"last_phase": last_phase.map(|p| p.name()), "person_may_be_in_sling": carrying}), None, None)
                 .await?;
             if carrying {
                 recovery = Some(t.id);

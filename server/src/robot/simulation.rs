@@ -2,6 +2,7 @@
 
 use super::{Robot, RobotError};
 use crate::auth::User;
+use crate::records::EventKind;
 use robot_core::control::Command;
 use robot_core::hardware::sim::{InjectedFault, SimHandle};
 use serde_json::json;
@@ -36,7 +37,7 @@ impl Robot {
         self.note_heartbeat();
         self.audit(
             Some(user),
-            "simulation",
+            EventKind::Simulation,
             "set_speed",
             json!({"factor": factor}),
         )
@@ -55,7 +56,7 @@ impl Robot {
         sim.inject(fault);
         self.audit(
             Some(user),
-            "simulation",
+            EventKind::Simulation,
             "inject_fault",
             json!({"spec": spec, "at_s": fault.at_s}),
         )
@@ -66,7 +67,7 @@ impl Robot {
     /// Clears every injected fault.
     pub async fn clear_faults(&self, user: &User) -> Result<(), RobotError> {
         self.sim()?.clear_faults();
-        self.audit(Some(user), "simulation", "clear_faults", json!({}))
+        self.audit(Some(user), EventKind::Simulation, "clear_faults", json!({}))
             .await;
         Ok(())
     }

@@ -4,6 +4,7 @@
 use super::commands::to_the_end;
 use super::{Robot, RobotError, lock};
 use crate::auth::User;
+use crate::records::EventKind;
 use robot_core::control::{Command, CommandError, Phase};
 use robot_core::hardware::sim::Scenario;
 use robot_core::plan::{
@@ -178,7 +179,7 @@ impl Robot {
             if let Err(RobotError::Abandoned(why)) = &started {
                 tracing::warn!(user = %crate::logsafe::escaped(&user.name), "a start was abandoned before the robot moved");
                 let detail = json!({"accepted": false, "abandoned": true, "reason": why});
-                this.audit_under(None, Some(&user), "command", "start", detail).await;
+                this.audit_under(None, Some(&user), EventKind::Command, "start", detail).await;
             }
             started
         })
@@ -251,7 +252,7 @@ impl Robot {
         self.audit_under(
             Some(id),
             Some(user),
-            "transfer",
+            EventKind::Transfer,
             "created",
             json!({"patient_id": patient_id, "planned_duration_s": duration}),
         )
