@@ -30,9 +30,22 @@ pub struct ServeConfig {
     pub insecure_http: bool,
 }
 
-/// What the API layers share.
+/// What the API layers share, behind one `Arc`: the edge and every handler that reads it take
+/// a copy per request, and one reference count is cheaper than one per field.
 #[derive(Clone)]
-pub struct AppState {
+pub struct AppState(Arc<Shared>);
+
+impl std::ops::Deref for AppState {
+    type Target = Shared;
+
+    fn deref(&self) -> &Shared {
+        &self.0
+    }
+}
+
+/// What [`AppState`] holds.
+#[derive(Clone)]
+pub struct Shared {
     /// The robot.
     pub robot: Robot,
     /// The records the review routes read and write (the robot's own store).
@@ -142,7 +155,7 @@ impl Application {
             .await
             .with_context(|| format!("binding gRPC to {}", config.grpc))?;
         let (stop, stopping) = tokio::sync::watch::channel(false);
-        let state = AppState {
+        let state = AppState(Arc::new(Shared {
             records: Arc::new(robot.db().clone()),
             robot,
             auth,
@@ -151,7 +164,7 @@ impl Application {
             stopping,
             fleet_sync: Arc::default(),
             proxies: Arc::new(crate::proxy::TrustedProxies::default()),
-        };
+        }));
         Ok(Self {
             state,
             http,
@@ -182,7 +195,7 @@ impl Application {
     /// Believes `X-Forwarded-For` from these peers (reverse proxies) for the client address of
     /// per-client limits and their logs; none by default.
     pub fn with_trusted_proxies(mut self, proxies: crate::proxy::TrustedProxies) -> Self {
-        self.state.proxies = Arc::new(proxies);
+        Arc::make_mut(&mut self.state.0).proxies = Arc::new(proxies);
         self
     }
 

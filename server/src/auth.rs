@@ -8,7 +8,7 @@ use crate::db::{Db, DbError};
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;
 use std::net::IpAddr;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
 /// Failed attempts one peer may make within [`FAILURE_WINDOW`] before it is refused (ours).
@@ -172,10 +172,21 @@ pub enum AuthError {
     Db(#[from] DbError),
 }
 
-/// The SHA-256 of a token, hex.
+/// The SHA-256 of a token, hex: the form the users table stores.
 pub fn hash_token(token: &str) -> String {
+    hex(&digest(token))
+}
+
+/// The SHA-256 of a token: the key of the checked-token cache, computed on every request
+/// without an allocation (the hex form is only made for the database).
+fn digest(token: &str) -> [u8; 32] {
+    Sha256::digest(token.as_bytes()).into()
+}
+
+/// A digest as the users table stores it, lower-case hex.
+fn hex(digest: &[u8; 32]) -> String {
     let mut out = String::with_capacity(64);
-    push_hex(&mut out, &Sha256::digest(token.as_bytes()));
+    push_hex(&mut out, digest);
     out
 }
 
@@ -198,9 +209,21 @@ pub fn new_token() -> Result<String, getrandom::Error> {
 }
 
 /// The token of an `Authorization` value (`Bearer <token>`), if it has one.
-fn bearer(header: Option<&str>) -> Option<&str> {
+pub fn bearer(header: Option<&str>) -> Option<&str> {
     header
         .and_then(|h| h.strip_prefix("Bearer "))
+        .map(str::trim)
+        .filter(|t| !t.is_empty())
+}
+
+/// The token of an HTTP `Authorization` value, whose scheme is case-insensitive (RFC 9110):
+/// `Bearer <token>`, `bearer <token>`, ….
+pub fn bearer_any_case(header: Option<&str>) -> Option<&str> {
+    header
+        .and_then(|h| match (h.get(..7), h.get(7..)) {
+            (Some(scheme), Some(token)) if scheme.eq_ignore_ascii_case("bearer ") => Some(token),
+            _ => None,
+        })
         .map(str::trim)
         .filter(|t| !t.is_empty())
 }
@@ -210,8 +233,9 @@ fn bearer(header: Option<&str>) -> Option<&str> {
 pub struct Auth {
     db: Db,
     failures: Mutex<HashMap<IpAddr, (u32, Instant)>>,
-    /// Token hash → user, with when it was checked.
-    cache: Mutex<HashMap<String, (User, Instant)>>,
+    /// Token digest → user, with when it was checked. Read by every request, written once per
+    /// token every [`CACHE_TTL`]: a read lock, so concurrent requests do not queue on it.
+    cache: RwLock<HashMap<[u8; 32], (User, Instant)>>,
 }
 
 impl Auth {
@@ -220,7 +244,7 @@ impl Auth {
         Self {
             db,
             failures: Mutex::new(HashMap::new()),
-            cache: Mutex::new(HashMap::new()),
+            cache: RwLock::new(HashMap::new()),
         }
     }
 
@@ -228,7 +252,22 @@ impl Auth {
         self.failures.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// The user holding the bearer token in an `Authorization` value (`Bearer <token>`).
+    /// The user a token checked within the last [`CACHE_TTL`] names, without waiting: the
+    /// common case of [`Auth::authenticate`], which a caller may try first.
+    pub fn cached(&self, token: &str) -> Option<User> {
+        self.cached_digest(&digest(token))
+    }
+
+    fn cached_digest(&self, digest: &[u8; 32]) -> Option<User> {
+        let cache = self.cache.read().unwrap_or_else(|e| e.into_inner());
+        cache
+            .get(digest)
+            .filter(|(_, at)| at.elapsed() < CACHE_TTL)
+            .map(|(user, _)| user.clone())
+    }
+
+    /// The user holding a bearer token (taken out of its header by [`bearer`] or
+    /// [`bearer_any_case`]).
     ///
     /// A valid token is always let in, even from an address that is locked out: the lockout is
     /// for guesses, and behind a ward's NAT or a reverse proxy every tablet shares one address,
@@ -237,12 +276,10 @@ impl Auth {
     /// lockout is logged (the address, never the tokens tried).
     pub async fn authenticate(
         &self,
-        header: Option<&str>,
+        token: Option<&str>,
         peer: Option<IpAddr>,
     ) -> Result<User, AuthError> {
-        let token = bearer(header);
-        let hash = token.map(hash_token);
-        if let Some(u) = self.lookup(hash.as_deref()).await? {
+        if let Some(u) = self.lookup(token.map(digest)).await? {
             return Ok(u);
         }
         // Only a wrong token counts toward the limit: a request with none is not a guess.
@@ -268,18 +305,13 @@ impl Auth {
         Err(AuthError::Unauthenticated)
     }
 
-    /// The active user holding a token hash, from the cache or the database.
-    async fn lookup(&self, hash: Option<&str>) -> Result<Option<User>, AuthError> {
-        let Some(h) = hash else { return Ok(None) };
-        {
-            let cache = self.cache.lock().unwrap_or_else(|e| e.into_inner());
-            if let Some((user, at)) = cache.get(h)
-                && at.elapsed() < CACHE_TTL
-            {
-                return Ok(Some(user.clone()));
-            }
+    /// The active user holding a token digest, from the cache or the database.
+    async fn lookup(&self, digest: Option<[u8; 32]>) -> Result<Option<User>, AuthError> {
+        let Some(d) = digest else { return Ok(None) };
+        if let Some(user) = self.cached_digest(&d) {
+            return Ok(Some(user));
         }
-        let user = self.db.user_by_token_hash(h).await?.and_then(|u| {
+        let user = self.db.user_by_token_hash(&hex(&d)).await?.and_then(|u| {
             Role::parse(&u.role).map(|role| User {
                 id: u.id,
                 name: u.name,
@@ -287,28 +319,29 @@ impl Auth {
             })
         });
         if let Some(u) = &user {
-            let mut cache = self.cache.lock().unwrap_or_else(|e| e.into_inner());
+            let mut cache = self.cache.write().unwrap_or_else(|e| e.into_inner());
             // Forget stale entries now and then so the cache stays small.
             if cache.len() > 1024 {
                 cache.retain(|_, (_, at)| at.elapsed() < CACHE_TTL);
             }
-            cache.insert(h.to_string(), (u.clone(), Instant::now()));
+            cache.insert(d, (u.clone(), Instant::now()));
         }
         Ok(user)
     }
 
-    /// Resolves once the token in `header` no longer names an active user (`nursebot token
+    /// Resolves once `token` (from [`bearer`] or [`bearer_any_case`]) no longer names an active user (`nursebot token
     /// revoke`), checked against the database itself every [`CACHE_TTL`]: a stream opened with
     /// the token ends on it, within that interval of the revocation. A database that does not
     /// answer is not a revocation (the check is tried again).
     pub fn until_revoked(
         self: &Arc<Self>,
-        header: Option<&str>,
+        token: Option<&str>,
     ) -> impl Future<Output = ()> + Send + use<> {
         let this = self.clone();
-        let hash = bearer(header).map(hash_token);
+        let digest = token.map(digest);
         async move {
-            let Some(hash) = hash else { return };
+            let Some(digest) = digest else { return };
+            let hash = hex(&digest);
             let mut every = tokio::time::interval(CACHE_TTL);
             every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
             loop {
@@ -317,9 +350,9 @@ impl Auth {
                     Ok(Some(_)) => {}
                     Ok(None) => {
                         this.cache
-                            .lock()
+                            .write()
                             .unwrap_or_else(|e| e.into_inner())
-                            .remove(&hash);
+                            .remove(&digest);
                         return;
                     }
                     Err(e) => tracing::warn!(error = %e, "checking a stream's token"),
@@ -363,6 +396,19 @@ mod tests {
                 .bytes()
                 .all(|c| c.is_ascii_hexdigit() && !c.is_ascii_uppercase())
         );
+    }
+
+    #[test]
+    fn a_token_comes_out_of_its_header_the_scheme_in_any_case_over_http() {
+        for header in ["Bearer nbt_x", "bearer nbt_x", "BEARER  nbt_x "] {
+            assert_eq!(bearer_any_case(Some(header)), Some("nbt_x"), "{header}");
+        }
+        for header in ["Basic nbt_x", "Bearer ", "Bearer", "nbt_x", "Bearé nbt_x"] {
+            assert_eq!(bearer_any_case(Some(header)), None, "{header}");
+        }
+        // gRPC metadata keeps the exact scheme.
+        assert_eq!(bearer(Some("Bearer nbt_x")), Some("nbt_x"));
+        assert_eq!(bearer(Some("bearer nbt_x")), None);
     }
 
     #[test]

@@ -218,12 +218,12 @@ async fn stopped(stop: &mut watch::Receiver<bool>) {
 
 /// Resolves once the token a call came with is revoked: its streams end on it.
 fn until_revoked<T>(state: &AppState, request: &Request<T>) -> impl Future<Output = ()> + use<T> {
-    state.auth.until_revoked(
+    state.auth.until_revoked(crate::auth::bearer(
         request
             .metadata()
             .get("authorization")
             .and_then(|v| v.to_str().ok()),
-    )
+    ))
 }
 
 /// The status a stream ends with when its token is revoked.

@@ -10,6 +10,7 @@ use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::ConstGauge;
 use prometheus_client::registry::Registry;
 use robot_core::control::{LATENESS_BUCKET_US, LoopStats};
+use std::borrow::Cow;
 
 /// Histogram bucket edges reported for tick lateness, µs.
 const LATENESS_EDGES_US: [u64; 10] = [5, 10, 25, 50, 100, 200, 500, 1000, 2000, 5000];
@@ -19,8 +20,9 @@ const LATENESS_EDGES_US: [u64; 10] = [5, 10, 25, 50, 100, 200, 500, 1000, 2000, 
 struct RequestLabels {
     /// "http" or "grpc".
     protocol: &'static str,
-    /// The route template or the gRPC method.
-    route: String,
+    /// The route template or the gRPC method: the router's own `&'static str` (no copy per
+    /// request), owned only for a route outside the route table.
+    route: Cow<'static, str>,
     /// The HTTP status, or the gRPC status code.
     status: u16,
 }
@@ -33,11 +35,12 @@ pub struct Metrics {
 
 impl Metrics {
     /// Counts one request (`protocol` is "http" or "grpc"; `route` a route template or method).
-    pub fn record(&self, protocol: &'static str, route: &str, status: u16) {
+    /// A counter seen before costs a read lock and a hash lookup: no allocation, no mutex.
+    pub fn record(&self, protocol: &'static str, route: impl Into<Cow<'static, str>>, status: u16) {
         self.requests
             .get_or_create(&RequestLabels {
                 protocol,
-                route: route.to_string(),
+                route: route.into(),
                 status,
             })
             .inc();

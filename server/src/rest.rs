@@ -10,6 +10,7 @@
 //! `not_simulated`), 429 after repeated token failures, 503 when the control loop is busy or a
 //! request takes longer than 30 s, and an opaque 500 for anything else (details in the log).
 
+mod edge;
 mod error;
 mod figures;
 mod info;
@@ -78,13 +79,11 @@ pub mod fuzzing {
 use crate::app::AppState;
 use crate::auth::{Operation, Role};
 use axum::Router;
-use axum::extract::{MatchedPath, Request, State};
-use axum::http::{HeaderValue, Method, StatusCode, Version, header};
-use axum::middleware::{Next, from_fn, from_fn_with_state};
+use axum::extract::State;
+use axum::http::{Method, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde_json::{Value, json};
 use std::any::Any;
-use std::net::SocketAddr;
 use std::sync::OnceLock;
 use std::time::Duration;
 use tower_http::catch_panic::CatchPanicLayer;
@@ -155,19 +154,6 @@ pub fn rest_role_matrix() -> Vec<(&'static str, &'static str, Vec<Role>)> {
         .collect()
 }
 
-/// The operation a route is, `None` if the matrix does not list it.
-fn operation(method: &Method, path: &str) -> Option<Operation> {
-    let method = if method == Method::HEAD {
-        "GET"
-    } else {
-        method.as_str()
-    };
-    ROLE_MATRIX
-        .iter()
-        .find(|(m, p, _)| *m == method && *p == path)
-        .map(|(_, _, op)| *op)
-}
-
 /// The REST router.
 pub fn router(state: AppState) -> Router {
     use axum::routing::{get, post};
@@ -232,17 +218,16 @@ pub fn router(state: AppState) -> Router {
         .route("/api/v1/openapi.json", get(openapi))
         .route(crate::web::ROUTES[0], get(crate::web::index))
         .route(crate::web::ROUTES[1], get(crate::web::file))
-        .layer(from_fn(deadline));
+        .layer(edge::DeadlineLayer);
     // Added after the deadline layer: the event stream runs for as long as the client stays.
     timed
         .route("/api/v1/robot/events", get(robot::events))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
-        .layer(from_fn_with_state(state.clone(), authorize))
+        // A panic in a handler is a 500 that still passes the edge (counted, with the API
+        // headers); the edge's own role check runs outside it.
         .layer(CatchPanicLayer::custom(panic_response))
-        .layer(from_fn(api_headers))
-        .layer(from_fn(close_on_refusal))
-        .layer(from_fn_with_state(state.clone(), count))
+        .layer(edge::EdgeLayer::new(state.clone()))
         .layer(
             TraceLayer::new_for_http()
                 .make_span_with(DefaultMakeSpan::new().include_headers(false)),
@@ -258,131 +243,6 @@ pub(crate) async fn detached<T: Send + 'static>(
     tokio::spawn(f)
         .await
         .map_err(|e| ApiError::internal(format!("a request task failed: {e}")))?
-}
-
-// --- middleware --------------------------------------------------------------------------------
-
-/// The role check: authenticates the bearer token and checks the role against the matrix before
-/// any handler (or body parsing) runs, and hands the user to the handler.
-async fn authorize(State(state): State<AppState>, mut req: Request, next: Next) -> Response {
-    let Some(path) = req
-        .extensions()
-        .get::<MatchedPath>()
-        .map(|p| p.as_str().to_string())
-    else {
-        // No route: the 404 fallback answers.
-        return next.run(req).await;
-    };
-    if PUBLIC.contains(&path.as_str()) || crate::web::ROUTES.contains(&path.as_str()) {
-        return next.run(req).await;
-    }
-    let op = match operation(req.method(), &path) {
-        Some(op) => op,
-        // A known route with another method: the 405 fallback answers.
-        None if ROLE_MATRIX.iter().any(|(_, p, _)| *p == path) => return next.run(req).await,
-        None => {
-            tracing::error!(route = %path, method = %req.method(), "a route missing from the REST role matrix");
-            return ApiError::new(StatusCode::FORBIDDEN, "forbidden", "no role may do this")
-                .into_response();
-        }
-    };
-    let peer = req
-        .extensions()
-        .get::<axum::extract::ConnectInfo<SocketAddr>>()
-        .map(|c| {
-            // Behind a trusted proxy, the client it forwarded for (crate::proxy).
-            let forwarded = req.headers().get_all(crate::proxy::FORWARDED_FOR);
-            state.client_address(c.0.ip(), forwarded.iter().map(|v| v.to_str().ok()))
-        });
-    // The scheme is case-insensitive (RFC 9110); the token is passed on as it came.
-    let header = req
-        .headers()
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .map(|v| match (v.get(..7), v.get(7..)) {
-            (Some(scheme), Some(token)) if scheme.eq_ignore_ascii_case("bearer ") => {
-                format!("Bearer {token}")
-            }
-            _ => v.to_string(),
-        });
-    let user = match state.auth.authenticate(header.as_deref(), peer).await {
-        Ok(u) => u,
-        Err(e) => return ApiError::from(e).into_response(),
-    };
-    if let Err(e) = user.may(op) {
-        return ApiError::from(e).into_response();
-    }
-    req.extensions_mut().insert(user);
-    next.run(req).await
-}
-
-/// Counts every request by route template and status.
-async fn count(State(state): State<AppState>, req: Request, next: Next) -> Response {
-    let route = req
-        .extensions()
-        .get::<MatchedPath>()
-        .map_or_else(|| "unmatched".to_string(), |p| p.as_str().to_string());
-    let response = next.run(req).await;
-    state
-        .metrics
-        .record("http", &route, response.status().as_u16());
-    response
-}
-
-/// A refusal may come before the request body was read (the role check, a bad path); hyper then
-/// closes the connection after the answer, and a client that reused it would see a reset. Saying
-/// `Connection: close` in such answers lets clients open a new connection instead.
-async fn close_on_refusal(req: Request, next: Next) -> Response {
-    let h = req.headers();
-    let has_body = req.version() <= Version::HTTP_11
-        && (h.contains_key(header::TRANSFER_ENCODING)
-            || h.get(header::CONTENT_LENGTH)
-                .and_then(|v| v.to_str().ok())
-                .and_then(|v| v.trim().parse::<u64>().ok())
-                .is_some_and(|n| n > 0));
-    let mut response = next.run(req).await;
-    let status = response.status();
-    if has_body && (status.is_client_error() || status.is_server_error()) {
-        response
-            .headers_mut()
-            .insert(header::CONNECTION, HeaderValue::from_static("close"));
-    }
-    response
-}
-
-/// Every `/api/` answer (records, patient data, errors, the event stream) is marked not to be
-/// stored by a browser or a proxy (`Cache-Control: no-store`, a shared ward tablet keeps no copy)
-/// and not to be content-sniffed (`X-Content-Type-Options: nosniff`); a handler's own
-/// `Cache-Control` stands.
-async fn api_headers(req: Request, next: Next) -> Response {
-    let api = req.uri().path().starts_with("/api/");
-    let mut response = next.run(req).await;
-    if api {
-        let h = response.headers_mut();
-        h.entry(header::CACHE_CONTROL)
-            .or_insert(HeaderValue::from_static("no-store"));
-        h.insert(
-            header::X_CONTENT_TYPE_OPTIONS,
-            HeaderValue::from_static("nosniff"),
-        );
-    }
-    response
-}
-
-/// The request deadline, with a JSON answer.
-async fn deadline(req: Request, next: Next) -> Response {
-    match tokio::time::timeout(REQUEST_TIMEOUT, next.run(req)).await {
-        Ok(r) => r,
-        Err(_) => ApiError::new(
-            StatusCode::SERVICE_UNAVAILABLE,
-            "timeout",
-            format!(
-                "the request took longer than {} s; try again",
-                REQUEST_TIMEOUT.as_secs()
-            ),
-        )
-        .into_response(),
-    }
 }
 
 fn panic_response(err: Box<dyn Any + Send + 'static>) -> Response {
@@ -629,6 +489,7 @@ pub fn openapi_document() -> Value {
 
 #[cfg(test)]
 mod tests {
+    use super::edge::operation;
     use super::*;
     use std::collections::BTreeSet;
 

@@ -68,18 +68,26 @@ where
             return Box::pin(inner.call(request));
         };
         // A value that is not visible ASCII cannot be a token: treated as no token.
-        let header = request
-            .headers()
-            .get("authorization")
-            .and_then(|v| v.to_str().ok())
-            .map(str::to_owned);
-        // Behind a trusted proxy, the client it forwarded for (crate::proxy).
-        let peer = peer(request.extensions()).map(|ip| {
-            let forwarded = request.headers().get_all(crate::proxy::FORWARDED_FOR);
-            state.client_address(ip, forwarded.iter().map(|v| v.to_str().ok()))
-        });
+        let token = crate::auth::bearer(
+            request
+                .headers()
+                .get("authorization")
+                .and_then(|v| v.to_str().ok()),
+        );
+        // A token checked lately needs no wait (and no copy of it); any other asks the database.
+        let checked = match token.and_then(|t| state.auth.cached(t)) {
+            Some(user) => Checked::Cached(user),
+            None => Checked::Ask {
+                token: token.map(str::to_owned),
+                // Behind a trusted proxy, the client it forwarded for (crate::proxy).
+                peer: peer(request.extensions()).map(|ip| {
+                    let forwarded = request.headers().get_all(crate::proxy::FORWARDED_FOR);
+                    state.client_address(ip, forwarded.iter().map(|v| v.to_str().ok()))
+                }),
+            },
+        };
         Box::pin(async move {
-            match admit(&state, method, operation, header.as_deref(), peer).await {
+            match admit(&state, method, operation, checked).await {
                 Ok(user) => {
                     request.extensions_mut().insert(user);
                 }
@@ -121,19 +129,32 @@ fn peer(extensions: &axum::http::Extensions) -> Option<IpAddr> {
         .map(|a| a.ip())
 }
 
+/// A call's token: the user it named when checked lately, or what the database is to be asked.
+enum Checked {
+    /// Checked within `auth::CACHE_TTL`.
+    Cached(User),
+    /// Not checked lately (or none came).
+    Ask {
+        token: Option<String>,
+        peer: Option<IpAddr>,
+    },
+}
+
 /// Authenticates a call and checks its role for the method's operation.
 async fn admit(
     state: &AppState,
     method: &'static str,
     operation: crate::auth::Operation,
-    header: Option<&str>,
-    peer: Option<IpAddr>,
+    checked: Checked,
 ) -> Result<User, Status> {
-    let user = state
-        .auth
-        .authenticate(header, peer)
-        .await
-        .map_err(|e| convert::auth_status(e, method))?;
+    let user = match checked {
+        Checked::Cached(user) => user,
+        Checked::Ask { token, peer } => state
+            .auth
+            .authenticate(token.as_deref(), peer)
+            .await
+            .map_err(|e| convert::auth_status(e, method))?,
+    };
     user.may(operation)
         .map_err(|e| convert::auth_status(e, method))?;
     tracing::debug!(method, user = %crate::logsafe::escaped(&user.name), role = user.role.name(), "gRPC call");

@@ -286,8 +286,17 @@ pub async fn get_transfer(
     let body = records::transfer_detail_json(&s.robot, id).await?;
     Ok((
         [(header::CONTENT_TYPE, "application/json")],
-        body.as_bytes().to_vec(),
+        axum::body::Bytes::from_owner(SharedText(body)),
     ))
+}
+
+/// A cached document handed to the body as it is: shared, not copied per request.
+struct SharedText(std::sync::Arc<str>);
+
+impl AsRef<[u8]> for SharedText {
+    fn as_ref(&self) -> &[u8] {
+        self.0.as_bytes()
+    }
 }
 
 /// One stored telemetry sample (50 Hz while a transfer is active). Missing readings are null.

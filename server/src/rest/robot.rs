@@ -1123,16 +1123,11 @@ pub async fn events(
 ) -> Sse<impl tokio_stream::Stream<Item = Result<Event, Infallible>>> {
     let (tx, rx) = tokio::sync::mpsc::channel::<Event>(STREAM_QUEUE);
     // The stream ends once its token is revoked (the role check let it in; this watches it).
-    let token = headers
-        .get(axum::http::header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| match (v.get(..7), v.get(7..)) {
-            (Some(scheme), Some(t)) if scheme.eq_ignore_ascii_case("bearer ") => {
-                Some(format!("Bearer {t}"))
-            }
-            _ => None,
-        });
-    let revoked = s.auth.until_revoked(token.as_deref());
+    let revoked = s.auth.until_revoked(crate::auth::bearer_any_case(
+        headers
+            .get(axum::http::header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok()),
+    ));
     tokio::spawn(stream_events(s, tx, revoked));
     Sse::new(ReceiverStream::new(rx).map(Ok)).keep_alive(KeepAlive::new().interval(KEEP_ALIVE))
 }
