@@ -1,8 +1,11 @@
 //! Micro-benchmarks of what the control loop computes every tick, and of the workspace map
 //! (`cargo bench -p robot-core --bench per_tick`; figures and targets in docs/PERFORMANCE.md):
 //!
-//! - inverse kinematics with the joint angles; the Jacobian; `analyse` (both plus the SVD
-//!   condition number and the limit check);
+//! - inverse kinematics with the joint angles, and the rod lengths alone; the Jacobian; `analyse`
+//!   (both plus the condition number and the limit check); the condition number alone;
+//! - beside them, copies of the routines they replaced (inverse kinematics through the general
+//!   rotation products and libm's `atan2`; the condition number by nalgebra's SVD), so that each
+//!   change's speed-up is measured in the same run, under the same load;
 //! - quasi-static holding forces and inverse dynamics with a moving base, with the person carried;
 //! - forward kinematics from the previous tick's pose (one millimetre and a tenth of a degree
 //!   away, what the loop's estimator and the simulated robot do);
@@ -11,12 +14,14 @@
 //! - the sagittal workspace map on a 5 mm grid at 7 pitches across the comfort band, one thread.
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use nalgebra::Vector4;
+use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
 use robot_core::config::{MechanismParams, RobotParams};
 use robot_core::control::{Command, CommandEnvelope, Engine, EngineConfig, Phase};
 use robot_core::hardware::sim::{Scenario, simulated_backend};
 use robot_core::hardware::{ActuatorFrame, Hardware, SensorFrame};
-use robot_core::mechanism::{BaseMotion, MotionState, Payload};
+use robot_core::mechanism::{
+    BaseMotion, LEGS, LegSolution, MotionState, Payload, condition_number,
+};
 use robot_core::plan::{Patient, Plan, Planner, Surface, SurfaceKind, TransferRequest};
 use robot_core::workspace::{band_body_angles_rad, sagittal_regions};
 use robot_core::{Mechanism, Pose};
@@ -31,6 +36,75 @@ const WORKSPACE_PITCHES: usize = 7;
 /// A pose inside the usable workspace, pitched and yawed so that no term vanishes.
 fn working_pose() -> Pose {
     Pose::from_degrees(0.05, 0.47, 8.0, 3.0).expect("a valid pose")
+}
+
+/// Inverse kinematics as it was computed before the per-tick work (kept for the ratio): the
+/// rotation as a product of two general 3×3 matrices, every rod normalised, and each joint angle
+/// through libm's correctly rounded `atan2` of a cross-product norm and a dot product.
+struct OldInverseKinematics {
+    base_radius_m: f64,
+    base_anchors: [Vector3<f64>; LEGS],
+    platform_anchors: [Vector3<f64>; LEGS],
+    neutral: [Vector3<f64>; LEGS],
+}
+
+impl OldInverseKinematics {
+    fn new(m: &Mechanism) -> Self {
+        let g = &m.params().geometry;
+        let l = g.base_radius_m;
+        let base_anchors = [
+            Vector3::new(l, 0.0, 0.0),
+            Vector3::new(0.0, l, 0.0),
+            Vector3::new(-l, 0.0, 0.0),
+            Vector3::new(0.0, -l, 0.0),
+        ];
+        let quarter = std::f64::consts::FRAC_PI_2;
+        let psi = g.skew_rad;
+        let thetas = [0.0, quarter + psi, 2.0 * quarter, 3.0 * quarter - psi];
+        let platform_anchors =
+            thetas.map(|t| Vector3::new(t.cos(), t.sin(), 0.0) * g.platform_radius_m);
+        let p = Vector3::new(0.0, 0.0, g.home_height_m);
+        let neutral =
+            std::array::from_fn(|i| (p + platform_anchors[i] - base_anchors[i]).normalize());
+        Self {
+            base_radius_m: l,
+            base_anchors,
+            platform_anchors,
+            neutral,
+        }
+    }
+
+    fn inverse_kinematics(&self, pose: &Pose) -> LegSolution {
+        let (sb, cb) = pose.pitch_rad().sin_cos();
+        let (sg, cg) = pose.yaw_rad().sin_cos();
+        let rz = Matrix3::new(cg, -sg, 0.0, sg, cg, 0.0, 0.0, 0.0, 1.0);
+        let ry = Matrix3::new(cb, 0.0, sb, 0.0, 1.0, 0.0, -sb, 0.0, cb);
+        let rotation = rz * ry;
+        let position = Vector3::new(
+            pose.x_m(),
+            (pose.x_m() - self.base_radius_m) * (sg / cg),
+            pose.z_m(),
+        );
+        let rod_vectors: [Vector3<f64>; LEGS] = std::array::from_fn(|i| {
+            position + rotation * self.platform_anchors[i] - self.base_anchors[i]
+        });
+        let rod_lengths_m = rod_vectors.map(|s| s.norm());
+        let units: [Vector3<f64>; LEGS] =
+            std::array::from_fn(|i| rod_vectors[i] / rod_lengths_m[i]);
+        let angle = |a: &Vector3<f64>, b: &Vector3<f64>| a.cross(b).norm().atan2(a.dot(b));
+        LegSolution {
+            rod_lengths_m,
+            u_joint_rad: std::array::from_fn(|i| angle(&units[i], &self.neutral[i])),
+            s_joint_rad: std::array::from_fn(|i| angle(&units[i], &(rotation * self.neutral[i]))),
+        }
+    }
+}
+
+/// The condition number as it was computed before (kept for the ratio): nalgebra's SVD.
+fn svd_condition_number(j: &Matrix4<f64>) -> f64 {
+    let sv = j.singular_values();
+    let (max, min) = (sv.max(), sv.min());
+    if min > 0.0 { max / min } else { f64::INFINITY }
 }
 
 fn mechanism(c: &mut Criterion) {
@@ -52,11 +126,34 @@ fn mechanism(c: &mut Criterion) {
     )
     .expect("a valid pose");
 
+    let old = OldInverseKinematics::new(&m);
+    // The copy must compute what the model does, or the ratio means nothing.
+    let (now, then) = (m.inverse_kinematics(&pose), old.inverse_kinematics(&pose));
+    for i in 0..LEGS {
+        assert!((now.rod_lengths_m[i] - then.rod_lengths_m[i]).abs() < 1e-15);
+        assert!((now.u_joint_rad[i] - then.u_joint_rad[i]).abs() < 1e-15);
+        assert!((now.s_joint_rad[i] - then.s_joint_rad[i]).abs() < 1e-15);
+    }
+    let jacobian = m.jacobian(&pose);
+    assert!((condition_number(&jacobian) / svd_condition_number(&jacobian) - 1.0).abs() < 1e-12);
+
     let mut g = c.benchmark_group("mechanism");
     g.bench_function("inverse_kinematics", |b| {
         b.iter(|| m.inverse_kinematics(black_box(&pose)))
     });
+    g.bench_function("inverse_kinematics (old, for the ratio)", |b| {
+        b.iter(|| old.inverse_kinematics(black_box(&pose)))
+    });
+    g.bench_function("rod_lengths_m (no joint angles)", |b| {
+        b.iter(|| m.rod_lengths_m(black_box(&pose)))
+    });
     g.bench_function("jacobian", |b| b.iter(|| m.jacobian(black_box(&pose))));
+    g.bench_function("condition_number", |b| {
+        b.iter(|| condition_number(black_box(&jacobian)))
+    });
+    g.bench_function("condition_number (old SVD, for the ratio)", |b| {
+        b.iter(|| svd_condition_number(black_box(&jacobian)))
+    });
     g.bench_function("analyse (with condition number)", |b| {
         b.iter(|| m.analyse(black_box(&pose)))
     });

@@ -143,31 +143,68 @@ fn parse_toml<T: for<'de> Deserialize<'de>>(text: &str) -> Result<T, ConfigError
 // ---------------------------------------------------------------------------------------------
 // The mechanism file
 
-/// `[geometry]`: where the legs are anchored.
+/// `[geometry]` as the file gives it (angles in degrees); [`Geometry`] once validated.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
+struct GeometryFile {
+    base_radius_m: f64,
+    platform_radius_m: f64,
+    skew_deg: f64,
+    home_height_m: f64,
+    sling_mount_offset_deg: f64,
+}
+
+/// `[limits]` as the file gives it (the joint limit in degrees); [`Limits`] once validated.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LimitsFile {
+    rod_min_m: f64,
+    rod_max_m: f64,
+    joint_max_deg: f64,
+    rod_force_max_n: f64,
+    rod_speed_max_m_s: f64,
+    condition_max: f64,
+}
+
+/// A mechanism file as written: exactly `[geometry]`, `[limits]` and `[mass]`, in the file's
+/// units. Validated in those units (a refusal names the key and its limit as the file has them),
+/// then converted once into [`MechanismParams`].
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MechanismFile {
+    geometry: GeometryFile,
+    limits: LimitsFile,
+    mass: Mass,
+}
+
+/// `[geometry]`: where the legs are anchored.
+#[derive(Debug, Clone, PartialEq)]
 pub struct Geometry {
     /// Circumradius L of the square of base (U-joint) anchors, m.
     pub base_radius_m: f64,
     /// Radius l of the platform (S- and R-joint) anchors, m.
     pub platform_radius_m: f64,
-    /// Skew ψ of legs 2 and 4 from the radial direction, degrees.
-    pub skew_deg: f64,
+    /// Skew ψ of legs 2 and 4 from the radial direction, rad (the file's `skew_deg`).
+    pub skew_rad: f64,
     /// Platform height at the home pose, m.
     pub home_height_m: f64,
-    /// Offset from platform pitch to the carried person's body angle, degrees.
-    pub sling_mount_offset_deg: f64,
+    /// Offset from platform pitch to the carried person's body angle, rad (the file's
+    /// `sling_mount_offset_deg`).
+    pub sling_mount_offset_rad: f64,
 }
 
 /// `[limits]`: what the rods and joints may do.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Limits {
     /// Shortest rod length, m.
     pub rod_min_m: f64,
     /// Longest rod length, m.
     pub rod_max_m: f64,
-    /// Largest angle of any U or S joint from its neutral direction, degrees.
+    /// Largest angle of any U or S joint from its neutral direction, rad.
+    pub joint_max_rad: f64,
+    /// The same limit as the file gives it, degrees: what a report of a bent joint names
+    /// (`joint_max_deg`), exactly as written (a value taken to radians and back is not always
+    /// the file's number). The model compares `joint_max_rad`.
     pub joint_max_deg: f64,
     /// Rod force rating, N (either sign).
     pub rod_force_max_n: f64,
@@ -193,9 +230,8 @@ pub struct Mass {
     pub payload_com_m: [f64; 3],
 }
 
-/// A validated mechanism file: exactly `[geometry]`, `[limits]` and `[mass]`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// A validated mechanism file, in SI units: lengths in metres, angles in radians.
+#[derive(Debug, Clone, PartialEq)]
 pub struct MechanismParams {
     /// Anchor geometry.
     pub geometry: Geometry,
@@ -205,20 +241,7 @@ pub struct MechanismParams {
     pub mass: Mass,
 }
 
-impl MechanismParams {
-    /// Parses and validates a mechanism file's text.
-    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
-        let params: MechanismParams = parse_toml(text)?;
-        params.validate()?;
-        Ok(params)
-    }
-
-    /// The shipped defaults (`config/mechanism.toml`).
-    pub fn shipped() -> Self {
-        // The shipped file is part of the build and covered by a test, so this cannot fail at run time.
-        Self::from_toml(SHIPPED_MECHANISM_TOML).expect("the shipped config/mechanism.toml is valid")
-    }
-
+impl MechanismFile {
     fn validate(&self) -> Result<(), ConfigError> {
         use bounds::*;
         let g = &self.geometry;
@@ -281,7 +304,48 @@ impl MechanismParams {
                 "m",
             )?;
         }
-        self.validate_home()
+        Ok(())
+    }
+
+    /// The validated file in SI units: its degrees converted to radians, here and only here.
+    fn into_params(self) -> MechanismParams {
+        let (g, l) = (self.geometry, self.limits);
+        MechanismParams {
+            geometry: Geometry {
+                base_radius_m: g.base_radius_m,
+                platform_radius_m: g.platform_radius_m,
+                skew_rad: g.skew_deg.to_radians(),
+                home_height_m: g.home_height_m,
+                sling_mount_offset_rad: g.sling_mount_offset_deg.to_radians(),
+            },
+            limits: Limits {
+                rod_min_m: l.rod_min_m,
+                rod_max_m: l.rod_max_m,
+                joint_max_rad: l.joint_max_deg.to_radians(),
+                joint_max_deg: l.joint_max_deg,
+                rod_force_max_n: l.rod_force_max_n,
+                rod_speed_max_m_s: l.rod_speed_max_m_s,
+                condition_max: l.condition_max,
+            },
+            mass: self.mass,
+        }
+    }
+}
+
+impl MechanismParams {
+    /// Parses and validates a mechanism file's text.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let file: MechanismFile = parse_toml(text)?;
+        file.validate()?;
+        let params = file.into_params();
+        params.validate_home()?;
+        Ok(params)
+    }
+
+    /// The shipped defaults (`config/mechanism.toml`).
+    pub fn shipped() -> Self {
+        // The shipped file is part of the build and covered by a test, so this cannot fail at run time.
+        Self::from_toml(SHIPPED_MECHANISM_TOML).expect("the shipped config/mechanism.toml is valid")
     }
 
     /// The home pose defines each joint's neutral direction, so its rods must be within stroke.
@@ -1044,7 +1108,7 @@ mod tests {
     fn shipped_files_are_valid_and_hold_the_design_defaults() {
         let m = MechanismParams::from_toml(SHIPPED_MECHANISM_TOML).unwrap();
         assert_eq!(m.geometry.base_radius_m, 0.35);
-        assert_eq!(m.geometry.skew_deg, 45.0);
+        assert_eq!(m.geometry.skew_rad, 45.0_f64.to_radians());
         assert_eq!(m.limits.rod_min_m, 0.32);
         assert_eq!(m.limits.rod_max_m, 0.6);
         assert_eq!(m.limits.rod_force_max_n, 2500.0);

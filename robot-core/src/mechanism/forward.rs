@@ -60,10 +60,7 @@ impl Mechanism {
         guess: &Pose,
     ) -> Result<FkSolution, MechanismError> {
         let target = Vector4::from_row_slice(rod_lengths_m);
-        let residual_of = |pose: &Pose| {
-            let rods = self.inverse_kinematics(pose).rod_lengths_m;
-            Vector4::from_row_slice(&rods) - target
-        };
+        let residual_of = |pose: &Pose| Vector4::from_row_slice(&self.rod_lengths_m(pose)) - target;
         let mut pose = *guess;
         let mut residual = residual_of(&pose);
         let not_converged = |iterations, residual: &Vector4<f64>, reason| {

@@ -1,9 +1,13 @@
 //! The geometry of one pose, computed once and shared by inverse kinematics, the Jacobian,
 //! forward kinematics and the dynamics: rotation, platform centre, anchor offsets, rod vectors,
 //! and the partial derivatives of all of them with respect to q = (x, z, β, γ).
+//!
+//! Everything here runs every control tick, several times, so the products with the constant
+//! zeros and ones of R = Rz(γ)·Ry(β), ∂p/∂q and Ω are written out rather than left to general
+//! matrix products.
 
 use super::{LEGS, Pose};
-use nalgebra::{Matrix3, Matrix3x4, Matrix4, RowVector4, Vector3};
+use nalgebra::{Matrix3, Matrix3x4, Matrix4, Vector3};
 
 /// The geometry of one pose.
 #[derive(Debug, Clone)]
@@ -30,6 +34,7 @@ pub(super) struct PoseGeometry {
 }
 
 impl PoseGeometry {
+    #[inline]
     pub fn new(
         pose: &Pose,
         base_radius_m: f64,
@@ -38,9 +43,13 @@ impl PoseGeometry {
     ) -> Self {
         let (sb, cb) = pose.pitch_rad().sin_cos();
         let (sg, cg) = pose.yaw_rad().sin_cos();
-        let rz = Matrix3::new(cg, -sg, 0.0, sg, cg, 0.0, 0.0, 0.0, 1.0);
-        let ry = Matrix3::new(cb, 0.0, sb, 0.0, 1.0, 0.0, -sb, 0.0, cb);
-        let rotation = rz * ry;
+        // Rz(γ)·Ry(β), multiplied out.
+        #[rustfmt::skip]
+        let rotation = Matrix3::new(
+            cg * cb, -sg, cg * sb,
+            sg * cb,  cg, sg * sb,
+            -sb,     0.0, cb,
+        );
         let tan_yaw = sg / cg;
         let x_minus_l = pose.x_m() - base_radius_m;
         let position = Vector3::new(pose.x_m(), x_minus_l * tan_yaw, pose.z_m());
@@ -90,11 +99,23 @@ impl PoseGeometry {
     }
 
     /// J = ∂ρ/∂q, row i = ŝᵢᵀ·∂Bᵢ/∂q.
+    ///
+    /// Written out: ŝᵀ·(Ωⱼ × r) = Ωⱼ·(r × ŝ), and only Ω's last two columns and ∂p/∂q's four
+    /// non-zero entries are not zero, so a row is one cross product and a few products:
+    /// [ŝx + ŝy·tan γ, ŝz, (r × ŝ)·(−sin γ, cos γ, 0), ŝy·(x − L)·sec²γ + (r × ŝ)z].
+    #[inline]
     pub fn jacobian(&self) -> Matrix4<f64> {
+        let pj = &self.position_jacobian;
+        let (minus_sin_yaw, cos_yaw) =
+            (self.angular_jacobian[(0, 2)], self.angular_jacobian[(1, 2)]);
         let mut j = Matrix4::zeros();
         for leg in 0..LEGS {
-            let row: RowVector4<f64> = self.rod_units[leg].transpose() * self.anchor_jacobian(leg);
-            j.set_row(leg, &row);
+            let u = &self.rod_units[leg];
+            let m = self.anchor_offsets[leg].cross(u);
+            j[(leg, 0)] = u.x + u.y * pj[(1, 0)];
+            j[(leg, 1)] = u.z;
+            j[(leg, 2)] = minus_sin_yaw * m.x + cos_yaw * m.y;
+            j[(leg, 3)] = u.y * pj[(1, 3)] + m.z;
         }
         j
     }

@@ -7,14 +7,19 @@
 //! leave the platform four freedoms q = (x, z, pitch β, yaw γ) with y = (x − L)·tan γ and
 //! R = Rz(γ)·Ry(β). Inside this module every angle is in radians; degrees exist only at the edges.
 
+mod angle;
+mod conditioning;
 mod dynamics;
 mod forward;
 mod geometry;
 
+pub use conditioning::condition_number;
+pub(crate) use conditioning::singularity_guard;
 pub use dynamics::{BaseMotion, MotionState, Payload};
 pub use forward::FkSolution;
 
 use crate::config::{Geometry, MechanismParams};
+use angle::angle_of;
 use geometry::PoseGeometry;
 use nalgebra::{Matrix4, Vector3, Vector4};
 
@@ -374,6 +379,8 @@ pub struct Mechanism {
     base_anchors: [Vector3<f64>; LEGS],
     platform_anchors: [Vector3<f64>; LEGS],
     neutral: [Vector3<f64>; LEGS],
+    /// cos and sin of `limits.joint_max_rad`, for the joint check without an angle.
+    joint_limit_cos_sin: (f64, f64),
     home: Pose,
 }
 
@@ -390,7 +397,7 @@ fn base_anchors(g: &Geometry) -> [Vector3<f64>; LEGS] {
 
 /// Platform anchors b1..b4 in frame o: θ = 0°, 90°+ψ, 180°, 270°−ψ at radius l.
 fn platform_anchors(g: &Geometry) -> [Vector3<f64>; LEGS] {
-    let psi = g.skew_deg.to_radians();
+    let psi = g.skew_rad;
     let quarter = std::f64::consts::FRAC_PI_2;
     let thetas = [0.0, quarter + psi, 2.0 * quarter, 3.0 * quarter - psi];
     thetas.map(|t| Vector3::new(t.cos(), t.sin(), 0.0) * g.platform_radius_m)
@@ -419,11 +426,16 @@ impl Mechanism {
         let p = Vector3::new(0.0, 0.0, g.home_height_m);
         let neutral =
             std::array::from_fn(|i| (p + platform_anchors[i] - base_anchors[i]).normalize());
+        let joint_limit_cos_sin = (
+            params.limits.joint_max_rad.cos(),
+            params.limits.joint_max_rad.sin(),
+        );
         Self {
             params,
             base_anchors,
             platform_anchors,
             neutral,
+            joint_limit_cos_sin,
             home,
         }
     }
@@ -440,12 +452,12 @@ impl Mechanism {
 
     /// The carried person's body angle for a pitch, rad (pitch + sling mount offset).
     pub fn body_angle_rad(&self, pitch_rad: f64) -> f64 {
-        pitch_rad + self.params.geometry.sling_mount_offset_deg.to_radians()
+        pitch_rad + self.params.geometry.sling_mount_offset_rad
     }
 
     /// The pitch that gives a body angle, rad.
     pub fn pitch_for_body_angle_rad(&self, body_angle_rad: f64) -> f64 {
-        body_angle_rad - self.params.geometry.sling_mount_offset_deg.to_radians()
+        body_angle_rad - self.params.geometry.sling_mount_offset_rad
     }
 
     /// The platform centre's lateral position y = (x − L)·tan γ, m.
@@ -453,6 +465,7 @@ impl Mechanism {
         (pose.x_m - self.params.geometry.base_radius_m) * pose.yaw_rad.tan()
     }
 
+    #[inline]
     fn geometry(&self, pose: &Pose) -> PoseGeometry {
         PoseGeometry::new(
             pose,
@@ -464,19 +477,42 @@ impl Mechanism {
 
     /// Inverse kinematics: rod lengths and joint angles, in closed form.
     pub fn inverse_kinematics(&self, pose: &Pose) -> LegSolution {
-        self.legs(&self.geometry(pose))
+        let g = self.geometry(pose);
+        self.legs(&g, &self.bends(&g))
     }
 
-    fn legs(&self, g: &PoseGeometry) -> LegSolution {
-        let u_joint_rad = std::array::from_fn(|i| angle_between(&g.rod_units[i], &self.neutral[i]));
-        // The S (or R) joint's neutral is fixed to the platform, so it turns with R.
-        let s_joint_rad = std::array::from_fn(|i| {
-            angle_between(&g.rod_units[i], &(g.rotation * self.neutral[i]))
-        });
+    /// Rod lengths alone, m: inverse kinematics without the joint angles, for the callers that
+    /// need only the rods (forward kinematics' residual, setpoints).
+    pub fn rod_lengths_m(&self, pose: &Pose) -> [f64; LEGS] {
+        self.geometry(pose).rod_lengths_m
+    }
+
+    /// Each joint's bend from its neutral, as the sine-like |s × n| and cosine-like s·n of the
+    /// angle between the rod vector s and the neutral n, scaled by |s|·|n|: U joints first, then
+    /// S (R) joints. The S (or R) joint's neutral is fixed to the platform, so it turns with R.
+    /// The rod vector is used as it is (an angle does not depend on the lengths), which spares
+    /// normalising it and the rounding that would add.
+    #[inline]
+    fn bends(&self, g: &PoseGeometry) -> [Bend; 2 * LEGS] {
+        std::array::from_fn(|k| {
+            let (i, neutral) = if k < LEGS {
+                (k, self.neutral[k])
+            } else {
+                (k - LEGS, g.rotation * self.neutral[k - LEGS])
+            };
+            let s = &g.rod_vectors[i];
+            Bend {
+                cross: s.cross(&neutral),
+                dot: s.dot(&neutral),
+            }
+        })
+    }
+
+    fn legs(&self, g: &PoseGeometry, bends: &[Bend; 2 * LEGS]) -> LegSolution {
         LegSolution {
             rod_lengths_m: g.rod_lengths_m,
-            u_joint_rad,
-            s_joint_rad,
+            u_joint_rad: std::array::from_fn(|i| bends[i].angle_rad()),
+            s_joint_rad: std::array::from_fn(|i| bends[LEGS + i].angle_rad()),
         }
     }
 
@@ -488,11 +524,12 @@ impl Mechanism {
     /// Inverse kinematics, Jacobian, condition number and every violated kinematic limit.
     pub fn analyse(&self, pose: &Pose) -> PoseAnalysis {
         let g = self.geometry(pose);
-        let legs = self.legs(&g);
+        let bends = self.bends(&g);
+        let legs = self.legs(&g, &bends);
         let jacobian = g.jacobian();
         let condition_number = condition_number(&jacobian);
         let mut violations = Vec::new();
-        self.kinematic_violations(&legs, condition_number, |v| {
+        self.kinematic_violations(&g, &bends, condition_number, |v| {
             violations.push(v);
             true
         });
@@ -506,13 +543,15 @@ impl Mechanism {
     }
 
     /// True when the pose is inside every kinematic limit: the workspace test. Cheaper than
-    /// [`Mechanism::analyse`]: stops at the first violation and only then pays for the SVD.
+    /// [`Mechanism::analyse`]: no joint angle is computed (the joints are checked against the
+    /// limit's cosine), it stops at the first violation and only then pays for the condition
+    /// number. It accepts exactly the poses `analyse` finds within limits.
     pub fn is_reachable(&self, pose: &Pose) -> bool {
         let g = self.geometry(pose);
-        let legs = self.legs(&g);
+        let bends = self.bends(&g);
         let mut ok = true;
         // Condition number last: it is the expensive one.
-        self.kinematic_violations(&legs, f64::NAN, |_| {
+        self.kinematic_violations(&g, &bends, f64::NAN, |_| {
             ok = false;
             false
         });
@@ -520,17 +559,19 @@ impl Mechanism {
     }
 
     /// Calls `sink` with each violated kinematic limit until it returns false. A NaN condition
-    /// number skips the conditioning check.
+    /// number skips the conditioning check. A joint angle is computed only for a joint beyond
+    /// its limit, to report it.
     fn kinematic_violations(
         &self,
-        legs: &LegSolution,
+        g: &PoseGeometry,
+        bends: &[Bend; 2 * LEGS],
         condition_number: f64,
         mut sink: impl FnMut(Violation) -> bool,
     ) {
         let l = &self.params.limits;
         for i in 0..LEGS {
             let leg = i + 1;
-            let length_m = legs.rod_lengths_m[i];
+            let length_m = g.rod_lengths_m[i];
             if length_m < l.rod_min_m
                 && !sink(Violation::RodTooShort {
                     leg,
@@ -550,27 +591,27 @@ impl Mechanism {
                 return;
             }
         }
-        for i in 0..LEGS {
-            let angle_deg = legs.u_joint_rad[i].to_degrees();
-            if angle_deg > l.joint_max_deg
-                && !sink(Violation::UJointAngle {
-                    leg: i + 1,
-                    angle_deg,
-                    max_deg: l.joint_max_deg,
-                })
-            {
-                return;
+        let (cos_max, sin_max) = self.joint_limit_cos_sin;
+        for (k, bend) in bends.iter().enumerate() {
+            if !bend.beyond(cos_max, sin_max) {
+                continue;
             }
-        }
-        for i in 0..LEGS {
-            let angle_deg = legs.s_joint_rad[i].to_degrees();
-            if angle_deg > l.joint_max_deg
-                && !sink(Violation::SJointAngle {
-                    leg: i + 1,
+            let (leg, angle_deg, max_deg) =
+                (k % LEGS + 1, bend.angle_rad().to_degrees(), l.joint_max_deg);
+            let violation = if k < LEGS {
+                Violation::UJointAngle {
+                    leg,
                     angle_deg,
-                    max_deg: l.joint_max_deg,
-                })
-            {
+                    max_deg,
+                }
+            } else {
+                Violation::SJointAngle {
+                    leg,
+                    angle_deg,
+                    max_deg,
+                }
+            };
+            if !sink(violation) {
                 return;
             }
         }
@@ -599,53 +640,36 @@ impl Mechanism {
     }
 }
 
-fn angle_between(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
-    // atan2 of |a×b| and a·b keeps precision near 0, where acos of a dot product does not.
-    a.cross(b).norm().atan2(a.dot(b))
+/// The angle θ ∈ [0, π] between two vectors s and n, held as |s × n| = |s|·|n|·sin θ and
+/// s·n = |s|·|n|·cos θ.
+#[derive(Debug, Clone, Copy)]
+struct Bend {
+    cross: Vector3<f64>,
+    dot: f64,
 }
 
-/// Below this Frobenius condition number, as a share of [`SINGULAR_CONDITION`], the
-/// singularity guard accepts without an SVD (ours). κ_F ≥ κ₂ holds exactly; the factor 2 absorbs
-/// the rounding of the explicit inverse, whose relative error is of order κ·ε ≈ 1e-8 here.
-const FAST_ACCEPT_SHARE: f64 = 0.5;
-
-/// The singularity guard of statics and inverse dynamics: refuses exactly the poses whose
-/// 2-norm condition number κ₂ exceeds [`SINGULAR_CONDITION`], without paying for an SVD at the
-/// poses the robot actually uses.
-///
-/// Why it is sound: for any invertible n×n matrix ‖A‖₂ ≤ ‖A‖_F ≤ √n·‖A‖₂, so
-/// κ₂(J) ≤ κ_F(J) = ‖J‖_F·‖J⁻¹‖_F ≤ n·κ₂(J). A κ_F at or below half the bound therefore proves
-/// κ₂ is below it and the pose is accepted with a 4×4 inverse and two Frobenius norms (tens of
-/// nanoseconds). Anything else (κ_F above that, or J not invertible) is decided by the SVD
-/// condition number as before, which the refusal also reports. The decision is the SVD guard's
-/// in every case; only the cost differs. A J that is not finite is refused as singular (infinite
-/// condition number) without an SVD, which would not terminate on it.
-pub(crate) fn singularity_guard(j: &Matrix4<f64>) -> Result<(), MechanismError> {
-    if !j.iter().all(|v| v.is_finite()) {
-        return Err(MechanismError::Singular {
-            condition_number: f64::INFINITY,
-        });
+impl Bend {
+    /// θ, rad: the arctangent of |s × n| and s·n, which keeps its precision near 0, where the
+    /// arccosine of a dot product loses half of it.
+    #[inline]
+    fn angle_rad(&self) -> f64 {
+        angle_of(self.cross.norm(), self.dot)
     }
-    if let Some(inverse) = j.try_inverse() {
-        let frobenius_condition = j.norm() * inverse.norm();
-        if frobenius_condition <= SINGULAR_CONDITION * FAST_ACCEPT_SHARE {
-            return Ok(());
+
+    /// θ > θmax, for θmax ∈ (0, π/2] given by its cosine and sine, without computing θ:
+    /// |s × n|·cos θmax − (s·n)·sin θmax = |s|·|n|·sin(θ − θmax), positive exactly when
+    /// θ > θmax (θ − θmax < π). With s·n ≥ 0 both sides are non-negative and are compared
+    /// squared, which spares the square root; s·n < 0 means θ > π/2 ≥ θmax. Not a number
+    /// counts as beyond.
+    #[inline]
+    fn beyond(&self, cos_max: f64, sin_max: f64) -> bool {
+        let d = self.dot;
+        if !(d >= 0.0) {
+            return true;
         }
+        let c2 = self.cross.norm_squared();
+        c2 * (cos_max * cos_max) > (d * d) * (sin_max * sin_max)
     }
-    let condition_number = condition_number(j);
-    if condition_number <= SINGULAR_CONDITION {
-        Ok(())
-    } else {
-        Err(MechanismError::Singular { condition_number })
-    }
-}
-
-/// The 2-norm condition number σmax/σmin (infinite when σmin is 0).
-pub fn condition_number(j: &Matrix4<f64>) -> f64 {
-    let sv = j.singular_values();
-    let max = sv.max();
-    let min = sv.min();
-    if min > 0.0 { max / min } else { f64::INFINITY }
 }
 
 #[cfg(test)]

@@ -54,13 +54,9 @@ fn base_anchor(m: &Mechanism, i: usize) -> Vector3<f64> {
 
 fn platform_anchor(m: &Mechanism, p: &Pose, i: usize) -> Vector3<f64> {
     let g = &m.params().geometry;
-    let psi = g.skew_deg.to_radians();
-    let theta = [
-        0.0,
-        90.0_f64.to_radians() + psi,
-        180.0_f64.to_radians(),
-        270.0_f64.to_radians() - psi,
-    ][i];
+    let psi = g.skew_rad;
+    let quarter = std::f64::consts::FRAC_PI_2;
+    let theta = [0.0, quarter + psi, 2.0 * quarter, 3.0 * quarter - psi][i];
     let b = Vector3::new(theta.cos(), theta.sin(), 0.0) * g.platform_radius_m;
     centre(m, p) + rotation(p) * b
 }
@@ -225,7 +221,7 @@ fn out_of_range_angles_are_refused_by_name() {
 
 #[test]
 fn the_papers_radial_layout_is_singular_at_home_and_says_so() {
-    let m = with(|p| p.geometry.skew_deg = 0.0);
+    let m = with(|p| p.geometry.skew_rad = 0.0);
     let a = m.analyse(&m.home());
     assert!(
         a.condition_number > SINGULAR_CONDITION,
@@ -725,7 +721,7 @@ fn statics_refuse_a_nearly_radial_layout_exactly_when_its_condition_number_is_ov
     let (mut answered, mut refused) = (0, 0);
     for exponent in 0..=14 {
         let skew_deg = 10f64.powi(-exponent);
-        let m = with(|p| p.geometry.skew_deg = skew_deg);
+        let m = with(|p| p.geometry.skew_rad = skew_deg.to_radians());
         let kappa = m.analyse(&m.home()).condition_number;
         let forces = m.static_forces(&m.home(), &payload);
         let dynamics = m.inverse_dynamics(&MotionState::at_rest(m.home()), &payload);
@@ -749,4 +745,203 @@ fn statics_refuse_a_nearly_radial_layout_exactly_when_its_condition_number_is_ov
         answered > 0 && refused > 0,
         "{answered} answered, {refused} refused"
     );
+}
+
+// --- The cheaper forms of the per-tick computations ---------------------------------------------
+
+/// A small deterministic generator (xorshift64*), so that the draws below are the same on every run.
+struct Draws(u64);
+
+impl Draws {
+    /// A uniform draw from [lo, hi).
+    fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        let bits = self.0.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11;
+        lo + (hi - lo) * (bits as f64 / (1u64 << 53) as f64)
+    }
+}
+
+/// Poses drawn over and beyond the usable workspace: every rod and joint limit is crossed.
+fn drawn_poses(count: usize) -> Vec<Pose> {
+    let mut d = Draws(0x9e37_79b9_7f4a_7c15);
+    (0..count)
+        .map(|_| {
+            let (x, z) = (d.uniform(-0.3, 0.3), d.uniform(0.2, 0.8));
+            let (pitch, yaw) = (d.uniform(-40.0, 40.0), d.uniform(-30.0, 30.0));
+            pose(x, z, pitch, yaw)
+        })
+        .collect()
+}
+
+#[test]
+fn the_joint_angles_are_libms_atan2_of_the_cross_and_dot_products() {
+    // The angle through one `atan` of a bounded ratio, against libm's correctly rounded `atan2`,
+    // over the whole half plane and near every branch edge (0°, 45°, 90°, 135°, 180°).
+    let mut d = Draws(7);
+    let mut cases: Vec<(f64, f64)> = (0..200_000)
+        .map(|_| {
+            let theta = d.uniform(0.0, std::f64::consts::PI);
+            let r = 10f64.powf(d.uniform(-6.0, 3.0));
+            (r * theta.sin().abs(), r * theta.cos())
+        })
+        .collect();
+    for edge in [0.0_f64, 45.0, 90.0, 135.0, 180.0] {
+        for k in -50..=50 {
+            let theta = edge.to_radians() + k as f64 * 1e-15;
+            if (0.0..=std::f64::consts::PI).contains(&theta) {
+                cases.push((theta.sin().abs(), theta.cos()));
+            }
+        }
+    }
+    cases.extend([
+        (1e-300, 1.0),
+        (1.0, 1e-300),
+        (1e-300, -1.0),
+        (0.0, 2.0),
+        (0.0, -2.0),
+    ]);
+    for (y, x) in cases {
+        let want = y.atan2(x);
+        let got = angle_of(y, x);
+        assert!(
+            (got - want).abs() <= 2.0 * f64::EPSILON * want.abs().max(f64::MIN_POSITIVE),
+            "angle_of({y:e}, {x:e}) = {got:e}, atan2 {want:e}"
+        );
+    }
+    assert_eq!(angle_of(0.0, 0.0), 0.0);
+    assert!(angle_of(f64::NAN, 1.0).is_nan() && angle_of(1.0, f64::NAN).is_nan());
+}
+
+#[test]
+fn joint_angles_keep_their_precision_next_to_neutral() {
+    // A micrometre and a microradian from home the joints are bent by about a microradian;
+    // the angles must keep (nearly) all their digits there, which an arccosine would not.
+    let m = shipped();
+    let p = Pose::new(1e-6, m.home().z_m() + 1e-6, 1e-6, -1e-6).unwrap();
+    let legs = m.inverse_kinematics(&p);
+    let home = m.home();
+    for i in 0..4 {
+        let now = platform_anchor(&m, &p, i) - base_anchor(&m, i);
+        let neutral = (platform_anchor(&m, &home, i) - base_anchor(&m, i)).normalize();
+        for (got, n) in [
+            (legs.u_joint_rad[i], neutral),
+            (legs.s_joint_rad[i], rotation(&p) * neutral),
+        ] {
+            let want = now.cross(&n).norm().atan2(now.dot(&n));
+            assert!(want > 1e-8 && want < 1e-5, "leg {i}: {want}");
+            assert!(
+                (got - want).abs() / want < 1e-9,
+                "leg {i}: {got:e} vs {want:e}"
+            );
+        }
+    }
+}
+
+#[test]
+fn the_joint_check_without_angles_agrees_with_the_angles() {
+    // `is_reachable` compares the joints with the limit's cosine and computes no angle; it must
+    // accept exactly what `analyse` accepts, and `analyse` must flag exactly the joints whose
+    // reported angle is beyond the limit.
+    let m = shipped();
+    let max_deg = m.params().limits.joint_max_deg;
+    let (mut reachable, mut joint_limited) = (0, 0);
+    for p in drawn_poses(20_000) {
+        let a = m.analyse(&p);
+        assert_eq!(
+            m.is_reachable(&p),
+            a.within_limits(),
+            "{p:?}: {:?}",
+            a.violations
+        );
+        reachable += usize::from(a.within_limits());
+        for i in 0..4 {
+            for (angle, is_u) in [
+                (a.legs.u_joint_rad[i], true),
+                (a.legs.s_joint_rad[i], false),
+            ] {
+                let flagged = a.violations.iter().any(|v| match *v {
+                    Violation::UJointAngle { leg, angle_deg, .. } if is_u && leg == i + 1 => {
+                        assert_eq!(angle_deg, angle.to_degrees());
+                        true
+                    }
+                    Violation::SJointAngle { leg, angle_deg, .. } if !is_u && leg == i + 1 => {
+                        assert_eq!(angle_deg, angle.to_degrees());
+                        true
+                    }
+                    _ => false,
+                });
+                // Away from the limit's last few ulps the two forms must agree.
+                let margin = (angle.to_degrees() - max_deg).abs();
+                if margin > 1e-9 {
+                    assert_eq!(flagged, angle.to_degrees() > max_deg, "{p:?} leg {i}");
+                }
+                joint_limited += usize::from(flagged);
+            }
+        }
+    }
+    // The draws cross the joint limit often and leave some poses reachable.
+    assert!(
+        reachable > 100 && joint_limited > 1000,
+        "{reachable} {joint_limited}"
+    );
+}
+
+#[test]
+fn the_eigenvalue_condition_number_matches_the_svd() {
+    // Over random poses (reachable or not) and near the paper's singular radial layout, the
+    // Jacobi route agrees with the SVD to a relative 1e-9 wherever it is used, and leaves
+    // everything from 1e3 up to the SVD itself.
+    let mut checked = 0;
+    let mut compare = |j: &Matrix4<f64>| {
+        let svd = conditioning::svd_condition_number(j);
+        let got = condition_number(j);
+        if svd <= 900.0 {
+            let eig = conditioning::condition_number_by_eigenvalues(j).expect("settles");
+            assert!((eig - svd).abs() / svd < 1e-9, "{eig} vs {svd}");
+            assert_eq!(got, eig);
+            checked += 1;
+        } else if svd > 1.1e3 {
+            assert_eq!(got, svd, "the SVD decides beyond 1e3");
+        } else {
+            assert!((got - svd).abs() / svd < 1e-9, "{got} vs {svd}");
+        }
+    };
+    let m = shipped();
+    for p in drawn_poses(20_000) {
+        compare(&m.jacobian(&p));
+    }
+    for exponent in 0..=14 {
+        let radial = with(|p| p.geometry.skew_rad = 10f64.powi(-exponent).to_radians());
+        for p in drawn_poses(200) {
+            compare(&radial.jacobian(&p));
+        }
+        compare(&radial.jacobian(&radial.home()));
+    }
+    for share in [1e-8, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1.0] {
+        compare(&with_singular_values([
+            1.0,
+            0.6,
+            0.2,
+            1.0 / (SINGULAR_CONDITION * share),
+        ]));
+    }
+    compare(&Matrix4::identity());
+    assert!(checked > 10_000, "{checked}");
+    // Singular up to the construction's rounding: refused by the SVD's figure, as before.
+    let singular = with_singular_values([1.0, 0.5, 0.2, 0.0]);
+    assert!(condition_number(&singular) > SINGULAR_CONDITION);
+    assert_eq!(
+        condition_number(&singular),
+        conditioning::svd_condition_number(&singular)
+    );
+}
+
+#[test]
+fn rod_lengths_alone_are_the_inverse_kinematics_rods() {
+    let m = shipped();
+    for p in drawn_poses(1000) {
+        assert_eq!(m.rod_lengths_m(&p), m.inverse_kinematics(&p).rod_lengths_m);
+    }
 }

@@ -1,0 +1,154 @@
+//! The Jacobian's 2-norm condition number, which `analyse` reports and the workspace test bounds,
+//! and the singularity guard of statics and inverse dynamics.
+//!
+//! κ₂(J) = σmax/σmin. nalgebra's general SVD (bidiagonalisation and implicit QR) gives it, but
+//! most of its work goes into singular vectors no one here needs. For a 4×4 J the squared singular
+//! values are the eigenvalues of the symmetric JᵀJ, and a cyclic Jacobi eigenvalue solve of a 4×4
+//! symmetric matrix is a handful of plane rotations, about a third of the SVD's time; it is
+//! written by hand because nalgebra's `symmetric_eigenvalues` is a general tridiagonal QR with the
+//! same overheads as its SVD.
+//!
+//! Forming JᵀJ squares the condition number, and so the rounding's effect on the smallest
+//! eigenvalue: its relative error is of order ε·κ², and that of κ half of it. So the eigenvalue
+//! route is used only where it answers to well below a millionth: κ ≤ [`EIGEN_CONDITION_MAX`]
+//! (ε·κ² ≈ 2e-10 there), which covers every pose of the usable workspace (`limits.condition_max`
+//! is at most 1e6 and 20 in the shipped file; the workspace's worst is about 14). Anything else
+//! (a badly conditioned or singular pose) gets the SVD as before, so decisions near
+//! [`SINGULAR_CONDITION`] are the SVD's.
+
+use super::{MechanismError, SINGULAR_CONDITION};
+use nalgebra::Matrix4;
+
+/// Largest condition number the eigenvalues of JᵀJ are trusted for (ours): there the squared
+/// condition number costs ε·κ² ≈ 2e-10 of relative precision; above it the SVD decides.
+const EIGEN_CONDITION_MAX: f64 = 1.0e3;
+
+/// Jacobi sweeps allowed before the eigenvalue route gives way to the SVD (ours; a 4×4 needs 3–5).
+const JACOBI_MAX_SWEEPS: usize = 10;
+
+/// Below this share of √(aₚₚ·a_qq) an off-diagonal entry is taken as zero (ours: a few ulps). At
+/// that size it changes no eigenvalue by more than a relative ε² or so.
+const JACOBI_TOLERANCE: f64 = 1.0e-16;
+
+/// Below this Frobenius condition number, as a share of [`SINGULAR_CONDITION`], the
+/// singularity guard accepts without an SVD (ours). κ_F ≥ κ₂ holds exactly; the factor 2 absorbs
+/// the rounding of the explicit inverse, whose relative error is of order κ·ε ≈ 1e-8 here.
+const FAST_ACCEPT_SHARE: f64 = 0.5;
+
+/// The 2-norm condition number σmax/σmin (infinite when σmin is 0).
+pub fn condition_number(j: &Matrix4<f64>) -> f64 {
+    match condition_number_by_eigenvalues(j) {
+        Some(kappa) if kappa <= EIGEN_CONDITION_MAX => kappa,
+        _ => svd_condition_number(j),
+    }
+}
+
+/// σmax/σmin from nalgebra's SVD: exact to the SVD's backward error at any conditioning.
+pub(super) fn svd_condition_number(j: &Matrix4<f64>) -> f64 {
+    let sv = j.singular_values();
+    let max = sv.max();
+    let min = sv.min();
+    if min > 0.0 { max / min } else { f64::INFINITY }
+}
+
+/// √(λmax/λmin) of JᵀJ by cyclic Jacobi rotations, or None when the solve does not settle or the
+/// smallest eigenvalue is not positive (then J is singular or nearly so, and the SVD must say).
+pub(super) fn condition_number_by_eigenvalues(j: &Matrix4<f64>) -> Option<f64> {
+    let mut a = [[0.0_f64; 4]; 4];
+    for r in 0..4 {
+        for c in r..4 {
+            let v = j.column(r).dot(&j.column(c));
+            a[r][c] = v;
+            a[c][r] = v;
+        }
+    }
+    // The rotations go in three rounds of two disjoint pairs, so that the two rotations of a
+    // round do not wait on each other.
+    const ROUNDS: [[(usize, usize); 2]; 3] = [[(0, 1), (2, 3)], [(0, 2), (1, 3)], [(0, 3), (1, 2)]];
+    for _ in 0..JACOBI_MAX_SWEEPS {
+        let mut rotated = false;
+        for round in ROUNDS {
+            for (p, q) in round {
+                rotated |= rotate(&mut a, p, q);
+            }
+        }
+        if !rotated {
+            let (mut max, mut min) = (a[0][0], a[0][0]);
+            for (i, row) in a.iter().enumerate().skip(1) {
+                max = max.max(row[i]);
+                min = min.min(row[i]);
+            }
+            return (min > 0.0 && max.is_finite()).then(|| (max / min).sqrt());
+        }
+    }
+    None
+}
+
+/// One Jacobi rotation of the symmetric `a` in the plane (p, q) that zeroes a[p][q]; false when
+/// a[p][q] is already negligible (or the matrix is not finite, which ends the sweeps unsettled).
+#[inline(always)]
+fn rotate(a: &mut [[f64; 4]; 4], p: usize, q: usize) -> bool {
+    let apq = a[p][q];
+    let (app, aqq) = (a[p][p], a[q][q]);
+    if !(apq.abs() > JACOBI_TOLERANCE * (app * aqq).abs().sqrt()) {
+        return false;
+    }
+    // tan φ of the rotation, with cot 2φ = (a_qq − a_pp)/(2·a_pq), the smaller root (|φ| ≤ π/4):
+    // t = sign(d)·e/(|d| + √(d² + e²)) with d = a_qq − a_pp, e = 2·a_pq; and cos φ from
+    // cos²φ = (1 + cos 2φ)/2 = (|d| + r)/(2r), so that the divisions can run side by side.
+    let d = aqq - app;
+    let e = 2.0 * apq;
+    let r = (d * d + e * e).sqrt();
+    let denominator = d.abs() + r;
+    let t = if d < 0.0 { -e } else { e } / denominator;
+    let c = (denominator / (2.0 * r)).sqrt();
+    let s = t * c;
+    a[p][p] = app - t * apq;
+    a[q][q] = aqq + t * apq;
+    a[p][q] = 0.0;
+    a[q][p] = 0.0;
+    for k in 0..4 {
+        if k != p && k != q {
+            let (akp, akq) = (a[k][p], a[k][q]);
+            let new_p = c * akp - s * akq;
+            let new_q = s * akp + c * akq;
+            a[k][p] = new_p;
+            a[p][k] = new_p;
+            a[k][q] = new_q;
+            a[q][k] = new_q;
+        }
+    }
+    true
+}
+
+/// The singularity guard of statics and inverse dynamics: refuses exactly the poses whose
+/// 2-norm condition number κ₂ exceeds [`SINGULAR_CONDITION`], without paying for an SVD at the
+/// poses the robot actually uses.
+///
+/// Why it is sound: for any invertible n×n matrix ‖A‖₂ ≤ ‖A‖_F ≤ √n·‖A‖₂, so
+/// κ₂(J) ≤ κ_F(J) = ‖J‖_F·‖J⁻¹‖_F ≤ n·κ₂(J). A κ_F at or below half the bound therefore proves
+/// κ₂ is below it and the pose is accepted with a 4×4 inverse and two Frobenius norms (tens of
+/// nanoseconds). Anything else (κ_F above that, or J not invertible) is decided by the SVD
+/// condition number as before, which the refusal also reports. The decision is the SVD guard's
+/// in every case; only the cost differs. A J that is not finite is refused as singular (infinite
+/// condition number) without an SVD, which would not terminate on it.
+pub(crate) fn singularity_guard(j: &Matrix4<f64>) -> Result<(), MechanismError> {
+    if !j.iter().all(|v| v.is_finite()) {
+        return Err(MechanismError::Singular {
+            condition_number: f64::INFINITY,
+        });
+    }
+    if let Some(inverse) = j.try_inverse() {
+        let frobenius_condition = j.norm() * inverse.norm();
+        if frobenius_condition <= SINGULAR_CONDITION * FAST_ACCEPT_SHARE {
+            return Ok(());
+        }
+    }
+    // κ_F > 5e7 means κ₂ > 1.25e7, far beyond the eigenvalue route's range: straight to the SVD.
+    let condition_number = svd_condition_number(j);
+    if condition_number <= SINGULAR_CONDITION {
+        Ok(())
+    } else {
+        Err(MechanismError::Singular { condition_number })
+    }
+}
