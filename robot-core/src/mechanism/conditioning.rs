@@ -26,9 +26,10 @@ const EIGEN_CONDITION_MAX: f64 = 1.0e3;
 /// Jacobi sweeps allowed before the eigenvalue route gives way to the SVD (ours; a 4×4 needs 3–5).
 const JACOBI_MAX_SWEEPS: usize = 10;
 
-/// Below this share of √(aₚₚ·a_qq) an off-diagonal entry is taken as zero (ours: a few ulps). At
-/// that size it changes no eigenvalue by more than a relative ε² or so.
-const JACOBI_TOLERANCE: f64 = 1.0e-16;
+/// The sweeps stop when the off-diagonal part E of the rotated matrix has ‖E‖_F at most this share
+/// of its smallest diagonal entry (ours). By Weyl's theorem every eigenvalue is then within ‖E‖₂ ≤
+/// ‖E‖_F of a diagonal entry, so λmin is known to this relative precision, and κ to half of it.
+const JACOBI_TOLERANCE: f64 = 1.0e-13;
 
 /// Below this Frobenius condition number, as a share of [`SINGULAR_CONDITION`], the
 /// singularity guard accepts without an SVD (ours). κ_F ≥ κ₂ holds exactly; the factor 2 absorbs
@@ -62,49 +63,75 @@ pub(super) fn condition_number_by_eigenvalues(j: &Matrix4<f64>) -> Option<f64> {
             a[c][r] = v;
         }
     }
-    // The rotations go in three rounds of two disjoint pairs, so that the two rotations of a
-    // round do not wait on each other.
-    const ROUNDS: [[(usize, usize); 2]; 3] = [[(0, 1), (2, 3)], [(0, 2), (1, 3)], [(0, 3), (1, 2)]];
     for _ in 0..JACOBI_MAX_SWEEPS {
-        let mut rotated = false;
-        for round in ROUNDS {
-            for (p, q) in round {
-                rotated |= rotate(&mut a, p, q);
-            }
+        let (mut max, mut min) = (a[0][0], a[0][0]);
+        for (i, row) in a.iter().enumerate().skip(1) {
+            max = max.max(row[i]);
+            min = min.min(row[i]);
         }
-        if !rotated {
-            let (mut max, mut min) = (a[0][0], a[0][0]);
-            for (i, row) in a.iter().enumerate().skip(1) {
-                max = max.max(row[i]);
-                min = min.min(row[i]);
-            }
-            return (min > 0.0 && max.is_finite()).then(|| (max / min).sqrt());
+        // ‖E‖_F² = 2·Σ_{p<q} a_pq².
+        let off = 2.0
+            * (a[0][1] * a[0][1]
+                + a[0][2] * a[0][2]
+                + a[0][3] * a[0][3]
+                + a[1][2] * a[1][2]
+                + a[1][3] * a[1][3]
+                + a[2][3] * a[2][3]);
+        if !(min > 0.0 && max.is_finite() && off.is_finite()) {
+            // Not positive definite as computed (singular or nearly so), or not finite.
+            return None;
         }
+        if off <= (JACOBI_TOLERANCE * min) * (JACOBI_TOLERANCE * min) {
+            return Some((max / min).sqrt());
+        }
+        // Three rounds of two disjoint planes. A rotation in (p, q) leaves a_rr, a_ss and a_rs
+        // of the other plane (r, s) as they are, so both rotations of a round are worked out
+        // from the matrix before it, side by side, and then applied; the two commute.
+        round(&mut a, (0, 1), (2, 3));
+        round(&mut a, (0, 2), (1, 3));
+        round(&mut a, (0, 3), (1, 2));
     }
     None
 }
 
-/// One Jacobi rotation of the symmetric `a` in the plane (p, q) that zeroes a[p][q]; false when
-/// a[p][q] is already negligible (or the matrix is not finite, which ends the sweeps unsettled).
+/// The Jacobi rotations in two disjoint planes (p, q) and (r, s).
 #[inline(always)]
-fn rotate(a: &mut [[f64; 4]; 4], p: usize, q: usize) -> bool {
+fn round(a: &mut [[f64; 4]; 4], first: (usize, usize), second: (usize, usize)) {
+    let one = rotation(a, first.0, first.1);
+    let two = rotation(a, second.0, second.1);
+    apply(a, first.0, first.1, one);
+    apply(a, second.0, second.1, two);
+}
+
+/// The Jacobi rotation in the plane (p, q) that zeroes a[p][q], as (tan φ, cos φ, sin φ); None
+/// when a[p][q] is already zero.
+#[inline(always)]
+fn rotation(a: &[[f64; 4]; 4], p: usize, q: usize) -> Option<(f64, f64, f64)> {
     let apq = a[p][q];
-    let (app, aqq) = (a[p][p], a[q][q]);
-    if !(apq.abs() > JACOBI_TOLERANCE * (app * aqq).abs().sqrt()) {
-        return false;
+    if apq == 0.0 {
+        return None;
     }
-    // tan φ of the rotation, with cot 2φ = (a_qq − a_pp)/(2·a_pq), the smaller root (|φ| ≤ π/4):
+    // tan φ with cot 2φ = (a_qq − a_pp)/(2·a_pq), the smaller root (|φ| ≤ π/4):
     // t = sign(d)·e/(|d| + √(d² + e²)) with d = a_qq − a_pp, e = 2·a_pq; and cos φ from
-    // cos²φ = (1 + cos 2φ)/2 = (|d| + r)/(2r), so that the divisions can run side by side.
-    let d = aqq - app;
+    // cos²φ = (1 + cos 2φ)/2 = (|d| + r)/(2r), so that the two divisions run side by side.
+    let d = a[q][q] - a[p][p];
     let e = 2.0 * apq;
     let r = (d * d + e * e).sqrt();
     let denominator = d.abs() + r;
     let t = if d < 0.0 { -e } else { e } / denominator;
     let c = (denominator / (2.0 * r)).sqrt();
-    let s = t * c;
-    a[p][p] = app - t * apq;
-    a[q][q] = aqq + t * apq;
+    Some((t, c, t * c))
+}
+
+/// Applies a rotation from [`rotation`]: a ← Gᵀ·a·G.
+#[inline(always)]
+fn apply(a: &mut [[f64; 4]; 4], p: usize, q: usize, rotation: Option<(f64, f64, f64)>) {
+    let Some((t, c, s)) = rotation else {
+        return;
+    };
+    let apq = a[p][q];
+    a[p][p] -= t * apq;
+    a[q][q] += t * apq;
     a[p][q] = 0.0;
     a[q][p] = 0.0;
     for k in 0..4 {
@@ -118,7 +145,6 @@ fn rotate(a: &mut [[f64; 4]; 4], p: usize, q: usize) -> bool {
             a[q][k] = new_q;
         }
     }
-    true
 }
 
 /// The singularity guard of statics and inverse dynamics: refuses exactly the poses whose

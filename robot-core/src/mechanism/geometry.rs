@@ -34,7 +34,7 @@ pub(super) struct PoseGeometry {
 }
 
 impl PoseGeometry {
-    #[inline]
+    #[inline(always)]
     pub fn new(
         pose: &Pose,
         base_radius_m: f64,

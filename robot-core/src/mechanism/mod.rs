@@ -465,7 +465,7 @@ impl Mechanism {
         (pose.x_m - self.params.geometry.base_radius_m) * pose.yaw_rad.tan()
     }
 
-    #[inline]
+    #[inline(always)]
     fn geometry(&self, pose: &Pose) -> PoseGeometry {
         PoseGeometry::new(
             pose,
