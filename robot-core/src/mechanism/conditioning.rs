@@ -55,14 +55,9 @@ pub(super) fn svd_condition_number(j: &Matrix4<f64>) -> f64 {
 /// √(λmax/λmin) of JᵀJ by cyclic Jacobi rotations, or None when the solve does not settle or the
 /// smallest eigenvalue is not positive (then J is singular or nearly so, and the SVD must say).
 pub(super) fn condition_number_by_eigenvalues(j: &Matrix4<f64>) -> Option<f64> {
-    let mut a = [[0.0_f64; 4]; 4];
-    for r in 0..4 {
-        for c in r..4 {
-            let v = j.column(r).dot(&j.column(c));
-            a[r][c] = v;
-            a[c][r] = v;
-        }
-    }
+    // JᵀJ; entry (r, c) and (c, r) are the same sum in the same order, so it is exactly symmetric.
+    let mut a: [[f64; 4]; 4] =
+        std::array::from_fn(|r| std::array::from_fn(|c| j.column(r).dot(&j.column(c))));
     for _ in 0..JACOBI_MAX_SWEEPS {
         let (mut max, mut min) = (a[0][0], a[0][0]);
         for (i, row) in a.iter().enumerate().skip(1) {
@@ -99,8 +94,8 @@ pub(super) fn condition_number_by_eigenvalues(j: &Matrix4<f64>) -> Option<f64> {
 fn round(a: &mut [[f64; 4]; 4], first: (usize, usize), second: (usize, usize)) {
     let one = rotation(a, first.0, first.1);
     let two = rotation(a, second.0, second.1);
-    apply(a, first.0, first.1, one);
-    apply(a, second.0, second.1, two);
+    apply(a, first, second, one);
+    apply(a, second, first, two);
 }
 
 /// The Jacobi rotation in the plane (p, q) that zeroes a[p][q], as (tan φ, cos φ, sin φ); None
@@ -123,9 +118,15 @@ fn rotation(a: &[[f64; 4]; 4], p: usize, q: usize) -> Option<(f64, f64, f64)> {
     Some((t, c, t * c))
 }
 
-/// Applies a rotation from [`rotation`]: a ← Gᵀ·a·G.
+/// Applies a rotation from [`rotation`] in the plane (p, q), whose other indices are `others`:
+/// a ← Gᵀ·a·G.
 #[inline(always)]
-fn apply(a: &mut [[f64; 4]; 4], p: usize, q: usize, rotation: Option<(f64, f64, f64)>) {
+fn apply(
+    a: &mut [[f64; 4]; 4],
+    (p, q): (usize, usize),
+    others: (usize, usize),
+    rotation: Option<(f64, f64, f64)>,
+) {
     let Some((t, c, s)) = rotation else {
         return;
     };
@@ -134,16 +135,14 @@ fn apply(a: &mut [[f64; 4]; 4], p: usize, q: usize, rotation: Option<(f64, f64, 
     a[q][q] += t * apq;
     a[p][q] = 0.0;
     a[q][p] = 0.0;
-    for k in 0..4 {
-        if k != p && k != q {
-            let (akp, akq) = (a[k][p], a[k][q]);
-            let new_p = c * akp - s * akq;
-            let new_q = s * akp + c * akq;
-            a[k][p] = new_p;
-            a[p][k] = new_p;
-            a[k][q] = new_q;
-            a[q][k] = new_q;
-        }
+    for k in [others.0, others.1] {
+        let (akp, akq) = (a[k][p], a[k][q]);
+        let new_p = c * akp - s * akq;
+        let new_q = s * akp + c * akq;
+        a[k][p] = new_p;
+        a[p][k] = new_p;
+        a[k][q] = new_q;
+        a[q][k] = new_q;
     }
 }
 

@@ -1,6 +1,6 @@
 //! The 3-UPS + UPR parallel spreader: inverse kinematics, the analytic Jacobian, joint angles and
-//! the limit check. Forward kinematics, statics/dynamics and the geometry they share live in the
-//! submodules.
+//! the limit check. Forward kinematics, statics/dynamics, the geometry they share, the condition
+//! number with the singularity guard, and the joint angles' arctangent live in the submodules.
 //!
 //! Frames and conventions follow `docs/MECHANISM.md`: base frame O with Z up, legs 1–4 anchored at
 //! A1 = (L,0,0), A2 = (0,L,0), A3 = (−L,0,0), A4 = (0,−L,0); leg 1 is the UPR leg, whose constraints
