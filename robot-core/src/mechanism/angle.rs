@@ -1,6 +1,6 @@
 //! The angle between two vectors from the sine-like and cosine-like parts the joint angles are
 //! computed from: atan2(y, x) for y ≥ 0, to within 2 ulps of libm's correctly rounded `atan2`
-//! (a test holds it there) and about three times faster.
+//! (a test holds it there), and much cheaper.
 //!
 //! Each of the eight joint angles of a pose is one of these, every control tick, and libm's
 //! `atan2` (correctly rounded, with a slow path) was most of inverse kinematics' time. Here the

@@ -1,12 +1,12 @@
 //! The Jacobian's 2-norm condition number, which `analyse` reports and the workspace test bounds,
 //! and the singularity guard of statics and inverse dynamics.
 //!
-//! κ₂(J) = σmax/σmin. nalgebra's general SVD (bidiagonalisation and implicit QR) gives it, but
-//! most of its work goes into singular vectors no one here needs. For a 4×4 J the squared singular
-//! values are the eigenvalues of the symmetric JᵀJ, and a cyclic Jacobi eigenvalue solve of a 4×4
-//! symmetric matrix is a handful of plane rotations, about a third of the SVD's time; it is
-//! written by hand because nalgebra's `symmetric_eigenvalues` is a general tridiagonal QR with the
-//! same overheads as its SVD.
+//! κ₂(J) = σmax/σmin. nalgebra's SVD (bidiagonalisation and implicit QR, written for any size)
+//! gives it at about 3 µs on the project's machine under load. For a 4×4 J the squared singular
+//! values are the eigenvalues of the symmetric JᵀJ, and a cyclic Jacobi solve of a 4×4 symmetric
+//! matrix is a few sweeps of six plane rotations, about 40% of the SVD's time (the per_tick
+//! bench keeps the SVD beside it). It is written by hand on a plain 4×4 array; nalgebra's
+//! `symmetric_eigenvalues` (a general tridiagonal QR) was not tried.
 //!
 //! Forming JᵀJ squares the condition number, and so the rounding's effect on the smallest
 //! eigenvalue: its relative error is of order ε·κ², and that of κ half of it. So the eigenvalue

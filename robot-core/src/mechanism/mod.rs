@@ -487,11 +487,11 @@ impl Mechanism {
         self.geometry(pose).rod_lengths_m
     }
 
-    /// Each joint's bend from its neutral, as the sine-like |s × n| and cosine-like s·n of the
-    /// angle between the rod vector s and the neutral n, scaled by |s|·|n|: U joints first, then
-    /// S (R) joints. The S (or R) joint's neutral is fixed to the platform, so it turns with R.
-    /// The rod vector is used as it is (an angle does not depend on the lengths), which spares
-    /// normalising it and the rounding that would add.
+    /// Each joint's bend from its neutral, as the sine-like |ŝ × n| and cosine-like ŝ·n of the
+    /// angle between the rod's unit vector ŝ and the neutral n: U joints first, then S (R)
+    /// joints. The S (or R) joint's neutral is fixed to the platform, so it turns with R. The
+    /// unit vector (not the rod vector, whose angle is the same) because at home it is the
+    /// neutral bit for bit, so the home pose's joints are exactly 0.
     #[inline]
     fn bends(&self, g: &PoseGeometry) -> [Bend; 2 * LEGS] {
         std::array::from_fn(|k| {
@@ -500,7 +500,7 @@ impl Mechanism {
             } else {
                 (k - LEGS, g.rotation * self.neutral[k - LEGS])
             };
-            let s = &g.rod_vectors[i];
+            let s = &g.rod_units[i];
             Bend {
                 cross: s.cross(&neutral),
                 dot: s.dot(&neutral),

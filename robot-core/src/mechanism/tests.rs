@@ -87,8 +87,10 @@ fn the_home_pose_has_neutral_joints_and_mirror_symmetric_legs() {
     let m = shipped();
     let legs = m.inverse_kinematics(&m.home());
     for i in 0..4 {
-        assert!(legs.u_joint_rad[i].abs() < 1e-12);
-        assert!(legs.s_joint_rad[i].abs() < 1e-12);
+        // Exactly: the neutrals are the home pose's rod directions, and the CLI and the APIs
+        // report these zeros.
+        assert_eq!(legs.u_joint_rad[i], 0.0);
+        assert_eq!(legs.s_joint_rad[i], 0.0);
     }
     // Legs 2 and 4 mirror each other about the X–Z plane.
     assert!((legs.rod_lengths_m[1] - legs.rod_lengths_m[3]).abs() < 1e-12);
