@@ -1,0 +1,179 @@
+//! The Jacobian's 2-norm condition number, which `analyse` reports and the workspace test bounds,
+//! and the singularity guard of statics and inverse dynamics.
+//!
+//! κ₂(J) = σmax/σmin. nalgebra's SVD (bidiagonalisation and implicit QR, written for any size)
+//! gives it at about 3 µs on the project's machine under load. For a 4×4 J the squared singular
+//! values are the eigenvalues of the symmetric JᵀJ, and a cyclic Jacobi solve of a 4×4 symmetric
+//! matrix is a few sweeps of six plane rotations, about 40% of the SVD's time (the per_tick
+//! bench keeps the SVD beside it). It is written by hand on a plain 4×4 array; nalgebra's
+//! `symmetric_eigenvalues` (a general tridiagonal QR) was not tried.
+//!
+//! Forming JᵀJ squares the condition number, and so the rounding's effect on the smallest
+//! eigenvalue: its relative error is of order ε·κ², and that of κ half of it. So the eigenvalue
+//! route is used only where it answers to well below a millionth: κ ≤ [`EIGEN_CONDITION_MAX`]
+//! (ε·κ² ≈ 2e-10 there), which covers every pose of the usable workspace (`limits.condition_max`
+//! is at most 1e6 and 20 in the shipped file; the workspace's worst is about 14). Anything else
+//! (a badly conditioned or singular pose) gets the SVD as before, so decisions near
+//! [`SINGULAR_CONDITION`] are the SVD's.
+
+use super::{MechanismError, SINGULAR_CONDITION};
+use nalgebra::Matrix4;
+
+/// Largest condition number the eigenvalues of JᵀJ are trusted for (ours): there the squared
+/// condition number costs ε·κ² ≈ 2e-10 of relative precision; above it the SVD decides.
+const EIGEN_CONDITION_MAX: f64 = 1.0e3;
+
+/// Jacobi sweeps allowed before the eigenvalue route gives way to the SVD (ours; a 4×4 needs 3–5).
+const JACOBI_MAX_SWEEPS: usize = 10;
+
+/// The sweeps stop when the off-diagonal part E of the rotated matrix has ‖E‖_F at most this share
+/// of its smallest diagonal entry (ours). By Weyl's theorem every eigenvalue is then within ‖E‖₂ ≤
+/// ‖E‖_F of a diagonal entry, so λmin is known to this relative precision, and κ to half of it.
+const JACOBI_TOLERANCE: f64 = 1.0e-13;
+
+/// Below this Frobenius condition number, as a share of [`SINGULAR_CONDITION`], the
+/// singularity guard accepts without an SVD (ours). κ_F ≥ κ₂ holds exactly; the factor 2 absorbs
+/// the rounding of the explicit inverse, whose relative error is of order κ·ε ≈ 1e-8 here.
+const FAST_ACCEPT_SHARE: f64 = 0.5;
+
+/// The 2-norm condition number σmax/σmin (infinite when σmin is 0).
+pub fn condition_number(j: &Matrix4<f64>) -> f64 {
+    match condition_number_by_eigenvalues(j) {
+        Some(kappa) if kappa <= EIGEN_CONDITION_MAX => kappa,
+        _ => svd_condition_number(j),
+    }
+}
+
+/// σmax/σmin from nalgebra's SVD: exact to the SVD's backward error at any conditioning.
+pub(super) fn svd_condition_number(j: &Matrix4<f64>) -> f64 {
+    let sv = j.singular_values();
+    let max = sv.max();
+    let min = sv.min();
+    if min > 0.0 { max / min } else { f64::INFINITY }
+}
+
+/// √(λmax/λmin) of JᵀJ by cyclic Jacobi rotations, or None when the solve does not settle or the
+/// smallest eigenvalue is not positive (then J is singular or nearly so, and the SVD must say).
+pub(super) fn condition_number_by_eigenvalues(j: &Matrix4<f64>) -> Option<f64> {
+    // JᵀJ; entry (r, c) and (c, r) are the same sum in the same order, so it is exactly symmetric.
+    let mut a: [[f64; 4]; 4] =
+        std::array::from_fn(|r| std::array::from_fn(|c| j.column(r).dot(&j.column(c))));
+    for _ in 0..JACOBI_MAX_SWEEPS {
+        let (mut max, mut min) = (a[0][0], a[0][0]);
+        for (i, row) in a.iter().enumerate().skip(1) {
+            max = max.max(row[i]);
+            min = min.min(row[i]);
+        }
+        // ‖E‖_F² = 2·Σ_{p<q} a_pq².
+        let off = 2.0
+            * (a[0][1] * a[0][1]
+                + a[0][2] * a[0][2]
+                + a[0][3] * a[0][3]
+                + a[1][2] * a[1][2]
+                + a[1][3] * a[1][3]
+                + a[2][3] * a[2][3]);
+        if !(min > 0.0 && max.is_finite() && off.is_finite()) {
+            // Not positive definite as computed (singular or nearly so), or not finite.
+            return None;
+        }
+        if off <= (JACOBI_TOLERANCE * min) * (JACOBI_TOLERANCE * min) {
+            return Some((max / min).sqrt());
+        }
+        // Three rounds of two disjoint planes. A rotation in (p, q) leaves a_rr, a_ss and a_rs
+        // of the other plane (r, s) as they are, so both rotations of a round are worked out
+        // from the matrix before it, side by side, and then applied; the two commute.
+        round(&mut a, (0, 1), (2, 3));
+        round(&mut a, (0, 2), (1, 3));
+        round(&mut a, (0, 3), (1, 2));
+    }
+    None
+}
+
+/// The Jacobi rotations in two disjoint planes (p, q) and (r, s).
+#[inline(always)]
+fn round(a: &mut [[f64; 4]; 4], first: (usize, usize), second: (usize, usize)) {
+    let one = rotation(a, first.0, first.1);
+    let two = rotation(a, second.0, second.1);
+    apply(a, first, second, one);
+    apply(a, second, first, two);
+}
+
+/// The Jacobi rotation in the plane (p, q) that zeroes a[p][q], as (tan φ, cos φ, sin φ); None
+/// when a[p][q] is already zero.
+#[inline(always)]
+fn rotation(a: &[[f64; 4]; 4], p: usize, q: usize) -> Option<(f64, f64, f64)> {
+    let apq = a[p][q];
+    if apq == 0.0 {
+        return None;
+    }
+    // tan φ with cot 2φ = (a_qq − a_pp)/(2·a_pq), the smaller root (|φ| ≤ π/4):
+    // t = sign(d)·e/(|d| + √(d² + e²)) with d = a_qq − a_pp, e = 2·a_pq; and cos φ from
+    // cos²φ = (1 + cos 2φ)/2 = (|d| + r)/(2r), so that the two divisions run side by side.
+    let d = a[q][q] - a[p][p];
+    let e = 2.0 * apq;
+    let r = (d * d + e * e).sqrt();
+    let denominator = d.abs() + r;
+    let t = if d < 0.0 { -e } else { e } / denominator;
+    let c = (denominator / (2.0 * r)).sqrt();
+    Some((t, c, t * c))
+}
+
+/// Applies a rotation from [`rotation`] in the plane (p, q), whose other indices are `others`:
+/// a ← Gᵀ·a·G.
+#[inline(always)]
+fn apply(
+    a: &mut [[f64; 4]; 4],
+    (p, q): (usize, usize),
+    others: (usize, usize),
+    rotation: Option<(f64, f64, f64)>,
+) {
+    let Some((t, c, s)) = rotation else {
+        return;
+    };
+    let apq = a[p][q];
+    a[p][p] -= t * apq;
+    a[q][q] += t * apq;
+    a[p][q] = 0.0;
+    a[q][p] = 0.0;
+    for k in [others.0, others.1] {
+        let (akp, akq) = (a[k][p], a[k][q]);
+        let new_p = c * akp - s * akq;
+        let new_q = s * akp + c * akq;
+        a[k][p] = new_p;
+        a[p][k] = new_p;
+        a[k][q] = new_q;
+        a[q][k] = new_q;
+    }
+}
+
+/// The singularity guard of statics and inverse dynamics: refuses exactly the poses whose
+/// 2-norm condition number κ₂ exceeds [`SINGULAR_CONDITION`], without paying for an SVD at the
+/// poses the robot actually uses.
+///
+/// Why it is sound: for any invertible n×n matrix ‖A‖₂ ≤ ‖A‖_F ≤ √n·‖A‖₂, so
+/// κ₂(J) ≤ κ_F(J) = ‖J‖_F·‖J⁻¹‖_F ≤ n·κ₂(J). A κ_F at or below half the bound therefore proves
+/// κ₂ is below it and the pose is accepted with a 4×4 inverse and two Frobenius norms (tens of
+/// nanoseconds). Anything else (κ_F above that, or J not invertible) is decided by the SVD
+/// condition number as before, which the refusal also reports. The decision is the SVD guard's
+/// in every case; only the cost differs. A J that is not finite is refused as singular (infinite
+/// condition number) without an SVD, which would not terminate on it.
+pub(crate) fn singularity_guard(j: &Matrix4<f64>) -> Result<(), MechanismError> {
+    if !j.iter().all(|v| v.is_finite()) {
+        return Err(MechanismError::Singular {
+            condition_number: f64::INFINITY,
+        });
+    }
+    if let Some(inverse) = j.try_inverse() {
+        let frobenius_condition = j.norm() * inverse.norm();
+        if frobenius_condition <= SINGULAR_CONDITION * FAST_ACCEPT_SHARE {
+            return Ok(());
+        }
+    }
+    // κ_F > 5e7 means κ₂ > 1.25e7, far beyond the eigenvalue route's range: straight to the SVD.
+    let condition_number = svd_condition_number(j);
+    if condition_number <= SINGULAR_CONDITION {
+        Ok(())
+    } else {
+        Err(MechanismError::Singular { condition_number })
+    }
+}
