@@ -304,12 +304,14 @@ impl MechanismParams {
 }
 
 // ---------------------------------------------------------------------------------------------
-// The robot file
+// The robot file, as written: millimetres, degrees and milliseconds, validated in those units so
+// that a refusal names the file's key and its limit in the file's unit. [`RobotParams`] below is
+// what the rest of robot-core reads, converted once to metres, radians and seconds.
 
 /// A linear axis: travel from 0 and a speed rating.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct LinearAxis {
+pub struct LinearAxisFile {
     /// Travel from 0, mm.
     pub travel_mm: f64,
     /// Speed rating, mm/s.
@@ -319,7 +321,7 @@ pub struct LinearAxis {
 /// `[slewing]`: the rotary axis under the spreader.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Slewing {
+pub struct SlewingFile {
     /// Range either side of straight ahead, degrees.
     pub range_deg: f64,
     /// Speed rating, degrees/s.
@@ -339,7 +341,7 @@ pub struct Chassis {
 /// `[envelope]`: the robot's outer dimensions.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Envelope {
+pub struct EnvelopeFile {
     /// Length, mm.
     pub length_mm: f64,
     /// Width, mm.
@@ -351,7 +353,7 @@ pub struct Envelope {
 /// `[patient]`: the patients the robot may carry.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct PatientRange {
+pub struct PatientRangeFile {
     /// Shortest patient, mm.
     pub height_min_mm: f64,
     /// Tallest patient, mm.
@@ -365,7 +367,7 @@ pub struct PatientRange {
 /// `[comfort]`: the body-angle band in which a carried person is comfortable.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Comfort {
+pub struct ComfortFile {
     /// Lower edge of the band, degrees.
     pub body_angle_min_deg: f64,
     /// Upper edge of the band, degrees.
@@ -381,7 +383,7 @@ pub struct Comfort {
 /// `[workspace]`: what the workspace analysis checks.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct WorkspaceSpec {
+pub struct WorkspaceSpecFile {
     /// Required horizontal trajectory range of a carried person, mm.
     pub required_horizontal_mm: f64,
     /// Required vertical trajectory range, mm.
@@ -424,12 +426,12 @@ pub struct Rods {
 /// `[axes]`: the other axes' accelerations.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Axes {
+pub struct AxesFile {
     /// Linear slide, mm/s².
     pub slide_accel_max_mm_s2: f64,
     /// Lifting device, mm/s².
     pub lift_accel_max_mm_s2: f64,
-    /// Slewing device, degrees/s².
+    /// SlewingFile device, degrees/s².
     pub slewing_accel_max_deg_s2: f64,
     /// Chassis, planned motion, m/s².
     pub chassis_accel_max_m_s2: f64,
@@ -440,7 +442,7 @@ pub struct Axes {
 /// `[mount]`: where the spreader sits on the robot.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Mount {
+pub struct MountFile {
     /// Height of the spreader's base frame above the floor with the lift at 0, mm.
     pub base_height_mm: f64,
 }
@@ -448,7 +450,7 @@ pub struct Mount {
 /// One kind of surface's seat heights.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct SeatRange {
+pub struct SeatRangeFile {
     /// Seat height when none is given, mm.
     pub default_mm: f64,
     /// Lowest accepted seat height, mm.
@@ -460,23 +462,23 @@ pub struct SeatRange {
 /// `[surfaces]`: seat heights by kind of surface.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Surfaces {
+pub struct SurfacesFile {
     /// A chair.
-    pub chair: SeatRange,
+    pub chair: SeatRangeFile,
     /// A wheelchair.
-    pub wheelchair: SeatRange,
+    pub wheelchair: SeatRangeFile,
     /// A bed.
-    pub bed: SeatRange,
+    pub bed: SeatRangeFile,
     /// A sofa.
-    pub sofa: SeatRange,
+    pub sofa: SeatRangeFile,
     /// A commode.
-    pub commode: SeatRange,
+    pub commode: SeatRangeFile,
 }
 
 /// `[planner]`: the shape of a transfer.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Planner {
+pub struct PlannerFile {
     /// Where the robot starts from the seated person, m.
     pub approach_distance_m: f64,
     /// Transport distance when none is given, m.
@@ -512,7 +514,7 @@ pub struct Planner {
 /// `[control]`: the control loop.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Control {
+pub struct ControlFile {
     /// Loop rate, Hz.
     pub rate_hz: f64,
     /// Command channel capacity.
@@ -530,7 +532,7 @@ pub struct Control {
 /// `[faults]`: fault detection thresholds.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Faults {
+pub struct FaultsFile {
     /// Stall detection window, ms.
     pub stall_window_ms: f64,
     /// Speed above which a rod counts as commanded to move, mm/s.
@@ -554,7 +556,7 @@ pub struct Faults {
 /// `[tactile]`: the back tactile-pressure array and its model.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Tactile {
+pub struct TactileFile {
     /// Taxel rows, along the spine.
     pub rows: usize,
     /// Taxel columns, across the back.
@@ -578,12 +580,12 @@ pub struct Tactile {
 /// `[simulation]`: the simulated backend.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Simulation {
+pub struct SimulationFile {
     /// Rod encoder noise, mm.
     pub rod_position_noise_mm: f64,
     /// Rod force sensor noise, N.
     pub rod_force_noise_n: f64,
-    /// Other axes' encoder noise, mm (or mdeg for slewing).
+    /// Other axes' encoder noise, mm (the simulator applies the same number as mrad to slewing).
     pub axis_position_noise_mm: f64,
     /// Extra measured force of an overload fault, N.
     pub overload_extra_n: f64,
@@ -610,7 +612,7 @@ pub struct LoadCheck {
 /// `[duty]`: the spreader rods' intermittent duty rating.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Duty {
+pub struct DutyFile {
     /// The rod's rated duty cycle at full load (on-time share of a cycle).
     pub rated_fraction: f64,
     /// On-time a rod may build up before it must rest, s.
@@ -621,64 +623,59 @@ pub struct Duty {
     pub on_speed_mm_s: f64,
 }
 
-/// A validated robot file.
+/// A robot file as written, in its own units (mm, degrees, ms); [`RobotFile::from_toml`] validates
+/// it, and [`RobotParams`] is the same file in SI.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct RobotParams {
+pub struct RobotFile {
     /// The linear slide (horizontal).
-    pub slide: LinearAxis,
+    pub slide: LinearAxisFile,
     /// The lifting device (vertical).
-    pub lift: LinearAxis,
+    pub lift: LinearAxisFile,
     /// The slewing device.
-    pub slewing: Slewing,
+    pub slewing: SlewingFile,
     /// The mobile chassis.
     pub chassis: Chassis,
     /// Outer dimensions.
-    pub envelope: Envelope,
+    pub envelope: EnvelopeFile,
     /// Supported patients.
-    pub patient: PatientRange,
+    pub patient: PatientRangeFile,
     /// Comfortable body-angle band.
-    pub comfort: Comfort,
+    pub comfort: ComfortFile,
     /// Workspace requirement.
-    pub workspace: WorkspaceSpec,
+    pub workspace: WorkspaceSpecFile,
     /// Backend choice.
     pub hardware: HardwareSection,
     /// Rod acceleration.
     pub rods: Rods,
     /// Other axes' accelerations.
-    pub axes: Axes,
+    pub axes: AxesFile,
     /// Spreader mount.
-    pub mount: Mount,
+    pub mount: MountFile,
     /// Seat heights by kind.
-    pub surfaces: Surfaces,
+    pub surfaces: SurfacesFile,
     /// Transfer shape.
-    pub planner: Planner,
+    pub planner: PlannerFile,
     /// Control loop.
-    pub control: Control,
+    pub control: ControlFile,
     /// Fault detection.
-    pub faults: Faults,
+    pub faults: FaultsFile,
     /// Tactile array.
-    pub tactile: Tactile,
+    pub tactile: TactileFile,
     /// Simulated backend.
-    pub simulation: Simulation,
+    pub simulation: SimulationFile,
     /// Measured load against the entered weight.
     pub load_check: LoadCheck,
     /// The rods' duty cycle.
-    pub duty: Duty,
+    pub duty: DutyFile,
 }
 
-impl RobotParams {
-    /// Parses and validates a robot file's text.
+impl RobotFile {
+    /// Parses and validates a robot file's text, in the file's units.
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
-        let params: RobotParams = parse_toml(text)?;
-        params.validate()?;
-        Ok(params)
-    }
-
-    /// The shipped defaults (`config/robot.toml`).
-    pub fn shipped() -> Self {
-        // The shipped file is part of the build and covered by a test, so this cannot fail at run time.
-        Self::from_toml(SHIPPED_ROBOT_TOML).expect("the shipped config/robot.toml is valid")
+        let file: RobotFile = parse_toml(text)?;
+        file.validate()?;
+        Ok(file)
     }
 
     fn validate(&self) -> Result<(), ConfigError> {
@@ -1029,10 +1026,491 @@ impl RobotParams {
         )?;
         Ok(())
     }
+}
 
-    /// The grid steps the workspace analysis accepts, mm.
+// ---------------------------------------------------------------------------------------------
+// The robot file in SI: what robot-core reads. Built only from a validated [`RobotFile`], so every
+// value here passed the file's checks; the conversions below are the only ones robot-core makes
+// from the file's units (the rest go through [`crate::units`] at an input or report edge).
+
+use crate::units::{m_from_mm, rad_from_deg, s_from_ms};
+
+/// A linear axis: travel from 0 and a speed rating.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LinearAxis {
+    /// Travel from 0, m (`travel_mm`).
+    pub travel_m: f64,
+    /// Speed rating, m/s (`speed_max_mm_s`).
+    pub speed_max_m_s: f64,
+}
+
+/// `[slewing]`: the rotary axis under the spreader.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Slewing {
+    /// Range either side of straight ahead, rad (`range_deg`).
+    pub range_rad: f64,
+    /// Speed rating, rad/s (`speed_max_deg_s`).
+    pub speed_max_rad_s: f64,
+}
+
+/// `[envelope]`: the robot's outer dimensions.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Envelope {
+    /// Length, m.
+    pub length_m: f64,
+    /// Width, m.
+    pub width_m: f64,
+    /// Height, m.
+    pub height_m: f64,
+}
+
+/// `[patient]`: the patients the robot may carry.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PatientRange {
+    /// Shortest patient, m.
+    pub height_min_m: f64,
+    /// Tallest patient, m.
+    pub height_max_m: f64,
+    /// Lightest patient, kg.
+    pub weight_min_kg: f64,
+    /// Heaviest patient, kg.
+    pub weight_max_kg: f64,
+}
+
+/// `[comfort]`: the body-angle band in which a carried person is comfortable.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Comfort {
+    /// Lower edge of the band, rad.
+    pub body_angle_min_rad: f64,
+    /// Upper edge of the band, rad.
+    pub body_angle_max_rad: f64,
+    /// Whether the planner's comfort governor stretches timing to keep the pressure rate down.
+    pub governor: bool,
+    /// The governor's limit on the predicted back-pressure rate of change, kPa/s.
+    pub pressure_rate_max_kpa_s: f64,
+    /// A taxel above this pressure carries load, kPa.
+    pub loaded_threshold_kpa: f64,
+}
+
+/// `[workspace]`: what the workspace analysis checks.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WorkspaceSpec {
+    /// Required horizontal trajectory range of a carried person, m.
+    pub required_horizontal_m: f64,
+    /// Required vertical trajectory range, m.
+    pub required_vertical_m: f64,
+    /// Spacing at which the comfort band's body angles are checked, rad.
+    pub body_angle_step_rad: f64,
+    /// Default grid step, m.
+    pub default_step_m: f64,
+    /// The paper's inscribed task-workspace cylinder, for comparison: diameter, m.
+    pub paper_cylinder_diameter_m: f64,
+    /// And height, m.
+    pub paper_cylinder_height_m: f64,
+}
+
+/// `[axes]`: the other axes' accelerations.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Axes {
+    /// Linear slide, m/s².
+    pub slide_accel_max_m_s2: f64,
+    /// Lifting device, m/s².
+    pub lift_accel_max_m_s2: f64,
+    /// Slewing device, rad/s².
+    pub slewing_accel_max_rad_s2: f64,
+    /// Chassis, planned motion, m/s².
+    pub chassis_accel_max_m_s2: f64,
+    /// Chassis, controlled stop on a fault, m/s².
+    pub chassis_stop_decel_m_s2: f64,
+}
+
+/// `[mount]`: where the spreader sits on the robot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mount {
+    /// Height of the spreader's base frame above the floor with the lift at 0, m.
+    pub base_height_m: f64,
+}
+
+/// One kind of surface's seat heights.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SeatRange {
+    /// Seat height when none is given, m.
+    pub default_m: f64,
+    /// Lowest accepted seat height, m.
+    pub min_m: f64,
+    /// Highest accepted seat height, m.
+    pub max_m: f64,
+}
+
+/// `[surfaces]`: seat heights by kind of surface.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Surfaces {
+    /// A chair.
+    pub chair: SeatRange,
+    /// A wheelchair.
+    pub wheelchair: SeatRange,
+    /// A bed.
+    pub bed: SeatRange,
+    /// A sofa.
+    pub sofa: SeatRange,
+    /// A commode.
+    pub commode: SeatRange,
+}
+
+/// `[planner]`: the shape of a transfer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Planner {
+    /// Where the robot starts from the seated person, m.
+    pub approach_distance_m: f64,
+    /// Transport distance when none is given, m.
+    pub default_distance_m: f64,
+    /// Longest transport distance accepted, m.
+    pub distance_max_m: f64,
+    /// Slide extension that puts the sling under the seated person, m.
+    pub reach_slide_m: f64,
+    /// Slide position while carrying, m.
+    pub carry_slide_m: f64,
+    /// Rise that takes the person off the seat, m.
+    pub seat_clearance_m: f64,
+    /// Further rise while leaning back, m.
+    pub rise_m: f64,
+    /// Body angle at the seat, rad.
+    pub pickup_body_angle_rad: f64,
+    /// Body angle held in steady transport, rad.
+    pub transport_body_angle_rad: f64,
+    /// Platform height above the seat at sling contact, per unit of patient height.
+    pub sling_height_per_patient_height: f64,
+    /// Rise over which the weight moves from the seat to the sling, m.
+    pub load_engage_m: f64,
+    /// Share of every speed and acceleration rating a plan may use.
+    pub speed_fraction: f64,
+    /// Share used by a recovery lowering.
+    pub recovery_speed_fraction: f64,
+    /// Spacing of the plan's limit check, s.
+    pub check_step_s: f64,
+    /// Pause and resume ramp time, s.
+    pub pause_ramp_s: f64,
+}
+
+/// `[control]`: the control loop.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Control {
+    /// Loop rate, Hz.
+    pub rate_hz: f64,
+    /// Command channel capacity.
+    pub command_queue: usize,
+    /// Telemetry channel capacity.
+    pub telemetry_queue: usize,
+    /// Real-time mode: busy-wait before each deadline, µs (the loop runner's own unit; robot-core
+    /// does no arithmetic on it).
+    pub spin_us: f64,
+    /// Real-time mode: the loop thread's SCHED_FIFO priority (1–99), or 0 for normal scheduling.
+    pub realtime_priority: u8,
+    /// Heartbeat timeout while anything moves, s.
+    pub heartbeat_timeout_s: f64,
+}
+
+/// `[faults]`: fault detection thresholds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Faults {
+    /// Stall detection window, s.
+    pub stall_window_s: f64,
+    /// Speed above which a rod counts as commanded to move, m/s.
+    pub stall_min_speed_m_s: f64,
+    /// Share of its commanded travel a rod must follow over the window.
+    pub stall_follow_ratio: f64,
+    /// Time beyond the force rating that makes an overload, s.
+    pub overload_debounce_s: f64,
+    /// Longest gap in valid encoder readings, s.
+    pub encoder_timeout_s: f64,
+    /// Longest gap between tactile frames, s.
+    pub pressure_timeout_s: f64,
+    /// Longest loss of vision tracking while vision is needed, s.
+    pub vision_timeout_s: f64,
+    /// Obstacle distance that stops the moving chassis, m.
+    pub obstacle_stop_distance_m: f64,
+    /// Speed below which every axis is at rest, m/s.
+    pub rest_speed_m_s: f64,
+}
+
+/// `[tactile]`: the back tactile-pressure array and its model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tactile {
+    /// Taxel rows, along the spine.
+    pub rows: usize,
+    /// Taxel columns, across the back.
+    pub cols: usize,
+    /// Frame rate, Hz.
+    pub frame_rate_hz: f64,
+    /// Taxel spacing, m.
+    pub taxel_pitch_m: f64,
+    /// Share of the carried weight on the back at body angle 0 (`back_share_at_zero_deg`).
+    pub back_share_at_zero_angle: f64,
+    /// Decrease of that share per radian of body angle (`back_share_per_deg`, per radian).
+    pub back_share_per_rad: f64,
+    /// Height of the scapular and sacral bumps over the base profile.
+    pub shape_peak: f64,
+    /// Load shift toward the lower rows per radian from the transport angle (`tilt_per_deg`).
+    pub tilt_per_rad: f64,
+    /// Taxel noise, kPa.
+    pub noise_kpa: f64,
+}
+
+/// `[simulation]`: the simulated backend.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Simulation {
+    /// Rod encoder noise, m.
+    pub rod_position_noise_m: f64,
+    /// Rod force sensor noise, N.
+    pub rod_force_noise_n: f64,
+    /// Other axes' encoder noise: m for the linear axes and the chassis, and the same number in
+    /// rad for slewing (`axis_position_noise_mm`: mm, or mrad for slewing).
+    pub axis_position_noise: f64,
+    /// Extra measured force of an overload fault, N.
+    pub overload_extra_n: f64,
+    /// Obstacle distance of an obstacle fault, m.
+    pub obstacle_distance_m: f64,
+    /// Range reading with nothing ahead, m.
+    pub clear_distance_m: f64,
+    /// Vertical vibration amplitude while the chassis moves, m/s².
+    pub transport_vibration_m_s2: f64,
+    /// Vibration frequency, Hz.
+    pub vibration_hz: f64,
+    /// The simulated nurse confirms the sling this long after the robot asks, s.
+    pub sling_confirm_delay_s: f64,
+}
+
+/// `[duty]`: the spreader rods' intermittent duty rating.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Duty {
+    /// The rod's rated duty cycle at full load (on-time share of a cycle).
+    pub rated_fraction: f64,
+    /// On-time a rod may build up before it must rest, s.
+    pub on_time_max_s: f64,
+    /// Rest that clears a full on-time budget, s.
+    pub off_time_s: f64,
+    /// A rod counts as on while it is commanded faster than this, m/s.
+    pub on_speed_m_s: f64,
+}
+
+/// A validated robot file in SI (metres, radians, seconds): what robot-core reads. Each field's
+/// doc says which file key it comes from where the name differs; refusals name the file's keys.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobotParams {
+    /// The linear slide (horizontal).
+    pub slide: LinearAxis,
+    /// The lifting device (vertical).
+    pub lift: LinearAxis,
+    /// The slewing device.
+    pub slewing: Slewing,
+    /// The mobile chassis.
+    pub chassis: Chassis,
+    /// Outer dimensions.
+    pub envelope: Envelope,
+    /// Supported patients.
+    pub patient: PatientRange,
+    /// Comfortable body-angle band.
+    pub comfort: Comfort,
+    /// Workspace requirement.
+    pub workspace: WorkspaceSpec,
+    /// Backend choice.
+    pub hardware: HardwareSection,
+    /// Rod acceleration.
+    pub rods: Rods,
+    /// Other axes' accelerations.
+    pub axes: Axes,
+    /// Spreader mount.
+    pub mount: Mount,
+    /// Seat heights by kind.
+    pub surfaces: Surfaces,
+    /// Transfer shape.
+    pub planner: Planner,
+    /// Control loop.
+    pub control: Control,
+    /// Fault detection.
+    pub faults: Faults,
+    /// Tactile array.
+    pub tactile: Tactile,
+    /// Simulated backend.
+    pub simulation: Simulation,
+    /// Measured load against the entered weight.
+    pub load_check: LoadCheck,
+    /// The rods' duty cycle.
+    pub duty: Duty,
+}
+
+impl RobotParams {
+    /// Parses and validates a robot file's text (in the file's units), then converts it to SI.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        RobotFile::from_toml(text).map(|file| Self::from(&file))
+    }
+
+    /// The shipped defaults (`config/robot.toml`).
+    pub fn shipped() -> Self {
+        // The shipped file is part of the build and covered by a test, so this cannot fail at run time.
+        Self::from_toml(SHIPPED_ROBOT_TOML).expect("the shipped config/robot.toml is valid")
+    }
+
+    /// The grid steps the workspace analysis accepts, mm (the unit its callers take a step in).
     pub fn grid_step_range_mm() -> (f64, f64) {
         (bounds::GRID_STEP_MIN_MM, bounds::GRID_STEP_MAX_MM)
+    }
+}
+
+impl From<&LinearAxisFile> for LinearAxis {
+    fn from(f: &LinearAxisFile) -> Self {
+        Self {
+            travel_m: m_from_mm(f.travel_mm),
+            speed_max_m_s: m_from_mm(f.speed_max_mm_s),
+        }
+    }
+}
+
+impl From<&SeatRangeFile> for SeatRange {
+    fn from(f: &SeatRangeFile) -> Self {
+        Self {
+            default_m: m_from_mm(f.default_mm),
+            min_m: m_from_mm(f.min_mm),
+            max_m: m_from_mm(f.max_mm),
+        }
+    }
+}
+
+/// The one conversion of a validated robot file into SI.
+impl From<&RobotFile> for RobotParams {
+    fn from(f: &RobotFile) -> Self {
+        let (co, w, a, su, pl, ct, fa, t, sm, d) = (
+            &f.comfort,
+            &f.workspace,
+            &f.axes,
+            &f.surfaces,
+            &f.planner,
+            &f.control,
+            &f.faults,
+            &f.tactile,
+            &f.simulation,
+            &f.duty,
+        );
+        Self {
+            slide: LinearAxis::from(&f.slide),
+            lift: LinearAxis::from(&f.lift),
+            slewing: Slewing {
+                range_rad: rad_from_deg(f.slewing.range_deg),
+                speed_max_rad_s: rad_from_deg(f.slewing.speed_max_deg_s),
+            },
+            chassis: f.chassis.clone(),
+            envelope: Envelope {
+                length_m: m_from_mm(f.envelope.length_mm),
+                width_m: m_from_mm(f.envelope.width_mm),
+                height_m: m_from_mm(f.envelope.height_mm),
+            },
+            patient: PatientRange {
+                height_min_m: m_from_mm(f.patient.height_min_mm),
+                height_max_m: m_from_mm(f.patient.height_max_mm),
+                weight_min_kg: f.patient.weight_min_kg,
+                weight_max_kg: f.patient.weight_max_kg,
+            },
+            comfort: Comfort {
+                body_angle_min_rad: rad_from_deg(co.body_angle_min_deg),
+                body_angle_max_rad: rad_from_deg(co.body_angle_max_deg),
+                governor: co.governor,
+                pressure_rate_max_kpa_s: co.pressure_rate_max_kpa_s,
+                loaded_threshold_kpa: co.loaded_threshold_kpa,
+            },
+            workspace: WorkspaceSpec {
+                required_horizontal_m: m_from_mm(w.required_horizontal_mm),
+                required_vertical_m: m_from_mm(w.required_vertical_mm),
+                body_angle_step_rad: rad_from_deg(w.body_angle_step_deg),
+                default_step_m: m_from_mm(w.default_step_mm),
+                paper_cylinder_diameter_m: m_from_mm(w.paper_cylinder_diameter_mm),
+                paper_cylinder_height_m: m_from_mm(w.paper_cylinder_height_mm),
+            },
+            hardware: f.hardware.clone(),
+            rods: f.rods.clone(),
+            axes: Axes {
+                slide_accel_max_m_s2: m_from_mm(a.slide_accel_max_mm_s2),
+                lift_accel_max_m_s2: m_from_mm(a.lift_accel_max_mm_s2),
+                slewing_accel_max_rad_s2: rad_from_deg(a.slewing_accel_max_deg_s2),
+                chassis_accel_max_m_s2: a.chassis_accel_max_m_s2,
+                chassis_stop_decel_m_s2: a.chassis_stop_decel_m_s2,
+            },
+            mount: Mount {
+                base_height_m: m_from_mm(f.mount.base_height_mm),
+            },
+            surfaces: Surfaces {
+                chair: SeatRange::from(&su.chair),
+                wheelchair: SeatRange::from(&su.wheelchair),
+                bed: SeatRange::from(&su.bed),
+                sofa: SeatRange::from(&su.sofa),
+                commode: SeatRange::from(&su.commode),
+            },
+            planner: Planner {
+                approach_distance_m: pl.approach_distance_m,
+                default_distance_m: pl.default_distance_m,
+                distance_max_m: pl.distance_max_m,
+                reach_slide_m: m_from_mm(pl.reach_slide_mm),
+                carry_slide_m: m_from_mm(pl.carry_slide_mm),
+                seat_clearance_m: m_from_mm(pl.seat_clearance_mm),
+                rise_m: m_from_mm(pl.rise_mm),
+                pickup_body_angle_rad: rad_from_deg(pl.pickup_body_angle_deg),
+                transport_body_angle_rad: rad_from_deg(pl.transport_body_angle_deg),
+                sling_height_per_patient_height: pl.sling_height_per_patient_height,
+                load_engage_m: m_from_mm(pl.load_engage_mm),
+                speed_fraction: pl.speed_fraction,
+                recovery_speed_fraction: pl.recovery_speed_fraction,
+                check_step_s: s_from_ms(pl.check_step_ms),
+                pause_ramp_s: pl.pause_ramp_s,
+            },
+            control: Control {
+                rate_hz: ct.rate_hz,
+                command_queue: ct.command_queue,
+                telemetry_queue: ct.telemetry_queue,
+                spin_us: ct.spin_us,
+                realtime_priority: ct.realtime_priority,
+                heartbeat_timeout_s: s_from_ms(ct.heartbeat_timeout_ms),
+            },
+            faults: Faults {
+                stall_window_s: s_from_ms(fa.stall_window_ms),
+                stall_min_speed_m_s: m_from_mm(fa.stall_min_speed_mm_s),
+                stall_follow_ratio: fa.stall_follow_ratio,
+                overload_debounce_s: s_from_ms(fa.overload_debounce_ms),
+                encoder_timeout_s: s_from_ms(fa.encoder_timeout_ms),
+                pressure_timeout_s: s_from_ms(fa.pressure_timeout_ms),
+                vision_timeout_s: s_from_ms(fa.vision_timeout_ms),
+                obstacle_stop_distance_m: fa.obstacle_stop_distance_m,
+                rest_speed_m_s: m_from_mm(fa.rest_speed_mm_s),
+            },
+            tactile: Tactile {
+                rows: t.rows,
+                cols: t.cols,
+                frame_rate_hz: t.frame_rate_hz,
+                taxel_pitch_m: m_from_mm(t.taxel_pitch_mm),
+                back_share_at_zero_angle: t.back_share_at_zero_deg,
+                // A share per degree is that share times (180/π) per radian.
+                back_share_per_rad: t.back_share_per_deg / rad_from_deg(1.0),
+                shape_peak: t.shape_peak,
+                tilt_per_rad: t.tilt_per_deg / rad_from_deg(1.0),
+                noise_kpa: t.noise_kpa,
+            },
+            simulation: Simulation {
+                rod_position_noise_m: m_from_mm(sm.rod_position_noise_mm),
+                rod_force_noise_n: sm.rod_force_noise_n,
+                axis_position_noise: m_from_mm(sm.axis_position_noise_mm),
+                overload_extra_n: sm.overload_extra_n,
+                obstacle_distance_m: sm.obstacle_distance_m,
+                clear_distance_m: sm.clear_distance_m,
+                transport_vibration_m_s2: sm.transport_vibration_m_s2,
+                vibration_hz: sm.vibration_hz,
+                sling_confirm_delay_s: sm.sling_confirm_delay_s,
+            },
+            load_check: f.load_check.clone(),
+            duty: Duty {
+                rated_fraction: d.rated_fraction,
+                on_time_max_s: d.on_time_max_s,
+                off_time_s: d.off_time_s,
+                on_speed_m_s: m_from_mm(d.on_speed_mm_s),
+            },
+        }
     }
 }
 
@@ -1049,10 +1527,35 @@ mod tests {
         assert_eq!(m.limits.rod_max_m, 0.6);
         assert_eq!(m.limits.rod_force_max_n, 2500.0);
         assert_eq!(m.mass.payload_com_m, [0.05, 0.0, 0.18]);
+        let f = RobotFile::from_toml(SHIPPED_ROBOT_TOML).unwrap();
+        assert_eq!(f.slide.travel_mm, 450.0);
+        assert_eq!(f.lift.travel_mm, 400.0);
+        assert_eq!(f.workspace.required_horizontal_mm, 640.0);
+        // The same file in SI.
         let r = RobotParams::from_toml(SHIPPED_ROBOT_TOML).unwrap();
-        assert_eq!(r.slide.travel_mm, 450.0);
-        assert_eq!(r.lift.travel_mm, 400.0);
-        assert_eq!(r.workspace.required_horizontal_mm, 640.0);
+        assert_eq!(r, RobotParams::from(&f));
+        assert_eq!(r.slide.travel_m, 0.45);
+        assert_eq!(r.lift.travel_m, 0.4);
+        assert_eq!(r.workspace.required_horizontal_m, 0.64);
+        assert_eq!(r.slewing.range_rad, f.slewing.range_deg.to_radians());
+        assert_eq!(
+            r.control.heartbeat_timeout_s,
+            f.control.heartbeat_timeout_ms / 1000.0
+        );
+    }
+
+    #[test]
+    fn a_robot_file_is_refused_in_its_own_units() {
+        let text = SHIPPED_ROBOT_TOML.replace("rise_mm = ", "rise_mm = 1e6 # ");
+        let err = RobotParams::from_toml(&text).unwrap_err();
+        assert_eq!(
+            err,
+            ConfigError::OutOfRange {
+                key: "planner.rise_mm".into(),
+                value: 1e6,
+                limit: "must be from 0 to 400 mm (lift.travel_mm)".into()
+            }
+        );
     }
 
     #[test]

@@ -44,7 +44,7 @@ impl DutyBudget {
         Self {
             max_s: duty.on_time_max_s,
             drain_per_s: duty.on_time_max_s / duty.off_time_s,
-            on_speed_m_s: duty.on_speed_mm_s / 1000.0,
+            on_speed_m_s: duty.on_speed_m_s,
             used_s: [0.0; LEGS],
         }
     }

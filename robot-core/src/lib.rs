@@ -14,7 +14,8 @@ pub mod plan;
 pub mod rng;
 pub mod simulation;
 pub mod tactile;
+pub mod units;
 pub mod workspace;
 
-pub use config::{ConfigError, MechanismParams, RobotParams};
+pub use config::{ConfigError, MechanismParams, RobotFile, RobotParams};
 pub use mechanism::{Mechanism, MechanismError, Pose};

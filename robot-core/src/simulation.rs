@@ -17,6 +17,7 @@ use crate::hardware::world::PersonDraw;
 use crate::mechanism::{LEGS, Mechanism};
 use crate::plan::{PlanError, Planner, Stage, TransferRequest};
 use crate::tactile::{StageStats, SurveyStage};
+use crate::units;
 use std::sync::mpsc::Receiver;
 
 /// Simulated time the run goes on after the transfer ends, s (ours).
@@ -310,8 +311,8 @@ impl Simulation {
         let rate = self.spec.rate_hz;
         let dt = 1.0 / rate;
         let faults_cfg = self.robot.faults.clone();
-        let rest_speed = faults_cfg.rest_speed_mm_s / 1000.0;
-        let stall_speed = faults_cfg.stall_min_speed_mm_s / 1000.0;
+        let rest_speed = faults_cfg.rest_speed_m_s;
+        let stall_speed = faults_cfg.stall_min_speed_m_s;
         let confirm_delay = self.robot.simulation.sling_confirm_delay_s;
         let timeout = self.planned_duration_s + confirm_delay + TIMEOUT_MARGIN_S;
         let first_fault = self
@@ -459,14 +460,12 @@ impl Simulation {
             let legs = self.mechanism.inverse_kinematics(&truth.pose);
             for i in 0..LEGS {
                 max_joint = max_joint
-                    .max(legs.u_joint_rad[i].to_degrees())
-                    .max(legs.s_joint_rad[i].to_degrees());
+                    .max(units::deg_from_rad(legs.u_joint_rad[i]))
+                    .max(units::deg_from_rad(legs.s_joint_rad[i]));
             }
             if phase == Phase::SteadyTransport {
-                let body = self
-                    .mechanism
-                    .body_angle_rad(truth.pose.pitch_rad())
-                    .to_degrees();
+                let body =
+                    units::deg_from_rad(self.mechanism.body_angle_rad(truth.pose.pitch_rad()));
                 body_steady =
                     Some(body_steady.map_or((body, body), |(lo, hi)| (lo.min(body), hi.max(body))));
             }
@@ -488,8 +487,9 @@ impl Simulation {
                 } else if at_rest_since.is_some() {
                     let mut travel = 0.0;
                     for i in 0..LEGS {
-                        travel +=
-                            (truth.rod_lengths_m[i] - last_truth.rod_lengths_m[i]).abs() * 1000.0;
+                        travel += units::mm_from_m(
+                            (truth.rod_lengths_m[i] - last_truth.rod_lengths_m[i]).abs(),
+                        );
                     }
                     let (now, was) = (truth.axes, last_truth.axes);
                     for (a, b) in [
@@ -497,7 +497,7 @@ impl Simulation {
                         (now.slide_m, was.slide_m),
                         (now.lift_m, was.lift_m),
                     ] {
-                        travel += (a - b).abs() * 1000.0;
+                        travel += units::mm_from_m((a - b).abs());
                     }
                     travel += (now.slew_rad - was.slew_rad).abs() * SLEW_MM_PER_RAD;
                     motion_after_rest_mm += travel;

@@ -11,6 +11,7 @@
 
 use crate::config::{Comfort, MAX_TAXELS, Tactile};
 use crate::mechanism::GRAVITY_M_S2;
+use crate::units;
 
 /// The share of the back force present as soon as the sling is fitted, before any lift: the
 /// seated person leans on the sling's backrest (ours).
@@ -63,8 +64,8 @@ pub struct Contact {
     pub load_fraction: f64,
     /// The person's mass, kg.
     pub mass_kg: f64,
-    /// Body angle, degrees.
-    pub body_angle_deg: f64,
+    /// Body angle, rad.
+    pub body_angle_rad: f64,
     /// Acceleration of the sling along the back's normal, m/s² (upward positive).
     pub normal_accel_m_s2: f64,
 }
@@ -73,14 +74,14 @@ pub struct Contact {
 #[derive(Debug, Clone)]
 pub struct TactileModel {
     params: Tactile,
-    transport_body_angle_deg: f64,
+    transport_body_angle_rad: f64,
     profile: [f32; MAX_TAXELS],
     area_m2: f64,
 }
 
 impl TactileModel {
     /// A model for the robot file's `[tactile]` section; the tilt is measured from the transport angle.
-    pub fn new(params: &Tactile, transport_body_angle_deg: f64) -> Self {
+    pub fn new(params: &Tactile, transport_body_angle_rad: f64) -> Self {
         let (rows, cols) = (params.rows, params.cols);
         let mut profile = [0.0f32; MAX_TAXELS];
         let mut sum = 0.0;
@@ -110,10 +111,10 @@ impl TactileModel {
         for p in profile.iter_mut().take(rows * cols) {
             *p = (*p as f64 / mean) as f32;
         }
-        let pitch_m = params.taxel_pitch_mm / 1000.0;
+        let pitch_m = params.taxel_pitch_m;
         Self {
             params: params.clone(),
-            transport_body_angle_deg,
+            transport_body_angle_rad,
             profile,
             area_m2: (rows * cols) as f64 * pitch_m * pitch_m,
         }
@@ -136,12 +137,12 @@ impl TactileModel {
         }
         let carried =
             FITTED_PRELOAD + (1.0 - FITTED_PRELOAD) * contact.load_fraction.clamp(0.0, 1.0);
-        let share = (p.back_share_at_zero_deg - p.back_share_per_deg * contact.body_angle_deg)
+        let share = (p.back_share_at_zero_angle - p.back_share_per_rad * contact.body_angle_rad)
             .clamp(0.0, 1.0);
         let g_eff = (GRAVITY_M_S2 + contact.normal_accel_m_s2).max(0.0);
         let force_n = carried * contact.mass_kg * g_eff * share;
-        let mean_kpa = force_n / self.area_m2 / 1000.0;
-        let tilt = p.tilt_per_deg * (contact.body_angle_deg - self.transport_body_angle_deg);
+        let mean_kpa = units::kpa_from_pa(force_n / self.area_m2);
+        let tilt = p.tilt_per_rad * (contact.body_angle_rad - self.transport_body_angle_rad);
         for r in 0..p.rows {
             let y = if p.rows > 1 {
                 r as f64 / (p.rows - 1) as f64
@@ -357,17 +358,17 @@ mod tests {
     fn model() -> (TactileModel, RobotParams) {
         let robot = RobotParams::shipped();
         (
-            TactileModel::new(&robot.tactile, robot.planner.transport_body_angle_deg),
+            TactileModel::new(&robot.tactile, robot.planner.transport_body_angle_rad),
             robot,
         )
     }
 
-    fn contact(load: f64, mass: f64, angle: f64) -> Contact {
+    fn contact(load: f64, mass: f64, angle_deg: f64) -> Contact {
         Contact {
             fitted: true,
             load_fraction: load,
             mass_kg: mass,
-            body_angle_deg: angle,
+            body_angle_rad: angle_deg.to_radians(),
             normal_accel_m_s2: 0.0,
         }
     }
@@ -378,8 +379,8 @@ mod tests {
         let mut map = PressureMap::zeros(16, 10);
         m.predict(&contact(1.0, 80.0, 17.5), &mut map);
         let t = &robot.tactile;
-        let area = 160.0 * (t.taxel_pitch_mm / 1000.0).powi(2);
-        let share = t.back_share_at_zero_deg - t.back_share_per_deg * 17.5;
+        let area = 160.0 * (t.taxel_pitch_m).powi(2);
+        let share = t.back_share_at_zero_angle - t.back_share_per_rad * 17.5_f64.to_radians();
         let want_kpa = 80.0 * GRAVITY_M_S2 * share / area / 1000.0;
         assert!(
             (map.mean_kpa() - want_kpa).abs() < 1e-3 * want_kpa,

@@ -14,6 +14,7 @@
 
 use crate::config::RobotParams;
 use crate::mechanism::{Mechanism, Payload, Pose};
+use crate::units;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 
@@ -440,12 +441,16 @@ fn parallel_map<T: Send>(n: usize, threads: usize, task: impl Fn(usize) -> T + S
 /// edges included).
 pub fn band_body_angles_rad(robot: &RobotParams) -> Vec<f64> {
     let c = &robot.comfort;
-    let step = robot.workspace.body_angle_step_deg;
-    let n = ((c.body_angle_max_deg - c.body_angle_min_deg) / step + 1e-9).floor() as usize;
+    // Spaced in the file's degrees, so that the angles are the round numbers the file's band
+    // and step name (10°, 11°, … 25°), which reports print in degrees.
+    let min_deg = units::file_deg(c.body_angle_min_rad);
+    let max_deg = units::file_deg(c.body_angle_max_rad);
+    let step_deg = units::file_deg(robot.workspace.body_angle_step_rad);
+    let n = ((max_deg - min_deg) / step_deg + 1e-9).floor() as usize;
     let mut angles: Vec<f64> = (0..=n)
-        .map(|k| (c.body_angle_min_deg + k as f64 * step).to_radians())
+        .map(|k| units::rad_from_deg(min_deg + k as f64 * step_deg))
         .collect();
-    let top = c.body_angle_max_deg.to_radians();
+    let top = c.body_angle_max_rad;
     if angles.last().is_some_and(|&a| (a - top).abs() > 1e-12) {
         angles.push(top);
     }
@@ -499,7 +504,7 @@ fn sagittal(
 /// The grid's x (also y) and z axes at `step_m`, refusing a step outside the accepted range.
 fn grid(mechanism: &Mechanism, step_m: f64) -> Result<(Axis, Axis), WorkspaceError> {
     let (min_mm, max_mm) = RobotParams::grid_step_range_mm();
-    let step_mm = step_m * 1000.0;
+    let step_mm = units::mm_from_m(step_m);
     if !(step_mm >= min_mm - 1e-9 && step_mm <= max_mm + 1e-9) {
         return Err(WorkspaceError::InvalidStep {
             step_mm,
@@ -518,11 +523,8 @@ fn grid(mechanism: &Mechanism, step_m: f64) -> Result<(Axis, Axis), WorkspaceErr
 
 /// The heaviest patient the robot file accepts, whose holding forces the regions report.
 fn heaviest(robot: &RobotParams) -> Payload {
-    Payload::new(
-        robot.patient.weight_max_kg,
-        robot.patient.height_max_mm / 1000.0,
-    )
-    .unwrap_or_else(|_| Payload::none())
+    Payload::new(robot.patient.weight_max_kg, robot.patient.height_max_m)
+        .unwrap_or_else(|_| Payload::none())
 }
 
 /// The sagittal regions at these body angles on a grid of `step_m`, on the calling thread: the
@@ -590,10 +592,10 @@ pub fn analyse_workspace(
     });
     let position = position_workspace(&layers, xs, ys, zs, threads);
 
-    let slide_m = robot.slide.travel_mm / 1000.0;
-    let lift_m = robot.lift.travel_mm / 1000.0;
-    let required_horizontal_m = robot.workspace.required_horizontal_mm / 1000.0;
-    let required_vertical_m = robot.workspace.required_vertical_mm / 1000.0;
+    let slide_m = robot.slide.travel_m;
+    let lift_m = robot.lift.travel_m;
+    let required_horizontal_m = robot.workspace.required_horizontal_m;
+    let required_vertical_m = robot.workspace.required_vertical_m;
     // A range of r metres needs ceil(r/step) + 1 grid points, i.e. that many cells.
     let cells = |r: f64| (r / step_m - 1e-9).ceil() as usize + 1;
     let (need_cols, need_rows) = (cells(required_horizontal_m), cells(required_vertical_m));

@@ -20,6 +20,7 @@ use robot_core::plan::{
     CHASSIS, LIFT, PITCH, Patient, PlanError, Planner, SLEW, SLIDE, Segment, Stage, Surface,
     SurfaceKind, TransferRequest, X, YAW, Z,
 };
+use robot_core::units::file_mm;
 
 /// Cases per property unless `PROPTEST_CASES` says otherwise: each plans and samples a whole
 /// transfer (about 0.1 s in the dev profile), and CI has little time to spare.
@@ -77,7 +78,7 @@ fn surface_input(robot: &RobotParams) -> impl Strategy<Value = (SurfaceKind, Opt
         .iter()
         .map(|k| {
             let r = k.seat_range(robot);
-            (r.min_mm, r.max_mm)
+            (file_mm(r.min_m), file_mm(r.max_m))
         })
         .collect();
     kind().prop_flat_map(move |k| {
@@ -101,7 +102,7 @@ fn check_segment(p: &Planner, s: &Segment, patient: &Patient) -> Result<(), Stri
     let r = p.robot();
     let m = p.mechanism();
     let lim = &m.params().limits;
-    let step = r.planner.check_step_ms / 1000.0 / SAMPLES_PER_CHECK_STEP;
+    let step = r.planner.check_step_s / SAMPLES_PER_CHECK_STEP;
     let n = (s.duration_s / step).ceil().max(1.0) as usize;
     let dt = s.duration_s / n as f64;
     let payload = if s.carried {
@@ -118,16 +119,16 @@ fn check_segment(p: &Planner, s: &Segment, patient: &Patient) -> Result<(), Stri
         (
             "slide",
             SLIDE,
-            r.slide.travel_mm / 1000.0,
-            r.slide.speed_max_mm_s / 1000.0,
-            r.axes.slide_accel_max_mm_s2 / 1000.0,
+            r.slide.travel_m,
+            r.slide.speed_max_m_s,
+            r.axes.slide_accel_max_m_s2,
         ),
         (
             "lift",
             LIFT,
-            r.lift.travel_mm / 1000.0,
-            r.lift.speed_max_mm_s / 1000.0,
-            r.axes.lift_accel_max_mm_s2 / 1000.0,
+            r.lift.travel_m,
+            r.lift.speed_max_m_s,
+            r.axes.lift_accel_max_m_s2,
         ),
     ];
     let mut last_rod_speeds: Option<[f64; 4]> = None;
@@ -234,19 +235,18 @@ fn check_segment(p: &Planner, s: &Segment, patient: &Patient) -> Result<(), Stri
             }
         }
         let slew = [
-            (sp.pos[SLEW], r.slewing.range_deg, "range"),
-            (sp.vel[SLEW], r.slewing.speed_max_deg_s, "speed"),
+            (sp.pos[SLEW], r.slewing.range_rad, "range"),
+            (sp.vel[SLEW], r.slewing.speed_max_rad_s, "speed"),
             (
                 sp.acc[SLEW],
-                r.axes.slewing_accel_max_deg_s2,
+                r.axes.slewing_accel_max_rad_s2,
                 "acceleration",
             ),
         ];
-        for (value, limit_deg, what) in slew {
-            if !within(value.to_degrees().abs(), limit_deg) {
+        for (value, limit_rad, what) in slew {
+            if !within(value.abs(), limit_rad) {
                 return Err(format!(
-                    "{at}: slewing {what} {}° over {limit_deg}°",
-                    value.to_degrees()
+                    "{at}: slewing {what} {value} (rad, /s, /s²) over {limit_rad}"
                 ));
             }
         }
@@ -263,12 +263,12 @@ fn check_segment(p: &Planner, s: &Segment, patient: &Patient) -> Result<(), Stri
             ));
         }
         if s.stage == Stage::SteadyTransport {
-            let body = m.body_angle_rad(sp.pos[PITCH]).to_degrees();
+            let body = m.body_angle_rad(sp.pos[PITCH]);
             let c = &r.comfort;
-            if !(within(c.body_angle_min_deg, body) && within(body, c.body_angle_max_deg)) {
+            if !(within(c.body_angle_min_rad, body) && within(body, c.body_angle_max_rad)) {
                 return Err(format!(
-                    "{at}: body angle {body}° outside the band {}–{}°",
-                    c.body_angle_min_deg, c.body_angle_max_deg
+                    "{at}: body angle {body} rad outside the band {}–{} rad",
+                    c.body_angle_min_rad, c.body_angle_max_rad
                 ));
             }
         }
@@ -301,7 +301,7 @@ fn case() -> impl Strategy<Value = Case> {
     let robot = RobotParams::shipped();
     let p = &robot.patient;
     (
-        around(p.height_min_mm, p.height_max_mm),
+        around(file_mm(p.height_min_m), file_mm(p.height_max_m)),
         around(p.weight_min_kg, p.weight_max_kg),
         surface_input(&robot),
         surface_input(&robot),
@@ -317,8 +317,11 @@ fn check_case(
     let range = &robot.patient;
 
     let patient = Patient::new(height_mm, weight_kg, robot);
-    let valid_patient = in_range(height_mm, range.height_min_mm, range.height_max_mm)
-        && in_range(weight_kg, range.weight_min_kg, range.weight_max_kg);
+    let valid_patient = in_range(
+        height_mm,
+        file_mm(range.height_min_m),
+        file_mm(range.height_max_m),
+    ) && in_range(weight_kg, range.weight_min_kg, range.weight_max_kg);
     match &patient {
         Ok(_) => prop_assert!(valid_patient),
         Err(PlanError::InvalidInput { field, .. }) => {
@@ -330,7 +333,7 @@ fn check_case(
     let mut surfaces = Vec::new();
     for (name, (kind, seat_mm)) in [("from", from), ("to", to)] {
         let r = kind.seat_range(robot);
-        let valid = seat_mm.is_none_or(|mm| in_range(mm, r.min_mm, r.max_mm));
+        let valid = seat_mm.is_none_or(|mm| in_range(mm, file_mm(r.min_m), file_mm(r.max_m)));
         match Surface::new(kind, seat_mm, robot, name) {
             Ok(s) => {
                 prop_assert!(valid);

@@ -7,6 +7,7 @@ use robot_core::hardware::world::PersonDraw;
 use robot_core::plan::{PAPER_SUBJECTS, Patient, Stage, Surface, SurfaceKind, TransferRequest};
 use robot_core::simulation::{Outcome, Simulation, SimulationReport, SimulationSpec, code_for};
 use robot_core::tactile::SurveyStage;
+use robot_core::units::file_deg;
 
 const RATE_HZ: f64 = 1000.0;
 
@@ -116,10 +117,11 @@ fn the_papers_ten_subjects_complete_within_every_limit() {
             r.max_joint_deg
         );
         let (lo, hi) = r.body_angle_steady_deg.expect("steady transport happened");
-        assert!(
-            lo >= robot.comfort.body_angle_min_deg && hi <= robot.comfort.body_angle_max_deg,
-            "{who}: {lo}..{hi}"
+        let band_deg = (
+            file_deg(robot.comfort.body_angle_min_rad),
+            file_deg(robot.comfort.body_angle_max_rad),
         );
+        assert!(lo >= band_deg.0 && hi <= band_deg.1, "{who}: {lo}..{hi}");
         assert_eq!(r.pressure.len(), 4, "{who}");
         for (k, (stage, s)) in r.pressure.iter().enumerate() {
             assert_eq!(*stage, SurveyStage::ALL[k]);
@@ -277,10 +279,10 @@ fn the_same_seed_gives_the_same_report() {
 #[test]
 fn an_infeasible_transfer_is_refused_before_anything_moves() {
     let mut robot = RobotParams::shipped();
-    robot.lift.travel_mm = 50.0;
-    robot.planner.rise_mm = 0.0;
-    robot.planner.seat_clearance_mm = 40.0;
-    robot.planner.load_engage_mm = 30.0;
+    robot.lift.travel_m = 0.05;
+    robot.planner.rise_m = 0.0;
+    robot.planner.seat_clearance_m = 0.04;
+    robot.planner.load_engage_m = 0.03;
     let req = request(&robot, 1880.0, 90.0, SurfaceKind::Chair, SurfaceKind::Bed);
     let r = run_with(&robot, req, vec![], 1);
     assert_eq!(r.outcome, Outcome::Refused);

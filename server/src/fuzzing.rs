@@ -61,7 +61,8 @@ pub fn config(data: &[u8]) {
     let r = planner.robot();
     let p = &r.patient;
     let Ok(patient) = Patient::new(
-        (p.height_min_mm + p.height_max_mm) / 2.0,
+        (robot_core::units::file_mm(p.height_min_m) + robot_core::units::file_mm(p.height_max_m))
+            / 2.0,
         (p.weight_min_kg + p.weight_max_kg) / 2.0,
         r,
     ) else {

@@ -19,6 +19,7 @@ use crate::plan::{
     YAW, Z,
 };
 use crate::tactile::{ComfortAccumulator, StageStats, SurveyStage};
+use crate::units;
 
 /// How far the robot may be from where a new motion starts, m (ours): a plan made from a stale
 /// position is refused rather than jumped to.
@@ -150,7 +151,7 @@ impl Engine {
             comfort,
             person_in_sling: false,
             heartbeat_required: config.heartbeat_required,
-            heartbeat_timeout_s: robot.control.heartbeat_timeout_ms / 1000.0,
+            heartbeat_timeout_s: robot.control.heartbeat_timeout_s,
             last_heartbeat_s: 0.0,
             measured: start,
             pose,
@@ -271,9 +272,7 @@ impl Engine {
 
     /// The body angle of the measured pose, degrees.
     fn body_angle_deg(&self) -> f64 {
-        self.mechanism
-            .body_angle_rad(self.pose.pitch_rad())
-            .to_degrees()
+        units::deg_from_rad(self.mechanism.body_angle_rad(self.pose.pitch_rad()))
     }
 
     /// The state for the snapshot.
@@ -669,7 +668,7 @@ impl Engine {
                     if angular {
                         format!("{:.3} rad", off)
                     } else {
-                        format!("{:.0} mm", off * 1000.0)
+                        format!("{:.0} mm", units::mm_from_m(off))
                     },
                     crate::plan::AXIS_NAMES[i]
                 ));
@@ -917,7 +916,7 @@ impl Engine {
                         .map(|i| (at[i] - self.measured[i]).abs())
                         .fold(0.0, f64::max);
                     if off > RESUME_TOLERANCE_M {
-                        return self.refuse(name, format!("the robot stopped {:.0} mm from its path; abort or use a recovery lowering", off * 1000.0));
+                        return self.refuse(name, format!("the robot stopped {:.0} mm from its path; abort or use a recovery lowering", units::mm_from_m(off)));
                     }
                     self.monitor.reset_motion();
                 }
@@ -1157,10 +1156,7 @@ impl Engine {
                 }),
         };
         let forces = frame.rods.map(|r| r.force_n);
-        let body = self
-            .mechanism
-            .body_angle_rad(self.pose.pitch_rad())
-            .to_degrees();
+        let body = self.body_angle_deg();
         match (&mut self.stage, now_stage) {
             (Some(s), Some(stage)) if s.stage == stage => {
                 for (i, f) in forces.iter().enumerate() {

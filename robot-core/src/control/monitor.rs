@@ -216,19 +216,19 @@ impl Monitor {
         latency: Latency,
     ) -> Self {
         let f = &robot.faults;
-        let ticks = |ms: f64| ((ms / 1000.0) * rate_hz).round().max(1.0);
-        let stall_window = ticks(f.stall_window_ms) as usize;
+        let ticks = |s: f64| (s * rate_hz).round().max(1.0);
+        let stall_window = ticks(f.stall_window_s) as usize;
         // Whole ticks, rounded up (less a hair, so that 135 ms at 1 kHz is 135 ticks, not 136).
         let stall_lag = (latency.round_trip_s() * rate_hz - 1e-6).ceil().max(0.0) as usize;
         Self {
             stall_window,
             stall_lag,
-            stall_min_move_m: f.stall_min_speed_mm_s / 1000.0 * stall_window as f64 / rate_hz,
+            stall_min_move_m: f.stall_min_speed_m_s * stall_window as f64 / rate_hz,
             follow_ratio: f.stall_follow_ratio,
-            overload_ticks: ticks(f.overload_debounce_ms) as u32,
-            encoder_ticks: ticks(f.encoder_timeout_ms) as u32,
-            pressure_ticks: ticks(f.pressure_timeout_ms) as u64,
-            vision_ticks: ticks(f.vision_timeout_ms) as u32,
+            overload_ticks: ticks(f.overload_debounce_s) as u32,
+            encoder_ticks: ticks(f.encoder_timeout_s) as u32,
+            pressure_ticks: ticks(f.pressure_timeout_s) as u64,
+            vision_ticks: ticks(f.vision_timeout_s) as u32,
             obstacle_m: f.obstacle_stop_distance_m,
             force_max_n: mechanism.limits.rod_force_max_n,
             rod_min_m: mechanism.limits.rod_min_m,
@@ -541,7 +541,7 @@ mod latency_tests {
 
     #[test]
     fn a_stalled_rod_on_a_bus_is_still_seen_a_round_trip_later() {
-        let window = (RobotParams::shipped().faults.stall_window_ms / 1000.0 * RATE_HZ) as usize;
+        let window = (RobotParams::shipped().faults.stall_window_s * RATE_HZ) as usize;
         let stuck = |told: &dyn Fn(usize) -> f64, _k: usize| told(0);
         let (at_once, _) = run(&mut monitor(Latency::NONE), 2000, stuck).expect("a stall");
         let latency = Latency::of_cycle_ms(CYCLE_MS);

@@ -409,21 +409,21 @@ impl SimWorld {
             ),
             Servo::new(
                 parked[crate::plan::SLEW],
-                robot.slewing.speed_max_deg_s.to_radians(),
-                a.slewing_accel_max_deg_s2.to_radians(),
+                robot.slewing.speed_max_rad_s,
+                a.slewing_accel_max_rad_s2,
             ),
             Servo::new(
                 parked[crate::plan::SLIDE],
-                robot.slide.speed_max_mm_s / 1000.0,
-                a.slide_accel_max_mm_s2 / 1000.0,
+                robot.slide.speed_max_m_s,
+                a.slide_accel_max_m_s2,
             ),
             Servo::new(
                 parked[crate::plan::LIFT],
-                robot.lift.speed_max_mm_s / 1000.0,
-                a.lift_accel_max_mm_s2 / 1000.0,
+                robot.lift.speed_max_m_s,
+                a.lift_accel_max_m_s2,
             ),
         ];
-        let tactile = TactileModel::new(&robot.tactile, robot.planner.transport_body_angle_deg);
+        let tactile = TactileModel::new(&robot.tactile, robot.planner.transport_body_angle_rad);
         let (rows, cols) = tactile.size();
         let mut world = Self {
             planner,
@@ -465,7 +465,7 @@ impl SimWorld {
     }
 
     fn platform_height_m(&self) -> f64 {
-        self.robot.mount.base_height_mm / 1000.0 + self.axes[LIFT].pos + self.pose.z_m()
+        self.robot.mount.base_height_m + self.axes[LIFT].pos + self.pose.z_m()
     }
 
     fn sling_position_m(&self) -> f64 {
@@ -656,10 +656,7 @@ impl SimWorld {
             fitted: self.sling.is_some(),
             load_fraction: self.load_fraction,
             mass_kg: scenario.true_mass_kg(),
-            body_angle_deg: self
-                .mechanism
-                .body_angle_rad(self.pose.pitch_rad())
-                .to_degrees(),
+            body_angle_rad: self.mechanism.body_angle_rad(self.pose.pitch_rad()),
             normal_accel_m_s2: self.axes[LIFT].acc + self.qdd[1] + self.vibration_m_s2(),
         };
         self.tactile.predict(&contact, &mut self.frame);
@@ -829,7 +826,7 @@ impl SpreaderRods for SimRods {
         }
         let sm = w.robot.simulation.clone();
         Ok(std::array::from_fn(|i| {
-            let length = w.rods[i].pos + sm.rod_position_noise_mm / 1000.0 * w.rng.normal();
+            let length = w.rods[i].pos + sm.rod_position_noise_m * w.rng.normal();
             let extra = if w.overloaded[i] {
                 sm.overload_extra_n
             } else {
@@ -857,7 +854,7 @@ impl SpreaderRods for SimRods {
 }
 
 fn read_axis(w: &mut SimWorld, axis: usize) -> AxisReading {
-    let noise = w.robot.simulation.axis_position_noise_mm / 1000.0 * w.rng.normal();
+    let noise = w.robot.simulation.axis_position_noise * w.rng.normal();
     AxisReading {
         position: Some(w.axes[axis].pos + noise),
     }

@@ -10,6 +10,7 @@
 //! extreme one.
 
 use super::{Axes, PlanError, Planner, Surface, SurfaceKind, TransferRequest};
+use crate::units;
 
 /// Which of the two surfaces the advice is about.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -134,7 +135,10 @@ impl Planner {
         };
         let kind = surface.kind();
         let range = kind.seat_range(&self.robot);
-        let refused_mm = surface.seat_height_m() * 1000.0;
+        // Seat heights are given and advised in whole mm: the range as the file wrote it, the
+        // refused height as it was given.
+        let (min_mm, max_mm) = (units::file_mm(range.min_m), units::file_mm(range.max_m));
+        let refused_mm = units::file_mm(surface.seat_height_m());
         let plans = |mm: f64| -> bool {
             let Ok(seat) = Surface::new(kind, Some(mm), &self.robot, side.field()) else {
                 return false;
@@ -146,10 +150,10 @@ impl Planner {
             }
             self.plan(&r, start).is_ok()
         };
-        let below = (range.min_mm < refused_mm && plans(range.min_mm))
-            .then(|| Self::bisect(range.min_mm, refused_mm, &plans));
-        let above = (range.max_mm > refused_mm && plans(range.max_mm))
-            .then(|| Self::bisect(range.max_mm, refused_mm, &plans));
+        let below = (min_mm < refused_mm && plans(min_mm))
+            .then(|| Self::bisect(min_mm, refused_mm, &plans));
+        let above = (max_mm > refused_mm && plans(max_mm))
+            .then(|| Self::bisect(max_mm, refused_mm, &plans));
         let (seat_mm, bound) = match (below, above) {
             (Some(b), Some(a)) if (a - refused_mm) < (refused_mm - b) => (a, Bound::Lowest),
             (Some(b), _) => (b, Bound::Highest),
@@ -299,7 +303,7 @@ mod tests {
     fn a_refusal_no_seat_height_cures_gets_no_advice() {
         // A lift with no travel cannot carry anyone at any seat height.
         let mut robot = RobotParams::shipped();
-        robot.lift.travel_mm = 0.0;
+        robot.lift.travel_m = 0.0;
         let p = Planner::new(MechanismParams::shipped(), robot);
         let req = request(
             &p,

@@ -15,6 +15,7 @@ use super::{
 };
 use crate::mechanism::{BaseMotion, LEGS, MechanismError, MotionState, Payload, Pose};
 use crate::tactile::{Contact, PressureMap, STATS_INTERVAL_S, TactileModel};
+use crate::units;
 
 /// A planned sample that breaks a limit.
 #[derive(Debug, Clone, PartialEq)]
@@ -68,7 +69,7 @@ impl Infeasible {
     /// (millimetres for lengths in metres): "0.0213 mm", "1.20 degrees".
     pub fn margin(&self) -> String {
         let (by, unit) = if self.unit == "m" {
-            ((self.value - self.limit).abs() * 1000.0, "mm")
+            (units::mm_from_m((self.value - self.limit).abs()), "mm")
         } else {
             ((self.value - self.limit).abs(), self.unit)
         };
@@ -115,6 +116,16 @@ impl Breach<'_> {
 
 /// Slack on limits, in each limit's unit, for floating-point round-off at the boundary.
 const SLACK: f64 = 1e-9;
+
+/// How a refusal writes a speed and its limit: the speed as computed, the limit as the robot
+/// file wrote it (both in the file key's unit).
+type InFileUnit = (fn(f64) -> f64, fn(f64) -> f64);
+/// m/s written as mm/s.
+const IN_MM: InFileUnit = (units::mm_from_m, units::file_mm);
+/// rad/s written as degrees/s.
+const IN_DEG: InFileUnit = (units::deg_from_rad, units::file_deg);
+/// Already in the file's unit.
+const AS_IS: InFileUnit = (std::convert::identity, std::convert::identity);
 
 impl Planner {
     /// The base's motion at a planned setpoint, with `vibration_m_s2` added vertically.
@@ -182,7 +193,7 @@ impl Planner {
     ) -> Result<(), PlanError> {
         let r = &self.robot;
         let lim = &self.mechanism.params().limits;
-        let latency_ms = self.latency.command_s * 1000.0;
+        let latency_ms = units::ms_from_s(self.latency.command_s);
         let stop = |p: f64, v: f64, a: f64| p + v.signum() * self.stop_distance_m(v, a);
         for i in 0..LEGS {
             let end = stop(rod_lengths_m[i], rod_speeds_m_s[i], r.rods.accel_max_m_s2);
@@ -212,7 +223,7 @@ impl Planner {
         let r = &self.robot;
         let mech = &self.mechanism;
         let lim = &mech.params().limits;
-        let step = r.planner.check_step_ms / 1000.0;
+        let step = r.planner.check_step_s;
         let n = (s.duration_s / step).ceil().max(1.0) as usize;
         let dt = s.duration_s / n as f64;
         let payload = if s.carried {
@@ -232,7 +243,7 @@ impl Planner {
                 return Err(at.err(
                     "pose",
                     "spreader pose".into(),
-                    sp.pos[PITCH].to_degrees(),
+                    units::deg_from_rad(sp.pos[PITCH]),
                     super::super::mechanism::POSE_ANGLE_LIMIT_DEG,
                     "degrees",
                 ));
@@ -300,49 +311,49 @@ impl Planner {
                 }
             }
             let travel = [
-                (SLIDE, r.slide.travel_mm / 1000.0, "slide.travel_mm"),
-                (LIFT, r.lift.travel_mm / 1000.0, "lift.travel_mm"),
+                (SLIDE, r.slide.travel_m, "slide.travel_mm"),
+                (LIFT, r.lift.travel_m, "lift.travel_mm"),
             ];
             for (axis, max, key) in travel {
                 if sp.pos[axis] < -SLACK || sp.pos[axis] > max + SLACK {
                     return Err(at.err(
                         key,
                         AXIS_NAMES[axis].into(),
-                        sp.pos[axis] * 1000.0,
-                        max * 1000.0,
+                        units::mm_from_m(sp.pos[axis]),
+                        units::file_mm(max),
                         "mm",
                     ));
                 }
             }
-            if sp.pos[SLEW].abs() > r.slewing.range_deg.to_radians() + SLACK {
+            if sp.pos[SLEW].abs() > r.slewing.range_rad + SLACK {
                 return Err(at.err(
                     "slewing.range_deg",
                     "slewing".into(),
-                    sp.pos[SLEW].to_degrees(),
-                    r.slewing.range_deg,
+                    units::deg_from_rad(sp.pos[SLEW]),
+                    units::file_deg(r.slewing.range_rad),
                     "degrees",
                 ));
             }
             let speed_limits = [
                 (
                     SLIDE,
-                    r.slide.speed_max_mm_s / 1000.0,
+                    r.slide.speed_max_m_s,
                     "slide.speed_max_mm_s",
-                    1000.0,
+                    IN_MM,
                     "mm/s",
                 ),
                 (
                     LIFT,
-                    r.lift.speed_max_mm_s / 1000.0,
+                    r.lift.speed_max_m_s,
                     "lift.speed_max_mm_s",
-                    1000.0,
+                    IN_MM,
                     "mm/s",
                 ),
                 (
                     SLEW,
-                    r.slewing.speed_max_deg_s.to_radians(),
+                    r.slewing.speed_max_rad_s,
                     "slewing.speed_max_deg_s",
-                    180.0 / std::f64::consts::PI,
+                    IN_DEG,
                     "degrees/s",
                 ),
                 (
@@ -353,39 +364,39 @@ impl Planner {
                     } else {
                         "chassis.near_people_speed_max_m_s"
                     },
-                    1.0,
+                    AS_IS,
                     "m/s",
                 ),
             ];
-            for (axis, max, key, scale, unit) in speed_limits {
+            for (axis, max, key, (value_in, limit_in), unit) in speed_limits {
                 if sp.vel[axis].abs() > max + SLACK {
                     return Err(at.err(
                         key,
                         AXIS_NAMES[axis].into(),
-                        sp.vel[axis].abs() * scale,
-                        max * scale,
+                        value_in(sp.vel[axis].abs()),
+                        limit_in(max),
                         unit,
                     ));
                 }
             }
             if s.stage == Stage::SteadyTransport {
-                let body = mech.body_angle_rad(sp.pos[PITCH]).to_degrees();
+                let body_rad = mech.body_angle_rad(sp.pos[PITCH]);
                 let c = &r.comfort;
-                if body < c.body_angle_min_deg - SLACK {
+                if body_rad < c.body_angle_min_rad - SLACK {
                     return Err(at.err(
                         "comfort.body_angle_min_deg",
                         "body angle".into(),
-                        body,
-                        c.body_angle_min_deg,
+                        units::deg_from_rad(body_rad),
+                        units::file_deg(c.body_angle_min_rad),
                         "degrees",
                     ));
                 }
-                if body > c.body_angle_max_deg + SLACK {
+                if body_rad > c.body_angle_max_rad + SLACK {
                     return Err(at.err(
                         "comfort.body_angle_max_deg",
                         "body angle".into(),
-                        body,
-                        c.body_angle_max_deg,
+                        units::deg_from_rad(body_rad),
+                        units::file_deg(c.body_angle_max_rad),
                         "degrees",
                     ));
                 }
@@ -411,7 +422,7 @@ pub(crate) fn planned_contact(
         fitted: true,
         load_fraction: load,
         mass_kg: patient.mass_kg(),
-        body_angle_deg: planner.mechanism.body_angle_rad(sp.pos[PITCH]).to_degrees(),
+        body_angle_rad: planner.mechanism.body_angle_rad(sp.pos[PITCH]),
         normal_accel_m_s2: sp.acc[LIFT] + sp.acc[Z],
     }
 }
@@ -481,7 +492,7 @@ mod latency_tests {
 
     /// The shortest and the longest any rod gets at the check's samples of a plan, m.
     fn rod_extremes_m(p: &Planner, plan: &Plan) -> (f64, f64) {
-        let step = p.robot().planner.check_step_ms / 1000.0;
+        let step = p.robot().planner.check_step_s;
         let (mut shortest, mut longest) = (f64::INFINITY, f64::NEG_INFINITY);
         for s in plan
             .approach

@@ -25,6 +25,7 @@ use crate::config::{MechanismParams, RobotParams, SeatRange};
 use crate::hardware::file::Latency;
 use crate::mechanism::{Mechanism, Payload};
 use crate::tactile::{SurveyStage, TactileModel};
+use crate::units;
 
 /// Number of planned axes.
 pub const AXES: usize = 8;
@@ -274,22 +275,24 @@ impl Surface {
         field: &str,
     ) -> Result<Self, PlanError> {
         let range = kind.seat_range(robot);
-        let mm = seat_height_mm.unwrap_or(range.default_mm);
-        if !(mm >= range.min_mm && mm <= range.max_mm) {
+        // The input is in mm, so it is compared with the range as the file wrote it.
+        let (min_mm, max_mm) = (units::file_mm(range.min_m), units::file_mm(range.max_m));
+        let Some(mm) = seat_height_mm else {
+            return Ok(Self {
+                kind,
+                seat_height_m: range.default_m,
+            });
+        };
+        if !(mm >= min_mm && mm <= max_mm) {
             return Err(PlanError::InvalidInput {
                 field: field.to_string(),
                 value: mm,
-                limit: format!(
-                    "a {} seat must be {}–{} mm high",
-                    kind.name(),
-                    range.min_mm,
-                    range.max_mm
-                ),
+                limit: format!("a {} seat must be {min_mm}–{max_mm} mm high", kind.name()),
             });
         }
         Ok(Self {
             kind,
-            seat_height_m: mm / 1000.0,
+            seat_height_m: units::m_from_mm(mm),
         })
     }
 
@@ -314,11 +317,16 @@ impl Patient {
     /// A patient of this height and weight, refused outside the robot file's range.
     pub fn new(height_mm: f64, weight_kg: f64, robot: &RobotParams) -> Result<Self, PlanError> {
         let p = &robot.patient;
-        if !(height_mm >= p.height_min_mm && height_mm <= p.height_max_mm) {
+        // The input is in mm, so it is compared with the range as the file wrote it.
+        let (min_mm, max_mm) = (
+            units::file_mm(p.height_min_m),
+            units::file_mm(p.height_max_m),
+        );
+        if !(height_mm >= min_mm && height_mm <= max_mm) {
             return Err(PlanError::InvalidInput {
                 field: "height_mm".into(),
                 value: height_mm,
-                limit: format!("must be {}–{} mm", p.height_min_mm, p.height_max_mm),
+                limit: format!("must be {min_mm}–{max_mm} mm"),
             });
         }
         if !(weight_kg >= p.weight_min_kg && weight_kg <= p.weight_max_kg) {
@@ -329,7 +337,7 @@ impl Patient {
             });
         }
         Ok(Self {
-            height_m: height_mm / 1000.0,
+            height_m: units::m_from_mm(height_mm),
             mass_kg: weight_kg,
         })
     }
@@ -430,7 +438,7 @@ const MIN_SEGMENT_S: f64 = 0.5;
 impl Planner {
     /// A planner for these parameters.
     pub fn new(mechanism: MechanismParams, robot: RobotParams) -> Self {
-        let tactile = TactileModel::new(&robot.tactile, robot.planner.transport_body_angle_deg);
+        let tactile = TactileModel::new(&robot.tactile, robot.planner.transport_body_angle_rad);
         Self {
             mechanism: Mechanism::new(mechanism),
             robot,
@@ -481,14 +489,14 @@ impl Planner {
     pub fn parked(&self) -> Axes {
         let home = self.mechanism.home();
         let mut a = [0.0; AXES];
-        a[SLIDE] = self.robot.planner.carry_slide_mm / 1000.0;
+        a[SLIDE] = self.robot.planner.carry_slide_m;
         a[Z] = home.z_m();
         a
     }
 
     /// Height of the platform centre above the floor, m.
     pub fn platform_height_m(&self, a: &Axes) -> f64 {
-        self.robot.mount.base_height_mm / 1000.0 + a[LIFT] + a[Z]
+        self.robot.mount.base_height_m + a[LIFT] + a[Z]
     }
 
     /// Horizontal position of the platform centre along the transfer line, m.
@@ -505,21 +513,20 @@ impl Planner {
     /// Share of the person's weight on the sling when the platform is `height_m` high over a
     /// surface whose contact height is `contact_m`.
     pub fn load_fraction(&self, height_m: f64, contact_m: f64) -> f64 {
-        ((height_m - contact_m) / (self.robot.planner.load_engage_mm / 1000.0)).clamp(0.0, 1.0)
+        ((height_m - contact_m) / (self.robot.planner.load_engage_m)).clamp(0.0, 1.0)
     }
 
-    /// Pitch that gives a body angle in degrees, rad.
-    fn pitch_for(&self, body_angle_deg: f64) -> f64 {
-        self.mechanism
-            .pitch_for_body_angle_rad(body_angle_deg.to_radians())
+    /// Pitch that gives a body angle, rad.
+    fn pitch_for(&self, body_angle_rad: f64) -> f64 {
+        self.mechanism.pitch_for_body_angle_rad(body_angle_rad)
     }
 
     /// Splits a platform height into lift and spreader z: the spreader stays at its home height
     /// and the lift takes the rest, within its travel.
     fn set_height(&self, a: &mut Axes, height_m: f64) {
-        let base = self.robot.mount.base_height_mm / 1000.0;
+        let base = self.robot.mount.base_height_m;
         let z_home = self.mechanism.home().z_m();
-        let travel = self.robot.lift.travel_mm / 1000.0;
+        let travel = self.robot.lift.travel_m;
         a[LIFT] = (height_m - base - z_home).clamp(0.0, travel);
         a[Z] = height_m - base - a[LIFT];
     }
@@ -529,34 +536,33 @@ impl Planner {
         // A measured start carries encoder noise; keep it inside the axes' travel.
         let start = &self.within_travel(start);
         let p = &self.robot.planner;
-        let mm = |v: f64| v / 1000.0;
         let patient = request.patient;
         let contact_src = self.contact_height_m(&request.source, &patient);
         let contact_dst = self.contact_height_m(&request.destination, &patient);
-        let pickup_pitch = self.pitch_for(p.pickup_body_angle_deg);
-        let transport_pitch = self.pitch_for(p.transport_body_angle_deg);
+        let pickup_pitch = self.pitch_for(p.pickup_body_angle_rad);
+        let transport_pitch = self.pitch_for(p.transport_body_angle_rad);
 
         // Approach: drive up with the sling at the seat's contact height, then reach under.
         let mut drive = *start;
         drive[CHASSIS] = start[CHASSIS] + p.approach_distance_m;
         drive[SLEW] = 0.0;
-        drive[SLIDE] = mm(p.carry_slide_mm);
+        drive[SLIDE] = p.carry_slide_m;
         drive[X] = 0.0;
         drive[YAW] = 0.0;
         drive[PITCH] = pickup_pitch;
         self.set_height(&mut drive, contact_src);
         let mut reach = drive;
-        reach[SLIDE] = mm(p.reach_slide_mm);
+        reach[SLIDE] = p.reach_slide_m;
         let source_position_m = self.sling_position_m(&reach);
         let destination_position_m = source_position_m + request.distance_m;
 
         // Lift: off the seat, then up and back into the band, drawing the person in.
         let mut off_seat = reach;
-        self.set_height(&mut off_seat, contact_src + mm(p.seat_clearance_mm));
-        let carry_height = contact_src.max(contact_dst) + mm(p.seat_clearance_mm) + mm(p.rise_mm);
+        self.set_height(&mut off_seat, contact_src + p.seat_clearance_m);
+        let carry_height = contact_src.max(contact_dst) + p.seat_clearance_m + p.rise_m;
         let mut carried = off_seat;
         self.set_height(&mut carried, carry_height);
-        carried[SLIDE] = mm(p.carry_slide_mm);
+        carried[SLIDE] = p.carry_slide_m;
         carried[PITCH] = transport_pitch;
 
         // Steady transport.
@@ -565,9 +571,9 @@ impl Planner {
 
         // Lower: reach over the destination leaning forward, then settle onto it.
         let mut over_seat = arrived;
-        over_seat[SLIDE] = mm(p.reach_slide_mm);
+        over_seat[SLIDE] = p.reach_slide_m;
         over_seat[PITCH] = pickup_pitch;
-        self.set_height(&mut over_seat, contact_dst + mm(p.seat_clearance_mm));
+        self.set_height(&mut over_seat, contact_dst + p.seat_clearance_m);
         let mut settled = over_seat;
         self.set_height(&mut settled, contact_dst);
 
@@ -653,11 +659,11 @@ impl Planner {
         // A measured start carries encoder noise; keep it inside the axes' travel.
         let from = &self.within_travel(from);
         let mut over = *from;
-        over[SLIDE] = p.reach_slide_mm / 1000.0;
+        over[SLIDE] = p.reach_slide_m;
         over[X] = 0.0;
         over[YAW] = 0.0;
-        over[PITCH] = self.pitch_for(p.pickup_body_angle_deg);
-        self.set_height(&mut over, contact + p.seat_clearance_mm / 1000.0);
+        over[PITCH] = self.pitch_for(p.pickup_body_angle_rad);
+        self.set_height(&mut over, contact + p.seat_clearance_m);
         let mut settled = over;
         self.set_height(&mut settled, contact);
         let place = Some((self.sling_position_m(&over), contact));
@@ -687,8 +693,8 @@ impl Planner {
     /// How long each rod of the spreader runs along a motion, s: the time its planned speed is
     /// above `duty.on_speed_mm_s`, sampled at `planner.check_step_ms`.
     pub fn rod_on_time_s(&self, planned: &Motion) -> [f64; crate::mechanism::LEGS] {
-        let on_speed = self.robot.duty.on_speed_mm_s / 1000.0;
-        let step = self.robot.planner.check_step_ms / 1000.0;
+        let on_speed = self.robot.duty.on_speed_m_s;
+        let step = self.robot.planner.check_step_s;
         let mut on = [0.0; crate::mechanism::LEGS];
         for s in planned.segments() {
             let n = (s.duration_s / step).ceil().max(1.0) as usize;
@@ -716,9 +722,9 @@ impl Planner {
     fn within_travel(&self, a: &Axes) -> Axes {
         let r = &self.robot;
         let mut a = *a;
-        a[SLIDE] = a[SLIDE].clamp(0.0, r.slide.travel_mm / 1000.0);
-        a[LIFT] = a[LIFT].clamp(0.0, r.lift.travel_mm / 1000.0);
-        let slew = r.slewing.range_deg.to_radians();
+        a[SLIDE] = a[SLIDE].clamp(0.0, r.slide.travel_m);
+        a[LIFT] = a[LIFT].clamp(0.0, r.lift.travel_m);
+        let slew = r.slewing.range_rad;
         a[SLEW] = a[SLEW].clamp(-slew, slew);
         a
     }
@@ -784,19 +790,11 @@ impl Planner {
             ),
             (
                 SLEW,
-                r.slewing.speed_max_deg_s.to_radians(),
-                r.axes.slewing_accel_max_deg_s2.to_radians(),
+                r.slewing.speed_max_rad_s,
+                r.axes.slewing_accel_max_rad_s2,
             ),
-            (
-                SLIDE,
-                r.slide.speed_max_mm_s / 1000.0,
-                r.axes.slide_accel_max_mm_s2 / 1000.0,
-            ),
-            (
-                LIFT,
-                r.lift.speed_max_mm_s / 1000.0,
-                r.axes.lift_accel_max_mm_s2 / 1000.0,
-            ),
+            (SLIDE, r.slide.speed_max_m_s, r.axes.slide_accel_max_m_s2),
+            (LIFT, r.lift.speed_max_m_s, r.axes.lift_accel_max_m_s2),
         ]
     }
 
@@ -857,7 +855,7 @@ impl Planner {
 
     /// Peak rod speed and acceleration along a segment, from samples at the check step.
     fn rod_peaks(&self, s: &Segment) -> (f64, f64) {
-        let step = self.robot.planner.check_step_ms / 1000.0;
+        let step = self.robot.planner.check_step_s;
         let n = (s.duration_s / step).ceil().max(1.0) as usize;
         let (mut speed, mut accel) = (0.0f64, 0.0f64);
         let mut last: Option<[f64; 4]> = None;

@@ -77,10 +77,10 @@ fn steady_transport_holds_the_body_angle_in_the_band() {
     {
         for k in 0..=20 {
             let sp = s.sample(s.duration_s * k as f64 / 20.0);
-            let body = p.mechanism().body_angle_rad(sp.pos[PITCH]).to_degrees();
+            let body_rad = p.mechanism().body_angle_rad(sp.pos[PITCH]);
             assert!(
-                body >= c.body_angle_min_deg && body <= c.body_angle_max_deg,
-                "{body}"
+                body_rad >= c.body_angle_min_rad && body_rad <= c.body_angle_max_rad,
+                "{body_rad} rad"
             );
         }
     }
@@ -151,8 +151,8 @@ fn patients_and_seats_outside_the_range_are_refused_by_name() {
 fn an_infeasible_plan_names_the_constraint_the_time_and_the_value() {
     // A lift too short for a high bed: the planner must refuse, not clamp.
     let mut robot = RobotParams::shipped();
-    robot.lift.travel_mm = 100.0;
-    robot.planner.rise_mm = 0.0;
+    robot.lift.travel_m = 0.1;
+    robot.planner.rise_m = 0.0;
     let p = Planner::new(MechanismParams::shipped(), robot);
     let req = request(
         &p,
@@ -195,7 +195,7 @@ fn the_comfort_governor_stretches_the_lift_and_keeps_the_predicted_rate_under_it
     assert!(first(&governed).duration_s > first(&free).duration_s);
     let model = TactileModel::new(
         &on.robot().tactile,
-        on.robot().planner.transport_body_angle_deg,
+        on.robot().planner.transport_body_angle_rad,
     );
     let limit = on.robot().comfort.pressure_rate_max_kpa_s;
     for s in governed.transfer.segments() {

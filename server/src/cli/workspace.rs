@@ -19,7 +19,8 @@ pub fn run(
     step_mm: Option<f64>,
     as_json: bool,
 ) -> anyhow::Result<ExitCode> {
-    let step_mm = step_mm.unwrap_or(robot.workspace.default_step_mm);
+    let step_mm =
+        step_mm.unwrap_or_else(|| robot_core::units::file_mm(robot.workspace.default_step_m));
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let draw = std::io::stderr().is_terminal();
     let last_percent = AtomicU64::new(u64::MAX);
@@ -117,8 +118,8 @@ pub(crate) fn report_json(r: &WorkspaceReport, robot: &RobotParams) -> Value {
             "z": extent_json(&p.z),
             "inscribed_cylinder": cylinder,
             "paper_cylinder": {
-                "diameter_m": robot.workspace.paper_cylinder_diameter_mm / 1000.0,
-                "height_m": robot.workspace.paper_cylinder_height_mm / 1000.0,
+                "diameter_m": robot.workspace.paper_cylinder_diameter_m,
+                "height_m": robot.workspace.paper_cylinder_height_m,
             },
         },
         "system": {
@@ -157,7 +158,8 @@ fn table(r: &WorkspaceReport, robot: &RobotParams, threads: usize) -> String {
     let _ = writeln!(
         t,
         "Sagittal region (yaw 0) at each body angle of the comfort band {}°–{}°:",
-        c.body_angle_min_deg, c.body_angle_max_deg
+        robot_core::units::file_deg(c.body_angle_min_rad),
+        robot_core::units::file_deg(c.body_angle_max_rad)
     );
     let _ = writeln!(
         t,
@@ -212,7 +214,8 @@ fn table(r: &WorkspaceReport, robot: &RobotParams, threads: usize) -> String {
     let _ = writeln!(
         t,
         "  (the paper's prototype: {:.0} mm × {:.0} mm)",
-        robot.workspace.paper_cylinder_diameter_mm, robot.workspace.paper_cylinder_height_mm
+        robot_core::units::file_mm(robot.workspace.paper_cylinder_diameter_m),
+        robot_core::units::file_mm(robot.workspace.paper_cylinder_height_m)
     );
     let s = &r.system;
     let _ = writeln!(t);

@@ -253,17 +253,11 @@ pub fn attach(
         mechanism.limits.rod_speed_max_m_s,
         robot.rods.accel_max_m_s2,
     );
-    let slide = (
-        robot.slide.speed_max_mm_s / 1000.0,
-        robot.axes.slide_accel_max_mm_s2 / 1000.0,
-    );
-    let lift = (
-        robot.lift.speed_max_mm_s / 1000.0,
-        robot.axes.lift_accel_max_mm_s2 / 1000.0,
-    );
+    let slide = (robot.slide.speed_max_m_s, robot.axes.slide_accel_max_m_s2);
+    let lift = (robot.lift.speed_max_m_s, robot.axes.lift_accel_max_m_s2);
     let slewing = (
-        robot.slewing.speed_max_deg_s.to_radians(),
-        robot.axes.slewing_accel_max_deg_s2.to_radians(),
+        robot.slewing.speed_max_rad_s,
+        robot.axes.slewing_accel_max_rad_s2,
     );
     let mut fieldbus = Fieldbus {
         buses: Vec::new(),

@@ -126,7 +126,9 @@ impl RobotControl for RobotControlService {
                 .await
                 .map_err(robot_status)?;
             Ok(HeartbeatReply {
-                heartbeat_timeout_ms: s.robot.params().control.heartbeat_timeout_ms,
+                heartbeat_timeout_ms: robot_core::units::file_ms(
+                    s.robot.params().control.heartbeat_timeout_s,
+                ),
             })
         }
         .await;

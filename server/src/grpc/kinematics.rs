@@ -126,8 +126,9 @@ impl Kinematics for KinematicsService {
         let result = async {
             let robot = s.robot.params().clone();
             let raw = request.get_ref().step_mm;
+            let default_step_mm = robot_core::units::file_mm(robot.workspace.default_step_m);
             let step_mm = if raw == 0.0 {
-                robot.workspace.default_step_mm
+                default_step_mm
             } else {
                 raw
             };
@@ -135,7 +136,7 @@ impl Kinematics for KinematicsService {
             if !(step_mm >= min_mm && step_mm <= max_mm) {
                 return Err(convert::invalid(
                     "step_mm",
-                    format!("{step_mm} is out of range: must be from {min_mm} to {max_mm} mm (0 for the default {} mm)", robot.workspace.default_step_mm),
+                    format!("{step_mm} is out of range: must be from {min_mm} to {max_mm} mm (0 for the default {default_step_mm} mm)"),
                 ));
             }
             let permit = self.workspace.clone().try_acquire_owned().map_err(|_| {

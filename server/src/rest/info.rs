@@ -120,10 +120,12 @@ fn seat_range(kind: SurfaceKind, s: &robot_core::config::Surfaces) -> &SeatRange
 /// The limits of the robot file and the mechanism file this server runs with.
 pub fn limits(robot: &crate::robot::Robot) -> Limits {
     let p = robot.params();
+    // The robot file's values in its own units, as the file wrote them.
+    use robot_core::units::{file_deg, file_mm, file_ms};
     Limits {
         patient: PatientLimits {
-            height_min_mm: p.patient.height_min_mm,
-            height_max_mm: p.patient.height_max_mm,
+            height_min_mm: file_mm(p.patient.height_min_m),
+            height_max_mm: file_mm(p.patient.height_max_m),
             weight_min_kg: p.patient.weight_min_kg,
             weight_max_kg: p.patient.weight_max_kg,
             ward_code_max: WARD_CODE_MAX,
@@ -134,19 +136,19 @@ pub fn limits(robot: &crate::robot::Robot) -> Limits {
                 let r = seat_range(k, &p.surfaces);
                 SurfaceLimits {
                     kind: k.name().to_string(),
-                    default_mm: r.default_mm,
-                    min_mm: r.min_mm,
-                    max_mm: r.max_mm,
+                    default_mm: file_mm(r.default_m),
+                    min_mm: file_mm(r.min_m),
+                    max_mm: file_mm(r.max_m),
                 }
             })
             .collect(),
         approach_distance_m: p.planner.approach_distance_m,
         distance_default_m: p.planner.default_distance_m,
         distance_max_m: p.planner.distance_max_m,
-        body_angle_min_deg: p.comfort.body_angle_min_deg,
-        body_angle_max_deg: p.comfort.body_angle_max_deg,
+        body_angle_min_deg: file_deg(p.comfort.body_angle_min_rad),
+        body_angle_max_deg: file_deg(p.comfort.body_angle_max_rad),
         rod_force_max_n: robot.planner().mechanism().params().limits.rod_force_max_n,
-        heartbeat_timeout_ms: p.control.heartbeat_timeout_ms,
+        heartbeat_timeout_ms: file_ms(p.control.heartbeat_timeout_s),
         pressure_rows: p.tactile.rows,
         pressure_cols: p.tactile.cols,
     }

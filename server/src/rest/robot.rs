@@ -410,7 +410,9 @@ pub async fn heartbeat(
 ) -> Result<Json<HeartbeatReply>, ApiError> {
     s.robot.heartbeat(&user, &input.lease_id).await?;
     Ok(Json(HeartbeatReply {
-        heartbeat_timeout_ms: s.robot.params().control.heartbeat_timeout_ms,
+        heartbeat_timeout_ms: robot_core::units::file_ms(
+            s.robot.params().control.heartbeat_timeout_s,
+        ),
     }))
 }
 

@@ -41,8 +41,7 @@ impl Robot {
     /// every `control.heartbeat_timeout_ms` or the robot pauses. (The loop checks the same in
     /// robot time, which is wall time only at speed 1; this one holds at any simulation speed.)
     pub(super) async fn watch_heartbeat(self) {
-        let timeout =
-            Duration::from_secs_f64(self.inner.robot.control.heartbeat_timeout_ms / 1000.0);
+        let timeout = Duration::from_secs_f64(self.inner.robot.control.heartbeat_timeout_s);
         let mut tick = tokio::time::interval(Duration::from_millis(20));
         loop {
             tick.tick().await;
