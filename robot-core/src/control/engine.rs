@@ -421,9 +421,9 @@ impl Engine {
     fn estimate(&mut self, frame: &SensorFrame) {
         let axes = [
             (CHASSIS, frame.chassis.position_m),
-            (SLEW, frame.slewing.position),
-            (SLIDE, frame.slide.position),
-            (LIFT, frame.lift.position),
+            (SLEW, frame.slewing.position_si),
+            (SLIDE, frame.slide.position_si),
+            (LIFT, frame.lift.position_si),
         ];
         for (axis, reading) in axes {
             if let Some(v) = reading {
@@ -478,16 +478,16 @@ impl Engine {
                 speed_m_s: 0.0,
             }),
             slide: AxisCommand {
-                position: self.measured[SLIDE],
-                velocity: 0.0,
+                position_si: self.measured[SLIDE],
+                velocity_si: 0.0,
             },
             lift: AxisCommand {
-                position: self.measured[LIFT],
-                velocity: 0.0,
+                position_si: self.measured[LIFT],
+                velocity_si: 0.0,
             },
             slewing: AxisCommand {
-                position: self.measured[SLEW],
-                velocity: 0.0,
+                position_si: self.measured[SLEW],
+                velocity_si: 0.0,
             },
             chassis: ChassisCommand::Stop {
                 decel_m_s2: self.robot.axes.chassis_stop_decel_m_s2,
@@ -510,16 +510,16 @@ impl Engine {
             };
         }
         out.slide = AxisCommand {
-            position: sp.pos[SLIDE],
-            velocity: sp.vel[SLIDE],
+            position_si: sp.pos[SLIDE],
+            velocity_si: sp.vel[SLIDE],
         };
         out.lift = AxisCommand {
-            position: sp.pos[LIFT],
-            velocity: sp.vel[LIFT],
+            position_si: sp.pos[LIFT],
+            velocity_si: sp.vel[LIFT],
         };
         out.slewing = AxisCommand {
-            position: sp.pos[SLEW],
-            velocity: sp.vel[SLEW],
+            position_si: sp.pos[SLEW],
+            velocity_si: sp.vel[SLEW],
         };
         out.chassis = ChassisCommand::Track {
             position_m: sp.pos[CHASSIS],

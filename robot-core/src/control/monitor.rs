@@ -315,9 +315,9 @@ impl Monitor {
             }
         }
         let axes = [
-            frame.slide.position,
-            frame.lift.position,
-            frame.slewing.position,
+            frame.slide.position_si,
+            frame.lift.position_si,
+            frame.slewing.position_si,
             frame.chassis.position_m,
         ];
         for (k, p) in axes.iter().enumerate() {
@@ -488,9 +488,9 @@ mod latency_tests {
         let mid = (limits.rod_min_m + limits.rod_max_m) / 2.0;
         let told = |k: usize| mid + SPEED_M_S * k as f64 / RATE_HZ;
         let mut frame = SensorFrame::new(16, 10);
-        frame.slide.position = Some(0.0);
-        frame.lift.position = Some(0.0);
-        frame.slewing.position = Some(0.0);
+        frame.slide.position_si = Some(0.0);
+        frame.lift.position_si = Some(0.0);
+        frame.slewing.position_si = Some(0.0);
         frame.chassis.position_m = Some(0.0);
         frame.chassis.obstacle_distance_m = 10.0;
         let mut out = ActuatorFrame::default();

@@ -207,20 +207,23 @@ pub struct RodCommand {
     pub speed_m_s: f64,
 }
 
-/// A positioned axis's reading (slide, lift, slewing).
+/// A positioned axis's reading (slide, lift, slewing). As in ros2_control, one type serves the
+/// linear and the rotary axes and its values are in the SI unit of the axis's kind: metres for the
+/// slide and the lift, radians for slewing (the frame's field says which axis it is).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct AxisReading {
-    /// Position (m, or rad for slewing); `None` without a valid encoder reading.
-    pub position: Option<f64>,
+    /// Position in the axis's SI unit (m for the slide and the lift, rad for slewing); `None`
+    /// without a valid encoder reading.
+    pub position_si: Option<f64>,
 }
 
-/// A positioned axis's command.
+/// A positioned axis's command, in the SI unit of the axis's kind (see [`AxisReading`]).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct AxisCommand {
-    /// Target position (m, or rad).
-    pub position: f64,
-    /// Target velocity (m/s, or rad/s).
-    pub velocity: f64,
+    /// Target position: m for the slide and the lift, rad for slewing.
+    pub position_si: f64,
+    /// Target velocity: m/s for the slide and the lift, rad/s for slewing.
+    pub velocity_si: f64,
 }
 
 /// The chassis's reading.

@@ -856,7 +856,7 @@ impl SpreaderRods for SimRods {
 fn read_axis(w: &mut SimWorld, axis: usize) -> AxisReading {
     let noise = w.robot.simulation.axis_position_noise * w.rng.normal();
     AxisReading {
-        position: Some(w.axes[axis].pos + noise),
+        position_si: Some(w.axes[axis].pos + noise),
     }
 }
 
@@ -871,7 +871,7 @@ macro_rules! sim_axis {
             }
             fn write(&mut self, t_s: f64, command: &AxisCommand) -> Result<(), DeviceError> {
                 if let Some(mut w) = self.active_world(t_s) {
-                    w.axes[$axis].command(command.position, command.velocity);
+                    w.axes[$axis].command(command.position_si, command.velocity_si);
                 }
                 Ok(())
             }
@@ -888,7 +888,7 @@ impl Chassis for SimChassis {
         let Some(mut w) = self.active_world(t_s) else {
             return Ok(ChassisReading::default());
         };
-        let position = read_axis(&mut w, CHASSIS).position;
+        let position = read_axis(&mut w, CHASSIS).position_si;
         let sm = &w.robot.simulation;
         Ok(ChassisReading {
             position_m: position,

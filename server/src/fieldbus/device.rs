@@ -269,7 +269,7 @@ impl PositionedAxis for BusAxis {
         let k = self.counts_per_unit;
         let samples = self.link.sample()?;
         Ok(AxisReading {
-            position: Some(f64::from(samples[0].position) / k),
+            position_si: Some(f64::from(samples[0].position) / k),
         })
     }
 
@@ -278,7 +278,7 @@ impl PositionedAxis for BusAxis {
         if self.link.state == LifecycleState::Active {
             let k = self.counts_per_unit;
             self.link
-                .put(std::iter::once(to_counts(command.position, k)));
+                .put(std::iter::once(to_counts(command.position_si, k)));
         }
         Ok(())
     }
