@@ -165,7 +165,7 @@ pub struct Monitor {
     force_max_n: f64,
     rod_min_m: f64,
     rod_max_m: f64,
-    /// Ticks in the stall window (`stall_window_ms`, and on a bus the stale budget).
+    /// Ticks in the stall window (`faults.stall_window_ms`, and on a bus the stale budget).
     stall_window: usize,
     /// Ticks from a command to the rods' readings showing it (the bus's round trip; 0 when
     /// simulated): the window's measured motion is held against the command this much earlier.
@@ -211,7 +211,7 @@ impl Monitor {
     /// earlier, so a rod that follows late is not a stall, and a stall is seen that much later.
     /// The stall window is lengthened by how long a reading may stay frozen
     /// (`latency.frozen_s`, the bus's stale budget), so that a window never falls wholly inside
-    /// a run of late answers: a rod that moves then still shows `stall_window_ms` of its move.
+    /// a run of late answers: a rod that moves then still shows `faults.stall_window_ms` of its move.
     pub fn with_latency(
         mechanism: &MechanismParams,
         robot: &RobotParams,
@@ -219,20 +219,20 @@ impl Monitor {
         latency: Latency,
     ) -> Self {
         let f = &robot.faults;
-        let ticks = |ms: f64| ((ms / 1000.0) * rate_hz).round().max(1.0);
+        let ticks = |s: f64| (s * rate_hz).round().max(1.0);
         let frozen_ticks = (latency.frozen_s * rate_hz).round().max(0.0) as usize;
-        let stall_window = ticks(f.stall_window_ms) as usize + frozen_ticks;
+        let stall_window = ticks(f.stall_window_s) as usize + frozen_ticks;
         // Whole ticks, rounded up (less a hair, so that 135 ms at 1 kHz is 135 ticks, not 136).
         let stall_lag = (latency.round_trip_s() * rate_hz - 1e-6).ceil().max(0.0) as usize;
         Self {
             stall_window,
             stall_lag,
-            stall_min_move_m: f.stall_min_speed_mm_s / 1000.0 * stall_window as f64 / rate_hz,
+            stall_min_move_m: f.stall_min_speed_m_s * stall_window as f64 / rate_hz,
             follow_ratio: f.stall_follow_ratio,
-            overload_ticks: ticks(f.overload_debounce_ms) as u32,
-            encoder_ticks: ticks(f.encoder_timeout_ms) as u32,
-            pressure_ticks: ticks(f.pressure_timeout_ms) as u64,
-            vision_ticks: ticks(f.vision_timeout_ms) as u32,
+            overload_ticks: ticks(f.overload_debounce_s) as u32,
+            encoder_ticks: ticks(f.encoder_timeout_s) as u32,
+            pressure_ticks: ticks(f.pressure_timeout_s) as u64,
+            vision_ticks: ticks(f.vision_timeout_s) as u32,
             obstacle_m: f.obstacle_stop_distance_m,
             force_max_n: mechanism.limits.rod_force_max_n,
             rod_min_m: mechanism.limits.rod_min_m,
@@ -319,9 +319,9 @@ impl Monitor {
             }
         }
         let axes = [
-            frame.slide.position,
-            frame.lift.position,
-            frame.slewing.position,
+            frame.slide.position_si,
+            frame.lift.position_si,
+            frame.slewing.position_si,
             frame.chassis.position_m,
         ];
         for (k, p) in axes.iter().enumerate() {
@@ -492,9 +492,9 @@ mod latency_tests {
         let mid = (limits.rod_min_m + limits.rod_max_m) / 2.0;
         let told = |k: usize| mid + SPEED_M_S * k as f64 / RATE_HZ;
         let mut frame = SensorFrame::new(16, 10);
-        frame.slide.position = Some(0.0);
-        frame.lift.position = Some(0.0);
-        frame.slewing.position = Some(0.0);
+        frame.slide.position_si = Some(0.0);
+        frame.lift.position_si = Some(0.0);
+        frame.slewing.position_si = Some(0.0);
         frame.chassis.position_m = Some(0.0);
         frame.chassis.obstacle_distance_m = 10.0;
         let mut out = ActuatorFrame::default();
@@ -556,7 +556,7 @@ mod latency_tests {
 
     #[test]
     fn the_stall_window_on_a_bus_is_lengthened_by_the_stale_budget_and_unchanged_when_simulated() {
-        let window_ms = RobotParams::shipped().faults.stall_window_ms;
+        let window_ms = crate::units::file_ms(RobotParams::shipped().faults.stall_window_s);
         assert_eq!(monitor(Latency::NONE).stall_window, ticks(window_ms));
         assert_eq!(monitor(Latency::NONE).stall_lag, 0);
         let bus = monitor(tests_bus());
@@ -581,7 +581,7 @@ mod latency_tests {
                 told(k - lag.min(k))
             }
         };
-        // A window of only `stall_window_ms` falls wholly inside the frozen run and sees no
+        // A window of only `faults.stall_window_ms` falls wholly inside the frozen run and sees no
         // motion...
         let short = run(
             &mut monitor(Latency::of_cycle_ms(CYCLE_MS)),
@@ -591,15 +591,15 @@ mod latency_tests {
         let (at, d) = short.expect("a window inside the frozen run reads as a stall");
         assert_eq!(d.code, FaultCode::RodStall);
         assert!((from..from + frozen).contains(&at), "{at}");
-        // ...the bus's window always keeps `stall_window_ms` of the move in view.
+        // ...the bus's window always keeps `faults.stall_window_ms` of the move in view.
         assert_eq!(run(&mut monitor(tests_bus()), 2000, late_answers), None);
     }
 
     #[test]
     fn a_stalled_rod_on_a_bus_is_still_seen_a_round_trip_later() {
         let faults = RobotParams::shipped().faults;
-        let window = ticks(faults.stall_window_ms);
-        let bus_window = ticks(faults.stall_window_ms + 135.0);
+        let window = ticks(crate::units::file_ms(faults.stall_window_s));
+        let bus_window = ticks(crate::units::file_ms(faults.stall_window_s) + 135.0);
         let lag = ticks(135.0);
         // Stuck from the start of the motion: seen once the ring is full, the window and the
         // round trip after the motion began.

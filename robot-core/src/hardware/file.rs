@@ -7,6 +7,7 @@
 
 use crate::config::ConfigError;
 use crate::mechanism::LEGS;
+use crate::units::s_from_ms;
 use serde::Deserialize;
 use std::collections::BTreeMap;
 
@@ -123,8 +124,8 @@ impl Latency {
     /// reading held frozen (add the stale budget with [`with_stale_budget_ms`](Self::with_stale_budget_ms)).
     pub fn of_cycle_ms(cycle_ms: f64) -> Self {
         Self {
-            command_s: COMMAND_LATENCY_CYCLES * cycle_ms / 1000.0,
-            reading_s: READING_AGE_CYCLES * cycle_ms / 1000.0,
+            command_s: s_from_ms(COMMAND_LATENCY_CYCLES * cycle_ms),
+            reading_s: s_from_ms(READING_AGE_CYCLES * cycle_ms),
             frozen_s: 0.0,
         }
     }
@@ -138,7 +139,7 @@ impl Latency {
     /// This latency with readings that may stay frozen for `budget_ms`.
     pub fn with_stale_budget_ms(self, budget_ms: f64) -> Self {
         Self {
-            frozen_s: budget_ms / 1000.0,
+            frozen_s: s_from_ms(budget_ms),
             ..self
         }
     }

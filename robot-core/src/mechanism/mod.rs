@@ -19,6 +19,7 @@ pub use dynamics::{BaseMotion, MotionState, Payload};
 pub use forward::FkSolution;
 
 use crate::config::{Geometry, MechanismParams};
+use crate::units::{deg_from_rad, rad_from_deg};
 use angle::angle_of;
 use geometry::PoseGeometry;
 use nalgebra::{Matrix4, Vector3, Vector4};
@@ -106,7 +107,7 @@ impl Pose {
         pitch_deg: f64,
         yaw_deg: f64,
     ) -> Result<Self, MechanismError> {
-        Self::new(x_m, z_m, pitch_deg.to_radians(), yaw_deg.to_radians())
+        Self::new(x_m, z_m, rad_from_deg(pitch_deg), rad_from_deg(yaw_deg))
     }
 
     /// Horizontal position of the platform centre, m.
@@ -150,12 +151,12 @@ fn finite(field: &str, value: f64) -> Result<f64, MechanismError> {
 }
 
 fn angle(field: &str, value_rad: f64) -> Result<f64, MechanismError> {
-    if value_rad.is_finite() && value_rad.to_degrees().abs() <= POSE_ANGLE_LIMIT_DEG {
+    if value_rad.is_finite() && deg_from_rad(value_rad).abs() <= POSE_ANGLE_LIMIT_DEG {
         Ok(value_rad)
     } else {
         Err(MechanismError::InvalidInput {
             field: field.to_string(),
-            value: value_rad.to_degrees(),
+            value: deg_from_rad(value_rad),
             limit: format!("must be within ±{POSE_ANGLE_LIMIT_DEG} degrees"),
         })
     }
@@ -596,8 +597,11 @@ impl Mechanism {
             if !bend.beyond(cos_max, sin_max) {
                 continue;
             }
-            let (leg, angle_deg, max_deg) =
-                (k % LEGS + 1, bend.angle_rad().to_degrees(), l.joint_max_deg);
+            let (leg, angle_deg, max_deg) = (
+                k % LEGS + 1,
+                deg_from_rad(bend.angle_rad()),
+                l.joint_max_deg,
+            );
             let violation = if k < LEGS {
                 Violation::UJointAngle {
                     leg,
