@@ -78,11 +78,14 @@ pub fn nursebot_bin() -> PathBuf {
             .expect("the test executable is in <target>/<profile>/deps");
         let target_dir = profile_dir.parent().expect("a target directory");
         let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
-        // With the whole workspace's features, as `cargo test --workspace` builds it: built
-        // with `--package nursebot-server` alone, shared crates (rustls, tonic) resolve to other
-        // features, so this build and the test command's rebuild them after each other.
+        // Built exactly as `cargo test --workspace` builds it (the whole workspace's features,
+        // the dev-dependencies' included), so after the test command's own build this is a
+        // no-op: the binary comes with the server's integration test `fuzz_regressions`. A plain
+        // `cargo build` (or `--package nursebot-server`) resolves shared crates (rustls, tonic,
+        // the server) to other features, and it and the test command rebuild them in turn.
         let status = Command::new(cargo)
-            .args(["build", "--quiet", "--workspace", "--bin", "nursebot"])
+            .args(["test", "--quiet", "--no-run", "--workspace"])
+            .args(["--test", "fuzz_regressions"])
             .arg("--target-dir")
             .arg(target_dir)
             .current_dir(env!("CARGO_MANIFEST_DIR"))
