@@ -312,13 +312,7 @@ async fn main() -> anyhow::Result<()> {
     // Without one, tracing's `log` compatibility visits every span the stack creates
     // (`Span::record_all`, `Span::log` in the profile), which a running server, whose subscriber
     // turns a disabled call site off once, never does.
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .try_init();
+    nursebot_server::cli::install_log_subscriber();
     let dir = std::env::temp_dir().join(format!("nursebot-api-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let mut robot = RobotParams::shipped();

@@ -399,14 +399,7 @@ async fn serve(
         Some(path) => robot_core::hardware::file::HardwareFile::from_toml(&read(path, "hardware")?)
             .with_context(|| format!("hardware file {}", path.display()))?,
     };
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .try_init();
+    install_log_subscriber();
     let config = crate::app::ServeConfig {
         robot: crate::robot::RobotConfig {
             mechanism,
@@ -581,4 +574,18 @@ async fn token(args: TokenArgs) -> anyhow::Result<ExitCode> {
     }
     db.close().await;
     Ok(ExitCode::SUCCESS)
+}
+
+/// The servers' log subscriber (`nursebot serve`, `nursebot fleet serve`, and the API bench,
+/// which must log as the server does): `RUST_LOG`, else `info`, to stderr, coloured only on a
+/// terminal. A second call keeps the first subscriber.
+pub fn install_log_subscriber() {
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .try_init();
 }

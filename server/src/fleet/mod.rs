@@ -151,13 +151,7 @@ fn serve_tls(args: &ServeFleetArgs) -> anyhow::Result<Option<crate::tls::ServerT
 async fn serve(args: ServeFleetArgs) -> anyhow::Result<ExitCode> {
     use std::io::Write;
     let tls = serve_tls(&args)?;
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .try_init();
+    crate::cli::install_log_subscriber();
     // A server started together with its database waits for it (logging each try).
     let store = connect(
         &args.database.database_url,
