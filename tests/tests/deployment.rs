@@ -4,12 +4,13 @@
 //! removed or inserted with SQL behind the server's back), and `backup` while a transfer is being
 //! recorded (the copy opens, passes `integrity_check` and `audit verify`, and holds the transfer).
 
-use nursebot_tests::{TestServer, run};
-use serde_json::{Value, json};
+use nursebot_tests::rest::{Client, Heartbeat};
+use nursebot_tests::{TestServer, run, wait_for};
+use serde_json::json;
 use std::ffi::OsString;
 use std::path::Path;
 use std::process::Output;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).to_string()
@@ -149,80 +150,20 @@ fn a_config_file_sets_every_flag_flags_override_it_and_bad_keys_are_named() {
     assert!(stderr(&o).contains("nope.toml"), "{}", stderr(&o));
 }
 
-/// A REST client for the few calls these tests make.
-struct Rest {
-    agent: ureq::Agent,
-    base: String,
-}
-
-impl Rest {
-    fn new(server: &TestServer) -> Self {
-        Self {
-            agent: ureq::Agent::config_builder()
-                .http_status_as_error(false)
-                .timeout_global(Some(Duration::from_secs(20)))
-                .build()
-                .into(),
-            base: server.url(""),
-        }
-    }
-
-    fn call(&self, method: &str, p: &str, token: &str, body: Option<Value>) -> (u16, Value) {
-        let b = ureq::http::Request::builder()
-            .method(method)
-            .uri(format!("{}{p}", self.base))
-            .header("Authorization", format!("Bearer {token}"))
-            .header("Content-Type", "application/json");
-        let r = match body {
-            Some(v) => self.agent.run(b.body(v.to_string()).unwrap()),
-            None => self.agent.run(b.body(()).unwrap()),
-        };
-        let mut r = r.unwrap_or_else(|e| panic!("{method} {p}: {e}"));
-        let status = r.status().as_u16();
-        let text = r.body_mut().read_to_string().unwrap_or_default();
-        (status, serde_json::from_str(&text).unwrap_or(Value::Null))
-    }
-
-    fn phase(&self, token: &str) -> String {
-        let (_, s) = self.call("GET", "/api/v1/robot/state", token, None);
-        s["phase"].as_str().unwrap_or_default().to_string()
-    }
-}
-
-fn wait_for(timeout: Duration, what: &str, mut f: impl FnMut() -> bool) {
-    let start = Instant::now();
-    while !f() {
-        assert!(start.elapsed() < timeout, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
 /// Takes the lease, starts a transfer and returns (lease id, transfer id) once it is moving.
-fn start_transfer(rest: &Rest, nurse: &str) -> (String, i64) {
-    let (s, p) = rest.call(
-        "POST",
-        "/api/v1/patients",
-        nurse,
-        Some(json!({"ward_code": "W3-12", "height_mm": 1650, "weight_kg": 62})),
-    );
-    assert_eq!(s, 201, "{p}");
-    let (s, lease) = rest.call(
-        "POST",
-        "/api/v1/robot/lease",
-        nurse,
-        Some(json!({"holder": "nurse A"})),
-    );
-    assert_eq!(s, 200, "{lease}");
-    let lease = lease["lease_id"].as_str().unwrap().to_string();
-    let (s, started) = rest.call(
-        "POST",
+fn start_transfer(rest: &Client, nurse: &str) -> (String, i64) {
+    let patient = rest.create_patient(nurse);
+    let lease = rest.post("/api/v1/robot/lease", nurse, &json!({"holder": "nurse A"}));
+    assert_eq!(lease.status, 200, "{}", lease.text);
+    let lease = lease.json()["lease_id"].as_str().unwrap().to_string();
+    let started = rest.post(
         "/api/v1/robot/transfers",
         nurse,
-        Some(json!({"lease_id": lease, "patient_id": p["id"],
-                    "from": {"kind": "bed"}, "to": {"kind": "wheelchair", "seat_height_mm": 480}})),
+        &json!({"lease_id": lease, "patient_id": patient,
+                "from": {"kind": "bed"}, "to": {"kind": "wheelchair", "seat_height_mm": 480}}),
     );
-    assert_eq!(s, 201, "{started}");
-    (lease, started["transfer_id"].as_i64().unwrap())
+    assert_eq!(started.status, 201, "{}", started.text);
+    (lease, started.json()["transfer_id"].as_i64().unwrap())
 }
 
 fn verify(db: &Path) -> Output {
@@ -253,23 +194,17 @@ fn tamper(db: &Path, sql: &str) {
 #[test]
 fn the_audit_chain_verifies_untouched_and_catches_rows_edited_with_sql() {
     let mut server = TestServer::start();
-    let rest = Rest::new(&server);
+    let rest = Client::new(&server);
     let nurse = server.token("nurse", "Nurse A");
     let (lease, _) = start_transfer(&rest, &nurse);
-    let (s, r) = rest.call(
-        "POST",
+    let r = rest.post(
         "/api/v1/robot/emergency-stop",
         &nurse,
-        Some(json!({"reason": "test"})),
+        &json!({"reason": "test"}),
     );
-    assert_eq!(s, 200, "{r}");
-    let (s, r) = rest.call(
-        "POST",
-        "/api/v1/robot/abort",
-        &nurse,
-        Some(json!({"lease_id": lease})),
-    );
-    assert!(s == 200 || s == 409, "{r}");
+    assert_eq!(r.status, 200, "{}", r.text);
+    let r = rest.post("/api/v1/robot/abort", &nurse, &json!({"lease_id": lease}));
+    assert!(r.status == 200 || r.status == 409, "{}", r.text);
     // Verified while the server is running, and again after it stopped.
     let o = verify(&server.db);
     assert!(o.status.success(), "{}{}", stdout(&o), stderr(&o));
@@ -330,39 +265,18 @@ fn the_audit_chain_verifies_untouched_and_catches_rows_edited_with_sql() {
 #[test]
 fn a_backup_taken_during_a_transfer_opens_and_verifies() {
     let server = TestServer::start();
-    let rest = Rest::new(&server);
+    let rest = Client::new(&server);
     let nurse = server.token("nurse", "Nurse A");
     let (lease, transfer) = start_transfer(&rest, &nurse);
     // Heartbeats keep the lease while the copy is made.
-    let beat = {
-        let base = rest.base.clone();
-        let nurse = nurse.clone();
-        let lease = lease.clone();
-        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let s = stop.clone();
-        let t = std::thread::spawn(move || {
-            let agent: ureq::Agent = ureq::Agent::config_builder()
-                .http_status_as_error(false)
-                .build()
-                .into();
-            while !s.load(std::sync::atomic::Ordering::Relaxed) {
-                let _ = agent
-                    .post(format!("{base}/api/v1/robot/heartbeat"))
-                    .header("Authorization", format!("Bearer {nurse}"))
-                    .send_json(json!({ "lease_id": lease }));
-                std::thread::sleep(Duration::from_millis(150));
-            }
-        });
-        (stop, t)
-    };
+    let beat = Heartbeat::start(&server, &nurse, &lease);
     wait_for(Duration::from_secs(10), "approach", || {
-        rest.phase(&nurse) == "approach"
+        (rest.phase(&nurse) == "approach").then_some(())
     });
     let to = server.dir.join("backups/nursebot-copy.db");
     std::fs::create_dir_all(to.parent().unwrap()).unwrap();
     let o = run(&["backup", "--db", path(&server.db), "--to", path(&to)], "");
-    beat.0.store(true, std::sync::atomic::Ordering::Relaxed);
-    let _ = beat.1.join();
+    drop(beat);
     assert!(o.status.success(), "{}{}", stdout(&o), stderr(&o));
     assert!(stdout(&o).contains("integrity ok"), "{}", stdout(&o));
     assert!(

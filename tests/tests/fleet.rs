@@ -9,6 +9,7 @@ use nursebot_tests::fleet::{
     FleetServer, fleet_token, start_syncing_robot, sync_status, wait_synced,
 };
 use nursebot_tests::postgres::PgServer;
+use nursebot_tests::rest::Heartbeat;
 use nursebot_tests::rpc::set_speed_blocking;
 use nursebot_tests::{TempDir, TestServer, nursebot_bin, run, self_signed};
 use serde_json::{Value, json};
@@ -133,22 +134,8 @@ impl Robot {
         let url = |p: &str| self.server.url(p);
         let (_, lease) = post_json(&url("/api/v1/robot/lease"), &self.nurse, json!({}));
         let lease = lease["lease_id"].as_str().expect("a lease").to_string();
-        let stop = Arc::new(AtomicBool::new(false));
-        let beat = {
-            let (stop, url, token, lease) = (
-                stop.clone(),
-                url("/api/v1/robot/heartbeat"),
-                self.nurse.clone(),
-                lease.clone(),
-            );
-            // The nurse's tablet keeps the lease alive, as it does at the bedside.
-            std::thread::spawn(move || {
-                while !stop.load(Ordering::Relaxed) {
-                    let _ = post_json(&url, &token, json!({ "lease_id": lease }));
-                    std::thread::sleep(Duration::from_millis(100));
-                }
-            })
-        };
+        // The nurse's tablet keeps the lease alive, as it does at the bedside.
+        let beat = Heartbeat::start(&self.server, &self.nurse, &lease);
         let (status, started) = post_json(
             &url("/api/v1/robot/transfers"),
             &self.nurse,
@@ -169,8 +156,7 @@ impl Robot {
         );
         assert_eq!(status, 200, "{r}");
         phase("completed");
-        stop.store(true, Ordering::Relaxed);
-        beat.join().expect("the heartbeat thread");
+        drop(beat);
         wait_for("the completed record", || {
             (get_json(&url(&format!("/api/v1/transfers/{id}")), &self.nurse)["outcome"]
                 == "completed")
