@@ -59,6 +59,12 @@ pub struct Client {
 impl Client {
     /// A client of this server's REST port.
     pub fn new(server: &TestServer) -> Self {
+        Self::at(server.url(""))
+    }
+
+    /// A client of any base URL: another server (the fleet's), or `""` to give whole URLs as
+    /// paths.
+    pub fn at(base: impl Into<String>) -> Self {
         let agent = ureq::Agent::config_builder()
             .http_status_as_error(false)
             .timeout_global(Some(REQUEST_TIMEOUT))
@@ -66,7 +72,7 @@ impl Client {
             .into();
         Self {
             agent,
-            base: server.url(""),
+            base: base.into(),
         }
     }
 
@@ -270,4 +276,40 @@ impl EventStream {
             .and_then(|l| l.strip_prefix("data: "))
             .and_then(|d| serde_json::from_str::<Value>(d).ok())
     }
+}
+
+/// The web app's assets, as the page loads them: from its entry points (`app.js`, `app.css`,
+/// `icon.svg`) through every module each script imports, each fetched once by `fetch` (given the
+/// asset's name under `/assets/`) and checked for a 200, its content type and `nosniff`. Returns
+/// each asset's name and answer in the order they were loaded, for a caller's own checks.
+pub fn web_app_assets(mut fetch: impl FnMut(&str) -> Reply) -> Vec<(String, Reply)> {
+    let mut pending = vec![
+        "app.js".to_string(),
+        "app.css".to_string(),
+        "icon.svg".to_string(),
+    ];
+    let mut seen: Vec<(String, Reply)> = Vec::new();
+    while let Some(name) = pending.pop() {
+        if seen.iter().any(|(n, _)| *n == name) {
+            continue;
+        }
+        let r = fetch(&name);
+        assert_eq!(r.status, 200, "{name}: {}", r.text);
+        let want = match name.rsplit('.').next() {
+            Some("js") => "text/javascript; charset=utf-8",
+            Some("css") => "text/css; charset=utf-8",
+            _ => "image/svg+xml",
+        };
+        assert_eq!(r.header("content-type"), Some(want), "{name}");
+        assert_eq!(
+            r.header("x-content-type-options"),
+            Some("nosniff"),
+            "{name}"
+        );
+        for import in r.text.split("} from './").skip(1) {
+            pending.push(import.split('\'').next().unwrap_or_default().to_string());
+        }
+        seen.push((name, r));
+    }
+    seen
 }

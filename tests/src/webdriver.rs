@@ -353,6 +353,19 @@ impl Session<'_> {
         )
     }
 
+    /// The short name of the browser's local time zone (`UTC`, `CET`, ...), as the page writes
+    /// it beside its times.
+    pub fn time_zone_name(&self) -> String {
+        self.execute(
+            "return new Intl.DateTimeFormat(undefined, {timeZoneName: 'short'}).formatToParts(new Date()).find(p => p.type === 'timeZoneName').value",
+            vec![],
+        )
+        .expect("a script")
+        .as_str()
+        .expect("a zone name")
+        .to_string()
+    }
+
     /// The browser console since the last call (for diagnosing a failure).
     pub fn console(&self) -> String {
         match self.call("POST", "/se/log", Some(json!({"type": "browser"}))) {

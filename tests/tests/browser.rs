@@ -365,15 +365,9 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
         .expect("navigate");
     let row = s.wait_for(&format!("[data-testid=transfer-row-{transfer_id}]"), WAIT);
     // Times are the device's local time with the zone; the date filters are local dates.
-    let zone = s
-        .execute(
-            "return new Intl.DateTimeFormat(undefined, {timeZoneName: 'short'}).formatToParts(new Date()).find(p => p.type === 'timeZoneName').value",
-            vec![],
-        )
-        .expect("a script");
-    let zone = zone.as_str().expect("a zone name");
+    let zone = s.time_zone_name();
     let row_text = s.text(&row).expect("the row's text");
-    assert!(row_text.contains(zone), "no {zone} in {row_text}");
+    assert!(row_text.contains(&zone), "no {zone} in {row_text}");
     let label = s.wait_text("label[for=f-since]", TIME_ZONE, WAIT);
     assert!(label.contains(TIME_ZONE), "{label}");
     let local_day = |days: i64| {

@@ -10,13 +10,12 @@
 
 use nursebot_tests::fleet::{FleetServer, fleet_token, start_syncing_robot, wait_synced};
 use nursebot_tests::postgres::PgServer;
-use nursebot_tests::rest::{Client, Heartbeat};
+use nursebot_tests::rest::{Client, Heartbeat, Reply, web_app_assets};
 use nursebot_tests::rpc::set_speed_blocking;
 use nursebot_tests::webdriver::{Driver, Session, browser_binaries};
 use nursebot_tests::{TempDir, TestServer, repo_root, wait_for};
 use robot_core::control::Phase;
 use serde_json::{Value, json};
-use std::collections::HashMap;
 use std::time::Duration;
 
 /// Longest wait for anything the page shows.
@@ -26,63 +25,19 @@ const SLOW: Duration = Duration::from_secs(180);
 /// A staff desktop's screen, CSS px.
 const DESKTOP: (u32, u32) = (1280, 800);
 
-/// An answer: status, headers (lower-case names), body.
-struct Answer {
-    status: u16,
-    headers: HashMap<String, String>,
-    text: String,
-}
-
-impl Answer {
-    fn header(&self, name: &str) -> Option<&str> {
-        self.headers.get(name).map(String::as_str)
-    }
-
-    fn json(&self) -> Value {
-        serde_json::from_str(&self.text).unwrap_or_else(|e| panic!("not JSON ({e}): {}", self.text))
-    }
-}
-
+/// A request to a whole URL (the fleet's or a robot's), through the tests' shared client.
 fn call(
     method: &str,
     url: &str,
     token: Option<&str>,
     extra: &[(&str, &str)],
     body: Option<Value>,
-) -> Answer {
-    let agent: ureq::Agent = ureq::Agent::config_builder()
-        .http_status_as_error(false)
-        .timeout_global(Some(Duration::from_secs(30)))
-        .build()
-        .into();
-    let mut b = ureq::http::Request::builder().method(method).uri(url);
-    if let Some(t) = token {
-        b = b.header("Authorization", format!("Bearer {t}"));
-    }
-    for (k, v) in extra {
-        b = b.header(*k, *v);
-    }
-    let response = match body {
-        Some(body) => agent.run(
-            b.header("Content-Type", "application/json")
-                .body(body.to_string())
-                .expect("a request"),
-        ),
-        None => agent.run(b.body(()).expect("a request")),
-    };
-    let mut r = response.unwrap_or_else(|e| panic!("{method} {url}: {e}"));
-    Answer {
-        status: r.status().as_u16(),
-        headers: r
-            .headers()
-            .iter()
-            .map(|(k, v)| (k.as_str().to_string(), v.to_str().unwrap_or("").to_string()))
-            .collect(),
-        text: r.body_mut().read_to_string().unwrap_or_default(),
-    }
+) -> Reply {
+    let body = body.map(|b| b.to_string());
+    Client::at("").request_with(method, url, token, body.as_deref(), extra)
 }
 
-fn get(url: &str, token: Option<&str>) -> Answer {
+fn get(url: &str, token: Option<&str>) -> Reply {
     call("GET", url, token, &[], None)
 }
 
@@ -137,47 +92,23 @@ fn the_fleet_serves_the_web_app_with_etags_and_its_csp_and_tells_a_reviewer_what
     assert!(again.text.is_empty());
 
     // Every module the page loads, and those they import: the robot's bytes, types and ETags.
-    let mut pending = vec![
-        "app.js".to_string(),
-        "app.css".to_string(),
-        "icon.svg".to_string(),
-    ];
-    let mut seen = Vec::new();
-    while let Some(name) = pending.pop() {
-        if seen.contains(&name) {
-            continue;
-        }
-        let r = get(&fleet.url(&format!("/assets/{name}")), None);
-        assert_eq!(r.status, 200, "{name}: {}", r.text);
-        let want = match name.rsplit('.').next() {
-            Some("js") => "text/javascript; charset=utf-8",
-            Some("css") => "text/css; charset=utf-8",
-            _ => "image/svg+xml",
-        };
-        assert_eq!(r.header("content-type"), Some(want), "{name}");
-        assert_eq!(
-            r.header("x-content-type-options"),
-            Some("nosniff"),
-            "{name}"
-        );
-        let source = std::fs::read_to_string(repo_root().join("server/web").join(&name))
+    let assets = web_app_assets(|name| get(&fleet.url(&format!("/assets/{name}")), None));
+    for (name, r) in &assets {
+        let source = std::fs::read_to_string(repo_root().join("server/web").join(name))
             .expect("the asset's source");
         assert_eq!(r.text, source, "{name} differs from server/web/{name}");
-        let tag = r.header("etag").expect("an ETag").to_string();
+        let tag = r.header("etag").expect("an ETag");
         let fresh = call(
             "GET",
             &fleet.url(&format!("/assets/{name}")),
             None,
-            &[("If-None-Match", &tag)],
+            &[("If-None-Match", tag)],
             None,
         );
         assert_eq!(fresh.status, 304, "{name}");
-        for import in r.text.split("} from './").skip(1) {
-            pending.push(import.split('\'').next().unwrap().to_string());
-        }
-        seen.push(name);
     }
-    assert!(seen.contains(&"fleet.js".to_string()), "{seen:?}");
+    let seen: Vec<&str> = assets.iter().map(|(n, _)| n.as_str()).collect();
+    assert!(seen.contains(&"fleet.js"), "{seen:?}");
     for path in [
         "/assets/nope.js",
         "/assets/index.html",
@@ -459,14 +390,8 @@ fn a_reviewer_signs_in_on_the_fleet_and_reads_a_synced_transfer_the_report_and_t
     s.goto(&fleet.url("/#/robots")).expect("navigate");
     s.wait_for("[data-testid=robots-table]", WAIT);
     let contact = s.wait_text("[data-testid=robot-contact-ward3-a]", "ago", WAIT);
-    let zone = s
-        .execute(
-            "return new Intl.DateTimeFormat(undefined, {timeZoneName: 'short'}).formatToParts(new Date()).find(p => p.type === 'timeZoneName').value",
-            vec![],
-        )
-        .expect("a script");
-    let zone = zone.as_str().expect("a zone name");
-    assert!(contact.contains(zone), "no {zone} in {contact}");
+    let zone = s.time_zone_name();
+    assert!(contact.contains(&zone), "no {zone} in {contact}");
     let api = overview_of(&fleet, &reviewer, "ward3-a");
     assert!(
         api["since_contact_s"].as_f64().is_some_and(|s| s < 600.0),

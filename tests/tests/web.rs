@@ -6,7 +6,7 @@
 
 use nursebot_server::auth::Role;
 use nursebot_server::rest::rest_role_matrix;
-use nursebot_tests::rest::{Client, EventStream, Heartbeat, Reply};
+use nursebot_tests::rest::{Client, EventStream, Heartbeat, Reply, web_app_assets};
 use nursebot_tests::rpc::set_speed_blocking;
 use nursebot_tests::{TestServer, wait_for};
 use serde_json::{Value, json};
@@ -56,30 +56,10 @@ fn the_page_and_its_assets_are_served_without_a_token() {
     );
 
     // Every module the page loads, and every module those import, is served with its type.
-    let mut pending = vec![
-        "app.js".to_string(),
-        "app.css".to_string(),
-        "icon.svg".to_string(),
-    ];
-    let mut seen = Vec::new();
-    while let Some(name) = pending.pop() {
-        if seen.contains(&name) {
-            continue;
-        }
-        let r = get(&server, &format!("/assets/{name}"), None);
-        assert_eq!(r.status, 200, "{name}: {}", r.text);
-        let want = match name.rsplit('.').next() {
-            Some("js") => "text/javascript; charset=utf-8",
-            Some("css") => "text/css; charset=utf-8",
-            _ => "image/svg+xml",
-        };
-        assert_eq!(r.header("content-type"), Some(want), "{name}");
-        assert_eq!(r.header("x-content-type-options"), Some("nosniff"));
-        for import in r.text.split("} from './").skip(1) {
-            pending.push(import.split('\'').next().unwrap().to_string());
-        }
-        seen.push(name);
-    }
+    let seen: Vec<String> = web_app_assets(|name| get(&server, &format!("/assets/{name}"), None))
+        .into_iter()
+        .map(|(name, _)| name)
+        .collect();
     assert!(seen.len() >= 8, "{seen:?}");
 
     // The browser's copy is revalidated with the ETag: 304, no body.
