@@ -4,9 +4,12 @@
 Serves several simulated drives (one per Modbus unit id) over Modbus TCP on 127.0.0.1 and/or
 Modbus RTU on a serial port (a socat pseudo-terminal pair in the tests), using pymodbus for the
 framing. Each drive has its own CiA 402 state machine (controlword/statusword), profile position
-mode with the set-point handshake, its own motion (speed and acceleration limits, the master's
-profile values, quick-stop deceleration), a current reading from its acceleration and the load it
-is given, and a communication watchdog. The register layout is nursebot's default one
+mode with the set-point handshake, its own motion (a profile generator whose position demand
+heads for the target within speed and acceleration limits and the master's profile values, and a
+servo whose actual position follows that demand a little late), quick-stop deceleration, a
+following error check (statusword bit 13, as CiA 402 defines it and robot-core's
+cia402::FollowingErrorWatch computes it), a current reading from its acceleration and the load
+it is given, and a communication watchdog. The register layout is nursebot's default one
 (robot-core/src/hardware/file.rs, RegisterMap::DEFAULT; docs/HARDWARE.md): 32-bit values take two
 registers, high word first.
 
@@ -16,7 +19,9 @@ Fault modes, switched per drive over a control port (one JSON object a line, ans
   exception   answers every request with Modbus exception 4 (server device failure)
   corrupt     answers with a corrupted CRC (RTU)
   drive-fault reports a drive fault (error code 0x2310, continuous over-current)
-  stall       stops moving while it reports operation enabled
+  stall       stops moving while it reports operation enabled: its actual position stays put
+              while its demand runs on, so it sets its following error bit once the two are
+              further apart than its window (0x6065) for longer than its time-out (0x6066)
   drop        closes the TCP connection on each request
 Control requests:
   {"op": "fault", "unit": 2, "mode": "late", "ms": 60}   {"op": "clear", "unit": 2}
@@ -54,12 +59,15 @@ REG_PROFILE_ACCEL = 23  # 2
 REG_PROFILE_DECEL = 25  # 2
 REG_QUICK_STOP_DECEL = 27  # 2
 REG_WATCHDOG_MS = 29
-REGISTERS = 32
+REG_FOLLOWING_WINDOW = 30  # 2 registers, counts (0xFFFFFFFF: the check is off)
+REG_FOLLOWING_TIMEOUT = 32  # ms
+REGISTERS = 40
 
 # Statusword and controlword bits (CiA 402).
 SW_REMOTE = 1 << 9
 SW_TARGET_REACHED = 1 << 10
 SW_SETPOINT_ACK = 1 << 12
+SW_FOLLOWING_ERROR = 1 << 13
 CW_NEW_SETPOINT = 1 << 4
 CW_FAULT_RESET = 1 << 7
 CW_HALT = 1 << 8
@@ -85,6 +93,16 @@ ERROR_COMMUNICATION = 0x8130  # life guard / heartbeat: the watchdog ran out
 STEP_S = 0.002
 # Current per unit of acceleration, per mille per (counts/s^2) (ours: a rough motor constant).
 CURRENT_PER_ACCEL = 0.002
+# The servo's lag behind the profile generator's demand, s (ours: a stiff position loop with
+# velocity feed-forward): the actual position follows the demand as a first-order lag, so a
+# healthy drive at speed v trails its demand by about v * SERVO_LAG_S, which the following error
+# window must stay above (robot-core's hardware::file default windows, docs/HARDWARE.md).
+SERVO_LAG_S = 0.002
+# Below this error, counts, the actual position is where the demand is (the servo has settled).
+SERVO_SETTLED_COUNTS = 0.01
+# A following error window that switches the check off (CiA 402): what a drive has until the
+# master writes one, as on a drive whose check is not set up.
+FOLLOWING_WINDOW_OFF = 0xFFFFFFFF
 
 
 def transition(state, cw, reset_edge):
@@ -144,9 +162,17 @@ class Drive:
         self.unit = unit
         self.state = "SwitchOnDisabled"
         self.regs = [0] * REGISTERS
+        self.regs[REG_FOLLOWING_WINDOW : REG_FOLLOWING_WINDOW + 2] = words(FOLLOWING_WINDOW_OFF)
+        # The actual position and velocity (what the encoder reads).
         self.pos = float(position)
         self.vel = 0.0
         self.acc = 0.0
+        # The profile generator's position demand and its velocity.
+        self.demand = float(position)
+        self.demand_vel = 0.0
+        # The following error: how long it has been outside the window (None: inside), the bit.
+        self.following_outside_s = None
+        self.following_error = False
         self.target = float(position)
         self.ack = False
         self.error = 0
@@ -192,12 +218,35 @@ class Drive:
                 self.fault()
         if self.state == "OperationEnabled" and was != "OperationEnabled":
             self.target = self.pos
+            self.follow_actual()
         new_sp = bool(cw & CW_NEW_SETPOINT)
         if self.state == "OperationEnabled" and new_sp and not self.ack:
             self.target = float(s32(self.regs[REG_TARGET], self.regs[REG_TARGET + 1]))
             self.ack = True
         elif not new_sp:
             self.ack = False
+
+    def follow_actual(self):
+        """The demand is set to the actual position (a halt, a quick stop, or not driving): the
+        following error is nought and its bit clear. This is how a real drive's position demand
+        behaves outside operation, and how a stalled drive's bit is cleared by the master's quick
+        stop."""
+        self.demand = self.pos
+        self.demand_vel = self.vel
+        self.following_outside_s = None
+        self.following_error = False
+
+    def check_following(self, dt):
+        """Statusword bit 13 (as cia402::FollowingErrorWatch): set once |demand - actual| has been
+        above the window for longer than the time-out, cleared once it is back inside."""
+        window = s32(self.regs[REG_FOLLOWING_WINDOW], self.regs[REG_FOLLOWING_WINDOW + 1]) & 0xFFFFFFFF
+        if window == FOLLOWING_WINDOW_OFF or abs(self.demand - self.pos) <= window:
+            self.following_outside_s = None
+            self.following_error = False
+            return
+        outside = 0.0 if self.following_outside_s is None else self.following_outside_s + dt
+        self.following_outside_s = outside
+        self.following_error = outside > self.regs[REG_FOLLOWING_TIMEOUT] / 1000.0
 
     def fault(self, code=ERROR_OVERCURRENT):
         if self.state in ("Fault", "FaultReactionActive"):
@@ -217,29 +266,47 @@ class Drive:
         if self.fault_mode == "drive-fault":
             self.fault()
         before = self.vel
+        before_pos = self.pos
         qs = self.profile(REG_QUICK_STOP_DECEL) or self.accel_limit
-        if self.fault_mode == "stall":
-            self.vel = 0.0
-        elif self.state == "OperationEnabled" and not self.regs[REG_CONTROLWORD] & CW_HALT:
+        stalled = self.fault_mode == "stall"
+        if self.state == "OperationEnabled" and not self.regs[REG_CONTROLWORD] & CW_HALT:
+            # The profile generator: the demand heads for the target (whether or not the axis
+            # follows it: a stalled drive's demand runs on).
             v_max = min(self.profile(REG_PROFILE_VELOCITY) or self.speed_limit, self.speed_limit)
             a_max = min(self.profile(REG_PROFILE_ACCEL) or self.accel_limit, self.accel_limit)
             d_max = min(self.profile(REG_PROFILE_DECEL) or self.accel_limit, self.accel_limit)
-            err = self.target - self.pos
+            err = self.target - self.demand
             # The speed from which it can still stop at the target.
             stop_v = math.sqrt(2.0 * d_max * abs(err))
             wanted = math.copysign(min(v_max, stop_v), err)
             if abs(err) < 0.5:
                 wanted = 0.0
-            rate = a_max if abs(wanted) > abs(self.vel) else d_max
-            self.vel += max(-rate * dt, min(rate * dt, wanted - self.vel))
+            rate = a_max if abs(wanted) > abs(self.demand_vel) else d_max
+            self.demand_vel += max(-rate * dt, min(rate * dt, wanted - self.demand_vel))
+            self.demand += self.demand_vel * dt
+            if abs(self.target - self.demand) < 0.5 and self.demand_vel == 0.0:
+                self.demand = self.target
+            # The servo: the actual position follows the demand, a first-order lag behind; a
+            # stalled axis does not move at all.
+            if not stalled:
+                gap = self.demand - self.pos
+                if abs(gap) < SERVO_SETTLED_COUNTS:
+                    self.pos = self.demand
+                else:
+                    self.pos = self.demand - gap * math.exp(-dt / SERVO_LAG_S)
+            self.vel = (self.pos - before_pos) / dt
+            self.check_following(dt)
         else:
-            # Quick stop, fault reaction, or not driving: brake to rest.
-            self.vel -= math.copysign(min(abs(self.vel), qs * dt), self.vel)
+            # Halt, quick stop, fault reaction, or not driving: brake to rest (a stalled axis is
+            # at rest already); the demand follows the actual position.
+            if stalled:
+                self.vel = 0.0
+            else:
+                self.vel -= math.copysign(min(abs(self.vel), qs * dt), self.vel)
+            self.pos += self.vel * dt
+            self.follow_actual()
         if self.state == "FaultReactionActive" and self.vel == 0.0:
             self.state = "Fault"
-        self.pos += self.vel * dt
-        if self.state == "OperationEnabled" and abs(self.target - self.pos) < 0.5 and self.vel == 0.0:
-            self.pos = self.target
         self.acc = (self.vel - before) / dt
         self.publish()
 
@@ -249,6 +316,8 @@ class Drive:
             sw |= SW_TARGET_REACHED
         if self.ack:
             sw |= SW_SETPOINT_ACK
+        if self.following_error and self.state in ("OperationEnabled", "QuickStopActive"):
+            sw |= SW_FOLLOWING_ERROR
         self.regs[REG_STATUSWORD] = sw
         self.regs[REG_POSITION : REG_POSITION + 2] = words(int(round(self.pos)))
         current = self.load_permille + CURRENT_PER_ACCEL * abs(self.acc)
@@ -261,6 +330,10 @@ class Drive:
             "position": int(round(self.pos)),
             "velocity": self.vel,
             "target": int(round(self.target)),
+            "demand": int(round(self.demand)),
+            "following_error": self.following_error,
+            "following_window": s32(self.regs[REG_FOLLOWING_WINDOW], self.regs[REG_FOLLOWING_WINDOW + 1]) & 0xFFFFFFFF,
+            "following_timeout_ms": self.regs[REG_FOLLOWING_TIMEOUT],
             "error_code": self.error,
             "controlword": self.regs[REG_CONTROLWORD],
             "watchdog_ms": self.regs[REG_WATCHDOG_MS],

@@ -5,8 +5,10 @@
 //! emergency stop and its release, and an abort), stored with its stages, over TCP and over RTU
 //! on two lines (a simulator on each); each of the simulator's fault modes injected while the
 //! robot moves holds it within the bound with every drive stopped and the fault recorded
-//! with its code, the drive comes back, is reset and the transfer is recovered; and a server
-//! killed mid-lift leaves the drives stopped by their own watchdog, where the restart finds them.
+//! with its code (a stall from the drive's own following error bit), the drive comes back, is
+//! reset and the transfer is recovered; a drive without the following error check still has its
+//! stall seen, from the signals; and a server killed mid-lift leaves the drives stopped by their
+//! own watchdog, where the restart finds them.
 //!
 //! Robust on a loaded machine by construction, not by luck: every wait is for a condition, and
 //! what the bound on detection depends on runs as it does on a robot, above the other work on the
@@ -30,6 +32,8 @@ use nursebot_tests::drive_sim::{
 use nursebot_tests::rpc::{self, Control, Drive, Heartbeat, clients, drive, lease as lease_cmd};
 use nursebot_tests::{SERVE_ON_FREE_PORTS, TestServer};
 use robot_core::config::{MechanismParams, RobotParams};
+use robot_core::hardware::cia402::FOLLOWING_ERROR_WINDOW_OFF;
+use robot_core::hardware::file::{FOLLOWING_ERROR_TIMEOUT_MS, ROD_FOLLOWING_ERROR_WINDOW_MM};
 use robot_core::mechanism::Mechanism;
 use robot_core::plan::{LIFT, Planner, SLEW, SLIDE};
 use std::path::{Path, PathBuf};
@@ -95,6 +99,9 @@ struct Rig {
     file: PathBuf,
     /// Every drive's unit id.
     units: Vec<u8>,
+    /// The rods' drives check their following error (the hardware file's default window), or
+    /// not (`following_error_window_mm = 0`: the drives' own setting, off in the simulator).
+    following_error: bool,
     _dir: nursebot_tests::TempDir,
 }
 
@@ -139,6 +146,12 @@ impl Rig {
     /// other, a simulator on each (seven drives do not fit one line's cycle: docs/HARDWARE.md,
     /// *Two RTU lines*).
     fn start(wire: Wire, label: &str, axes: bool) -> Self {
+        Self::start_with(wire, label, axes, true)
+    }
+
+    /// As [`start`](Self::start), the rods' drives with their following error check set up by
+    /// the hardware file (`following_error`) or left as the drives have it (off).
+    fn start_with(wire: Wire, label: &str, axes: bool, following_error: bool) -> Self {
         let dir = nursebot_tests::TempDir::new(label);
         let path = dir.path().to_path_buf();
         let drives = start_drives(axes);
@@ -168,6 +181,13 @@ impl Rig {
                 (vec![(rods, rods_sim), (others, axes_sim)], text)
             }
         };
+        let text = if following_error {
+            text
+        } else {
+            let rods = format!("bus = \"main\"\nunits = [1, 2, 3, 4]\ncounts_per_unit = {COUNTS_PER_M}\n");
+            assert!(text.contains(&rods), "the rods on bus main: {text}");
+            text.replace(&rods, &format!("{rods}following_error_window_mm = 0\n"))
+        };
         let file = path.join("hardware.toml");
         std::fs::write(&file, text).unwrap();
         let server = TestServer::start_with_hardware(&path, &path.join("nursebot.db"), &file);
@@ -179,6 +199,7 @@ impl Rig {
             server,
             file,
             units: drives.iter().map(|(u, _)| *u).collect(),
+            following_error,
             _dir: dir,
         }
     }
@@ -299,14 +320,28 @@ fn assert_axes_are_the_drives(s: &RobotState, rig: &mut Rig) {
     }
 }
 
-/// Bring-up: configured (the watchdog written), every drive answering, the robot idle with no
-/// fault, every axis read where its drive is.
+/// Bring-up: configured (the watchdog and the following error window and time-out written),
+/// every drive answering, the robot idle with no fault, every axis read where its drive is.
 async fn brought_up(rig: &mut Rig, c: &mut Control) {
+    let rod_window = (ROD_FOLLOWING_ERROR_WINDOW_MM / 1000.0 * COUNTS_PER_M).round() as u64;
     for unit in rig.units.clone() {
         let d = rig
             .sim(unit)
             .wait_for(unit, A_WHILE, |d| d["requests"].as_u64() > Some(10));
         assert_eq!(d["watchdog_ms"].as_u64(), Some(u64::from(WATCHDOG_MS)));
+        let window = d["following_window"].as_u64();
+        if unit > 4 {
+            assert_ne!(window, Some(u64::from(FOLLOWING_ERROR_WINDOW_OFF)), "{d}");
+        } else if rig.following_error {
+            assert_eq!(window, Some(rod_window), "{d}");
+            assert_eq!(
+                d["following_timeout_ms"].as_u64(),
+                Some(u64::from(FOLLOWING_ERROR_TIMEOUT_MS)),
+                "{d}"
+            );
+        } else {
+            assert_eq!(window, Some(u64::from(FOLLOWING_ERROR_WINDOW_OFF)), "{d}");
+        }
     }
     let until = Instant::now() + A_WHILE;
     let idle = loop {
@@ -493,12 +528,6 @@ struct Case {
 }
 
 impl Case {
-    /// Whether the bus's detection bound applies (a stall is seen from the signals, over the
-    /// monitor's stall window and the bus's round trip, not by the bus).
-    fn on_the_bus(&self) -> bool {
-        self.mode != "stall"
-    }
-
     /// The states the faulted drive may be stopped in. A drive that answers only exceptions, or
     /// whose every request drops the connection, cannot be commanded (it refuses or never gets
     /// the quick stop) and still hears requests, so its watchdog does not run out: it stays
@@ -524,14 +553,17 @@ fn case(mode: &'static str, ms: u32, stage: Phase, code: &'static str) -> Case {
     }
 }
 
-/// A drive's speed, counts/s, above which a stall is seen from the signals: the monitor's
-/// `stall_min_speed_mm_s` (1 mm/s) with room (a count is 10 µm).
+/// A drive's speed, counts/s, above which a stall is seen from the signals (the monitor's
+/// `stall_min_speed_mm_s`, 1 mm/s, with room; a count is 10 µm) and within the detection bound
+/// from the drive's following error bit (docs/HARDWARE.md, *A stall*: above about 0.6 mm/s at
+/// the tests' bus).
 const MOVING_COUNTS_S: f64 = 150.0;
 
 /// One transfer under `lease` with `cases` injected one after another into its drive
 /// [`FAULTY`]: the first in its stage of the transfer, each next one (`Recovering`) in the
 /// recovery lowering after the one before. Each is asserted held with its code, rod and
-/// detection time (from the records), every drive stopped, the fault recorded on the transfer;
+/// detection time (from the records; within the bound, except a stall on drives without the
+/// following error check), every drive stopped, the fault recorded on the transfer;
 /// then cleared, reset while the robot holds, and recovered: an abort in the approach (nobody
 /// in the sling), otherwise a recovery lowering onto `onto`, which the next case interrupts or
 /// which runs to its end.
@@ -573,7 +605,9 @@ async fn fault_chain(
             "{what}: {} detected {detect_ms:.1} ms after it was switched on",
             case.code
         );
-        if case.on_the_bus() {
+        // Every fault within the bound; a stall on drives without the following error check is
+        // seen from the signals only, over the monitor's stall window (the backstop).
+        if rig.following_error || case.mode != "stall" {
             assert!(
                 detect_ms <= DETECT_MAX_MS,
                 "{what}: detected {detect_ms:.1} ms after it began (bound {DETECT_MAX_MS} ms)"
@@ -677,6 +711,31 @@ async fn fault_table(wire: Wire, label: &str, chains: &[(SurfaceKind, &[Case])])
         )
         .await;
     }
+}
+
+/// A stall on rod drives without the following error check (`following_error_window_mm = 0`:
+/// the drives' own setting, off): the fault monitor's stall window, the backstop, still sees it
+/// from the signals and holds the robot with `rod_stall`, later than the bus's bound (the stall
+/// window on a bus is 100 ms and the stale budget, *Latency*); the approach is then aborted.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stall_on_drives_without_a_following_error_check_is_seen_from_the_signals_on_modbus_tcp()
+{
+    let mut rig = Rig::start_with(Wire::Tcp, "fieldbus-stall-backstop", false, false);
+    let (mut c, mut records, lease, _beat) = rig.nurse().await;
+    brought_up(&mut rig, &mut c).await;
+    let epoch_s = rig.robot_epoch_s();
+    fault_chain(
+        &mut rig,
+        &mut c,
+        &mut records,
+        &lease,
+        epoch_s,
+        SurfaceKind::Chair,
+        &[case("stall", 0, Phase::Approach, "rod_stall")],
+    )
+    .await;
+    // Never the drive's bit: it has no check.
+    assert_eq!(rig.sim(FAULTY).drive(FAULTY)["following_error"], false);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -129,13 +129,18 @@ impl FaultCode {
             .map_or(0, |i| i as u8 + 1)
     }
 
-    /// The code for a device's failure.
-    pub fn for_device_error(error: &DeviceError) -> Self {
+    /// The code for a failure of `device`. A following error is the drive's own word that its
+    /// axis does not follow: on a rod that is `rod_stall`, as the signals would show it later; on
+    /// the slide, lift or slewing drive (which have no stall code of their own) it is the drive
+    /// reporting a fault, `device_fault`.
+    pub fn for_device_error(device: DeviceId, error: &DeviceError) -> Self {
         match error {
             DeviceError::Timeout { .. } => Self::DeviceTimeout,
             DeviceError::Fault { .. } => Self::DeviceFault,
             DeviceError::Disconnected { .. } => Self::DeviceDisconnected,
             DeviceError::Stale { .. } => Self::DeviceStale,
+            DeviceError::FollowingError { .. } if device == DeviceId::Rods => Self::RodStall,
+            DeviceError::FollowingError { .. } => Self::DeviceFault,
         }
     }
 
@@ -278,7 +283,7 @@ impl Monitor {
         for id in DeviceId::ALL {
             if let Some(e) = frame.devices[id.index()] {
                 note(Detection {
-                    code: FaultCode::for_device_error(&e),
+                    code: FaultCode::for_device_error(id, &e),
                     rod: (id == DeviceId::Rods).then_some(e.drive() as usize),
                 });
             }
@@ -452,12 +457,37 @@ mod device_tests {
             let d = m
                 .check(&frame, &out, ctx)
                 .expect("detected on the first tick");
-            assert_eq!(d.code, FaultCode::for_device_error(&e));
+            assert_eq!(d.code, FaultCode::for_device_error(DeviceId::Rods, &e));
             assert_eq!(d.rod, Some(e.drive() as usize), "{i}");
             // Not a rod's: no rod named.
             frame.devices = [None; DEVICES];
             frame.devices[DeviceId::Lift.index()] = Some(e);
             assert_eq!(m.check(&frame, &out, ctx).map(|d| d.rod), Some(None));
+        }
+        // A rod drive's following error is that rod's stall, from the drive's own bit, on the
+        // tick it arrives, whatever the robot is doing (not moving here: no signal could show it).
+        let following = DeviceError::FollowingError { drive: 3 };
+        frame.devices = [None; DEVICES];
+        frame.devices[DeviceId::Rods.index()] = Some(following);
+        assert_eq!(
+            m.check(&frame, &out, ctx),
+            Some(Detection {
+                code: FaultCode::RodStall,
+                rod: Some(3)
+            })
+        );
+        // On another axis's drive it is that drive's fault.
+        for id in [DeviceId::Slide, DeviceId::Lift, DeviceId::Slewing] {
+            frame.devices = [None; DEVICES];
+            frame.devices[id.index()] = Some(following);
+            assert_eq!(
+                m.check(&frame, &out, ctx),
+                Some(Detection {
+                    code: FaultCode::DeviceFault,
+                    rod: None
+                }),
+                "{id:?}"
+            );
         }
         // The emergency stop still comes first.
         frame.safety.estop_pressed = true;

@@ -10,6 +10,13 @@
 //! enabled it streams target positions with "change set immediately", raising "new set-point" and
 //! lowering it once the drive acknowledges (statusword bit 12). [`drive_transition`] is the drive's
 //! side of the same state machine, so that the master is tested against the standard's table.
+//!
+//! A drive in profile position mode also watches its own **following error**: its profile
+//! generator's position demand against its position actual value. When they are further apart
+//! than the following error window (0x6065) for longer than the following error time-out
+//! (0x6066) it sets statusword bit 13 ([`SW_FOLLOWING_ERROR`]): the drive is powered and enabled
+//! but its axis does not follow (a stall). [`following_error`] is how a master reads it;
+//! [`FollowingErrorWatch`] is the drive's side, as a drive (and the drive simulator) computes it.
 
 /// Statusword bit 10: target reached (profile position mode).
 pub const SW_TARGET_REACHED: u16 = 1 << 10;
@@ -19,6 +26,9 @@ pub const SW_SETPOINT_ACK: u16 = 1 << 12;
 pub const SW_FOLLOWING_ERROR: u16 = 1 << 13;
 /// Statusword bit 9: remote (the drive takes commands from the bus).
 pub const SW_REMOTE: u16 = 1 << 9;
+/// Following error window (0x6065) that switches the drive's following error check off
+/// (CiA 402: 0xFFFFFFFF).
+pub const FOLLOWING_ERROR_WINDOW_OFF: u32 = u32::MAX;
 
 /// Controlword "shutdown" (transitions 2, 6, 8): to ready to switch on.
 pub const CW_SHUTDOWN: u16 = 0x0006;
@@ -92,6 +102,62 @@ impl State {
             Self::FaultReactionActive => 0x001F,
             Self::Fault => 0x0018,
         }
+    }
+}
+
+/// Whether a statusword reports a following error: bit 13 in a state where the drive controls its
+/// position (operation enabled, or quick stop active, whose ramp is a demand too). In the other
+/// states the drive runs no position loop and the bit means nothing; a drive in fault is reported
+/// by its fault and error code instead.
+pub fn following_error(statusword: u16) -> bool {
+    statusword & SW_FOLLOWING_ERROR != 0
+        && matches!(
+            State::from_statusword(statusword),
+            State::OperationEnabled | State::QuickStopActive
+        )
+}
+
+/// The drive's side of the following error check (profile position mode): given each control
+/// step's position demand and position actual value it answers statusword bit 13. Set once
+/// |demand − actual| has been above the window (0x6065, counts) for longer than the time-out
+/// (0x6066, ms); cleared as soon as the error is back within the window. A window of
+/// [`FOLLOWING_ERROR_WINDOW_OFF`] switches the check off.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FollowingErrorWatch {
+    window_counts: u32,
+    timeout_s: f64,
+    /// How long the error has been outside the window, s (`None`: inside it).
+    outside_s: Option<f64>,
+}
+
+impl FollowingErrorWatch {
+    /// A watch with the drive's window (counts) and time-out (ms).
+    pub fn new(window_counts: u32, timeout_ms: u16) -> Self {
+        Self {
+            window_counts,
+            timeout_s: f64::from(timeout_ms) / 1000.0,
+            outside_s: None,
+        }
+    }
+
+    /// One control step of `dt_s`: the demand and actual positions (counts); answers whether
+    /// bit 13 is set.
+    pub fn step(&mut self, demand: f64, actual: f64, dt_s: f64) -> bool {
+        if self.window_counts == FOLLOWING_ERROR_WINDOW_OFF
+            || (demand - actual).abs() <= f64::from(self.window_counts)
+        {
+            self.outside_s = None;
+            return false;
+        }
+        let outside = self.outside_s.map_or(0.0, |t| t + dt_s);
+        self.outside_s = Some(outside);
+        outside > self.timeout_s
+    }
+
+    /// Starts afresh: the demand was set to the actual position (a halt, a quick stop, leaving
+    /// operation enabled), so the error is nought.
+    pub fn clear(&mut self) {
+        self.outside_s = None;
     }
 }
 
@@ -453,6 +519,72 @@ mod tests {
         let b = m.step(fault, 0).controlword & CW_FAULT_RESET;
         let c = m.step(fault, 0).controlword & CW_FAULT_RESET;
         assert_eq!((a != 0, b != 0, c != 0), (true, false, true));
+    }
+
+    #[test]
+    fn a_following_error_counts_only_where_the_drive_controls_its_position() {
+        for s in [State::OperationEnabled, State::QuickStopActive] {
+            let sw = s.statusword_bits() | SW_REMOTE;
+            assert!(!following_error(sw), "{s:?} without bit 13");
+            assert!(following_error(sw | SW_FOLLOWING_ERROR), "{s:?} with bit 13");
+            // Whatever else the drive reports beside it.
+            let busy = sw | SW_FOLLOWING_ERROR | SW_SETPOINT_ACK | SW_TARGET_REACHED;
+            assert!(following_error(busy), "{busy:#06x}");
+        }
+        for s in [
+            State::NotReadyToSwitchOn,
+            State::SwitchOnDisabled,
+            State::ReadyToSwitchOn,
+            State::SwitchedOn,
+            // A drive in fault is its fault (0x603F), not a following error.
+            State::FaultReactionActive,
+            State::Fault,
+        ] {
+            assert!(
+                !following_error(s.statusword_bits() | SW_FOLLOWING_ERROR),
+                "{s:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_drive_sets_bit_13_after_the_window_and_the_time_out_and_clears_it_inside_the_window() {
+        const DT_S: f64 = 0.001;
+        let mut w = FollowingErrorWatch::new(10, 20);
+        // A stall at 300 counts/s: the demand runs on, the actual stays at 0.
+        let mut first = None;
+        for k in 1..=200 {
+            let demand = 300.0 * k as f64 * DT_S;
+            if w.step(demand, 0.0, DT_S) {
+                first = Some(k);
+                break;
+            }
+        }
+        // Outside the window from 10/300 s (34 ms), set once 20 ms more have gone: 54-55 ms.
+        let first = first.expect("bit 13 set");
+        assert!((54..=56).contains(&first), "{first} ms");
+        // Still outside: still set; back inside the window: cleared at once.
+        assert!(w.step(100.0, 0.0, DT_S));
+        assert!(!w.step(100.0, 95.0, DT_S));
+        // A brief excursion shorter than the time-out never sets it.
+        for _ in 0..20 {
+            assert!(!w.step(50.0, 0.0, DT_S));
+        }
+        assert!(!w.step(0.0, 0.0, DT_S));
+        // A healthy drive lagging its demand by less than the window never sets it.
+        for k in 0..1000 {
+            let demand = 700.0 * k as f64 * DT_S;
+            assert!(!w.step(demand, demand - 9.0, DT_S));
+        }
+        // A quick stop sets the demand to the actual: the next step starts a new time-out.
+        for _ in 0..30 {
+            w.step(100.0, 0.0, DT_S);
+        }
+        w.clear();
+        assert!(!w.step(100.0, 0.0, DT_S));
+        // The window 0xFFFFFFFF switches the check off.
+        let mut off = FollowingErrorWatch::new(FOLLOWING_ERROR_WINDOW_OFF, 0);
+        assert!(!(0..100).any(|_| off.step(1.0e9, 0.0, DT_S)));
     }
 
     #[test]

@@ -7,7 +7,7 @@
 
 use crate::config::ConfigError;
 use crate::mechanism::LEGS;
-use crate::units::s_from_ms;
+use crate::units::{m_from_mm, rad_from_deg, s_from_ms};
 use serde::Deserialize;
 use std::collections::BTreeMap;
 
@@ -37,7 +37,30 @@ mod bounds {
     pub const REALTIME_PRIORITY_MAX: u8 = 99;
     /// RTU baud rates accepted.
     pub const BAUDS: [u32; 8] = [9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600];
+    /// Widest following error window of a linear axis, mm: a rod or axis that may run this far
+    /// from its demand unflagged is not watched (a typo for a window in counts or µm).
+    pub const FOLLOWING_ERROR_WINDOW_MAX_MM: f64 = 10.0;
+    /// Widest following error window of the slewing drive, deg (likewise).
+    pub const FOLLOWING_ERROR_WINDOW_MAX_DEG: f64 = 5.0;
 }
+
+/// Default following error window of a rod drive (0x6065), mm (ours): 3.5 times what a drive
+/// with a 2 ms position lag (the drive simulator's; a stiff servo with velocity feed-forward)
+/// trails its demand by at the rods' rated 7 mm/s (0.014 mm), and 5 counts at the example's
+/// 10 µm a count. A stalled rod's demand leaves it at the rod's speed, so the window is passed
+/// 0.05 mm / v after the stall (7 ms at 7 mm/s, 33 ms at 1.5 mm/s): docs/HARDWARE.md, *A stall*.
+pub const ROD_FOLLOWING_ERROR_WINDOW_MM: f64 = 0.05;
+/// Default following error window of the slide and lift drives, mm (ours): 3.75 times the 2 ms
+/// lag at the slide's rated 40 mm/s (0.08 mm).
+pub const AXIS_FOLLOWING_ERROR_WINDOW_MM: f64 = 0.3;
+/// Default following error window of the slewing drive, deg (ours): 5 times the 2 ms lag at its
+/// rated 10 deg/s (0.02 deg).
+pub const SLEWING_FOLLOWING_ERROR_WINDOW_DEG: f64 = 0.1;
+/// Default following error time-out (0x6066), ms (ours): a drive outside its window for longer
+/// than this sets its following error bit. Long enough to ride out a load step (the person's
+/// weight settling in the sling makes a rod lag its demand for a few ms), short against the
+/// 150 ms detection bound, of which a bus cycle goes to reading the bit.
+pub const FOLLOWING_ERROR_TIMEOUT_MS: u16 = 10;
 
 /// How a bus is carried.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -178,13 +201,18 @@ pub struct RegisterMap {
     pub error_code: u16,
     /// Communication watchdog, ms (16 bits; manufacturer-specific: drives differ).
     pub watchdog_ms: u16,
+    /// Following error window 0x6065 (32 bits, counts).
+    pub following_error_window: u16,
+    /// Following error time-out 0x6066 (16 bits, ms).
+    pub following_error_timeout: u16,
 }
 
 impl RegisterMap {
     /// The default layout (docs/HARDWARE.md): the objects the cycle reads first and contiguous
     /// (statusword 0, position 1–2, current 3, error code 4: one read of five registers), then what
     /// it writes each cycle (controlword 10, target position 11–12: one write of three), then the
-    /// parameters written once at bring-up.
+    /// parameters written once at bring-up (20–29, and the following error window 30–31 and
+    /// time-out 32).
     pub const DEFAULT: RegisterMap = RegisterMap {
         statusword: 0,
         position_actual: 1,
@@ -198,10 +226,12 @@ impl RegisterMap {
         profile_deceleration: 25,
         quick_stop_deceleration: 27,
         watchdog_ms: 29,
+        following_error_window: 30,
+        following_error_timeout: 32,
     };
 
     /// Every object with its key, its first register and its width in registers.
-    pub fn objects(&self) -> [(&'static str, u16, u16); 12] {
+    pub fn objects(&self) -> [(&'static str, u16, u16); 14] {
         [
             ("controlword", self.controlword, 1),
             ("statusword", self.statusword, 1),
@@ -215,6 +245,8 @@ impl RegisterMap {
             ("current_actual", self.current_actual, 1),
             ("error_code", self.error_code, 1),
             ("watchdog_ms", self.watchdog_ms, 1),
+            ("following_error_window", self.following_error_window, 2),
+            ("following_error_timeout", self.following_error_timeout, 1),
         ]
     }
 
@@ -253,6 +285,25 @@ pub struct BusDevice {
     /// Force scaling for the rods: N per per-mille of rated current (0x6078), or `None` when the
     /// rods' load cells are not on the drives (their force then comes from the simulated sensors).
     pub newtons_per_permille: Option<f64>,
+    /// The drives' following error window (0x6065), m (rad for the slewing device), written at
+    /// bring-up; `None` when the file sets it to 0: not written, the drive's own setting stands
+    /// (a drive without the check, whose stall only the fault monitor's stall window sees).
+    pub following_error_window_si: Option<f64>,
+    /// The drives' following error time-out (0x6066), ms, written with the window.
+    pub following_error_timeout_ms: u16,
+}
+
+impl BusDevice {
+    /// The following error window in encoder counts, as written to 0x6065 (at least one count),
+    /// or `None` when it is not written.
+    pub fn following_error_window_counts(&self) -> Option<u32> {
+        self.following_error_window_si.map(|w| {
+            (w * self.counts_per_unit)
+                .round()
+                .clamp(1.0, f64::from(crate::hardware::cia402::FOLLOWING_ERROR_WINDOW_OFF - 1))
+                as u32
+        })
+    }
 }
 
 /// Where a device is.
@@ -322,6 +373,9 @@ struct RawDevice {
     units: Option<Vec<i64>>,
     counts_per_unit: Option<f64>,
     newtons_per_permille: Option<f64>,
+    following_error_window_mm: Option<f64>,
+    following_error_window_deg: Option<f64>,
+    following_error_timeout_ms: Option<u32>,
 }
 
 #[derive(Deserialize)]
@@ -345,6 +399,8 @@ struct RawRegisters {
     current_actual: Option<u16>,
     error_code: Option<u16>,
     watchdog_ms: Option<u16>,
+    following_error_window: Option<u16>,
+    following_error_timeout: Option<u16>,
 }
 
 fn bad(msg: String) -> ConfigError {
@@ -435,6 +491,12 @@ impl HardwareFile {
                     current_actual: r.current_actual.unwrap_or(d.current_actual),
                     error_code: r.error_code.unwrap_or(d.error_code),
                     watchdog_ms: r.watchdog_ms.unwrap_or(d.watchdog_ms),
+                    following_error_window: r
+                        .following_error_window
+                        .unwrap_or(d.following_error_window),
+                    following_error_timeout: r
+                        .following_error_timeout
+                        .unwrap_or(d.following_error_timeout),
                 }
             }
         };
@@ -631,6 +693,18 @@ fn parse_device(
                 ("units", d.units.is_some()),
                 ("counts_per_unit", d.counts_per_unit.is_some()),
                 ("newtons_per_permille", d.newtons_per_permille.is_some()),
+                (
+                    "following_error_window_mm",
+                    d.following_error_window_mm.is_some(),
+                ),
+                (
+                    "following_error_window_deg",
+                    d.following_error_window_deg.is_some(),
+                ),
+                (
+                    "following_error_timeout_ms",
+                    d.following_error_timeout_ms.is_some(),
+                ),
             ] {
                 if present {
                     return Err(bad(format!(
@@ -701,17 +775,97 @@ fn parse_device(
                     "above 0 N per per-mille",
                 )?;
             }
+            let cycle_ms = buses
+                .iter()
+                .find(|b| b.name == bus)
+                .map_or(0.0, |b| b.cycle_ms);
+            let (window_si, timeout_ms) = parse_following_error(key, d, counts, cycle_ms)?;
             Ok(DeviceBackend::Bus(BusDevice {
                 bus,
                 units: ids,
                 counts_per_unit: counts,
                 newtons_per_permille: d.newtons_per_permille,
+                following_error_window_si: window_si,
+                following_error_timeout_ms: timeout_ms,
             }))
         }
         other => Err(bad(format!(
             "{key}.backend = \"{other}\": expected \"simulated\" or \"bus\""
         ))),
     }
+}
+
+/// A bus device's following error window (SI, `None` when 0: not written) and time-out (ms),
+/// from its keys or the defaults: the window in mm for the rods, slide and lift, in deg for the
+/// slewing device; the time-out short enough that the bit, read a bus cycle (`cycle_ms`) later,
+/// is still within the detection bound.
+fn parse_following_error(
+    key: &str,
+    d: &RawDevice,
+    counts_per_unit: f64,
+    cycle_ms: f64,
+) -> Result<(Option<f64>, u16), ConfigError> {
+    let rotary = key == "slewing";
+    let (name, wrong, given, wrong_given, default, max, to_si) = if rotary {
+        (
+            "following_error_window_deg",
+            "following_error_window_mm",
+            d.following_error_window_deg,
+            d.following_error_window_mm,
+            SLEWING_FOLLOWING_ERROR_WINDOW_DEG,
+            bounds::FOLLOWING_ERROR_WINDOW_MAX_DEG,
+            rad_from_deg as fn(f64) -> f64,
+        )
+    } else {
+        (
+            "following_error_window_mm",
+            "following_error_window_deg",
+            d.following_error_window_mm,
+            d.following_error_window_deg,
+            if key == "rods" {
+                ROD_FOLLOWING_ERROR_WINDOW_MM
+            } else {
+                AXIS_FOLLOWING_ERROR_WINDOW_MM
+            },
+            bounds::FOLLOWING_ERROR_WINDOW_MAX_MM,
+            m_from_mm as fn(f64) -> f64,
+        )
+    };
+    if wrong_given.is_some() {
+        let unit = if rotary { "deg" } else { "mm" };
+        return Err(bad(format!(
+            "{key}.{wrong}: the {key}'s following error window is `{key}.{name}`, in {unit}"
+        )));
+    }
+    let unit = if rotary { "deg" } else { "mm" };
+    let window = given.unwrap_or(default);
+    let counts = to_si(window) * counts_per_unit;
+    range(
+        format!("{key}.{name}"),
+        window,
+        // The default is at least one count however coarse the encoder (rounded up when written).
+        window == 0.0 || (window > 0.0 && (given.is_none() || counts >= 1.0) && window <= max),
+        &format!(
+            "0 (not written: the drive's own setting stands), or at least one count ({} {unit}) \
+             and at most {max} {unit}",
+            1.0 / to_si(1.0) / counts_per_unit
+        ),
+    )?;
+    let timeout_max_ms = (bounds::DETECTION_MAX_MS - cycle_ms).max(0.0);
+    let timeout = d
+        .following_error_timeout_ms
+        .unwrap_or(u32::from(FOLLOWING_ERROR_TIMEOUT_MS));
+    range(
+        format!("{key}.following_error_timeout_ms"),
+        f64::from(timeout),
+        f64::from(timeout) <= timeout_max_ms,
+        &format!(
+            "0 to {timeout_max_ms} ms: the bit is read up to a bus cycle ({cycle_ms} ms) after \
+             the drive sets it, and a stall is detected within {} ms",
+            bounds::DETECTION_MAX_MS
+        ),
+    )?;
+    Ok(((window > 0.0).then(|| to_si(window)), timeout as u16))
 }
 
 #[cfg(test)]
@@ -876,11 +1030,101 @@ counts_per_unit = 100000
                 format!("{TCP}\n[registers]\nprofile_acceleration = 22\n"),
                 "registers.profile_acceleration",
             ),
+            (
+                format!("{TCP}following_error_window_mm = 20\n"),
+                "rods.following_error_window_mm",
+            ),
+            (
+                // A tenth of a count at 10 µm a count.
+                format!("{TCP}following_error_window_mm = 0.001\n"),
+                "rods.following_error_window_mm",
+            ),
+            (
+                format!("{TCP}following_error_window_mm = -1\n"),
+                "rods.following_error_window_mm",
+            ),
+            (
+                format!("{TCP}following_error_window_deg = 0.1\n"),
+                "rods.following_error_window_deg",
+            ),
+            (
+                // 150 ms less the 10 ms cycle is the longest time-out.
+                format!("{TCP}following_error_timeout_ms = 141\n"),
+                "rods.following_error_timeout_ms",
+            ),
+            (
+                format!("{TCP}\n[slide]\nbackend = \"simulated\"\nfollowing_error_timeout_ms = 5\n"),
+                "slide.following_error_timeout_ms",
+            ),
+            (
+                format!(
+                    "{TCP}\n[slewing]\nbackend = \"bus\"\nbus = \"main\"\nunits = [7]\ncounts_per_unit = 100000\nfollowing_error_window_mm = 1\n"
+                ),
+                "slewing.following_error_window_mm",
+            ),
+            (
+                format!("{TCP}\n[registers]\nfollowing_error_timeout = 31\n"),
+                "registers.following_error_timeout",
+            ),
         ];
         for (text, key) in cases {
             let e = refused(&text);
             assert!(e.contains(key), "expected `{key}` in: {e}");
         }
+    }
+
+    #[test]
+    fn the_following_error_window_and_time_out_default_and_are_written_in_counts() {
+        let f = HardwareFile::from_toml(TCP).unwrap();
+        let DeviceBackend::Bus(rods) = &f.rods else {
+            panic!("rods on the bus")
+        };
+        // 0.05 mm at 10 µm a count.
+        assert_eq!(rods.following_error_window_counts(), Some(5));
+        assert_eq!(rods.following_error_timeout_ms, FOLLOWING_ERROR_TIMEOUT_MS);
+        // Set in the file, in its units.
+        let set = format!("{TCP}following_error_window_mm = 0.2\nfollowing_error_timeout_ms = 30\n");
+        let f = HardwareFile::from_toml(&set).unwrap();
+        let DeviceBackend::Bus(rods) = &f.rods else {
+            panic!("rods on the bus")
+        };
+        assert_eq!(rods.following_error_window_counts(), Some(20));
+        assert_eq!(rods.following_error_timeout_ms, 30);
+        // 0: not written (a drive without the check).
+        let off = format!("{TCP}following_error_window_mm = 0\n");
+        let f = HardwareFile::from_toml(&off).unwrap();
+        let DeviceBackend::Bus(rods) = &f.rods else {
+            panic!("rods on the bus")
+        };
+        assert_eq!(rods.following_error_window_counts(), None);
+        // The slewing drive's window is in degrees; the slide's and lift's default is wider.
+        let axes = format!(
+            "{TCP}\n[slewing]\nbackend = \"bus\"\nbus = \"main\"\nunits = [7]\ncounts_per_unit = 100000\nfollowing_error_window_deg = 0.5\n\n[lift]\nbackend = \"bus\"\nbus = \"main\"\nunits = [6]\ncounts_per_unit = 100000\n"
+        );
+        let f = HardwareFile::from_toml(&axes).unwrap();
+        let (DeviceBackend::Bus(slewing), DeviceBackend::Bus(lift)) = (&f.slewing, &f.lift) else {
+            panic!("slewing and lift on the bus")
+        };
+        // 0.5 deg = 8.73 mrad at 10 µrad a count.
+        assert_eq!(slewing.following_error_window_counts(), Some(873));
+        assert_eq!(
+            lift.following_error_window_counts(),
+            Some((AXIS_FOLLOWING_ERROR_WINDOW_MM * 100.0).round() as u32)
+        );
+        // The default is at least one count on a coarse encoder (1 mm a count here).
+        let coarse = format!(
+            "{TCP}\n[lift]\nbackend = \"bus\"\nbus = \"main\"\nunits = [6]\ncounts_per_unit = 1000\n"
+        );
+        let f = HardwareFile::from_toml(&coarse).unwrap();
+        let DeviceBackend::Bus(lift) = &f.lift else {
+            panic!("lift on the bus")
+        };
+        assert_eq!(lift.following_error_window_counts(), Some(1));
+        // The limit is named: one count, and the time-out against the bound less a cycle.
+        let e = refused(&format!("{TCP}following_error_window_mm = 0.001\n"));
+        assert!(e.contains("0.01 mm"), "{e}");
+        let e = refused(&format!("{TCP}following_error_timeout_ms = 141\n"));
+        assert!(e.contains("0 to 140 ms"), "{e}");
     }
 
     #[test]

@@ -87,6 +87,13 @@ pub enum DeviceError {
         /// The drive within the device.
         drive: u8,
     },
+    /// The drive reports a following error (CiA 402 statusword bit 13): powered and enabled, but
+    /// its position has not followed its own demand (a stall, a jam, a broken coupling).
+    #[error("drive {drive}: following error (its position does not follow its demand)")]
+    FollowingError {
+        /// The drive within the device.
+        drive: u8,
+    },
     /// The newest sample is older than its budget.
     #[error("drive {drive}: newest sample is {age_ms} ms old")]
     Stale {
@@ -104,6 +111,7 @@ impl DeviceError {
             Self::Timeout { drive, .. }
             | Self::Fault { drive, .. }
             | Self::Disconnected { drive }
+            | Self::FollowingError { drive }
             | Self::Stale { drive, .. } => drive,
         }
     }

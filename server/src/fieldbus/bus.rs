@@ -225,6 +225,10 @@ async fn configure(
     if watchdog_ms > 0 {
         writes.push((r.watchdog_ms, vec![watchdog_ms as u16]));
     }
+    if let Some((window, timeout_ms)) = drive.following_error {
+        writes.push((r.following_error_window, words(window as i32).to_vec()));
+        writes.push((r.following_error_timeout, vec![timeout_ms]));
+    }
     for (addr, values) in writes {
         match call(timeout, ctx.write_multiple_registers(addr, &values)).await {
             Outcome::Answered(()) => {}

@@ -88,7 +88,8 @@ impl DriveSample {
     /// without a valid answer for longer than the budget (at most 3 cycles and 150 ms, which the
     /// hardware file enforces); until then its last answer stands, aged, as every sample is a
     /// cycle old anyway. What a drive does answer counts at once: its fault (0x603F) or a Modbus
-    /// exception is `Fault`, a link that is down is `Disconnected`.
+    /// exception is `Fault`, its following error (statusword bit 13 while it controls its
+    /// position: a stall) is `FollowingError`, a link that is down is `Disconnected`.
     pub fn error(
         &self,
         drive: u8,
@@ -101,6 +102,9 @@ impl DriveSample {
                 drive,
                 code: self.error_code,
             }),
+            _ if cia402::following_error(self.statusword) => {
+                Some(DeviceError::FollowingError { drive })
+            }
             _ => None,
         };
         match self.link {
@@ -202,6 +206,9 @@ pub struct DriveSpec {
     /// Profile acceleration and deceleration, and quick-stop deceleration: the axis's rated
     /// acceleration, m/s² (or rad/s²), the one the planner's stop distances assume.
     pub accel_max: f64,
+    /// Following error window (counts) and time-out (ms) written at bring-up, or `None` to leave
+    /// the drive's own.
+    pub following_error: Option<(u32, u16)>,
 }
 
 /// The buses started for a robot: dropped (or [`Fieldbus::stop`]) at shutdown.
@@ -277,12 +284,16 @@ pub fn attach(
                 && b.bus == spec.name
             {
                 placed.push((name, drives.len(), b));
+                let following_error = b
+                    .following_error_window_counts()
+                    .map(|w| (w, b.following_error_timeout_ms));
                 for unit in &b.units {
                     drives.push(DriveSpec {
                         unit: *unit,
                         counts_per_unit: b.counts_per_unit,
                         speed_max,
                         accel_max,
+                        following_error,
                     });
                 }
             }
@@ -367,6 +378,10 @@ mod tests {
     const TIMEOUT_MS: u32 = 45;
     /// Operation enabled.
     const ENABLED: u16 = 0x0027;
+    /// Quick stop active.
+    const QUICK_STOP: u16 = 0x0007;
+    /// Switch on disabled.
+    const DISABLED: u16 = 0x0040;
     /// Fault.
     const FAULT: u16 = 0x0008;
 
@@ -406,6 +421,41 @@ mod tests {
         );
         // An answer again (the drive was only late) clears it.
         assert_eq!(judged(&answered(5 * CYCLE_NS, ENABLED), 5 * CYCLE_NS), None);
+    }
+
+    #[test]
+    fn a_following_error_is_the_drives_stall_at_once_and_never_a_healthy_drive() {
+        let now = CYCLE_NS;
+        let bit = cia402::SW_FOLLOWING_ERROR;
+        let stalled = Some(DeviceError::FollowingError { drive: 2 });
+        // Operating or quick-stopping (the drive controls its position): on the first cycle.
+        assert_eq!(judged(&answered(now, ENABLED | bit), now), stalled);
+        assert_eq!(judged(&answered(now, QUICK_STOP | bit), now), stalled);
+        // With the set-point handshake and the other bits a moving drive shows.
+        let busy = ENABLED | bit | cia402::SW_SETPOINT_ACK | cia402::SW_REMOTE;
+        assert_eq!(judged(&answered(now, busy), now), stalled);
+        // The answer stands while the next ones are late: still a stall, not a healthy drive.
+        let late = DriveSample {
+            link: Link::Timeout,
+            ..answered(now, ENABLED | bit)
+        };
+        assert_eq!(judged(&late, now + CYCLE_NS), stalled);
+        // Without the bit the same drive is healthy.
+        assert_eq!(judged(&answered(now, ENABLED), now), None);
+        // Not enabled, the bit means nothing (no position loop runs).
+        assert_eq!(judged(&answered(now, DISABLED | bit), now), None);
+        // A drive in fault is its fault, with its code.
+        let faulted = DriveSample {
+            error_code: 0x8611,
+            ..answered(now, FAULT | bit)
+        };
+        assert_eq!(
+            judged(&faulted, now),
+            Some(DeviceError::Fault {
+                drive: 2,
+                code: 0x8611
+            })
+        );
     }
 
     #[test]
