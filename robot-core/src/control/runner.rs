@@ -579,9 +579,8 @@ mod skip_tests {
 
     use super::*;
     use crate::config::{MechanismParams, RobotParams};
-    use crate::control::{Command, EngineConfig};
-    use crate::hardware::sim::{Scenario, simulated_backend};
-    use crate::plan::{Patient, Planner, Surface, SurfaceKind, TransferRequest};
+    use crate::control::Command;
+    use crate::control::tests::{SimulatedTransfer, simulated_transfer};
 
     /// When the machine stops running the loop, s of robot time (the approach: rods moving).
     const STALL_AT_S: f64 = 0.5;
@@ -621,31 +620,16 @@ mod skip_tests {
     /// Runs the loop on the simulated robot through the start of a transfer's approach, the
     /// machine stalling once; every tick's telemetry sample and the loop's counters.
     fn stalled_run(time_on_clock: bool) -> (Vec<TelemetrySample>, LoopStats, u64) {
-        let mechanism = MechanismParams::shipped();
         let robot = RobotParams::shipped();
-        let planner = Planner::new(mechanism.clone(), robot.clone());
-        let request = TransferRequest::new(
-            Patient::new(1700.0, 72.0, &robot).unwrap(),
-            Surface::new(SurfaceKind::Chair, None, &robot, "from").unwrap(),
-            Surface::new(SurfaceKind::Bed, None, &robot, "to").unwrap(),
-            Some(1.5),
-            &robot,
-        )
-        .unwrap();
-        let start = planner.parked();
-        let plan = planner.plan(&request, &start).unwrap();
-        let (hardware, sim) = simulated_backend(mechanism.clone(), robot.clone(), 3);
-        sim.set_scenario(Scenario::from_plan(&planner, &plan));
+        // The simulated world's handle lives as long as the run, as the rig's does.
+        let SimulatedTransfer {
+            plan,
+            hardware,
+            engine,
+            sim: _sim,
+            ..
+        } = simulated_transfer(&robot, false);
         let rate_hz = robot.control.rate_hz;
-        let engine = Engine::new(
-            mechanism,
-            robot.clone(),
-            EngineConfig {
-                rate_hz,
-                heartbeat_required: false,
-            },
-            start,
-        );
         let (ends, handle) = loop_channels(&robot.control);
         let mut runner = Runner::new(
             engine,

@@ -12,6 +12,51 @@ use std::sync::mpsc::sync_channel;
 mod fault_matrix;
 mod records;
 
+/// The simulated robot set up for the tests' transfer (a 1.70 m, 72 kg person from a chair to a
+/// bed, 1.5 m away), not yet running: the plan from the parked robot, the simulated devices with
+/// the plan's scenario, and an engine at rest there. Shared by these tests and the runner's.
+pub(crate) struct SimulatedTransfer {
+    pub(crate) planner: Planner,
+    pub(crate) plan: Plan,
+    pub(crate) hardware: crate::hardware::Hardware,
+    pub(crate) sim: SimHandle,
+    pub(crate) engine: Engine,
+}
+
+/// [`SimulatedTransfer`] with `robot`'s parameters and the shipped mechanism.
+pub(crate) fn simulated_transfer(robot: &RobotParams, heartbeat_required: bool) -> SimulatedTransfer {
+    let mechanism = MechanismParams::shipped();
+    let planner = Planner::new(mechanism.clone(), robot.clone());
+    let request = TransferRequest::new(
+        Patient::new(1700.0, 72.0, robot).unwrap(),
+        Surface::new(SurfaceKind::Chair, None, robot, "from").unwrap(),
+        Surface::new(SurfaceKind::Bed, None, robot, "to").unwrap(),
+        Some(1.5),
+        robot,
+    )
+    .unwrap();
+    let start = planner.parked();
+    let plan = planner.plan(&request, &start).unwrap();
+    let (hardware, sim) = simulated_backend(mechanism.clone(), robot.clone(), 3);
+    sim.set_scenario(Scenario::from_plan(&planner, &plan));
+    let engine = Engine::new(
+        mechanism,
+        robot.clone(),
+        EngineConfig {
+            rate_hz: robot.control.rate_hz,
+            heartbeat_required,
+        },
+        start,
+    );
+    SimulatedTransfer {
+        planner,
+        plan,
+        hardware,
+        sim,
+        engine,
+    }
+}
+
 struct Rig {
     runner: Runner,
     handle: LoopHandle,
@@ -55,29 +100,13 @@ impl Rig {
         stored_queue_s: f64,
         edit: impl FnOnce(&mut Engine),
     ) -> Self {
-        let mechanism = MechanismParams::shipped();
-        let planner = Planner::new(mechanism.clone(), robot.clone());
-        let request = TransferRequest::new(
-            Patient::new(1700.0, 72.0, &robot).unwrap(),
-            Surface::new(SurfaceKind::Chair, None, &robot, "from").unwrap(),
-            Surface::new(SurfaceKind::Bed, None, &robot, "to").unwrap(),
-            Some(1.5),
-            &robot,
-        )
-        .unwrap();
-        let start = planner.parked();
-        let plan = planner.plan(&request, &start).unwrap();
-        let (hardware, sim) = simulated_backend(mechanism.clone(), robot.clone(), 3);
-        sim.set_scenario(Scenario::from_plan(&planner, &plan));
-        let mut engine = Engine::new(
-            mechanism,
-            robot.clone(),
-            EngineConfig {
-                rate_hz: robot.control.rate_hz,
-                heartbeat_required,
-            },
-            start,
-        );
+        let SimulatedTransfer {
+            planner,
+            plan,
+            hardware,
+            sim,
+            mut engine,
+        } = simulated_transfer(&robot, heartbeat_required);
         edit(&mut engine);
         let (ends, handle) = loop_channels_holding(&robot.control, stored_queue_s);
         let runner = Runner::new(

@@ -135,7 +135,7 @@ impl FollowingErrorWatch {
     pub fn new(window_counts: u32, timeout_ms: u16) -> Self {
         Self {
             window_counts,
-            timeout_s: f64::from(timeout_ms) / 1000.0,
+            timeout_s: crate::units::s_from_ms(f64::from(timeout_ms)),
             outside_s: None,
         }
     }
