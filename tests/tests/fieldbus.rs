@@ -184,7 +184,8 @@ impl Rig {
         let text = if following_error {
             text
         } else {
-            let rods = format!("bus = \"main\"\nunits = [1, 2, 3, 4]\ncounts_per_unit = {COUNTS_PER_M}\n");
+            let rods =
+                format!("bus = \"main\"\nunits = [1, 2, 3, 4]\ncounts_per_unit = {COUNTS_PER_M}\n");
             assert!(text.contains(&rods), "the rods on bus main: {text}");
             text.replace(&rods, &format!("{rods}following_error_window_mm = 0\n"))
         };
@@ -695,7 +696,18 @@ async fn fault_chain(
 /// Runs each chain of `chains` (a transfer each, recovered onto its surface) on one server and
 /// simulator with the rods on one bus.
 async fn fault_table(wire: Wire, label: &str, chains: &[(SurfaceKind, &[Case])]) {
-    let mut rig = Rig::start(wire, label, false);
+    fault_table_with(wire, label, true, chains).await;
+}
+
+/// As [`fault_table`], the rods' drives with their following error check set up or not
+/// ([`Rig::start_with`]); the rig, for what is left to check.
+async fn fault_table_with(
+    wire: Wire,
+    label: &str,
+    following_error: bool,
+    chains: &[(SurfaceKind, &[Case])],
+) -> Rig {
+    let mut rig = Rig::start_with(wire, label, false, following_error);
     let (mut c, mut records, lease, _beat) = rig.nurse().await;
     brought_up(&mut rig, &mut c).await;
     let epoch_s = rig.robot_epoch_s();
@@ -711,6 +723,7 @@ async fn fault_table(wire: Wire, label: &str, chains: &[(SurfaceKind, &[Case])])
         )
         .await;
     }
+    rig
 }
 
 /// A stall on rod drives without the following error check (`following_error_window_mm = 0`:
@@ -720,18 +733,14 @@ async fn fault_table(wire: Wire, label: &str, chains: &[(SurfaceKind, &[Case])])
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stall_on_drives_without_a_following_error_check_is_seen_from_the_signals_on_modbus_tcp()
 {
-    let mut rig = Rig::start_with(Wire::Tcp, "fieldbus-stall-backstop", false, false);
-    let (mut c, mut records, lease, _beat) = rig.nurse().await;
-    brought_up(&mut rig, &mut c).await;
-    let epoch_s = rig.robot_epoch_s();
-    fault_chain(
-        &mut rig,
-        &mut c,
-        &mut records,
-        &lease,
-        epoch_s,
-        SurfaceKind::Chair,
-        &[case("stall", 0, Phase::Approach, "rod_stall")],
+    let mut rig = fault_table_with(
+        Wire::Tcp,
+        "fieldbus-stall-backstop",
+        false,
+        &[(
+            SurfaceKind::Chair,
+            &[case("stall", 0, Phase::Approach, "rod_stall")],
+        )],
     )
     .await;
     // Never the drive's bit: it has no check.

@@ -24,7 +24,10 @@ pub(crate) struct SimulatedTransfer {
 }
 
 /// [`SimulatedTransfer`] with `robot`'s parameters and the shipped mechanism.
-pub(crate) fn simulated_transfer(robot: &RobotParams, heartbeat_required: bool) -> SimulatedTransfer {
+pub(crate) fn simulated_transfer(
+    robot: &RobotParams,
+    heartbeat_required: bool,
+) -> SimulatedTransfer {
     let mechanism = MechanismParams::shipped();
     let planner = Planner::new(mechanism.clone(), robot.clone());
     let request = TransferRequest::new(

@@ -526,7 +526,10 @@ mod tests {
         for s in [State::OperationEnabled, State::QuickStopActive] {
             let sw = s.statusword_bits() | SW_REMOTE;
             assert!(!following_error(sw), "{s:?} without bit 13");
-            assert!(following_error(sw | SW_FOLLOWING_ERROR), "{s:?} with bit 13");
+            assert!(
+                following_error(sw | SW_FOLLOWING_ERROR),
+                "{s:?} with bit 13"
+            );
             // Whatever else the drive reports beside it.
             let busy = sw | SW_FOLLOWING_ERROR | SW_SETPOINT_ACK | SW_TARGET_REACHED;
             assert!(following_error(busy), "{busy:#06x}");

@@ -298,10 +298,10 @@ impl BusDevice {
     /// or `None` when it is not written.
     pub fn following_error_window_counts(&self) -> Option<u32> {
         self.following_error_window_si.map(|w| {
-            (w * self.counts_per_unit)
-                .round()
-                .clamp(1.0, f64::from(crate::hardware::cia402::FOLLOWING_ERROR_WINDOW_OFF - 1))
-                as u32
+            (w * self.counts_per_unit).round().clamp(
+                1.0,
+                f64::from(crate::hardware::cia402::FOLLOWING_ERROR_WINDOW_OFF - 1),
+            ) as u32
         })
     }
 }
@@ -1053,7 +1053,9 @@ counts_per_unit = 100000
                 "rods.following_error_timeout_ms",
             ),
             (
-                format!("{TCP}\n[slide]\nbackend = \"simulated\"\nfollowing_error_timeout_ms = 5\n"),
+                format!(
+                    "{TCP}\n[slide]\nbackend = \"simulated\"\nfollowing_error_timeout_ms = 5\n"
+                ),
                 "slide.following_error_timeout_ms",
             ),
             (
@@ -1083,7 +1085,8 @@ counts_per_unit = 100000
         assert_eq!(rods.following_error_window_counts(), Some(5));
         assert_eq!(rods.following_error_timeout_ms, FOLLOWING_ERROR_TIMEOUT_MS);
         // Set in the file, in its units.
-        let set = format!("{TCP}following_error_window_mm = 0.2\nfollowing_error_timeout_ms = 30\n");
+        let set =
+            format!("{TCP}following_error_window_mm = 0.2\nfollowing_error_timeout_ms = 30\n");
         let f = HardwareFile::from_toml(&set).unwrap();
         let DeviceBackend::Bus(rods) = &f.rods else {
             panic!("rods on the bus")
