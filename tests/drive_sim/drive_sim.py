@@ -27,7 +27,8 @@ Control requests:
   {"op": "fault", "unit": 2, "mode": "late", "ms": 60}   {"op": "clear", "unit": 2}
   {"op": "state"}   {"op": "load", "unit": 1, "permille": 300}   {"op": "quit"}
 A drive's state includes `fault_on_monotonic_s`: when its fault mode was last switched on, on
-CLOCK_MONOTONIC (Python's time.monotonic), which the tests set against the robot's fault record.
+CLOCK_MONOTONIC (Python's time.monotonic), which the tests set against the robot's fault record,
+and `following_error_on_monotonic_s`: when it last set its following error bit, likewise.
 
 Prints one line `READY` on stdout once it listens.
 """
@@ -173,6 +174,8 @@ class Drive:
         # The following error: how long it has been outside the window (None: inside), the bit.
         self.following_outside_s = None
         self.following_error = False
+        # When bit 13 was last set, CLOCK_MONOTONIC seconds (None: never).
+        self.following_on_s = None
         self.target = float(position)
         self.ack = False
         self.error = 0
@@ -246,7 +249,10 @@ class Drive:
             return
         outside = 0.0 if self.following_outside_s is None else self.following_outside_s + dt
         self.following_outside_s = outside
+        was = self.following_error
         self.following_error = outside > self.regs[REG_FOLLOWING_TIMEOUT] / 1000.0
+        if self.following_error and not was:
+            self.following_on_s = time.monotonic()
 
     def fault(self, code=ERROR_OVERCURRENT):
         if self.state in ("Fault", "FaultReactionActive"):
@@ -332,6 +338,7 @@ class Drive:
             "target": int(round(self.target)),
             "demand": int(round(self.demand)),
             "following_error": self.following_error,
+            "following_error_on_monotonic_s": self.following_on_s,
             "following_window": s32(self.regs[REG_FOLLOWING_WINDOW], self.regs[REG_FOLLOWING_WINDOW + 1]) & 0xFFFFFFFF,
             "following_timeout_ms": self.regs[REG_FOLLOWING_TIMEOUT],
             "error_code": self.error,

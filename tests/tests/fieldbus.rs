@@ -606,6 +606,31 @@ async fn fault_chain(
             "{what}: {} detected {detect_ms:.1} ms after it was switched on",
             case.code
         );
+        // A stall on drives with the check: the drive set its following error bit after the
+        // stall began, and the robot held within 3 bus cycles of the bit.
+        let bit_on_s = rig.sim(FAULTY).drive(FAULTY)["following_error_on_monotonic_s"].as_f64();
+        if case.mode == "stall" && rig.following_error {
+            let bit_on_s = bit_on_s.expect("the stalled drive set its following error bit");
+            assert!(
+                bit_on_s > on_s,
+                "{what}: the bit {bit_on_s} s, the stall {on_s} s"
+            );
+            let after_bit_ms = (held.fault_at_s - (bit_on_s - epoch_s)) * 1000.0;
+            eprintln!(
+                "{what}: the drive's bit {:.1} ms after the stall, held {after_bit_ms:.1} ms after the bit",
+                (bit_on_s - on_s) * 1000.0
+            );
+            assert!(
+                after_bit_ms <= 3.0 * CYCLE_MS,
+                "{what}: held {after_bit_ms:.1} ms after the drive's bit (bound 3 cycles, {} ms)",
+                3.0 * CYCLE_MS
+            );
+        } else if case.mode == "stall" {
+            assert_eq!(
+                bit_on_s, None,
+                "{what}: a drive without the check set the bit"
+            );
+        }
         // Every fault within the bound; a stall on drives without the following error check is
         // seen from the signals only, over the monitor's stall window (the backstop).
         if rig.following_error || case.mode != "stall" {
@@ -744,7 +769,8 @@ async fn a_stall_on_drives_without_a_following_error_check_is_seen_from_the_sign
     )
     .await;
     // Never the drive's bit: it has no check.
-    assert_eq!(rig.sim(FAULTY).drive(FAULTY)["following_error"], false);
+    let d = rig.sim(FAULTY).drive(FAULTY);
+    assert!(d["following_error_on_monotonic_s"].is_null(), "{d}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
