@@ -2,8 +2,8 @@
 //! sample a bus thread left in its [`Exchange`](super::Exchange), and leave their set-points
 //! there. Non-blocking and allocation-free: a `try_lock` over a few words, or the copy already
 //! held. A sample older than the bus's stale budget is a [`DeviceError::Stale`]; a drive that has
-//! not answered for longer than that budget, answered with an exception, is in fault or is
-//! unreachable gives its error ([`DriveSample::error`](super::DriveSample::error)), and the
+//! not answered for longer than that budget, answered with an exception, is in fault, reports a
+//! following error (a stall, its statusword bit 13) or is unreachable gives its error ([`DriveSample::error`](super::DriveSample::error)), and the
 //! device's reading is then empty.
 
 use super::{DriveSample, Shared};
