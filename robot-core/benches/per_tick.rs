@@ -1,11 +1,15 @@
 //! Micro-benchmarks of what the control loop computes every tick, and of the workspace map
 //! (`cargo bench -p robot-core --bench per_tick`; figures and targets in docs/PERFORMANCE.md):
 //!
-//! - inverse kinematics with the joint angles, and the rod lengths alone; the Jacobian; `analyse`
-//!   (both plus the condition number and the limit check); the condition number alone;
-//! - beside them, copies of the routines they replaced (inverse kinematics through the general
-//!   rotation products and libm's `atan2`; the condition number by nalgebra's SVD), so that each
-//!   change's speed-up is measured in the same run, under the same load;
+//! - inverse kinematics with the joint angles, and the rod lengths alone (what the engine's
+//!   setpoints, the planner and the simulated robot ask for); the Jacobian; `analyse` (both plus
+//!   the condition number and the limit check); the condition number alone, as the model computes
+//!   it (its solve started from the home pose's eigenbasis);
+//! - beside them, references for the ratios: inverse kinematics as it first was (the general
+//!   rotation products and libm's `atan2`), the condition number's solve started from J itself,
+//!   and nalgebra's SVD, which gave it first; so that each change's speed-up is measured in the
+//!   same run, under the same load (on a shared machine the ratios hold where absolute figures
+//!   move by 2×);
 //! - quasi-static holding forces and inverse dynamics with a moving base, with the person carried;
 //! - forward kinematics from the previous tick's pose (one millimetre and a tenth of a degree
 //!   away, what the loop's estimator and the simulated robot do);
@@ -23,6 +27,7 @@ use robot_core::mechanism::{
     BaseMotion, LEGS, LegSolution, MotionState, Payload, condition_number,
 };
 use robot_core::plan::{Patient, Plan, Planner, Surface, SurfaceKind, TransferRequest};
+use robot_core::units::rad_from_deg;
 use robot_core::workspace::{band_body_angles_rad, sagittal_regions};
 use robot_core::{Mechanism, Pose};
 use std::hint::black_box;
@@ -38,7 +43,7 @@ fn working_pose() -> Pose {
     Pose::from_degrees(0.05, 0.47, 8.0, 3.0).expect("a valid pose")
 }
 
-/// Inverse kinematics as it was computed before the per-tick work (kept for the ratio): the
+/// Inverse kinematics as it was computed before the per-tick work (the ratio's reference): the
 /// rotation as a product of two general 3×3 matrices, every rod normalised, and each joint angle
 /// through libm's correctly rounded `atan2` of a cross-product norm and a dot product.
 struct OldInverseKinematics {
@@ -100,7 +105,7 @@ impl OldInverseKinematics {
     }
 }
 
-/// The condition number as it was computed before (kept for the ratio): nalgebra's SVD.
+/// The condition number as it was first computed (the ratio's reference): nalgebra's SVD.
 fn svd_condition_number(j: &Matrix4<f64>) -> f64 {
     let sv = j.singular_values();
     let (max, min) = (sv.max(), sv.min());
@@ -121,8 +126,8 @@ fn mechanism(c: &mut Criterion) {
     let near = Pose::new(
         pose.x_m() - 0.001,
         pose.z_m() + 0.001,
-        pose.pitch_rad() - 0.1_f64.to_radians(),
-        pose.yaw_rad() + 0.1_f64.to_radians(),
+        pose.pitch_rad() - rad_from_deg(0.1),
+        pose.yaw_rad() + rad_from_deg(0.1),
     )
     .expect("a valid pose");
 
@@ -135,13 +140,16 @@ fn mechanism(c: &mut Criterion) {
         assert!((now.s_joint_rad[i] - then.s_joint_rad[i]).abs() < 1e-15);
     }
     let jacobian = m.jacobian(&pose);
-    assert!((condition_number(&jacobian) / svd_condition_number(&jacobian) - 1.0).abs() < 1e-12);
+    for kappa in [m.condition_number(&jacobian), condition_number(&jacobian)] {
+        assert!((kappa / svd_condition_number(&jacobian) - 1.0).abs() < 1e-12);
+    }
+    assert_eq!(m.rod_lengths_m(&pose), now.rod_lengths_m);
 
     let mut g = c.benchmark_group("mechanism");
     g.bench_function("inverse_kinematics", |b| {
         b.iter(|| m.inverse_kinematics(black_box(&pose)))
     });
-    g.bench_function("inverse_kinematics (old, for the ratio)", |b| {
+    g.bench_function("inverse_kinematics (as it first was, for the ratio)", |b| {
         b.iter(|| old.inverse_kinematics(black_box(&pose)))
     });
     g.bench_function("rod_lengths_m (no joint angles)", |b| {
@@ -149,11 +157,16 @@ fn mechanism(c: &mut Criterion) {
     });
     g.bench_function("jacobian", |b| b.iter(|| m.jacobian(black_box(&pose))));
     g.bench_function("condition_number", |b| {
-        b.iter(|| condition_number(black_box(&jacobian)))
+        b.iter(|| m.condition_number(black_box(&jacobian)))
     });
-    g.bench_function("condition_number (old SVD, for the ratio)", |b| {
-        b.iter(|| svd_condition_number(black_box(&jacobian)))
-    });
+    g.bench_function(
+        "condition_number (solve started from J, for the ratio)",
+        |b| b.iter(|| condition_number(black_box(&jacobian))),
+    );
+    g.bench_function(
+        "condition_number (SVD as it first was, for the ratio)",
+        |b| b.iter(|| svd_condition_number(black_box(&jacobian))),
+    );
     g.bench_function("analyse (with condition number)", |b| {
         b.iter(|| m.analyse(black_box(&pose)))
     });

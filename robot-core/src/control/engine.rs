@@ -466,7 +466,7 @@ impl Engine {
 
     /// Where to hold: every axis where it is now, brakes on, the chassis braking to a stop.
     fn hold_frame(&self) -> ActuatorFrame {
-        let rods = self.mechanism.inverse_kinematics(&self.pose).rod_lengths_m;
+        let rods = self.mechanism.rod_lengths_m(&self.pose);
         let last = self.last_out.rods;
         ActuatorFrame {
             rods: std::array::from_fn(|i| RodCommand {
@@ -499,7 +499,7 @@ impl Engine {
 
     fn command_setpoint(&self, sp: &Setpoint, braked: bool, out: &mut ActuatorFrame) {
         let pose = Pose::new(sp.pos[X], sp.pos[Z], sp.pos[PITCH], sp.pos[YAW]).unwrap_or(self.pose);
-        let lengths = self.mechanism.inverse_kinematics(&pose).rod_lengths_m;
+        let lengths = self.mechanism.rod_lengths_m(&pose);
         let speeds = self
             .mechanism
             .rod_speeds_m_s(&pose, &crate::plan::pose_velocity(&sp.vel));

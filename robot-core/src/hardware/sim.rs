@@ -397,7 +397,7 @@ impl SimWorld {
         let mechanism = Mechanism::new(mechanism);
         let parked = planner.parked();
         let home = mechanism.home();
-        let rods0 = mechanism.inverse_kinematics(&home).rod_lengths_m;
+        let rods0 = mechanism.rod_lengths_m(&home);
         let l = &mechanism.params().limits;
         let rods = rods0.map(|r| Servo::new(r, l.rod_speed_max_m_s, robot.rods.accel_max_m_s2));
         let a = &robot.axes;

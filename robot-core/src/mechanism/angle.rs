@@ -48,27 +48,56 @@ fn atan_reduced(v: f64) -> f64 {
 /// not a number out; (0, 0) gives 0, like `atan2`.
 #[inline(always)]
 pub(super) fn angle_of(y: f64, x: f64) -> f64 {
+    if usable(y, x) {
+        reduced_angle(y, x)
+    } else {
+        y.atan2(x)
+    }
+}
+
+/// The angles of N points at once, each exactly as [`angle_of`] gives it, from the squares of the
+/// sine-like parts (|s × n|², whose square root is taken here) and the cosine-like parts. The
+/// lanes are computed without branches, so that the compiler packs them two to a vector
+/// instruction (square roots and divisions included); the rare lane [`reduced_angle`] does not
+/// cover is computed again by `atan2` afterwards.
+#[inline(always)]
+pub(super) fn angles_of_squared<const N: usize>(y_squared: &[f64; N], x: &[f64; N]) -> [f64; N] {
+    let mut y = [0.0; N];
+    let mut angles = [0.0; N];
+    for k in 0..N {
+        y[k] = y_squared[k].sqrt();
+        angles[k] = reduced_angle(y[k], x[k]);
+    }
+    for k in 0..N {
+        if !usable(y[k], x[k]) {
+            angles[k] = y[k].atan2(x[k]);
+        }
+    }
+    angles
+}
+
+/// True when [`reduced_angle`] answers for (y, x): the larger of y and |x| is positive (not both
+/// zero, which no valid pose has, and not a number).
+#[inline(always)]
+fn usable(y: f64, x: f64) -> bool {
+    let ax = x.abs();
+    (if y > ax { y } else { ax }) > 0.0
+}
+
+/// atan2(y, x) for y ≥ 0 where [`usable`], branch-free (every choice is a select).
+#[inline(always)]
+fn reduced_angle(y: f64, x: f64) -> f64 {
     let ax = x.abs();
     // Octant: the smaller of the two over the larger, then 90° minus and 180° minus as needed.
     let steep = y > ax;
-    let (num, den) = if steep { (ax, y) } else { (y, ax) };
-    if !(den > 0.0) {
-        // Both zero (a zero rod, which no valid pose has), or not a number.
-        return y.atan2(x);
-    }
+    let num = if steep { ax } else { y };
+    let den = if steep { y } else { ax };
     let far = num > TAN_PI_8 * den;
     // (num − den)/(num + den) = (t − 1)/(t + 1) with t = num/den, in one division.
-    let v = if far {
-        (num - den) / (num + den)
-    } else {
-        num / den
-    };
+    let top = if far { num - den } else { num };
+    let bottom = if far { num + den } else { den };
+    let v = top / bottom;
     let mut angle = if far { FRAC_PI_4 } else { 0.0 } + atan_reduced(v);
-    if steep {
-        angle = FRAC_PI_2 - angle;
-    }
-    if x < 0.0 {
-        angle = PI - angle;
-    }
-    angle
+    angle = if steep { FRAC_PI_2 - angle } else { angle };
+    if x < 0.0 { PI - angle } else { angle }
 }

@@ -15,6 +15,16 @@
 //! is at most 1e6 and 20 in the shipped file; the workspace's worst is about 14). Anything else
 //! (a badly conditioned or singular pose) gets the SVD as before, so decisions near
 //! [`SINGULAR_CONDITION`] are the SVD's.
+//!
+//! The solve's cost is its chain of dependent square roots and divisions, one chain per plane
+//! rotation, so it is kept short three ways. [`WarmStart`]: the model's own calls turn J by a
+//! fixed orthogonal basis Q first, the eigenvectors of JᵀJ at the home pose, which leaves the
+//! singular values as they are (JQ·(JQ)ᵀ = J·Jᵀ) and makes (JQ)ᵀ(JQ) nearly diagonal over the
+//! workspace, so that one or two sweeps fewer are needed. A rotation whose angle is below the
+//! rounding of 1 skips its square roots (the exact formula would give cos φ = 1 there too). And
+//! the sweeps stop on a quadratic bound: an off-diagonal row r next to a diagonal entry separated
+//! by a gap η from the rest of the spectrum moves that eigenvalue by at most r²/η (Li and Li,
+//! 2005), which is met a sweep before Weyl's ‖E‖ bound.
 
 use super::{MechanismError, SINGULAR_CONDITION};
 use nalgebra::Matrix4;
@@ -31,6 +41,11 @@ const JACOBI_MAX_SWEEPS: usize = 10;
 /// ‖E‖_F of a diagonal entry, so λmin is known to this relative precision, and κ to half of it.
 const JACOBI_TOLERANCE: f64 = 1.0e-13;
 
+/// Jacobi rotations whose (2·a_pq / (a_qq − a_pp))² is below this are taken as tan φ = a_pq /
+/// (a_qq − a_pp), cos φ = 1 (ours: a quarter of f64's epsilon). There √(d² + e²) rounds to |d|
+/// and the exact formula gives the same rotation, without its two square roots.
+pub(super) const SMALL_ROTATION: f64 = f64::EPSILON / 4.0;
+
 /// Below this Frobenius condition number, as a share of [`SINGULAR_CONDITION`], the
 /// singularity guard accepts without an SVD (ours). κ_F ≥ κ₂ holds exactly; the factor 2 absorbs
 /// the rounding of the explicit inverse, whose relative error is of order κ·ε ≈ 1e-8 here.
@@ -38,9 +53,48 @@ const FAST_ACCEPT_SHARE: f64 = 0.5;
 
 /// The 2-norm condition number σmax/σmin (infinite when σmin is 0).
 pub fn condition_number(j: &Matrix4<f64>) -> f64 {
-    match condition_number_by_eigenvalues(j) {
+    eigen_or_svd(j, condition_number_by_eigenvalues(j))
+}
+
+fn eigen_or_svd(j: &Matrix4<f64>, by_eigenvalues: Option<f64>) -> f64 {
+    match by_eigenvalues {
         Some(kappa) if kappa <= EIGEN_CONDITION_MAX => kappa,
         _ => svd_condition_number(j),
+    }
+}
+
+/// The condition number with the eigenvalue solve started from a fixed orthogonal basis Q in
+/// which JᵀJ is nearly diagonal over the workspace: J·Q has J's singular values, and its
+/// (J·Q)ᵀ(J·Q) = Qᵀ(JᵀJ)Q needs fewer sweeps. The answer is [`condition_number`]'s to the
+/// solve's precision (a test holds them together); only the cost differs.
+#[derive(Debug, Clone)]
+pub(super) struct WarmStart {
+    basis: Matrix4<f64>,
+}
+
+impl WarmStart {
+    /// The basis of JᵀJ's eigenvectors at a reference pose (the home pose), or none (the
+    /// identity) when that solve gives nothing finite.
+    pub fn new(reference: &Matrix4<f64>) -> Self {
+        let eigen = (reference.transpose() * reference).symmetric_eigen();
+        let basis = if eigen.eigenvectors.iter().all(|v| v.is_finite()) {
+            eigen.eigenvectors
+        } else {
+            Matrix4::identity()
+        };
+        Self { basis }
+    }
+
+    /// σmax/σmin of `j` (infinite when σmin is 0).
+    #[inline]
+    pub fn condition_number(&self, j: &Matrix4<f64>) -> f64 {
+        eigen_or_svd(j, condition_number_by_eigenvalues(&self.turned(j)))
+    }
+
+    /// J·Q, whose singular values are J's.
+    #[inline(always)]
+    pub fn turned(&self, j: &Matrix4<f64>) -> Matrix4<f64> {
+        j * self.basis
     }
 }
 
@@ -55,29 +109,18 @@ pub(super) fn svd_condition_number(j: &Matrix4<f64>) -> f64 {
 /// √(λmax/λmin) of JᵀJ by cyclic Jacobi rotations, or None when the solve does not settle or the
 /// smallest eigenvalue is not positive (then J is singular or nearly so, and the SVD must say).
 pub(super) fn condition_number_by_eigenvalues(j: &Matrix4<f64>) -> Option<f64> {
+    jacobi(j).0
+}
+
+/// [`condition_number_by_eigenvalues`] and the number of sweeps it took.
+#[inline(always)]
+pub(super) fn jacobi(j: &Matrix4<f64>) -> (Option<f64>, usize) {
     // JᵀJ; entry (r, c) and (c, r) are the same sum in the same order, so it is exactly symmetric.
     let mut a: [[f64; 4]; 4] =
         std::array::from_fn(|r| std::array::from_fn(|c| j.column(r).dot(&j.column(c))));
-    for _ in 0..JACOBI_MAX_SWEEPS {
-        let (mut max, mut min) = (a[0][0], a[0][0]);
-        for (i, row) in a.iter().enumerate().skip(1) {
-            max = max.max(row[i]);
-            min = min.min(row[i]);
-        }
-        // ‖E‖_F² = 2·Σ_{p<q} a_pq².
-        let off = 2.0
-            * (a[0][1] * a[0][1]
-                + a[0][2] * a[0][2]
-                + a[0][3] * a[0][3]
-                + a[1][2] * a[1][2]
-                + a[1][3] * a[1][3]
-                + a[2][3] * a[2][3]);
-        if !(min > 0.0 && max.is_finite() && off.is_finite()) {
-            // Not positive definite as computed (singular or nearly so), or not finite.
-            return None;
-        }
-        if off <= (JACOBI_TOLERANCE * min) * (JACOBI_TOLERANCE * min) {
-            return Some((max / min).sqrt());
+    for sweep in 0..JACOBI_MAX_SWEEPS {
+        if let Some(settled) = settled(&a) {
+            return (settled, sweep);
         }
         // Three rounds of two disjoint planes. A rotation in (p, q) leaves a_rr, a_ss and a_rs
         // of the other plane (r, s) as they are, so both rotations of a round are worked out
@@ -86,7 +129,55 @@ pub(super) fn condition_number_by_eigenvalues(j: &Matrix4<f64>) -> Option<f64> {
         round(&mut a, (0, 2), (1, 3));
         round(&mut a, (0, 3), (1, 2));
     }
-    None
+    (None, JACOBI_MAX_SWEEPS)
+}
+
+/// Whether the rotated matrix `a` = D + E (D its diagonal) has settled: Some(Some(κ)) when its
+/// extreme diagonal entries are its extreme eigenvalues to [`JACOBI_TOLERANCE`], Some(None)
+/// when it is not positive definite as computed (singular or nearly so) or not finite, None
+/// while it needs more sweeps.
+///
+/// An eigenvalue is within ‖E‖₂ ≤ ‖E‖_F of its diagonal entry (Weyl), and, when that entry
+/// d_i lies a gap η from the spectrum of the rest of the matrix, within r_i²/η, where r_i is
+/// the norm of row i's off-diagonal part (Li and Li, Linear Algebra Appl. 395, 2005). The rest
+/// of the matrix has its eigenvalues within ‖E‖_F of its own diagonal entries, so
+/// η ≥ min_{j≠i} |d_j − d_i| − ‖E‖_F. The smaller of the two bounds is used for λmin and λmax.
+#[inline(always)]
+fn settled(a: &[[f64; 4]; 4]) -> Option<Option<f64>> {
+    let (mut lo, mut hi) = (0, 0);
+    for i in 1..4 {
+        if a[i][i] < a[lo][lo] {
+            lo = i;
+        }
+        if a[i][i] > a[hi][hi] {
+            hi = i;
+        }
+    }
+    let (min, max) = (a[lo][lo], a[hi][hi]);
+    let row_squared =
+        |i: usize| -> f64 { (0..4).filter(|&j| j != i).map(|j| a[i][j] * a[i][j]).sum() };
+    // ‖E‖_F² = Σ_i r_i².
+    let rows: [f64; 4] = std::array::from_fn(row_squared);
+    let off_squared = rows[0] + rows[1] + rows[2] + rows[3];
+    if !(min > 0.0 && max.is_finite() && off_squared.is_finite()) {
+        return Some(None);
+    }
+    let off = off_squared.sqrt();
+    // The error bound on the eigenvalue next to d_i, at most Weyl's ‖E‖_F.
+    let bound = |i: usize| -> f64 {
+        let gap = (0..4)
+            .filter(|&j| j != i)
+            .map(|j| (a[j][j] - a[i][i]).abs())
+            .fold(f64::INFINITY, f64::min)
+            - off;
+        if gap > 0.0 {
+            off.min(rows[i] / gap)
+        } else {
+            off
+        }
+    };
+    (bound(lo) <= JACOBI_TOLERANCE * min && bound(hi) <= JACOBI_TOLERANCE * max)
+        .then(|| Some((max / min).sqrt()))
 }
 
 /// The Jacobi rotations in two disjoint planes (p, q) and (r, s).
@@ -106,16 +197,28 @@ fn rotation(a: &[[f64; 4]; 4], p: usize, q: usize) -> Option<(f64, f64, f64)> {
     if apq == 0.0 {
         return None;
     }
-    // tan φ with cot 2φ = (a_qq − a_pp)/(2·a_pq), the smaller root (|φ| ≤ π/4):
-    // t = sign(d)·e/(|d| + √(d² + e²)) with d = a_qq − a_pp, e = 2·a_pq; and cos φ from
-    // cos²φ = (1 + cos 2φ)/2 = (|d| + r)/(2r), so that the two divisions run side by side.
     let d = a[q][q] - a[p][p];
     let e = 2.0 * apq;
+    let (t, c) = if e * e < SMALL_ROTATION * (d * d) {
+        // φ ≈ e/(2d), below the rounding of 1 in cos φ: the exact formula's r rounds to |d|,
+        // and it gives this t and c = 1 too.
+        (apq / d, 1.0)
+    } else {
+        exact_rotation(d, e)
+    };
+    Some((t, c, t * c))
+}
+
+/// tan φ and cos φ of the rotation with cot 2φ = d/e, d = a_qq − a_pp, e = 2·a_pq, the smaller
+/// root (|φ| ≤ π/4): t = sign(d)·e/(|d| + √(d² + e²)), and cos φ from
+/// cos²φ = (1 + cos 2φ)/2 = (|d| + r)/(2r), so that the two divisions run side by side.
+#[inline(always)]
+pub(super) fn exact_rotation(d: f64, e: f64) -> (f64, f64) {
     let r = (d * d + e * e).sqrt();
     let denominator = d.abs() + r;
     let t = if d < 0.0 { -e } else { e } / denominator;
     let c = (denominator / (2.0 * r)).sqrt();
-    Some((t, c, t * c))
+    (t, c)
 }
 
 /// Applies a rotation from [`rotation`] in the plane (p, q), whose other indices are `others`:

@@ -13,6 +13,7 @@ mod dynamics;
 mod forward;
 mod geometry;
 
+use conditioning::WarmStart;
 pub use conditioning::condition_number;
 pub(crate) use conditioning::singularity_guard;
 pub use dynamics::{BaseMotion, MotionState, Payload};
@@ -20,7 +21,7 @@ pub use forward::FkSolution;
 
 use crate::config::{Geometry, MechanismParams};
 use crate::units::{deg_from_rad, rad_from_deg};
-use angle::angle_of;
+use angle::{angle_of, angles_of_squared};
 use geometry::PoseGeometry;
 use nalgebra::{Matrix4, Vector3, Vector4};
 
@@ -383,6 +384,8 @@ pub struct Mechanism {
     /// cos and sin of `limits.joint_max_rad`, for the joint check without an angle.
     joint_limit_cos_sin: (f64, f64),
     home: Pose,
+    /// The condition number's solve, started from the home pose's basis.
+    conditioning: WarmStart,
 }
 
 /// Base (U-joint) anchors A1..A4 on a square of circumradius L.
@@ -431,6 +434,9 @@ impl Mechanism {
             params.limits.joint_max_rad.cos(),
             params.limits.joint_max_rad.sin(),
         );
+        let conditioning = WarmStart::new(
+            &PoseGeometry::new(&home, g.base_radius_m, &base_anchors, &platform_anchors).jacobian(),
+        );
         Self {
             params,
             base_anchors,
@@ -438,6 +444,7 @@ impl Mechanism {
             neutral,
             joint_limit_cos_sin,
             home,
+            conditioning,
         }
     }
 
@@ -488,32 +495,37 @@ impl Mechanism {
         self.geometry(pose).rod_lengths_m
     }
 
-    /// Each joint's bend from its neutral, as the sine-like |ŝ × n| and cosine-like ŝ·n of the
-    /// angle between the rod's unit vector ŝ and the neutral n: U joints first, then S (R)
+    /// Each joint's bend from its neutral, as the sine-like |ŝ × n| (squared) and cosine-like ŝ·n
+    /// of the angle between the rod's unit vector ŝ and the neutral n: U joints first, then S (R)
     /// joints. The S (or R) joint's neutral is fixed to the platform, so it turns with R. The
     /// unit vector (not the rod vector, whose angle is the same) because at home it is the
     /// neutral bit for bit, so the home pose's joints are exactly 0.
-    #[inline]
-    fn bends(&self, g: &PoseGeometry) -> [Bend; 2 * LEGS] {
-        std::array::from_fn(|k| {
+    #[inline(always)]
+    fn bends(&self, g: &PoseGeometry) -> Bends {
+        let mut bends = Bends {
+            cross_squared: [0.0; 2 * LEGS],
+            dot: [0.0; 2 * LEGS],
+        };
+        for k in 0..2 * LEGS {
             let (i, neutral) = if k < LEGS {
                 (k, self.neutral[k])
             } else {
                 (k - LEGS, g.rotation * self.neutral[k - LEGS])
             };
             let s = &g.rod_units[i];
-            Bend {
-                cross: s.cross(&neutral),
-                dot: s.dot(&neutral),
-            }
-        })
+            bends.cross_squared[k] = s.cross(&neutral).norm_squared();
+            bends.dot[k] = s.dot(&neutral);
+        }
+        bends
     }
 
-    fn legs(&self, g: &PoseGeometry, bends: &[Bend; 2 * LEGS]) -> LegSolution {
+    #[inline(always)]
+    fn legs(&self, g: &PoseGeometry, bends: &Bends) -> LegSolution {
+        let angles = angles_of_squared(&bends.cross_squared, &bends.dot);
         LegSolution {
             rod_lengths_m: g.rod_lengths_m,
-            u_joint_rad: std::array::from_fn(|i| bends[i].angle_rad()),
-            s_joint_rad: std::array::from_fn(|i| bends[LEGS + i].angle_rad()),
+            u_joint_rad: std::array::from_fn(|i| angles[i]),
+            s_joint_rad: std::array::from_fn(|i| angles[LEGS + i]),
         }
     }
 
@@ -522,13 +534,20 @@ impl Mechanism {
         self.geometry(pose).jacobian()
     }
 
+    /// The 2-norm condition number of a Jacobian of this mechanism, as [`Mechanism::analyse`]
+    /// computes it: [`condition_number`]'s value, from a solve started in the home pose's
+    /// eigenbasis, which settles in fewer sweeps over the workspace.
+    pub fn condition_number(&self, jacobian: &Matrix4<f64>) -> f64 {
+        self.conditioning.condition_number(jacobian)
+    }
+
     /// Inverse kinematics, Jacobian, condition number and every violated kinematic limit.
     pub fn analyse(&self, pose: &Pose) -> PoseAnalysis {
         let g = self.geometry(pose);
         let bends = self.bends(&g);
         let legs = self.legs(&g, &bends);
         let jacobian = g.jacobian();
-        let condition_number = condition_number(&jacobian);
+        let condition_number = self.conditioning.condition_number(&jacobian);
         let mut violations = Vec::new();
         self.kinematic_violations(&g, &bends, condition_number, |v| {
             violations.push(v);
@@ -556,7 +575,7 @@ impl Mechanism {
             ok = false;
             false
         });
-        ok && condition_number(&g.jacobian()) <= self.params.limits.condition_max
+        ok && self.conditioning.condition_number(&g.jacobian()) <= self.params.limits.condition_max
     }
 
     /// Calls `sink` with each violated kinematic limit until it returns false. A NaN condition
@@ -565,7 +584,7 @@ impl Mechanism {
     fn kinematic_violations(
         &self,
         g: &PoseGeometry,
-        bends: &[Bend; 2 * LEGS],
+        bends: &Bends,
         condition_number: f64,
         mut sink: impl FnMut(Violation) -> bool,
     ) {
@@ -593,13 +612,13 @@ impl Mechanism {
             }
         }
         let (cos_max, sin_max) = self.joint_limit_cos_sin;
-        for (k, bend) in bends.iter().enumerate() {
-            if !bend.beyond(cos_max, sin_max) {
+        for k in 0..2 * LEGS {
+            if !bends.beyond(k, cos_max, sin_max) {
                 continue;
             }
             let (leg, angle_deg, max_deg) = (
                 k % LEGS + 1,
-                deg_from_rad(bend.angle_rad()),
+                deg_from_rad(bends.angle_rad(k)),
                 l.joint_max_deg,
             );
             let violation = if k < LEGS {
@@ -644,34 +663,36 @@ impl Mechanism {
     }
 }
 
-/// The angle θ ∈ [0, π] between two vectors s and n, held as |s × n| = |s|·|n|·sin θ and
-/// s·n = |s|·|n|·cos θ.
+/// The angles θ ∈ [0, π] between the eight pairs (ŝ, n) of a pose's joints, U joints first, held
+/// as |ŝ × n|² = (|ŝ|·|n|·sin θ)² and ŝ·n = |ŝ|·|n|·cos θ, one array each so that the angles are
+/// computed side by side.
 #[derive(Debug, Clone, Copy)]
-struct Bend {
-    cross: Vector3<f64>,
-    dot: f64,
+struct Bends {
+    cross_squared: [f64; 2 * LEGS],
+    dot: [f64; 2 * LEGS],
 }
 
-impl Bend {
-    /// θ, rad: the arctangent of |s × n| and s·n, which keeps its precision near 0, where the
-    /// arccosine of a dot product loses half of it.
+impl Bends {
+    /// Joint k's θ, rad: the arctangent of |ŝ × n| and ŝ·n, which keeps its precision near 0,
+    /// where the arccosine of a dot product loses half of it. The same value, bit for bit, as
+    /// the one [`angles_of_squared`] gives inverse kinematics.
     #[inline]
-    fn angle_rad(&self) -> f64 {
-        angle_of(self.cross.norm(), self.dot)
+    fn angle_rad(&self, k: usize) -> f64 {
+        angle_of(self.cross_squared[k].sqrt(), self.dot[k])
     }
 
-    /// θ > θmax, for θmax ∈ (0, π/2] given by its cosine and sine, without computing θ:
-    /// |s × n|·cos θmax − (s·n)·sin θmax = |s|·|n|·sin(θ − θmax), positive exactly when
-    /// θ > θmax (θ − θmax < π). With s·n ≥ 0 both sides are non-negative and are compared
-    /// squared, which spares the square root; s·n < 0 means θ > π/2 ≥ θmax. Not a number
+    /// Joint k's θ > θmax, for θmax ∈ (0, π/2] given by its cosine and sine, without computing
+    /// θ: |ŝ × n|·cos θmax − (ŝ·n)·sin θmax = |ŝ|·|n|·sin(θ − θmax), positive exactly when
+    /// θ > θmax (θ − θmax < π). With ŝ·n ≥ 0 both sides are non-negative and are compared
+    /// squared, which spares the square root; ŝ·n < 0 means θ > π/2 ≥ θmax. Not a number
     /// counts as beyond.
     #[inline]
-    fn beyond(&self, cos_max: f64, sin_max: f64) -> bool {
-        let d = self.dot;
+    fn beyond(&self, k: usize, cos_max: f64, sin_max: f64) -> bool {
+        let d = self.dot[k];
         if !(d >= 0.0) {
             return true;
         }
-        let c2 = self.cross.norm_squared();
+        let c2 = self.cross_squared[k];
         c2 * (cos_max * cos_max) > (d * d) * (sin_max * sin_max)
     }
 }

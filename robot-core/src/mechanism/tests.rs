@@ -947,3 +947,177 @@ fn rod_lengths_alone_are_the_inverse_kinematics_rods() {
         assert_eq!(m.rod_lengths_m(&p), m.inverse_kinematics(&p).rod_lengths_m);
     }
 }
+
+#[test]
+fn the_side_by_side_angles_are_the_single_ones_bit_for_bit() {
+    // Inverse kinematics computes its eight angles lane by lane without branches; each must be
+    // what `angle_of` gives for the same parts, also at zero, at the branch edges and for NaN.
+    let mut d = Draws(13);
+    let mut cases: Vec<(f64, f64)> = (0..40_000)
+        .map(|_| {
+            let theta = d.uniform(0.0, std::f64::consts::PI);
+            let r = 10f64.powf(d.uniform(-8.0, 2.0));
+            (r * theta.sin().abs(), r * theta.cos())
+        })
+        .collect();
+    for edge in [0.0_f64, 22.5, 45.0, 90.0, 135.0, 157.5, 180.0] {
+        for k in -20..=20 {
+            let theta = edge.to_radians() + k as f64 * 1e-15;
+            if (0.0..=std::f64::consts::PI).contains(&theta) {
+                cases.push((theta.sin().abs(), theta.cos()));
+            }
+        }
+    }
+    cases.extend([
+        (0.0, 0.0),
+        (0.0, -0.0),
+        (0.0, 1.0),
+        (0.0, -1.0),
+        (1.0, 0.0),
+        (f64::NAN, 1.0),
+        (1.0, f64::NAN),
+        (f64::INFINITY, 1.0),
+    ]);
+    while cases.len() % 8 != 0 {
+        cases.push((0.5, 0.5));
+    }
+    for chunk in cases.chunks_exact(8) {
+        let squared: [f64; 8] = std::array::from_fn(|k| chunk[k].0 * chunk[k].0);
+        let dot: [f64; 8] = std::array::from_fn(|k| chunk[k].1);
+        let got = angles_of_squared(&squared, &dot);
+        for k in 0..8 {
+            let want = angle_of(squared[k].sqrt(), dot[k]);
+            assert!(
+                got[k].to_bits() == want.to_bits() || (got[k].is_nan() && want.is_nan()),
+                "({:e}, {:e}): {:e} vs {want:e}",
+                squared[k],
+                dot[k],
+                got[k]
+            );
+        }
+    }
+}
+
+#[test]
+fn joint_angles_match_the_design_note_over_the_workspace_and_beyond() {
+    // The eight angles of inverse kinematics, from the model's shared geometry and side-by-side
+    // arctangents, against this file's own statement of the geometry through libm's `atan2`.
+    let m = shipped();
+    let home = m.home();
+    for p in drawn_poses(5000) {
+        let legs = m.inverse_kinematics(&p);
+        for i in 0..4 {
+            let now = platform_anchor(&m, &p, i) - base_anchor(&m, i);
+            let neutral = (platform_anchor(&m, &home, i) - base_anchor(&m, i)).normalize();
+            for (got, n) in [
+                (legs.u_joint_rad[i], neutral),
+                (legs.s_joint_rad[i], rotation(&p) * neutral),
+            ] {
+                let want = now.cross(&n).norm().atan2(now.dot(&n));
+                assert!((got - want).abs() < 1e-13, "{p:?} leg {i}: {got} vs {want}");
+            }
+        }
+    }
+}
+
+#[test]
+fn a_small_jacobi_rotation_is_the_exact_formulas() {
+    // Below SMALL_ROTATION the solve takes tan φ = a_pq/d and cos φ = 1 without square roots;
+    // the exact formula must give the very same numbers there.
+    let mut d = Draws(17);
+    let mut small = 0;
+    for _ in 0..200_000 {
+        let sign = if d.uniform(-1.0, 1.0) < 0.0 {
+            -1.0
+        } else {
+            1.0
+        };
+        let diff = sign * 10f64.powf(d.uniform(-8.0, 3.0));
+        let apq = diff * d.uniform(-1.0, 1.0) * 10f64.powf(d.uniform(-20.0, -7.0));
+        let e = 2.0 * apq;
+        if apq != 0.0 && e * e < conditioning::SMALL_ROTATION * (diff * diff) {
+            let (t, c) = conditioning::exact_rotation(diff, e);
+            assert_eq!(c, 1.0, "d {diff:e}, a_pq {apq:e}");
+            assert_eq!(t, apq / diff, "d {diff:e}, a_pq {apq:e}");
+            small += 1;
+        }
+    }
+    assert!(small > 50_000, "{small}");
+}
+
+#[test]
+fn the_warm_started_condition_number_is_the_cold_one() {
+    // The model's condition number (its solve started from the home pose's basis) against the
+    // solve from J itself and the SVD: over poses in and beyond the workspace, near the singular
+    // radial layout (each layout with its own basis), and where the SVD decides.
+    let mut compared = 0;
+    let mut compare = |m: &Mechanism, j: &Matrix4<f64>| {
+        let warm = m.conditioning.condition_number(j);
+        let cold = condition_number(j);
+        let svd = conditioning::svd_condition_number(j);
+        if svd <= 900.0 {
+            assert!((warm - cold).abs() / cold < 1e-11, "{warm} vs {cold}");
+            assert!((warm - svd).abs() / svd < 1e-9, "{warm} vs {svd}");
+            compared += 1;
+        } else if svd > 1.1e3 {
+            assert_eq!(warm, svd, "the SVD decides beyond 1e3");
+        } else {
+            assert!((warm - svd).abs() / svd < 1e-9, "{warm} vs {svd}");
+        }
+    };
+    let m = shipped();
+    for p in drawn_poses(20_000) {
+        let a = m.analyse(&p);
+        assert_eq!(
+            a.condition_number,
+            m.conditioning.condition_number(&a.jacobian)
+        );
+        compare(&m, &a.jacobian);
+    }
+    for exponent in 0..=14 {
+        let radial = with(|p| p.geometry.skew_rad = 10f64.powi(-exponent).to_radians());
+        for p in drawn_poses(200) {
+            compare(&radial, &radial.jacobian(&p));
+        }
+        compare(&radial, &radial.jacobian(&radial.home()));
+    }
+    for share in [1e-8, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1.0] {
+        compare(
+            &m,
+            &with_singular_values([1.0, 0.6, 0.2, 1.0 / (SINGULAR_CONDITION * share)]),
+        );
+    }
+    assert!(compared > 10_000, "{compared}");
+}
+
+#[test]
+fn the_home_basis_saves_sweeps_over_the_workspace() {
+    // Why the model turns J by the home pose's eigenvectors: over the poses within limits the
+    // solve needs fewer Jacobi sweeps in all, and at the most no more, than from J itself.
+    let m = shipped();
+    let (mut warm_total, mut cold_total, mut poses) = (0, 0, 0);
+    let (mut warm_most, mut cold_most) = (0, 0);
+    for p in drawn_poses(20_000) {
+        let a = m.analyse(&p);
+        if !a.within_limits() {
+            continue;
+        }
+        let (warm_kappa, warm) = conditioning::jacobi(&m.conditioning.turned(&a.jacobian));
+        let (cold_kappa, cold) = conditioning::jacobi(&a.jacobian);
+        assert!(warm_kappa.is_some() && cold_kappa.is_some(), "{p:?}");
+        warm_most = warm_most.max(warm);
+        cold_most = cold_most.max(cold);
+        warm_total += warm;
+        cold_total += cold;
+        poses += 1;
+    }
+    assert!(poses > 100, "{poses}");
+    assert!(
+        warm_total < cold_total,
+        "{warm_total} vs {cold_total} sweeps over {poses} poses"
+    );
+    assert!(
+        warm_most <= cold_most,
+        "at most {warm_most} sweeps warm, {cold_most} cold"
+    );
+}

@@ -505,7 +505,7 @@ mod latency_tests {
             for k in 0..=n {
                 let sp = s.sample((k as f64 * dt).min(s.duration_s));
                 let pose = pose(&sp.pos).expect("a planned pose");
-                let rods = p.mechanism().inverse_kinematics(&pose).rod_lengths_m;
+                let rods = p.mechanism().rod_lengths_m(&pose);
                 longest = rods.iter().copied().fold(longest, f64::max);
                 shortest = rods.iter().copied().fold(shortest, f64::min);
             }

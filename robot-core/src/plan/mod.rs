@@ -815,8 +815,8 @@ impl Planner {
         }
         // Rods: from the end poses' rod lengths; `retime_for_rods` refines along the path.
         if let (Some(p0), Some(p1)) = (motion::pose(from), motion::pose(to)) {
-            let r0 = self.mechanism.inverse_kinematics(&p0).rod_lengths_m;
-            let r1 = self.mechanism.inverse_kinematics(&p1).rod_lengths_m;
+            let r0 = self.mechanism.rod_lengths_m(&p0);
+            let r1 = self.mechanism.rod_lengths_m(&p1);
             let l = &self.mechanism.params().limits;
             let accel = self.robot.rods.accel_max_m_s2;
             for i in 0..4 {
