@@ -112,24 +112,27 @@ pub(super) fn condition_number_by_eigenvalues(j: &Matrix4<f64>) -> Option<f64> {
     jacobi(j).0
 }
 
-/// [`condition_number_by_eigenvalues`] and the number of sweeps it took.
+/// [`condition_number_by_eigenvalues`] and the number of rounds of rotations it took.
 #[inline(always)]
 pub(super) fn jacobi(j: &Matrix4<f64>) -> (Option<f64>, usize) {
     // JᵀJ; entry (r, c) and (c, r) are the same sum in the same order, so it is exactly symmetric.
     let mut a: [[f64; 4]; 4] =
         std::array::from_fn(|r| std::array::from_fn(|c| j.column(r).dot(&j.column(c))));
-    for sweep in 0..JACOBI_MAX_SWEEPS {
+    // A sweep is three rounds of two disjoint planes. A rotation in (p, q) leaves a_rr, a_ss and
+    // a_rs of the other plane (r, s) as they are, so both rotations of a round are worked out
+    // from the matrix before it, side by side, and then applied; the two commute. The matrix is
+    // checked before every round, not every sweep: the check runs beside the next round's
+    // rotations, and the solve often settles within a sweep.
+    const PLANES: [((usize, usize), (usize, usize)); 3] =
+        [((0, 1), (2, 3)), ((0, 2), (1, 3)), ((0, 3), (1, 2))];
+    for rounds in 0..3 * JACOBI_MAX_SWEEPS {
         if let Some(settled) = settled(&a) {
-            return (settled, sweep);
+            return (settled, rounds);
         }
-        // Three rounds of two disjoint planes. A rotation in (p, q) leaves a_rr, a_ss and a_rs
-        // of the other plane (r, s) as they are, so both rotations of a round are worked out
-        // from the matrix before it, side by side, and then applied; the two commute.
-        round(&mut a, (0, 1), (2, 3));
-        round(&mut a, (0, 2), (1, 3));
-        round(&mut a, (0, 3), (1, 2));
+        let (first, second) = PLANES[rounds % 3];
+        round(&mut a, first, second);
     }
-    (None, JACOBI_MAX_SWEEPS)
+    (None, 3 * JACOBI_MAX_SWEEPS)
 }
 
 /// Whether the rotated matrix `a` = D + E (D its diagonal) has settled: Some(Some(κ)) when its

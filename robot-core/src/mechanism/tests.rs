@@ -1091,9 +1091,10 @@ fn the_warm_started_condition_number_is_the_cold_one() {
 }
 
 #[test]
-fn the_home_basis_saves_sweeps_over_the_workspace() {
+fn the_home_basis_saves_rotations_over_the_workspace() {
     // Why the model turns J by the home pose's eigenvectors: over the poses within limits the
-    // solve needs fewer Jacobi sweeps in all, and at the most no more, than from J itself.
+    // solve needs fewer rounds of Jacobi rotations in all, and at the most no more, than from J
+    // itself.
     let m = shipped();
     let (mut warm_total, mut cold_total, mut poses) = (0, 0, 0);
     let (mut warm_most, mut cold_most) = (0, 0);
@@ -1114,10 +1115,10 @@ fn the_home_basis_saves_sweeps_over_the_workspace() {
     assert!(poses > 100, "{poses}");
     assert!(
         warm_total < cold_total,
-        "{warm_total} vs {cold_total} sweeps over {poses} poses"
+        "{warm_total} vs {cold_total} rounds over {poses} poses"
     );
     assert!(
         warm_most <= cold_most,
-        "at most {warm_most} sweeps warm, {cold_most} cold"
+        "at most {warm_most} rounds warm, {cold_most} cold"
     );
 }
