@@ -641,30 +641,6 @@ pub struct TactileFile {
     pub noise_kpa: f64,
 }
 
-/// `[simulation]`: the simulated backend.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SimulationFile {
-    /// Rod encoder noise, mm.
-    pub rod_position_noise_mm: f64,
-    /// Rod force sensor noise, N.
-    pub rod_force_noise_n: f64,
-    /// Other axes' encoder noise, mm (the simulator applies the same number as mrad to slewing).
-    pub axis_position_noise_mm: f64,
-    /// Extra measured force of an overload fault, N.
-    pub overload_extra_n: f64,
-    /// Obstacle distance of an obstacle fault, m.
-    pub obstacle_distance_m: f64,
-    /// Range reading with nothing ahead, m.
-    pub clear_distance_m: f64,
-    /// Vertical vibration amplitude while the chassis moves, m/s².
-    pub transport_vibration_m_s2: f64,
-    /// Vibration frequency, Hz.
-    pub vibration_hz: f64,
-    /// The simulated nurse confirms the sling this long after the robot asks, s.
-    pub sling_confirm_delay_s: f64,
-}
-
 /// `[load_check]`: how far the load the rods measure may be from the entered weight.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -726,8 +702,8 @@ pub struct RobotFile {
     pub faults: FaultsFile,
     /// Tactile array.
     pub tactile: TactileFile,
-    /// Simulated backend.
-    pub simulation: SimulationFile,
+    /// Simulated backend (converted to SI as it is read: see [`Simulation`]).
+    pub simulation: Simulation,
     /// Measured load against the entered weight.
     pub load_check: LoadCheck,
     /// The rods' duty cycle.
@@ -1041,12 +1017,17 @@ impl RobotFile {
         check("tactile.tilt_per_deg", t.tilt_per_deg).within(0.0, 0.1, "per degree")?;
         check("tactile.noise_kpa", t.noise_kpa).within(0.0, 10.0, "kPa")?;
         let sm = &self.simulation;
-        check("simulation.rod_position_noise_mm", sm.rod_position_noise_mm)
-            .within(0.0, 10.0, "mm")?;
+        // The two noise figures were converted as they were read; they are checked as the file
+        // wrote them.
+        check(
+            "simulation.rod_position_noise_mm",
+            file_mm(sm.rod_position_noise_m),
+        )
+        .within(0.0, 10.0, "mm")?;
         check("simulation.rod_force_noise_n", sm.rod_force_noise_n).within(0.0, 1000.0, "N")?;
         check(
             "simulation.axis_position_noise_mm",
-            sm.axis_position_noise_mm,
+            file_mm(sm.axis_position_noise),
         )
         .within(0.0, 10.0, "mm")?;
         check("simulation.overload_extra_n", sm.overload_extra_n).within(0.0, 1.0e5, "N")?;
@@ -1097,7 +1078,12 @@ impl RobotFile {
 // value here passed the file's checks; the conversions below are the only ones robot-core makes
 // from the file's units (the rest go through [`crate::units`] at an input or report edge).
 
-use crate::units::{m_from_mm, rad_from_deg, s_from_ms};
+use crate::units::{file_mm, m_from_mm, rad_from_deg, s_from_ms};
+
+/// A length the file gives in mm, read as metres (the `[simulation]` noise figures).
+fn m_from_file_mm<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    f64::deserialize(d).map(m_from_mm)
+}
 
 /// A linear axis: travel from 0 and a speed rating.
 #[derive(Debug, Clone, PartialEq)]
@@ -1320,15 +1306,22 @@ pub struct Tactile {
     pub noise_kpa: f64,
 }
 
-/// `[simulation]`: the simulated backend.
-#[derive(Debug, Clone, PartialEq)]
+/// `[simulation]`: the simulated backend. The file's section and the SI parameters are this one
+/// struct: every key but two is in SI in the file already, and those two (`*_noise_mm`) are
+/// converted as they are read, under their file keys, so that an unknown, missing or mistyped
+/// key is refused by its name as in every other section (serde's `flatten`, which could share
+/// the SI fields between a file struct and this one, cannot refuse unknown keys).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Simulation {
-    /// Rod encoder noise, m.
+    /// Rod encoder noise, m (`rod_position_noise_mm`, in mm).
+    #[serde(rename = "rod_position_noise_mm", deserialize_with = "m_from_file_mm")]
     pub rod_position_noise_m: f64,
     /// Rod force sensor noise, N.
     pub rod_force_noise_n: f64,
     /// Other axes' encoder noise: m for the linear axes and the chassis, and the same number in
     /// rad for slewing (`axis_position_noise_mm`: mm, or mrad for slewing).
+    #[serde(rename = "axis_position_noise_mm", deserialize_with = "m_from_file_mm")]
     pub axis_position_noise: f64,
     /// Extra measured force of an overload fault, N.
     pub overload_extra_n: f64,
@@ -1556,17 +1549,7 @@ impl From<&RobotFile> for RobotParams {
                 tilt_per_rad: t.tilt_per_deg / rad_from_deg(1.0),
                 noise_kpa: t.noise_kpa,
             },
-            simulation: Simulation {
-                rod_position_noise_m: m_from_mm(sm.rod_position_noise_mm),
-                rod_force_noise_n: sm.rod_force_noise_n,
-                axis_position_noise: m_from_mm(sm.axis_position_noise_mm),
-                overload_extra_n: sm.overload_extra_n,
-                obstacle_distance_m: sm.obstacle_distance_m,
-                clear_distance_m: sm.clear_distance_m,
-                transport_vibration_m_s2: sm.transport_vibration_m_s2,
-                vibration_hz: sm.vibration_hz,
-                sling_confirm_delay_s: sm.sling_confirm_delay_s,
-            },
+            simulation: sm.clone(),
             load_check: f.load_check.clone(),
             duty: Duty {
                 rated_fraction: d.rated_fraction,
@@ -1692,6 +1675,39 @@ mod tests {
         let text = SHIPPED_ROBOT_TOML.replace("backend = \"simulated\"", "backend = \"ros\"");
         let err = RobotParams::from_toml(&text).unwrap_err().to_string();
         assert!(err.contains("ros") && err.contains("simulated"), "{err}");
+    }
+
+    #[test]
+    fn the_simulation_section_is_read_into_si_and_refused_by_its_file_keys() {
+        // One struct serves the file's section and the SI parameters: the noise figures are read
+        // from mm, and an unknown, missing or out-of-range key is still refused by its name.
+        let r = RobotParams::from_toml(SHIPPED_ROBOT_TOML).unwrap();
+        assert_eq!(r.simulation.rod_position_noise_m, m_from_mm(0.005));
+        assert_eq!(r.simulation.axis_position_noise, m_from_mm(0.01));
+        let text = SHIPPED_ROBOT_TOML.replace("[simulation]", "[simulation]\nnoise_colour = 1.0");
+        let err = RobotParams::from_toml(&text).unwrap_err().to_string();
+        assert!(err.contains("noise_colour"), "{err}");
+        let text = SHIPPED_ROBOT_TOML.replace("rod_position_noise_mm = 0.005", "");
+        let err = RobotParams::from_toml(&text).unwrap_err().to_string();
+        assert!(err.contains("rod_position_noise_mm"), "{err}");
+        let text = SHIPPED_ROBOT_TOML.replace(
+            "rod_position_noise_mm = 0.005",
+            "rod_position_noise_m = 0.005",
+        );
+        let err = RobotParams::from_toml(&text).unwrap_err().to_string();
+        assert!(err.contains("rod_position_noise_m"), "{err}");
+        let text = SHIPPED_ROBOT_TOML.replace(
+            "axis_position_noise_mm = 0.01",
+            "axis_position_noise_mm = 12.5",
+        );
+        assert_eq!(
+            RobotParams::from_toml(&text).unwrap_err(),
+            ConfigError::OutOfRange {
+                key: "simulation.axis_position_noise_mm".into(),
+                value: 12.5,
+                limit: "must be from 0 to 10 mm".into()
+            }
+        );
     }
 
     #[test]
