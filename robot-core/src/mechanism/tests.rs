@@ -804,7 +804,7 @@ fn the_joint_angles_are_libms_atan2_of_the_cross_and_dot_products() {
         (0.0, 2.0),
         (0.0, -2.0),
     ]);
-    for (y, x) in cases {
+    for &(y, x) in &cases {
         let want = y.atan2(x);
         let got = angle_of(y, x);
         assert!(
@@ -814,6 +814,51 @@ fn the_joint_angles_are_libms_atan2_of_the_cross_and_dot_products() {
     }
     assert_eq!(angle_of(0.0, 0.0), 0.0);
     assert!(angle_of(f64::NAN, 1.0).is_nan() && angle_of(1.0, f64::NAN).is_nan());
+    // Inverse kinematics computes its eight angles side by side, lane by lane without branches,
+    // from the squared sine-like parts: each must be what `angle_of` gives, bit for bit, here
+    // and at zero, at infinity and for NaN.
+    cases.extend([
+        (0.0, 0.0),
+        (0.0, -0.0),
+        (f64::NAN, 1.0),
+        (1.0, f64::NAN),
+        (f64::INFINITY, 1.0),
+    ]);
+    cases.resize(cases.len().div_ceil(8) * 8, (0.5, 0.5));
+    for chunk in cases.chunks_exact(8) {
+        let squared: [f64; 8] = std::array::from_fn(|k| chunk[k].0 * chunk[k].0);
+        let dot: [f64; 8] = std::array::from_fn(|k| chunk[k].1);
+        let got = angles_of_squared(&squared, &dot);
+        for k in 0..8 {
+            let want = angle_of(squared[k].sqrt(), dot[k]);
+            assert!(
+                got[k].to_bits() == want.to_bits() || (got[k].is_nan() && want.is_nan()),
+                "({:e}, {:e}): {:e} vs {want:e}",
+                squared[k],
+                dot[k],
+                got[k]
+            );
+        }
+    }
+}
+
+/// Each joint angle of inverse kinematics at `p` beside this file's own statement of it: libm's
+/// `atan2` of the cross and dot products of the rod vector and the joint's neutral.
+fn joint_angles_and_the_design_notes(m: &Mechanism, p: &Pose) -> Vec<(f64, f64)> {
+    let legs = m.inverse_kinematics(p);
+    let home = m.home();
+    let mut pairs = Vec::new();
+    for i in 0..4 {
+        let now = platform_anchor(m, p, i) - base_anchor(m, i);
+        let neutral = (platform_anchor(m, &home, i) - base_anchor(m, i)).normalize();
+        for (got, n) in [
+            (legs.u_joint_rad[i], neutral),
+            (legs.s_joint_rad[i], rotation(p) * neutral),
+        ] {
+            pairs.push((got, now.cross(&n).norm().atan2(now.dot(&n))));
+        }
+    }
+    pairs
 }
 
 #[test]
@@ -822,22 +867,9 @@ fn joint_angles_keep_their_precision_next_to_neutral() {
     // the angles must keep (nearly) all their digits there, which an arccosine would not.
     let m = shipped();
     let p = Pose::new(1e-6, m.home().z_m() + 1e-6, 1e-6, -1e-6).unwrap();
-    let legs = m.inverse_kinematics(&p);
-    let home = m.home();
-    for i in 0..4 {
-        let now = platform_anchor(&m, &p, i) - base_anchor(&m, i);
-        let neutral = (platform_anchor(&m, &home, i) - base_anchor(&m, i)).normalize();
-        for (got, n) in [
-            (legs.u_joint_rad[i], neutral),
-            (legs.s_joint_rad[i], rotation(&p) * neutral),
-        ] {
-            let want = now.cross(&n).norm().atan2(now.dot(&n));
-            assert!(want > 1e-8 && want < 1e-5, "leg {i}: {want}");
-            assert!(
-                (got - want).abs() / want < 1e-9,
-                "leg {i}: {got:e} vs {want:e}"
-            );
-        }
+    for (got, want) in joint_angles_and_the_design_notes(&m, &p) {
+        assert!(want > 1e-8 && want < 1e-5, "{want}");
+        assert!((got - want).abs() / want < 1e-9, "{got:e} vs {want:e}");
     }
 }
 
@@ -894,42 +926,49 @@ fn the_joint_check_without_angles_agrees_with_the_angles() {
 fn the_eigenvalue_condition_number_matches_the_svd() {
     // Over random poses (reachable or not) and near the paper's singular radial layout, the
     // Jacobi route agrees with the SVD to a relative 1e-9 wherever it is used, and leaves
-    // everything from 1e3 up to the SVD itself.
+    // everything from 1e3 up to the SVD itself; and so does the model's own condition number
+    // (`analyse`'s), whose solve starts from the home pose's eigenbasis (each layout its own),
+    // which agrees with the solve from J to 1e-11.
     let mut checked = 0;
-    let mut compare = |j: &Matrix4<f64>| {
+    let mut compare = |m: &Mechanism, j: &Matrix4<f64>| {
         let svd = conditioning::svd_condition_number(j);
         let got = condition_number(j);
+        let warm = m.condition_number(j);
         if svd <= 900.0 {
             let eig = conditioning::condition_number_by_eigenvalues(j).expect("settles");
             assert!((eig - svd).abs() / svd < 1e-9, "{eig} vs {svd}");
             assert_eq!(got, eig);
+            assert!((warm - eig).abs() / eig < 1e-11, "{warm} vs {eig}");
             checked += 1;
         } else if svd > 1.1e3 {
             assert_eq!(got, svd, "the SVD decides beyond 1e3");
+            assert_eq!(warm, svd, "the SVD decides beyond 1e3");
         } else {
-            assert!((got - svd).abs() / svd < 1e-9, "{got} vs {svd}");
+            for kappa in [got, warm] {
+                assert!((kappa - svd).abs() / svd < 1e-9, "{kappa} vs {svd}");
+            }
         }
     };
     let m = shipped();
     for p in drawn_poses(20_000) {
-        compare(&m.jacobian(&p));
+        let a = m.analyse(&p);
+        assert_eq!(a.condition_number, m.condition_number(&a.jacobian));
+        compare(&m, &a.jacobian);
     }
     for exponent in 0..=14 {
         let radial = with(|p| p.geometry.skew_rad = 10f64.powi(-exponent).to_radians());
         for p in drawn_poses(200) {
-            compare(&radial.jacobian(&p));
+            compare(&radial, &radial.jacobian(&p));
         }
-        compare(&radial.jacobian(&radial.home()));
+        compare(&radial, &radial.jacobian(&radial.home()));
     }
     for share in [1e-8, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1.0] {
-        compare(&with_singular_values([
-            1.0,
-            0.6,
-            0.2,
-            1.0 / (SINGULAR_CONDITION * share),
-        ]));
+        compare(
+            &m,
+            &with_singular_values([1.0, 0.6, 0.2, 1.0 / (SINGULAR_CONDITION * share)]),
+        );
     }
-    compare(&Matrix4::identity());
+    compare(&m, &Matrix4::identity());
     assert!(checked > 10_000, "{checked}");
     // Singular up to the construction's rounding: refused by the SVD's figure, as before.
     let singular = with_singular_values([1.0, 0.5, 0.2, 0.0]);
@@ -949,73 +988,13 @@ fn rod_lengths_alone_are_the_inverse_kinematics_rods() {
 }
 
 #[test]
-fn the_side_by_side_angles_are_the_single_ones_bit_for_bit() {
-    // Inverse kinematics computes its eight angles lane by lane without branches; each must be
-    // what `angle_of` gives for the same parts, also at zero, at the branch edges and for NaN.
-    let mut d = Draws(13);
-    let mut cases: Vec<(f64, f64)> = (0..40_000)
-        .map(|_| {
-            let theta = d.uniform(0.0, std::f64::consts::PI);
-            let r = 10f64.powf(d.uniform(-8.0, 2.0));
-            (r * theta.sin().abs(), r * theta.cos())
-        })
-        .collect();
-    for edge in [0.0_f64, 22.5, 45.0, 90.0, 135.0, 157.5, 180.0] {
-        for k in -20..=20 {
-            let theta = edge.to_radians() + k as f64 * 1e-15;
-            if (0.0..=std::f64::consts::PI).contains(&theta) {
-                cases.push((theta.sin().abs(), theta.cos()));
-            }
-        }
-    }
-    cases.extend([
-        (0.0, 0.0),
-        (0.0, -0.0),
-        (0.0, 1.0),
-        (0.0, -1.0),
-        (1.0, 0.0),
-        (f64::NAN, 1.0),
-        (1.0, f64::NAN),
-        (f64::INFINITY, 1.0),
-    ]);
-    while cases.len() % 8 != 0 {
-        cases.push((0.5, 0.5));
-    }
-    for chunk in cases.chunks_exact(8) {
-        let squared: [f64; 8] = std::array::from_fn(|k| chunk[k].0 * chunk[k].0);
-        let dot: [f64; 8] = std::array::from_fn(|k| chunk[k].1);
-        let got = angles_of_squared(&squared, &dot);
-        for k in 0..8 {
-            let want = angle_of(squared[k].sqrt(), dot[k]);
-            assert!(
-                got[k].to_bits() == want.to_bits() || (got[k].is_nan() && want.is_nan()),
-                "({:e}, {:e}): {:e} vs {want:e}",
-                squared[k],
-                dot[k],
-                got[k]
-            );
-        }
-    }
-}
-
-#[test]
 fn joint_angles_match_the_design_note_over_the_workspace_and_beyond() {
     // The eight angles of inverse kinematics, from the model's shared geometry and side-by-side
     // arctangents, against this file's own statement of the geometry through libm's `atan2`.
     let m = shipped();
-    let home = m.home();
     for p in drawn_poses(5000) {
-        let legs = m.inverse_kinematics(&p);
-        for i in 0..4 {
-            let now = platform_anchor(&m, &p, i) - base_anchor(&m, i);
-            let neutral = (platform_anchor(&m, &home, i) - base_anchor(&m, i)).normalize();
-            for (got, n) in [
-                (legs.u_joint_rad[i], neutral),
-                (legs.s_joint_rad[i], rotation(&p) * neutral),
-            ] {
-                let want = now.cross(&n).norm().atan2(now.dot(&n));
-                assert!((got - want).abs() < 1e-13, "{p:?} leg {i}: {got} vs {want}");
-            }
+        for (got, want) in joint_angles_and_the_design_notes(&m, &p) {
+            assert!((got - want).abs() < 1e-13, "{p:?}: {got} vs {want}");
         }
     }
 }
@@ -1043,51 +1022,6 @@ fn a_small_jacobi_rotation_is_the_exact_formulas() {
         }
     }
     assert!(small > 50_000, "{small}");
-}
-
-#[test]
-fn the_warm_started_condition_number_is_the_cold_one() {
-    // The model's condition number (its solve started from the home pose's basis) against the
-    // solve from J itself and the SVD: over poses in and beyond the workspace, near the singular
-    // radial layout (each layout with its own basis), and where the SVD decides.
-    let mut compared = 0;
-    let mut compare = |m: &Mechanism, j: &Matrix4<f64>| {
-        let warm = m.conditioning.condition_number(j);
-        let cold = condition_number(j);
-        let svd = conditioning::svd_condition_number(j);
-        if svd <= 900.0 {
-            assert!((warm - cold).abs() / cold < 1e-11, "{warm} vs {cold}");
-            assert!((warm - svd).abs() / svd < 1e-9, "{warm} vs {svd}");
-            compared += 1;
-        } else if svd > 1.1e3 {
-            assert_eq!(warm, svd, "the SVD decides beyond 1e3");
-        } else {
-            assert!((warm - svd).abs() / svd < 1e-9, "{warm} vs {svd}");
-        }
-    };
-    let m = shipped();
-    for p in drawn_poses(20_000) {
-        let a = m.analyse(&p);
-        assert_eq!(
-            a.condition_number,
-            m.conditioning.condition_number(&a.jacobian)
-        );
-        compare(&m, &a.jacobian);
-    }
-    for exponent in 0..=14 {
-        let radial = with(|p| p.geometry.skew_rad = 10f64.powi(-exponent).to_radians());
-        for p in drawn_poses(200) {
-            compare(&radial, &radial.jacobian(&p));
-        }
-        compare(&radial, &radial.jacobian(&radial.home()));
-    }
-    for share in [1e-8, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1.0] {
-        compare(
-            &m,
-            &with_singular_values([1.0, 0.6, 0.2, 1.0 / (SINGULAR_CONDITION * share)]),
-        );
-    }
-    assert!(compared > 10_000, "{compared}");
 }
 
 #[test]
