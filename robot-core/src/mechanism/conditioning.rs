@@ -157,29 +157,48 @@ fn settled(a: &[[f64; 4]; 4]) -> Option<Option<f64>> {
         }
     }
     let (min, max) = (a[lo][lo], a[hi][hi]);
-    let row_squared =
-        |i: usize| -> f64 { (0..4).filter(|&j| j != i).map(|j| a[i][j] * a[i][j]).sum() };
-    // ‖E‖_F² = Σ_i r_i².
-    let rows: [f64; 4] = std::array::from_fn(row_squared);
+    // r_i² for every row, and ‖E‖_F² = Σ_i r_i².
+    let rows: [f64; 4] = std::array::from_fn(|i| {
+        let mut sum = 0.0;
+        for (j, value) in a[i].iter().enumerate() {
+            if j != i {
+                sum += value * value;
+            }
+        }
+        sum
+    });
     let off_squared = rows[0] + rows[1] + rows[2] + rows[3];
     if !(min > 0.0 && max.is_finite() && off_squared.is_finite()) {
         return Some(None);
     }
-    let off = off_squared.sqrt();
-    // The error bound on the eigenvalue next to d_i, at most Weyl's ‖E‖_F.
-    let bound = |i: usize| -> f64 {
-        let gap = (0..4)
-            .filter(|&j| j != i)
-            .map(|j| (a[j][j] - a[i][i]).abs())
-            .fold(f64::INFINITY, f64::min)
-            - off;
-        if gap > 0.0 {
-            off.min(rows[i] / gap)
-        } else {
-            off
+    // The distance from d_i to the nearest other diagonal entry.
+    let spacing = |i: usize| -> f64 {
+        let mut nearest = f64::INFINITY;
+        for j in 0..4 {
+            if j != i {
+                nearest = nearest.min((a[j][j] - a[i][i]).abs());
+            }
         }
+        nearest
     };
-    (bound(lo) <= JACOBI_TOLERANCE * min && bound(hi) <= JACOBI_TOLERANCE * max)
+    let (spacing_lo, spacing_hi) = (spacing(lo), spacing(hi));
+    // First without the square root (most checks fail, and the rotations beside them need the
+    // divider): Weyl's bound ‖E‖_F ≤ τ·d_i as squares, and the quadratic one with η at its
+    // largest, r_i² ≤ τ·d_i·spacing.
+    let weyl_lo = off_squared <= (JACOBI_TOLERANCE * min) * (JACOBI_TOLERANCE * min);
+    let weyl_hi = off_squared <= (JACOBI_TOLERANCE * max) * (JACOBI_TOLERANCE * max);
+    if (!weyl_lo && rows[lo] > JACOBI_TOLERANCE * min * spacing_lo)
+        || (!weyl_hi && rows[hi] > JACOBI_TOLERANCE * max * spacing_hi)
+    {
+        return None;
+    }
+    let off = off_squared.sqrt();
+    // r_i²/η ≤ τ·d_i with η = spacing − ‖E‖_F > 0, multiplied out.
+    let quadratic = |i: usize, d: f64, spacing: f64| -> bool {
+        let gap = spacing - off;
+        gap > 0.0 && rows[i] <= JACOBI_TOLERANCE * d * gap
+    };
+    ((weyl_lo || quadratic(lo, min, spacing_lo)) && (weyl_hi || quadratic(hi, max, spacing_hi)))
         .then(|| Some((max / min).sqrt()))
 }
 
