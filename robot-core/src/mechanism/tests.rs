@@ -804,7 +804,7 @@ fn the_joint_angles_are_libms_atan2_of_the_cross_and_dot_products() {
         (0.0, 2.0),
         (0.0, -2.0),
     ]);
-    for (y, x) in cases {
+    for &(y, x) in &cases {
         let want = y.atan2(x);
         let got = angle_of(y, x);
         assert!(
@@ -814,6 +814,51 @@ fn the_joint_angles_are_libms_atan2_of_the_cross_and_dot_products() {
     }
     assert_eq!(angle_of(0.0, 0.0), 0.0);
     assert!(angle_of(f64::NAN, 1.0).is_nan() && angle_of(1.0, f64::NAN).is_nan());
+    // Inverse kinematics computes its eight angles side by side, lane by lane without branches,
+    // from the squared sine-like parts: each must be what `angle_of` gives, bit for bit, here
+    // and at zero, at infinity and for NaN.
+    cases.extend([
+        (0.0, 0.0),
+        (0.0, -0.0),
+        (f64::NAN, 1.0),
+        (1.0, f64::NAN),
+        (f64::INFINITY, 1.0),
+    ]);
+    cases.resize(cases.len().div_ceil(8) * 8, (0.5, 0.5));
+    for chunk in cases.chunks_exact(8) {
+        let squared: [f64; 8] = std::array::from_fn(|k| chunk[k].0 * chunk[k].0);
+        let dot: [f64; 8] = std::array::from_fn(|k| chunk[k].1);
+        let got = angles_of_squared(&squared, &dot);
+        for k in 0..8 {
+            let want = angle_of(squared[k].sqrt(), dot[k]);
+            assert!(
+                got[k].to_bits() == want.to_bits() || (got[k].is_nan() && want.is_nan()),
+                "({:e}, {:e}): {:e} vs {want:e}",
+                squared[k],
+                dot[k],
+                got[k]
+            );
+        }
+    }
+}
+
+/// Each joint angle of inverse kinematics at `p` beside this file's own statement of it: libm's
+/// `atan2` of the cross and dot products of the rod vector and the joint's neutral.
+fn joint_angles_and_the_design_notes(m: &Mechanism, p: &Pose) -> Vec<(f64, f64)> {
+    let legs = m.inverse_kinematics(p);
+    let home = m.home();
+    let mut pairs = Vec::new();
+    for i in 0..4 {
+        let now = platform_anchor(m, p, i) - base_anchor(m, i);
+        let neutral = (platform_anchor(m, &home, i) - base_anchor(m, i)).normalize();
+        for (got, n) in [
+            (legs.u_joint_rad[i], neutral),
+            (legs.s_joint_rad[i], rotation(p) * neutral),
+        ] {
+            pairs.push((got, now.cross(&n).norm().atan2(now.dot(&n))));
+        }
+    }
+    pairs
 }
 
 #[test]
@@ -822,22 +867,9 @@ fn joint_angles_keep_their_precision_next_to_neutral() {
     // the angles must keep (nearly) all their digits there, which an arccosine would not.
     let m = shipped();
     let p = Pose::new(1e-6, m.home().z_m() + 1e-6, 1e-6, -1e-6).unwrap();
-    let legs = m.inverse_kinematics(&p);
-    let home = m.home();
-    for i in 0..4 {
-        let now = platform_anchor(&m, &p, i) - base_anchor(&m, i);
-        let neutral = (platform_anchor(&m, &home, i) - base_anchor(&m, i)).normalize();
-        for (got, n) in [
-            (legs.u_joint_rad[i], neutral),
-            (legs.s_joint_rad[i], rotation(&p) * neutral),
-        ] {
-            let want = now.cross(&n).norm().atan2(now.dot(&n));
-            assert!(want > 1e-8 && want < 1e-5, "leg {i}: {want}");
-            assert!(
-                (got - want).abs() / want < 1e-9,
-                "leg {i}: {got:e} vs {want:e}"
-            );
-        }
+    for (got, want) in joint_angles_and_the_design_notes(&m, &p) {
+        assert!(want > 1e-8 && want < 1e-5, "{want}");
+        assert!((got - want).abs() / want < 1e-9, "{got:e} vs {want:e}");
     }
 }
 
@@ -894,42 +926,49 @@ fn the_joint_check_without_angles_agrees_with_the_angles() {
 fn the_eigenvalue_condition_number_matches_the_svd() {
     // Over random poses (reachable or not) and near the paper's singular radial layout, the
     // Jacobi route agrees with the SVD to a relative 1e-9 wherever it is used, and leaves
-    // everything from 1e3 up to the SVD itself.
+    // everything from 1e3 up to the SVD itself; and so does the model's own condition number
+    // (`analyse`'s), whose solve starts from the home pose's eigenbasis (each layout its own),
+    // which agrees with the solve from J to 1e-11.
     let mut checked = 0;
-    let mut compare = |j: &Matrix4<f64>| {
+    let mut compare = |m: &Mechanism, j: &Matrix4<f64>| {
         let svd = conditioning::svd_condition_number(j);
         let got = condition_number(j);
+        let warm = m.condition_number(j);
         if svd <= 900.0 {
             let eig = conditioning::condition_number_by_eigenvalues(j).expect("settles");
             assert!((eig - svd).abs() / svd < 1e-9, "{eig} vs {svd}");
             assert_eq!(got, eig);
+            assert!((warm - eig).abs() / eig < 1e-11, "{warm} vs {eig}");
             checked += 1;
         } else if svd > 1.1e3 {
             assert_eq!(got, svd, "the SVD decides beyond 1e3");
+            assert_eq!(warm, svd, "the SVD decides beyond 1e3");
         } else {
-            assert!((got - svd).abs() / svd < 1e-9, "{got} vs {svd}");
+            for kappa in [got, warm] {
+                assert!((kappa - svd).abs() / svd < 1e-9, "{kappa} vs {svd}");
+            }
         }
     };
     let m = shipped();
     for p in drawn_poses(20_000) {
-        compare(&m.jacobian(&p));
+        let a = m.analyse(&p);
+        assert_eq!(a.condition_number, m.condition_number(&a.jacobian));
+        compare(&m, &a.jacobian);
     }
     for exponent in 0..=14 {
         let radial = with(|p| p.geometry.skew_rad = 10f64.powi(-exponent).to_radians());
         for p in drawn_poses(200) {
-            compare(&radial.jacobian(&p));
+            compare(&radial, &radial.jacobian(&p));
         }
-        compare(&radial.jacobian(&radial.home()));
+        compare(&radial, &radial.jacobian(&radial.home()));
     }
     for share in [1e-8, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1.0] {
-        compare(&with_singular_values([
-            1.0,
-            0.6,
-            0.2,
-            1.0 / (SINGULAR_CONDITION * share),
-        ]));
+        compare(
+            &m,
+            &with_singular_values([1.0, 0.6, 0.2, 1.0 / (SINGULAR_CONDITION * share)]),
+        );
     }
-    compare(&Matrix4::identity());
+    compare(&m, &Matrix4::identity());
     assert!(checked > 10_000, "{checked}");
     // Singular up to the construction's rounding: refused by the SVD's figure, as before.
     let singular = with_singular_values([1.0, 0.5, 0.2, 0.0]);
@@ -946,4 +985,74 @@ fn rod_lengths_alone_are_the_inverse_kinematics_rods() {
     for p in drawn_poses(1000) {
         assert_eq!(m.rod_lengths_m(&p), m.inverse_kinematics(&p).rod_lengths_m);
     }
+}
+
+#[test]
+fn joint_angles_match_the_design_note_over_the_workspace_and_beyond() {
+    // The eight angles of inverse kinematics, from the model's shared geometry and side-by-side
+    // arctangents, against this file's own statement of the geometry through libm's `atan2`.
+    let m = shipped();
+    for p in drawn_poses(5000) {
+        for (got, want) in joint_angles_and_the_design_notes(&m, &p) {
+            assert!((got - want).abs() < 1e-13, "{p:?}: {got} vs {want}");
+        }
+    }
+}
+
+#[test]
+fn a_small_jacobi_rotation_is_the_exact_formulas() {
+    // Below SMALL_ROTATION the solve takes tan φ = a_pq/d and cos φ = 1 without square roots;
+    // the exact formula must give the very same numbers there.
+    let mut d = Draws(17);
+    let mut small = 0;
+    for _ in 0..200_000 {
+        let sign = if d.uniform(-1.0, 1.0) < 0.0 {
+            -1.0
+        } else {
+            1.0
+        };
+        let diff = sign * 10f64.powf(d.uniform(-8.0, 3.0));
+        let apq = diff * d.uniform(-1.0, 1.0) * 10f64.powf(d.uniform(-20.0, -7.0));
+        let e = 2.0 * apq;
+        if apq != 0.0 && e * e < conditioning::SMALL_ROTATION * (diff * diff) {
+            let (t, c) = conditioning::exact_rotation(diff, e);
+            assert_eq!(c, 1.0, "d {diff:e}, a_pq {apq:e}");
+            assert_eq!(t, apq / diff, "d {diff:e}, a_pq {apq:e}");
+            small += 1;
+        }
+    }
+    assert!(small > 50_000, "{small}");
+}
+
+#[test]
+fn the_home_basis_saves_rotations_over_the_workspace() {
+    // Why the model turns J by the home pose's eigenvectors: over the poses within limits the
+    // solve needs fewer rounds of Jacobi rotations in all, and at the most no more, than from J
+    // itself.
+    let m = shipped();
+    let (mut warm_total, mut cold_total, mut poses) = (0, 0, 0);
+    let (mut warm_most, mut cold_most) = (0, 0);
+    for p in drawn_poses(20_000) {
+        let a = m.analyse(&p);
+        if !a.within_limits() {
+            continue;
+        }
+        let (warm_kappa, warm) = conditioning::jacobi(&m.conditioning.turned(&a.jacobian));
+        let (cold_kappa, cold) = conditioning::jacobi(&a.jacobian);
+        assert!(warm_kappa.is_some() && cold_kappa.is_some(), "{p:?}");
+        warm_most = warm_most.max(warm);
+        cold_most = cold_most.max(cold);
+        warm_total += warm;
+        cold_total += cold;
+        poses += 1;
+    }
+    assert!(poses > 100, "{poses}");
+    assert!(
+        warm_total < cold_total,
+        "{warm_total} vs {cold_total} rounds over {poses} poses"
+    );
+    assert!(
+        warm_most <= cold_most,
+        "at most {warm_most} rounds warm, {cold_most} cold"
+    );
 }
