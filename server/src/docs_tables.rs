@@ -4,7 +4,6 @@
 
 use crate::auth::Role;
 use std::fmt::Write as _;
-use std::path::Path;
 
 /// The role table: one row per REST route and gRPC method, a column per role.
 pub(crate) fn role_table() -> String {
@@ -41,34 +40,14 @@ pub(crate) fn role_table() -> String {
     out
 }
 
-/// The doc with the text between `begin` and `end` replaced by `table`; None without the markers.
-fn splice(doc: &str, begin: &str, end: &str, table: &str) -> Option<String> {
-    let (head, rest) = doc.split_once(begin)?;
-    let (_, tail) = rest.split_once(end)?;
-    Some(format!("{head}{begin}\n{table}{end}{tail}"))
-}
-
-/// Checks (or, with NURSEBOT_WRITE_DOCS set, rewrites) one generated table of a doc.
-pub(crate) fn check_doc(doc_name: &str, marker: &str, table: &str) -> Result<(), String> {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../docs")
-        .join(doc_name);
-    let doc = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let begin = format!("<!-- {marker}:begin (generated; see server/src/docs_tables.rs) -->");
-    let end = format!("<!-- {marker}:end -->");
-    let updated = splice(&doc, &begin, &end, table)
-        .ok_or_else(|| format!("docs/{doc_name} has no `{begin}` … `{end}` markers"))?;
-    if updated == doc {
-        return Ok(());
-    }
-    if std::env::var_os("NURSEBOT_WRITE_DOCS").is_some() {
-        return std::fs::write(&path, updated).map_err(|e| e.to_string());
-    }
-    Err(format!(
-        "docs/{doc_name}'s {marker} table is not what the code says; rerun with \
-         NURSEBOT_WRITE_DOCS=1 to rewrite it. Generated:\n{table}"
-    ))
-}
+/// docs/SECURITY.md's role table.
+const SECURITY_TABLE: doc_tables::DocTable<'static> = doc_tables::DocTable {
+    doc: "docs/SECURITY.md",
+    marker: "role-table",
+    origin: "generated; see server/src/docs_tables.rs",
+    what: "role table",
+    refresh: "NURSEBOT_WRITE_DOCS=1 cargo test -p nursebot-server docs_tables",
+};
 
 #[cfg(test)]
 mod tests {
@@ -76,7 +55,9 @@ mod tests {
 
     #[test]
     fn the_security_docs_role_table_is_the_code() {
-        check_doc("SECURITY.md", "role-table", &role_table()).unwrap();
+        SECURITY_TABLE
+            .check(&role_table())
+            .unwrap_or_else(|e| panic!("{e}"));
     }
 
     #[test]
@@ -108,9 +89,10 @@ mod tests {
     /// comfort survey) is named there.
     #[test]
     fn the_readmes_words_on_roles_agree_with_the_role_table() {
-        let readme =
-            std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../README.md"))
-                .unwrap();
+        let readme = std::fs::read_to_string(
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../README.md"),
+        )
+        .unwrap();
         let roles = readme
             .split("\nRoles: ")
             .nth(1)
