@@ -72,7 +72,7 @@ pub fn rfc3339(secs: i64, millis: u32) -> String {
 }
 
 /// A user (a token holder).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct UserRow {
     /// Id.
     pub id: i64,
@@ -131,6 +131,22 @@ pub struct TelemetryRow {
     pub pressure_peak_kpa: f64,
     /// Pressure mean, kPa.
     pub pressure_mean_kpa: f64,
+}
+
+impl TelemetryRow {
+    /// The measured values in the table's (and the CSV's) column order: rods 1–4, forces 1–4,
+    /// chassis, slewing, slide, lift, body angle, pressure peak and mean.
+    pub fn values(&self) -> impl Iterator<Item = f64> + '_ {
+        self.rod_lengths_m
+            .into_iter()
+            .chain(self.rod_forces_n)
+            .chain(self.axes.columns())
+            .chain([
+                self.body_angle_deg,
+                self.pressure_peak_kpa,
+                self.pressure_mean_kpa,
+            ])
+    }
 }
 
 /// The four positioned axes as the telemetry table stores them, named after its columns: the
@@ -470,41 +486,19 @@ impl Db {
 
     /// The active user holding a token hash.
     pub async fn user_by_token_hash(&self, token_hash: &str) -> Result<Option<UserRow>, DbError> {
-        let row = sqlx::query("SELECT id, name, role, created_at, revoked_at FROM users WHERE token_hash = ? AND revoked_at IS NULL")
+        Ok(sqlx::query_as("SELECT id, name, role, created_at, revoked_at FROM users WHERE token_hash = ? AND revoked_at IS NULL")
             .bind(token_hash)
             .fetch_optional(&self.pool)
-            .await?;
-        Ok(row
-            .map(|r| -> Result<UserRow, sqlx::Error> {
-                Ok(UserRow {
-                    id: r.try_get("id")?,
-                    name: r.try_get("name")?,
-                    role: r.try_get("role")?,
-                    created_at: r.try_get("created_at")?,
-                    revoked_at: r.try_get("revoked_at")?,
-                })
-            })
-            .transpose()?)
+            .await?)
     }
 
     /// Every user, oldest first.
     pub async fn list_users(&self) -> Result<Vec<UserRow>, DbError> {
-        let rows =
-            sqlx::query("SELECT id, name, role, created_at, revoked_at FROM users ORDER BY id")
+        Ok(
+            sqlx::query_as("SELECT id, name, role, created_at, revoked_at FROM users ORDER BY id")
                 .fetch_all(&self.pool)
-                .await?;
-        rows.iter()
-            .map(|r| {
-                Ok(UserRow {
-                    id: r.try_get("id")?,
-                    name: r.try_get("name")?,
-                    role: r.try_get("role")?,
-                    created_at: r.try_get("created_at")?,
-                    revoked_at: r.try_get("revoked_at")?,
-                })
-            })
-            .collect::<Result<_, sqlx::Error>>()
-            .map_err(DbError::from)
+                .await?,
+        )
     }
 
     /// Revokes a user's token by id; false if there was no such active user.
@@ -736,29 +730,17 @@ impl Db {
         self.writable()?;
         let mut tx = self.pool.begin().await?;
         for r in rows {
-            sqlx::query("INSERT INTO telemetry (transfer_id, tick, robot_time_s, phase, stage, rod1_m, rod2_m, rod3_m, rod4_m, force1_n, force2_n, force3_n, force4_n, chassis_m, slewing_deg, slide_m, lift_m, body_angle_deg, pressure_peak_kpa, pressure_mean_kpa) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
+            let mut q = sqlx::query("INSERT INTO telemetry (transfer_id, tick, robot_time_s, phase, stage, rod1_m, rod2_m, rod3_m, rod4_m, force1_n, force2_n, force3_n, force4_n, chassis_m, slewing_deg, slide_m, lift_m, body_angle_deg, pressure_peak_kpa, pressure_mean_kpa) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
                 .bind(transfer_id)
                 .bind(r.tick)
                 .bind(r.robot_time_s)
                 .bind(&r.phase)
-                .bind(&r.stage)
-                .bind(r.rod_lengths_m[0])
-                .bind(r.rod_lengths_m[1])
-                .bind(r.rod_lengths_m[2])
-                .bind(r.rod_lengths_m[3])
-                .bind(r.rod_forces_n[0])
-                .bind(r.rod_forces_n[1])
-                .bind(r.rod_forces_n[2])
-                .bind(r.rod_forces_n[3])
-                .bind(r.axes.chassis_m)
-                .bind(r.axes.slewing_deg)
-                .bind(r.axes.slide_m)
-                .bind(r.axes.lift_m)
-                .bind(r.body_angle_deg)
-                .bind(r.pressure_peak_kpa)
-                .bind(r.pressure_mean_kpa)
-                .execute(&mut *tx)
-                .await?;
+                .bind(&r.stage);
+            // The readings in the columns' order (a NaN is stored as NULL).
+            for x in r.values() {
+                q = q.bind(x);
+            }
+            q.execute(&mut *tx).await?;
         }
         tx.commit().await?;
         Ok(())

@@ -138,6 +138,19 @@ fn value_label(v: f64) -> String {
 #[derive(Debug, Clone, Copy)]
 struct Pen<'a>(&'a str, f64, &'a str);
 
+/// How a text is set: anchor (`start`, `middle` or `end`), size (px), bold, and colour.
+#[derive(Debug, Clone, Copy)]
+struct Font(&'static str, f64, bool, &'static str);
+
+/// A stage or group name under a plot's x axis.
+const LABEL: Font = Font("middle", 13.0, false, INK);
+/// An x axis's title.
+const AXIS_TITLE: Font = Font("middle", 14.0, false, INK);
+/// A number over a bar of the pressure plot.
+const BAR_VALUE: Font = Font("middle", 10.5, false, INK);
+/// The paper's figure beside its reference line.
+const REFERENCE: Font = Font("end", 12.0, true, LIMIT);
+
 /// An SVG document being written.
 struct Svg {
     out: String,
@@ -155,12 +168,12 @@ impl Svg {
             escape(desc),
         );
         let mut svg = Self { out };
-        svg.text(WIDTH / 2.0, 28.0, "middle", 18.0, true, INK, title);
+        svg.text(WIDTH / 2.0, 28.0, Font("middle", 18.0, true, INK), title);
         svg
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn text(&mut self, x: f64, y: f64, anchor: &str, size: f64, bold: bool, fill: &str, s: &str) {
+    fn text(&mut self, x: f64, y: f64, font: Font, s: &str) {
+        let Font(anchor, size, bold, fill) = font;
         let weight = if bold { " font-weight=\"bold\"" } else { "" };
         let _ = writeln!(
             self.out,
@@ -240,10 +253,7 @@ fn y_axis(svg: &mut Svg, y: Scale, ticks: &[f64], x0: f64, x1: f64, label: &str)
         svg.text(
             x0 - 8.0,
             py + 4.5,
-            "end",
-            13.0,
-            false,
-            INK,
+            Font("end", 13.0, false, INK),
             &tick_label(t, step),
         );
     }
@@ -256,10 +266,7 @@ fn empty(svg: &mut Svg, message: &str) {
     svg.text(
         WIDTH / 2.0,
         HEIGHT / 2.0,
-        "middle",
-        16.0,
-        false,
-        MUTED,
+        Font("middle", 16.0, false, MUTED),
         message,
     );
 }
@@ -275,7 +282,7 @@ fn legend(svg: &mut Svg, items: &[(&str, &str, String)], bar: bool) {
             svg.line((x, y - 3.0), (x + 28.0, y - 3.0), Pen(colour, 3.0, dash));
         }
         let w = if bar { 20.0 } else { 34.0 };
-        svg.text(x + w, y + 2.0, "start", 13.0, false, INK, label);
+        svg.text(x + w, y + 2.0, Font("start", 13.0, false, INK), label);
         // About 7 px per character at 13 px.
         x += w + 7.2 * label.chars().count() as f64 + 22.0;
     }
@@ -388,24 +395,13 @@ pub fn rod_forces_svg(
     for &t in &xticks {
         let px = x.at(t);
         svg.line((px, y.p0), (px, y.p0 + 5.0), Pen(INK, 1.0, ""));
-        svg.text(
-            px,
-            y.p0 + 20.0,
-            "middle",
-            13.0,
-            false,
-            INK,
-            &tick_label(t, xstep),
-        );
+        svg.text(px, y.p0 + 20.0, LABEL, &tick_label(t, xstep));
     }
     svg.line((x.p0, y.p0), (x.p1, y.p0), Pen(INK, 1.5, ""));
     svg.text(
         (x.p0 + x.p1) / 2.0,
         HEIGHT - 14.0,
-        "middle",
-        14.0,
-        false,
-        INK,
+        AXIS_TITLE,
         "Time since the transfer started (s)",
     );
     // Stage names alternate between two rows, so short stages do not print over each other.
@@ -421,10 +417,7 @@ pub fn rod_forces_svg(
         svg.text(
             px + 4.0,
             y.p1 + 14.0 + row,
-            "start",
-            12.0,
-            false,
-            MUTED,
+            Font("start", 12.0, false, MUTED),
             &st.name.replace('_', " "),
         );
     }
@@ -435,10 +428,7 @@ pub fn rod_forces_svg(
         svg.text(
             x.p1 - 4.0,
             py + 16.0,
-            "end",
-            13.0,
-            true,
-            LIMIT,
+            Font("end", 13.0, true, LIMIT),
             &format!(
                 "Rod rating {} N",
                 value_label(rod_force_max_n).trim_end_matches(".0")
@@ -552,23 +542,12 @@ pub fn pressure_svg(title: &str, stats: &[StagePressure]) -> String {
     let stat_names = ["Peak", "Minimum", "Largest variation"];
     for (g, (stage, s)) in SURVEY_STAGES.iter().zip(&by_stage).enumerate() {
         let gx = LEFT + g as f64 * group_w;
-        svg.text(
-            gx + group_w / 2.0,
-            left.p0 + 20.0,
-            "middle",
-            13.0,
-            false,
-            INK,
-            stage,
-        );
+        svg.text(gx + group_w / 2.0, left.p0 + 20.0, LABEL, stage);
         let Some(s) = s else {
             svg.text(
                 gx + group_w / 2.0,
                 left.p0 - 12.0,
-                "middle",
-                12.0,
-                false,
-                MUTED,
+                Font("middle", 12.0, false, MUTED),
                 "no data",
             );
             continue;
@@ -592,15 +571,7 @@ pub fn pressure_svg(title: &str, stats: &[StagePressure]) -> String {
                     value_label(v)
                 ),
             );
-            svg.text(
-                bx + bar_w * 0.45,
-                top - 4.0,
-                "middle",
-                10.5,
-                false,
-                INK,
-                &value_label(v),
-            );
+            svg.text(bx + bar_w * 0.45, top - 4.0, BAR_VALUE, &value_label(v));
         }
     }
     svg.line((LEFT, left.p0), (split - 40.0, left.p0), Pen(INK, 1.5, ""));
@@ -609,10 +580,7 @@ pub fn pressure_svg(title: &str, stats: &[StagePressure]) -> String {
     svg.text(
         split - 44.0,
         py - 5.0,
-        "end",
-        12.0,
-        true,
-        LIMIT,
+        REFERENCE,
         &format!("Paper peak {PAPER_PEAK_KPA} kPa"),
     );
     // Right panel: kPa/s.
@@ -643,10 +611,7 @@ pub fn pressure_svg(title: &str, stats: &[StagePressure]) -> String {
         svg.text(
             gx + rgroup / 2.0,
             right.p0 + 20.0,
-            "middle",
-            11.0,
-            false,
-            INK,
+            Font("middle", 11.0, false, INK),
             stage,
         );
         let Some(s) = s else { continue };
@@ -660,15 +625,7 @@ pub fn pressure_svg(title: &str, stats: &[StagePressure]) -> String {
             STAT_COLOURS[3],
             &format!("{stage}: mean rate {} kPa/s", value_label(v)),
         );
-        svg.text(
-            gx + rgroup / 2.0,
-            top - 4.0,
-            "middle",
-            10.5,
-            false,
-            INK,
-            &value_label(v),
-        );
+        svg.text(gx + rgroup / 2.0, top - 4.0, BAR_VALUE, &value_label(v));
     }
     svg.line((r0, right.p0), (WIDTH - RIGHT, right.p0), Pen(INK, 1.5, ""));
     let py = right.at(PAPER_MEAN_RATE_KPA_S);
@@ -676,21 +633,10 @@ pub fn pressure_svg(title: &str, stats: &[StagePressure]) -> String {
     svg.text(
         WIDTH - RIGHT - 2.0,
         py - 5.0,
-        "end",
-        12.0,
-        true,
-        LIMIT,
+        REFERENCE,
         &format!("Paper {PAPER_MEAN_RATE_KPA_S}"),
     );
-    svg.text(
-        WIDTH / 2.0,
-        HEIGHT - 14.0,
-        "middle",
-        12.5,
-        false,
-        MUTED,
-        &format!("Paper (section 6.2): peak {PAPER_PEAK_KPA} kPa, minimum {PAPER_MIN_KPA} kPa, largest variation {PAPER_MAX_VARIATION_KPA} kPa, mean rate {PAPER_MEAN_RATE_KPA_S} kPa/s"),
-    );
+    svg.text(WIDTH / 2.0, HEIGHT - 14.0, Font("middle", 12.5, false, MUTED), &format!("Paper (section 6.2): peak {PAPER_PEAK_KPA} kPa, minimum {PAPER_MIN_KPA} kPa, largest variation {PAPER_MAX_VARIATION_KPA} kPa, mean rate {PAPER_MEAN_RATE_KPA_S} kPa/s"));
     let items: Vec<(&str, &str, String)> = stat_names
         .iter()
         .enumerate()
@@ -742,15 +688,7 @@ pub fn comfort_svg(title: &str, surveys: u64, stages: &[StageComfort]) -> String
     let bar_w = group_w / 5.0;
     for (g, s) in stages.iter().enumerate() {
         let gx = LEFT + g as f64 * group_w;
-        svg.text(
-            gx + group_w / 2.0,
-            y.p0 + 20.0,
-            "middle",
-            13.0,
-            false,
-            INK,
-            &s.stage,
-        );
+        svg.text(gx + group_w / 2.0, y.p0 + 20.0, LABEL, &s.stage);
         for (i, &n) in s.counts.iter().enumerate() {
             let bx = gx + bar_w * (0.5 + i as f64);
             let top = y.at(n as f64);
@@ -765,10 +703,7 @@ pub fn comfort_svg(title: &str, surveys: u64, stages: &[StageComfort]) -> String
             svg.text(
                 bx + bar_w * 0.45,
                 top - 4.0,
-                "middle",
-                11.0,
-                false,
-                INK,
+                Font("middle", 11.0, false, INK),
                 &n.to_string(),
             );
         }
@@ -777,10 +712,7 @@ pub fn comfort_svg(title: &str, surveys: u64, stages: &[StageComfort]) -> String
     svg.text(
         (LEFT + WIDTH - RIGHT) / 2.0,
         HEIGHT - 14.0,
-        "middle",
-        14.0,
-        false,
-        INK,
+        AXIS_TITLE,
         "Survey stage",
     );
     let items: Vec<(&str, &str, String)> = LEVELS

@@ -96,6 +96,24 @@ pub fn time_bound(field: &str, raw: Option<&str>) -> Result<Option<String>, Robo
     }
 }
 
+impl TransferFilter {
+    /// A filter of one store's transfers (no robot), its time bounds read by [`time_bound`].
+    pub fn new(
+        patient_id: Option<i64>,
+        since: Option<&str>,
+        until: Option<&str>,
+        outcome: Option<Outcome>,
+    ) -> Result<Self, RobotError> {
+        Ok(Self {
+            patient_id,
+            since: time_bound("since", since)?,
+            until: time_bound("until", until)?,
+            outcome,
+            robot: None,
+        })
+    }
+}
+
 /// Days from 1970-01-01 to a proleptic Gregorian date.
 fn days_from_civil(year: i64, month: i64, day: i64) -> i64 {
     let y = if month <= 2 { year - 1 } else { year };
@@ -297,36 +315,16 @@ mod tests {
                 offset: 0
             }
         );
-        assert!(
-            ward_code("Jane Doe")
-                .unwrap_err()
-                .to_string()
-                .starts_with("ward_code")
-        );
-        assert!(
-            page(Some(0), None)
-                .unwrap_err()
-                .to_string()
-                .contains("limit")
-        );
-        assert!(
-            page(Some(10), Some(-1))
-                .unwrap_err()
-                .to_string()
-                .contains("offset")
-        );
-        assert!(
-            outcome(Some("exploded"))
-                .unwrap_err()
-                .to_string()
-                .contains("outcome")
-        );
-        assert!(
-            time_bound("since", Some("yesterday"))
-                .unwrap_err()
-                .to_string()
-                .contains("since")
-        );
+        for (refused, field) in [
+            (ward_code("Jane Doe").err(), "ward_code"),
+            (page(Some(0), None).err(), "limit"),
+            (page(Some(10), Some(-1)).err(), "offset"),
+            (outcome(Some("exploded")).err(), "outcome"),
+            (time_bound("since", Some("yesterday")).err(), "since"),
+        ] {
+            let e = refused.expect(field).to_string();
+            assert!(e.starts_with(&format!("{field}: ")), "{e}");
+        }
         assert_eq!(
             time_bound("since", Some("2026-12-01")).unwrap().as_deref(),
             Some("2026-12-01T00:00:00.000Z")

@@ -41,58 +41,29 @@ const CSS: &str = "text/css; charset=utf-8";
 const JS: &str = "text/javascript; charset=utf-8";
 const SVG: &str = "image/svg+xml";
 
+/// An embedded file of `server/web/`, by its name there and its content type.
+macro_rules! asset {
+    ($name:literal, $content_type:expr) => {
+        Asset {
+            name: $name,
+            content_type: $content_type,
+            body: include_str!(concat!("../web/", $name)),
+        }
+    };
+}
+
 /// Every file of the app.
 pub const ASSETS: &[Asset] = &[
-    Asset {
-        name: "index.html",
-        content_type: HTML,
-        body: include_str!("../web/index.html"),
-    },
-    Asset {
-        name: "app.css",
-        content_type: CSS,
-        body: include_str!("../web/app.css"),
-    },
-    Asset {
-        name: "app.js",
-        content_type: JS,
-        body: include_str!("../web/app.js"),
-    },
-    Asset {
-        name: "api.js",
-        content_type: JS,
-        body: include_str!("../web/api.js"),
-    },
-    Asset {
-        name: "ui.js",
-        content_type: JS,
-        body: include_str!("../web/ui.js"),
-    },
-    Asset {
-        name: "live.js",
-        content_type: JS,
-        body: include_str!("../web/live.js"),
-    },
-    Asset {
-        name: "nurse.js",
-        content_type: JS,
-        body: include_str!("../web/nurse.js"),
-    },
-    Asset {
-        name: "fleet.js",
-        content_type: JS,
-        body: include_str!("../web/fleet.js"),
-    },
-    Asset {
-        name: "staff.js",
-        content_type: JS,
-        body: include_str!("../web/staff.js"),
-    },
-    Asset {
-        name: "icon.svg",
-        content_type: SVG,
-        body: include_str!("../web/icon.svg"),
-    },
+    asset!("index.html", HTML),
+    asset!("app.css", CSS),
+    asset!("app.js", JS),
+    asset!("api.js", JS),
+    asset!("ui.js", JS),
+    asset!("live.js", JS),
+    asset!("nurse.js", JS),
+    asset!("fleet.js", JS),
+    asset!("staff.js", JS),
+    asset!("icon.svg", SVG),
 ];
 
 /// An asset by name.

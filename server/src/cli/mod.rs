@@ -149,104 +149,19 @@ struct ServeArgs {
     /// Print the effective settings (flags over file over defaults) as TOML and exit.
     #[arg(long)]
     print_config: bool,
-    /// Robot parameter file; the shipped defaults (config/robot.toml) without it. (`--config`,
-    /// its old name, still works.)
-    #[arg(long = "robot", alias = "config", value_name = "FILE")]
-    config: Option<PathBuf>,
+    // Every setting, `None` where its flag is not given.
     #[command(flatten)]
-    mechanism: MechanismArg,
-    /// REST and web app address [default: 127.0.0.1:8080].
-    #[arg(long, value_name = "ADDR")]
-    http: Option<std::net::SocketAddr>,
-    /// gRPC address [default: 127.0.0.1:50051].
-    #[arg(long, value_name = "ADDR")]
-    grpc: Option<std::net::SocketAddr>,
-    /// SQLite database file, created and migrated on first start (only `serve` creates one).
-    /// One server per database: a second `serve` on it refuses to start [default:
-    /// data/nursebot.db].
-    #[arg(long, value_name = "PATH")]
-    db: Option<PathBuf>,
-    /// Noise seed of the simulated robot [default: 1].
-    #[arg(long, value_name = "N")]
-    seed: Option<u64>,
-    /// Hardware file (config/hardware.example.toml): which devices are drives on a fieldbus;
-    /// every device is simulated without it.
-    #[arg(long, value_name = "FILE")]
-    hardware: Option<PathBuf>,
-    /// Keep raw telemetry and pressure maps this many days after their transfer ended (0–36500),
-    /// or `forever`; pruned at start and every 6 hours. Summaries, surveys and the event log
-    /// are kept for ever [default: 90].
-    #[arg(long, value_name = "DAYS")]
-    retain_raw_days: Option<crate::retention::Retention>,
-    /// PEM certificate (chain) both ports serve TLS with; needs --tls-key.
-    #[arg(long, value_name = "FILE")]
-    tls_cert: Option<PathBuf>,
-    /// PEM private key of --tls-cert.
-    #[arg(long, value_name = "FILE")]
-    tls_key: Option<PathBuf>,
-    /// PEM certificate of the authority that signs gRPC clients' certificates: with it, every
-    /// gRPC client must present one (mTLS; the bearer token is still required).
-    #[arg(long, value_name = "FILE")]
-    grpc_client_ca: Option<PathBuf>,
-    /// Serve plain HTTP and gRPC on a non-loopback address (refused without it): only when
-    /// something else encrypts the traffic, e.g. a reverse proxy on this machine.
-    #[arg(long)]
-    insecure_http: bool,
-    /// The fleet server to sync this robot's records to (`nursebot fleet serve`), e.g.
-    /// http://fleet.ward:8090; needs --fleet-token-file and --fleet-robot-id. The robot never
-    /// waits on it.
-    #[arg(long, value_name = "URL")]
-    fleet_url: Option<String>,
-    /// File holding this robot's fleet token (`nursebot fleet token create --role robot`).
-    #[arg(long, value_name = "FILE")]
-    fleet_token_file: Option<PathBuf>,
-    /// This robot's id on the fleet (the token's robot).
-    #[arg(long, value_name = "ID")]
-    fleet_robot_id: Option<String>,
-    /// PEM certificate(s) this robot trusts for an https:// --fleet-url: the fleet's own
-    /// (`nursebot cert self-signed`) or the authority that signed it; a fleet presenting any
-    /// other certificate is refused and nothing is sent. Required with https://.
-    #[arg(long, value_name = "FILE")]
-    fleet_ca: Option<PathBuf>,
-    /// Reverse proxies whose X-Forwarded-For names the client (addresses or networks,
-    /// comma-separated: 127.0.0.1,10.0.0.0/24): per-client limits and their logs then use the
-    /// forwarded address (the rightmost hop that is not a listed proxy). None by default: the
-    /// header is ignored [default: none].
-    #[arg(long, value_name = "ADDR[/PREFIX]", value_delimiter = ',')]
-    trusted_proxies: Option<Vec<crate::proxy::ProxyNet>>,
+    flags: serve_file::ServeSettings,
 }
 
 impl ServeArgs {
-    /// The settings given on the command line (`None` where a flag was not given).
-    fn flags(&self) -> serve_file::ServeSettings {
-        serve_file::ServeSettings {
-            robot: self.config.clone(),
-            mechanism: self.mechanism.mechanism.clone(),
-            http: self.http,
-            grpc: self.grpc,
-            db: self.db.clone(),
-            seed: self.seed,
-            hardware: self.hardware.clone(),
-            retain_raw_days: self.retain_raw_days,
-            tls_cert: self.tls_cert.clone(),
-            tls_key: self.tls_key.clone(),
-            grpc_client_ca: self.grpc_client_ca.clone(),
-            insecure_http: self.insecure_http.then_some(true),
-            fleet_url: self.fleet_url.clone(),
-            fleet_token_file: self.fleet_token_file.clone(),
-            fleet_robot_id: self.fleet_robot_id.clone(),
-            fleet_ca: self.fleet_ca.clone(),
-            trusted_proxies: self.trusted_proxies.clone(),
-        }
-    }
-
     /// Flags over the configuration file over the defaults.
     fn effective(&self) -> anyhow::Result<serve_file::Effective> {
         let file = match &self.config_file {
             Some(path) => serve_file::read(path)?,
             None => serve_file::ServeSettings::default(),
         };
-        self.flags().over(file).effective()
+        self.flags.clone().over(file).effective()
     }
 }
 
@@ -381,7 +296,8 @@ fn load_robot(path: Option<&Path>) -> anyhow::Result<RobotParams> {
     }
 }
 
-fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+/// The async runtime a command runs on.
+pub(crate) fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

@@ -18,44 +18,77 @@ pub const DEFAULT_DB: &str = "data/nursebot.db";
 /// Noise seed of the simulated robot when neither flag nor file names one.
 pub const DEFAULT_SEED: u64 = 1;
 
-/// One `serve` setting per flag, each optional: what a file or the command line says.
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+/// One `serve` setting per flag, each optional: what a file or the command line says (the
+/// flags' help is each setting's).
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize, clap::Args)]
 #[serde(deny_unknown_fields)]
 pub struct ServeSettings {
-    /// Robot parameter file (flag `--robot`).
+    /// Robot parameter file; the shipped defaults (config/robot.toml) without it. (`--config`,
+    /// its old name, still works.)
+    #[arg(long = "robot", alias = "config", value_name = "FILE")]
     pub robot: Option<PathBuf>,
-    /// Mechanism parameter file.
+    /// Mechanism parameter file (TOML: [geometry], [limits], [mass]); the shipped defaults
+    /// (config/mechanism.toml) without it.
+    #[arg(long, value_name = "FILE")]
     pub mechanism: Option<PathBuf>,
-    /// REST and web app address.
+    /// REST and web app address [default: 127.0.0.1:8080].
+    #[arg(long, value_name = "ADDR")]
     pub http: Option<SocketAddr>,
-    /// gRPC address.
+    /// gRPC address [default: 127.0.0.1:50051].
+    #[arg(long, value_name = "ADDR")]
     pub grpc: Option<SocketAddr>,
-    /// SQLite database file.
+    /// SQLite database file, created and migrated on first start (only `serve` creates one).
+    /// One server per database: a second `serve` on it refuses to start [default:
+    /// data/nursebot.db].
+    #[arg(long, value_name = "PATH")]
     pub db: Option<PathBuf>,
-    /// Noise seed of the simulated robot.
+    /// Noise seed of the simulated robot [default: 1].
+    #[arg(long, value_name = "N")]
     pub seed: Option<u64>,
-    /// Hardware file: which devices are drives on a fieldbus.
+    /// Hardware file (config/hardware.example.toml): which devices are drives on a fieldbus;
+    /// every device is simulated without it.
+    #[arg(long, value_name = "FILE")]
     pub hardware: Option<PathBuf>,
-    /// Days raw telemetry and pressure maps are kept, or `"forever"`.
+    /// Keep raw telemetry and pressure maps this many days after their transfer ended (0–36500),
+    /// or `forever`; pruned at start and every 6 hours. Summaries, surveys and the event log
+    /// are kept for ever [default: 90].
+    #[arg(long, value_name = "DAYS")]
     pub retain_raw_days: Option<crate::retention::Retention>,
-    /// PEM certificate chain for both ports.
+    /// PEM certificate (chain) both ports serve TLS with; needs --tls-key.
+    #[arg(long, value_name = "FILE")]
     pub tls_cert: Option<PathBuf>,
-    /// PEM private key of the certificate.
+    /// PEM private key of --tls-cert.
+    #[arg(long, value_name = "FILE")]
     pub tls_key: Option<PathBuf>,
-    /// PEM authority gRPC client certificates must be signed by (mTLS).
+    /// PEM certificate of the authority that signs gRPC clients' certificates: with it, every
+    /// gRPC client must present one (mTLS; the bearer token is still required).
+    #[arg(long, value_name = "FILE")]
     pub grpc_client_ca: Option<PathBuf>,
-    /// Serve plain HTTP on a non-loopback address anyway.
+    /// Serve plain HTTP and gRPC on a non-loopback address (refused without it): only when
+    /// something else encrypts the traffic, e.g. a reverse proxy on this machine.
+    #[arg(long, num_args = 0, default_missing_value = "true")]
     pub insecure_http: Option<bool>,
-    /// The fleet server the sync task pushes to (issue 16).
+    /// The fleet server to sync this robot's records to (`nursebot fleet serve`), e.g.
+    /// http://fleet.ward:8090; needs --fleet-token-file and --fleet-robot-id. The robot never
+    /// waits on it.
+    #[arg(long, value_name = "URL")]
     pub fleet_url: Option<String>,
-    /// File holding this robot's fleet token.
+    /// File holding this robot's fleet token (`nursebot fleet token create --role robot`).
+    #[arg(long, value_name = "FILE")]
     pub fleet_token_file: Option<PathBuf>,
-    /// This robot's id on the fleet.
+    /// This robot's id on the fleet (the token's robot).
+    #[arg(long, value_name = "ID")]
     pub fleet_robot_id: Option<String>,
-    /// PEM certificate(s) the robot trusts for an `https://` fleet (its own CA, or the fleet's
-    /// self-signed certificate).
+    /// PEM certificate(s) this robot trusts for an https:// --fleet-url: the fleet's own
+    /// (`nursebot cert self-signed`) or the authority that signed it; a fleet presenting any
+    /// other certificate is refused and nothing is sent. Required with https://.
+    #[arg(long, value_name = "FILE")]
     pub fleet_ca: Option<PathBuf>,
-    /// Reverse proxies whose `X-Forwarded-For` names the client (`crate::proxy`).
+    /// Reverse proxies whose X-Forwarded-For names the client (addresses or networks,
+    /// comma-separated: 127.0.0.1,10.0.0.0/24): per-client limits and their logs then use the
+    /// forwarded address (the rightmost hop that is not a listed proxy). None by default: the
+    /// header is ignored [default: none].
+    #[arg(long, value_name = "ADDR[/PREFIX]", value_delimiter = ',')]
     pub trusted_proxies: Option<Vec<crate::proxy::ProxyNet>>,
 }
 

@@ -103,10 +103,7 @@ enum FleetTokenAction {
 
 /// Runs `nursebot fleet …`.
 pub fn run(args: FleetArgs) -> anyhow::Result<ExitCode> {
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .context("starting the async runtime")?;
+    let runtime = crate::cli::runtime()?;
     match args.command {
         FleetCommand::Serve(a) => runtime.block_on(serve(a)),
         FleetCommand::Token(a) => runtime.block_on(token(a)),

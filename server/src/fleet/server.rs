@@ -215,17 +215,10 @@ impl FleetQuery {
         if let Some(r) = &self.robot {
             check_robot(r)?;
         }
-        Ok((
-            crate::db::TransferFilter {
-                patient_id: self.patient_id,
-                since: records::time_bound("since", self.since.as_deref())?,
-                until: records::time_bound("until", self.until.as_deref())?,
-                outcome: self.outcome,
-                // The store takes the robot apart (checked above).
-                robot: None,
-            },
-            self.robot.clone(),
-        ))
+        let (since, until) = (self.since.as_deref(), self.until.as_deref());
+        // The store takes the robot apart (checked above).
+        let filter = crate::db::TransferFilter::new(self.patient_id, since, until, self.outcome)?;
+        Ok((filter, self.robot.clone()))
     }
 
     /// The filter of a route that does not page: `limit` and `offset` are refused there, as on

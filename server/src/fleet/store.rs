@@ -131,7 +131,7 @@ pub struct FleetCaller {
 }
 
 /// A listed token (never the token itself).
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, FromRow)]
 pub struct TokenInfo {
     /// Id.
     pub id: i64,
@@ -160,21 +160,23 @@ pub struct RobotInfo {
     pub transfers: i64,
 }
 
-/// A transfer of some robot.
-#[derive(Debug, Clone, PartialEq)]
+/// A transfer of some robot (read from `SELECT *, local_id AS id`: the robot's own id).
+#[derive(Debug, Clone, PartialEq, FromRow)]
 pub struct FleetTransfer {
     /// The robot.
     pub robot_id: String,
     /// The transfer, with the robot's own ids.
+    #[sqlx(flatten)]
     pub row: TransferRow,
 }
 
 /// A survey of some robot.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, FromRow)]
 pub struct FleetSurvey {
     /// The robot.
     pub robot_id: String,
     /// The survey, with the robot's own ids.
+    #[sqlx(flatten)]
     pub row: SurveyRow,
 }
 
@@ -239,43 +241,6 @@ fn record_key(table: &str, row: &serde_json::Value) -> String {
         .map(|k| row.get(k).map(ToString::to_string).unwrap_or_default())
         .collect::<Vec<_>>()
         .join("\u{1f}")
-}
-
-fn transfer_row(r: &sqlx::postgres::PgRow) -> Result<FleetTransfer, sqlx::Error> {
-    Ok(FleetTransfer {
-        robot_id: r.try_get("robot_id")?,
-        row: TransferRow {
-            id: r.try_get("local_id")?,
-            patient_id: r.try_get("patient_id")?,
-            from_kind: r.try_get("from_kind")?,
-            from_seat_mm: r.try_get("from_seat_mm")?,
-            to_kind: r.try_get("to_kind")?,
-            to_seat_mm: r.try_get("to_seat_mm")?,
-            distance_m: r.try_get("distance_m")?,
-            planned_duration_s: r.try_get("planned_duration_s")?,
-            outcome: r.try_get("outcome")?,
-            started_by: r.try_get("started_by")?,
-            started_at: r.try_get("started_at")?,
-            ended_at: r.try_get("ended_at")?,
-        },
-    })
-}
-
-fn survey_row(r: &sqlx::postgres::PgRow) -> Result<FleetSurvey, sqlx::Error> {
-    Ok(FleetSurvey {
-        robot_id: r.try_get("robot_id")?,
-        row: SurveyRow {
-            transfer_id: r.try_get("transfer_id")?,
-            nurse_id: r.try_get("nurse_id")?,
-            starting: r.try_get("starting")?,
-            lifting: r.try_get("lifting")?,
-            steady: r.try_get("steady")?,
-            lowering: r.try_get("lowering")?,
-            overall: r.try_get("overall")?,
-            comment: r.try_get("comment")?,
-            submitted_at: r.try_get("submitted_at")?,
-        },
-    })
 }
 
 /// `WHERE` text over a transfer filter and a robot, with `$n` placeholders from `first`; the
@@ -437,23 +402,11 @@ impl FleetStore {
 
     /// Every token (never the tokens themselves).
     pub async fn list_tokens(&self) -> Result<Vec<TokenInfo>, StoreError> {
-        let rows = sqlx::query(
+        Ok(sqlx::query_as(
             "SELECT id, name, role, robot_id, revoked_at IS NOT NULL AS revoked FROM tokens ORDER BY id",
         )
         .fetch_all(&self.pool)
-        .await?;
-        rows.iter()
-            .map(|r| {
-                Ok(TokenInfo {
-                    id: r.try_get("id")?,
-                    name: r.try_get("name")?,
-                    role: r.try_get("role")?,
-                    robot_id: r.try_get("robot_id")?,
-                    revoked: r.try_get("revoked")?,
-                })
-            })
-            .collect::<Result<_, sqlx::Error>>()
-            .map_err(StoreError::from)
+        .await?)
     }
 
     /// The active token with this text, if any.
@@ -578,13 +531,13 @@ impl FleetStore {
         let (clause, binds) = filter_sql(f, robot, "", 1);
         let n = binds.len();
         let sql = format!(
-            "SELECT * FROM transfers{clause} ORDER BY started_at DESC, robot_id, local_id DESC \
-             LIMIT ${} OFFSET ${}",
+            "SELECT *, local_id AS id FROM transfers{clause} ORDER BY started_at DESC, robot_id, \
+             local_id DESC LIMIT ${} OFFSET ${}",
             n + 1,
             n + 2
         );
         // Only fixed clause text is formatted in; every value is bound.
-        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        let mut q = sqlx::query_as(sqlx::AssertSqlSafe(sql));
         for b in &binds {
             q = q.bind(b);
         }
@@ -596,10 +549,7 @@ impl FleetStore {
             c = c.bind(b);
         }
         let total = c.fetch_one(&self.pool).await?;
-        Ok((
-            rows.iter().map(transfer_row).collect::<Result<_, _>>()?,
-            total,
-        ))
+        Ok((rows, total))
     }
 
     /// Surveys of the transfers matching a filter (and a robot), by robot and transfer.
@@ -614,15 +564,11 @@ impl FleetStore {
              t.local_id = s.transfer_id{clause} ORDER BY s.robot_id, s.transfer_id"
         );
         // Only fixed clause text is formatted in; every value is bound.
-        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
+        let mut q = sqlx::query_as(sqlx::AssertSqlSafe(sql));
         for b in &binds {
             q = q.bind(b);
         }
-        let rows = q.fetch_all(&self.pool).await?;
-        rows.iter()
-            .map(survey_row)
-            .collect::<Result<_, _>>()
-            .map_err(StoreError::from)
+        Ok(q.fetch_all(&self.pool).await?)
     }
 
     /// The comfort report over a filter (and a robot), counted in PostgreSQL: one pass over the
@@ -684,16 +630,16 @@ impl FleetStore {
         robot: &str,
         id: i64,
     ) -> Result<Option<TransferDetail>, StoreError> {
-        let Some(row) =
-            sqlx::query("SELECT * FROM transfers WHERE robot_id = $1 AND local_id = $2")
-                .bind(robot)
-                .bind(id)
-                .fetch_optional(&self.pool)
-                .await?
+        let Some(t) = sqlx::query_as::<_, FleetTransfer>(
+            "SELECT *, local_id AS id FROM transfers WHERE robot_id = $1 AND local_id = $2",
+        )
+        .bind(robot)
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?
         else {
             return Ok(None);
         };
-        let t = transfer_row(&row)?;
         let events = |sql: &'static str, kind: EventKind| {
             sqlx::query(sql).bind(robot).bind(id).bind(kind.name())
         };
@@ -752,15 +698,12 @@ impl FleetStore {
         .iter()
         .map(PressureSummaryRow::from_row)
         .collect::<Result<_, _>>()?;
-        let survey = sqlx::query("SELECT * FROM surveys WHERE robot_id = $1 AND transfer_id = $2")
-            .bind(robot)
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?
-            .as_ref()
-            .map(survey_row)
-            .transpose()?
-            .map(|s| s.row);
+        let survey =
+            sqlx::query_as("SELECT * FROM surveys WHERE robot_id = $1 AND transfer_id = $2")
+                .bind(robot)
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?;
         Ok(Some(TransferDetail {
             transfer: (&t.row).into(),
             gaps,
@@ -817,20 +760,15 @@ fn check_shape(b: &Batch) -> Result<(), StoreError> {
             wire::MAX_ROBOT_ID_LEN
         ));
     }
-    if b.records.len() > wire::MAX_BATCH_RECORDS {
-        return refuse(format!(
-            "records: at most {} per batch",
-            wire::MAX_BATCH_RECORDS
-        ));
-    }
-    if b.telemetry.len() > wire::MAX_BATCH_TELEMETRY {
-        return refuse(format!(
-            "telemetry: at most {} rows per batch",
-            wire::MAX_BATCH_TELEMETRY
-        ));
-    }
-    if b.maps.len() > wire::MAX_BATCH_MAPS {
-        return refuse(format!("maps: at most {} per batch", wire::MAX_BATCH_MAPS));
+    for (what, len, max) in [
+        ("records", b.records.len(), wire::MAX_BATCH_RECORDS),
+        ("telemetry", b.telemetry.len(), wire::MAX_BATCH_TELEMETRY),
+        ("maps", b.maps.len(), wire::MAX_BATCH_MAPS),
+    ] {
+        if len > max {
+            let rows = if what == "telemetry" { " rows" } else { "" };
+            return refuse(format!("{what}: at most {max}{rows} per batch"));
+        }
     }
     let mut prev = b.after.records;
     for r in &b.records {

@@ -3,7 +3,8 @@
 
 use super::convert::{self, command_reply, robot_status};
 use super::gate::caller;
-use super::{Ctx, deliver, stopped, stream_rate};
+use super::telemetry::ended;
+use super::{Ctx, deliver, stream_rate};
 use crate::proto::robot_control_server::RobotControl;
 use crate::proto::{
     AcquireLeaseRequest, CommandReply, EmergencyStopRequest, GetStateRequest, HeartbeatReply,
@@ -40,17 +41,13 @@ impl RobotControlService {
         command: Command,
     ) -> Result<Response<CommandReply>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let user = caller(&request)?;
-            let phase = s
-                .robot
-                .leased(&user, &request.get_ref().lease_id, command)
-                .await
-                .map_err(robot_status)?;
-            Ok(command_reply(phase))
-        }
-        .await;
-        result.map(Response::new)
+        let user = caller(&request)?;
+        let phase = s
+            .robot
+            .leased(&user, &request.get_ref().lease_id, command)
+            .await
+            .map_err(robot_status)?;
+        Ok(Response::new(command_reply(phase)))
     }
 
     /// A lowering onto a surface: after an abort in transport, or as a recovery.
@@ -60,19 +57,15 @@ impl RobotControlService {
         recovery: bool,
     ) -> Result<Response<CommandReply>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let user = caller(&request)?;
-            let r = request.get_ref();
-            let surface = convert::surface(r.surface.as_ref(), "surface", s.robot.params())?;
-            let phase = s
-                .robot
-                .lower_onto(&user, &r.lease_id, surface, recovery)
-                .await
-                .map_err(robot_status)?;
-            Ok(command_reply(phase))
-        }
-        .await;
-        result.map(Response::new)
+        let user = caller(&request)?;
+        let r = request.get_ref();
+        let surface = convert::surface(r.surface.as_ref(), "surface", s.robot.params())?;
+        let phase = s
+            .robot
+            .lower_onto(&user, &r.lease_id, surface, recovery)
+            .await
+            .map_err(robot_status)?;
+        Ok(Response::new(command_reply(phase)))
     }
 }
 
@@ -83,18 +76,14 @@ impl RobotControl for RobotControlService {
         request: Request<AcquireLeaseRequest>,
     ) -> Result<Response<Lease>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let user = caller(&request)?;
-            let r = request.get_ref();
-            let lease = s
-                .robot
-                .acquire_lease(&user, &r.holder, r.take_over, &r.reason)
-                .await
-                .map_err(robot_status)?;
-            Ok(convert::lease(Some(lease), None))
-        }
-        .await;
-        result.map(Response::new)
+        let user = caller(&request)?;
+        let r = request.get_ref();
+        let lease = s
+            .robot
+            .acquire_lease(&user, &r.holder, r.take_over, &r.reason)
+            .await
+            .map_err(robot_status)?;
+        Ok(Response::new(convert::lease(Some(lease), None)))
     }
 
     async fn release_lease(
@@ -102,16 +91,12 @@ impl RobotControl for RobotControlService {
         request: Request<LeaseCommand>,
     ) -> Result<Response<Lease>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let user = caller(&request)?;
-            s.robot
-                .release_lease(&user, &request.get_ref().lease_id)
-                .await
-                .map_err(robot_status)?;
-            Ok(convert::lease(s.robot.lease(), Some(&user)))
-        }
-        .await;
-        result.map(Response::new)
+        let user = caller(&request)?;
+        s.robot
+            .release_lease(&user, &request.get_ref().lease_id)
+            .await
+            .map_err(robot_status)?;
+        Ok(Response::new(convert::lease(s.robot.lease(), Some(&user))))
     }
 
     async fn heartbeat(
@@ -119,20 +104,16 @@ impl RobotControl for RobotControlService {
         request: Request<LeaseCommand>,
     ) -> Result<Response<HeartbeatReply>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let user = caller(&request)?;
-            s.robot
-                .heartbeat(&user, &request.get_ref().lease_id)
-                .await
-                .map_err(robot_status)?;
-            Ok(HeartbeatReply {
-                heartbeat_timeout_ms: robot_core::units::file_ms(
-                    s.robot.params().control.heartbeat_timeout_s,
-                ),
-            })
-        }
-        .await;
-        result.map(Response::new)
+        let user = caller(&request)?;
+        s.robot
+            .heartbeat(&user, &request.get_ref().lease_id)
+            .await
+            .map_err(robot_status)?;
+        Ok(Response::new(HeartbeatReply {
+            heartbeat_timeout_ms: robot_core::units::file_ms(
+                s.robot.params().control.heartbeat_timeout_s,
+            ),
+        }))
     }
 
     async fn start_transfer(
@@ -140,53 +121,49 @@ impl RobotControl for RobotControlService {
         request: Request<StartTransferRequest>,
     ) -> Result<Response<StartTransferReply>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let user = caller(&request)?;
-            let r = request.get_ref();
-            if r.patient_id <= 0 {
-                return Err(convert::invalid(
-                    "patient_id",
-                    "a stored patient's id is required (see Records.CreatePatient)",
-                ));
-            }
-            let from = convert::surface(r.from.as_ref(), "from", s.robot.params())?;
-            let to = convert::surface(r.to.as_ref(), "to", s.robot.params())?;
-            // The start moves the robot only while this call waits (`presence` is dropped with
-            // it when the client goes or tonic ends it at its deadline), and never past the
-            // caller's `grpc-timeout` (or the default without one).
-            let now = std::time::Instant::now();
-            let deadline = crate::waiting::grpc_deadline(
-                request
-                    .metadata()
-                    .get("grpc-timeout")
-                    .and_then(|v| v.to_str().ok()),
-                now,
-            )
-            .unwrap_or(now + crate::waiting::START_DEADLINE);
-            let (presence, waiting) = crate::waiting::waiting(deadline);
-            let (transfer_id, phase, planned_duration_s) = s
-                .robot
-                .start_transfer(
-                    &user,
-                    &r.lease_id,
-                    r.patient_id,
-                    from,
-                    to,
-                    r.distance_m,
-                    waiting,
-                )
-                .await
-                .map_err(robot_status)?;
-            drop(presence);
-            Ok(StartTransferReply {
-                transfer_id,
-                phase: convert::phase(phase).into(),
-                phase_name: phase.name().to_string(),
-                planned_duration_s,
-            })
+        let user = caller(&request)?;
+        let r = request.get_ref();
+        if r.patient_id <= 0 {
+            return Err(convert::invalid(
+                "patient_id",
+                "a stored patient's id is required (see Records.CreatePatient)",
+            ));
         }
-        .await;
-        result.map(Response::new)
+        let from = convert::surface(r.from.as_ref(), "from", s.robot.params())?;
+        let to = convert::surface(r.to.as_ref(), "to", s.robot.params())?;
+        // The start moves the robot only while this call waits (`presence` is dropped with
+        // it when the client goes or tonic ends it at its deadline), and never past the
+        // caller's `grpc-timeout` (or the default without one).
+        let now = std::time::Instant::now();
+        let deadline = crate::waiting::grpc_deadline(
+            request
+                .metadata()
+                .get("grpc-timeout")
+                .and_then(|v| v.to_str().ok()),
+            now,
+        )
+        .unwrap_or(now + crate::waiting::START_DEADLINE);
+        let (presence, waiting) = crate::waiting::waiting(deadline);
+        let (transfer_id, phase, planned_duration_s) = s
+            .robot
+            .start_transfer(
+                &user,
+                &r.lease_id,
+                r.patient_id,
+                from,
+                to,
+                r.distance_m,
+                waiting,
+            )
+            .await
+            .map_err(robot_status)?;
+        drop(presence);
+        Ok(Response::new(StartTransferReply {
+            transfer_id,
+            phase: convert::phase(phase).into(),
+            phase_name: phase.name().to_string(),
+            planned_duration_s,
+        }))
     }
 
     async fn confirm_sling(
@@ -251,15 +228,8 @@ impl RobotControl for RobotControlService {
         &self,
         request: Request<LeaseCommand>,
     ) -> Result<Response<CommandReply>, Status> {
-        let user = caller(&request)?;
-        let phase = self
-            .ctx
-            .state
-            .robot
-            .release_emergency_stop(&user, &request.get_ref().lease_id)
-            .await
-            .map_err(robot_status)?;
-        Ok(Response::new(command_reply(phase)))
+        // The robot stays held.
+        self.leased(request, Command::ReleaseEmergencyStop).await
     }
 
     async fn get_state(
@@ -267,12 +237,12 @@ impl RobotControl for RobotControlService {
         request: Request<GetStateRequest>,
     ) -> Result<Response<RobotState>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let user = caller(&request)?;
-            Ok(convert::robot_state(&s.robot, &user, &s.fleet_sync))
-        }
-        .await;
-        result.map(Response::new)
+        let user = caller(&request)?;
+        Ok(Response::new(convert::robot_state(
+            &s.robot,
+            &user,
+            &s.fleet_sync,
+        )))
     }
 
     type StreamStateStream = ReceiverStream<Result<RobotState, Status>>;
@@ -282,44 +252,36 @@ impl RobotControl for RobotControlService {
         request: Request<StreamStateRequest>,
     ) -> Result<Response<Self::StreamStateStream>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let user = caller(&request)?;
-            let rate = stream_rate(
-                request.get_ref().rate_hz,
-                STATE_RATE_DEFAULT_HZ,
-                STATE_RATE_MAX_HZ,
-                "rate_hz",
-            )?;
-            let (tx, rx) = mpsc::channel(4);
-            let robot = s.robot.clone();
-            let sync = s.fleet_sync.clone();
-            let mut stop = self.ctx.stop.clone();
-            let revoked = super::until_revoked(s, &request);
-            tokio::spawn(async move {
-                let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / rate));
-                tick.set_missed_tick_behavior(MissedTickBehavior::Skip);
-                tokio::pin!(revoked);
-                loop {
-                    tokio::select! {
-                        _ = tick.tick() => {}
-                        () = tx.closed() => return,
-                        () = &mut revoked => {
-                            let _ = tx.try_send(Err(super::revoked()));
-                            return;
-                        }
-                        () = stopped(&mut stop) => {
-                            let _ = tx.try_send(Err(super::shutting_down()));
-                            return;
-                        }
-                    }
-                    if !deliver(&tx, convert::robot_state(&robot, &user, &sync), &mut stop).await {
+        let user = caller(&request)?;
+        let rate = stream_rate(
+            request.get_ref().rate_hz,
+            STATE_RATE_DEFAULT_HZ,
+            STATE_RATE_MAX_HZ,
+            "rate_hz",
+        )?;
+        let (tx, rx) = mpsc::channel(4);
+        let robot = s.robot.clone();
+        let sync = s.fleet_sync.clone();
+        let mut stop = self.ctx.stop.clone();
+        let revoked = super::until_revoked(s, &request);
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / rate));
+            tick.set_missed_tick_behavior(MissedTickBehavior::Skip);
+            tokio::pin!(revoked);
+            loop {
+                tokio::select! {
+                    _ = tick.tick() => {}
+                    () = tx.closed() => return,
+                    status = ended(revoked.as_mut(), &mut stop) => {
+                        let _ = tx.try_send(Err(status));
                         return;
                     }
                 }
-            });
-            Ok(ReceiverStream::new(rx))
-        }
-        .await;
-        result.map(Response::new)
+                if !deliver(&tx, convert::robot_state(&robot, &user, &sync), &mut stop).await {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
     }
 }

@@ -123,57 +123,50 @@ impl Kinematics for KinematicsService {
         request: Request<WorkspaceRequest>,
     ) -> Result<Response<WorkspaceReply>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let robot = s.robot.params().clone();
-            let raw = request.get_ref().step_mm;
-            let default_step_mm = robot_core::units::file_mm(robot.workspace.default_step_m);
-            let step_mm = if raw == 0.0 {
-                default_step_mm
-            } else {
-                raw
-            };
-            let (min_mm, max_mm) = robot_core::RobotParams::grid_step_range_mm();
-            if !(step_mm >= min_mm && step_mm <= max_mm) {
-                return Err(convert::invalid(
-                    "step_mm",
-                    format!("{step_mm} is out of range: must be from {min_mm} to {max_mm} mm (0 for the default {default_step_mm} mm)"),
-                ));
-            }
-            let permit = self.workspace.clone().try_acquire_owned().map_err(|_| {
-                Status::unavailable(
-                    "a workspace analysis is already running; try again when it has finished",
-                )
-            })?;
-            let mechanism = self.mechanism().clone();
-            let report = tokio::task::spawn_blocking(move || {
-                let _permit = permit;
-                let report = robot_core::workspace::analyse_workspace(
-                    &mechanism,
-                    &robot,
-                    step_mm / 1000.0,
-                    WORKSPACE_THREADS,
-                    &|_, _| {},
-                )?;
-                let json = crate::cli::workspace::report_json(&report, &robot);
-                Ok::<_, robot_core::workspace::WorkspaceError>((report, json))
-            })
-            .await
-            .map_err(|e| convert::internal("workspace analysis task", e))?;
-            let (report, json) =
-                report.map_err(|e| Status::invalid_argument(e.to_string()))?;
-            let p = &report.position;
-            Ok(WorkspaceReply {
-                volume_m3: p.volume_m3,
-                cylinder_diameter_mm: p.cylinder.map_or(0.0, |c| c.diameter_m * 1000.0),
-                cylinder_height_mm: p.cylinder.map_or(0.0, |c| c.height_m() * 1000.0),
-                system_covers_all: report.system.covers_all(),
-                spreader_alone_covers_all: report.system.spreader_alone_covers_all(),
-                report_json: serde_json::to_string(&json)
-                    .map_err(|e| convert::internal("encoding the workspace report", e))?,
-            })
+        let robot = s.robot.params().clone();
+        let raw = request.get_ref().step_mm;
+        let default_step_mm = robot_core::units::file_mm(robot.workspace.default_step_m);
+        let step_mm = if raw == 0.0 { default_step_mm } else { raw };
+        let (min_mm, max_mm) = robot_core::RobotParams::grid_step_range_mm();
+        if !(step_mm >= min_mm && step_mm <= max_mm) {
+            return Err(convert::invalid(
+                "step_mm",
+                format!(
+                    "{step_mm} is out of range: must be from {min_mm} to {max_mm} mm (0 for the default {default_step_mm} mm)"
+                ),
+            ));
         }
-        .await;
-        result.map(Response::new)
+        let permit = self.workspace.clone().try_acquire_owned().map_err(|_| {
+            Status::unavailable(
+                "a workspace analysis is already running; try again when it has finished",
+            )
+        })?;
+        let mechanism = self.mechanism().clone();
+        let report = tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            let report = robot_core::workspace::analyse_workspace(
+                &mechanism,
+                &robot,
+                step_mm / 1000.0,
+                WORKSPACE_THREADS,
+                &|_, _| {},
+            )?;
+            let json = crate::cli::workspace::report_json(&report, &robot);
+            Ok::<_, robot_core::workspace::WorkspaceError>((report, json))
+        })
+        .await
+        .map_err(|e| convert::internal("workspace analysis task", e))?;
+        let (report, json) = report.map_err(|e| Status::invalid_argument(e.to_string()))?;
+        let p = &report.position;
+        Ok(Response::new(WorkspaceReply {
+            volume_m3: p.volume_m3,
+            cylinder_diameter_mm: p.cylinder.map_or(0.0, |c| c.diameter_m * 1000.0),
+            cylinder_height_mm: p.cylinder.map_or(0.0, |c| c.height_m() * 1000.0),
+            system_covers_all: report.system.covers_all(),
+            spreader_alone_covers_all: report.system.spreader_alone_covers_all(),
+            report_json: serde_json::to_string(&json)
+                .map_err(|e| convert::internal("encoding the workspace report", e))?,
+        }))
     }
 
     async fn plan_transfer(
@@ -181,50 +174,47 @@ impl Kinematics for KinematicsService {
         request: Request<PlanTransferRequest>,
     ) -> Result<Response<PlanTransferReply>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let user = caller(&request)?;
-            let r = request.get_ref();
-            let robot = &s.robot;
-            let patient = if r.patient_id != 0 {
-                robot.patient(r.patient_id).await.map_err(robot_status)?
-            } else {
-                robot_core::plan::Patient::new(r.height_mm, r.weight_kg, robot.params())
-                    .map_err(|e| robot_status(e.into()))?
-            };
-            let from = convert::surface(r.from.as_ref(), "from", robot.params())?;
-            let to = convert::surface(r.to.as_ref(), "to", robot.params())?;
-            match robot.plan(&user, patient, from, to, r.distance_m).await {
-                Ok(plan) => Ok(PlanTransferReply {
-                    feasible: true,
-                    reason: String::new(),
-                    duration_s: plan.duration_s(),
-                    stages: convert::planned_stages(&plan),
-                    seat_advice: None,
-                }),
-                Err(RobotError::Infeasible(reason)) => {
-                    let advice = robot
-                        .seat_advice(patient, from, to, r.distance_m)
-                        .await
-                        .map_err(robot_status)?;
-                    Ok(PlanTransferReply {
-                        feasible: false,
-                        reason,
-                        duration_s: 0.0,
-                        stages: Vec::new(),
-                        seat_advice: advice.map(|a| crate::proto::SeatAdvice {
-                            surface: a.side.field().to_string(),
-                            kind: convert::surface_kind_code(a.kind),
-                            refused_mm: a.refused_mm,
-                            seat_mm: a.seat_mm,
-                            highest: a.bound == robot_core::plan::Bound::Highest,
-                            message: a.to_string(),
-                        }),
-                    })
+        let user = caller(&request)?;
+        let r = request.get_ref();
+        let robot = &s.robot;
+        let patient = if r.patient_id != 0 {
+            robot.patient(r.patient_id).await.map_err(robot_status)?
+        } else {
+            robot_core::plan::Patient::new(r.height_mm, r.weight_kg, robot.params())
+                .map_err(|e| robot_status(e.into()))?
+        };
+        let from = convert::surface(r.from.as_ref(), "from", robot.params())?;
+        let to = convert::surface(r.to.as_ref(), "to", robot.params())?;
+        let reply = match robot.plan(&user, patient, from, to, r.distance_m).await {
+            Ok(plan) => PlanTransferReply {
+                feasible: true,
+                reason: String::new(),
+                duration_s: plan.duration_s(),
+                stages: convert::planned_stages(&plan),
+                seat_advice: None,
+            },
+            Err(RobotError::Infeasible(reason)) => {
+                let advice = robot
+                    .seat_advice(patient, from, to, r.distance_m)
+                    .await
+                    .map_err(robot_status)?;
+                PlanTransferReply {
+                    feasible: false,
+                    reason,
+                    duration_s: 0.0,
+                    stages: Vec::new(),
+                    seat_advice: advice.map(|a| crate::proto::SeatAdvice {
+                        surface: a.side.field().to_string(),
+                        kind: convert::surface_kind_code(a.kind),
+                        refused_mm: a.refused_mm,
+                        seat_mm: a.seat_mm,
+                        highest: a.bound == robot_core::plan::Bound::Highest,
+                        message: a.to_string(),
+                    }),
                 }
-                Err(e) => Err(robot_status(e)),
             }
-        }
-        .await;
-        result.map(Response::new)
+            Err(e) => return Err(robot_status(e)),
+        };
+        Ok(Response::new(reply))
     }
 }

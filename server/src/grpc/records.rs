@@ -37,13 +37,8 @@ fn filter(
             "must be a patient's id, or 0 for every patient",
         ));
     }
-    Ok(TransferFilter {
-        patient_id: (patient_id != 0).then_some(patient_id),
-        since: records::time_bound("since", Some(since)).map_err(robot_status)?,
-        until: records::time_bound("until", Some(until)).map_err(robot_status)?,
-        outcome,
-        robot: None,
-    })
+    let patient_id = (patient_id != 0).then_some(patient_id);
+    TransferFilter::new(patient_id, Some(since), Some(until), outcome).map_err(robot_status)
 }
 
 fn db_status(e: crate::db::DbError) -> Status {
@@ -57,16 +52,12 @@ impl Records for RecordsService {
         request: Request<CreatePatientRequest>,
     ) -> Result<Response<Patient>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let r = request.get_ref();
-            let ward = records::ward_code(&r.ward_code).map_err(robot_status)?;
-            let p = records::new_patient(s.robot.params(), ward, r.height_mm, r.weight_kg)
-                .map_err(robot_status)?;
-            let row = s.records.create_patient(&p).await.map_err(db_status)?;
-            Ok(convert::patient(row))
-        }
-        .await;
-        result.map(Response::new)
+        let r = request.get_ref();
+        let ward = records::ward_code(&r.ward_code).map_err(robot_status)?;
+        let p = records::new_patient(s.robot.params(), ward, r.height_mm, r.weight_kg)
+            .map_err(robot_status)?;
+        let row = s.records.create_patient(&p).await.map_err(db_status)?;
+        Ok(Response::new(convert::patient(row)))
     }
 
     async fn list_patients(
@@ -74,20 +65,13 @@ impl Records for RecordsService {
         request: Request<ListPatientsRequest>,
     ) -> Result<Response<ListPatientsReply>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let raw = request.get_ref().ward_code.trim();
-            let ward = if raw.is_empty() {
-                None
-            } else {
-                Some(records::ward_code(raw).map_err(robot_status)?)
-            };
-            let rows = s.records.patients(ward.as_ref()).await.map_err(db_status)?;
-            Ok(ListPatientsReply {
-                patients: rows.into_iter().map(convert::patient).collect(),
-            })
-        }
-        .await;
-        result.map(Response::new)
+        let raw = request.get_ref().ward_code.trim();
+        let ward = (!raw.is_empty()).then(|| records::ward_code(raw));
+        let ward = ward.transpose().map_err(robot_status)?;
+        let rows = s.records.patients(ward.as_ref()).await.map_err(db_status)?;
+        Ok(Response::new(ListPatientsReply {
+            patients: rows.into_iter().map(convert::patient).collect(),
+        }))
     }
 
     async fn list_transfers(
@@ -95,20 +79,16 @@ impl Records for RecordsService {
         request: Request<ListTransfersRequest>,
     ) -> Result<Response<ListTransfersReply>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let r = request.get_ref();
-            let outcome = records::outcome(Some(&r.outcome)).map_err(robot_status)?;
-            let f = filter(r.patient_id, &r.since, &r.until, outcome)?;
-            let limit = (r.limit != 0).then_some(i64::from(r.limit));
-            let page = records::page(limit, Some(i64::from(r.offset))).map_err(robot_status)?;
-            let (rows, total) = s.records.transfers(&f, page).await.map_err(db_status)?;
-            Ok(ListTransfersReply {
-                transfers: rows.into_iter().map(convert::transfer).collect(),
-                total: u64::try_from(total).unwrap_or(0),
-            })
-        }
-        .await;
-        result.map(Response::new)
+        let r = request.get_ref();
+        let outcome = records::outcome(Some(&r.outcome)).map_err(robot_status)?;
+        let f = filter(r.patient_id, &r.since, &r.until, outcome)?;
+        let limit = (r.limit != 0).then_some(i64::from(r.limit));
+        let page = records::page(limit, Some(i64::from(r.offset))).map_err(robot_status)?;
+        let (rows, total) = s.records.transfers(&f, page).await.map_err(db_status)?;
+        Ok(Response::new(ListTransfersReply {
+            transfers: rows.into_iter().map(convert::transfer).collect(),
+            total: u64::try_from(total).unwrap_or(0),
+        }))
     }
 
     async fn get_transfer(
@@ -116,22 +96,18 @@ impl Records for RecordsService {
         request: Request<GetTransferRequest>,
     ) -> Result<Response<TransferDetail>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let id = request.get_ref().transfer_id;
-            let store = &s.records;
-            let transfer = store.transfer(id).await.map_err(db_status)?;
-            let stages = store.stage_summaries(id).await.map_err(db_status)?;
-            let faults = store.faults(id).await.map_err(db_status)?;
-            let survey = store.survey(id).await.map_err(db_status)?;
-            Ok(TransferDetail {
-                transfer: Some(convert::transfer(transfer)),
-                stages: stages.iter().map(convert::stage_summary).collect(),
-                faults: faults.iter().map(convert::fault_record).collect(),
-                survey: survey.map(convert::survey),
-            })
-        }
-        .await;
-        result.map(Response::new)
+        let id = request.get_ref().transfer_id;
+        let store = &s.records;
+        let transfer = store.transfer(id).await.map_err(db_status)?;
+        let stages = store.stage_summaries(id).await.map_err(db_status)?;
+        let faults = store.faults(id).await.map_err(db_status)?;
+        let survey = store.survey(id).await.map_err(db_status)?;
+        Ok(Response::new(TransferDetail {
+            transfer: Some(convert::transfer(transfer)),
+            stages: stages.iter().map(convert::stage_summary).collect(),
+            faults: faults.iter().map(convert::fault_record).collect(),
+            survey: survey.map(convert::survey),
+        }))
     }
 
     async fn submit_survey(
@@ -139,30 +115,26 @@ impl Records for RecordsService {
         request: Request<SubmitSurveyRequest>,
     ) -> Result<Response<Survey>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let user = caller(&request)?;
-            let r = request.into_inner();
-            let level = |field: &str, given: &str| {
-                ComfortLevel::parse(given.trim()).map_err(|e| convert::invalid(field, e))
-            };
-            let answers = [
-                level("starting", &r.starting)?,
-                level("lifting", &r.lifting)?,
-                level("steady", &r.steady)?,
-                level("lowering", &r.lowering)?,
-                level("overall", &r.overall)?,
-            ];
-            let input = records::SurveyInput {
-                answers,
-                comment: r.comment,
-            };
-            let row = records::submit_survey(&s.robot, user.id, r.transfer_id, &input)
-                .await
-                .map_err(robot_status)?;
-            Ok(convert::survey(row))
-        }
-        .await;
-        result.map(Response::new)
+        let user = caller(&request)?;
+        let r = request.into_inner();
+        let level = |field: &str, given: &str| {
+            ComfortLevel::parse(given.trim()).map_err(|e| convert::invalid(field, e))
+        };
+        let answers = [
+            level("starting", &r.starting)?,
+            level("lifting", &r.lifting)?,
+            level("steady", &r.steady)?,
+            level("lowering", &r.lowering)?,
+            level("overall", &r.overall)?,
+        ];
+        let input = records::SurveyInput {
+            answers,
+            comment: r.comment,
+        };
+        let row = records::submit_survey(&s.robot, user.id, r.transfer_id, &input)
+            .await
+            .map_err(robot_status)?;
+        Ok(Response::new(convert::survey(row)))
     }
 
     async fn comfort_report(
@@ -170,13 +142,9 @@ impl Records for RecordsService {
         request: Request<ComfortReportRequest>,
     ) -> Result<Response<ComfortReportReply>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let r = request.get_ref();
-            let f = filter(r.patient_id, &r.since, &r.until, None)?;
-            let report = s.records.comfort_report(&f).await.map_err(db_status)?;
-            Ok(convert::comfort_report(&report))
-        }
-        .await;
-        result.map(Response::new)
+        let r = request.get_ref();
+        let f = filter(r.patient_id, &r.since, &r.until, None)?;
+        let report = s.records.comfort_report(&f).await.map_err(db_status)?;
+        Ok(Response::new(convert::comfort_report(&report)))
     }
 }

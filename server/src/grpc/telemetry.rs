@@ -38,6 +38,18 @@ async fn next<T: Clone>(rx: &mut Option<broadcast::Receiver<T>>) -> Result<T, Re
     }
 }
 
+/// Resolves with the status a stream ends with before its client goes: its token was revoked, or
+/// the server is stopping.
+pub(super) async fn ended(
+    revoked: std::pin::Pin<&mut impl Future<Output = ()>>,
+    stop: &mut tokio::sync::watch::Receiver<bool>,
+) -> Status {
+    tokio::select! {
+        () = revoked => super::revoked(),
+        () = stopped(stop) => super::shutting_down(),
+    }
+}
+
 #[tonic::async_trait]
 impl Telemetry for TelemetryService {
     type StreamTelemetryStream = ReceiverStream<Result<TelemetrySample, Status>>;
@@ -47,62 +59,54 @@ impl Telemetry for TelemetryService {
         request: Request<StreamTelemetryRequest>,
     ) -> Result<Response<Self::StreamTelemetryStream>, Status> {
         let s = &self.ctx.state;
-        let result = async {
-            let r = request.get_ref();
-            let loop_hz = s.robot.params().control.rate_hz;
-            let rate = stream_rate(r.rate_hz, RATE_DEFAULT_HZ.min(loop_hz), loop_hz, "rate_hz")?;
-            let period_s = 1.0 / rate;
-            let mut samples = Some(s.robot.subscribe_telemetry());
-            let mut frames: Option<broadcast::Receiver<PressureFrame>> = r
-                .include_pressure_maps
-                .then(|| s.robot.subscribe_pressure());
-            let (tx, rx) = mpsc::channel(BUFFER);
-            let mut stop = self.ctx.stop.clone();
-            let revoked = super::until_revoked(s, &request);
-            tokio::spawn(async move {
-                let mut next_s = f64::NEG_INFINITY;
-                let mut latest: Option<Sample> = None;
-                tokio::pin!(revoked);
-                loop {
-                    let item = tokio::select! {
-                        got = next(&mut samples) => match got {
-                            Ok(sample) => {
-                                latest = Some(sample);
-                                if sample.t_s + TIME_SLACK_S < next_s {
-                                    continue;
-                                }
-                                next_s = sample.t_s + period_s;
-                                convert::telemetry_sample(&sample)
-                            }
-                            Err(RecvError::Lagged(_)) => continue,
-                            Err(RecvError::Closed) => return,
-                        },
-                        got = next(&mut frames) => match got {
-                            Ok(frame) => convert::pressure_sample(&frame, latest.as_ref()),
-                            Err(RecvError::Lagged(_)) => continue,
-                            Err(RecvError::Closed) => {
-                                frames = None;
+        let r = request.get_ref();
+        let loop_hz = s.robot.params().control.rate_hz;
+        let rate = stream_rate(r.rate_hz, RATE_DEFAULT_HZ.min(loop_hz), loop_hz, "rate_hz")?;
+        let period_s = 1.0 / rate;
+        let mut samples = Some(s.robot.subscribe_telemetry());
+        let mut frames: Option<broadcast::Receiver<PressureFrame>> = r
+            .include_pressure_maps
+            .then(|| s.robot.subscribe_pressure());
+        let (tx, rx) = mpsc::channel(BUFFER);
+        let mut stop = self.ctx.stop.clone();
+        let revoked = super::until_revoked(s, &request);
+        tokio::spawn(async move {
+            let mut next_s = f64::NEG_INFINITY;
+            let mut latest: Option<Sample> = None;
+            tokio::pin!(revoked);
+            loop {
+                let item = tokio::select! {
+                    got = next(&mut samples) => match got {
+                        Ok(sample) => {
+                            latest = Some(sample);
+                            if sample.t_s + TIME_SLACK_S < next_s {
                                 continue;
                             }
-                        },
-                        () = tx.closed() => return,
-                        () = &mut revoked => {
-                            let _ = tx.try_send(Err(super::revoked()));
-                            return;
+                            next_s = sample.t_s + period_s;
+                            convert::telemetry_sample(&sample)
                         }
-                        () = stopped(&mut stop) => {
-                            let _ = tx.try_send(Err(super::shutting_down()));
-                            return;
+                        Err(RecvError::Lagged(_)) => continue,
+                        Err(RecvError::Closed) => return,
+                    },
+                    got = next(&mut frames) => match got {
+                        Ok(frame) => convert::pressure_sample(&frame, latest.as_ref()),
+                        Err(RecvError::Lagged(_)) => continue,
+                        Err(RecvError::Closed) => {
+                            frames = None;
+                            continue;
                         }
-                    };
-                    if !deliver(&tx, item, &mut stop).await {
+                    },
+                    () = tx.closed() => return,
+                    status = ended(revoked.as_mut(), &mut stop) => {
+                        let _ = tx.try_send(Err(status));
                         return;
                     }
+                };
+                if !deliver(&tx, item, &mut stop).await {
+                    return;
                 }
-            });
-            Ok(ReceiverStream::new(rx))
-        }
-        .await;
-        result.map(Response::new)
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
     }
 }

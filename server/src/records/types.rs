@@ -23,8 +23,34 @@ pub struct UnknownName {
 
 /// Reads and writes a vocabulary type as its name: `parse`, `FromStr`, `Display`, serde, an
 /// OpenAPI string enum and sqlx encoding to and decoding from text (a stored name outside the
-/// vocabulary reads back as a decoding error). The type has `ALL` and `name(self)`.
+/// vocabulary reads back as a decoding error). The type has `ALL` and `name(self)`; given as an
+/// enum of `Variant = "name"`, it is declared with them.
 macro_rules! named {
+    (@count) => { 0 };
+    (@count $x:ident $($rest:ident)*) => { 1 + named!(@count $($rest)*) };
+    (
+        $(#[$meta:meta])*
+        pub enum $ty:ident ($what:literal) {
+            $($(#[doc = $doc:literal])* $variant:ident = $name:literal,)*
+        }
+    ) => {
+        $(#[$meta])*
+        pub enum $ty {
+            $($(#[doc = $doc])* $variant,)*
+        }
+        impl $ty {
+            /// Every one, in order.
+            pub const ALL: [Self; named!(@count $($variant)*)] = [$(Self::$variant),*];
+
+            /// The stored and wire name.
+            pub fn name(self) -> &'static str {
+                match self {
+                    $(Self::$variant => $name,)*
+                }
+            }
+        }
+        named!($ty, $what);
+    };
     ($ty:ident, $what:literal) => {
         impl $ty {
             /// Parses a name, refusing one that is not in the vocabulary.
@@ -113,56 +139,33 @@ macro_rules! named {
     };
 }
 
-/// Where a transfer stands: in progress or held until it ends, then how it ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Outcome {
-    /// Under way.
-    InProgress,
-    /// Stopped with a person possibly in the sling, until a recovery ends it.
-    Held,
-    /// Carried to the destination.
-    Completed,
-    /// Aborted by a nurse or a fault.
-    Aborted,
-    /// Ended by a recovery after a hold.
-    Recovered,
-    /// The server stopped under it; found unfinished at the next start.
-    Interrupted,
-    /// The robot refused to start it.
-    Refused,
+named! {
+    /// Where a transfer stands: in progress or held until it ends, then how it ended.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+    pub enum Outcome("an outcome") {
+        /// Under way.
+        InProgress = "in_progress",
+        /// Carried to the destination.
+        Completed = "completed",
+        /// Aborted by a nurse or a fault.
+        Aborted = "aborted",
+        /// Stopped with a person possibly in the sling, until a recovery ends it.
+        Held = "held",
+        /// Ended by a recovery after a hold.
+        Recovered = "recovered",
+        /// The server stopped under it; found unfinished at the next start.
+        Interrupted = "interrupted",
+        /// The robot refused to start it.
+        Refused = "refused",
+    }
 }
 
 impl Outcome {
-    /// Every outcome.
-    pub const ALL: [Self; 7] = [
-        Self::InProgress,
-        Self::Completed,
-        Self::Aborted,
-        Self::Held,
-        Self::Recovered,
-        Self::Interrupted,
-        Self::Refused,
-    ];
-
-    /// The stored and wire name.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::InProgress => "in_progress",
-            Self::Held => "held",
-            Self::Completed => "completed",
-            Self::Aborted => "aborted",
-            Self::Recovered => "recovered",
-            Self::Interrupted => "interrupted",
-            Self::Refused => "refused",
-        }
-    }
-
     /// Whether the transfer has ended (its record no longer changes by itself).
     pub fn is_finished(self) -> bool {
         !matches!(self, Self::InProgress | Self::Held)
     }
 }
-named!(Outcome, "an outcome");
 
 /// A survey answer (paper §6.2, Figure 16), worst first.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -196,59 +199,30 @@ named!(ComfortLevel, "a level");
 /// The survey levels' names, worst first ([`ComfortLevel::ALL`] order).
 pub const LEVELS: [&str; 4] = ["uncomfortable", "acceptable", "good", "comfortable"];
 
-/// What an entry of the event log records.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum EventKind {
-    /// A phase change (its `name` is the phase entered).
-    Phase,
-    /// A fault (its `name` is the fault code).
-    Fault,
-    /// A command (its `name` is the command).
-    Command,
-    /// A lease change.
-    Lease,
-    /// A transfer's own record (created, interrupted).
-    Transfer,
-    /// A survey submitted.
-    Survey,
-    /// Stored samples the recorder could not take (its `name` is the stream).
-    RecordGap,
-    /// A lapsed heartbeat that paused the robot (its `name` is `lapse`).
-    Heartbeat,
-    /// A simulation control: the speed factor, an injected fault, clearing them.
-    Simulation,
-}
-
-impl EventKind {
-    /// Every kind.
-    pub const ALL: [Self; 9] = [
-        Self::Phase,
-        Self::Fault,
-        Self::Command,
-        Self::Lease,
-        Self::Transfer,
-        Self::Survey,
-        Self::RecordGap,
-        Self::Heartbeat,
-        Self::Simulation,
-    ];
-
-    /// The stored name.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Phase => "phase",
-            Self::Fault => "fault",
-            Self::Command => "command",
-            Self::Lease => "lease",
-            Self::Transfer => "transfer",
-            Self::Survey => "survey",
-            Self::RecordGap => "record_gap",
-            Self::Heartbeat => "heartbeat",
-            Self::Simulation => "simulation",
-        }
+named! {
+    /// What an entry of the event log records.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+    pub enum EventKind("an event kind") {
+        /// A phase change (its `name` is the phase entered).
+        Phase = "phase",
+        /// A fault (its `name` is the fault code).
+        Fault = "fault",
+        /// A command (its `name` is the command).
+        Command = "command",
+        /// A lease change.
+        Lease = "lease",
+        /// A transfer's own record (created, interrupted).
+        Transfer = "transfer",
+        /// A survey submitted.
+        Survey = "survey",
+        /// Stored samples the recorder could not take (its `name` is the stream).
+        RecordGap = "record_gap",
+        /// A lapsed heartbeat that paused the robot (its `name` is `lapse`).
+        Heartbeat = "heartbeat",
+        /// A simulation control: the speed factor, an injected fault, clearing them.
+        Simulation = "simulation",
     }
 }
-named!(EventKind, "an event kind");
 
 /// A survey stage (the core's [`robot_core::tactile::SurveyStage`], with its names on the wire).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]

@@ -4,6 +4,7 @@
 
 use super::error::{ApiError, ErrorBody};
 use super::input::{Body, Caller, IdPath, Query, integer, text};
+use super::robot::Readings;
 use super::{BAD_INPUT, detached};
 use crate::app::AppState;
 use crate::db::TelemetryRow;
@@ -223,13 +224,13 @@ pub struct FilterQuery {
 impl FilterQuery {
     /// The filter, its time bounds read as instants.
     pub(super) fn filter(self) -> Result<TransferFilter, ApiError> {
-        Ok(TransferFilter {
-            patient_id: self.patient_id,
-            since: records::time_bound("since", self.since.as_deref())?,
-            until: records::time_bound("until", self.until.as_deref())?,
-            outcome: self.outcome,
-            robot: None,
-        })
+        let (since, until) = (self.since.as_deref(), self.until.as_deref());
+        Ok(TransferFilter::new(
+            self.patient_id,
+            since,
+            until,
+            self.outcome,
+        )?)
     }
 }
 
@@ -249,13 +250,8 @@ pub async fn list_transfers(
     Caller(_caller): Caller,
     Query(query): Query<TransferQuery>,
 ) -> Result<Json<TransferList>, ApiError> {
-    let filter = FilterQuery {
-        patient_id: query.patient_id,
-        since: query.since,
-        until: query.until,
-        outcome: query.outcome,
-    }
-    .filter()?;
+    let (since, until) = (query.since.as_deref(), query.until.as_deref());
+    let filter = TransferFilter::new(query.patient_id, since, until, query.outcome)?;
     let page = records::page(query.limit, query.offset)?;
     let (rows, total) = s.records.transfers(&filter, page).await?;
     Ok(Json(TransferList {
@@ -310,28 +306,9 @@ pub struct TelemetryPoint {
     pub phase: String,
     /// Transfer stage.
     pub stage: Option<String>,
-    /// Measured rod lengths 1–4, m.
-    pub rod_lengths_m: Vec<Option<f64>>,
-    /// Measured rod forces 1–4, N.
-    pub rod_forces_n: Vec<Option<f64>>,
-    /// Chassis position, m.
-    pub chassis_m: Option<f64>,
-    /// Slewing angle, degrees.
-    pub slewing_deg: Option<f64>,
-    /// Slide position, m.
-    pub slide_m: Option<f64>,
-    /// Lift position, m.
-    pub lift_m: Option<f64>,
-    /// Body angle, degrees.
-    pub body_angle_deg: Option<f64>,
-    /// Highest taxel, kPa.
-    pub pressure_peak_kpa: Option<f64>,
-    /// Mean taxel, kPa.
-    pub pressure_mean_kpa: Option<f64>,
-}
-
-fn finite(x: f64) -> Option<f64> {
-    x.is_finite().then_some(x)
+    /// The measured readings.
+    #[serde(flatten)]
+    pub readings: Readings,
 }
 
 impl From<&TelemetryRow> for TelemetryPoint {
@@ -341,15 +318,12 @@ impl From<&TelemetryRow> for TelemetryPoint {
             robot_time_s: r.robot_time_s,
             phase: r.phase.clone(),
             stage: r.stage.clone(),
-            rod_lengths_m: r.rod_lengths_m.iter().copied().map(finite).collect(),
-            rod_forces_n: r.rod_forces_n.iter().copied().map(finite).collect(),
-            chassis_m: finite(r.axes.chassis_m),
-            slewing_deg: finite(r.axes.slewing_deg),
-            slide_m: finite(r.axes.slide_m),
-            lift_m: finite(r.axes.lift_m),
-            body_angle_deg: finite(r.body_angle_deg),
-            pressure_peak_kpa: finite(r.pressure_peak_kpa),
-            pressure_mean_kpa: finite(r.pressure_mean_kpa),
+            readings: Readings::new(
+                &r.rod_lengths_m,
+                &r.rod_forces_n,
+                r.axes,
+                [r.body_angle_deg, r.pressure_peak_kpa, r.pressure_mean_kpa],
+            ),
         }
     }
 }
@@ -527,18 +501,8 @@ fn csv_row(out: &mut String, r: &TelemetryRow) {
         csv_text(&r.phase),
         csv_text(r.stage.as_deref().unwrap_or(""))
     );
-    for x in r
-        .rod_lengths_m
-        .iter()
-        .chain(&r.rod_forces_n)
-        .chain(&r.axes.columns())
-        .chain([
-            &r.body_angle_deg,
-            &r.pressure_peak_kpa,
-            &r.pressure_mean_kpa,
-        ])
-    {
-        csv_number(out, *x);
+    for x in r.values() {
+        csv_number(out, x);
     }
     out.push('\n');
 }

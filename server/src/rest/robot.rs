@@ -6,6 +6,7 @@ use super::error::{ApiError, ErrorBody};
 use super::input::{Body, Caller, ShortText};
 use super::{BAD_INPUT, detached};
 use crate::app::AppState;
+use crate::db::StoredAxes;
 use crate::robot::{Robot, RobotError};
 use axum::Json;
 use axum::body::Bytes;
@@ -54,6 +55,53 @@ fn shown(s: &str) -> String {
         out.push('…');
     }
     out
+}
+
+/// The measured readings a live sample, a stored one and the robot's state carry; a missing
+/// reading is null.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct Readings {
+    /// Measured rod lengths 1–4, m.
+    pub rod_lengths_m: Vec<Option<f64>>,
+    /// Measured rod forces 1–4, N.
+    pub rod_forces_n: Vec<Option<f64>>,
+    /// Chassis position, m.
+    pub chassis_m: Option<f64>,
+    /// Slewing angle, degrees.
+    pub slewing_deg: Option<f64>,
+    /// Slide position, m.
+    pub slide_m: Option<f64>,
+    /// Lift position, m.
+    pub lift_m: Option<f64>,
+    /// Body angle, degrees.
+    pub body_angle_deg: Option<f64>,
+    /// Highest taxel, kPa.
+    pub pressure_peak_kpa: Option<f64>,
+    /// Mean taxel, kPa.
+    pub pressure_mean_kpa: Option<f64>,
+}
+
+impl Readings {
+    /// The readings of the rods, the axes (as the telemetry table stores them), then the body
+    /// angle and the pressure peak and mean.
+    pub fn new(
+        rod_lengths_m: &[f64; 4],
+        rod_forces_n: &[f64; 4],
+        axes: StoredAxes,
+        [body_angle_deg, pressure_peak_kpa, pressure_mean_kpa]: [f64; 3],
+    ) -> Self {
+        Self {
+            rod_lengths_m: rod_lengths_m.iter().copied().map(finite).collect(),
+            rod_forces_n: rod_forces_n.iter().copied().map(finite).collect(),
+            chassis_m: finite(axes.chassis_m),
+            slewing_deg: finite(axes.slewing_deg),
+            slide_m: finite(axes.slide_m),
+            lift_m: finite(axes.lift_m),
+            body_angle_deg: finite(body_angle_deg),
+            pressure_peak_kpa: finite(pressure_peak_kpa),
+            pressure_mean_kpa: finite(pressure_mean_kpa),
+        }
+    }
 }
 
 // --- state -------------------------------------------------------------------------------------
@@ -112,24 +160,9 @@ pub struct RobotState {
     pub robot_time_s: f64,
     /// Control-loop tick.
     pub tick: u64,
-    /// Measured rod lengths 1–4, m.
-    pub rod_lengths_m: Vec<Option<f64>>,
-    /// Measured rod forces 1–4, N.
-    pub rod_forces_n: Vec<Option<f64>>,
-    /// Chassis position, m.
-    pub chassis_m: Option<f64>,
-    /// Slewing angle, degrees.
-    pub slewing_deg: Option<f64>,
-    /// Slide position, m.
-    pub slide_m: Option<f64>,
-    /// Lift position, m.
-    pub lift_m: Option<f64>,
-    /// Body angle, degrees.
-    pub body_angle_deg: Option<f64>,
-    /// Highest taxel, kPa.
-    pub pressure_peak_kpa: Option<f64>,
-    /// Mean taxel, kPa.
-    pub pressure_mean_kpa: Option<f64>,
+    /// The measured readings.
+    #[serde(flatten)]
+    pub readings: Readings,
     /// The latest fault.
     pub fault: Option<FaultState>,
     /// A person is (or may be) in the sling.
@@ -180,15 +213,12 @@ pub fn robot_state(robot: &Robot) -> RobotState {
         progress: s.progress,
         robot_time_s: s.t_s,
         tick: s.tick,
-        rod_lengths_m: s.rod_lengths_m.iter().copied().map(finite).collect(),
-        rod_forces_n: s.rod_forces_n.iter().copied().map(finite).collect(),
-        chassis_m: finite(s.axes.chassis_m),
-        slewing_deg: finite(s.axes.slew_rad.to_degrees()),
-        slide_m: finite(s.axes.slide_m),
-        lift_m: finite(s.axes.lift_m),
-        body_angle_deg: finite(s.body_angle_deg),
-        pressure_peak_kpa: finite(s.pressure_peak_kpa),
-        pressure_mean_kpa: finite(s.pressure_mean_kpa),
+        readings: Readings::new(
+            &s.rod_lengths_m,
+            &s.rod_forces_n,
+            s.axes.into(),
+            [s.body_angle_deg, s.pressure_peak_kpa, s.pressure_mean_kpa],
+        ),
         fault: s.fault().map(|c| FaultState {
             code: c.code().to_string(),
             rod: (s.fault_rod > 0).then_some(s.fault_rod),
@@ -721,120 +751,74 @@ impl From<Phase> for CommandReply {
     }
 }
 
-async fn leased_command(
-    s: AppState,
-    user: crate::auth::User,
-    input: LeaseInput,
-    command: Command,
-) -> Result<Json<CommandReply>, ApiError> {
-    let phase = s.robot.leased(&user, &input.lease_id, command).await?;
-    Ok(Json(phase.into()))
+/// Why a command that needs only the lease is refused.
+const LEASED_REFUSED: &str =
+    "Not the current lease (`no_lease`) or refused in this phase (`refused`)";
+/// Why a lowering onto a surface is refused.
+const LOWERING_REFUSED: &str =
+    "Not the current lease, refused in this phase, or the surface is out of reach (`infeasible`)";
+
+/// A command handler, `POST $path` with a `$input` body: `|state, user, input| future` gives
+/// the phase after the command. Every command answers alike: the phase, 400 for a bad body,
+/// 409 saying why it was refused (`$refused`), 503 while the control loop is busy.
+macro_rules! command {
+    (
+        $(#[doc = $doc:tt])*
+        $name:ident, $path:tt, $input:ident, $refused:ident,
+        |$s:ident, $user:ident, $body:ident| $run:expr
+    ) => {
+        $(#[doc = $doc])*
+        #[utoipa::path(
+            post,
+            path = $path,
+            tag = "robot",
+            request_body = $input,
+            responses(
+                (status = 200, description = "Accepted", body = CommandReply),
+                (status = 400, description = BAD_INPUT, body = ErrorBody),
+                (status = 409, description = $refused, body = ErrorBody),
+                (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
+            )
+        )]
+        pub async fn $name(
+            State($s): State<AppState>,
+            Caller($user): Caller,
+            Body($body): Body<$input>,
+        ) -> Result<Json<CommandReply>, ApiError> {
+            Ok(Json(CommandReply::from($run.await?)))
+        }
+    };
 }
 
-/// The sling is fitted: lift. Needs the lease.
-#[utoipa::path(
-    post,
-    path = "/api/v1/robot/confirm-sling",
-    tag = "robot",
-    request_body = LeaseInput,
-    responses(
-        (status = 200, description = "Accepted", body = CommandReply),
-        (status = 400, description = BAD_INPUT, body = ErrorBody),
-        (status = 409, description = "Not the current lease (`no_lease`) or refused in this phase (`refused`)", body = ErrorBody),
-        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
-    )
-)]
-pub async fn confirm_sling(
-    State(s): State<AppState>,
-    Caller(user): Caller,
-    Body(input): Body<LeaseInput>,
-) -> Result<Json<CommandReply>, ApiError> {
-    leased_command(s, user, input, Command::ConfirmSling).await
+command! {
+    /// The sling is fitted: lift. Needs the lease.
+    confirm_sling, "/api/v1/robot/confirm-sling", LeaseInput, LEASED_REFUSED,
+    |s, user, input| s.robot.leased(&user, &input.lease_id, Command::ConfirmSling)
 }
 
-/// Stops smoothly and holds. Needs the lease.
-#[utoipa::path(
-    post,
-    path = "/api/v1/robot/pause",
-    tag = "robot",
-    request_body = LeaseInput,
-    responses(
-        (status = 200, description = "Accepted", body = CommandReply),
-        (status = 400, description = BAD_INPUT, body = ErrorBody),
-        (status = 409, description = "Not the current lease (`no_lease`) or refused in this phase (`refused`)", body = ErrorBody),
-        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
-    )
-)]
-pub async fn pause(
-    State(s): State<AppState>,
-    Caller(user): Caller,
-    Body(input): Body<LeaseInput>,
-) -> Result<Json<CommandReply>, ApiError> {
-    leased_command(s, user, input, Command::Pause).await
+command! {
+    /// Stops smoothly and holds. Needs the lease.
+    pause, "/api/v1/robot/pause", LeaseInput, LEASED_REFUSED,
+    |s, user, input| s.robot.leased(&user, &input.lease_id, Command::Pause)
 }
 
-/// Goes on after a pause (or a released emergency stop, if still on the path). Needs the lease.
-#[utoipa::path(
-    post,
-    path = "/api/v1/robot/resume",
-    tag = "robot",
-    request_body = LeaseInput,
-    responses(
-        (status = 200, description = "Accepted", body = CommandReply),
-        (status = 400, description = BAD_INPUT, body = ErrorBody),
-        (status = 409, description = "Not the current lease (`no_lease`) or refused in this phase (`refused`)", body = ErrorBody),
-        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
-    )
-)]
-pub async fn resume(
-    State(s): State<AppState>,
-    Caller(user): Caller,
-    Body(input): Body<LeaseInput>,
-) -> Result<Json<CommandReply>, ApiError> {
-    leased_command(s, user, input, Command::Resume).await
+command! {
+    /// Goes on after a pause (or a released emergency stop, if still on the path). Needs the lease.
+    resume, "/api/v1/robot/resume", LeaseInput, LEASED_REFUSED,
+    |s, user, input| s.robot.leased(&user, &input.lease_id, Command::Resume)
 }
 
-/// Aborts: before the lift it stops, during the lift it lowers back onto the source, in
-/// transport it holds until `lower-onto` gives a surface. Needs the lease.
-#[utoipa::path(
-    post,
-    path = "/api/v1/robot/abort",
-    tag = "robot",
-    request_body = LeaseInput,
-    responses(
-        (status = 200, description = "Accepted", body = CommandReply),
-        (status = 400, description = BAD_INPUT, body = ErrorBody),
-        (status = 409, description = "Not the current lease (`no_lease`) or refused in this phase (`refused`)", body = ErrorBody),
-        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
-    )
-)]
-pub async fn abort(
-    State(s): State<AppState>,
-    Caller(user): Caller,
-    Body(input): Body<LeaseInput>,
-) -> Result<Json<CommandReply>, ApiError> {
-    leased_command(s, user, input, Command::Abort).await
+command! {
+    /// Aborts: before the lift it stops, during the lift it lowers back onto the source, in
+    /// transport it holds until `lower-onto` gives a surface. Needs the lease.
+    abort, "/api/v1/robot/abort", LeaseInput, LEASED_REFUSED,
+    |s, user, input| s.robot.leased(&user, &input.lease_id, Command::Abort)
 }
 
-/// Releases the emergency stop; the robot stays held and never moves by itself. Needs the lease.
-#[utoipa::path(
-    post,
-    path = "/api/v1/robot/release-emergency-stop",
-    tag = "robot",
-    request_body = LeaseInput,
-    responses(
-        (status = 200, description = "Accepted", body = CommandReply),
-        (status = 400, description = BAD_INPUT, body = ErrorBody),
-        (status = 409, description = "Not the current lease (`no_lease`) or refused in this phase (`refused`)", body = ErrorBody),
-        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
-    )
-)]
-pub async fn release_emergency_stop(
-    State(s): State<AppState>,
-    Caller(user): Caller,
-    Body(input): Body<LeaseInput>,
-) -> Result<Json<CommandReply>, ApiError> {
-    leased_command(s, user, input, Command::ReleaseEmergencyStop).await
+command! {
+    /// Releases the emergency stop; the robot stays held and never moves by itself. Needs the lease.
+    release_emergency_stop, "/api/v1/robot/release-emergency-stop", LeaseInput, LEASED_REFUSED,
+    |s, user, input| s.robot.leased(&user, &input.lease_id, Command::ReleaseEmergencyStop)
 }
 
 /// A lowering onto a surface within reach.
@@ -848,60 +832,27 @@ pub struct SurfaceCommandInput {
 }
 
 async fn lowering(
-    s: AppState,
-    user: crate::auth::User,
+    s: &AppState,
+    user: &crate::auth::User,
     input: SurfaceCommandInput,
     recovery: bool,
-) -> Result<Json<CommandReply>, ApiError> {
+) -> Result<Phase, ApiError> {
     let surface = input.surface.surface(s.robot.params(), "surface")?;
-    let lease_id = input.lease_id;
-    let phase = s
-        .robot
-        .lower_onto(&user, &lease_id, surface, recovery)
-        .await?;
-    Ok(Json(phase.into()))
+    Ok(s.robot
+        .lower_onto(user, &input.lease_id, surface, recovery)
+        .await?)
 }
 
-/// After an abort in transport: lowers onto a surface brought within reach. Needs the lease.
-#[utoipa::path(
-    post,
-    path = "/api/v1/robot/lower-onto",
-    tag = "robot",
-    request_body = SurfaceCommandInput,
-    responses(
-        (status = 200, description = "Accepted", body = CommandReply),
-        (status = 400, description = BAD_INPUT, body = ErrorBody),
-        (status = 409, description = "Not the current lease, refused in this phase, or the surface is out of reach (`infeasible`)", body = ErrorBody),
-        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
-    )
-)]
-pub async fn lower_onto(
-    State(s): State<AppState>,
-    Caller(user): Caller,
-    Body(input): Body<SurfaceCommandInput>,
-) -> Result<Json<CommandReply>, ApiError> {
-    lowering(s, user, input, false).await
+command! {
+    /// After an abort in transport: lowers onto a surface brought within reach. Needs the lease.
+    lower_onto, "/api/v1/robot/lower-onto", SurfaceCommandInput, LOWERING_REFUSED,
+    |s, user, input| lowering(&s, &user, input, false)
 }
 
-/// After a hold: a slow, planned lowering onto a surface within reach. Needs the lease.
-#[utoipa::path(
-    post,
-    path = "/api/v1/robot/recover",
-    tag = "robot",
-    request_body = SurfaceCommandInput,
-    responses(
-        (status = 200, description = "Accepted", body = CommandReply),
-        (status = 400, description = BAD_INPUT, body = ErrorBody),
-        (status = 409, description = "Not the current lease, refused in this phase, or the surface is out of reach (`infeasible`)", body = ErrorBody),
-        (status = 503, description = "The control loop is busy; try again", body = ErrorBody),
-    )
-)]
-pub async fn recover(
-    State(s): State<AppState>,
-    Caller(user): Caller,
-    Body(input): Body<SurfaceCommandInput>,
-) -> Result<Json<CommandReply>, ApiError> {
-    lowering(s, user, input, true).await
+command! {
+    /// After a hold: a slow, planned lowering onto a surface within reach. Needs the lease.
+    recover, "/api/v1/robot/recover", SurfaceCommandInput, LOWERING_REFUSED,
+    |s, user, input| lowering(&s, &user, input, true)
 }
 
 /// An emergency stop.
@@ -958,16 +909,14 @@ pub async fn emergency_stop(
         ),
     };
     // The core stops first and then audits the reason, to the end even if the client goes away.
-    let stopped = s
+    let phase = s
         .robot
         .emergency_stop(
             &user,
             &input.reason.unwrap_or_default(),
             crate::robot::Door::Rest,
         )
-        .await
-        .map_err(ApiError::from);
-    let phase = stopped?;
+        .await?;
     Ok(Json(EmergencyStopReply {
         phase: phase.name().to_string(),
         phase_code: phase_code(phase),
@@ -990,24 +939,9 @@ pub struct LiveSample {
     pub stage: Option<String>,
     /// Survey stage, while the person is carried.
     pub survey_stage: Option<String>,
-    /// Measured rod lengths 1–4, m.
-    pub rod_lengths_m: Vec<Option<f64>>,
-    /// Measured rod forces 1–4, N.
-    pub rod_forces_n: Vec<Option<f64>>,
-    /// Chassis position, m.
-    pub chassis_m: Option<f64>,
-    /// Slewing angle, degrees.
-    pub slewing_deg: Option<f64>,
-    /// Slide position, m.
-    pub slide_m: Option<f64>,
-    /// Lift position, m.
-    pub lift_m: Option<f64>,
-    /// Body angle, degrees.
-    pub body_angle_deg: Option<f64>,
-    /// Highest taxel, kPa.
-    pub pressure_peak_kpa: Option<f64>,
-    /// Mean taxel, kPa.
-    pub pressure_mean_kpa: Option<f64>,
+    /// The measured readings.
+    #[serde(flatten)]
+    pub readings: Readings,
 }
 
 impl From<&TelemetrySample> for LiveSample {
@@ -1018,15 +952,12 @@ impl From<&TelemetrySample> for LiveSample {
             phase: s.phase.name().to_string(),
             stage: s.stage.map(|x| x.name().to_string()),
             survey_stage: s.survey.map(|x| x.name().to_string()),
-            rod_lengths_m: s.rod_lengths_m.iter().copied().map(finite).collect(),
-            rod_forces_n: s.rod_forces_n.iter().copied().map(finite).collect(),
-            chassis_m: finite(s.axes.chassis_m),
-            slewing_deg: finite(s.axes.slew_rad.to_degrees()),
-            slide_m: finite(s.axes.slide_m),
-            lift_m: finite(s.axes.lift_m),
-            body_angle_deg: finite(s.body_angle_deg),
-            pressure_peak_kpa: finite(s.pressure_peak_kpa),
-            pressure_mean_kpa: finite(s.pressure_mean_kpa),
+            readings: Readings::new(
+                &s.rod_lengths_m,
+                &s.rod_forces_n,
+                s.axes.into(),
+                [s.body_angle_deg, s.pressure_peak_kpa, s.pressure_mean_kpa],
+            ),
         }
     }
 }

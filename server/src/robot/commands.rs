@@ -141,16 +141,6 @@ impl Robot {
         })
         .await
     }
-
-    /// Releases the emergency stop (with the lease); the robot stays held.
-    pub async fn release_emergency_stop(
-        &self,
-        user: &User,
-        lease_id: &str,
-    ) -> Result<Phase, RobotError> {
-        self.leased(user, lease_id, Command::ReleaseEmergencyStop)
-            .await
-    }
 }
 
 /// Longest emergency-stop reason kept, characters (ours; a longer one is cut, never refused).

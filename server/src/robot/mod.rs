@@ -305,36 +305,33 @@ impl Robot {
             events: events_rx,
             ..
         } = handle;
-        let i = inner.clone();
-        threads.push(
+        // The recorders, a thread each.
+        let spawn = |name: &str, record: Box<dyn FnOnce(Arc<Inner>) + Send>| {
+            let i = inner.clone();
             std::thread::Builder::new()
-                .name("events".into())
-                .spawn(move || i.record_events(events_rx))?,
-        );
-        let i = inner.clone();
-        threads.push(
-            std::thread::Builder::new()
-                .name("telemetry".into())
-                .spawn(move || i.record_telemetry(telemetry_rx))?,
-        );
-        let i = inner.clone();
-        threads.push(
-            std::thread::Builder::new()
-                .name("pressure".into())
-                .spawn(move || i.record_pressure(pressure_rx))?,
-        );
-        let i = inner.clone();
-        threads.push(
-            std::thread::Builder::new()
-                .name("stored-telemetry".into())
-                .spawn(move || i.store(stored_telemetry))?,
-        );
-        let i = inner.clone();
-        threads.push(
-            std::thread::Builder::new()
-                .name("stored-pressure".into())
-                .spawn(move || i.store(stored_pressure))?,
-        );
+                .name(name.into())
+                .spawn(move || record(i))
+        };
+        threads.push(spawn(
+            "events",
+            Box::new(move |i| i.record_events(events_rx)),
+        )?);
+        threads.push(spawn(
+            "telemetry",
+            Box::new(move |i| i.record_telemetry(telemetry_rx)),
+        )?);
+        threads.push(spawn(
+            "pressure",
+            Box::new(move |i| i.record_pressure(pressure_rx)),
+        )?);
+        threads.push(spawn(
+            "stored-telemetry",
+            Box::new(move |i| i.store(stored_telemetry)),
+        )?);
+        threads.push(spawn(
+            "stored-pressure",
+            Box::new(move |i| i.store(stored_pressure)),
+        )?);
         let me = Self {
             inner,
             threads: Arc::new(Mutex::new(threads)),
