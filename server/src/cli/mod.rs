@@ -106,7 +106,7 @@ enum Command {
     /// `nursebot listening: http=ADDR grpc=ADDR` when both listeners are bound (port 0 picks free
     /// ports). SIGTERM or Ctrl-C stops taking commands, brings the robot to a braked hold, flushes
     /// telemetry and closes the database. Logs go to stderr (RUST_LOG sets the level).
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Bearer tokens: create, list, revoke.
     Token(TokenArgs),
     /// TLS certificates: `cert self-signed` makes a pair for a first install.
