@@ -17,7 +17,7 @@ use nursebot_tests::TestServer;
 use nursebot_tests::rpc::{self, Clients, Control, Drive, clients, surface};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// The highest speed factor the server accepts (SERVER.md; `set_speed` refuses more).
 const MAX_SPEED: f64 = 1000.0;
@@ -293,33 +293,50 @@ async fn a_transfer_is_stored_whole_at_every_speed_on_a_busy_machine() {
         let status = r.status().as_u16();
         (status, r.body_mut().read_to_string().unwrap())
     };
-    let mut ticks: Vec<i64> = Vec::new();
-    let mut cursor = String::new();
-    loop {
-        let (status, text) = get(&format!(
-            "/api/v1/transfers/{last}/telemetry?limit=500{cursor}"
-        ));
-        assert_eq!(status, 200, "{text}");
-        let page: serde_json::Value = serde_json::from_str(&text).unwrap();
-        let rows = page["rows"].as_array().unwrap();
-        assert!(rows.len() <= 500);
-        ticks.extend(rows.iter().map(|r| r["tick"].as_i64().unwrap()));
-        match page["next_after_tick"].as_i64() {
-            Some(t) => cursor = format!("&after_tick={t}"),
-            None => break,
+    let pages = || {
+        let mut ticks: Vec<i64> = Vec::new();
+        let mut cursor = String::new();
+        loop {
+            let (status, text) = get(&format!(
+                "/api/v1/transfers/{last}/telemetry?limit=500{cursor}"
+            ));
+            assert_eq!(status, 200, "{text}");
+            let page: serde_json::Value = serde_json::from_str(&text).unwrap();
+            let rows = page["rows"].as_array().unwrap();
+            assert!(rows.len() <= 500);
+            ticks.extend(rows.iter().map(|r| r["tick"].as_i64().unwrap()));
+            match page["next_after_tick"].as_i64() {
+                Some(t) => cursor = format!("&after_tick={t}"),
+                None => return ticks,
+            }
         }
-    }
+    };
+    let csv_lines = || {
+        let (status, csv) = get(&format!("/api/v1/transfers/{last}/telemetry.csv"));
+        assert_eq!(status, 200);
+        csv.lines().count()
+    };
+    // The recorder stores the last batch up to a batch interval after the transfer ends (longer
+    // on this busy machine): read until the pages and the CSV agree on rows that a second paging
+    // confirms. A CSV that misses rows never agrees and fails here.
+    let until = Instant::now() + Duration::from_secs(30);
+    let ticks = loop {
+        let ticks = pages();
+        let csv = csv_lines();
+        if csv == ticks.len() + 1 && pages() == ticks {
+            break ticks;
+        }
+        assert!(
+            Instant::now() < until,
+            "the CSV has every row: {csv} lines for {} paged rows",
+            ticks.len()
+        );
+        tokio::time::sleep(rpc::POLL).await;
+    };
     assert!(ticks.len() > 500, "more than one page: {}", ticks.len());
     assert!(
         ticks.windows(2).all(|w| w[0] < w[1]),
         "pages in tick order, none twice"
-    );
-    let (status, csv) = get(&format!("/api/v1/transfers/{last}/telemetry.csv"));
-    assert_eq!(status, 200);
-    assert_eq!(
-        csv.lines().count(),
-        ticks.len() + 1,
-        "the CSV has every row"
     );
     let (status, text) = get(&format!("/api/v1/transfers/{last}/telemetry?limit=0"));
     assert_eq!(status, 400);
