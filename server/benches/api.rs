@@ -1,28 +1,37 @@
 //! API benchmarks (a bench binary; `cargo bench -p nursebot-server --bench api`), measured side by
 //! side in one run on this machine:
 //!
-//! 1. REST `GET /api/v1/transfers/{id}` against an axum hello-world returning JSON of the same size;
-//! 2. gRPC `RobotControl/GetState` against a bare tonic server's `grpc.health.v1.Health/Check`;
-//! 3. telemetry ingestion through the server's recorder path (`Db::insert_telemetry`, batches of
-//!    one batch interval) against raw batched inserts of the same rows;
-//! 4. the control loop's tick lateness and deadline misses while 1 and 2 load the API;
-//! 5. where 1 loses, layer by layer: `/healthz` (every middleware layer, no auth) and
-//!    `/api/v1/robot/limits` (the token and role check) against a hello-world of two bytes.
+//! 1. REST `GET /api/v1/transfers/{id}` against an axum hello-world returning the same bytes (the
+//!    body and the API headers);
+//! 2. where 1 loses: `/healthz` (every layer, no token, no handler work) against a hello-world of
+//!    the same two bytes; the rest of 1's gap is the token and role check and the handler;
+//! 3. gRPC `RobotControl/GetState` against a bare tonic server answering `GetState` with a
+//!    pre-built copy of the server's own reply (the same bytes; the same token sent to both), and
+//!    that bare `GetState` against the bare server's `grpc.health.v1.Health/Check` (what the
+//!    larger reply costs);
+//! 4. the control loop's tick lateness and deadline misses while 1-3 load the API;
+//! 5. telemetry ingestion through the server's recorder path (`Db::insert_telemetry`, batches of
+//!    one batch interval) against raw batched inserts of the same rows.
 //!
 //! Each baseline is served through the server's own transport (its guarded listener and socket
-//! settings) and every HTTP request goes through the same hyper client.
+//! settings) and every HTTP request goes through the same hyper client. The sides of a
+//! comparison run in alternating rounds, so a busy machine slows each alike; each line gives the
+//! throughput ratio over all rounds, its range over single rounds, and the CPU time the runtime's
+//! threads spent per request on each side (which does not depend on how much of a shared machine
+//! the bench got).
 //!
-//! `NURSEBOT_BENCH_SECONDS` sets each load phase's length (default 5); `NURSEBOT_BENCH_CONNECTIONS`
-//! the concurrent clients (default 16); `NURSEBOT_BENCH_SPIN_US` and `NURSEBOT_BENCH_PRIORITY`
-//! override the robot file's `control.spin_us` and `control.realtime_priority`.
+//! `NURSEBOT_BENCH_SECONDS` sets each side's time in all (default 5), `NURSEBOT_BENCH_ROUNDS` the
+//! rounds it is split into (default 5); `NURSEBOT_BENCH_CONNECTIONS` the concurrent clients
+//! (default 16); `NURSEBOT_BENCH_SPIN_US` and `NURSEBOT_BENCH_PRIORITY` override the robot file's
+//! `control.spin_us` and `control.realtime_priority`.
 
 use axum::serve::ListenerExt as _;
 use nursebot_server::app::{Application, ServeConfig};
 use nursebot_server::auth::Role;
 use nursebot_server::connections::{GuardedListener, Limits, MAX_STREAMS_PER_CONNECTION, Protocol};
 use nursebot_server::db::{Db, StoredAxes, TelemetryRow};
-use nursebot_server::proto::GetStateRequest;
 use nursebot_server::proto::robot_control_client::RobotControlClient;
+use nursebot_server::proto::{GetStateRequest, RobotState};
 use nursebot_server::robot::RobotConfig;
 use robot_core::config::{MechanismParams, RobotParams};
 use std::net::SocketAddr;
@@ -45,29 +54,100 @@ fn connections() -> usize {
         .unwrap_or(16)
 }
 
-/// Throughput and latency percentiles of a load phase.
-struct Load {
-    requests: u64,
+/// What one side of a comparison did over all its rounds.
+#[derive(Default)]
+struct Sample {
+    latencies: Vec<Duration>,
     errors: u64,
-    per_s: f64,
-    p50_us: f64,
-    p99_us: f64,
+    elapsed_s: f64,
+    /// CPU time of the runtime's threads during its rounds (`None` where Linux's per-thread
+    /// `schedstat` cannot be read).
+    cpu_s: Option<f64>,
+    /// Requests per second in each round.
+    round_rates: Vec<f64>,
 }
 
-fn summarise(mut latencies: Vec<Duration>, errors: u64, elapsed: f64) -> Load {
-    latencies.sort();
-    let pct = |p: f64| {
-        latencies
-            .get(((latencies.len() as f64 * p) as usize).min(latencies.len().saturating_sub(1)))
-            .map_or(0.0, |d| d.as_secs_f64() * 1e6)
-    };
-    Load {
-        requests: latencies.len() as u64,
-        errors,
-        per_s: latencies.len() as f64 / elapsed,
-        p50_us: pct(0.50),
-        p99_us: pct(0.99),
+impl Sample {
+    fn per_s(&self) -> f64 {
+        self.latencies.len() as f64 / self.elapsed_s.max(1e-9)
     }
+
+    /// CPU per answered request, µs.
+    fn cpu_us(&self) -> Option<f64> {
+        self.cpu_s
+            .map(|c| 1e6 * c / (self.latencies.len() as f64).max(1.0))
+    }
+
+    fn describe(&mut self) -> String {
+        self.latencies.sort();
+        let pct = |p: f64| {
+            let l = &self.latencies;
+            l.get(((l.len() as f64 * p) as usize).min(l.len().saturating_sub(1)))
+                .map_or(0.0, |d| d.as_secs_f64() * 1e6)
+        };
+        format!(
+            "{:.0} req/s (p50 {:.0} us, p99 {:.0} us, {} errors)",
+            self.per_s(),
+            pct(0.50),
+            pct(0.99),
+            self.errors
+        )
+    }
+}
+
+/// CPU time so far of the tokio runtime's threads, s: the servers' and the bench clients' tasks,
+/// both sides of every comparison alike, without the control loop's and the recorders' threads
+/// (which run the same in every phase). From Linux's per-thread `schedstat` (ns on the CPU).
+fn runtime_cpu_s() -> Option<f64> {
+    let mut ns = 0u64;
+    for task in std::fs::read_dir("/proc/self/task").ok()? {
+        let dir = task.ok()?.path();
+        let comm = std::fs::read_to_string(dir.join("comm")).unwrap_or_default();
+        if comm.starts_with("tokio-rt-worker") || comm.starts_with("tokio-runtime-w") {
+            let stat = std::fs::read_to_string(dir.join("schedstat")).ok()?;
+            ns += stat.split_whitespace().next()?.parse::<u64>().ok()?;
+        }
+    }
+    Some(ns as f64 / 1e9)
+}
+
+/// One side of a comparison: loads its server for the time given, returning the latency of each
+/// answered request and the errors.
+type Side<'a> = Box<
+    dyn Fn(Duration) -> std::pin::Pin<Box<dyn Future<Output = (Vec<Duration>, u64)> + Send + 'a>>
+        + 'a,
+>;
+
+/// Runs the sides in alternating rounds (`NURSEBOT_BENCH_ROUNDS`, each side `seconds()` in all),
+/// the order rotated every round, so each side sees the machine's load as the others do and no
+/// side always runs first.
+async fn rounds(sides: &[Side<'_>]) -> Vec<Sample> {
+    let rounds = std::env::var("NURSEBOT_BENCH_ROUNDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(5usize)
+        .max(1);
+    let each = Duration::from_secs_f64(seconds() / rounds as f64);
+    let mut out: Vec<Sample> = sides.iter().map(|_| Sample::default()).collect();
+    for s in &mut out {
+        s.cpu_s = Some(0.0);
+    }
+    for r in 0..rounds {
+        for k in 0..sides.len() {
+            let i = (k + r) % sides.len();
+            let (cpu, t) = (runtime_cpu_s(), Instant::now());
+            let (latencies, errors) = sides[i](each).await;
+            let elapsed_s = t.elapsed().as_secs_f64();
+            let used = runtime_cpu_s().zip(cpu).map(|(b, a)| (b - a).max(0.0));
+            let s = &mut out[i];
+            s.round_rates.push(latencies.len() as f64 / elapsed_s);
+            s.cpu_s = s.cpu_s.zip(used).map(|(a, b)| a + b);
+            s.elapsed_s += elapsed_s;
+            s.errors += errors;
+            s.latencies.extend(latencies);
+        }
+    }
+    out
 }
 
 /// A keep-alive HTTP/1.1 connection through hyper's connection API, the same client for the
@@ -110,12 +190,21 @@ async fn get(http: &mut Http, host: &str, path: &str, token: &str) -> std::io::R
     Ok(status)
 }
 
-async fn http_load(addr: SocketAddr, path: &str, token: &str) -> Load {
+/// `connections()` keep-alive clients sending GET `path` to `addr` for `length`.
+fn http_side<'a>(addr: SocketAddr, path: &'a str, token: &'a str) -> Side<'a> {
+    Box::new(move |length| Box::pin(http_load(addr, path.into(), token.into(), length)))
+}
+
+async fn http_load(
+    addr: SocketAddr,
+    path: String,
+    token: String,
+    length: Duration,
+) -> (Vec<Duration>, u64) {
     let stop = Arc::new(AtomicBool::new(false));
-    let started = Instant::now();
     let mut tasks = Vec::new();
     for _ in 0..connections() {
-        let (stop, path, token) = (stop.clone(), path.to_string(), token.to_string());
+        let (stop, path, token) = (stop.clone(), path.clone(), token.clone());
         tasks.push(tokio::spawn(async move {
             let mut lat = Vec::new();
             let mut errors = 0;
@@ -133,7 +222,16 @@ async fn http_load(addr: SocketAddr, path: &str, token: &str) -> Load {
             (lat, errors)
         }));
     }
-    tokio::time::sleep(Duration::from_secs_f64(seconds())).await;
+    collect(tasks, stop, length).await
+}
+
+/// Stops the clients after `length` and gathers what they measured.
+async fn collect(
+    tasks: Vec<tokio::task::JoinHandle<(Vec<Duration>, u64)>>,
+    stop: Arc<AtomicBool>,
+    length: Duration,
+) -> (Vec<Duration>, u64) {
+    tokio::time::sleep(length).await;
     stop.store(true, Ordering::Relaxed);
     let mut all = Vec::new();
     let mut errors = 0;
@@ -143,60 +241,65 @@ async fn http_load(addr: SocketAddr, path: &str, token: &str) -> Load {
             errors += e;
         }
     }
-    summarise(all, errors, started.elapsed().as_secs_f64())
+    (all, errors)
 }
 
-/// Runs `call` from many concurrent tasks for the phase's length.
-async fn grpc_load<F, Fut>(call: F) -> Load
+/// `connections()` concurrent tasks making `call` for `length`.
+fn grpc_side<'a, F, Fut>(call: F) -> Side<'a>
 where
     F: Fn() -> Fut + Send + Sync + 'static + Clone,
-    Fut: std::future::Future<Output = bool> + Send,
+    Fut: Future<Output = bool> + Send + 'static,
 {
-    let stop = Arc::new(AtomicBool::new(false));
-    let started = Instant::now();
-    let mut tasks = Vec::new();
-    for _ in 0..connections() {
-        let (stop, call) = (stop.clone(), call.clone());
-        tasks.push(tokio::spawn(async move {
-            let mut lat = Vec::new();
-            let mut errors = 0;
-            while !stop.load(Ordering::Relaxed) {
-                let t = Instant::now();
-                if call().await {
-                    lat.push(t.elapsed());
-                } else {
-                    errors += 1;
-                }
+    Box::new(move |length| {
+        let call = call.clone();
+        Box::pin(async move {
+            let stop = Arc::new(AtomicBool::new(false));
+            let mut tasks = Vec::new();
+            for _ in 0..connections() {
+                let (stop, call) = (stop.clone(), call.clone());
+                tasks.push(tokio::spawn(async move {
+                    let mut lat = Vec::new();
+                    let mut errors = 0;
+                    while !stop.load(Ordering::Relaxed) {
+                        let t = Instant::now();
+                        if call().await {
+                            lat.push(t.elapsed());
+                        } else {
+                            errors += 1;
+                        }
+                    }
+                    (lat, errors)
+                }));
             }
-            (lat, errors)
-        }));
-    }
-    tokio::time::sleep(Duration::from_secs_f64(seconds())).await;
-    stop.store(true, Ordering::Relaxed);
-    let mut all = Vec::new();
-    let mut errors = 0;
-    for t in tasks {
-        if let Ok((l, e)) = t.await {
-            all.extend(l);
-            errors += e;
-        }
-    }
-    summarise(all, errors, started.elapsed().as_secs_f64())
+            collect(tasks, stop, length).await
+        })
+    })
 }
 
-fn print(name: &str, ours: &Load, base: &Load) {
+/// One comparison's line: each side's throughput and latency, the throughput ratio over all
+/// rounds with its range over single rounds, and the CPU per request.
+fn print(name: &str, ours: &mut Sample, base: &mut Sample) {
+    let ratio = 100.0 * ours.per_s() / base.per_s().max(1e-9);
+    let per_round: Vec<f64> = ours
+        .round_rates
+        .iter()
+        .zip(&base.round_rates)
+        .map(|(o, b)| 100.0 * o / b.max(1e-9))
+        .collect();
+    let lo = per_round.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = per_round.iter().copied().fold(0.0, f64::max);
+    let cpu = match (ours.cpu_us(), base.cpu_us()) {
+        (Some(o), Some(b)) => format!(
+            "; CPU per request {o:.1} us vs {b:.1} us (baseline's is {:.0}% of ours)",
+            100.0 * b / o.max(1e-9)
+        ),
+        _ => String::new(),
+    };
     println!(
-        "{name}: {:.0} req/s (p50 {:.0} us, p99 {:.0} us, {} errors) vs baseline {:.0} req/s (p50 {:.0} us, p99 {:.0} us): {:.0}% of baseline throughput",
-        ours.per_s,
-        ours.p50_us,
-        ours.p99_us,
-        ours.errors,
-        base.per_s,
-        base.p50_us,
-        base.p99_us,
-        100.0 * ours.per_s / base.per_s.max(1e-9)
+        "{name}: {} vs baseline {}: {ratio:.0}% of baseline throughput (single rounds {lo:.0}-{hi:.0}%){cpu}",
+        ours.describe(),
+        base.describe(),
     );
-    let _ = ours.requests;
 }
 
 fn telemetry_rows(n: usize) -> Vec<TelemetryRow> {
@@ -375,13 +478,21 @@ async fn main() -> anyhow::Result<()> {
     state.robot.db().set_outcome(transfer, "completed").await?;
     tokio::spawn(app.run_until(std::future::pending()));
 
-    // Baselines: an axum hello-world returning JSON of the same size, and a bare tonic server.
-    let body = summary_body(&state, transfer).await;
+    // Baselines: an axum hello-world returning the same bytes, and a bare tonic server.
+    let body = axum::body::Bytes::from(summary_body(&state, transfer).await);
     let hello = axum::Router::new()
         .route(
             "/hello",
             axum::routing::get(move || {
-                std::future::ready(([("content-type", "application/json")], body.clone()))
+                // The same answer on the wire: the body and the headers every `/api/` answer
+                // carries (`rest::edge`'s), the cheapest way axum can send them.
+                use axum::http::header::{CACHE_CONTROL, CONTENT_TYPE, X_CONTENT_TYPE_OPTIONS};
+                let headers = [
+                    (CONTENT_TYPE, "application/json"),
+                    (CACHE_CONTROL, "no-store"),
+                    (X_CONTENT_TYPE_OPTIONS, "nosniff"),
+                ];
+                std::future::ready((headers, body.clone()))
             }),
         )
         .route("/ok", axum::routing::get(|| std::future::ready("ok")));
@@ -389,7 +500,7 @@ async fn main() -> anyhow::Result<()> {
     // (connection cap, head and idle timeouts), TCP_NODELAY where the server sets it (gRPC: yes;
     // REST: the server's `tap_io` sets nothing, so neither does the baseline) and the same
     // stream limit, so the difference measured is the handlers' and their layers', not the
-    // sockets'. (The server's HTTP/2 keep-alive pings every 10 s, outside a 5 s phase.)
+    // sockets'. (The server's HTTP/2 keep-alive pings every 10 s, outside a phase.)
     let hello_listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let hello_addr = hello_listener.local_addr()?;
     let hello_listener =
@@ -401,66 +512,104 @@ async fn main() -> anyhow::Result<()> {
         )
         .await
     });
-    let (_reporter, health) = tonic_health::server::health_reporter();
-    let bare_listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-    let bare_addr = bare_listener.local_addr()?;
-    let bare_incoming =
-        GuardedListener::new(bare_listener, Protocol::Http2, Limits::default()).into_stream(true);
-    tokio::spawn(
-        tonic::transport::Server::builder()
-            .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION))
-            .add_service(health)
-            .serve_with_incoming(bare_incoming),
-    );
 
+    let detail = format!("/api/v1/transfers/{transfer}");
     let before = state.robot.counters().stats();
-    let ours = http_load(http, &format!("/api/v1/transfers/{transfer}"), &token).await;
-    let base = http_load(hello_addr, "/hello", &token).await;
-    print("REST GET /api/v1/transfers/{id}", &ours, &base);
-    // Where the difference goes, layer by layer (docs/PERFORMANCE.md): every middleware layer
-    // without auth or a handler (`/healthz`, two bytes) against a hello-world of the same two
-    // bytes; then a small authenticated route (token, role check, a few hundred bytes).
-    let layers = http_load(http, "/healthz", &token).await;
-    let small = http_load(hello_addr, "/ok", &token).await;
-    print("REST GET /healthz (every layer, no auth)", &layers, &small);
-    let authed = http_load(http, "/api/v1/robot/limits", &token).await;
-    print(
-        "REST GET /api/v1/robot/limits (auth and role check)",
-        &authed,
-        &small,
+    println!(
+        "each comparison: {} rounds a side, {} s a side in all, {} clients, load average {}",
+        std::env::var("NURSEBOT_BENCH_ROUNDS").unwrap_or_else(|_| "5".into()),
+        seconds(),
+        connections(),
+        load_average()
     );
-
-    let channel = tonic::transport::Channel::from_shared(format!("http://{grpc}"))?
-        .connect()
-        .await?;
-    let auth: tonic::metadata::MetadataValue<_> = format!("Bearer {token}").parse()?;
-    let client = RobotControlClient::new(channel);
-    let ours = grpc_load(move || {
-        let mut c = client.clone();
-        let auth = auth.clone();
-        async move {
-            let mut req = tonic::Request::new(GetStateRequest {});
-            req.metadata_mut().insert("authorization", auth);
-            c.get_state(req).await.is_ok()
-        }
-    })
+    let mut r = rounds(&[
+        http_side(http, &detail, &token),
+        http_side(hello_addr, "/hello", &token),
+    ])
     .await;
+    if let [ours, base] = &mut r[..] {
+        print(
+            "REST GET /api/v1/transfers/{id} vs hello-world of the same bytes",
+            ours,
+            base,
+        );
+    }
+    // Where the difference goes: every layer without auth or a handler (`/healthz`, two bytes)
+    // against a hello-world of the same two bytes; the rest of the gap above is the token and
+    // role check and the handler.
+    let mut r = rounds(&[
+        http_side(http, "/healthz", &token),
+        http_side(hello_addr, "/ok", &token),
+    ])
+    .await;
+    if let [ours, base] = &mut r[..] {
+        print(
+            "REST GET /healthz (every layer, no auth) vs hello-world of 2 B",
+            ours,
+            base,
+        );
+    }
+
+    // gRPC: the same client, with the same token in every call's metadata, against nursebot and
+    // a bare tonic server answering `GetState` with a pre-built copy of nursebot's own reply.
+    let auth: tonic::metadata::MetadataValue<_> = format!("Bearer {token}").parse()?;
+    let call = |channel: tonic::transport::Channel| {
+        let (client, auth) = (RobotControlClient::new(channel), auth.clone());
+        move || {
+            let (mut c, auth) = (client.clone(), auth.clone());
+            async move {
+                let mut req = tonic::Request::new(GetStateRequest {});
+                req.metadata_mut().insert("authorization", auth);
+                c.get_state(req).await.map(tonic::Response::into_inner)
+            }
+        }
+    };
+    let ours_call = call(
+        tonic::transport::Channel::from_shared(format!("http://{grpc}"))?
+            .connect()
+            .await?,
+    );
+    let reply = ours_call().await?;
+    let bare_addr = bare_grpc(BareState(Arc::new(reply))).await?;
     let bare = tonic::transport::Channel::from_shared(format!("http://{bare_addr}"))?
         .connect()
         .await?;
+    let bare_call = call(bare.clone());
     let health_client = tonic_health::pb::health_client::HealthClient::new(bare);
-    let base = grpc_load(move || {
-        let mut c = health_client.clone();
-        async move {
-            c.check(tonic_health::pb::HealthCheckRequest {
-                service: String::new(),
-            })
-            .await
-            .is_ok()
-        }
-    })
+    let mut r = rounds(&[
+        grpc_side(move || {
+            let f = ours_call();
+            async move { f.await.is_ok() }
+        }),
+        grpc_side(move || {
+            let f = bare_call();
+            async move { f.await.is_ok() }
+        }),
+        grpc_side(move || {
+            let mut c = health_client.clone();
+            async move {
+                let request = tonic_health::pb::HealthCheckRequest {
+                    service: String::new(),
+                };
+                c.check(request).await.is_ok()
+            }
+        }),
+    ])
     .await;
-    print("gRPC RobotControl/GetState", &ours, &base);
+    if let [ours, base, health] = &mut r[..] {
+        print(
+            "gRPC RobotControl/GetState vs bare GetState of the same reply",
+            ours,
+            base,
+        );
+        // What the ~30-field reply costs against a one-field one, both bare.
+        print(
+            "gRPC bare GetState vs bare Health/Check (the reply's size)",
+            base,
+            health,
+        );
+    }
+    println!("load average after the API phases {}", load_average());
     let after = state.robot.counters().stats();
     let hist: Vec<u64> = after
         .lateness_histogram
@@ -499,4 +648,78 @@ async fn summary_body(state: &nursebot_server::app::AppState, transfer: i64) -> 
         .ok()
         .and_then(|v| serde_json::to_string(&v).ok())
         .unwrap_or_default()
+}
+
+/// The load average (1, 5 and 15 min), as /proc/loadavg says.
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|l| l.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "unknown".into())
+}
+
+/// The gRPC baseline: `RobotControl/GetState` answered with a pre-built copy of the server's own
+/// reply, by hand as tonic's generated server does it (the same codec, a boxed future for the
+/// method and one for the call), without nursebot's authentication, role check, metrics,
+/// layers or state build.
+#[derive(Clone)]
+struct BareState(Arc<RobotState>);
+
+impl tonic::server::NamedService for BareState {
+    const NAME: &'static str = "nursebot.v1.RobotControl";
+}
+
+impl tonic::server::UnaryService<GetStateRequest> for BareState {
+    type Response = RobotState;
+    type Future = tonic::codegen::BoxFuture<tonic::Response<RobotState>, tonic::Status>;
+
+    fn call(&mut self, _: tonic::Request<GetStateRequest>) -> Self::Future {
+        let reply = self.0.clone();
+        Box::pin(async move { Ok(tonic::Response::new(RobotState::clone(&reply))) })
+    }
+}
+
+impl<B> tower::Service<tonic::codegen::http::Request<B>> for BareState
+where
+    B: tonic::codegen::Body + Send + 'static,
+    B::Error: Into<tonic::codegen::StdError> + Send + 'static,
+{
+    type Response = tonic::codegen::http::Response<tonic::body::Body>;
+    type Error = std::convert::Infallible;
+    type Future = tonic::codegen::BoxFuture<Self::Response, Self::Error>;
+
+    fn poll_ready(
+        &mut self,
+        _: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Result<(), Self::Error>> {
+        std::task::Poll::Ready(Ok(()))
+    }
+
+    fn call(&mut self, req: tonic::codegen::http::Request<B>) -> Self::Future {
+        let method = self.clone();
+        Box::pin(async move {
+            if req.uri().path() != "/nursebot.v1.RobotControl/GetState" {
+                return Ok(tonic::Status::unimplemented("only GetState").into_http());
+            }
+            let mut grpc = tonic::server::Grpc::new(tonic_prost::ProstCodec::default());
+            Ok(grpc.unary(method, req).await)
+        })
+    }
+}
+
+/// Serves the bare GetState and a health service on the server's gRPC transport settings (the
+/// guarded listener, TCP_NODELAY, the stream limit); returns its address.
+async fn bare_grpc(state: BareState) -> std::io::Result<SocketAddr> {
+    let (_reporter, health) = tonic_health::server::health_reporter();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let addr = listener.local_addr()?;
+    let incoming =
+        GuardedListener::new(listener, Protocol::Http2, Limits::default()).into_stream(true);
+    tokio::spawn(
+        tonic::transport::Server::builder()
+            .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION))
+            .add_service(health)
+            .add_service(state)
+            .serve_with_incoming(incoming),
+    );
+    Ok(addr)
 }
