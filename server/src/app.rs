@@ -75,14 +75,47 @@ impl AppState {
     ) -> std::net::IpAddr {
         self.proxies.client(peer, forwarded_for)
     }
-}
 
-impl AppState {
     /// Resolves once the server is shutting down (or can no longer say).
     pub async fn stopped(&self) {
         let mut stopping = self.stopping.clone();
         let _ = stopping.wait_for(|s| *s).await;
     }
+}
+
+/// The layer of each of the two doors, added once on its server: it puts a [`Door`] around
+/// the routes beneath. What a door does with a call is its own module's: REST's role check,
+/// headers, deadline and counter (`rest::edge`, `D` = `rest::edge::Rest`), gRPC's
+/// authentication, role check and counter (`grpc::gate`, `D` = `grpc::gate::Grpc`).
+#[derive(Clone)]
+pub(crate) struct DoorLayer<D> {
+    state: AppState,
+    door: std::marker::PhantomData<D>,
+}
+
+impl<D> DoorLayer<D> {
+    pub(crate) fn new(state: AppState) -> Self {
+        let door = std::marker::PhantomData;
+        Self { state, door }
+    }
+}
+
+impl<S, D> tower::Layer<S> for DoorLayer<D> {
+    type Service = Door<S, D>;
+
+    fn layer(&self, inner: S) -> Door<S, D> {
+        let (state, door) = (self.state.clone(), std::marker::PhantomData);
+        Door { inner, state, door }
+    }
+}
+
+/// The service a [`DoorLayer`] puts around the routes: the routes and the state they share.
+#[derive(Clone)]
+pub(crate) struct Door<S, D> {
+    pub(crate) inner: S,
+    pub(crate) state: AppState,
+    /// Which door: the type naming the `tower::Service` it is.
+    door: std::marker::PhantomData<D>,
 }
 
 /// A built application: bound, not yet serving.

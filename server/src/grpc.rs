@@ -95,9 +95,9 @@ use tokio::sync::{mpsc, watch};
 use tonic::{Request, Status};
 
 /// HTTP/2 keep-alive pings, so streams to a vanished client end (ours).
-const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(10);
+pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(10);
 /// How long a keep-alive ping may go unanswered (ours).
-const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(20);
+pub const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(20);
 
 /// What every service holds: the application state and the shutdown signal its streams watch.
 #[derive(Clone)]
@@ -165,7 +165,7 @@ pub async fn serve(
         .http2_keepalive_timeout(Some(KEEPALIVE_TIMEOUT))
         .max_concurrent_streams(Some(crate::connections::MAX_STREAMS_PER_CONNECTION))
         // Outermost: auth and metrics for every call, counting the status the client gets.
-        .layer(gate::GateLayer::new(ctx.state.clone()))
+        .layer(gate::layer(ctx.state.clone()))
         .layer(tower::util::MapResponseLayer::new(undecodable_is_invalid))
         .add_service(health)
         .add_service(reflection)

@@ -86,8 +86,6 @@ use serde_json::{Value, json};
 use std::any::Any;
 use std::sync::OnceLock;
 use std::time::Duration;
-use tower_http::catch_panic::CatchPanicLayer;
-use tower_http::trace::{DefaultMakeSpan, TraceLayer};
 use utoipa::OpenApi;
 
 /// Longest a request may take (the event stream excepted).
@@ -157,7 +155,7 @@ pub fn rest_role_matrix() -> Vec<(&'static str, &'static str, Vec<Role>)> {
 /// The REST router.
 pub fn router(state: AppState) -> Router {
     use axum::routing::{get, post};
-    let timed = Router::new()
+    Router::new()
         .route(
             "/api/v1/patients",
             post(records::create_patient).get(records::list_patients),
@@ -218,20 +216,12 @@ pub fn router(state: AppState) -> Router {
         .route("/api/v1/openapi.json", get(openapi))
         .route(crate::web::ROUTES[0], get(crate::web::index))
         .route(crate::web::ROUTES[1], get(crate::web::file))
-        .layer(edge::DeadlineLayer);
-    // Added after the deadline layer: the event stream runs for as long as the client stays.
-    timed
         .route("/api/v1/robot/events", get(robot::events))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
-        // A panic in a handler is a 500 that still passes the edge (counted, with the API
-        // headers); the edge's own role check runs outside it.
-        .layer(CatchPanicLayer::custom(panic_response))
-        .layer(edge::EdgeLayer::new(state.clone()))
-        .layer(
-            TraceLayer::new_for_http()
-                .make_span_with(DefaultMakeSpan::new().include_headers(false)),
-        )
+        // The role check, the deadline, the panic catch, the API headers, the counter and the
+        // request's debug log line.
+        .layer(edge::layer(state.clone()))
         .with_state(state)
 }
 

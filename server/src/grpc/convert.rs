@@ -203,7 +203,7 @@ pub(super) fn robot_state(
     viewer: &User,
     sync: &crate::fleet::sync::SyncStatus,
 ) -> pb::RobotState {
-    let s = robot.snapshot();
+    let (s, storage) = (robot.snapshot(), robot.storage_fault());
     let p = s.phase();
     let fault = s.fault();
     pb::RobotState {
@@ -234,8 +234,8 @@ pub(super) fn robot_state(
         transfer_id: robot.current_transfer().unwrap_or(0),
         lease: Some(lease(robot.lease(), Some(viewer))),
         speed_factor: robot.speed_factor(),
-        storage_fault: robot.storage_fault().map(|f| f.error).unwrap_or_default(),
-        held_safety_records: robot.storage_fault().map_or(0, |f| f.held as u32),
+        held_safety_records: storage.as_ref().map_or(0, |f| f.held as u32),
+        storage_fault: storage.map(|f| f.error).unwrap_or_default(),
         rod_duty_used_s: s.duty_used_s.to_vec(),
         rod_duty_left_s: s
             .duty_used_s

@@ -5,7 +5,7 @@
 //! status code. Health and reflection, which are not in the table, pass through untouched.
 
 use super::{convert, roles};
-use crate::app::AppState;
+use crate::app::{AppState, Door, DoorLayer};
 use crate::auth::User;
 use axum::http::{Request, Response};
 use std::net::IpAddr;
@@ -15,37 +15,16 @@ use tonic::Status;
 use tonic::body::Body;
 use tonic::transport::server::{TcpConnectInfo, TlsConnectInfo};
 
+/// gRPC's door (`app::Door<S, Grpc>`): the one layer in front of every service.
+#[derive(Clone, Copy)]
+pub(super) enum Grpc {}
+
 /// The layer, added once on the server.
-#[derive(Clone)]
-pub(super) struct GateLayer {
-    state: AppState,
+pub(super) fn layer(state: AppState) -> DoorLayer<Grpc> {
+    DoorLayer::new(state)
 }
 
-impl GateLayer {
-    pub(super) fn new(state: AppState) -> Self {
-        Self { state }
-    }
-}
-
-impl<S> tower::Layer<S> for GateLayer {
-    type Service = Gate<S>;
-
-    fn layer(&self, inner: S) -> Gate<S> {
-        Gate {
-            inner,
-            state: self.state.clone(),
-        }
-    }
-}
-
-/// The service the layer wraps around the router.
-#[derive(Clone)]
-pub(super) struct Gate<S> {
-    inner: S,
-    state: AppState,
-}
-
-impl<S, B> tower::Service<Request<B>> for Gate<S>
+impl<S, B> tower::Service<Request<B>> for Door<S, Grpc>
 where
     S: tower::Service<Request<B>, Response = Response<Body>> + Clone + Send + 'static,
     S::Future: Send + 'static,

@@ -1,17 +1,19 @@
-//! The REST edge: the tower layers every route is served through, written as plain services
+//! The REST edge: the tower layer every route is served through, written as a plain service
 //! rather than `axum::middleware::from_fn` (which boxes a fresh copy of the whole layer chain
 //! beneath it for every request, state included).
 //!
-//! - [`EdgeLayer`], one layer around every route and the fallback: the role check (the bearer
-//!   token against [`Operation::roles`], from the route table), then on the answer the API
-//!   headers, `Connection: close` on a refusal of a request with a body, and the request
-//!   counter. A token checked within `auth::CACHE_TTL` is let through without waiting; only a
-//!   token not seen lately waits for the database.
-//! - [`DeadlineLayer`]: the request deadline ([`REQUEST_TIMEOUT`]) with a JSON answer.
+//! The layer ([`layer`]), around every route and the fallback: the role check (the bearer token
+//! against [`Operation::roles`], from the route table); then the route, a panic in it answered
+//! as a 500 and an answer later than [`REQUEST_TIMEOUT`] as a 503 `timeout`; then on the answer
+//! the API headers, `Connection: close` on a refusal of a request with a body, the request
+//! counter and a debug log line (method, route, status, latency). A token checked within
+//! `auth::CACHE_TTL` is let through without waiting; only a token not seen lately waits for the
+//! database. One layer, not one each: `Router::layer` wraps every route in each layer
+//! separately, and every level costs each request a boxed clone of the route and a boxed future.
 
 use super::error::ApiError;
 use super::{PUBLIC, REQUEST_TIMEOUT, ROLE_MATRIX};
-use crate::app::AppState;
+use crate::app::{AppState, Door, DoorLayer};
 use crate::auth::Operation;
 use axum::extract::{MatchedPath, Request};
 use axum::http::{HeaderValue, Method, StatusCode, Version, header};
@@ -20,9 +22,11 @@ use std::borrow::Cow;
 use std::collections::HashMap;
 use std::convert::Infallible;
 use std::net::{IpAddr, SocketAddr};
+use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::pin::Pin;
 use std::sync::{Arc, OnceLock};
 use std::task::{Context, Poll};
+use std::time::Instant;
 
 /// A route the router serves, as the edge knows it.
 #[derive(Debug)]
@@ -85,35 +89,14 @@ impl Route {
     }
 }
 
-/// The layer around every route: the role check, the API headers, connection-close on a
-/// refusal and the request counter.
-#[derive(Clone)]
-pub(super) struct EdgeLayer {
-    state: AppState,
-}
+/// REST's door (`app::Door<S, Rest>`): the layer around every route.
+#[derive(Clone, Copy)]
+pub(super) enum Rest {}
 
-impl EdgeLayer {
-    pub(super) fn new(state: AppState) -> Self {
-        Self { state }
-    }
-}
-
-impl<S> tower::Layer<S> for EdgeLayer {
-    type Service = Edge<S>;
-
-    fn layer(&self, inner: S) -> Edge<S> {
-        Edge {
-            inner,
-            state: self.state.clone(),
-        }
-    }
-}
-
-/// The service [`EdgeLayer`] puts around a route.
-#[derive(Clone)]
-pub(super) struct Edge<S> {
-    inner: S,
-    state: AppState,
+/// The layer around every route: the role check, the deadline and panic catch, the API headers,
+/// connection-close on a refusal and the request counter.
+pub(super) fn layer(state: AppState) -> DoorLayer<Rest> {
+    DoorLayer::new(state)
 }
 
 type Answer = Pin<Box<dyn Future<Output = Result<Response, Infallible>> + Send>>;
@@ -132,7 +115,7 @@ enum Admission {
     },
 }
 
-impl<S> tower::Service<Request> for Edge<S>
+impl<S> tower::Service<Request> for Door<S, Rest>
 where
     S: tower::Service<Request, Response = Response, Error = Infallible> + Clone + Send + 'static,
     S::Future: Send + 'static,
@@ -162,14 +145,13 @@ where
             has_body: has_body(&req),
             api: req.uri().path().starts_with("/api/"),
             metrics: self.state.metrics.clone(),
+            method: req.method().clone(),
+            started: Instant::now(),
         };
         match self.admit(matched.is_some(), route, &mut req) {
             Admission::Pass => {
-                let answer = self.inner.call(req);
-                Box::pin(async move {
-                    let Ok(response) = answer.await;
-                    Ok(finish.apply(response))
-                })
+                let answer = guarded(catch_unwind(AssertUnwindSafe(|| self.inner.call(req))));
+                Box::pin(async move { Ok(finish.apply(answer.await)) })
             }
             Admission::Refuse(response) => Box::pin(std::future::ready(Ok(finish.apply(response)))),
             Admission::Check {
@@ -189,8 +171,7 @@ where
                     let response = match user {
                         Ok(user) => {
                             req.extensions_mut().insert(user);
-                            let Ok(response) = inner.call(req).await;
-                            response
+                            guarded(catch_unwind(AssertUnwindSafe(|| inner.call(req)))).await
                         }
                         Err(e) => ApiError::from(e).into_response(),
                     };
@@ -201,7 +182,7 @@ where
     }
 }
 
-impl<S> Edge<S> {
+impl<S> Door<S, Rest> {
     /// The role check: authenticates the bearer token and checks the role against the matrix,
     /// and hands the user to the handler.
     fn admit(&self, matched: bool, route: Option<&Route>, req: &mut Request) -> Admission {
@@ -277,6 +258,8 @@ struct Finish {
     has_body: bool,
     api: bool,
     metrics: Arc<crate::metrics::Metrics>,
+    method: Method,
+    started: Instant,
 }
 
 impl Finish {
@@ -304,58 +287,41 @@ impl Finish {
                 .headers_mut()
                 .insert(header::CONNECTION, HeaderValue::from_static("close"));
         }
+        let (method, route, started) = (&self.method, &self.route, self.started);
+        let latency = || started.elapsed().as_secs_f64() * 1e3;
+        tracing::debug!(%method, %route, status = status.as_u16(), latency_ms = latency(), "answered");
         self.metrics.record("http", self.route, status.as_u16());
         response
     }
 }
 
-/// The request deadline: an answer that takes longer than [`REQUEST_TIMEOUT`] is a 503 JSON
-/// error (`timeout`).
-#[derive(Clone, Copy)]
-pub(super) struct DeadlineLayer;
-
-impl<S> tower::Layer<S> for DeadlineLayer {
-    type Service = Deadline<S>;
-
-    fn layer(&self, inner: S) -> Deadline<S> {
-        Deadline { inner }
-    }
-}
-
-/// The service [`DeadlineLayer`] puts around a route.
-#[derive(Clone)]
-pub(super) struct Deadline<S> {
-    inner: S,
-}
-
-impl<S> tower::Service<Request> for Deadline<S>
+/// The route's answer to a call of it: a panic in it is a 500 (which passes the edge as any answer
+/// does: counted, with the API headers), an answer later than [`REQUEST_TIMEOUT`] a 503 JSON
+/// error (`timeout`). The deadline bounds the time to the answer's head: a stream's body (the
+/// event stream) runs for as long as its client stays.
+fn guarded<F>(called: std::thread::Result<F>) -> impl Future<Output = Response> + Send
 where
-    S: tower::Service<Request, Response = Response, Error = Infallible>,
-    S::Future: Send + 'static,
+    F: Future<Output = Result<Response, Infallible>> + Send,
 {
-    type Response = Response;
-    type Error = Infallible;
-    type Future = Answer;
-
-    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Infallible>> {
-        self.inner.poll_ready(cx)
-    }
-
-    fn call(&mut self, req: Request) -> Answer {
-        let answer = self.inner.call(req);
-        Box::pin(async move {
-            Ok(match tokio::time::timeout(REQUEST_TIMEOUT, answer).await {
-                Ok(Ok(r)) => r,
-                Err(_) => ApiError::new(
-                    StatusCode::SERVICE_UNAVAILABLE,
-                    "timeout",
-                    format!(
-                        "the request took longer than {} s; try again",
-                        REQUEST_TIMEOUT.as_secs()
-                    ),
-                )
-                .into_response(),
+    async move {
+        let answer = match called {
+            Ok(answer) => answer,
+            Err(panic) => return super::panic_response(panic),
+        };
+        let mut answer = std::pin::pin!(answer);
+        let caught = std::future::poll_fn(|cx| {
+            match catch_unwind(AssertUnwindSafe(|| answer.as_mut().poll(cx))) {
+                Ok(Poll::Ready(Ok(response))) => Poll::Ready(response),
+                Ok(Poll::Pending) => Poll::Pending,
+                Err(panic) => Poll::Ready(super::panic_response(panic)),
+            }
+        });
+        tokio::time::timeout(REQUEST_TIMEOUT, caught)
+            .await
+            .unwrap_or_else(|_| {
+                let s = REQUEST_TIMEOUT.as_secs();
+                let message = format!("the request took longer than {s} s; try again");
+                ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "timeout", message).into_response()
             })
-        })
     }
 }
