@@ -500,7 +500,8 @@ async fn main() -> anyhow::Result<()> {
     // (connection cap, head and idle timeouts), TCP_NODELAY where the server sets it (gRPC: yes;
     // REST: the server's `tap_io` sets nothing, so neither does the baseline) and the same
     // stream limit, so the difference measured is the handlers' and their layers', not the
-    // sockets'. (The server's HTTP/2 keep-alive pings every 10 s, outside a phase.)
+    // sockets'. The gRPC baseline keeps the server's HTTP/2 keep-alive too: its ping fires
+    // every 10 s, but with it on every frame received is noted (a lock and a clock read).
     let hello_listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let hello_addr = hello_listener.local_addr()?;
     let hello_listener =
@@ -522,32 +523,31 @@ async fn main() -> anyhow::Result<()> {
         connections(),
         load_average()
     );
-    let mut r = rounds(&[
-        http_side(http, &detail, &token),
-        http_side(hello_addr, "/hello", &token),
-    ])
-    .await;
-    if let [ours, base] = &mut r[..] {
-        print(
-            "REST GET /api/v1/transfers/{id} vs hello-world of the same bytes",
-            ours,
-            base,
-        );
-    }
-    // Where the difference goes: every layer without auth or a handler (`/healthz`, two bytes)
-    // against a hello-world of the same two bytes; the rest of the gap above is the token and
-    // role check and the handler.
-    let mut r = rounds(&[
-        http_side(http, "/healthz", &token),
-        http_side(hello_addr, "/ok", &token),
-    ])
-    .await;
-    if let [ours, base] = &mut r[..] {
-        print(
-            "REST GET /healthz (every layer, no auth) vs hello-world of 2 B",
-            ours,
-            base,
-        );
+    let comparisons = [
+        (
+            &*detail,
+            "/hello",
+            "the same bytes",
+            "REST GET /api/v1/transfers/{id}",
+        ),
+        // Where the difference goes: every layer without auth or a handler (two bytes) against
+        // a hello-world of the same two bytes; the rest of the gap above is the token and role
+        // check and the handler.
+        (
+            "/healthz",
+            "/ok",
+            "2 B",
+            "REST GET /healthz (every layer, no auth)",
+        ),
+    ];
+    for (ours, hello, bytes, name) in comparisons {
+        let sides = [
+            http_side(http, ours, &token),
+            http_side(hello_addr, hello, &token),
+        ];
+        if let [ours, base] = &mut rounds(&sides).await[..] {
+            print(&format!("{name} vs hello-world of {bytes}"), ours, base);
+        }
     }
 
     // gRPC: the same client, with the same token in every call's metadata, against nursebot and
@@ -707,7 +707,7 @@ where
 }
 
 /// Serves the bare GetState and a health service on the server's gRPC transport settings (the
-/// guarded listener, TCP_NODELAY, the stream limit); returns its address.
+/// guarded listener, TCP_NODELAY, the keep-alive, the stream limit); returns its address.
 async fn bare_grpc(state: BareState) -> std::io::Result<SocketAddr> {
     let (_reporter, health) = tonic_health::server::health_reporter();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
@@ -716,6 +716,8 @@ async fn bare_grpc(state: BareState) -> std::io::Result<SocketAddr> {
         GuardedListener::new(listener, Protocol::Http2, Limits::default()).into_stream(true);
     tokio::spawn(
         tonic::transport::Server::builder()
+            .http2_keepalive_interval(Some(nursebot_server::grpc::KEEPALIVE_INTERVAL))
+            .http2_keepalive_timeout(Some(nursebot_server::grpc::KEEPALIVE_TIMEOUT))
             .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION))
             .add_service(health)
             .add_service(state)
