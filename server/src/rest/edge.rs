@@ -299,29 +299,27 @@ impl Finish {
 /// does: counted, with the API headers), an answer later than [`REQUEST_TIMEOUT`] a 503 JSON
 /// error (`timeout`). The deadline bounds the time to the answer's head: a stream's body (the
 /// event stream) runs for as long as its client stays.
-fn guarded<F>(called: std::thread::Result<F>) -> impl Future<Output = Response> + Send
+async fn guarded<F>(called: std::thread::Result<F>) -> Response
 where
     F: Future<Output = Result<Response, Infallible>> + Send,
 {
-    async move {
-        let answer = match called {
-            Ok(answer) => answer,
-            Err(panic) => return super::panic_response(panic),
-        };
-        let mut answer = std::pin::pin!(answer);
-        let caught = std::future::poll_fn(|cx| {
-            match catch_unwind(AssertUnwindSafe(|| answer.as_mut().poll(cx))) {
-                Ok(Poll::Ready(Ok(response))) => Poll::Ready(response),
-                Ok(Poll::Pending) => Poll::Pending,
-                Err(panic) => Poll::Ready(super::panic_response(panic)),
-            }
-        });
-        tokio::time::timeout(REQUEST_TIMEOUT, caught)
-            .await
-            .unwrap_or_else(|_| {
-                let s = REQUEST_TIMEOUT.as_secs();
-                let message = format!("the request took longer than {s} s; try again");
-                ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "timeout", message).into_response()
-            })
-    }
+    let answer = match called {
+        Ok(answer) => answer,
+        Err(panic) => return super::panic_response(panic),
+    };
+    let mut answer = std::pin::pin!(answer);
+    let caught = std::future::poll_fn(|cx| {
+        match catch_unwind(AssertUnwindSafe(|| answer.as_mut().poll(cx))) {
+            Ok(Poll::Ready(Ok(response))) => Poll::Ready(response),
+            Ok(Poll::Pending) => Poll::Pending,
+            Err(panic) => Poll::Ready(super::panic_response(panic)),
+        }
+    });
+    tokio::time::timeout(REQUEST_TIMEOUT, caught)
+        .await
+        .unwrap_or_else(|_| {
+            let s = REQUEST_TIMEOUT.as_secs();
+            let message = format!("the request took longer than {s} s; try again");
+            ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "timeout", message).into_response()
+        })
 }
