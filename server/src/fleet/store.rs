@@ -439,7 +439,7 @@ impl FleetStore {
         .fetch_optional(&self.pool)
         .await?;
         match row {
-            Some(r) => Ok(positions_of(&r)?),
+            Some(r) => Ok(Positions::from_row(&r)?),
             None => Err(StoreError::Refused(format!(
                 "robot `{robot_id}` is not registered"
             ))),
@@ -467,7 +467,7 @@ impl FleetStore {
                 batch.robot_id
             )));
         };
-        let stored = positions_of(&row)?;
+        let stored = Positions::from_row(&row)?;
         if batch.after != stored {
             let reason = if batch.after.records < stored.records
                 || batch.after.telemetry < stored.telemetry
@@ -730,7 +730,7 @@ impl FleetStore {
                 Ok(RobotInfo {
                     robot_id: r.try_get("robot_id")?,
                     last_contact_at: r.try_get("contact")?,
-                    positions: positions_of(r)?,
+                    positions: Positions::from_row(r)?,
                     status: r.try_get("status")?,
                     transfers: r.try_get("transfers")?,
                 })
@@ -738,17 +738,6 @@ impl FleetStore {
             .collect::<Result<_, sqlx::Error>>()
             .map_err(StoreError::from)
     }
-}
-
-fn positions_of(r: &sqlx::postgres::PgRow) -> Result<Positions, sqlx::Error> {
-    Ok(Positions {
-        records: r.try_get("records_position")?,
-        telemetry: (
-            r.try_get("telemetry_transfer")?,
-            r.try_get("telemetry_tick")?,
-        ),
-        maps: (r.try_get("maps_transfer")?, r.try_get("maps_tick")?),
-    })
 }
 
 /// Refuses a batch that is malformed in itself, naming the field and the limit.

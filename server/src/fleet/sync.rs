@@ -440,17 +440,7 @@ async fn local_positions(pool: &SqlitePool) -> Result<(Positions, Option<String>
     let r = sqlx::query("SELECT * FROM fleet_sync WHERE id = 1")
         .fetch_one(pool)
         .await?;
-    Ok((
-        Positions {
-            records: r.try_get("records_position")?,
-            telemetry: (
-                r.try_get("telemetry_transfer")?,
-                r.try_get("telemetry_tick")?,
-            ),
-            maps: (r.try_get("maps_transfer")?, r.try_get("maps_tick")?),
-        },
-        r.try_get("last_success_at")?,
-    ))
+    Ok((Positions::from_row(&r)?, r.try_get("last_success_at")?))
 }
 
 /// Whether an `http://` URL names this machine (127.0.0.0/8, ::1 or localhost).

@@ -54,6 +54,26 @@ pub struct Positions {
     pub maps: StreamKey,
 }
 
+impl Positions {
+    /// The positions in a row's `records_position`, `telemetry_transfer`, `telemetry_tick`,
+    /// `maps_transfer` and `maps_tick` (the robot's `fleet_sync` and the fleet's `robots` name
+    /// them alike).
+    pub fn from_row<R: sqlx::Row>(r: &R) -> Result<Self, sqlx::Error>
+    where
+        for<'a> &'a str: sqlx::ColumnIndex<R>,
+        i64: for<'a> sqlx::Decode<'a, R::Database> + sqlx::Type<R::Database>,
+    {
+        Ok(Self {
+            records: r.try_get("records_position")?,
+            telemetry: (
+                r.try_get("telemetry_transfer")?,
+                r.try_get("telemetry_tick")?,
+            ),
+            maps: (r.try_get("maps_transfer")?, r.try_get("maps_tick")?),
+        })
+    }
+}
+
 impl Default for Positions {
     fn default() -> Self {
         Self {
