@@ -803,6 +803,7 @@ async fn a_stall_in_the_lift_then_faults_in_its_recovery_lowering_on_modbus_tcp(
                 case("stall", 0, Lift, "rod_stall"),
                 case("exception", 0, Recovering, "device_fault"),
                 case("drop", 0, Recovering, "device_disconnected"),
+                case("silent", 0, Recovering, "device_timeout"),
             ],
         )],
     )
@@ -839,6 +840,7 @@ async fn a_stall_in_the_lower_stage_then_faults_in_its_recovery_on_modbus_tcp() 
                 case("stall", 0, Lower, "rod_stall"),
                 case("exception", 0, Recovering, "device_fault"),
                 case("drive-fault", 0, Recovering, "device_fault"),
+                case("late", LATE_MS, Recovering, "device_timeout"),
             ],
         )],
     )
