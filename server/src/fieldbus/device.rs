@@ -3,8 +3,8 @@
 //! there. Non-blocking and allocation-free: a `try_lock` over a few words, or the copy already
 //! held. A sample older than the bus's stale budget is a [`DeviceError::Stale`]; a drive that has
 //! not answered for longer than that budget, answered with an exception, is in fault, reports a
-//! following error (a stall, its statusword bit 13) or is unreachable gives its error ([`DriveSample::error`](super::DriveSample::error)), and the
-//! device's reading is then empty.
+//! following error (a stall, its statusword bit 13) or is unreachable gives its error
+//! ([`DriveSample::error`](super::DriveSample::error)), and the device's reading is then empty.
 
 use super::{DriveSample, Shared};
 use robot_core::hardware::file::BusDevice;
