@@ -102,47 +102,62 @@ use Operation::{
     WritePatients,
 };
 
-/// The REST routes: (method, route template, the operation it is). Who may do each operation is
-/// the one permission table ([`Operation::roles`], shared with gRPC); the role check, the OpenAPI
-/// document and the tests all read this.
-const ROLE_MATRIX: &[(&str, &str, Operation)] = &[
-    ("POST", "/api/v1/patients", WritePatients),
-    ("GET", "/api/v1/patients", ReadRecords),
-    ("GET", "/api/v1/patients/{id}", ReadRecords),
-    ("PUT", "/api/v1/patients/{id}", WritePatients),
-    ("GET", "/api/v1/transfers", ReadRecords),
-    ("GET", "/api/v1/transfers/{id}", ReadRecords),
-    ("GET", "/api/v1/transfers/{id}/telemetry", StoredTelemetry),
-    ("GET", "/api/v1/transfers/{id}/forces.svg", StoredTelemetry),
-    ("GET", "/api/v1/transfers/{id}/pressure.svg", ReadRecords),
-    (
-        "GET",
-        "/api/v1/transfers/{id}/telemetry.csv",
-        StoredTelemetry,
-    ),
-    ("POST", "/api/v1/transfers/{id}/survey", SubmitSurvey),
-    ("GET", "/api/v1/transfers/{id}/survey", ReadRecords),
-    ("GET", "/api/v1/surveys.csv", ReadRecords),
-    ("GET", "/api/v1/reports/comfort", ReadRecords),
-    ("GET", "/api/v1/reports/comfort.svg", ReadRecords),
-    ("GET", "/api/v1/me", Observe),
-    ("GET", "/api/v1/robot/limits", Observe),
-    ("GET", "/api/v1/robot/state", Observe),
-    ("GET", "/api/v1/robot/events", Observe),
-    ("POST", "/api/v1/robot/plan", Kinematics),
-    ("POST", "/api/v1/robot/emergency-stop", EmergencyStop),
-    ("POST", "/api/v1/robot/lease", Control),
-    ("DELETE", "/api/v1/robot/lease", Control),
-    ("POST", "/api/v1/robot/heartbeat", Control),
-    ("POST", "/api/v1/robot/transfers", Control),
-    ("POST", "/api/v1/robot/confirm-sling", Control),
-    ("POST", "/api/v1/robot/pause", Control),
-    ("POST", "/api/v1/robot/resume", Control),
-    ("POST", "/api/v1/robot/abort", Control),
-    ("POST", "/api/v1/robot/release-emergency-stop", Control),
-    ("POST", "/api/v1/robot/lower-onto", Control),
-    ("POST", "/api/v1/robot/recover", Control),
-];
+/// The authenticated REST routes, each written once: (method, route template, the operation it
+/// is, the handler). From these lines come [`ROLE_MATRIX`] (the role check, `/api/v1/me` and the
+/// tests read it), the router's routes and the OpenAPI document's paths. Who may do each
+/// operation is the one permission table ([`Operation::roles`], shared with gRPC).
+macro_rules! routes {
+    ($($method:ident $path:literal $op:ident $module:ident::$handler:ident;)*) => {
+        /// The REST routes: (method, route template, the operation it is).
+        const ROLE_MATRIX: &[(&str, &str, Operation)] = &[$((stringify!($method), $path, $op)),*];
+
+        /// The routes of [`ROLE_MATRIX`] on `router`.
+        fn matrix_routes(router: Router<AppState>) -> Router<AppState> {
+            use axum::routing::{MethodFilter, on};
+            router$(.route($path, on(MethodFilter::$method, $module::$handler)))*
+        }
+
+        /// The document of the routes of [`ROLE_MATRIX`].
+        #[derive(OpenApi)]
+        #[openapi(paths($($module::$handler),*))]
+        struct MatrixDoc;
+    };
+}
+
+routes! {
+    POST "/api/v1/patients" WritePatients records::create_patient;
+    GET "/api/v1/patients" ReadRecords records::list_patients;
+    GET "/api/v1/patients/{id}" ReadRecords records::get_patient;
+    PUT "/api/v1/patients/{id}" WritePatients records::update_patient;
+    GET "/api/v1/transfers" ReadRecords records::list_transfers;
+    GET "/api/v1/transfers/{id}" ReadRecords records::get_transfer;
+    GET "/api/v1/transfers/{id}/telemetry" StoredTelemetry records::transfer_telemetry;
+    GET "/api/v1/transfers/{id}/forces.svg" StoredTelemetry figures::forces_svg;
+    GET "/api/v1/transfers/{id}/pressure.svg" ReadRecords figures::pressure_svg;
+    GET "/api/v1/transfers/{id}/telemetry.csv" StoredTelemetry records::transfer_telemetry_csv;
+    POST "/api/v1/transfers/{id}/survey" SubmitSurvey records::submit_survey;
+    GET "/api/v1/transfers/{id}/survey" ReadRecords records::get_survey;
+    GET "/api/v1/surveys.csv" ReadRecords records::surveys_csv;
+    GET "/api/v1/reports/comfort" ReadRecords records::comfort_report;
+    GET "/api/v1/reports/comfort.svg" ReadRecords figures::comfort_svg;
+    GET "/api/v1/me" Observe info::me;
+    GET "/api/v1/robot/limits" Observe info::robot_limits;
+    GET "/api/v1/robot/state" Observe robot::state;
+    GET "/api/v1/robot/events" Observe robot::events;
+    POST "/api/v1/robot/plan" Kinematics robot::plan;
+    POST "/api/v1/robot/emergency-stop" EmergencyStop robot::emergency_stop;
+    POST "/api/v1/robot/lease" Control robot::acquire_lease;
+    DELETE "/api/v1/robot/lease" Control robot::release_lease;
+    POST "/api/v1/robot/heartbeat" Control robot::heartbeat;
+    POST "/api/v1/robot/transfers" Control robot::start_transfer;
+    POST "/api/v1/robot/confirm-sling" Control robot::confirm_sling;
+    POST "/api/v1/robot/pause" Control robot::pause;
+    POST "/api/v1/robot/resume" Control robot::resume;
+    POST "/api/v1/robot/abort" Control robot::abort;
+    POST "/api/v1/robot/release-emergency-stop" Control robot::release_emergency_stop;
+    POST "/api/v1/robot/lower-onto" Control robot::lower_onto;
+    POST "/api/v1/robot/recover" Control robot::recover;
+}
 
 /// The REST role matrix: every authenticated route as (method, route template, allowed roles).
 pub fn rest_role_matrix() -> Vec<(&'static str, &'static str, Vec<Role>)> {
@@ -154,69 +169,14 @@ pub fn rest_role_matrix() -> Vec<(&'static str, &'static str, Vec<Role>)> {
 
 /// The REST router.
 pub fn router(state: AppState) -> Router {
-    use axum::routing::{get, post};
-    Router::new()
-        .route(
-            "/api/v1/patients",
-            post(records::create_patient).get(records::list_patients),
-        )
-        .route(
-            "/api/v1/patients/{id}",
-            get(records::get_patient).put(records::update_patient),
-        )
-        .route("/api/v1/transfers", get(records::list_transfers))
-        .route("/api/v1/transfers/{id}", get(records::get_transfer))
-        .route(
-            "/api/v1/transfers/{id}/telemetry",
-            get(records::transfer_telemetry),
-        )
-        .route(
-            "/api/v1/transfers/{id}/telemetry.csv",
-            get(records::transfer_telemetry_csv),
-        )
-        .route(
-            "/api/v1/transfers/{id}/forces.svg",
-            get(figures::forces_svg),
-        )
-        .route(
-            "/api/v1/transfers/{id}/pressure.svg",
-            get(figures::pressure_svg),
-        )
-        .route(
-            "/api/v1/transfers/{id}/survey",
-            post(records::submit_survey).get(records::get_survey),
-        )
-        .route("/api/v1/surveys.csv", get(records::surveys_csv))
-        .route("/api/v1/reports/comfort", get(records::comfort_report))
-        .route("/api/v1/reports/comfort.svg", get(figures::comfort_svg))
-        .route("/api/v1/me", get(info::me))
-        .route("/api/v1/robot/limits", get(info::robot_limits))
-        .route("/api/v1/robot/state", get(robot::state))
-        .route("/api/v1/robot/plan", post(robot::plan))
-        .route("/api/v1/robot/emergency-stop", post(robot::emergency_stop))
-        .route(
-            "/api/v1/robot/lease",
-            post(robot::acquire_lease).delete(robot::release_lease),
-        )
-        .route("/api/v1/robot/heartbeat", post(robot::heartbeat))
-        .route("/api/v1/robot/transfers", post(robot::start_transfer))
-        .route("/api/v1/robot/confirm-sling", post(robot::confirm_sling))
-        .route("/api/v1/robot/pause", post(robot::pause))
-        .route("/api/v1/robot/resume", post(robot::resume))
-        .route("/api/v1/robot/abort", post(robot::abort))
-        .route(
-            "/api/v1/robot/release-emergency-stop",
-            post(robot::release_emergency_stop),
-        )
-        .route("/api/v1/robot/lower-onto", post(robot::lower_onto))
-        .route("/api/v1/robot/recover", post(robot::recover))
+    use axum::routing::get;
+    matrix_routes(Router::new())
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
         .route("/api/v1/openapi.json", get(openapi))
         .route(crate::web::ROUTES[0], get(crate::web::index))
         .route(crate::web::ROUTES[1], get(crate::web::file))
-        .route("/api/v1/robot/events", get(robot::events))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         // The role check, the deadline, the panic catch, the API headers, the counter and the
@@ -358,38 +318,6 @@ async fn openapi() -> Response {
         description = "The on-board server of the patient-transfer nursing robot: patients, transfers, surveys, the comfort report, and the robot's state and commands for the tablet.\n\nEvery `/api/v1` route but this document needs `Authorization: Bearer <token>`. Status codes: 400 for bad input (the body names the field), 401 without a valid token, 403 for a role that may not, 404 for unknown ids, 409 when the robot or the records refuse, 429 after repeated token failures, 503 when the control loop is busy. Errors are `{\"error\": {\"code\", \"message\", \"field\"?}}`."
     ),
     paths(
-        records::create_patient,
-        records::list_patients,
-        records::get_patient,
-        records::update_patient,
-        records::list_transfers,
-        records::get_transfer,
-        records::transfer_telemetry,
-        records::transfer_telemetry_csv,
-        records::submit_survey,
-        records::get_survey,
-        records::surveys_csv,
-        records::comfort_report,
-        figures::forces_svg,
-        figures::pressure_svg,
-        figures::comfort_svg,
-        info::me,
-        info::robot_limits,
-        robot::state,
-        robot::events,
-        robot::plan,
-        robot::emergency_stop,
-        robot::acquire_lease,
-        robot::release_lease,
-        robot::heartbeat,
-        robot::start_transfer,
-        robot::confirm_sling,
-        robot::pause,
-        robot::resume,
-        robot::abort,
-        robot::release_emergency_stop,
-        robot::lower_onto,
-        robot::recover,
         healthz,
         readyz,
         metrics,
@@ -408,7 +336,8 @@ struct ApiDoc;
 
 /// The OpenAPI document, with each operation's roles, security and auth errors from the matrix.
 pub fn openapi_document() -> Value {
-    let mut doc = serde_json::to_value(ApiDoc::openapi()).unwrap_or_else(|e| {
+    let mut doc = serde_json::to_value(ApiDoc::openapi().merge_from(MatrixDoc::openapi()))
+        .unwrap_or_else(|e| {
         tracing::error!(error = %e, "serialising the OpenAPI document");
         json!({"openapi": "3.1.0", "info": {"title": "nursebot REST API", "version": env!("CARGO_PKG_VERSION")}, "paths": {}})
     });
