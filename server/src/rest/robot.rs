@@ -760,8 +760,16 @@ const LOWERING_REFUSED: &str =
 
 /// A command handler, `POST $path` with a `$input` body: `|state, user, input| future` gives
 /// the phase after the command. Every command answers alike: the phase, 400 for a bad body,
-/// 409 saying why it was refused (`$refused`), 503 while the control loop is busy.
+/// 409 saying why it was refused (`$refused`), 503 while the control loop is busy. Given as
+/// `leased:` and `$name, $path, $command;` lines, each is a command that needs only the lease.
 macro_rules! command {
+    (leased: $($(#[doc = $doc:tt])* $name:ident, $path:tt, $command:ident;)*) => {
+        $(command! {
+            $(#[doc = $doc])*
+            $name, $path, LeaseInput, LEASED_REFUSED,
+            |s, user, input| s.robot.leased(&user, &input.lease_id, Command::$command)
+        })*
+    };
     (
         $(#[doc = $doc:tt])*
         $name:ident, $path:tt, $input:ident, $refused:ident,
@@ -791,34 +799,18 @@ macro_rules! command {
 }
 
 command! {
+    leased:
     /// The sling is fitted: lift. Needs the lease.
-    confirm_sling, "/api/v1/robot/confirm-sling", LeaseInput, LEASED_REFUSED,
-    |s, user, input| s.robot.leased(&user, &input.lease_id, Command::ConfirmSling)
-}
-
-command! {
+    confirm_sling, "/api/v1/robot/confirm-sling", ConfirmSling;
     /// Stops smoothly and holds. Needs the lease.
-    pause, "/api/v1/robot/pause", LeaseInput, LEASED_REFUSED,
-    |s, user, input| s.robot.leased(&user, &input.lease_id, Command::Pause)
-}
-
-command! {
+    pause, "/api/v1/robot/pause", Pause;
     /// Goes on after a pause (or a released emergency stop, if still on the path). Needs the lease.
-    resume, "/api/v1/robot/resume", LeaseInput, LEASED_REFUSED,
-    |s, user, input| s.robot.leased(&user, &input.lease_id, Command::Resume)
-}
-
-command! {
+    resume, "/api/v1/robot/resume", Resume;
     /// Aborts: before the lift it stops, during the lift it lowers back onto the source, in
     /// transport it holds until `lower-onto` gives a surface. Needs the lease.
-    abort, "/api/v1/robot/abort", LeaseInput, LEASED_REFUSED,
-    |s, user, input| s.robot.leased(&user, &input.lease_id, Command::Abort)
-}
-
-command! {
+    abort, "/api/v1/robot/abort", Abort;
     /// Releases the emergency stop; the robot stays held and never moves by itself. Needs the lease.
-    release_emergency_stop, "/api/v1/robot/release-emergency-stop", LeaseInput, LEASED_REFUSED,
-    |s, user, input| s.robot.leased(&user, &input.lease_id, Command::ReleaseEmergencyStop)
+    release_emergency_stop, "/api/v1/robot/release-emergency-stop", ReleaseEmergencyStop;
 }
 
 /// A lowering onto a surface within reach.
