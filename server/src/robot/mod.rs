@@ -305,33 +305,29 @@ impl Robot {
             events: events_rx,
             ..
         } = handle;
-        // The recorders, a thread each.
-        let spawn = |name: &str, record: Box<dyn FnOnce(Arc<Inner>) + Send>| {
-            let i = inner.clone();
-            std::thread::Builder::new()
-                .name(name.into())
-                .spawn(move || record(i))
-        };
-        threads.push(spawn(
+        // The recorders, a thread each, named in this order.
+        let names = [
             "events",
-            Box::new(move |i| i.record_events(events_rx)),
-        )?);
-        threads.push(spawn(
             "telemetry",
-            Box::new(move |i| i.record_telemetry(telemetry_rx)),
-        )?);
-        threads.push(spawn(
             "pressure",
-            Box::new(move |i| i.record_pressure(pressure_rx)),
-        )?);
-        threads.push(spawn(
             "stored-telemetry",
-            Box::new(move |i| i.store(stored_telemetry)),
-        )?);
-        threads.push(spawn(
             "stored-pressure",
+        ];
+        let recorders: [Box<dyn FnOnce(Arc<Inner>) + Send>; 5] = [
+            Box::new(move |i| i.record_events(events_rx)),
+            Box::new(move |i| i.record_telemetry(telemetry_rx)),
+            Box::new(move |i| i.record_pressure(pressure_rx)),
+            Box::new(move |i| i.store(stored_telemetry)),
             Box::new(move |i| i.store(stored_pressure)),
-        )?);
+        ];
+        for (name, record) in names.into_iter().zip(recorders) {
+            let i = inner.clone();
+            threads.push(
+                std::thread::Builder::new()
+                    .name(name.into())
+                    .spawn(move || record(i))?,
+            );
+        }
         let me = Self {
             inner,
             threads: Arc::new(Mutex::new(threads)),
