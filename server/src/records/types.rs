@@ -24,7 +24,8 @@ pub struct UnknownName {
 /// Reads and writes a vocabulary type as its name: `parse`, `FromStr`, `Display`, serde, an
 /// OpenAPI string enum and sqlx encoding to and decoding from text (a stored name outside the
 /// vocabulary reads back as a decoding error). The type has `ALL` and `name(self)`; given as an
-/// enum of `Variant = "name"`, it is declared with them.
+/// enum of `Variant = "name"`, or as a struct wrapping a core enum with its variants listed, it is
+/// declared with them.
 macro_rules! named {
     (@count) => { 0 };
     (@count $x:ident $($rest:ident)*) => { 1 + named!(@count $($rest)*) };
@@ -47,6 +48,26 @@ macro_rules! named {
                 match self {
                     $(Self::$variant => $name,)*
                 }
+            }
+        }
+        named!($ty, $what);
+    };
+    (
+        $(#[$meta:meta])*
+        pub struct $ty:ident($core:path, $what:literal) { $($variant:ident),* }
+    ) => {
+        $(#[$meta])*
+        pub struct $ty(pub $core);
+        impl $ty {
+            /// Every one, in order.
+            pub const ALL: [Self; named!(@count $($variant)*)] = {
+                type Core = $core;
+                [$(Self(Core::$variant)),*]
+            };
+
+            /// The stored and wire name.
+            pub fn name(self) -> &'static str {
+                self.0.name()
             }
         }
         named!($ty, $what);
@@ -224,51 +245,21 @@ named! {
     }
 }
 
-/// A survey stage (the core's [`robot_core::tactile::SurveyStage`], with its names on the wire).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub struct SurveyStage(pub robot_core::tactile::SurveyStage);
-
-impl SurveyStage {
-    /// The four, in order.
-    pub const ALL: [Self; 4] = {
-        use robot_core::tactile::SurveyStage as S;
-        [
-            Self(S::Starting),
-            Self(S::Lifting),
-            Self(S::Steady),
-            Self(S::Lowering),
-        ]
-    };
-
-    /// The stored and wire name.
-    pub fn name(self) -> &'static str {
-        self.0.name()
+named! {
+    /// A survey stage (the core's [`robot_core::tactile::SurveyStage`], with its names on the wire).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+    pub struct SurveyStage(robot_core::tactile::SurveyStage, "a survey stage") {
+        Starting, Lifting, Steady, Lowering
     }
 }
-named!(SurveyStage, "a survey stage");
 
-/// A transfer stage (the core's [`robot_core::plan::Stage`], with its names on the wire).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub struct TransferStage(pub robot_core::plan::Stage);
-
-impl TransferStage {
-    /// The four, in order.
-    pub const ALL: [Self; 4] = {
-        use robot_core::plan::Stage as S;
-        [
-            Self(S::Approach),
-            Self(S::Lift),
-            Self(S::SteadyTransport),
-            Self(S::Lower),
-        ]
-    };
-
-    /// The stored and wire name.
-    pub fn name(self) -> &'static str {
-        self.0.name()
+named! {
+    /// A transfer stage (the core's [`robot_core::plan::Stage`], with its names on the wire).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+    pub struct TransferStage(robot_core::plan::Stage, "a transfer stage") {
+        Approach, Lift, SteadyTransport, Lower
     }
 }
-named!(TransferStage, "a transfer stage");
 
 /// Longest ward code (ours).
 pub const WARD_CODE_MAX: usize = 32;
