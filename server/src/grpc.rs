@@ -99,11 +99,14 @@ pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(10);
 /// How long a keep-alive ping may go unanswered (ours).
 pub const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(20);
 
-/// What every service holds: the application state and the shutdown signal its streams watch.
+/// What every service holds, and the one type that serves them all: the application state, the
+/// shutdown signal its streams watch, and the kinematics' workspace gate.
 #[derive(Clone)]
 struct Ctx {
     state: AppState,
     stop: watch::Receiver<bool>,
+    /// One workspace analysis at a time: a fine grid takes minutes of CPU.
+    workspace: std::sync::Arc<tokio::sync::Semaphore>,
 }
 
 /// Serves gRPC on a listener (over TLS when `tls` is given) until `shutdown` resolves. Open streams are ended first, so a
@@ -115,24 +118,18 @@ pub async fn serve(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     let (stop_tx, stop) = watch::channel(false);
-    let ctx = Ctx { state, stop };
+    let ctx = Ctx {
+        state,
+        stop,
+        workspace: std::sync::Arc::new(tokio::sync::Semaphore::new(1)),
+    };
 
     let (reporter, health) = tonic_health::server::health_reporter();
-    reporter
-        .set_serving::<RobotControlServer<control::RobotControlService>>()
-        .await;
-    reporter
-        .set_serving::<TelemetryServer<telemetry::TelemetryService>>()
-        .await;
-    reporter
-        .set_serving::<SimulationServer<simulation::SimulationService>>()
-        .await;
-    reporter
-        .set_serving::<KinematicsServer<kinematics::KinematicsService>>()
-        .await;
-    reporter
-        .set_serving::<RecordsServer<records::RecordsService>>()
-        .await;
+    reporter.set_serving::<RobotControlServer<Ctx>>().await;
+    reporter.set_serving::<TelemetryServer<Ctx>>().await;
+    reporter.set_serving::<SimulationServer<Ctx>>().await;
+    reporter.set_serving::<KinematicsServer<Ctx>>().await;
+    reporter.set_serving::<RecordsServer<Ctx>>().await;
     // Both reflection services: v1, and v1alpha for the clients that still ask only for it
     // (Python's grpcio-reflection, many GUI tools).
     let reflection_builder = || {
@@ -170,19 +167,11 @@ pub async fn serve(
         .add_service(health)
         .add_service(reflection)
         .add_service(reflection_v1alpha)
-        .add_service(RobotControlServer::new(control::RobotControlService::new(
-            ctx.clone(),
-        )))
-        .add_service(TelemetryServer::new(telemetry::TelemetryService::new(
-            ctx.clone(),
-        )))
-        .add_service(SimulationServer::new(simulation::SimulationService::new(
-            ctx.clone(),
-        )))
-        .add_service(KinematicsServer::new(kinematics::KinematicsService::new(
-            ctx.clone(),
-        )))
-        .add_service(RecordsServer::new(records::RecordsService::new(ctx)))
+        .add_service(RobotControlServer::new(ctx.clone()))
+        .add_service(TelemetryServer::new(ctx.clone()))
+        .add_service(SimulationServer::new(ctx.clone()))
+        .add_service(KinematicsServer::new(ctx.clone()))
+        .add_service(RecordsServer::new(ctx))
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await?;
     Ok(())

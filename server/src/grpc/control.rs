@@ -24,23 +24,15 @@ const STATE_RATE_DEFAULT_HZ: f64 = 10.0;
 /// StreamState's highest rate, Hz (proto).
 const STATE_RATE_MAX_HZ: f64 = 100.0;
 
-/// The RobotControl service.
-pub(super) struct RobotControlService {
-    ctx: Ctx,
-}
-
-impl RobotControlService {
-    pub(super) fn new(ctx: Ctx) -> Self {
-        Self { ctx }
-    }
-
+/// The RobotControl service's own steps.
+impl Ctx {
     /// A motion command that needs the lease.
     async fn leased(
         &self,
         request: Request<LeaseCommand>,
         command: Command,
     ) -> Result<Response<CommandReply>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let user = caller(&request)?;
         let phase = s
             .robot
@@ -56,7 +48,7 @@ impl RobotControlService {
         request: Request<SurfaceCommand>,
         recovery: bool,
     ) -> Result<Response<CommandReply>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let user = caller(&request)?;
         let r = request.get_ref();
         let surface = convert::surface(r.surface.as_ref(), "surface", s.robot.params())?;
@@ -70,12 +62,12 @@ impl RobotControlService {
 }
 
 #[tonic::async_trait]
-impl RobotControl for RobotControlService {
+impl RobotControl for Ctx {
     async fn acquire_lease(
         &self,
         request: Request<AcquireLeaseRequest>,
     ) -> Result<Response<Lease>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let user = caller(&request)?;
         let r = request.get_ref();
         let lease = s
@@ -90,7 +82,7 @@ impl RobotControl for RobotControlService {
         &self,
         request: Request<LeaseCommand>,
     ) -> Result<Response<Lease>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let user = caller(&request)?;
         s.robot
             .release_lease(&user, &request.get_ref().lease_id)
@@ -103,7 +95,7 @@ impl RobotControl for RobotControlService {
         &self,
         request: Request<LeaseCommand>,
     ) -> Result<Response<HeartbeatReply>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let user = caller(&request)?;
         s.robot
             .heartbeat(&user, &request.get_ref().lease_id)
@@ -120,7 +112,7 @@ impl RobotControl for RobotControlService {
         &self,
         request: Request<StartTransferRequest>,
     ) -> Result<Response<StartTransferReply>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let user = caller(&request)?;
         let r = request.get_ref();
         if r.patient_id <= 0 {
@@ -215,7 +207,6 @@ impl RobotControl for RobotControlService {
         let user = caller(&request)?;
         // The core stops first and then audits the reason.
         let phase = self
-            .ctx
             .state
             .robot
             .emergency_stop(&user, &request.get_ref().reason, Door::Grpc)
@@ -236,7 +227,7 @@ impl RobotControl for RobotControlService {
         &self,
         request: Request<GetStateRequest>,
     ) -> Result<Response<RobotState>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let user = caller(&request)?;
         Ok(Response::new(convert::robot_state(
             &s.robot,
@@ -251,7 +242,7 @@ impl RobotControl for RobotControlService {
         &self,
         request: Request<StreamStateRequest>,
     ) -> Result<Response<Self::StreamStateStream>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let user = caller(&request)?;
         let rate = stream_rate(
             request.get_ref().rate_hz,
@@ -262,7 +253,7 @@ impl RobotControl for RobotControlService {
         let (tx, rx) = mpsc::channel(4);
         let robot = s.robot.clone();
         let sync = s.fleet_sync.clone();
-        let mut stop = self.ctx.stop.clone();
+        let mut stop = self.stop.clone();
         let revoked = super::until_revoked(s, &request);
         tokio::spawn(async move {
             let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / rate));

@@ -12,30 +12,14 @@ use crate::proto::{
 use crate::robot::RobotError;
 use robot_core::mechanism::{LEGS, Payload};
 use robot_core::{Mechanism, Pose};
-use std::sync::Arc;
-use tokio::sync::Semaphore;
 use tonic::{Request, Response, Status};
 
 /// Threads one workspace analysis uses (ours: the control loop keeps the rest of the cores).
 const WORKSPACE_THREADS: usize = 2;
 
-/// The Kinematics service.
-pub(super) struct KinematicsService {
-    ctx: Ctx,
-    /// One workspace analysis at a time: a fine grid takes minutes of CPU.
-    workspace: Arc<Semaphore>,
-}
-
-impl KinematicsService {
-    pub(super) fn new(ctx: Ctx) -> Self {
-        Self {
-            ctx,
-            workspace: Arc::new(Semaphore::new(1)),
-        }
-    }
-
+impl Ctx {
     fn mechanism(&self) -> &Mechanism {
-        self.ctx.state.robot.planner().mechanism()
+        self.state.robot.planner().mechanism()
     }
 }
 
@@ -106,7 +90,7 @@ pub(super) fn forward_kinematics_reply(
 }
 
 #[tonic::async_trait]
-impl Kinematics for KinematicsService {
+impl Kinematics for Ctx {
     async fn pose(&self, request: Request<PoseRequest>) -> Result<Response<PoseReply>, Status> {
         pose_reply(self.mechanism(), request.get_ref()).map(Response::new)
     }
@@ -122,7 +106,7 @@ impl Kinematics for KinematicsService {
         &self,
         request: Request<WorkspaceRequest>,
     ) -> Result<Response<WorkspaceReply>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let robot = s.robot.params().clone();
         let raw = request.get_ref().step_mm;
         let default_step_mm = robot_core::units::file_mm(robot.workspace.default_step_m);
@@ -173,7 +157,7 @@ impl Kinematics for KinematicsService {
         &self,
         request: Request<PlanTransferRequest>,
     ) -> Result<Response<PlanTransferReply>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let user = caller(&request)?;
         let r = request.get_ref();
         let robot = &s.robot;

@@ -13,17 +13,6 @@ use crate::proto::{
 use crate::records::{self, ComfortLevel, TransferFilter};
 use tonic::{Request, Response, Status};
 
-/// The Records service.
-pub(super) struct RecordsService {
-    ctx: Ctx,
-}
-
-impl RecordsService {
-    pub(super) fn new(ctx: Ctx) -> Self {
-        Self { ctx }
-    }
-}
-
 /// A filter's time bounds and patient, checked.
 fn filter(
     patient_id: i64,
@@ -46,12 +35,12 @@ fn db_status(e: crate::db::DbError) -> Status {
 }
 
 #[tonic::async_trait]
-impl Records for RecordsService {
+impl Records for Ctx {
     async fn create_patient(
         &self,
         request: Request<CreatePatientRequest>,
     ) -> Result<Response<Patient>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let r = request.get_ref();
         let ward = records::ward_code(&r.ward_code).map_err(robot_status)?;
         let p = records::new_patient(s.robot.params(), ward, r.height_mm, r.weight_kg)
@@ -64,7 +53,7 @@ impl Records for RecordsService {
         &self,
         request: Request<ListPatientsRequest>,
     ) -> Result<Response<ListPatientsReply>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let raw = request.get_ref().ward_code.trim();
         let ward = (!raw.is_empty()).then(|| records::ward_code(raw));
         let ward = ward.transpose().map_err(robot_status)?;
@@ -78,7 +67,7 @@ impl Records for RecordsService {
         &self,
         request: Request<ListTransfersRequest>,
     ) -> Result<Response<ListTransfersReply>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let r = request.get_ref();
         let outcome = records::outcome(Some(&r.outcome)).map_err(robot_status)?;
         let f = filter(r.patient_id, &r.since, &r.until, outcome)?;
@@ -95,7 +84,7 @@ impl Records for RecordsService {
         &self,
         request: Request<GetTransferRequest>,
     ) -> Result<Response<TransferDetail>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let id = request.get_ref().transfer_id;
         let store = &s.records;
         let transfer = store.transfer(id).await.map_err(db_status)?;
@@ -114,7 +103,7 @@ impl Records for RecordsService {
         &self,
         request: Request<SubmitSurveyRequest>,
     ) -> Result<Response<Survey>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let user = caller(&request)?;
         let r = request.into_inner();
         let level = |field: &str, given: &str| {
@@ -141,7 +130,7 @@ impl Records for RecordsService {
         &self,
         request: Request<ComfortReportRequest>,
     ) -> Result<Response<ComfortReportReply>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let r = request.get_ref();
         let f = filter(r.patient_id, &r.since, &r.until, None)?;
         let report = s.records.comfort_report(&f).await.map_err(db_status)?;

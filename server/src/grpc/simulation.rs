@@ -15,24 +15,13 @@ use tonic::{Request, Response, Status};
 /// `encoder-dropout:4@86400.125`, is under 40).
 const SPEC_MAX_CHARS: usize = 100;
 
-/// The Simulation service.
-pub(super) struct SimulationService {
-    ctx: Ctx,
-}
-
-impl SimulationService {
-    pub(super) fn new(ctx: Ctx) -> Self {
-        Self { ctx }
-    }
-}
-
 #[tonic::async_trait]
-impl Simulation for SimulationService {
+impl Simulation for Ctx {
     async fn set_speed(
         &self,
         request: Request<SetSpeedRequest>,
     ) -> Result<Response<SetSpeedReply>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let user = caller(&request)?;
         let r = request.get_ref();
         // The core takes 0 for "as fast as possible"; the API says so with its own flag.
@@ -58,7 +47,7 @@ impl Simulation for SimulationService {
         &self,
         request: Request<InjectFaultRequest>,
     ) -> Result<Response<InjectFaultReply>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let user = caller(&request)?;
         let spec = request.get_ref().spec.trim();
         // Refused before it is parsed, so no error echoes a huge spec back.
@@ -84,7 +73,7 @@ impl Simulation for SimulationService {
         &self,
         request: Request<ClearFaultsRequest>,
     ) -> Result<Response<ClearFaultsReply>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let user = caller(&request)?;
         s.robot.clear_faults(&user).await.map_err(robot_status)?;
         Ok(Response::new(ClearFaultsReply {}))

@@ -19,17 +19,6 @@ const BUFFER: usize = 256;
 /// Slack on robot time when thinning samples, s (ticks are exact multiples of the period).
 const TIME_SLACK_S: f64 = 1e-9;
 
-/// The Telemetry service.
-pub(super) struct TelemetryService {
-    ctx: Ctx,
-}
-
-impl TelemetryService {
-    pub(super) fn new(ctx: Ctx) -> Self {
-        Self { ctx }
-    }
-}
-
 /// The next item of a broadcast that may not be subscribed (then never).
 async fn next<T: Clone>(rx: &mut Option<broadcast::Receiver<T>>) -> Result<T, RecvError> {
     match rx {
@@ -51,14 +40,14 @@ pub(super) async fn ended(
 }
 
 #[tonic::async_trait]
-impl Telemetry for TelemetryService {
+impl Telemetry for Ctx {
     type StreamTelemetryStream = ReceiverStream<Result<TelemetrySample, Status>>;
 
     async fn stream_telemetry(
         &self,
         request: Request<StreamTelemetryRequest>,
     ) -> Result<Response<Self::StreamTelemetryStream>, Status> {
-        let s = &self.ctx.state;
+        let s = &self.state;
         let r = request.get_ref();
         let loop_hz = s.robot.params().control.rate_hz;
         let rate = stream_rate(r.rate_hz, RATE_DEFAULT_HZ.min(loop_hz), loop_hz, "rate_hz")?;
@@ -68,7 +57,7 @@ impl Telemetry for TelemetryService {
             .include_pressure_maps
             .then(|| s.robot.subscribe_pressure());
         let (tx, rx) = mpsc::channel(BUFFER);
-        let mut stop = self.ctx.stop.clone();
+        let mut stop = self.stop.clone();
         let revoked = super::until_revoked(s, &request);
         tokio::spawn(async move {
             let mut next_s = f64::NEG_INFINITY;
