@@ -77,26 +77,10 @@ pub(super) fn mechanism_status(e: MechanismError, prefix: &str) -> Status {
 
 // --- shared types ------------------------------------------------------------------------------
 
-/// A phase as the API's enum.
+/// A phase as the API's enum: the proto numbers the phases in the core's order from 1, as the
+/// REST `phase_code` does (the test below holds every name to its number).
 pub(super) fn phase(p: Phase) -> pb::Phase {
-    match p {
-        Phase::Idle => pb::Phase::Idle,
-        Phase::Approach => pb::Phase::Approach,
-        Phase::AwaitingSling => pb::Phase::AwaitingSling,
-        Phase::Lift => pb::Phase::Lift,
-        Phase::SteadyTransport => pb::Phase::SteadyTransport,
-        Phase::Lower => pb::Phase::Lower,
-        Phase::Paused => pb::Phase::Paused,
-        Phase::Aborting => pb::Phase::Aborting,
-        Phase::AbortHold => pb::Phase::AbortHold,
-        Phase::Held => pb::Phase::Held,
-        Phase::EmergencyStopped => pb::Phase::EmergencyStopped,
-        Phase::Recovering => pb::Phase::Recovering,
-        Phase::RecoveryRequired => pb::Phase::RecoveryRequired,
-        Phase::Completed => pb::Phase::Completed,
-        Phase::Aborted => pb::Phase::Aborted,
-        Phase::Recovered => pb::Phase::Recovered,
-    }
+    pb::Phase::try_from(crate::rest::phase_code(p)).unwrap_or(pb::Phase::Unspecified)
 }
 
 /// The reply to an accepted command.
