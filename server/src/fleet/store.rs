@@ -8,10 +8,7 @@
 
 use super::wire::{self, Ack, Batch, Positions, RECORD_TABLES, TELEMETRY_VALUE_COLUMNS};
 use crate::db::{SurveyRow, TransferFilter, TransferRow};
-use crate::records::{
-    ComfortLevel, ComfortReport, EventKind, FaultRow, GapRow, PhaseRow, PressureSummaryRow,
-    SURVEY_FIELDS, StageSummaryRow, TransferDetail,
-};
+use crate::records::{ComfortLevel, ComfortReport, EventKind, SURVEY_FIELDS, TransferDetail};
 use sqlx::FromRow;
 use sqlx::postgres::{PgPool, PgPoolOptions};
 use sqlx::{Postgres, Row, Transaction};
@@ -640,64 +637,44 @@ impl FleetStore {
         else {
             return Ok(None);
         };
-        let events = |sql: &'static str, kind: EventKind| {
-            sqlx::query(sql).bind(robot).bind(id).bind(kind.name())
-        };
-        let phases = events(
+        // The rows of this transfer a query reads: `$1` the robot, `$2` the transfer and, when
+        // given, `$3` an event kind.
+        macro_rules! rows {
+            ($sql:expr $(, $kind:expr)?) => {
+                sqlx::query_as($sql)
+                    .bind(robot)
+                    .bind(id)
+                    $(.bind($kind.name()))?
+                    .fetch_all(&self.pool)
+                    .await?
+            };
+        }
+        let phases = rows!(
             "SELECT name AS phase, robot_time_s, created_at AS at FROM events \
              WHERE robot_id = $1 AND transfer_id = $2 AND kind = $3 ORDER BY local_id",
-            EventKind::Phase,
-        )
-        .fetch_all(&self.pool)
-        .await?
-        .iter()
-        .map(PhaseRow::from_row)
-        .collect::<Result<_, _>>()?;
-        let faults = events(
+            EventKind::Phase
+        );
+        let faults = rows!(
             "SELECT name AS code, (detail->>'rod')::bigint AS rod, robot_time_s, \
              detail->>'advice' AS advice, created_at AS at FROM events \
              WHERE robot_id = $1 AND transfer_id = $2 AND kind = $3 ORDER BY local_id",
-            EventKind::Fault,
-        )
-        .fetch_all(&self.pool)
-        .await?
-        .iter()
-        .map(FaultRow::from_row)
-        .collect::<Result<_, _>>()?;
-        let gaps = events(
+            EventKind::Fault
+        );
+        let gaps = rows!(
             "SELECT name AS stream, (detail->>'dropped')::bigint AS dropped, \
              (detail->>'from_s')::float8 AS from_s, (detail->>'to_s')::float8 AS to_s FROM events \
              WHERE robot_id = $1 AND transfer_id = $2 AND kind = $3 ORDER BY local_id",
-            EventKind::RecordGap,
-        )
-        .fetch_all(&self.pool)
-        .await?
-        .iter()
-        .map(GapRow::from_row)
-        .collect::<Result<_, _>>()?;
-        let stages = sqlx::query(
-            "SELECT * FROM stage_summaries WHERE robot_id = $1 AND transfer_id = $2 ORDER BY start_s",
-        )
-        .bind(robot)
-        .bind(id)
-        .fetch_all(&self.pool)
-        .await?
-        .iter()
-        .map(StageSummaryRow::from_row)
-        .collect::<Result<_, _>>()?;
+            EventKind::RecordGap
+        );
+        let stages = rows!(
+            "SELECT * FROM stage_summaries WHERE robot_id = $1 AND transfer_id = $2 ORDER BY start_s"
+        );
         // The robot reads these through its (transfer_id, survey_stage) key, so in stage-name
         // order; the same order here.
-        let pressure = sqlx::query(
+        let pressure = rows!(
             "SELECT * FROM pressure_summaries WHERE robot_id = $1 AND transfer_id = $2 \
-             ORDER BY survey_stage",
-        )
-        .bind(robot)
-        .bind(id)
-        .fetch_all(&self.pool)
-        .await?
-        .iter()
-        .map(PressureSummaryRow::from_row)
-        .collect::<Result<_, _>>()?;
+             ORDER BY survey_stage"
+        );
         let survey =
             sqlx::query_as("SELECT * FROM surveys WHERE robot_id = $1 AND transfer_id = $2")
                 .bind(robot)
