@@ -627,7 +627,7 @@ async fn main() -> anyhow::Result<()> {
                 seen >= want
             })
             .map_or(0, |i| {
-                (i as u64 + 1) * robot_core::control::LATENESS_BUCKET_US
+                (i as u64 + 1) * robot_core::control::LATENESS_BUCKET_NS / 1000
             })
     };
     println!(

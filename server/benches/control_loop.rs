@@ -161,9 +161,9 @@ fn main() {
             robot.control.rate_hz,
             if moving { "moving (approach)" } else { "idle" },
             s.ticks,
-            s.lateness_p50_us,
-            s.lateness_p99_us,
-            s.lateness_max_us,
+            s.lateness_p50_ns / 1000,
+            s.lateness_p99_ns / 1000,
+            s.lateness_max_ns as f64 / 1000.0,
             s.deadline_misses,
             s.telemetry_dropped
         );

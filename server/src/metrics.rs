@@ -9,7 +9,7 @@ use prometheus_client::metrics::counter::{ConstCounter, Counter};
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::ConstGauge;
 use prometheus_client::registry::Registry;
-use robot_core::control::{LATENESS_BUCKET_US, LoopStats};
+use robot_core::control::{LATENESS_BUCKET_NS, LoopStats};
 use std::borrow::Cow;
 
 /// Histogram bucket edges reported for tick lateness, µs.
@@ -124,7 +124,7 @@ impl Lateness {
             .chain(std::iter::once((f64::INFINITY, 0)))
             .collect();
         for (i, n) in stats.lateness_histogram.iter().enumerate() {
-            let upper_us = (i as u64 + 1) * LATENESS_BUCKET_US;
+            let upper_us = (i as u64 + 1) * LATENESS_BUCKET_NS / 1000;
             // The first reported edge at or above the fine bucket's upper edge, else +Inf.
             let edge = LATENESS_EDGES_US
                 .iter()
@@ -135,7 +135,7 @@ impl Lateness {
         Self {
             count: buckets.iter().map(|(_, n)| n).sum(),
             buckets,
-            sum_s: stats.lateness_sum_s,
+            sum_s: stats.lateness_sum_ns as f64 * 1e-9,
         }
     }
 }
@@ -163,10 +163,10 @@ mod tests {
             pressure_dropped: 0,
             stored_telemetry_dropped: 0,
             stored_pressure_dropped: 0,
-            lateness_p50_us: 0.0,
-            lateness_p99_us: 0.0,
-            lateness_max_us: 0.0,
-            lateness_sum_s: 0.0,
+            lateness_p50_ns: 0,
+            lateness_p99_ns: 0,
+            lateness_max_ns: 0,
+            lateness_sum_ns: 0,
             lateness_histogram: Vec::new(),
         }
     }

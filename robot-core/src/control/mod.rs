@@ -18,7 +18,7 @@ mod state;
 pub use engine::{Engine, EngineConfig, StageSummary};
 pub use monitor::FaultCode;
 pub use runner::{
-    Clock, LATENESS_BUCKET_US, LoopCounters, LoopEnds, LoopHandle, LoopStats, PRESSURE_STORE_HZ,
+    Clock, LATENESS_BUCKET_NS, LoopCounters, LoopEnds, LoopHandle, LoopStats, PRESSURE_STORE_HZ,
     Runner, STORED_QUEUE_S, SimulatedClock, TELEMETRY_STORE_HZ, loop_channels,
     loop_channels_holding,
 };

@@ -63,8 +63,9 @@ pub const STORED_QUEUE_S: f64 = 600.0;
 /// shipped 1 kHz keep every tick; beyond that the burst would only run stale ticks.
 pub const SKIP_AFTER_PERIODS: u64 = 10;
 
-/// Width of a lateness histogram bucket, µs.
-pub const LATENESS_BUCKET_US: u64 = 5;
+/// Width of a lateness histogram bucket, ns (5 µs; the loop counts in its clock's unit and the
+/// server's reports convert).
+pub const LATENESS_BUCKET_NS: u64 = 5_000;
 /// Lateness buckets (the last one holds everything beyond).
 pub const LATENESS_BUCKETS: usize = 401;
 
@@ -89,8 +90,8 @@ pub struct LoopCounters {
     pub lateness_max_ns: AtomicU64,
     /// All lateness added up, ns.
     pub lateness_sum_ns: AtomicU64,
-    /// Lateness histogram, [`LATENESS_BUCKET_US`]-wide buckets.
-    pub lateness_us: [AtomicU64; LATENESS_BUCKETS],
+    /// Lateness histogram, [`LATENESS_BUCKET_NS`]-wide buckets.
+    pub lateness_buckets: [AtomicU64; LATENESS_BUCKETS],
 }
 
 impl Default for LoopCounters {
@@ -105,7 +106,7 @@ impl Default for LoopCounters {
             stored_pressure_dropped: AtomicU64::new(0),
             lateness_max_ns: AtomicU64::new(0),
             lateness_sum_ns: AtomicU64::new(0),
-            lateness_us: std::array::from_fn(|_| AtomicU64::new(0)),
+            lateness_buckets: std::array::from_fn(|_| AtomicU64::new(0)),
         }
     }
 }
@@ -127,15 +128,15 @@ pub struct LoopStats {
     pub stored_telemetry_dropped: u64,
     /// Stored pressure maps dropped.
     pub stored_pressure_dropped: u64,
-    /// Lateness percentiles (50, 99) and maximum, µs (percentiles to the bucket's upper edge).
-    pub lateness_p50_us: f64,
+    /// Lateness percentiles (50, 99) and maximum, ns (percentiles to the bucket's upper edge).
+    pub lateness_p50_ns: u64,
     /// 99th percentile.
-    pub lateness_p99_us: f64,
+    pub lateness_p99_ns: u64,
     /// Maximum.
-    pub lateness_max_us: f64,
-    /// All lateness added up, s.
-    pub lateness_sum_s: f64,
-    /// The histogram's counts.
+    pub lateness_max_ns: u64,
+    /// All lateness added up, ns.
+    pub lateness_sum_ns: u64,
+    /// The histogram's counts, [`LATENESS_BUCKET_NS`]-wide buckets.
     pub lateness_histogram: Vec<u64>,
 }
 
@@ -143,24 +144,24 @@ impl LoopCounters {
     /// Reads the counters.
     pub fn stats(&self) -> LoopStats {
         let histogram: Vec<u64> = self
-            .lateness_us
+            .lateness_buckets
             .iter()
             .map(|c| c.load(Ordering::Relaxed))
             .collect();
         let total: u64 = histogram.iter().sum();
         let percentile = |p: f64| {
             if total == 0 {
-                return 0.0;
+                return 0;
             }
             let want = (p * total as f64).ceil() as u64;
             let mut seen = 0;
             for (i, c) in histogram.iter().enumerate() {
                 seen += c;
                 if seen >= want {
-                    return ((i as u64 + 1) * LATENESS_BUCKET_US) as f64;
+                    return (i as u64 + 1) * LATENESS_BUCKET_NS;
                 }
             }
-            (LATENESS_BUCKETS as u64 * LATENESS_BUCKET_US) as f64
+            LATENESS_BUCKETS as u64 * LATENESS_BUCKET_NS
         };
         LoopStats {
             ticks: self.ticks.load(Ordering::Relaxed),
@@ -170,17 +171,17 @@ impl LoopCounters {
             pressure_dropped: self.pressure_dropped.load(Ordering::Relaxed),
             stored_telemetry_dropped: self.stored_telemetry_dropped.load(Ordering::Relaxed),
             stored_pressure_dropped: self.stored_pressure_dropped.load(Ordering::Relaxed),
-            lateness_p50_us: percentile(0.50),
-            lateness_p99_us: percentile(0.99),
-            lateness_max_us: self.lateness_max_ns.load(Ordering::Relaxed) as f64 / 1000.0,
-            lateness_sum_s: self.lateness_sum_ns.load(Ordering::Relaxed) as f64 * 1e-9,
+            lateness_p50_ns: percentile(0.50),
+            lateness_p99_ns: percentile(0.99),
+            lateness_max_ns: self.lateness_max_ns.load(Ordering::Relaxed),
+            lateness_sum_ns: self.lateness_sum_ns.load(Ordering::Relaxed),
             lateness_histogram: histogram,
         }
     }
 
     fn record_lateness(&self, ns: u64) {
-        let bucket = ((ns / 1000) / LATENESS_BUCKET_US).min(LATENESS_BUCKETS as u64 - 1) as usize;
-        self.lateness_us[bucket].fetch_add(1, Ordering::Relaxed);
+        let bucket = (ns / LATENESS_BUCKET_NS).min(LATENESS_BUCKETS as u64 - 1) as usize;
+        self.lateness_buckets[bucket].fetch_add(1, Ordering::Relaxed);
         self.lateness_max_ns.fetch_max(ns, Ordering::Relaxed);
         self.lateness_sum_ns.fetch_add(ns, Ordering::Relaxed);
     }

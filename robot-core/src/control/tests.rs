@@ -694,8 +694,8 @@ fn the_loop_keeps_running_against_a_clock_until_told_to_stop() {
     assert!(stats.ticks >= 5_000);
     // A simulated clock is never late.
     assert_eq!(stats.deadline_misses, 0);
-    assert_eq!(stats.lateness_max_us, 0.0);
-    assert_eq!(stats.lateness_p99_us, LATENESS_BUCKET_US as f64);
+    assert_eq!(stats.lateness_max_ns, 0);
+    assert_eq!(stats.lateness_p99_ns, LATENESS_BUCKET_NS);
     assert_eq!(rig.runner.snapshot().tick, stats.ticks);
 }
 
