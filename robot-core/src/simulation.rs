@@ -17,7 +17,6 @@ use crate::hardware::world::PersonDraw;
 use crate::mechanism::{LEGS, Mechanism};
 use crate::plan::{PlanError, Planner, Stage, TransferRequest};
 use crate::tactile::{StageStats, SurveyStage};
-use crate::units;
 use std::sync::mpsc::Receiver;
 
 /// Simulated time the run goes on after the transfer ends, s (ours).
@@ -26,8 +25,8 @@ const SETTLE_S: f64 = 0.5;
 const WATCH_AFTER_REST_S: f64 = 1.0;
 /// Margin beyond the planned duration before a run is called incomplete, s (ours).
 const TIMEOUT_MARGIN_S: f64 = 60.0;
-/// Arc length per radian of slewing counted as motion, mm (ours: at a 1 m radius).
-const SLEW_MM_PER_RAD: f64 = 1000.0;
+/// Arc length per radian of slewing counted as motion, m (ours: at a 1 m radius).
+const SLEW_M_PER_RAD: f64 = 1.0;
 /// Chassis speed command that counts as moving, m/s (as the monitor counts it).
 const CHASSIS_MOVING_M_S: f64 = 0.001;
 
@@ -151,8 +150,8 @@ pub struct SimulationReport {
     pub fault: Option<FaultReport>,
     /// Every fault the robot recorded.
     pub faults_detected: Vec<FaultRecord>,
-    /// Total rod and axis travel after every axis came to rest, mm.
-    pub motion_after_rest_mm: f64,
+    /// Total rod and axis travel after every axis came to rest, m.
+    pub motion_after_rest_m: f64,
     /// Loop rate, Hz.
     pub rate_hz: f64,
     /// Ticks run.
@@ -163,10 +162,10 @@ pub struct SimulationReport {
     pub stages: Vec<StageTiming>,
     /// Rod extremes.
     pub rods: RodReport,
-    /// Largest U or S joint angle, degrees.
-    pub max_joint_deg: f64,
-    /// Smallest and largest body angle in steady transport, degrees.
-    pub body_angle_steady_deg: Option<(f64, f64)>,
+    /// Largest U or S joint angle, rad.
+    pub max_joint_rad: f64,
+    /// Smallest and largest body angle in steady transport, rad.
+    pub body_angle_steady_rad: Option<(f64, f64)>,
     /// Back-pressure statistics per survey stage.
     pub pressure: Vec<(SurveyStage, StageStats)>,
     /// Telemetry samples dropped.
@@ -198,7 +197,7 @@ fn refused_report(spec: &SimulationSpec, error: &PlanError) -> SimulationReport 
         refused: Some(error.to_string()),
         fault: None,
         faults_detected: Vec::new(),
-        motion_after_rest_mm: 0.0,
+        motion_after_rest_m: 0.0,
         rate_hz: spec.rate_hz,
         ticks: 0,
         sim_time_s: 0.0,
@@ -211,8 +210,8 @@ fn refused_report(spec: &SimulationSpec, error: &PlanError) -> SimulationReport 
             min_length_m: [0.0; LEGS],
             max_length_m: [0.0; LEGS],
         },
-        max_joint_deg: 0.0,
-        body_angle_steady_deg: None,
+        max_joint_rad: 0.0,
+        body_angle_steady_rad: None,
         pressure: Vec::new(),
         telemetry_dropped: 0,
         planned_duration_s: 0.0,
@@ -360,7 +359,7 @@ impl Simulation {
         let mut last_truth = self.sim.truth();
         let mut at_rest_since: Option<f64> = None;
         let mut ended_at: Option<f64> = None;
-        let mut motion_after_rest_mm = 0.0;
+        let mut motion_after_rest_m = 0.0;
         let mut tick: u64 = 0;
 
         loop {
@@ -459,13 +458,10 @@ impl Simulation {
             last_forces = Some(truth.rod_forces_n);
             let legs = self.mechanism.inverse_kinematics(&truth.pose);
             for i in 0..LEGS {
-                max_joint = max_joint
-                    .max(units::deg_from_rad(legs.u_joint_rad[i]))
-                    .max(units::deg_from_rad(legs.s_joint_rad[i]));
+                max_joint = max_joint.max(legs.u_joint_rad[i]).max(legs.s_joint_rad[i]);
             }
             if phase == Phase::SteadyTransport {
-                let body =
-                    units::deg_from_rad(self.mechanism.body_angle_rad(truth.pose.pitch_rad()));
+                let body = self.mechanism.body_angle_rad(truth.pose.pitch_rad());
                 body_steady =
                     Some(body_steady.map_or((body, body), |(lo, hi)| (lo.min(body), hi.max(body))));
             }
@@ -487,9 +483,7 @@ impl Simulation {
                 } else if at_rest_since.is_some() {
                     let mut travel = 0.0;
                     for i in 0..LEGS {
-                        travel += units::mm_from_m(
-                            (truth.rod_lengths_m[i] - last_truth.rod_lengths_m[i]).abs(),
-                        );
+                        travel += (truth.rod_lengths_m[i] - last_truth.rod_lengths_m[i]).abs();
                     }
                     let (now, was) = (truth.axes, last_truth.axes);
                     for (a, b) in [
@@ -497,10 +491,10 @@ impl Simulation {
                         (now.slide_m, was.slide_m),
                         (now.lift_m, was.lift_m),
                     ] {
-                        travel += units::mm_from_m((a - b).abs());
+                        travel += (a - b).abs();
                     }
-                    travel += (now.slew_rad - was.slew_rad).abs() * SLEW_MM_PER_RAD;
-                    motion_after_rest_mm += travel;
+                    travel += (now.slew_rad - was.slew_rad).abs() * SLEW_M_PER_RAD;
+                    motion_after_rest_m += travel;
                 }
             }
             last_truth = truth;
@@ -540,9 +534,9 @@ impl Simulation {
         report.stages = stages;
         report.fault = fault;
         report.rods = rods;
-        report.max_joint_deg = max_joint;
-        report.body_angle_steady_deg = body_steady;
-        report.motion_after_rest_mm = motion_after_rest_mm;
+        report.max_joint_rad = max_joint;
+        report.body_angle_steady_rad = body_steady;
+        report.motion_after_rest_m = motion_after_rest_m;
         report.ticks = tick;
         report.sim_time_s = tick as f64 * dt;
         report.pressure = SurveyStage::ALL

@@ -112,11 +112,14 @@ fn the_papers_ten_subjects_complete_within_every_limit() {
             r.rods.max_force_step_n
         );
         assert!(
-            r.max_joint_deg <= l.joint_max_deg,
-            "{who}: {}",
-            r.max_joint_deg
+            r.max_joint_rad.to_degrees() <= l.joint_max_deg,
+            "{who}: {} rad",
+            r.max_joint_rad
         );
-        let (lo, hi) = r.body_angle_steady_deg.expect("steady transport happened");
+        let (lo, hi) = r
+            .body_angle_steady_rad
+            .map(|(lo, hi)| (lo.to_degrees(), hi.to_degrees()))
+            .expect("steady transport happened");
         let band_deg = (
             file_deg(robot.comfort.body_angle_min_rad),
             file_deg(robot.comfort.body_angle_max_rad),
@@ -211,9 +214,9 @@ fn every_fault_in_every_motion_stage_is_detected_stopped_and_recorded() {
                         rest - detected
                     );
                     assert!(
-                        r.motion_after_rest_mm < 0.01,
-                        "{what}: {} mm after rest",
-                        r.motion_after_rest_mm
+                        r.motion_after_rest_m < 0.01e-3,
+                        "{what}: {} m after rest",
+                        r.motion_after_rest_m
                     );
                     let code = code_for(kind).code();
                     assert_eq!(f.code, code, "{what}");
@@ -331,7 +334,11 @@ fn a_weight_entered_wrong_beyond_the_margin_holds_just_off_the_seat() {
             (measured - w * factor).abs() < 0.05 * w * factor,
             "{measured}"
         );
-        assert!(r.motion_after_rest_mm < 0.05, "{}", r.motion_after_rest_mm);
+        assert!(
+            r.motion_after_rest_m < 0.05e-3,
+            "{} m",
+            r.motion_after_rest_m
+        );
     }
 }
 

@@ -48,7 +48,7 @@ fn sample(n: u64, record: u64, rate_hz: f64) -> TelemetrySample {
         rod_forces_n: [210.5 + x, 198.25, 205.75, 201.0],
         rod_commands_m: [0.41, 0.42, 0.43, 0.44],
         axes: RobotAxes::from_array([0.5 + x, 0.2, 0.1, 0.3]),
-        body_angle_deg: 31.2,
+        body_angle_rad: 31.2_f64.to_radians(),
         pressure_peak_kpa: 4.2,
         pressure_mean_kpa: 1.7,
         record: Some(record),

@@ -691,8 +691,8 @@ impl Db {
             .bind(s.end_s)
             .bind(serde_json::json!(s.max_force_n).to_string())
             .bind(serde_json::json!(s.min_force_n).to_string())
-            .bind(s.body_angle_deg.0)
-            .bind(s.body_angle_deg.1)
+            .bind(s.body_angle_rad.0.to_degrees())
+            .bind(s.body_angle_rad.1.to_degrees())
             .execute(&self.pool)
             .await?;
         Ok(())

@@ -67,7 +67,7 @@ async fn stored_transfer(db: &Db, finished: bool) -> i64 {
             end_s: 40.0,
             max_force_n: [400.0; 4],
             min_force_n: [200.0; 4],
-            body_angle_deg: (10.0, 25.0),
+            body_angle_rad: (10.0_f64.to_radians(), 25.0_f64.to_radians()),
         },
     )
     .await

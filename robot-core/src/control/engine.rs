@@ -62,8 +62,8 @@ pub struct StageSummary {
     pub max_force_n: [f64; LEGS],
     /// Smallest measured force of each rod, N.
     pub min_force_n: [f64; LEGS],
-    /// Smallest and largest measured body angle, degrees.
-    pub body_angle_deg: (f64, f64),
+    /// Smallest and largest measured body angle, rad.
+    pub body_angle_rad: (f64, f64),
 }
 
 /// The controller's state between ticks.
@@ -270,9 +270,9 @@ impl Engine {
         RobotAxes::of(&self.measured)
     }
 
-    /// The body angle of the measured pose, degrees.
-    fn body_angle_deg(&self) -> f64 {
-        units::deg_from_rad(self.mechanism.body_angle_rad(self.pose.pitch_rad()))
+    /// The body angle of the measured pose, rad.
+    fn body_angle_rad(&self) -> f64 {
+        self.mechanism.body_angle_rad(self.pose.pitch_rad())
     }
 
     /// The state for the snapshot.
@@ -292,7 +292,7 @@ impl Engine {
             rod_lengths_m: frame.rods.map(|r| r.length_m.unwrap_or(f64::NAN)),
             rod_forces_n: frame.rods.map(|r| r.force_n),
             axes: self.measured_robot_axes(),
-            body_angle_deg: self.body_angle_deg(),
+            body_angle_rad: self.body_angle_rad(),
             fault: fault.map_or(0, |f| f.code.number()),
             fault_rod: fault.and_then(|f| f.rod).map_or(0, |r| r as u8),
             fault_t_s: fault.map_or(0.0, |f| f.t_s),
@@ -409,7 +409,7 @@ impl Engine {
             rod_forces_n: frame.rods.map(|r| r.force_n),
             rod_commands_m: out.rods.map(|r| r.length_m),
             axes: self.measured_robot_axes(),
-            body_angle_deg: self.body_angle_deg(),
+            body_angle_rad: self.body_angle_rad(),
             pressure_peak_kpa: self.last_map_peak,
             pressure_mean_kpa: self.last_map_mean,
             record: self.record,
@@ -1156,14 +1156,14 @@ impl Engine {
                 }),
         };
         let forces = frame.rods.map(|r| r.force_n);
-        let body = self.body_angle_deg();
+        let body = self.body_angle_rad();
         match (&mut self.stage, now_stage) {
             (Some(s), Some(stage)) if s.stage == stage => {
                 for (i, f) in forces.iter().enumerate() {
                     s.max_force_n[i] = s.max_force_n[i].max(*f);
                     s.min_force_n[i] = s.min_force_n[i].min(*f);
                 }
-                s.body_angle_deg = (s.body_angle_deg.0.min(body), s.body_angle_deg.1.max(body));
+                s.body_angle_rad = (s.body_angle_rad.0.min(body), s.body_angle_rad.1.max(body));
                 s.end_s = self.t_s;
             }
             (current, next) => {
@@ -1177,7 +1177,7 @@ impl Engine {
                     end_s: self.t_s,
                     max_force_n: forces,
                     min_force_n: forces,
-                    body_angle_deg: (body, body),
+                    body_angle_rad: (body, body),
                 });
             }
         }

@@ -395,8 +395,8 @@ pub struct TelemetrySample {
     pub rod_commands_m: [f64; LEGS],
     /// Measured chassis, slewing, slide and lift positions.
     pub axes: RobotAxes,
-    /// Body angle from the measured pose, degrees.
-    pub body_angle_deg: f64,
+    /// Body angle from the measured pose, rad.
+    pub body_angle_rad: f64,
     /// Highest taxel of the latest tactile frame, kPa.
     pub pressure_peak_kpa: f64,
     /// Mean of the latest tactile frame, kPa.

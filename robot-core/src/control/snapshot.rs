@@ -26,8 +26,8 @@ pub struct Snapshot {
     pub rod_forces_n: [f64; LEGS],
     /// Measured chassis, slewing, slide and lift positions.
     pub axes: RobotAxes,
-    /// Body angle, degrees.
-    pub body_angle_deg: f64,
+    /// Body angle, rad.
+    pub body_angle_rad: f64,
     /// Latest fault (see [`FaultCode::from_number`]; 0 = none).
     pub fault: u8,
     /// Its rod (0 = none).
@@ -84,7 +84,7 @@ impl Snapshot {
             w[8 + i] = self.rod_forces_n[i].to_bits();
             w[12 + i] = axes[i].to_bits();
         }
-        w[16] = self.body_angle_deg.to_bits();
+        w[16] = self.body_angle_rad.to_bits();
         w[17] = self.fault_t_s.to_bits();
         w[18] = self.pressure_peak_kpa.to_bits();
         w[19] = self.pressure_mean_kpa.to_bits();
@@ -111,7 +111,7 @@ impl Snapshot {
             rod_lengths_m: std::array::from_fn(|i| f(w[4 + i])),
             rod_forces_n: std::array::from_fn(|i| f(w[8 + i])),
             axes: RobotAxes::from_array(std::array::from_fn(|i| f(w[12 + i]))),
-            body_angle_deg: f(w[16]),
+            body_angle_rad: f(w[16]),
             fault_t_s: f(w[17]),
             pressure_peak_kpa: f(w[18]),
             pressure_mean_kpa: f(w[19]),
@@ -176,7 +176,7 @@ mod tests {
             rod_lengths_m: [0.4, 0.5, 0.45, 0.5],
             rod_forces_n: [100.0, -20.0, 300.0, -20.0],
             axes: RobotAxes::from_array([1.0, 0.0, 0.38, 0.1]),
-            body_angle_deg: 12.5,
+            body_angle_rad: 0.22,
             fault: FaultCode::Overload.number(),
             fault_rod: 3,
             fault_t_s: 0.04,

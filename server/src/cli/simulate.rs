@@ -216,7 +216,7 @@ pub fn csv_row(s: &TelemetrySample, out: &mut impl Write) -> std::io::Result<()>
         s.axes.slew_rad.to_degrees(),
         s.axes.slide_m,
         s.axes.lift_m,
-        s.body_angle_deg,
+        s.body_angle_rad.to_degrees(),
         s.pressure_peak_kpa,
         s.pressure_mean_kpa
     )
@@ -283,7 +283,7 @@ pub fn report_json(r: &SimulationReport, spec: &SimulationSpec, wall_time_s: f64
         "seed": spec.seed,
         "fault": fault,
         "faults_detected": r.faults_detected.iter().map(|f| json!({"code": f.code.code(), "rod": f.rod, "t_s": f.t_s})).collect::<Vec<_>>(),
-        "motion_after_rest_mm": r.motion_after_rest_mm,
+        "motion_after_rest_mm": r.motion_after_rest_m * 1000.0,
         "rate_hz": r.rate_hz,
         "ticks": r.ticks,
         "sim_time_s": r.sim_time_s,
@@ -300,10 +300,10 @@ pub fn report_json(r: &SimulationReport, spec: &SimulationSpec, wall_time_s: f64
             "min_length_m": moved(json!(r.rods.min_length_m)),
             "max_length_m": moved(json!(r.rods.max_length_m)),
         },
-        "max_joint_deg": moved(json!(r.max_joint_deg)),
+        "max_joint_deg": moved(json!(r.max_joint_rad.to_degrees())),
         "body_angle_deg": {
-            "steady_min": r.body_angle_steady_deg.map(|b| number(b.0)),
-            "steady_max": r.body_angle_steady_deg.map(|b| number(b.1)),
+            "steady_min": r.body_angle_steady_rad.map(|b| number(b.0.to_degrees())),
+            "steady_max": r.body_angle_steady_rad.map(|b| number(b.1.to_degrees())),
         },
         "pressure": stage_stats_json(r),
         "telemetry_dropped": r.telemetry_dropped,
@@ -388,7 +388,11 @@ fn readable(r: &SimulationReport, spec: &SimulationSpec, wall_time_s: f64) -> St
                 .map_or("-".into(), |n| n.to_string()),
             opt(f.at_rest_at_s)
         );
-        let _ = writeln!(t, "  motion after rest: {:.4} mm", r.motion_after_rest_mm);
+        let _ = writeln!(
+            t,
+            "  motion after rest: {:.4} mm",
+            r.motion_after_rest_m * 1000.0
+        );
     }
     let _ = writeln!(t, "Stages:");
     for s in &r.stages {
@@ -419,9 +423,12 @@ fn readable(r: &SimulationReport, spec: &SimulationSpec, wall_time_s: f64) -> St
         "  fastest rod {:.2} mm/s; largest force change between ticks {:.2} N; largest joint angle {:.1}°",
         rods.max_speed_m_s * 1000.0,
         rods.max_force_step_n,
-        r.max_joint_deg
+        r.max_joint_rad.to_degrees()
     );
-    if let Some((lo, hi)) = r.body_angle_steady_deg {
+    if let Some((lo, hi)) = r
+        .body_angle_steady_rad
+        .map(|(lo, hi)| (lo.to_degrees(), hi.to_degrees()))
+    {
         let _ = writeln!(t, "Body angle in steady transport: {lo:.2}° .. {hi:.2}°");
     }
     let _ = writeln!(t, "Back pressure (measured):");

@@ -217,7 +217,11 @@ pub fn robot_state(robot: &Robot) -> RobotState {
             &s.rod_lengths_m,
             &s.rod_forces_n,
             s.axes.into(),
-            [s.body_angle_deg, s.pressure_peak_kpa, s.pressure_mean_kpa],
+            [
+                s.body_angle_rad.to_degrees(),
+                s.pressure_peak_kpa,
+                s.pressure_mean_kpa,
+            ],
         ),
         fault: s.fault().map(|c| FaultState {
             code: c.code().to_string(),
@@ -956,7 +960,11 @@ impl From<&TelemetrySample> for LiveSample {
                 &s.rod_lengths_m,
                 &s.rod_forces_n,
                 s.axes.into(),
-                [s.body_angle_deg, s.pressure_peak_kpa, s.pressure_mean_kpa],
+                [
+                    s.body_angle_rad.to_degrees(),
+                    s.pressure_peak_kpa,
+                    s.pressure_mean_kpa,
+                ],
             ),
         }
     }

@@ -312,7 +312,7 @@ impl Stored for TelemetrySample {
             rod_lengths_m: self.rod_lengths_m,
             rod_forces_n: self.rod_forces_n,
             axes: StoredAxes::from(self.axes),
-            body_angle_deg: self.body_angle_deg,
+            body_angle_deg: self.body_angle_rad.to_degrees(),
             pressure_peak_kpa: self.pressure_peak_kpa,
             pressure_mean_kpa: self.pressure_mean_kpa,
         }
