@@ -99,7 +99,8 @@ pub struct TrialReport {
     pub phase_at_kill: String,
     /// The fault the robot reported before the kill, if any.
     pub fault_seen: Option<String>,
-    /// Telemetry lost by the kill, robot seconds (None when the transfer had ended).
+    /// Telemetry lost by the kill, robot seconds: from the last stored row to the robot time
+    /// the server reported just before the kill (None when the transfer had ended).
     pub telemetry_lost_s: Option<f64>,
     /// Whether the restarted robot required recovery (and the recovery lowering then worked).
     pub recovery_required: bool,
@@ -358,6 +359,12 @@ impl CrashRun {
             }
             tokio::time::sleep(POLL).await;
         }
+        // The last sample the server reports before the kill, read just before it: the loss is
+        // measured from what the robot had reached by then, not estimated from the real time
+        // since a poll (at 20x every 50 ms of a loaded machine's scheduling delay would be a
+        // second of robot time the loop may never have run).
+        last = state(&mut c.control).await?;
+        seen_at = Instant::now();
         self.server.kill9();
         let killed_at = Instant::now();
         let long_before = |at: Option<Instant>| {
@@ -438,19 +445,16 @@ impl CrashRun {
                 .unwrap_or(0.0);
             let rows = db.telemetry(id).await.map_err(|e| e.to_string())?;
             let stored_until = rows.last().map_or(created_s, |r| r.robot_time_s);
-            let at_kill = last.robot_time_s
-                + killed_at.duration_since(seen_at).as_secs_f64() * plan.speed_factor;
-            let lost = (at_kill - stored_until).max(0.0);
+            // Robot time the server had reported as reached when it was killed: every sample
+            // up to it had been queued for storage.
+            let reached_s = last.robot_time_s;
+            let lost = (reached_s - stored_until).max(0.0);
             let bound = loss_bound_s(plan.speed_factor);
             check(lost <= bound, || {
-                // The last state seen and the real time since tell a record that lagged
-                // behind the robot (stored until before the last state seen) from an estimate
-                // of the kill's robot time that ran ahead of a loop slower than the factor.
                 format!(
-                    "telemetry of transfer {id}: stored until {stored_until:.3} s, killed at \
-                     about {at_kill:.3} s: {lost:.3} s lost, more than {bound:.3} s (the last \
-                     state seen was at {:.3} s, {:.0} ms of real time before the kill)",
-                    last.robot_time_s,
+                    "telemetry of transfer {id}: stored until {stored_until:.3} s, the robot \
+                     at {reached_s:.3} s when last reported: {lost:.3} s lost, more than \
+                     {bound:.3} s (that state was read {:.1} ms of real time before the kill)",
                     killed_at.duration_since(seen_at).as_secs_f64() * 1e3
                 )
             })?;
