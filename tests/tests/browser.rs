@@ -13,7 +13,7 @@
 
 use nursebot_tests::rpc::set_speed_blocking;
 use nursebot_tests::webdriver::{Driver, Session, browser_binaries};
-use nursebot_tests::{TempDir, TestServer};
+use nursebot_tests::{TempDir, TestServer, wait_for};
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
 
@@ -24,6 +24,9 @@ const FAST: f64 = 40.0;
 /// The robot's speed during the lift, slow enough that a press lands mid-lift (the lift is about
 /// 25 s of robot time: about 12 s of wall time at this speed).
 const LIFT_SPEED: f64 = 2.0;
+/// Robot time over which the emergency-stopped robot must not move, s (ours: 30 periods of the
+/// 50 Hz stored telemetry, 0.3 s of wall time at `LIFT_SPEED`).
+const HELD_S: f64 = 0.6;
 
 /// The tablets' screens, landscape, CSS px: the larger and the smaller the app is made for.
 const TABLET: (u32, u32) = (1280, 800);
@@ -263,9 +266,13 @@ fn a_nurse_runs_a_transfer_with_an_emergency_stop_and_a_reviewer_reads_it_back()
         "emergency stop was pressed",
         WAIT,
     );
+    // Held still: two states at least `HELD_S` of robot time apart (the loop ran in between).
     let a = get(&server, &nurse, "/api/v1/robot/state");
-    std::thread::sleep(Duration::from_millis(300));
-    let b = get(&server, &nurse, "/api/v1/robot/state");
+    let a_s = a["robot_time_s"].as_f64().expect("robot_time_s");
+    let b = wait_for(WAIT, "the robot time to run on while held", || {
+        let b = get(&server, &nurse, "/api/v1/robot/state");
+        (b["robot_time_s"].as_f64()? >= a_s + HELD_S).then_some(b)
+    });
     assert_eq!(b["phase"], "emergency_stopped");
     assert_eq!(b["person_in_sling"], true);
     for rod in 0..4 {

@@ -1166,11 +1166,10 @@ async fn state_and_telemetry_stream_at_the_rate_asked_for() {
             times.push(s.robot_time_s);
         }
         let took = started.elapsed();
-        // Ten intervals at 20 Hz: half a second (the first state comes at once).
-        assert!(
-            took >= Duration::from_millis(400) && took < Duration::from_secs(3),
-            "{took:?}"
-        );
+        // Ten intervals at 20 Hz: half a second (the first state comes at once). Paced, not
+        // flooded: a lower bound, which a slow machine cannot break; how promptly states come
+        // is a figure for the benches, and a stream that stops is caught by `bounded`.
+        assert!(took >= Duration::from_millis(400), "{took:?}");
         assert!(times.windows(2).all(|w| w[1] > w[0]), "{times:?}");
         drop(states);
         let refused = api

@@ -21,6 +21,9 @@ use std::time::{Duration, Instant};
 
 /// The highest speed factor the server accepts (SERVER.md; `set_speed` refuses more).
 const MAX_SPEED: f64 = 1000.0;
+/// Robot time the robot idles between two transfers, s (ours: ten periods of the stored
+/// telemetry, so an idle tick stored by mistake would show).
+const IDLE_S: f64 = 10.0 / TELEMETRY_STORE_HZ;
 
 /// Heartbeats and polls until `done` holds, confirming the sling; a refused heartbeat is no
 /// failure here (the storage-fault tests make the server refuse).
@@ -266,8 +269,15 @@ async fn a_transfer_is_stored_whole_at_every_speed_on_a_busy_machine() {
     let mut transfers = Vec::new();
     for speed in [1.0, 10.0, 20.0, MAX_SPEED] {
         rig.speed(speed).await;
-        // Idle between transfers: none of it may be stored.
-        tokio::time::sleep(Duration::from_millis(200)).await;
+        // Idle between transfers, for `IDLE_S` of robot time: none of it may be stored.
+        let idle_from = rpc::state(&mut rig.nurse.control).await.robot_time_s;
+        drive(
+            &mut rig.nurse.control,
+            &lease,
+            Duration::from_secs(30),
+            |s| s.robot_time_s >= idle_from + IDLE_S,
+        )
+        .await;
         // A short transfer at real speed, the usual one at the others.
         let distance = if speed == 1.0 { 0.3 } else { 1.5 };
         let (id, planned_s) = rig.start(&lease, distance).await;

@@ -11,7 +11,7 @@ use nursebot_tests::{TestServer, wait_for};
 use serde_json::{Value, json};
 use std::io::{Read, Write};
 use std::net::{IpAddr, Ipv4Addr, SocketAddr, TcpStream};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// A TCP connection to the server from a chosen loopback address (each its own client for the
 /// token-failure limit).
@@ -969,16 +969,16 @@ fn a_revoked_token_stops_working_within_the_cache_interval() {
         .to_string();
     let revoked = nursebot_tests::run(&["token", "revoke", &id, "--db", db], "");
     assert!(revoked.status.success(), "{revoked:?}");
-    let revoked_at = Instant::now();
-    wait_for(
-        Duration::from_secs(5),
-        "the revoked token to be refused",
-        || (c.get("/api/v1/robot/state", &nurse).status == 401).then_some(()),
-    );
-    assert!(
-        revoked_at.elapsed() <= nursebot_server::auth::CACHE_TTL + Duration::from_millis(500),
-        "refused only after {:?}",
-        revoked_at.elapsed()
+    // The server checked the token before the revocation and may let it through from its cache
+    // for `CACHE_TTL`; once that has passed the very next request must be refused. The wait is
+    // the behaviour under test (the cache's lifetime must elapse), and a slow machine only
+    // makes it longer, so the check cannot fail for want of time.
+    std::thread::sleep(nursebot_server::auth::CACHE_TTL);
+    let r = c.get("/api/v1/robot/state", &nurse);
+    assert_eq!(
+        r.status, 401,
+        "still let in after the cache interval: {}",
+        r.text
     );
     assert_eq!(
         c.get("/api/v1/robot/state", &server.admin_token).status,

@@ -563,6 +563,8 @@ fn trickle(mut s: TcpStream, bytes: &'static [u8]) -> std::thread::JoinHandle<bo
             if s.write_all(&[*b]).is_err() {
                 return true;
             }
+            // A slow client on the wall clock is the behaviour under test (the server's
+            // request-head timeout must elapse), not a wait for something to happen.
             std::thread::sleep(Duration::from_secs(1));
         }
         false
@@ -716,7 +718,8 @@ async fn a_heartbeat_lapse_caught_by_the_control_loop_is_audited() {
                     .into_inner()
                     .transfer_id
             };
-            // Heartbeats for a while, then none.
+            // Heartbeats for a while, then none. The beats are paced on the wall clock as a
+            // tablet's are (well inside the heartbeat timeout): the pace is the behaviour here.
             for _ in 0..10 {
                 control
                     .heartbeat(req(&nurse, lease(&id)))
