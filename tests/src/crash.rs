@@ -16,15 +16,16 @@
 //! recovery lowering brings it to `recovered`; otherwise it is ready for the next transfer.
 
 use crate::TestServer;
+use crate::rpc::{Clients, Control, surface};
 use nursebot_server::db::Db;
-use nursebot_server::grpc::{AuthedChannel, Bearer};
+use nursebot_server::grpc::Bearer;
 use nursebot_server::proto::records_client::RecordsClient;
 use nursebot_server::proto::robot_control_client::RobotControlClient;
 use nursebot_server::proto::simulation_client::SimulationClient;
 use nursebot_server::proto::{
     AcquireLeaseRequest, CreatePatientRequest, GetStateRequest, InjectFaultRequest, LeaseCommand,
-    Phase, RobotState, SetSpeedRequest, StartTransferRequest, SubmitSurveyRequest, Surface,
-    SurfaceCommand, SurfaceKind,
+    Phase, RobotState, SetSpeedRequest, StartTransferRequest, SubmitSurveyRequest, SurfaceCommand,
+    SurfaceKind,
 };
 use nursebot_server::robot::{TELEMETRY_BATCH_S, TELEMETRY_STORE_HZ};
 use robot_core::rng::Rng;
@@ -132,14 +133,8 @@ pub struct CrashRun {
     ledger: Ledger,
 }
 
-type Control = RobotControlClient<AuthedChannel>;
-
-struct Clients {
-    control: Control,
-    records: RecordsClient<AuthedChannel>,
-    sim: SimulationClient<AuthedChannel>,
-}
-
+/// [`rpc::clients`](crate::rpc::clients) that reports a failed connection instead of failing: a
+/// trial's error is a line of the report, not the end of the run.
 async fn clients(server: &TestServer, token: &str) -> Result<Clients, String> {
     let channel = Channel::from_shared(server.grpc_url())
         .map_err(|e| e.to_string())?
@@ -151,13 +146,6 @@ async fn clients(server: &TestServer, token: &str) -> Result<Clients, String> {
         control: RobotControlClient::with_interceptor(channel.clone(), bearer.clone()),
         records: RecordsClient::with_interceptor(channel.clone(), bearer.clone()),
         sim: SimulationClient::with_interceptor(channel, bearer),
-    })
-}
-
-fn surface(kind: SurfaceKind) -> Option<Surface> {
-    Some(Surface {
-        kind: kind as i32,
-        seat_height_mm: None,
     })
 }
 
@@ -189,11 +177,9 @@ async fn lease(c: &mut Control, holder: &str) -> Result<String, String> {
 }
 
 async fn heartbeat(c: &mut Control, lease_id: &str) -> Result<(), String> {
-    c.heartbeat(LeaseCommand {
-        lease_id: lease_id.into(),
-    })
-    .await
-    .map_err(status("Heartbeat"))?;
+    c.heartbeat(crate::rpc::lease(lease_id))
+        .await
+        .map_err(status("Heartbeat"))?;
     Ok(())
 }
 

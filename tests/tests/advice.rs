@@ -5,20 +5,12 @@
 use nursebot_server::proto::kinematics_client::KinematicsClient;
 use nursebot_server::proto::{PlanTransferRequest, Surface, SurfaceKind};
 use nursebot_tests::TestServer;
+use nursebot_tests::rest::Client;
 use serde_json::{Value, json};
 
 fn post(server: &TestServer, token: &str, path: &str, body: Value) -> (u16, Value) {
-    let agent: ureq::Agent = ureq::Agent::config_builder()
-        .http_status_as_error(false)
-        .build()
-        .into();
-    let mut reply = agent
-        .post(&server.url(path))
-        .header("Authorization", &format!("Bearer {token}"))
-        .send_json(body)
-        .expect("the server answers");
-    let status = reply.status().as_u16();
-    (status, reply.body_mut().read_json().expect("a JSON answer"))
+    let r = Client::new(server).post(path, token, &body);
+    (r.status, r.json())
 }
 
 fn plan_body(from_mm: f64, to_mm: f64) -> Value {

@@ -11,6 +11,7 @@
 //! `target/screenshots/`; `NURSEBOT_WRITE_DOCS=1 cargo test -p nursebot-tests --test browser`
 //! refreshes the README's copies in `docs/screenshots/`.
 
+use nursebot_tests::rest::Client;
 use nursebot_tests::rpc::set_speed_blocking;
 use nursebot_tests::webdriver::{Driver, Session, browser_binaries};
 use nursebot_tests::{TempDir, TestServer, wait_for};
@@ -39,18 +40,9 @@ const LABEL_MIN_PX: f64 = 14.0;
 
 /// GET a REST path as JSON.
 fn get(server: &TestServer, token: &str, path: &str) -> Value {
-    let agent: ureq::Agent = ureq::Agent::config_builder()
-        .timeout_global(Some(Duration::from_secs(10)))
-        .build()
-        .into();
-    agent
-        .get(server.url(path))
-        .header("Authorization", format!("Bearer {token}"))
-        .call()
-        .unwrap_or_else(|e| panic!("GET {path}: {e}"))
-        .body_mut()
-        .read_json()
-        .unwrap_or_else(|e| panic!("GET {path}: {e}"))
+    let r = Client::new(server).get(path, token);
+    assert_eq!(r.status, 200, "GET {path}: {}", r.text);
+    r.json()
 }
 
 fn sign_out(s: &Session<'_>) {

@@ -3,6 +3,7 @@
 //! refusal of a robot that is busy; and the stall probe's report and argument checks.
 
 use nursebot_tests::TestServer;
+use nursebot_tests::rest::Client;
 use std::process::Command;
 
 /// The `nursebot-load` binary Cargo built for this package's tests.
@@ -70,19 +71,14 @@ fn a_paced_mixed_load_while_a_transfer_runs_has_no_errors() {
 
 /// POSTs JSON as the admin and returns the reply's JSON.
 fn post(server: &TestServer, path: &str, body: serde_json::Value) -> serde_json::Value {
-    let agent: ureq::Agent = ureq::Agent::config_builder()
-        .http_status_as_error(false)
-        .build()
-        .into();
-    let mut reply = agent
-        .post(server.url(path))
-        .header("Authorization", format!("Bearer {}", server.admin_token))
-        .send_json(&body)
-        .unwrap_or_else(|e| panic!("POST {path}: {e}"));
-    let status = reply.status().as_u16();
-    let text = reply.body_mut().read_to_string().unwrap_or_default();
-    assert!((200..300).contains(&status), "POST {path}: {status} {text}");
-    serde_json::from_str(&text).unwrap_or(serde_json::Value::Null)
+    let r = Client::new(server).post(path, &server.admin_token, &body);
+    assert!(
+        (200..300).contains(&r.status),
+        "POST {path}: {} {}",
+        r.status,
+        r.text
+    );
+    serde_json::from_str(&r.text).unwrap_or(serde_json::Value::Null)
 }
 
 #[test]
@@ -111,18 +107,9 @@ fn the_load_refuses_a_robot_with_a_transfer_already_in_progress() {
     assert_eq!(out.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("not ready for a new transfer"), "{stderr}");
     // It refused before creating anything: the one patient is still the only one.
-    let agent: ureq::Agent = ureq::Agent::config_builder()
-        .http_status_as_error(false)
-        .build()
-        .into();
-    let patients: serde_json::Value = agent
-        .get(server.url("/api/v1/patients"))
-        .header("Authorization", format!("Bearer {}", server.admin_token))
-        .call()
-        .expect("GET patients")
-        .body_mut()
-        .read_json()
-        .expect("JSON");
+    let patients = Client::new(&server)
+        .get("/api/v1/patients", &server.admin_token)
+        .json();
     assert_eq!(
         patients["patients"].as_array().map(Vec::len),
         Some(1),
