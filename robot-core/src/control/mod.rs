@@ -18,7 +18,7 @@ mod state;
 pub use engine::{Engine, EngineConfig, StageSummary};
 pub use monitor::FaultCode;
 pub use runner::{
-    Clock, LATENESS_BUCKET_US, LoopCounters, LoopEnds, LoopHandle, LoopStats, PRESSURE_STORE_HZ,
+    Clock, LATENESS_BUCKET_NS, LoopCounters, LoopEnds, LoopHandle, LoopStats, PRESSURE_STORE_HZ,
     Runner, STORED_QUEUE_S, SimulatedClock, TELEMETRY_STORE_HZ, loop_channels,
     loop_channels_holding,
 };
@@ -395,8 +395,8 @@ pub struct TelemetrySample {
     pub rod_commands_m: [f64; LEGS],
     /// Measured chassis, slewing, slide and lift positions.
     pub axes: RobotAxes,
-    /// Body angle from the measured pose, degrees.
-    pub body_angle_deg: f64,
+    /// Body angle from the measured pose, rad.
+    pub body_angle_rad: f64,
     /// Highest taxel of the latest tactile frame, kPa.
     pub pressure_peak_kpa: f64,
     /// Mean of the latest tactile frame, kPa.
