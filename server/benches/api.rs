@@ -506,15 +506,25 @@ async fn main() -> anyhow::Result<()> {
     let hello_addr = hello_listener.local_addr()?;
     let hello_listener =
         GuardedListener::new(hello_listener, Protocol::Http1, Limits::default()).tap_io(|_| {});
+    let served = hello.clone();
     tokio::spawn(async move {
         axum::serve(
             hello_listener,
-            hello.into_make_service_with_connect_info::<SocketAddr>(),
+            served.into_make_service_with_connect_info::<SocketAddr>(),
         )
         .await
     });
 
     let detail = format!("/api/v1/transfers/{transfer}");
+    if let Some(n) = std::env::var("NURSEBOT_BENCH_ONESHOT")
+        .ok()
+        .and_then(|s| s.parse().ok())
+    {
+        let ours = nursebot_server::rest::router(state.clone());
+        oneshot_phase(&ours, &hello, &detail, &token, n).await;
+        let _ = std::fs::remove_dir_all(&dir);
+        return Ok(());
+    }
     let before = state.robot.counters().stats();
     println!(
         "each comparison: {} rounds a side, {} s a side in all, {} clients, load average {}",
@@ -639,6 +649,104 @@ async fn main() -> anyhow::Result<()> {
     telemetry_ingestion(&dir).await;
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
+}
+
+/// The request path in process (`NURSEBOT_BENCH_ONESHOT=<n>`, instead of the phases above): `n`
+/// `GET /api/v1/transfers/{id}` through the server's own router (`rest::router`: the edge, the
+/// token and role check, the handler, the cached body) against `n` through the hello-world's
+/// router, called as hyper calls them (`oneshot` on a clone, the peer's address in the
+/// extensions) and each answer's body read, without sockets, hyper or the kernel. What it is for:
+/// counting instructions, which a busy machine does not change, e.g.
+/// `valgrind --tool=callgrind --collect-atstart=no --toggle-collect='api::measured_*'` on the bench
+/// binary, then `callgrind_annotate --inclusive=yes` for `api::measured_ours` and
+/// `api::measured_hello`. It prints the time per request too.
+async fn oneshot_phase(
+    ours: &axum::Router,
+    hello: &axum::Router,
+    detail: &str,
+    token: &str,
+    n: usize,
+) {
+    use tower::ServiceExt as _;
+    // Small chunks, each after a warm-up call: under valgrind a chunk stays within
+    // `auth::CACHE_TTL`, so every counted request finds its token checked, as in the bench.
+    const CHUNK: usize = 100;
+    let request = |path: &str| {
+        let mut r = axum::http::Request::get(path)
+            .header(axum::http::header::HOST, "127.0.0.1")
+            .header(axum::http::header::AUTHORIZATION, format!("Bearer {token}"))
+            .body(axum::body::Body::empty())
+            .expect("a request");
+        let peer = SocketAddr::from(([127, 0, 0, 1], 40000));
+        r.extensions_mut().insert(axum::extract::ConnectInfo(peer));
+        r
+    };
+    let (mut ours_s, mut hello_s, mut done, mut ok) = (0.0, 0.0, 0, 0);
+    while done < n {
+        let k = CHUNK.min(n - done);
+        for (router, path) in [(ours, detail), (hello, "/hello")] {
+            let _ = router.clone().oneshot(request(path)).await;
+        }
+        let batch: Vec<_> = (0..k).map(|_| request(detail)).collect();
+        let t = Instant::now();
+        ok += measured_ours(ours, batch);
+        ours_s += t.elapsed().as_secs_f64();
+        let batch: Vec<_> = (0..k).map(|_| request("/hello")).collect();
+        let t = Instant::now();
+        ok += measured_hello(hello, batch);
+        hello_s += t.elapsed().as_secs_f64();
+        done += k;
+    }
+    let us = |s: f64| 1e6 * s / n.max(1) as f64;
+    println!(
+        "in process, {n} requests a side ({ok} of {} answered 200): GET {detail} {:.2} us a request, hello-world {:.2} us",
+        2 * n,
+        us(ours_s),
+        us(hello_s)
+    );
+}
+
+/// The server's side of [`oneshot_phase`] (a function of its own for callgrind's inclusive cost).
+#[inline(never)]
+fn measured_ours(router: &axum::Router, requests: Vec<axum::extract::Request>) -> usize {
+    // Not the same code as the other side's, so the compiler cannot merge the two.
+    std::hint::black_box("ours");
+    drive(router, requests)
+}
+
+/// The hello-world's side of [`oneshot_phase`].
+#[inline(never)]
+fn measured_hello(router: &axum::Router, requests: Vec<axum::extract::Request>) -> usize {
+    // Not the same code as the other side's, so the compiler cannot merge the two.
+    std::hint::black_box("hello");
+    drive(router, requests)
+}
+
+/// Answers each request through `router` and reads its body, polling in place (a cached answer
+/// is ready at once; anything else is polled again until it is); returns how many were 200.
+#[inline(always)]
+fn drive(router: &axum::Router, requests: Vec<axum::extract::Request>) -> usize {
+    use http_body_util::BodyExt as _;
+    use std::task::Poll;
+    use tower::ServiceExt as _;
+    let mut cx = std::task::Context::from_waker(std::task::Waker::noop());
+    let mut ok = 0;
+    for request in requests {
+        let mut answer = std::pin::pin!(async {
+            let response = router.clone().oneshot(request).await.ok()?;
+            let status = response.status();
+            response.into_body().collect().await.ok()?;
+            Some(status)
+        });
+        let status = loop {
+            if let Poll::Ready(status) = answer.as_mut().poll(&mut cx) {
+                break status;
+            }
+            std::thread::yield_now();
+        };
+        ok += usize::from(status == Some(axum::http::StatusCode::OK));
+    }
+    ok
 }
 
 /// The transfer summary's JSON, fetched once, for the hello-world to return the same bytes.
