@@ -15,6 +15,7 @@ use super::error::ApiError;
 use super::{PUBLIC, REQUEST_TIMEOUT, ROLE_MATRIX};
 use crate::app::{AppState, Door, DoorLayer};
 use crate::auth::Operation;
+use axum::body::HttpBody as _;
 use axum::extract::{MatchedPath, Request};
 use axum::http::{HeaderValue, Method, StatusCode, Version, header};
 use axum::response::{IntoResponse, Response};
@@ -99,8 +100,6 @@ pub(super) fn layer(state: AppState) -> DoorLayer<Rest> {
     DoorLayer::new(state)
 }
 
-type Answer = Pin<Box<dyn Future<Output = Result<Response, Infallible>> + Send>>;
-
 /// What the role check decided before any handler (or body parsing) runs.
 enum Admission {
     /// On to the route (the user in the extensions if it needed one).
@@ -118,17 +117,17 @@ enum Admission {
 impl<S> tower::Service<Request> for Door<S, Rest>
 where
     S: tower::Service<Request, Response = Response, Error = Infallible> + Clone + Send + 'static,
-    S::Future: Send + 'static,
+    S::Future: Send + Unpin + 'static,
 {
     type Response = Response;
     type Error = Infallible;
-    type Future = Answer;
+    type Future = Answer<S::Future>;
 
     fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Infallible>> {
         self.inner.poll_ready(cx)
     }
 
-    fn call(&mut self, mut req: Request) -> Answer {
+    fn call(&mut self, mut req: Request) -> Answer<S::Future> {
         let matched = req
             .extensions()
             .get::<MatchedPath>()
@@ -142,18 +141,16 @@ where
                 (None, Some(p)) => Cow::Owned(p.to_string()),
                 (None, None) => Cow::Borrowed("unmatched"),
             },
-            has_body: has_body(&req),
+            // HTTP/1 with a body: a length above zero or a transfer encoding.
+            has_body: req.version() <= Version::HTTP_11 && !req.body().is_end_stream(),
             api: req.uri().path().starts_with("/api/"),
             metrics: self.state.metrics.clone(),
             method: req.method().clone(),
             started: Instant::now(),
         };
-        match self.admit(matched.is_some(), route, &mut req) {
-            Admission::Pass => {
-                let answer = guarded(catch_unwind(AssertUnwindSafe(|| self.inner.call(req))));
-                Box::pin(async move { Ok(finish.apply(answer.await)) })
-            }
-            Admission::Refuse(response) => Box::pin(std::future::ready(Ok(finish.apply(response)))),
+        let state = match self.admit(matched.is_some(), route, &mut req) {
+            Admission::Pass => call(&mut self.inner, req),
+            Admission::Refuse(response) => State::Ready(Some(response)),
             Admission::Check {
                 operation,
                 token,
@@ -163,22 +160,106 @@ where
                 let clone = self.inner.clone();
                 let mut inner = std::mem::replace(&mut self.inner, clone);
                 let auth = self.state.auth.clone();
-                Box::pin(async move {
+                State::Check(Box::pin(async move {
                     let user = auth
                         .authenticate(token.as_deref(), peer)
                         .await
                         .and_then(|u| u.may(operation).map(|()| u));
-                    let response = match user {
+                    match user {
                         Ok(user) => {
                             req.extensions_mut().insert(user);
-                            guarded(catch_unwind(AssertUnwindSafe(|| inner.call(req)))).await
+                            call(&mut inner, req)
                         }
-                        Err(e) => ApiError::from(e).into_response(),
-                    };
-                    Ok(finish.apply(response))
-                })
+                        Err(e) => State::Ready(Some(ApiError::from(e).into_response())),
+                    }
+                }))
             }
+        };
+        let (called, deadline, finish) = (finish.started, None, Some(finish));
+        Answer {
+            state,
+            called,
+            deadline,
+            finish,
         }
+    }
+}
+
+/// The route called, a panic in the call answered as a 500.
+fn call<S: tower::Service<Request>>(inner: &mut S, req: Request) -> State<S::Future> {
+    match catch_unwind(AssertUnwindSafe(|| inner.call(req))) {
+        Ok(route) => State::Route(route),
+        Err(panic) => State::Ready(Some(super::panic_response(panic))),
+    }
+}
+
+/// The edge's answer to a request: the route's (a panic in it a 500, no answer within
+/// [`REQUEST_TIMEOUT`] of its call a 503 JSON error `timeout`), or the edge's own; then
+/// [`Finish`]. A named future rather than an `async` block: axum boxes a layer's future once
+/// already, and a boxed block holding the route's future, a timer and the finish twice over was
+/// a large allocation a request. The deadline's timer is made only once the route is waiting;
+/// it bounds the time to the answer's head (a stream's body, the event stream, runs for as long
+/// as its client stays).
+pub(super) struct Answer<F> {
+    state: State<F>,
+    /// When the route was called: the deadline counts from here.
+    called: Instant,
+    deadline: Option<Pin<Box<tokio::time::Sleep>>>,
+    finish: Option<Finish>,
+}
+
+enum State<F> {
+    Route(F),
+    /// The token is being checked against the database; then the route, or a refusal.
+    Check(Pin<Box<dyn Future<Output = State<F>> + Send>>),
+    Ready(Option<Response>),
+}
+
+impl<F: Future<Output = Result<Response, Infallible>> + Unpin> Future for Answer<F> {
+    type Output = Result<Response, Infallible>;
+
+    fn poll(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Self::Output> {
+        let this = &mut *self;
+        let polled = catch_unwind(AssertUnwindSafe(|| {
+            loop {
+                match &mut this.state {
+                    State::Route(route) => {
+                        break Pin::new(route)
+                            .poll(cx)
+                            .map(|r| r.unwrap_or_else(|e| match e {}));
+                    }
+                    State::Ready(response) => {
+                        break Poll::Ready(response.take().unwrap_or_default());
+                    }
+                    State::Check(check) => match check.as_mut().poll(cx) {
+                        Poll::Ready(next) => (this.state, this.called) = (next, Instant::now()),
+                        Poll::Pending => break Poll::Pending,
+                    },
+                }
+            }
+        }));
+        let response = match polled {
+            Ok(Poll::Ready(response)) => response,
+            Err(panic) => super::panic_response(panic),
+            Ok(Poll::Pending) if matches!(this.state, State::Check(_)) => return Poll::Pending,
+            Ok(Poll::Pending) => {
+                let at = tokio::time::Instant::from_std(this.called + REQUEST_TIMEOUT);
+                let deadline = this
+                    .deadline
+                    .get_or_insert_with(|| Box::pin(tokio::time::sleep_until(at)));
+                if deadline.as_mut().poll(cx).is_pending() {
+                    return Poll::Pending;
+                }
+                let s = REQUEST_TIMEOUT.as_secs();
+                let message = format!("the request took longer than {s} s; try again");
+                ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "timeout", message).into_response()
+            }
+        };
+        this.state = State::Ready(None);
+        Poll::Ready(Ok(match this.finish.take() {
+            Some(finish) => finish.apply(response),
+            None => response,
+        }))
     }
 }
 
@@ -241,17 +322,6 @@ impl<S> Door<S, Rest> {
     }
 }
 
-/// Whether a request carries a body (HTTP/1: a length above zero or a transfer encoding).
-fn has_body(req: &Request) -> bool {
-    let h = req.headers();
-    req.version() <= Version::HTTP_11
-        && (h.contains_key(header::TRANSFER_ENCODING)
-            || h.get(header::CONTENT_LENGTH)
-                .and_then(|v| v.to_str().ok())
-                .and_then(|v| v.trim().parse::<u64>().ok())
-                .is_some_and(|n| n > 0))
-}
-
 /// What is done to every answer on its way out.
 struct Finish {
     route: Cow<'static, str>,
@@ -295,31 +365,39 @@ impl Finish {
     }
 }
 
-/// The route's answer to a call of it: a panic in it is a 500 (which passes the edge as any answer
-/// does: counted, with the API headers), an answer later than [`REQUEST_TIMEOUT`] a 503 JSON
-/// error (`timeout`). The deadline bounds the time to the answer's head: a stream's body (the
-/// event stream) runs for as long as its client stays.
-async fn guarded<F>(called: std::thread::Result<F>) -> Response
-where
-    F: Future<Output = Result<Response, Infallible>> + Send,
-{
-    let answer = match called {
-        Ok(answer) => answer,
-        Err(panic) => return super::panic_response(panic),
-    };
-    let mut answer = std::pin::pin!(answer);
-    let caught = std::future::poll_fn(|cx| {
-        match catch_unwind(AssertUnwindSafe(|| answer.as_mut().poll(cx))) {
-            Ok(Poll::Ready(Ok(response))) => Poll::Ready(response),
-            Ok(Poll::Pending) => Poll::Pending,
-            Err(panic) => Poll::Ready(super::panic_response(panic)),
-        }
-    });
-    tokio::time::timeout(REQUEST_TIMEOUT, caught)
-        .await
-        .unwrap_or_else(|_| {
-            let s = REQUEST_TIMEOUT.as_secs();
-            let message = format!("the request took longer than {s} s; try again");
-            ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "timeout", message).into_response()
-        })
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A route's answer through [`Answer`] (without the finish), polled as hyper polls it.
+    async fn answer<F>(route: F, called: Instant) -> Response
+    where
+        F: Future<Output = Result<Response, Infallible>> + Send + 'static,
+    {
+        let (state, deadline, finish) = (State::Route(Box::pin(route)), None, None);
+        let answer = Answer {
+            state,
+            called,
+            deadline,
+            finish,
+        };
+        answer.await.unwrap_or_else(|e| match e {})
+    }
+
+    #[tokio::test]
+    async fn a_panic_is_a_500_and_a_route_past_its_deadline_a_503_timeout() {
+        let now = Instant::now();
+        let ok = answer(async { Ok(StatusCode::OK.into_response()) }, now).await;
+        assert_eq!(ok.status(), StatusCode::OK);
+        let panics = answer(async { panic!("boom") }, now).await;
+        assert_eq!(panics.status(), StatusCode::INTERNAL_SERVER_ERROR);
+        // Called a whole deadline ago and still waiting: the timer made on the first wait has
+        // already fired.
+        let late = answer(std::future::pending(), now - REQUEST_TIMEOUT).await;
+        assert_eq!(late.status(), StatusCode::SERVICE_UNAVAILABLE);
+        let body = axum::body::to_bytes(late.into_body(), 1 << 10)
+            .await
+            .unwrap();
+        assert!(String::from_utf8_lossy(&body).contains("\"timeout\""));
+    }
 }
