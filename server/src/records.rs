@@ -214,11 +214,9 @@ fn parse_rfc3339(t: &str) -> Result<(i64, u32), String> {
 }
 
 /// [`Records::transfer_detail`] as JSON text, served from the robot's cache once the transfer
-/// has finished: staff read finished transfers far more often than they change.
-pub async fn transfer_detail_json(
-    robot: &Robot,
-    id: i64,
-) -> Result<std::sync::Arc<str>, RobotError> {
+/// has finished: staff read finished transfers far more often than they change. The text is
+/// shared `Bytes`, so serving it is a reference count rather than a copy.
+pub async fn transfer_detail_json(robot: &Robot, id: i64) -> Result<axum::body::Bytes, RobotError> {
     if let Some(cached) = robot.cached_detail(id) {
         return Ok(cached);
     }
@@ -226,9 +224,10 @@ pub async fn transfer_detail_json(
     // and a copy read before the change is then not kept.
     let generation = robot.detail_generation();
     let detail = transfer_detail(robot, id).await?;
-    let text: std::sync::Arc<str> = serde_json::to_string(&detail)
-        .map_err(|e| RobotError::Internal(format!("transfer {id} as JSON: {e}")))?
-        .into();
+    let text = axum::body::Bytes::from(
+        serde_json::to_vec(&detail)
+            .map_err(|e| RobotError::Internal(format!("transfer {id} as JSON: {e}")))?,
+    );
     if detail.transfer.outcome.is_finished() && robot.current_transfer() != Some(id) {
         robot.cache_detail(id, text.clone(), generation);
     }

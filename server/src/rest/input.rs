@@ -16,7 +16,8 @@ use axum::http::{HeaderMap, StatusCode};
 /// Longest free-text field we read (reasons, holder names), characters (ours).
 pub const TEXT_MAX: usize = 500;
 
-/// The user the role check authenticated (see `rest::authorize`).
+/// The user the role check authenticated (`rest::edge`), taken out of the request (not copied):
+/// a handler has one caller.
 #[derive(Debug, Clone)]
 pub struct Caller(pub User);
 
@@ -26,8 +27,7 @@ impl<S: Send + Sync> FromRequestParts<S> for Caller {
     async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, ApiError> {
         parts
             .extensions
-            .get::<User>()
-            .cloned()
+            .remove::<User>()
             .map(Caller)
             .ok_or_else(|| {
                 ApiError::internal(format!(
@@ -47,13 +47,20 @@ impl<S: Send + Sync> FromRequestParts<S> for IdPath {
     type Rejection = ApiError;
 
     async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
-        let axum::extract::Path(raw) =
-            axum::extract::Path::<String>::from_request_parts(parts, state)
-                .await
-                .map_err(|e| ApiError::invalid("id", format!("bad path parameter: {e}")))?;
-        raw.parse::<i64>()
-            .map(IdPath)
-            .map_err(|_| ApiError::invalid("id", "must be an integer id"))
+        use axum::extract::{Path, path::ErrorKind, rejection::PathRejection};
+        // Read as an integer in place (no `String` a request); a value that is not one is told
+        // apart from a path that could not be read.
+        Path::<i64>::from_request_parts(parts, state)
+            .await
+            .map(|Path(id)| IdPath(id))
+            .map_err(|e| match &e {
+                PathRejection::FailedToDeserializePathParams(d)
+                    if matches!(d.kind(), ErrorKind::ParseError { .. }) =>
+                {
+                    ApiError::invalid("id", "must be an integer id")
+                }
+                _ => ApiError::invalid("id", format!("bad path parameter: {e}")),
+            })
     }
 }
 

@@ -280,19 +280,7 @@ pub async fn get_transfer(
     IdPath(id): IdPath,
 ) -> Result<impl IntoResponse, ApiError> {
     let body = records::transfer_detail_json(&s.robot, id).await?;
-    Ok((
-        [(header::CONTENT_TYPE, "application/json")],
-        axum::body::Bytes::from_owner(SharedText(body)),
-    ))
-}
-
-/// A cached document handed to the body as it is: shared, not copied per request.
-struct SharedText(std::sync::Arc<str>);
-
-impl AsRef<[u8]> for SharedText {
-    fn as_ref(&self) -> &[u8] {
-        self.0.as_bytes()
-    }
+    Ok(([(header::CONTENT_TYPE, "application/json")], body))
 }
 
 /// One stored telemetry sample (50 Hz while a transfer is active). Missing readings are null.

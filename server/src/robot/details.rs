@@ -3,12 +3,12 @@
 
 use super::{Inner, Robot, RobotError, lock};
 use crate::db::TransferFilter;
-use std::sync::Arc;
+use axum::body::Bytes;
 use std::sync::atomic::Ordering;
 
 impl Robot {
-    /// A finished transfer's cached detail (JSON).
-    pub fn cached_detail(&self, id: i64) -> Option<Arc<str>> {
+    /// A finished transfer's cached detail (JSON text; a copy is a reference count).
+    pub fn cached_detail(&self, id: i64) -> Option<Bytes> {
         lock(&self.inner.details).get(&id).cloned()
     }
 
@@ -18,7 +18,7 @@ impl Robot {
     }
 
     /// Caches a finished transfer's detail, read at `generation`, unless a record changed since.
-    pub fn cache_detail(&self, id: i64, detail: Arc<str>, generation: u64) {
+    pub fn cache_detail(&self, id: i64, detail: Bytes, generation: u64) {
         let mut details = lock(&self.inner.details);
         if self.detail_generation() == generation {
             details.insert(id, detail);

@@ -170,7 +170,7 @@ struct Inner {
     /// that ended the transfer, and its summary still belongs to it.
     ended_transfer: Mutex<Option<i64>>,
     /// Details of finished transfers, as the records APIs serve them; dropped when one changes.
-    details: Mutex<std::collections::HashMap<i64, Arc<str>>>,
+    details: Mutex<std::collections::HashMap<i64, axum::body::Bytes>>,
     /// Bumped whenever a record changes, so a copy read before the change is not cached after it.
     detail_generation: std::sync::atomic::AtomicU64,
     /// Held while a transfer is being started, so two starts cannot both pass the checks.
