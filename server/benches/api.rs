@@ -23,7 +23,9 @@
 //! `NURSEBOT_BENCH_SECONDS` sets each side's time in all (default 5), `NURSEBOT_BENCH_ROUNDS` the
 //! rounds it is split into (default 5); `NURSEBOT_BENCH_CONNECTIONS` the concurrent clients
 //! (default 16); `NURSEBOT_BENCH_SPIN_US` and `NURSEBOT_BENCH_PRIORITY` override the robot file's
-//! `control.spin_us` and `control.realtime_priority`.
+//! `control.spin_us` and `control.realtime_priority`. `NURSEBOT_BENCH_ONESHOT=<n>` runs instead
+//! `n` detail requests through the server's router and `n` through the hello-world's in process,
+//! for counting instructions with callgrind (see `oneshot_phase`).
 
 use axum::serve::ListenerExt as _;
 use nursebot_server::app::{Application, ServeConfig};

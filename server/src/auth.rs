@@ -235,27 +235,7 @@ pub struct Auth {
     failures: Mutex<HashMap<IpAddr, (u32, Instant)>>,
     /// Token digest → user, with when it was checked. Read by every request, written once per
     /// token every [`CACHE_TTL`]: a read lock, so concurrent requests do not queue on it.
-    cache: RwLock<HashMap<[u8; 32], (User, Instant), DigestHash>>,
-}
-
-/// The cache's hash of a key: its first eight bytes. A digest is uniform already, so no SipHash
-/// a request; and only valid tokens' digests are kept, so nobody can choose colliding keys.
-type DigestHash = std::hash::BuildHasherDefault<DigestHasher>;
-
-#[derive(Default)]
-struct DigestHasher(u64);
-
-impl std::hash::Hasher for DigestHasher {
-    fn finish(&self) -> u64 {
-        self.0
-    }
-
-    fn write(&mut self, bytes: &[u8]) {
-        // The array's length comes first (the same for every key), then the digest.
-        if let Some(head) = bytes.first_chunk::<8>() {
-            self.0 ^= u64::from_ne_bytes(*head);
-        }
-    }
+    cache: RwLock<HashMap<[u8; 32], (User, Instant)>>,
 }
 
 impl Auth {
@@ -264,7 +244,7 @@ impl Auth {
         Self {
             db,
             failures: Mutex::new(HashMap::new()),
-            cache: RwLock::new(HashMap::default()),
+            cache: RwLock::new(HashMap::new()),
         }
     }
 

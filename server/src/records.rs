@@ -224,10 +224,9 @@ pub async fn transfer_detail_json(robot: &Robot, id: i64) -> Result<axum::body::
     // and a copy read before the change is then not kept.
     let generation = robot.detail_generation();
     let detail = transfer_detail(robot, id).await?;
-    let text = axum::body::Bytes::from(
-        serde_json::to_vec(&detail)
-            .map_err(|e| RobotError::Internal(format!("transfer {id} as JSON: {e}")))?,
-    );
+    let text = serde_json::to_vec(&detail)
+        .map(axum::body::Bytes::from)
+        .map_err(|e| RobotError::Internal(format!("transfer {id} as JSON: {e}")))?;
     if detail.transfer.outcome.is_finished() && robot.current_transfer() != Some(id) {
         robot.cache_detail(id, text.clone(), generation);
     }

@@ -22,7 +22,7 @@ use axum::response::{IntoResponse, Response};
 use std::borrow::Cow;
 use std::collections::HashMap;
 use std::convert::Infallible;
-use std::net::{IpAddr, SocketAddr};
+use std::net::SocketAddr;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::pin::Pin;
 use std::sync::{Arc, OnceLock};
@@ -100,20 +100,6 @@ pub(super) fn layer(state: AppState) -> DoorLayer<Rest> {
     DoorLayer::new(state)
 }
 
-/// What the role check decided before any handler (or body parsing) runs.
-enum Admission {
-    /// On to the route (the user in the extensions if it needed one).
-    Pass,
-    /// Refused here.
-    Refuse(Response),
-    /// The token was not checked lately: ask the database.
-    Check {
-        operation: Operation,
-        token: Option<String>,
-        peer: Option<IpAddr>,
-    },
-}
-
 impl<S> tower::Service<Request> for Door<S, Rest>
 where
     S: tower::Service<Request, Response = Response, Error = Infallible> + Clone + Send + 'static,
@@ -127,7 +113,7 @@ where
         self.inner.poll_ready(cx)
     }
 
-    fn call(&mut self, mut req: Request) -> Answer<S::Future> {
+    fn call(&mut self, req: Request) -> Answer<S::Future> {
         let matched = req
             .extensions()
             .get::<MatchedPath>()
@@ -148,33 +134,7 @@ where
             method: req.method().clone(),
             started: Instant::now(),
         };
-        let state = match self.admit(matched.is_some(), route, &mut req) {
-            Admission::Pass => call(&mut self.inner, req),
-            Admission::Refuse(response) => State::Ready(Some(response)),
-            Admission::Check {
-                operation,
-                token,
-                peer,
-            } => {
-                // The service that was polled ready is the one to call (tower's clone-and-swap).
-                let clone = self.inner.clone();
-                let mut inner = std::mem::replace(&mut self.inner, clone);
-                let auth = self.state.auth.clone();
-                State::Check(Box::pin(async move {
-                    let user = auth
-                        .authenticate(token.as_deref(), peer)
-                        .await
-                        .and_then(|u| u.may(operation).map(|()| u));
-                    match user {
-                        Ok(user) => {
-                            req.extensions_mut().insert(user);
-                            call(&mut inner, req)
-                        }
-                        Err(e) => State::Ready(Some(ApiError::from(e).into_response())),
-                    }
-                }))
-            }
-        };
+        let state = self.admit(matched.is_some(), route, req);
         let (called, deadline, finish) = (finish.started, None, Some(finish));
         Answer {
             state,
@@ -193,16 +153,12 @@ fn call<S: tower::Service<Request>>(inner: &mut S, req: Request) -> State<S::Fut
     }
 }
 
-/// The edge's answer to a request: the route's (a panic in it a 500, no answer within
-/// [`REQUEST_TIMEOUT`] of its call a 503 JSON error `timeout`), or the edge's own; then
-/// [`Finish`]. A named future rather than an `async` block: axum boxes a layer's future once
-/// already, and a boxed block holding the route's future, a timer and the finish twice over was
-/// a large allocation a request. The deadline's timer is made only once the route is waiting;
-/// it bounds the time to the answer's head (a stream's body, the event stream, runs for as long
-/// as its client stays).
+/// The answer: the route's (a panic in it a 500, none within [`REQUEST_TIMEOUT`] of the call a
+/// 503 `timeout`; the deadline bounds the head, not a stream's body) or the edge's, then
+/// [`Finish`]. Not an `async` block, which axum would box holding the route's future and a
+/// timer twice over (a large allocation a request); the timer is made only if the route waits.
 pub(super) struct Answer<F> {
     state: State<F>,
-    /// When the route was called: the deadline counts from here.
     called: Instant,
     deadline: Option<Pin<Box<tokio::time::Sleep>>>,
     finish: Option<Finish>,
@@ -263,13 +219,22 @@ impl<F: Future<Output = Result<Response, Infallible>> + Unpin> Future for Answer
     }
 }
 
-impl<S> Door<S, Rest> {
-    /// The role check: authenticates the bearer token and checks the role against the matrix,
-    /// and hands the user to the handler.
-    fn admit(&self, matched: bool, route: Option<&Route>, req: &mut Request) -> Admission {
+impl<S> Door<S, Rest>
+where
+    S: tower::Service<Request, Response = Response, Error = Infallible> + Clone + Send + 'static,
+    S::Future: Send + Unpin + 'static,
+{
+    /// The role check, before any handler (or body parsing) runs: authenticates the bearer token,
+    /// checks the role against the matrix and hands the user to the route in the extensions.
+    fn admit(
+        &mut self,
+        matched: bool,
+        route: Option<&Route>,
+        mut req: Request,
+    ) -> State<S::Future> {
         // No route: the 404 fallback answers.
         if !matched {
-            return Admission::Pass;
+            return call(&mut self.inner, req);
         }
         let Some(route) = route else {
             let path = req
@@ -277,17 +242,12 @@ impl<S> Door<S, Rest> {
                 .get::<MatchedPath>()
                 .map(MatchedPath::as_str);
             tracing::error!(route = ?path, method = %req.method(), "a route missing from the REST role matrix");
-            return Admission::Refuse(
-                ApiError::new(StatusCode::FORBIDDEN, "forbidden", "no role may do this")
-                    .into_response(),
-            );
+            let refusal = ApiError::new(StatusCode::FORBIDDEN, "forbidden", "no role may do this");
+            return State::Ready(Some(refusal.into_response()));
         };
-        if route.public {
-            return Admission::Pass;
-        }
-        // A known route with another method: the 405 fallback answers.
-        let Some(operation) = route.operation(req.method()) else {
-            return Admission::Pass;
+        // A public route, or a known route with another method (the 405 fallback answers).
+        let Some(operation) = route.operation(req.method()).filter(|_| !route.public) else {
+            return call(&mut self.inner, req);
         };
         // The scheme is case-insensitive (RFC 9110).
         let token = crate::auth::bearer_any_case(
@@ -299,11 +259,12 @@ impl<S> Door<S, Rest> {
             return match user.may(operation) {
                 Ok(()) => {
                     req.extensions_mut().insert(user);
-                    Admission::Pass
+                    call(&mut self.inner, req)
                 }
-                Err(e) => Admission::Refuse(ApiError::from(e).into_response()),
+                Err(e) => State::Ready(Some(ApiError::from(e).into_response())),
             };
         }
+        // The token was not checked lately: ask the database.
         let token = token.map(str::to_owned);
         let peer = req
             .extensions()
@@ -314,11 +275,23 @@ impl<S> Door<S, Rest> {
                 self.state
                     .client_address(c.0.ip(), forwarded.iter().map(|v| v.to_str().ok()))
             });
-        Admission::Check {
-            operation,
-            token,
-            peer,
-        }
+        // The service that was polled ready is the one to call (tower's clone-and-swap).
+        let clone = self.inner.clone();
+        let mut inner = std::mem::replace(&mut self.inner, clone);
+        let auth = self.state.auth.clone();
+        State::Check(Box::pin(async move {
+            let user = auth
+                .authenticate(token.as_deref(), peer)
+                .await
+                .and_then(|u| u.may(operation).map(|()| u));
+            match user {
+                Ok(user) => {
+                    req.extensions_mut().insert(user);
+                    call(&mut inner, req)
+                }
+                Err(e) => State::Ready(Some(ApiError::from(e).into_response())),
+            }
+        }))
     }
 }
 
@@ -369,12 +342,13 @@ impl Finish {
 mod tests {
     use super::*;
 
-    /// A route's answer through [`Answer`] (without the finish), polled as hyper polls it.
-    async fn answer<F>(route: F, called: Instant) -> Response
-    where
-        F: Future<Output = Result<Response, Infallible>> + Send + 'static,
-    {
-        let (state, deadline, finish) = (State::Route(Box::pin(route)), None, None);
+    /// A route's answer through [`Answer`] (without the finish), the route called at `called`.
+    async fn answer(
+        route: impl Future<Output = Response> + Send + 'static,
+        called: Instant,
+    ) -> Response {
+        let state = State::Route(Box::pin(async { Ok(route.await) }));
+        let (deadline, finish) = (None, None);
         let answer = Answer {
             state,
             called,
@@ -387,7 +361,7 @@ mod tests {
     #[tokio::test]
     async fn a_panic_is_a_500_and_a_route_past_its_deadline_a_503_timeout() {
         let now = Instant::now();
-        let ok = answer(async { Ok(StatusCode::OK.into_response()) }, now).await;
+        let ok = answer(async { StatusCode::OK.into_response() }, now).await;
         assert_eq!(ok.status(), StatusCode::OK);
         let panics = answer(async { panic!("boom") }, now).await;
         assert_eq!(panics.status(), StatusCode::INTERNAL_SERVER_ERROR);

@@ -48,8 +48,7 @@ impl<S: Send + Sync> FromRequestParts<S> for IdPath {
 
     async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
         use axum::extract::{Path, path::ErrorKind, rejection::PathRejection};
-        // Read as an integer in place (no `String` a request); a value that is not one is told
-        // apart from a path that could not be read.
+        // Read as an integer in place (no `String` a request); "not an integer" said as such.
         Path::<i64>::from_request_parts(parts, state)
             .await
             .map(|Path(id)| IdPath(id))
