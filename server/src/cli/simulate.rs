@@ -8,6 +8,7 @@ use robot_core::hardware::sim::InjectedFault;
 use robot_core::hardware::world::PersonDraw;
 use robot_core::plan::{PlanError, Surface, SurfaceKind, TransferRequest};
 use robot_core::simulation::{Outcome, Simulation, SimulationReport, SimulationSpec};
+use robot_core::units;
 use robot_core::{MechanismParams, RobotParams};
 use serde_json::{Value, json};
 use std::io::Write;
@@ -283,7 +284,7 @@ pub fn report_json(r: &SimulationReport, spec: &SimulationSpec, wall_time_s: f64
         "seed": spec.seed,
         "fault": fault,
         "faults_detected": r.faults_detected.iter().map(|f| json!({"code": f.code.code(), "rod": f.rod, "t_s": f.t_s})).collect::<Vec<_>>(),
-        "motion_after_rest_mm": r.motion_after_rest_m * 1000.0,
+        "motion_after_rest_mm": units::mm_from_m(r.motion_after_rest_m),
         "rate_hz": r.rate_hz,
         "ticks": r.ticks,
         "sim_time_s": r.sim_time_s,
@@ -391,7 +392,7 @@ fn readable(r: &SimulationReport, spec: &SimulationSpec, wall_time_s: f64) -> St
         let _ = writeln!(
             t,
             "  motion after rest: {:.4} mm",
-            r.motion_after_rest_m * 1000.0
+            units::mm_from_m(r.motion_after_rest_m)
         );
     }
     let _ = writeln!(t, "Stages:");

@@ -305,8 +305,8 @@ impl Robot {
             events: events_rx,
             ..
         } = handle;
-        // The recorders, a thread each, named in this order.
-        let names = [
+        // The recorders, a thread each, named in this order (as many names as recorders).
+        let names: [&str; 5] = [
             "events",
             "telemetry",
             "pressure",
